@@ -8,3 +8,21 @@ pub mod plant;
 
 pub use params::{ControllerParams, ParamsError, PARAM_NAMES};
 pub use plant::{BatchPlant, PlantError};
+pub mod dataset;
+
+pub use dataset::{Dataset, DatasetError, Sample};
+
+/// Writes `bytes` to `path` through a sibling temporary file and a rename, so
+/// readers never see a half-written file.
+pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)
+}
