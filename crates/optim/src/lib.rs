@@ -1,1 +1,228 @@
-//! placeholder, replaced by the crate's owner
+//! Optimisers for the controller parameters: the paper's Monte Carlo random
+//! walk (eq. 4) and a BLX-alpha real-coded GA, both as deterministic,
+//! serialisable ask/tell state machines.
+//!
+//! - [`RandomWalk`], [`Ga`]: `ask()` returns the pending candidates of the
+//!   current step, `tell()` applies costs by [`CandidateId`]; a step advances
+//!   only when all its candidates are told, and is resolved in candidate-index
+//!   order. Random streams are derived per (seed, chain or population, step),
+//!   so a run depends neither on the order results arrive in nor on how they
+//!   were split into `tell` calls, and a state restored from JSON continues
+//!   bit-identically ([`Optimizer::to_json`]).
+//! - [`Optimizer`]: either kind, as the coordinator stores it.
+//! - [`run_to_completion`]: a synchronous driver for single-process runs.
+//!
+//! Costs: lower is better; a NaN or infinite cost is a failed evaluation
+//! (counted, never best). `evaluations()` counts every applied result,
+//! failed ones included, and the budget is in those units.
+
+mod batch;
+mod bounds;
+mod error;
+mod ga;
+mod rng;
+mod rw;
+
+pub use bounds::Bounds;
+pub use error::OptimError;
+pub use ga::{Ga, GaConfig};
+pub use rng::latin_hypercube;
+pub use rw::{RandomWalk, RandomWalkConfig, Shrink};
+
+use serde::{Deserialize, Serialize};
+
+/// Identifies a candidate within one optimiser instance: the step (random
+/// walk step or GA generation) and the candidate's index in it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub struct CandidateId {
+    pub step: u64,
+    pub index: u32,
+}
+
+/// A parameter vector to evaluate, in the bounds' parameter order.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Candidate {
+    pub id: CandidateId,
+    pub params: Vec<f64>,
+}
+
+/// The cost of one candidate; non-finite means the evaluation failed.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    pub id: CandidateId,
+    pub cost: f64,
+}
+
+/// What one `tell` call did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TellOutcome {
+    /// Results applied to pending candidates (failed ones included).
+    pub applied: usize,
+    /// Results ignored: unknown, stale (another step) or duplicate ids, or
+    /// any result once the optimiser is done.
+    pub ignored: usize,
+    /// Applied results with a non-finite cost.
+    pub failed: usize,
+    /// The step completed with a new best.
+    pub improved: bool,
+    /// The step completed (the next one, if any, is ready to ask).
+    pub step_advanced: bool,
+}
+
+/// Why an optimiser stopped.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum StopReason {
+    /// The evaluation budget is spent.
+    Budget,
+    /// Random walk: `patience` evaluations without improvement.
+    Stalled,
+    /// GA: the configured number of generations is done.
+    Generations,
+}
+
+/// Either kind, as the coordinator stores it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Optimizer {
+    RandomWalk(RandomWalk),
+    Ga(Ga),
+}
+
+macro_rules! delegate {
+    ($self:ident, $o:ident => $e:expr) => {
+        match $self {
+            Optimizer::RandomWalk($o) => $e,
+            Optimizer::Ga($o) => $e,
+        }
+    };
+}
+
+impl Optimizer {
+    pub fn ask(&mut self) -> Vec<Candidate> {
+        delegate!(self, o => o.ask())
+    }
+    pub fn tell(&mut self, evals: &[Evaluation]) -> TellOutcome {
+        delegate!(self, o => o.tell(evals))
+    }
+    pub fn is_done(&self) -> bool {
+        delegate!(self, o => o.is_done())
+    }
+    pub fn stop_reason(&self) -> Option<StopReason> {
+        delegate!(self, o => o.stop_reason())
+    }
+    pub fn best(&self) -> Option<(Vec<f64>, f64)> {
+        delegate!(self, o => o.best())
+    }
+    pub fn evaluations(&self) -> u64 {
+        delegate!(self, o => o.evaluations())
+    }
+    pub fn failed_evaluations(&self) -> u64 {
+        delegate!(self, o => o.failed_evaluations())
+    }
+    pub fn budget(&self) -> u64 {
+        delegate!(self, o => o.budget())
+    }
+    pub fn step(&self) -> u64 {
+        delegate!(self, o => o.step())
+    }
+    pub fn bounds(&self) -> &Bounds {
+        delegate!(self, o => o.bounds())
+    }
+    /// "random_walk" or "ga".
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Optimizer::RandomWalk(_) => "random_walk",
+            Optimizer::Ga(_) => "ga",
+        }
+    }
+
+    /// The whole state as JSON. Floats are written in shortest round-trip
+    /// form and this crate enables serde_json's `float_roundtrip` parsing, so
+    /// [`Optimizer::from_json`] restores every bit.
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self)
+            .expect("optimizer state serialises: no maps with non-string keys")
+    }
+
+    /// Restores a state written by [`Optimizer::to_json`], re-checking its
+    /// bounds.
+    pub fn from_json(json: &str) -> Result<Optimizer, OptimError> {
+        let o: Optimizer =
+            serde_json::from_str(json).map_err(|e| OptimError::State(e.to_string()))?;
+        o.bounds().validate()?;
+        Ok(o)
+    }
+}
+
+impl From<RandomWalk> for Optimizer {
+    fn from(o: RandomWalk) -> Self {
+        Optimizer::RandomWalk(o)
+    }
+}
+
+impl From<Ga> for Optimizer {
+    fn from(o: Ga) -> Self {
+        Optimizer::Ga(o)
+    }
+}
+
+/// Runs optimisers to completion in one process: each round gathers the
+/// pending candidates of all running optimisers into one batch, calls `eval`
+/// once with it (costs in the same order; non-finite = failed), tells the
+/// results back, and calls `on_eval(optimizer index, candidate, cost, best so
+/// far of that optimizer)` per candidate in batch order. Returns an error,
+/// with nothing told for that round, if `eval` returns the wrong number of
+/// costs.
+pub fn run_to_completion<F, G>(
+    opts: &mut [Optimizer],
+    mut eval: F,
+    mut on_eval: G,
+) -> Result<(), OptimError>
+where
+    F: FnMut(&[Candidate]) -> Vec<f64>,
+    G: FnMut(usize, &Candidate, f64, f64),
+{
+    let mut batch: Vec<Candidate> = Vec::new();
+    // (optimizer index, start, end) of each optimizer's slice of the batch
+    let mut spans: Vec<(usize, usize, usize)> = Vec::new();
+    let mut evals: Vec<Evaluation> = Vec::new();
+    loop {
+        batch.clear();
+        spans.clear();
+        for (i, o) in opts.iter_mut().enumerate() {
+            let start = batch.len();
+            batch.extend(o.ask());
+            if batch.len() > start {
+                spans.push((i, start, batch.len()));
+            }
+        }
+        if batch.is_empty() {
+            return Ok(());
+        }
+        let costs = eval(&batch);
+        if costs.len() != batch.len() {
+            return Err(OptimError::EvalLength {
+                expected: batch.len(),
+                got: costs.len(),
+            });
+        }
+        for &(i, start, end) in &spans {
+            // Best so far as the optimizer will report it: the lowest finite
+            // cost seen, taken in candidate order.
+            let mut best = opts[i].best().map_or(f64::INFINITY, |b| b.1);
+            for (c, &cost) in batch[start..end].iter().zip(&costs[start..end]) {
+                if cost.is_finite() && cost < best {
+                    best = cost;
+                }
+                on_eval(i, c, cost, best);
+            }
+            evals.clear();
+            evals.extend(
+                batch[start..end]
+                    .iter()
+                    .zip(&costs[start..end])
+                    .map(|(c, &cost)| Evaluation { id: c.id, cost }),
+            );
+            opts[i].tell(&evals);
+        }
+    }
+}

@@ -1,0 +1,371 @@
+//! Real-coded genetic algorithm with BLX-alpha crossover (the paper's
+//! comparison method, section 5).
+//!
+//! Generation 0 is the initial population: the seed point (when given) and
+//! Latin-hypercube points over Lambda. Each later generation keeps the
+//! `elitism` best members of the last one unevaluated and breeds the rest:
+//! two parents by tournament selection, BLX-alpha crossover with probability
+//! `crossover_rate` (else a copy of the first parent), then per-gene Gaussian
+//! mutation with probability `mutation_rate`. BLX-alpha draws each gene
+//! uniformly from `[min - alpha*I, max + alpha*I]`, `I = max - min` of the two
+//! parents' genes; children are clipped to Lambda (mutations are reflected,
+//! then clipped). A failed evaluation ranks below every finite cost.
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::batch::{Batch, Told};
+use crate::error::config_err;
+use crate::rng::{Stream, standard_normal, stream_rng};
+use crate::rw::Scored;
+use crate::{Bounds, Candidate, Evaluation, OptimError, StopReason, TellOutcome};
+
+/// Settings of one GA population.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GaConfig {
+    /// Members per generation, at least 2. Default 100.
+    pub population_size: u32,
+    /// Generations to evaluate, the initial population included; at least 1.
+    /// Default 50.
+    pub generations: u64,
+    /// Evaluations (failed ones included) the population may use; the last
+    /// generation is cut short to fit. Default 5000.
+    pub budget: u64,
+    /// Members drawn (with replacement) per tournament, 1..=population_size.
+    /// Default 3.
+    pub tournament_size: u32,
+    /// BLX-alpha's extension of the parents' interval, >= 0. Default 0.5.
+    pub blx_alpha: f64,
+    /// Probability in [0, 1] that a child is a crossover (else a copy of its
+    /// first parent). Default 0.9.
+    pub crossover_rate: f64,
+    /// Per-gene mutation probability in [0, 1]; 0 disables mutation. Default
+    /// 0.05.
+    pub mutation_rate: f64,
+    /// Standard deviation of a mutation, as a fraction of the gene's bound
+    /// width, >= 0. Default 0.1.
+    pub mutation_scale: f64,
+    /// Best members carried unchanged into the next generation, below
+    /// population_size. Default 2.
+    pub elitism: u32,
+}
+
+impl Default for GaConfig {
+    fn default() -> Self {
+        GaConfig {
+            population_size: 100,
+            generations: 50,
+            budget: 5000,
+            tournament_size: 3,
+            blx_alpha: 0.5,
+            crossover_rate: 0.9,
+            mutation_rate: 0.05,
+            mutation_scale: 0.1,
+            elitism: 2,
+        }
+    }
+}
+
+fn check_unit(field: &'static str, v: f64) -> Result<(), OptimError> {
+    if (0.0..=1.0).contains(&v) {
+        Ok(())
+    } else {
+        Err(config_err(field, format!("must be in [0, 1], got {v}")))
+    }
+}
+
+impl GaConfig {
+    pub fn validate(&self) -> Result<(), OptimError> {
+        if self.population_size < 2 {
+            return Err(config_err(
+                "population_size",
+                format!("must be at least 2, got {}", self.population_size),
+            ));
+        }
+        if self.generations == 0 {
+            return Err(config_err("generations", "must be at least 1"));
+        }
+        if self.budget == 0 {
+            return Err(config_err("budget", "must be at least 1 evaluation"));
+        }
+        if self.tournament_size == 0 || self.tournament_size > self.population_size {
+            return Err(config_err(
+                "tournament_size",
+                format!(
+                    "must be in 1..={}, got {}",
+                    self.population_size, self.tournament_size
+                ),
+            ));
+        }
+        if !(self.blx_alpha.is_finite() && self.blx_alpha >= 0.0) {
+            return Err(config_err(
+                "blx_alpha",
+                format!("must be finite and >= 0, got {}", self.blx_alpha),
+            ));
+        }
+        check_unit("crossover_rate", self.crossover_rate)?;
+        check_unit("mutation_rate", self.mutation_rate)?;
+        if !(self.mutation_scale.is_finite() && self.mutation_scale >= 0.0) {
+            return Err(config_err(
+                "mutation_scale",
+                format!("must be finite and >= 0, got {}", self.mutation_scale),
+            ));
+        }
+        if self.elitism >= self.population_size {
+            return Err(config_err(
+                "elitism",
+                format!(
+                    "must be below population_size = {}, got {}",
+                    self.population_size, self.elitism
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// An evaluated member; `cost: None` is a failed evaluation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct Member {
+    params: Vec<f64>,
+    cost: Option<f64>,
+}
+
+/// Lower is better; a failure is worse than any cost.
+#[inline]
+fn rank(c: Option<f64>) -> f64 {
+    c.unwrap_or(f64::INFINITY)
+}
+
+/// One GA population as an ask/tell state machine; a generation is one step.
+/// The serialised form is the whole state (the last evaluated generation,
+/// the pending one, counters); random streams derive from
+/// (seed, population index, generation).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Ga {
+    cfg: GaConfig,
+    bounds: Bounds,
+    seed: u64,
+    population: u32,
+    /// The last complete generation, elites first; empty during generation 0.
+    parents: Vec<Member>,
+    batch: Batch,
+    best: Option<Scored>,
+    evaluations: u64,
+    failed: u64,
+    stop: Option<StopReason>,
+}
+
+impl Ga {
+    /// A population seeded with `seed_point` (e.g. the manual `P[0]`) when
+    /// given; `population` is this population's index among those run under
+    /// the same seed (it keys the random streams).
+    pub fn new(
+        cfg: GaConfig,
+        bounds: Bounds,
+        seed_point: Option<Vec<f64>>,
+        seed: u64,
+        population: u32,
+    ) -> Result<Self, OptimError> {
+        cfg.validate()?;
+        bounds.validate()?;
+        if let Some(p) = &seed_point {
+            bounds.check_point("seed_point", p)?;
+        }
+        let n = (cfg.population_size as u64).min(cfg.budget) as usize;
+        let mut points = crate::rng::latin_hypercube_from(
+            &mut stream_rng(seed, Stream::Start, population as u64, 0),
+            &bounds,
+            cfg.population_size as usize,
+        );
+        if let Some(p) = seed_point {
+            points[0] = p;
+        }
+        points.truncate(n);
+        Ok(Ga {
+            cfg,
+            bounds,
+            seed,
+            population,
+            parents: Vec::new(),
+            batch: Batch::new(0, points),
+            best: None,
+            evaluations: 0,
+            failed: 0,
+            stop: None,
+        })
+    }
+
+    /// The untold members of the current generation; the same ones again
+    /// until they are told.
+    pub fn ask(&mut self) -> Vec<Candidate> {
+        if self.stop.is_some() {
+            return Vec::new();
+        }
+        self.batch.ask()
+    }
+
+    /// Applies results for pending ids of the current generation; others are
+    /// ignored (counted). A complete generation is resolved in index order
+    /// and the next one bred.
+    pub fn tell(&mut self, evals: &[Evaluation]) -> TellOutcome {
+        if self.stop.is_some() {
+            return TellOutcome {
+                ignored: evals.len(),
+                ..TellOutcome::default()
+            };
+        }
+        let a = self.batch.apply(evals);
+        self.evaluations += a.applied as u64;
+        self.failed += a.failed as u64;
+        let mut out = TellOutcome {
+            applied: a.applied,
+            ignored: a.ignored,
+            failed: a.failed,
+            ..TellOutcome::default()
+        };
+        if self.batch.is_complete() {
+            out.improved = self.advance();
+            out.step_advanced = true;
+        }
+        out
+    }
+
+    fn advance(&mut self) -> bool {
+        let improved = match self.batch.best() {
+            Some((i, cost)) if self.best.as_ref().is_none_or(|b| cost < b.cost) => {
+                self.best = Some(Scored {
+                    params: self.batch.slots[i].params.clone(),
+                    cost,
+                });
+                true
+            }
+            _ => false,
+        };
+        let children = std::mem::take(&mut self.batch.slots)
+            .into_iter()
+            .map(|s| Member {
+                params: s.params,
+                cost: match s.told {
+                    Told::Cost(c) => Some(c),
+                    _ => None,
+                },
+            });
+        // Elites of the previous generation, best first (stable: lower index
+        // wins ties), then the children in index order.
+        let mut order: Vec<usize> = (0..self.parents.len()).collect();
+        order.sort_by(|&a, &b| rank(self.parents[a].cost).total_cmp(&rank(self.parents[b].cost)));
+        order.truncate(self.cfg.elitism as usize);
+        let mut next: Vec<Member> = order.iter().map(|&i| self.parents[i].clone()).collect();
+        next.extend(children);
+        self.parents = next;
+
+        let generation = self.batch.step + 1;
+        if self.evaluations >= self.cfg.budget {
+            self.stop = Some(StopReason::Budget);
+        } else if generation >= self.cfg.generations {
+            self.stop = Some(StopReason::Generations);
+        }
+        if self.stop.is_some() {
+            return improved;
+        }
+        let n_children = (self.cfg.population_size - self.cfg.elitism) as u64;
+        let n = n_children.min(self.cfg.budget - self.evaluations) as usize;
+        let mut rng = stream_rng(
+            self.seed,
+            Stream::Genetic,
+            self.population as u64,
+            generation,
+        );
+        let points = (0..n).map(|_| self.breed(&mut rng)).collect();
+        self.batch = Batch::new(generation, points);
+        improved
+    }
+
+    fn tournament(&self, rng: &mut impl Rng) -> usize {
+        let mut best = rng.random_range(0..self.parents.len());
+        for _ in 1..self.cfg.tournament_size {
+            let c = rng.random_range(0..self.parents.len());
+            if rank(self.parents[c].cost) < rank(self.parents[best].cost) {
+                best = c;
+            }
+        }
+        best
+    }
+
+    fn breed(&self, rng: &mut impl Rng) -> Vec<f64> {
+        let a = &self.parents[self.tournament(rng)].params;
+        let b = &self.parents[self.tournament(rng)].params;
+        // Always draw the crossover coin so the stream's layout does not
+        // depend on the rate.
+        let cross = rng.random::<f64>() < self.cfg.crossover_rate;
+        let mut child: Vec<f64> = (0..a.len())
+            .map(|i| {
+                if !cross {
+                    return a[i];
+                }
+                let (lo, hi) = if a[i] <= b[i] {
+                    (a[i], b[i])
+                } else {
+                    (b[i], a[i])
+                };
+                let ext = self.cfg.blx_alpha * (hi - lo);
+                let x = (lo - ext) + rng.random::<f64>() * (hi - lo + 2.0 * ext);
+                self.bounds.clip(i, x)
+            })
+            .collect();
+        if self.cfg.mutation_rate > 0.0 {
+            for (i, x) in child.iter_mut().enumerate() {
+                if rng.random::<f64>() < self.cfg.mutation_rate {
+                    let sd = self.cfg.mutation_scale * self.bounds.width(i);
+                    *x = self.bounds.reflect(i, *x + sd * standard_normal(rng));
+                }
+            }
+        }
+        child
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.stop.is_some()
+    }
+
+    /// Why the population stopped; `None` while it runs.
+    pub fn stop_reason(&self) -> Option<StopReason> {
+        self.stop
+    }
+
+    /// The lowest finite cost seen and its parameters.
+    pub fn best(&self) -> Option<(Vec<f64>, f64)> {
+        self.best.as_ref().map(|s| (s.params.clone(), s.cost))
+    }
+
+    pub fn evaluations(&self) -> u64 {
+        self.evaluations
+    }
+
+    pub fn failed_evaluations(&self) -> u64 {
+        self.failed
+    }
+
+    pub fn budget(&self) -> u64 {
+        self.cfg.budget
+    }
+
+    /// The current generation (0 is the initial population).
+    pub fn step(&self) -> u64 {
+        self.batch.step
+    }
+
+    pub fn population(&self) -> u32 {
+        self.population
+    }
+
+    pub fn config(&self) -> &GaConfig {
+        &self.cfg
+    }
+
+    pub fn bounds(&self) -> &Bounds {
+        &self.bounds
+    }
+}
