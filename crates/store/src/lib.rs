@@ -1,1 +1,239 @@
-//! placeholder, replaced by the crate's owner
+//! The cluster's shared state: campaigns, optimiser states, evaluation
+//! history, artifacts (models, datasets) and the worker registry.
+//!
+//! [`Store`] is the one interface; [`RedisStore`] backs the cluster and
+//! [`MemoryStore`] the single-process `twintune tune`. The store knows nothing
+//! of optimisers or gRPC: specs and optimiser states are opaque JSON to it.
+
+mod memory;
+mod redis_store;
+mod types;
+
+pub use memory::MemoryStore;
+pub use redis_store::{DEFAULT_PREFIX, RedisStore};
+pub use types::*;
+
+use std::future::Future;
+use std::time::Duration;
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("redis: {0}")]
+    Redis(#[from] redis::RedisError),
+    #[error("decoding {what}: {source}")]
+    Decode {
+        what: String,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("campaign {0} already exists")]
+    CampaignExists(String),
+    #[error("campaign {0} not found")]
+    CampaignNotFound(String),
+    #[error("stored data is corrupt: {0}")]
+    Corrupt(String),
+}
+
+pub type StoreResult<T> = Result<T, StoreError>;
+
+/// Every operation the coordinator needs from its state store. Each method is
+/// atomic on its own; [`Store::commit`] is the one that applies a whole batch of
+/// results (optimiser states, applied count, history) at once, so a crash
+/// never leaves a result half applied.
+pub trait Store: Send + Sync + 'static {
+    /// Stores a new campaign with its initial optimiser states.
+    fn create_campaign(
+        &self,
+        record: &CampaignRecord,
+        optimizers: &[String],
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+
+    fn campaign(
+        &self,
+        id: &str,
+    ) -> impl Future<Output = StoreResult<Option<CampaignRecord>>> + Send;
+
+    /// All campaigns, oldest first.
+    fn campaigns(&self) -> impl Future<Output = StoreResult<Vec<CampaignRecord>>> + Send;
+
+    /// A campaign with everything needed to resume it.
+    fn campaign_snapshot(
+        &self,
+        id: &str,
+    ) -> impl Future<Output = StoreResult<Option<CampaignSnapshot>>> + Send;
+
+    /// Applies every part of `commit` atomically (one MULTI/EXEC on Redis).
+    fn commit(&self, commit: &Commit) -> impl Future<Output = StoreResult<()>> + Send;
+
+    /// History entries of a campaign in order, starting at entry `start`.
+    fn history(
+        &self,
+        id: &str,
+        start: u64,
+        count: usize,
+    ) -> impl Future<Output = StoreResult<Vec<HistoryEntry>>> + Send;
+
+    fn history_len(&self, id: &str) -> impl Future<Output = StoreResult<u64>> + Send;
+
+    /// Stores an artifact under its content id; storing the same id twice keeps one copy.
+    fn put_artifact(
+        &self,
+        info: &ArtifactInfo,
+        data: &[u8],
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+
+    fn artifact(
+        &self,
+        kind: ArtifactKind,
+        id: &str,
+    ) -> impl Future<Output = StoreResult<Option<(ArtifactInfo, Vec<u8>)>>> + Send;
+
+    fn artifacts(
+        &self,
+        kind: ArtifactKind,
+    ) -> impl Future<Output = StoreResult<Vec<ArtifactInfo>>> + Send;
+
+    /// Registers (or refreshes) a worker; it disappears `ttl` after the last refresh.
+    fn register_worker(
+        &self,
+        info: &WorkerInfo,
+        ttl: Duration,
+    ) -> impl Future<Output = StoreResult<()>> + Send;
+
+    fn workers(&self) -> impl Future<Output = StoreResult<Vec<WorkerInfo>>> + Send;
+}
+
+pub(crate) fn decode<T: serde::de::DeserializeOwned>(what: &str, text: &str) -> StoreResult<T> {
+    serde_json::from_str(text).map_err(|source| StoreError::Decode {
+        what: what.to_string(),
+        source,
+    })
+}
+
+pub(crate) fn encode<T: serde::Serialize>(value: &T) -> String {
+    // Serialising plain data structs with string keys cannot fail.
+    serde_json::to_string(value).expect("store records serialise to json")
+}
+
+#[cfg(test)]
+pub(crate) mod contract {
+    //! Behaviour every [`Store`] implementation must show; run against the
+    //! memory store here and against a real redis-server in `redis_store`.
+    use super::*;
+    use std::collections::BTreeMap;
+
+    pub fn record(id: &str, created: u64) -> CampaignRecord {
+        CampaignRecord {
+            id: id.to_string(),
+            name: format!("campaign {id}"),
+            state: CampaignState::Running,
+            spec: serde_json::json!({"iterations": 100}),
+            budget: 10,
+            created_unix_ms: created,
+            updated_unix_ms: created,
+            message: String::new(),
+            trace_context: BTreeMap::new(),
+        }
+    }
+
+    pub fn entry(n: u64, cost: f64) -> HistoryEntry {
+        HistoryEntry {
+            evaluation: n,
+            optimizer: "chain-0".into(),
+            cost,
+            best_cost: cost,
+            params: vec![1.0, 2.0],
+            failed: false,
+        }
+    }
+
+    pub async fn commit_applies_states_count_and_history_together(s: &impl Store) {
+        s.create_campaign(&record("c1", 1), &["{\"a\":0}".into(), "{\"b\":0}".into()])
+            .await
+            .unwrap();
+        let mut done = record("c1", 1);
+        done.state = CampaignState::Done;
+        let commit = Commit {
+            campaigns: vec![CampaignCommit {
+                id: "c1".into(),
+                record: Some(done.clone()),
+                optimizers: vec![(1, "{\"b\":1}".into())],
+                applied: 2,
+                failed: 0,
+                history: vec![entry(0, 5.0), entry(1, 4.0)],
+            }],
+        };
+        s.commit(&commit).await.unwrap();
+        let snap = s.campaign_snapshot("c1").await.unwrap().unwrap();
+        assert_eq!(snap.record.state, CampaignState::Done);
+        assert_eq!(
+            snap.optimizers,
+            vec!["{\"a\":0}".to_string(), "{\"b\":1}".to_string()]
+        );
+        assert_eq!(snap.applied, 2);
+        assert_eq!(s.history_len("c1").await.unwrap(), 2);
+        let h = s.history("c1", 1, 10).await.unwrap();
+        assert_eq!(h, vec![entry(1, 4.0)]);
+    }
+
+    pub async fn create_twice_is_refused_and_list_is_ordered(s: &impl Store) {
+        s.create_campaign(&record("b", 20), &[]).await.unwrap();
+        s.create_campaign(&record("a", 10), &[]).await.unwrap();
+        let err = s.create_campaign(&record("a", 30), &[]).await.unwrap_err();
+        assert!(
+            matches!(err, StoreError::CampaignExists(ref id) if id == "a"),
+            "{err}"
+        );
+        let ids: Vec<String> = s
+            .campaigns()
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|r| r.id)
+            .collect();
+        assert_eq!(ids, vec!["a".to_string(), "b".to_string()]);
+        assert!(s.campaign("missing").await.unwrap().is_none());
+        assert!(s.campaign_snapshot("missing").await.unwrap().is_none());
+    }
+
+    pub async fn artifacts_round_trip_by_kind(s: &impl Store) {
+        let info = ArtifactInfo {
+            kind: ArtifactKind::Model,
+            id: "abc123".into(),
+            size: 3,
+            name: "m.bin".into(),
+            created_unix_ms: 7,
+        };
+        s.put_artifact(&info, &[1, 2, 3]).await.unwrap();
+        let (got, data) = s
+            .artifact(ArtifactKind::Model, "abc123")
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(got, info);
+        assert_eq!(data, vec![1, 2, 3]);
+        assert!(
+            s.artifact(ArtifactKind::Dataset, "abc123")
+                .await
+                .unwrap()
+                .is_none()
+        );
+        assert_eq!(s.artifacts(ArtifactKind::Model).await.unwrap(), vec![info]);
+        assert!(s.artifacts(ArtifactKind::Dataset).await.unwrap().is_empty());
+    }
+
+    pub async fn workers_expire_after_ttl(s: &impl Store) {
+        let w = WorkerInfo {
+            id: "w1".into(),
+            hostname: "h".into(),
+            threads: 2,
+            registered_unix_ms: 1,
+        };
+        s.register_worker(&w, Duration::from_millis(150))
+            .await
+            .unwrap();
+        assert_eq!(s.workers().await.unwrap(), vec![w]);
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert!(s.workers().await.unwrap().is_empty());
+    }
+}
