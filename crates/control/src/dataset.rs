@@ -105,9 +105,9 @@ impl Dataset {
                 )));
             }
             let position_um = num(1)?;
-            let t_ms: u64 = rec[2]
-                .parse()
-                .map_err(|_| row_err(format!("t_ms is not a non-negative integer: {:?}", &rec[2])))?;
+            let t_ms: u64 = rec[2].parse().map_err(|_| {
+                row_err(format!("t_ms is not a non-negative integer: {:?}", &rec[2]))
+            })?;
             samples.push(Sample {
                 voltage_v,
                 position_um,
@@ -151,9 +151,11 @@ impl Dataset {
 
     /// Observed (min, max) position, the range Table 1 normalises by.
     pub fn position_range(&self) -> (f64, f64) {
-        self.samples.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
-            (lo.min(s.position_um), hi.max(s.position_um))
-        })
+        self.samples
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
+                (lo.min(s.position_um), hi.max(s.position_um))
+            })
     }
 }
 
@@ -169,8 +171,16 @@ mod tests {
     fn round_trips_through_csv() {
         let d = Dataset {
             samples: vec![
-                Sample { voltage_v: 120.5, position_um: 3.25, t_ms: 3000 },
-                Sample { voltage_v: -300.0, position_um: 1.0, t_ms: 6000 },
+                Sample {
+                    voltage_v: 120.5,
+                    position_um: 3.25,
+                    t_ms: 3000,
+                },
+                Sample {
+                    voltage_v: -300.0,
+                    position_um: 1.0,
+                    t_ms: 6000,
+                },
             ],
         };
         let back = parse(std::str::from_utf8(&d.to_csv_bytes()).unwrap()).unwrap();
@@ -185,9 +195,13 @@ mod tests {
 
     #[test]
     fn nan_and_out_of_range_voltage_name_the_line() {
-        let err = parse("voltage_v,position_um,t_ms\n1,2,3\nNaN,2,6\n").unwrap_err().to_string();
+        let err = parse("voltage_v,position_um,t_ms\n1,2,3\nNaN,2,6\n")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("line 3") && err.contains("voltage_v"), "{err}");
-        let err = parse("voltage_v,position_um,t_ms\n5000,2,3\n").unwrap_err().to_string();
+        let err = parse("voltage_v,position_um,t_ms\n5000,2,3\n")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("line 2") && err.contains("outside"), "{err}");
     }
 }

@@ -3,21 +3,35 @@
 //!
 //! Knows nothing of gRPC, Redis or burn: plants plug in through [`BatchPlant`].
 
+pub mod closed_loop;
+pub mod controller;
+pub mod dataset;
 pub mod params;
 pub mod plant;
+pub mod reference;
 
-pub use params::{ControllerParams, ParamsError, PARAM_NAMES};
-pub use plant::{BatchPlant, PlantError};
-pub mod dataset;
-
+pub use closed_loop::{
+    CostWeights, LoopConfig, LoopConfigError, RunMetrics, TraceRow, run_closed_loop,
+    run_closed_loop_observed, run_closed_loop_traced,
+};
+pub use controller::{BatchController, ControlLaw};
 pub use dataset::{Dataset, DatasetError, Sample};
+pub use params::{ControllerParams, PARAM_NAMES, ParamsError};
+pub use plant::{BatchPlant, PlantError};
+pub use reference::{Reference, ReferenceError, ReferenceSpec};
 
 /// Writes `bytes` to `path` through a sibling temporary file and a rename, so
 /// readers never see a half-written file.
 pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()> {
     use std::io::Write;
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
     {
         let mut f = std::fs::File::create(&tmp)?;

@@ -1,0 +1,317 @@
+//! The closed loop: controller and cost run vectorised over the batch beside
+//! any [`BatchPlant`], one control iteration per plant call.
+
+use serde::{Deserialize, Serialize};
+
+use crate::controller::{BatchController, ControlLaw};
+use crate::params::ControllerParams;
+use crate::plant::{BatchPlant, PlantError};
+use crate::reference::Reference;
+
+/// Gains of the cost, paper eq. 3: J = sum_n Ke |r_n - y_n| + Ku |u_n| + Kn n_n,
+/// with |u_n| the fired voltage and n_n = 1 when an event fired at n.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CostWeights {
+    pub ke: f64,
+    pub ku: f64,
+    pub kn: f64,
+}
+
+impl Default for CostWeights {
+    fn default() -> Self {
+        CostWeights {
+            ke: 20.0,
+            ku: 0.1,
+            kn: 2.0,
+        }
+    }
+}
+
+/// Everything about a closed-loop run except the tuned parameters, the plant
+/// and the reference.
+#[derive(Clone, Copy, Debug, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoopConfig {
+    #[serde(flatten)]
+    pub law: ControlLaw,
+    pub weights: CostWeights,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("loop config: {field} {message}")]
+pub struct LoopConfigError {
+    pub field: &'static str,
+    pub message: String,
+}
+
+impl LoopConfig {
+    pub fn validate(&self) -> Result<(), LoopConfigError> {
+        let check = |field: &'static str, v: f64, positive: bool| {
+            if !v.is_finite() {
+                return Err(LoopConfigError {
+                    field,
+                    message: format!("must be finite, got {v}"),
+                });
+            }
+            if v < 0.0 || (positive && v == 0.0) {
+                let what = if positive { "> 0" } else { ">= 0" };
+                return Err(LoopConfigError {
+                    field,
+                    message: format!("must be {what}, got {v}"),
+                });
+            }
+            Ok(())
+        };
+        check("e_min_um", self.law.e_min_um, true)?;
+        check("vmax_volts", self.law.vmax_volts, true)?;
+        check("integral_dt_s", self.law.integral_dt_s, true)?;
+        check("weights.ke", self.weights.ke, false)?;
+        check("weights.ku", self.weights.ku, false)?;
+        check("weights.kn", self.weights.kn, false)
+    }
+}
+
+/// What one candidate's run amounted to.
+#[derive(Clone, Copy, Debug, PartialEq, Default, Serialize, Deserialize)]
+pub struct RunMetrics {
+    /// J of eq. 3 summed over the run.
+    pub cost: f64,
+    /// Fired pulses.
+    pub events: u64,
+    pub iterations: u64,
+    pub mean_abs_error_um: f64,
+    /// Largest |r - y| at the last iteration of each reference plateau.
+    pub plateau_end_error_um: f64,
+    /// Sum of |fired volts|.
+    pub sum_abs_u: f64,
+}
+
+/// One iteration of one candidate, for `--trace` and the report figures.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TraceRow {
+    pub iteration: u64,
+    pub reference_um: f64,
+    pub position_um: f64,
+    /// Fired voltage, 0 when no event.
+    pub u_volts: f64,
+    pub event: bool,
+}
+
+/// Runs every candidate of `params` through `reference` on `plant` (whose
+/// batch size must equal `params.len()`).
+pub fn run_closed_loop(
+    plant: &mut dyn BatchPlant,
+    params: &[ControllerParams],
+    reference: &Reference,
+    cfg: &LoopConfig,
+) -> Result<Vec<RunMetrics>, PlantError> {
+    run_closed_loop_observed(plant, params, reference, cfg, &mut |_, _| {})
+}
+
+/// As [`run_closed_loop`], also returning the trace of candidate `lane`.
+pub fn run_closed_loop_traced(
+    plant: &mut dyn BatchPlant,
+    params: &[ControllerParams],
+    reference: &Reference,
+    cfg: &LoopConfig,
+    lane: usize,
+) -> Result<(Vec<RunMetrics>, Vec<TraceRow>), PlantError> {
+    let mut trace = Vec::with_capacity(reference.len());
+    let metrics = run_closed_loop_observed(plant, params, reference, cfg, &mut |b, row| {
+        if b == lane {
+            trace.push(row);
+        }
+    })?;
+    Ok((metrics, trace))
+}
+
+/// The loop itself; `observe(lane, row)` sees every iteration of every lane.
+pub fn run_closed_loop_observed(
+    plant: &mut dyn BatchPlant,
+    params: &[ControllerParams],
+    reference: &Reference,
+    cfg: &LoopConfig,
+    observe: &mut dyn FnMut(usize, TraceRow),
+) -> Result<Vec<RunMetrics>, PlantError> {
+    let b = params.len();
+    if plant.batch_size() != b {
+        return Err(PlantError::BatchMismatch {
+            plant: plant.batch_size(),
+            got: b,
+        });
+    }
+    let mut ctrl = BatchController::new(params, cfg.law);
+    let mut y = vec![0.0; b];
+    let mut errors = vec![0.0; b];
+    let mut volts: Vec<Option<f64>> = vec![None; b];
+    let mut metrics = vec![RunMetrics::default(); b];
+    let mut sum_abs_e = vec![0.0; b];
+    let ends = reference.plateau_ends();
+    let mut next_end = 0;
+    let w = cfg.weights;
+
+    plant.measure(&mut y)?;
+    for (n, &r) in reference.values_um().iter().enumerate() {
+        for i in 0..b {
+            errors[i] = r - y[i];
+        }
+        ctrl.update(&errors, &mut volts);
+        let plateau_end = ends.get(next_end) == Some(&n);
+        for i in 0..b {
+            let e = errors[i].abs();
+            let m = &mut metrics[i];
+            sum_abs_e[i] += e;
+            let u = volts[i].unwrap_or(0.0);
+            m.cost += w.ke * e + w.ku * u.abs() + if volts[i].is_some() { w.kn } else { 0.0 };
+            if volts[i].is_some() {
+                m.events += 1;
+                m.sum_abs_u += u.abs();
+            }
+            if plateau_end {
+                m.plateau_end_error_um = m.plateau_end_error_um.max(e);
+            }
+            observe(
+                i,
+                TraceRow {
+                    iteration: n as u64,
+                    reference_um: r,
+                    position_um: y[i],
+                    u_volts: u,
+                    event: volts[i].is_some(),
+                },
+            );
+        }
+        if plateau_end {
+            next_end += 1;
+        }
+        plant.step(&volts, &mut y)?;
+    }
+    let iterations = reference.len() as u64;
+    for (m, s) in metrics.iter_mut().zip(sum_abs_e) {
+        m.iterations = iterations;
+        m.mean_abs_error_um = s / iterations as f64;
+        if !m.cost.is_finite() {
+            m.cost = f64::INFINITY;
+        }
+    }
+    Ok(metrics)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reference::ReferenceSpec;
+
+    /// A toy plant: each pulse moves the position by volts / 10, exactly.
+    struct Integrator {
+        pos: Vec<f64>,
+    }
+
+    impl BatchPlant for Integrator {
+        fn batch_size(&self) -> usize {
+            self.pos.len()
+        }
+        fn measure(&mut self, out: &mut [f64]) -> Result<(), PlantError> {
+            out.copy_from_slice(&self.pos);
+            Ok(())
+        }
+        fn step(&mut self, volts: &[Option<f64>], out: &mut [f64]) -> Result<(), PlantError> {
+            for (p, v) in self.pos.iter_mut().zip(volts) {
+                *p += v.unwrap_or(0.0) / 10.0;
+            }
+            out.copy_from_slice(&self.pos);
+            Ok(())
+        }
+    }
+
+    fn p_only(kp: f64) -> ControllerParams {
+        ControllerParams {
+            kp_c: kp,
+            ki_c: 0.0,
+            kp_e: kp,
+            ki_e: 0.0,
+            eps_c: 0.0,
+            eps_e: 0.0,
+            sigma_c: 0.0,
+            sigma_e: 0.0,
+        }
+    }
+
+    #[test]
+    fn cost_sums_eq3_over_the_run() {
+        // r = 10 from y = 0, kp = 10: fires 100 V once, reaches 10 exactly.
+        let reference = Reference::build(&"steps:3:10".parse().unwrap(), 3).unwrap();
+        let mut plant = Integrator { pos: vec![0.0] };
+        let m = run_closed_loop(
+            &mut plant,
+            &[p_only(10.0)],
+            &reference,
+            &LoopConfig::default(),
+        )
+        .unwrap();
+        // J = 20*10 + 0.1*100 + 2*1, then zero error
+        assert!((m[0].cost - 212.0).abs() < 1e-9, "{:?}", m[0]);
+        assert_eq!(m[0].events, 1);
+        assert_eq!(m[0].iterations, 3);
+        assert_eq!(m[0].plateau_end_error_um, 0.0);
+        assert!((m[0].mean_abs_error_um - 10.0 / 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn lanes_are_independent_and_batched_equals_single() {
+        let reference = Reference::build(&ReferenceSpec::paper(), 300).unwrap();
+        let params = [p_only(2.0), p_only(5.0), p_only(0.5)];
+        let mut batch = Integrator { pos: vec![0.0; 3] };
+        let all = run_closed_loop(&mut batch, &params, &reference, &LoopConfig::default()).unwrap();
+        for (i, p) in params.iter().enumerate() {
+            let mut one = Integrator { pos: vec![0.0] };
+            let single =
+                run_closed_loop(&mut one, &[*p], &reference, &LoopConfig::default()).unwrap();
+            assert_eq!(single[0], all[i]);
+        }
+        assert_ne!(all[0], all[1]);
+    }
+
+    #[test]
+    fn batch_mismatch_is_an_error() {
+        let reference = Reference::build(&ReferenceSpec::paper(), 10).unwrap();
+        let mut plant = Integrator { pos: vec![0.0; 2] };
+        let err = run_closed_loop(
+            &mut plant,
+            &[p_only(1.0)],
+            &reference,
+            &LoopConfig::default(),
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("mismatch"));
+    }
+
+    #[test]
+    fn trace_records_reference_position_and_events() {
+        let reference = Reference::build(&"steps:2:10".parse().unwrap(), 4).unwrap();
+        let mut plant = Integrator { pos: vec![0.0] };
+        let (_, trace) = run_closed_loop_traced(
+            &mut plant,
+            &[p_only(10.0)],
+            &reference,
+            &LoopConfig::default(),
+            0,
+        )
+        .unwrap();
+        assert_eq!(trace.len(), 4);
+        assert!(trace[0].event && trace[0].u_volts == 100.0);
+        assert_eq!(trace[1].position_um, 10.0);
+        assert!(!trace[1].event);
+    }
+
+    #[test]
+    fn config_validation_names_the_field() {
+        let mut c = LoopConfig::default();
+        c.law.e_min_um = 0.0;
+        assert!(c.validate().unwrap_err().to_string().contains("e_min_um"));
+        let mut c = LoopConfig::default();
+        c.weights.ku = f64::NAN;
+        assert!(c.validate().unwrap_err().to_string().contains("weights.ku"));
+    }
+}

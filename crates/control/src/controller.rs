@@ -1,0 +1,240 @@
+//! The event-based asymmetric PI controller (paper eq. 1 and 2), vectorised
+//! over a batch of candidates (struct of arrays, one lane per candidate).
+//!
+//! # The discrete form implemented
+//!
+//! At control iteration n, with reference r_n and measured position y_n:
+//!
+//! 1. e_n = r_n - y_n.
+//! 2. **Set-and-forget deadband**: if |e_n| < e_min (0.5 um) nothing is fired,
+//!    the integral restarts (S = 0) and the last applied action is cleared
+//!    (u_k = 0): the crystal holds its position without energy.
+//! 3. **Integral**: the paper writes the integral term as `Ki * e_{n-1}`. We
+//!    read `e_{n-1}` as the integrated error *up to the previous iteration*,
+//!    S_{n-1} = dt * sum_{j=n0}^{n-1} e_j, where n0 is the iteration the error
+//!    last left the deadband or changed sign and dt = `integral_dt_s`. The
+//!    integral restarts on a sign change because a pulsed set-and-forget
+//!    actuator holds whatever it reached: the integral only has to grow the
+//!    pulse until it moves the crystal in the wanted direction, and a wound-up
+//!    integral from the other direction would only fire pulses the wrong way.
+//! 4. **Asymmetric PI** (eq. 2): u_C = Kp_C e_n + Ki_C S_{n-1} and
+//!    u_E = Kp_E e_n + Ki_E S_{n-1}. Eq. 2 picks the gains by the sign of
+//!    u_n itself; we take the self-consistent branch: u_n = u_C if u_C > 0,
+//!    else u_n = u_E if u_E <= 0, else (neither branch consistent) u_n = 0.
+//!    u_n is clamped to [-vmax, vmax]; the integral is not grown while the
+//!    action is saturated in the direction of the error (anti-windup).
+//! 5. **Event law** (eq. 1), m = C if u_n > 0 else E: an event fires, applying
+//!    u_{k+1} = u_n, when |u_k - u_n| > sigma_m |u_n| + eps_m and u_n != 0;
+//!    otherwise no pulse is fired and u_k is kept.
+//! 6. S_n = S_{n-1} + dt * e_n (unless saturated, see 4).
+
+use crate::params::ControllerParams;
+
+/// Settings of the control law that are not tuned (the tuned eight live in
+/// [`ControllerParams`]).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlLaw {
+    /// Set-and-forget deadband on |r - y| (um); the paper's 0.5 um.
+    pub e_min_um: f64,
+    /// Largest |pulse| the controller commands (V); the paper's +-400 V.
+    pub vmax_volts: f64,
+    /// Integration step of the integral term (s).
+    pub integral_dt_s: f64,
+}
+
+impl Default for ControlLaw {
+    fn default() -> Self {
+        ControlLaw {
+            e_min_um: 0.5,
+            vmax_volts: 400.0,
+            // The scale in which the paper's gains (Ki ~ 1e1..1e2) grow the pulse
+            // by volts per iteration per micrometre of error.
+            integral_dt_s: 0.01,
+        }
+    }
+}
+
+/// Per-candidate controller state, struct of arrays so the per-iteration
+/// update is a straight loop over lanes.
+#[derive(Clone, Debug)]
+pub struct BatchController {
+    params: Vec<ControllerParams>,
+    law: ControlLaw,
+    integral: Vec<f64>,
+    last_error: Vec<f64>,
+    last_applied: Vec<f64>,
+}
+
+impl BatchController {
+    pub fn new(params: &[ControllerParams], law: ControlLaw) -> Self {
+        let b = params.len();
+        BatchController {
+            params: params.to_vec(),
+            law,
+            integral: vec![0.0; b],
+            last_error: vec![0.0; b],
+            last_applied: vec![0.0; b],
+        }
+    }
+
+    pub fn batch_size(&self) -> usize {
+        self.params.len()
+    }
+
+    /// One iteration for every lane: `errors[b]` = r - y of lane b; writes the
+    /// pulse to fire (or `None`) into `out`.
+    pub fn update(&mut self, errors: &[f64], out: &mut [Option<f64>]) {
+        let law = self.law;
+        for b in 0..self.params.len() {
+            let e = errors[b];
+            let p = &self.params[b];
+            if e.abs() < law.e_min_um || !e.is_finite() {
+                self.integral[b] = 0.0;
+                self.last_applied[b] = 0.0;
+                self.last_error[b] = e;
+                out[b] = None;
+                continue;
+            }
+            if e.signum() != self.last_error[b].signum() {
+                self.integral[b] = 0.0;
+            }
+            let s = self.integral[b];
+            let u_c = p.kp_c * e + p.ki_c * s;
+            let u_e = p.kp_e * e + p.ki_e * s;
+            let raw = if u_c > 0.0 {
+                u_c
+            } else if u_e <= 0.0 {
+                u_e
+            } else {
+                0.0
+            };
+            let u = raw.clamp(-law.vmax_volts, law.vmax_volts);
+            let saturated_along_error = raw.abs() >= law.vmax_volts && raw.signum() == e.signum();
+            if !saturated_along_error {
+                self.integral[b] = s + law.integral_dt_s * e;
+            }
+            self.last_error[b] = e;
+            let (sigma, eps) = if u > 0.0 {
+                (p.sigma_c, p.eps_c)
+            } else {
+                (p.sigma_e, p.eps_e)
+            };
+            let uk = self.last_applied[b];
+            if u != 0.0 && (uk - u).abs() > sigma * u.abs() + eps {
+                self.last_applied[b] = u;
+                out[b] = Some(u);
+            } else {
+                out[b] = None;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn p(kp: f64, ki: f64, eps: f64, sigma: f64) -> ControllerParams {
+        ControllerParams {
+            kp_c: kp,
+            ki_c: ki,
+            kp_e: kp,
+            ki_e: ki,
+            eps_c: eps,
+            eps_e: eps,
+            sigma_c: sigma,
+            sigma_e: sigma,
+        }
+    }
+
+    fn one(ctrl: &mut BatchController, e: f64) -> Option<f64> {
+        let mut out = [None];
+        ctrl.update(&[e], &mut out);
+        out[0]
+    }
+
+    #[test]
+    fn deadband_fires_nothing() {
+        let mut c = BatchController::new(&[p(2.0, 100.0, 0.0, 0.0)], ControlLaw::default());
+        assert_eq!(one(&mut c, 0.49), None);
+        assert_eq!(one(&mut c, -0.49), None);
+        assert!(one(&mut c, 0.6).is_some());
+    }
+
+    #[test]
+    fn first_action_is_proportional_then_integral_grows_it() {
+        let law = ControlLaw::default();
+        let mut c = BatchController::new(&[p(2.0, 100.0, 0.0, 0.0)], law);
+        assert_eq!(one(&mut c, 10.0), Some(20.0));
+        // S_1 = dt * 10 = 0.1, u = 2*10 + 100*0.1 = 30
+        let u = one(&mut c, 10.0).unwrap();
+        assert!((u - 30.0).abs() < 1e-9, "{u}");
+    }
+
+    #[test]
+    fn asymmetric_gains_follow_the_sign_of_the_action() {
+        let params = ControllerParams {
+            kp_c: 1.0,
+            ki_c: 0.0,
+            kp_e: 3.0,
+            ki_e: 0.0,
+            eps_c: 0.0,
+            eps_e: 0.0,
+            sigma_c: 0.0,
+            sigma_e: 0.0,
+        };
+        let mut c = BatchController::new(&[params], ControlLaw::default());
+        assert_eq!(one(&mut c, 10.0), Some(10.0));
+        assert_eq!(one(&mut c, -10.0), Some(-30.0));
+    }
+
+    #[test]
+    fn event_law_suppresses_small_changes_per_mode() {
+        // eps_c = 5: a change of 4 V in contraction is not an event
+        let params = ControllerParams {
+            kp_c: 1.0,
+            ki_c: 0.0,
+            kp_e: 1.0,
+            ki_e: 0.0,
+            eps_c: 5.0,
+            eps_e: 0.0,
+            sigma_c: 0.0,
+            sigma_e: 0.0,
+        };
+        let mut c = BatchController::new(&[params], ControlLaw::default());
+        assert_eq!(one(&mut c, 10.0), Some(10.0));
+        assert_eq!(one(&mut c, 14.0), None);
+        assert_eq!(one(&mut c, 16.0), Some(16.0));
+        // expansion side has eps_e = 0: any change fires
+        assert_eq!(one(&mut c, -10.0), Some(-10.0));
+        assert_eq!(one(&mut c, -10.5), Some(-10.5));
+    }
+
+    #[test]
+    fn sigma_scales_the_threshold_with_the_action() {
+        let mut c = BatchController::new(&[p(1.0, 0.0, 0.0, 0.5)], ControlLaw::default());
+        assert_eq!(one(&mut c, 100.0), Some(100.0));
+        // |100 - 140| = 40 <= 0.5*140 = 70: no event
+        assert_eq!(one(&mut c, 140.0), None);
+        // |100 - 250| = 150 > 125: event
+        assert_eq!(one(&mut c, 250.0), Some(250.0));
+    }
+
+    #[test]
+    fn action_is_clamped_to_vmax() {
+        let mut c = BatchController::new(&[p(100.0, 0.0, 0.0, 0.0)], ControlLaw::default());
+        assert_eq!(one(&mut c, 50.0), Some(400.0));
+        assert_eq!(one(&mut c, -50.0), Some(-400.0));
+    }
+
+    #[test]
+    fn integral_restarts_on_sign_change() {
+        let mut c = BatchController::new(&[p(0.0, 1000.0, 0.0, 0.0)], ControlLaw::default());
+        one(&mut c, 10.0); // S = 0.1
+        let u = one(&mut c, 10.0).unwrap(); // 1000 * 0.1
+        assert!((u - 100.0).abs() < 1e-9);
+        // sign change: S restarts from 0, u_C = 0 not > 0, u_E = 0 <= 0 -> u = 0 -> no event
+        assert_eq!(one(&mut c, -10.0), None);
+    }
+}
