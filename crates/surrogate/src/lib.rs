@@ -1,1 +1,189 @@
-//! placeholder, replaced by the crate's owner
+//! The burn surrogate of the FSMA actuator (paper, Fig. 5 and Table 1).
+//!
+//! Inputs per control iteration n: the pulse voltage V_n and the three previous
+//! positions y_{n-1}, y_{n-2}, y_{n-3}; a dense branch (tanh) per input,
+//! concatenated; an LSTM; a dense output of dim 1. The output is the position
+//! increment y_n - y_{n-1} in normalised units (predicting y_n itself makes a
+//! free run drift much faster: an error in the level is fed straight back).
+//!
+//! burn trains the network (`model.rs`, `training.rs`); inference runs on a
+//! hand-written f32 path over the trained weights (`net.rs`), which the plant
+//! and the evaluation share. The model file carries the configuration, the
+//! normalisation, the weights and the training metrics, and its content hash is
+//! the model id.
+
+mod error;
+mod eval;
+mod file;
+mod model;
+mod net;
+mod plant;
+mod training;
+
+pub use error::SurrogateError;
+pub use eval::{EvalReport, evaluate, plot_validation};
+pub use file::{FORMAT_VERSION, ModelFile, Normalisation, TrainingMetrics};
+pub use net::NetShape;
+pub use plant::SurrogatePlant;
+pub use training::{EpochReport, train, train_with_progress};
+
+use serde::{Deserialize, Serialize};
+
+/// Model size presets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// Small and stateful, for fast batched simulation (dense 16 per branch,
+    /// LSTM 32, state carried across control iterations).
+    Compact,
+    /// The paper's sizes: dense 1000 per branch, bidirectional LSTM 200, run
+    /// over a causal window of the last 8 steps.
+    Paper,
+}
+
+impl Preset {
+    pub fn shape(self) -> NetShape {
+        match self {
+            Preset::Compact => NetShape {
+                dense: 16,
+                hidden: 32,
+                bidirectional: false,
+                window: 0,
+            },
+            Preset::Paper => NetShape {
+                dense: 1000,
+                hidden: 200,
+                bidirectional: true,
+                window: 8,
+            },
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Compact => "compact",
+            Preset::Paper => "paper",
+        }
+    }
+}
+
+impl std::fmt::Display for Preset {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Preset {
+    type Err = SurrogateError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "compact" => Ok(Preset::Compact),
+            "paper" => Ok(Preset::Paper),
+            other => Err(SurrogateError::Config {
+                field: "preset",
+                message: format!("unknown preset {other:?}, expected \"compact\" or \"paper\""),
+            }),
+        }
+    }
+}
+
+/// Training configuration. `Default` gives the documented defaults.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Default `Compact`.
+    pub preset: Preset,
+    /// Maximum epochs (early stopping may end sooner). Default 150.
+    pub epochs: usize,
+    /// Compact: parallel streams of truncated BPTT; paper: windows per batch.
+    /// Default 16.
+    pub batch_size: usize,
+    /// Compact: steps per truncated-BPTT chunk (the state carries across
+    /// chunks, as it does across control iterations). Ignored by the paper
+    /// preset, whose window is fixed by the preset. Default 32.
+    pub seq_len: usize,
+    /// RMSprop learning rate. Default 2e-3.
+    pub learning_rate: f64,
+    /// Seeds weight init and batch order. Default 0.
+    pub seed: u64,
+    /// Trailing fraction of the data held out for validation. Default 0.1.
+    pub validation_fraction: f64,
+    /// Epochs without validation improvement before stopping. Default 20.
+    pub patience: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            preset: Preset::Compact,
+            epochs: 150,
+            batch_size: 16,
+            seq_len: 32,
+            learning_rate: 2e-3,
+            seed: 0,
+            validation_fraction: 0.1,
+            patience: 20,
+        }
+    }
+}
+
+/// A small hysteretic toy actuator (a Preisach-like ensemble of hysterons) for
+/// tests and the benchmark until, and beside, the simulated crystal.
+#[doc(hidden)]
+pub mod toy {
+    use rand::{Rng, SeedableRng};
+    use twintune_control::{Dataset, Sample};
+
+    pub struct ToyActuator {
+        a: Vec<f64>,
+        b: Vec<f64>,
+        s: Vec<f64>,
+        stroke: f64,
+    }
+
+    impl ToyActuator {
+        pub fn new(seed: u64) -> ToyActuator {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let n = 40;
+            let a = (0..n).map(|_| rng.random_range(60.0..300.0)).collect();
+            let b = (0..n).map(|_| rng.random_range(90.0..380.0)).collect();
+            ToyActuator {
+                a,
+                b,
+                s: vec![0.5; n],
+                stroke: 150.0,
+            }
+        }
+
+        /// Fires a pulse and returns the position after it (um).
+        pub fn fire(&mut self, v: f64) -> f64 {
+            for i in 0..self.s.len() {
+                if v > self.a[i] {
+                    self.s[i] += (1.0 - self.s[i]) * (1.0 - (-(v - self.a[i]) / 80.0).exp());
+                } else if -v > self.b[i] {
+                    self.s[i] *= (-(-v - self.b[i]) / 110.0).exp();
+                }
+            }
+            self.stroke * self.s.iter().sum::<f64>() / self.s.len() as f64
+        }
+    }
+
+    /// `n` random pulses in (-400, 400) V, one row each.
+    pub fn dataset(n: usize, seed: u64) -> Dataset {
+        let mut toy = ToyActuator::new(seed);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+        let samples = (0..n)
+            .map(|i| {
+                let v = rng.random_range(-400.0..400.0);
+                Sample {
+                    voltage_v: v,
+                    position_um: toy.fire(v),
+                    t_ms: 3000 * (i as u64 + 1),
+                }
+            })
+            .collect();
+        Dataset { samples }
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,383 @@
+//! The self-describing model file:
+//! `MAGIC (8) | format version u32 LE | header length u64 LE | JSON header |
+//! weights (f32 LE, the tensors listed in the header) | SHA-256 of all before (32)`.
+//! The hex SHA-256 is the model id, so two identical models share an id and a
+//! flipped bit anywhere is caught on load.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::net::{N_INPUTS, NetShape, NetWeights};
+use crate::{Preset, SurrogateError, TrainConfig};
+
+pub const MAGIC: &[u8; 8] = b"TWTSURRO";
+pub const FORMAT_VERSION: u32 = 1;
+const HASH_LEN: usize = 32;
+
+/// Affine normalisation of inputs and output; travels with the model.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Normalisation {
+    pub v_mean: f64,
+    pub v_std: f64,
+    pub y_mean: f64,
+    pub y_std: f64,
+    /// Of the increment y_n - y_{n-1}, the network's output.
+    pub dy_mean: f64,
+    pub dy_std: f64,
+    /// The training data's first position: the plant's position before its
+    /// first iteration.
+    pub y_initial: f64,
+}
+
+impl Normalisation {
+    /// Normalised inputs of one step.
+    #[inline]
+    pub fn inputs(&self, v: f64, y1: f64, y2: f64, y3: f64) -> [f32; N_INPUTS] {
+        let ny = |y: f64| ((y - self.y_mean) / self.y_std) as f32;
+        [
+            ((v - self.v_mean) / self.v_std) as f32,
+            ny(y1),
+            ny(y2),
+            ny(y3),
+        ]
+    }
+
+    /// Position after a step from the previous position and the network output.
+    #[inline]
+    pub fn position(&self, y_prev: f64, out: f32) -> f64 {
+        y_prev + self.dy_mean + out as f64 * self.dy_std
+    }
+
+    pub fn target(&self, y: f64, y_prev: f64) -> f32 {
+        ((y - y_prev - self.dy_mean) / self.dy_std) as f32
+    }
+}
+
+/// What training measured, stored in the model file.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainingMetrics {
+    pub epochs_run: usize,
+    pub best_epoch: usize,
+    /// MSE and MAE of the normalised increment.
+    pub train_loss: f64,
+    pub train_mae: f64,
+    pub valid_loss: f64,
+    pub valid_mae: f64,
+    pub train_samples: usize,
+    pub valid_samples: usize,
+    pub seconds: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct Header {
+    format_version: u32,
+    preset: Preset,
+    shape: NetShape,
+    train_config: TrainConfig,
+    normalisation: Normalisation,
+    metrics: TrainingMetrics,
+    /// (name, number of f32) of each weight tensor in payload order.
+    tensors: Vec<(String, usize)>,
+}
+
+#[derive(Clone, Debug)]
+pub struct ModelFile {
+    header: Header,
+    weights: NetWeights,
+    bytes: Vec<u8>,
+    id: String,
+}
+
+impl ModelFile {
+    pub(crate) fn new(
+        preset: Preset,
+        train_config: TrainConfig,
+        normalisation: Normalisation,
+        metrics: TrainingMetrics,
+        weights: NetWeights,
+    ) -> ModelFile {
+        let tensors = weights
+            .tensors()
+            .iter()
+            .map(|(n, t)| (n.to_string(), t.len()))
+            .collect();
+        let header = Header {
+            format_version: FORMAT_VERSION,
+            preset,
+            shape: weights.shape,
+            train_config,
+            normalisation,
+            metrics,
+            tensors,
+        };
+        let json = serde_json::to_vec(&header).expect("header serialises");
+        let mut bytes = Vec::new();
+        bytes.extend_from_slice(MAGIC);
+        bytes.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        bytes.extend_from_slice(&(json.len() as u64).to_le_bytes());
+        bytes.extend_from_slice(&json);
+        for (_, t) in weights.tensors() {
+            for x in t {
+                bytes.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        let hash = Sha256::digest(&bytes);
+        bytes.extend_from_slice(&hash);
+        ModelFile {
+            header,
+            weights,
+            bytes,
+            id: hex::encode(hash),
+        }
+    }
+
+    /// The model id: hex SHA-256 of the file contents.
+    pub fn id(&self) -> &str {
+        &self.id
+    }
+    pub fn to_bytes(&self) -> Vec<u8> {
+        self.bytes.clone()
+    }
+    pub fn as_bytes(&self) -> &[u8] {
+        &self.bytes
+    }
+    pub fn metrics(&self) -> &TrainingMetrics {
+        &self.header.metrics
+    }
+    pub fn preset(&self) -> Preset {
+        self.header.preset
+    }
+    pub fn shape(&self) -> NetShape {
+        self.header.shape
+    }
+    pub fn train_config(&self) -> &TrainConfig {
+        &self.header.train_config
+    }
+    pub fn normalisation(&self) -> &Normalisation {
+        &self.header.normalisation
+    }
+    pub(crate) fn weights(&self) -> &NetWeights {
+        &self.weights
+    }
+
+    /// Parses and checks a model file; `origin` names it in errors.
+    pub fn from_bytes(bytes: &[u8], origin: &str) -> Result<Self, SurrogateError> {
+        let truncated = |what, needed| SurrogateError::Truncated {
+            origin: origin.to_string(),
+            what,
+            needed,
+            got: bytes.len(),
+        };
+        let fixed = MAGIC.len() + 4 + 8;
+        if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
+            if bytes.len() < MAGIC.len() && MAGIC.starts_with(bytes) {
+                return Err(truncated("the magic", MAGIC.len()));
+            }
+            return Err(SurrogateError::NotAModel {
+                origin: origin.to_string(),
+            });
+        }
+        if bytes.len() < fixed {
+            return Err(truncated("the fixed preamble", fixed));
+        }
+        let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
+        if version != FORMAT_VERSION {
+            return Err(SurrogateError::Version {
+                origin: origin.to_string(),
+                found: version,
+                expected: FORMAT_VERSION,
+            });
+        }
+        let header_len = u64::from_le_bytes(bytes[12..20].try_into().expect("8 bytes"));
+        let header_end = (fixed as u64).saturating_add(header_len);
+        if header_end.saturating_add(HASH_LEN as u64) > bytes.len() as u64 {
+            return Err(truncated(
+                "the header",
+                header_end.saturating_add(32) as usize,
+            ));
+        }
+        let header_end = header_end as usize;
+        // Check the hash before trusting anything the header says.
+        let body = &bytes[..bytes.len() - HASH_LEN];
+        let stored = hex::encode(&bytes[bytes.len() - HASH_LEN..]);
+        let found = hex::encode(Sha256::digest(body));
+        let header: Option<Header> = serde_json::from_slice(&bytes[fixed..header_end]).ok();
+        if let Some(h) = &header {
+            let payload: usize = h.tensors.iter().map(|(_, n)| n * 4).sum();
+            let needed = header_end + payload + HASH_LEN;
+            if needed > bytes.len() {
+                return Err(truncated("the weights", needed));
+            }
+        }
+        if stored != found {
+            return Err(SurrogateError::Corrupted {
+                origin: origin.to_string(),
+                stored,
+                found,
+            });
+        }
+        let header = header.ok_or_else(|| SurrogateError::Header {
+            origin: origin.to_string(),
+            message: "header is not valid json".to_string(),
+        })?;
+        let bad = |message: String| SurrogateError::Header {
+            origin: origin.to_string(),
+            message,
+        };
+        let expected = NetWeights::expected_lengths(&header.shape);
+        let listed: Vec<usize> = header.tensors.iter().map(|(_, n)| *n).collect();
+        if listed != expected {
+            return Err(bad(format!(
+                "tensor lengths {listed:?} do not fit shape {:?} (expected {expected:?})",
+                header.shape
+            )));
+        }
+        let payload = &bytes[header_end..bytes.len() - HASH_LEN];
+        if payload.len() != expected.iter().sum::<usize>() * 4 {
+            return Err(bad(format!(
+                "weights payload is {} bytes, header lists {}",
+                payload.len(),
+                expected.iter().sum::<usize>() * 4
+            )));
+        }
+        let flat: Vec<f32> = payload
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect();
+        if let Some(i) = flat.iter().position(|x| !x.is_finite()) {
+            return Err(bad(format!("weight {i} is not finite")));
+        }
+        let n = &header.normalisation;
+        for (name, v) in [("v_std", n.v_std), ("y_std", n.y_std), ("dy_std", n.dy_std)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(bad(format!(
+                    "normalisation {name} must be positive, got {v}"
+                )));
+            }
+        }
+        let weights = NetWeights::from_flat(header.shape, &flat);
+        Ok(ModelFile {
+            header,
+            weights,
+            bytes: bytes.to_vec(),
+            id: found,
+        })
+    }
+
+    /// Writes through a temporary file and a rename.
+    pub fn save(&self, path: &Path) -> Result<(), SurrogateError> {
+        twintune_control::write_atomic(path, &self.bytes).map_err(|source| SurrogateError::Io {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+
+    pub fn load(path: &Path) -> Result<Self, SurrogateError> {
+        let bytes = std::fs::read(path).map_err(|source| SurrogateError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_bytes(&bytes, &path.display().to_string())
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::net::tests_support::random_weights;
+
+    pub(crate) fn tiny_model() -> ModelFile {
+        let shape = NetShape {
+            dense: 2,
+            hidden: 3,
+            bidirectional: false,
+            window: 0,
+        };
+        let norm = Normalisation {
+            v_mean: 0.0,
+            v_std: 200.0,
+            y_mean: 50.0,
+            y_std: 20.0,
+            dy_mean: 0.0,
+            dy_std: 2.0,
+            y_initial: 42.0,
+        };
+        ModelFile::new(
+            Preset::Compact,
+            TrainConfig::default(),
+            norm,
+            TrainingMetrics::default(),
+            random_weights(shape, 1),
+        )
+    }
+
+    #[test]
+    fn save_and_load_round_trip_keeps_id_and_weights() {
+        let m = tiny_model();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.twsm");
+        m.save(&path).unwrap();
+        let back = ModelFile::load(&path).unwrap();
+        assert_eq!(back.id(), m.id());
+        assert_eq!(back.weights(), m.weights());
+        assert_eq!(back.normalisation(), m.normalisation());
+        assert_eq!(back.id().len(), 64);
+    }
+
+    #[test]
+    fn missing_file_error_names_the_path() {
+        let err = ModelFile::load(Path::new("/nonexistent/dir/m.twsm"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("/nonexistent/dir/m.twsm"), "{err}");
+    }
+
+    #[test]
+    fn truncated_file_is_refused_as_truncated() {
+        let b = tiny_model().to_bytes();
+        for cut in [4, 15, 40, b.len() - 10] {
+            let err = ModelFile::from_bytes(&b[..cut], "m.twsm").unwrap_err();
+            assert!(
+                matches!(
+                    err,
+                    SurrogateError::Truncated { .. } | SurrogateError::Corrupted { .. }
+                ),
+                "cut {cut}: {err}"
+            );
+            assert!(err.to_string().contains("m.twsm"));
+        }
+        let err = ModelFile::from_bytes(&b[..b.len() - 40], "m.twsm").unwrap_err();
+        assert!(matches!(err, SurrogateError::Truncated { .. }), "{err}");
+    }
+
+    #[test]
+    fn flipped_byte_is_refused_as_corrupted() {
+        let mut b = tiny_model().to_bytes();
+        let at = b.len() - 40;
+        b[at] ^= 0x40;
+        let err = ModelFile::from_bytes(&b, "m.twsm").unwrap_err();
+        assert!(matches!(err, SurrogateError::Corrupted { .. }), "{err}");
+        assert!(err.to_string().contains("m.twsm"));
+    }
+
+    #[test]
+    fn other_format_version_is_refused_naming_both_versions() {
+        let mut b = tiny_model().to_bytes();
+        b[8..12].copy_from_slice(&7u32.to_le_bytes());
+        let err = ModelFile::from_bytes(&b, "old.twsm")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("old.twsm") && err.contains("version 7"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn other_file_is_not_a_model() {
+        let err = ModelFile::from_bytes(b"voltage_v,position_um,t_ms\n", "d.csv").unwrap_err();
+        assert!(matches!(err, SurrogateError::NotAModel { .. }), "{err}");
+    }
+}

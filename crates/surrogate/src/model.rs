@@ -1,0 +1,205 @@
+//! The burn side of the network, used for training: the same architecture as
+//! [`crate::net`] (dense branch per input, concatenated, LSTM, dense output),
+//! with the LSTM written out as one fused input projection and one fused
+//! recurrent product per step, so its weights map one to one onto the f32
+//! inference path.
+
+use burn::module::{Module, Param};
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::activation::sigmoid;
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::net::{LstmWeights, N_INPUTS, NetShape, NetWeights};
+
+#[derive(Module, Debug)]
+pub struct LstmCellModule {
+    /// features -> 4H, with the (single) bias.
+    pub wx: Linear,
+    /// H -> 4H, no bias.
+    pub wh: Linear,
+}
+
+#[derive(Module, Debug)]
+pub struct SurrogateNet {
+    /// One Linear(1, dense) per input.
+    pub branches: Vec<Linear>,
+    /// Forward direction first; a second one runs in reverse over the window.
+    pub lstm: Vec<LstmCellModule>,
+    pub out: Linear,
+}
+
+fn tensor_to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .expect("f32 tensor data")
+}
+
+impl SurrogateNet {
+    pub fn init(shape: &NetShape, device: &Device) -> SurrogateNet {
+        let f = shape.features();
+        let g = 4 * shape.hidden;
+        let branches = (0..N_INPUTS)
+            .map(|_| LinearConfig::new(1, shape.dense).init(device))
+            .collect();
+        let lstm = (0..shape.directions())
+            .map(|_| {
+                let mut wx = LinearConfig::new(f, g).init(device);
+                // Forget-gate bias 1: the usual start that lets state persist.
+                let mut b = vec![0.0f32; g];
+                b[shape.hidden..2 * shape.hidden].fill(1.0);
+                wx.bias = Some(Param::from_data(TensorData::new(b, [g]), device));
+                LstmCellModule {
+                    wx,
+                    wh: LinearConfig::new(shape.hidden, g)
+                        .with_bias(false)
+                        .init(device),
+                }
+            })
+            .collect();
+        let out = LinearConfig::new(shape.hidden * shape.directions(), 1).init(device);
+        SurrogateNet {
+            branches,
+            lstm,
+            out,
+        }
+    }
+
+    /// Builds the module from plain weights (used to check the two paths agree).
+    #[cfg_attr(not(test), allow(dead_code))]
+    pub fn from_weights(w: &NetWeights, device: &Device) -> SurrogateNet {
+        let s = w.shape;
+        let (f, g, d) = (s.features(), 4 * s.hidden, s.dense);
+        let lin = |wv: Vec<f32>, din: usize, dout: usize, b: Option<Vec<f32>>| Linear {
+            weight: Param::from_data(TensorData::new(wv, [din, dout]), device),
+            bias: b.map(|b| Param::from_data(TensorData::new(b, [dout]), device)),
+        };
+        let branches = (0..N_INPUTS)
+            .map(|k| {
+                lin(
+                    w.branch_w[k * d..(k + 1) * d].to_vec(),
+                    1,
+                    d,
+                    Some(w.branch_b[k * d..(k + 1) * d].to_vec()),
+                )
+            })
+            .collect();
+        let lstm = w
+            .lstm
+            .iter()
+            .map(|l| LstmCellModule {
+                wx: lin(l.wx.clone(), f, g, Some(l.b.clone())),
+                wh: lin(l.wh.clone(), s.hidden, g, None),
+            })
+            .collect();
+        let out = lin(
+            w.out_w.clone(),
+            s.hidden * s.directions(),
+            1,
+            Some(vec![w.out_b]),
+        );
+        SurrogateNet {
+            branches,
+            lstm,
+            out,
+        }
+    }
+
+    pub fn to_weights(&self, shape: NetShape) -> NetWeights {
+        let mut branch_w = Vec::new();
+        let mut branch_b = Vec::new();
+        for b in &self.branches {
+            branch_w.extend(tensor_to_vec(b.weight.val()));
+            branch_b.extend(tensor_to_vec(b.bias.as_ref().expect("branch bias").val()));
+        }
+        let lstm = self
+            .lstm
+            .iter()
+            .map(|l| LstmWeights {
+                wx: tensor_to_vec(l.wx.weight.val()),
+                wh: tensor_to_vec(l.wh.weight.val()),
+                b: tensor_to_vec(l.wx.bias.as_ref().expect("lstm bias").val()),
+            })
+            .collect();
+        NetWeights {
+            shape,
+            branch_w,
+            branch_b,
+            lstm,
+            out_w: tensor_to_vec(self.out.weight.val()),
+            out_b: tensor_to_vec(self.out.bias.as_ref().expect("out bias").val())[0],
+        }
+    }
+
+    /// Branch features of a sequence: [B, T, 4] -> [B, T, 4 * dense].
+    fn features(&self, x: Tensor<3>) -> Tensor<3> {
+        let parts = self
+            .branches
+            .iter()
+            .enumerate()
+            .map(|(k, lin)| lin.forward(x.clone().narrow(2, k, 1)).tanh())
+            .collect();
+        Tensor::cat(parts, 2)
+    }
+
+    fn cell(
+        l: &LstmCellModule,
+        zx: Tensor<2>,
+        h: Tensor<2>,
+        c: Tensor<2>,
+        hidden: usize,
+    ) -> (Tensor<2>, Tensor<2>) {
+        // [B, 4H] -> four [B, H] gates in order i, f, g, o.
+        let z = zx + l.wh.forward(h);
+        let ig = sigmoid(z.clone().narrow(1, 0, hidden));
+        let fg = sigmoid(z.clone().narrow(1, hidden, hidden));
+        let gg = z.clone().narrow(1, 2 * hidden, hidden).tanh();
+        let og = sigmoid(z.narrow(1, 3 * hidden, hidden));
+        let c = fg * c + ig * gg;
+        let h = og * c.clone().tanh();
+        (h, c)
+    }
+
+    /// Stateful shape: [B, T, 4] and the state ([B, H] each) -> outputs [B, T]
+    /// and the state after the last step (for truncated BPTT across chunks).
+    pub fn forward_seq(
+        &self,
+        x: Tensor<3>,
+        state: (Tensor<2>, Tensor<2>),
+        hidden: usize,
+    ) -> (Tensor<2>, (Tensor<2>, Tensor<2>)) {
+        let [b, t, _] = x.dims();
+        let l = &self.lstm[0];
+        let proj = l.wx.forward(self.features(x)); // [B, T, 4H]
+        let (mut h, mut c) = state;
+        let mut hs = Vec::with_capacity(t);
+        for i in 0..t {
+            let zx = proj.clone().narrow(1, i, 1).reshape([b, 4 * hidden]);
+            (h, c) = Self::cell(l, zx, h, c, hidden);
+            hs.push(h.clone());
+        }
+        let hs: Tensor<3> = Tensor::stack(hs, 1); // [B, T, H]
+        let y = self.out.forward(hs).reshape([b, t]);
+        (y, (h, c))
+    }
+
+    /// Windowed shape: [B, W, 4] -> the output at the window's last step, [B].
+    pub fn forward_window(&self, x: Tensor<3>, hidden: usize) -> Tensor<1> {
+        let [b, w, _] = x.dims();
+        let feat = self.features(x);
+        let device = feat.device();
+        let mut finals = Vec::with_capacity(self.lstm.len());
+        for (d, l) in self.lstm.iter().enumerate() {
+            let proj = l.wx.forward(feat.clone()); // [B, W, 4H]
+            let mut h = Tensor::<2>::zeros([b, hidden], &device);
+            let mut c = Tensor::<2>::zeros([b, hidden], &device);
+            for k in 0..w {
+                let i = if d == 0 { k } else { w - 1 - k };
+                let zx = proj.clone().narrow(1, i, 1).reshape([b, 4 * hidden]);
+                (h, c) = Self::cell(l, zx, h, c, hidden);
+            }
+            finals.push(h);
+        }
+        self.out.forward(Tensor::cat(finals, 1)).reshape([b])
+    }
+}

@@ -1,0 +1,364 @@
+//! The trained network as plain f32 arrays, and the hand-written inference path
+//! over them. burn trains the network (see `model.rs`); every prediction
+//! (evaluation, the plant) runs here, because one control iteration of a small
+//! LSTM is a few thousand multiply-adds per candidate and burn's per-op dispatch
+//! would cost more than the arithmetic.
+
+use serde::{Deserialize, Serialize};
+
+/// Number of model inputs per step: V_n, y_{n-1}, y_{n-2}, y_{n-3}.
+pub const N_INPUTS: usize = 4;
+
+/// Shape of the network. `window == 0`: one stateful LSTM whose state is carried
+/// from step to step (the compact preset). `window > 0`: the LSTM(s) run from a
+/// zero state over the last `window` steps (the paper's bidirectional layer,
+/// made causal by only ever seeing past and present steps).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct NetShape {
+    /// Width of each input's dense branch.
+    pub dense: usize,
+    /// LSTM hidden size per direction.
+    pub hidden: usize,
+    pub bidirectional: bool,
+    pub window: usize,
+}
+
+impl NetShape {
+    pub fn features(&self) -> usize {
+        N_INPUTS * self.dense
+    }
+    pub fn directions(&self) -> usize {
+        if self.bidirectional { 2 } else { 1 }
+    }
+    /// Multiply-adds of one forward step for one candidate (the window's input
+    /// projections are cached, so a windowed step costs one projection per
+    /// direction plus `window` recurrent products).
+    pub fn macs_per_step(&self) -> usize {
+        let g = 4 * self.hidden;
+        let branch = self.features();
+        let proj = self.features() * g * self.directions();
+        let recur_steps = if self.window == 0 { 1 } else { self.window };
+        let recur = recur_steps * self.hidden * g * self.directions();
+        let out = self.hidden * self.directions();
+        branch + proj + recur + out
+    }
+}
+
+/// Weights of one LSTM direction, gate order i, f, g, o.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LstmWeights {
+    /// [features, 4H] row-major.
+    pub wx: Vec<f32>,
+    /// [H, 4H] row-major.
+    pub wh: Vec<f32>,
+    /// [4H], the input and hidden biases summed.
+    pub b: Vec<f32>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct NetWeights {
+    pub shape: NetShape,
+    /// [N_INPUTS, dense]: branch k is `tanh(w[k] * x_k + b[k])`.
+    pub branch_w: Vec<f32>,
+    pub branch_b: Vec<f32>,
+    /// One per direction (forward first).
+    pub lstm: Vec<LstmWeights>,
+    /// [H * directions].
+    pub out_w: Vec<f32>,
+    pub out_b: f32,
+}
+
+impl NetWeights {
+    /// The tensors in file order with their lengths; the file format is this
+    /// list concatenated as little-endian f32.
+    pub fn tensors(&self) -> Vec<(&'static str, &[f32])> {
+        let mut v: Vec<(&'static str, &[f32])> =
+            vec![("branch_w", &self.branch_w), ("branch_b", &self.branch_b)];
+        for (d, l) in self.lstm.iter().enumerate() {
+            let (wx, wh, b) = if d == 0 {
+                ("lstm_fwd_wx", "lstm_fwd_wh", "lstm_fwd_b")
+            } else {
+                ("lstm_rev_wx", "lstm_rev_wh", "lstm_rev_b")
+            };
+            v.push((wx, &l.wx));
+            v.push((wh, &l.wh));
+            v.push((b, &l.b));
+        }
+        v.push(("out_w", &self.out_w));
+        v.push(("out_b", std::slice::from_ref(&self.out_b)));
+        v
+    }
+
+    /// Expected length of every tensor in file order, from the shape alone.
+    pub fn expected_lengths(shape: &NetShape) -> Vec<usize> {
+        let f = shape.features();
+        let g = 4 * shape.hidden;
+        let mut v = vec![f, f];
+        for _ in 0..shape.directions() {
+            v.extend([f * g, shape.hidden * g, g]);
+        }
+        v.push(shape.hidden * shape.directions());
+        v.push(1);
+        v
+    }
+
+    /// Rebuilds the weights from the flat file payload (lengths already checked).
+    pub fn from_flat(shape: NetShape, flat: &[f32]) -> NetWeights {
+        let lens = Self::expected_lengths(&shape);
+        let mut parts = Vec::with_capacity(lens.len());
+        let mut at = 0;
+        for l in lens {
+            parts.push(flat[at..at + l].to_vec());
+            at += l;
+        }
+        let mut it = parts.into_iter();
+        let branch_w = it.next().expect("branch_w");
+        let branch_b = it.next().expect("branch_b");
+        let lstm = (0..shape.directions())
+            .map(|_| LstmWeights {
+                wx: it.next().expect("wx"),
+                wh: it.next().expect("wh"),
+                b: it.next().expect("b"),
+            })
+            .collect();
+        let out_w = it.next().expect("out_w");
+        let out_b = it.next().expect("out_b")[0];
+        NetWeights {
+            shape,
+            branch_w,
+            branch_b,
+            lstm,
+            out_w,
+            out_b,
+        }
+    }
+}
+
+#[inline]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// `z[..] += a * w[..]`, the inner loop of every product here; written over
+/// equal-length slices so the compiler vectorises it.
+#[inline(always)]
+fn axpy(z: &mut [f32], a: f32, w: &[f32]) {
+    for (zi, wi) in z.iter_mut().zip(w) {
+        *zi += a * wi;
+    }
+}
+
+/// Branch features of one step: `feat[k*D + j] = tanh(w[k,j] * x[k] + b[k,j])`.
+pub fn branch_features(w: &NetWeights, x: &[f32; N_INPUTS], feat: &mut [f32]) {
+    let d = w.shape.dense;
+    for k in 0..N_INPUTS {
+        let (wk, bk) = (
+            &w.branch_w[k * d..(k + 1) * d],
+            &w.branch_b[k * d..(k + 1) * d],
+        );
+        for j in 0..d {
+            feat[k * d + j] = (wk[j] * x[k] + bk[j]).tanh();
+        }
+    }
+}
+
+/// `z = b + feat · wx`, [4H].
+pub fn project(l: &LstmWeights, feat: &[f32], z: &mut [f32]) {
+    let g = z.len();
+    z.copy_from_slice(&l.b);
+    for (i, &a) in feat.iter().enumerate() {
+        if a != 0.0 {
+            axpy(z, a, &l.wx[i * g..(i + 1) * g]);
+        }
+    }
+}
+
+/// One LSTM cell update from a precomputed input projection `zx` ([4H]);
+/// `z` is scratch of the same size. Updates `h` and `c` ([H]) in place.
+pub fn cell(l: &LstmWeights, zx: &[f32], h: &mut [f32], c: &mut [f32], z: &mut [f32]) {
+    let hd = h.len();
+    let g = 4 * hd;
+    z.copy_from_slice(zx);
+    for (i, &a) in h.iter().enumerate() {
+        if a != 0.0 {
+            axpy(z, a, &l.wh[i * g..(i + 1) * g]);
+        }
+    }
+    for j in 0..hd {
+        let ig = sigmoid(z[j]);
+        let fg = sigmoid(z[hd + j]);
+        let gg = z[2 * hd + j].tanh();
+        let og = sigmoid(z[3 * hd + j]);
+        c[j] = fg * c[j] + ig * gg;
+        h[j] = og * c[j].tanh();
+    }
+}
+
+/// Per-candidate recurrent state of the inference path.
+#[derive(Clone, Debug)]
+pub struct CandidateState {
+    /// Stateful shape: h and c of the LSTM ([H] each).
+    h: Vec<f32>,
+    c: Vec<f32>,
+    /// Windowed shape: ring buffer of the last `window` input projections,
+    /// `[window, directions, 4H]`, and how many steps it holds.
+    ring: Vec<f32>,
+    filled: usize,
+    head: usize,
+}
+
+/// Scratch reused across steps so a step allocates nothing.
+#[derive(Clone, Debug)]
+pub struct Scratch {
+    feat: Vec<f32>,
+    z: Vec<f32>,
+    zx: Vec<f32>,
+    h: Vec<f32>,
+    c: Vec<f32>,
+    hcat: Vec<f32>,
+}
+
+impl NetWeights {
+    pub fn new_state(&self) -> CandidateState {
+        let s = &self.shape;
+        let g = 4 * s.hidden;
+        CandidateState {
+            h: vec![0.0; s.hidden],
+            c: vec![0.0; s.hidden],
+            ring: vec![0.0; s.window * s.directions() * g],
+            filled: 0,
+            head: 0,
+        }
+    }
+
+    pub fn new_scratch(&self) -> Scratch {
+        let s = &self.shape;
+        let g = 4 * s.hidden;
+        Scratch {
+            feat: vec![0.0; s.features()],
+            z: vec![0.0; g],
+            zx: vec![0.0; g],
+            h: vec![0.0; s.hidden],
+            c: vec![0.0; s.hidden],
+            hcat: vec![0.0; s.hidden * s.directions()],
+        }
+    }
+
+    /// Advances one candidate by one step on normalised inputs and returns the
+    /// normalised output. Depends only on this and earlier inputs (causal).
+    pub fn step(&self, st: &mut CandidateState, x: &[f32; N_INPUTS], sc: &mut Scratch) -> f32 {
+        let s = self.shape;
+        branch_features(self, x, &mut sc.feat);
+        if s.window == 0 {
+            let l = &self.lstm[0];
+            project(l, &sc.feat, &mut sc.zx);
+            cell(l, &sc.zx, &mut st.h, &mut st.c, &mut sc.z);
+            return self.out_b + dot(&self.out_w, &st.h);
+        }
+        let g = 4 * s.hidden;
+        let dirs = s.directions();
+        // Cache this step's input projections in the ring buffer: the window
+        // slides, so each step's projection is computed once, not `window` times.
+        let slot = st.head;
+        for d in 0..dirs {
+            let at = (slot * dirs + d) * g;
+            project(&self.lstm[d], &sc.feat, &mut st.ring[at..at + g]);
+        }
+        st.head = (st.head + 1) % s.window;
+        st.filled = (st.filled + 1).min(s.window);
+        // Oldest-to-newest slot order of the steps in the window.
+        let n = st.filled;
+        let first = (slot + s.window + 1 - n) % s.window;
+        for d in 0..dirs {
+            sc.h.fill(0.0);
+            sc.c.fill(0.0);
+            for k in 0..n {
+                // Forward runs oldest to newest, reverse newest to oldest; both
+                // end having seen the whole window.
+                let idx = if d == 0 { k } else { n - 1 - k };
+                let sl = (first + idx) % s.window;
+                let at = (sl * dirs + d) * g;
+                sc.zx.copy_from_slice(&st.ring[at..at + g]);
+                cell(&self.lstm[d], &sc.zx, &mut sc.h, &mut sc.c, &mut sc.z);
+            }
+            sc.hcat[d * s.hidden..(d + 1) * s.hidden].copy_from_slice(&sc.h);
+        }
+        self.out_b + dot(&self.out_w, &sc.hcat)
+    }
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+#[cfg(test)]
+pub(crate) mod tests_support {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    pub(crate) fn random_weights(shape: NetShape, seed: u64) -> NetWeights {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let lens = NetWeights::expected_lengths(&shape);
+        let flat: Vec<f32> = (0..lens.iter().sum::<usize>())
+            .map(|_| rng.random_range(-0.5..0.5))
+            .collect();
+        NetWeights::from_flat(shape, &flat)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tests_support::random_weights;
+    use super::*;
+
+    fn run(w: &NetWeights, xs: &[[f32; 4]]) -> Vec<f32> {
+        let mut st = w.new_state();
+        let mut sc = w.new_scratch();
+        xs.iter().map(|x| w.step(&mut st, x, &mut sc)).collect()
+    }
+
+    #[test]
+    fn changing_a_future_input_leaves_past_outputs_unchanged() {
+        for shape in [
+            NetShape {
+                dense: 3,
+                hidden: 4,
+                bidirectional: false,
+                window: 0,
+            },
+            NetShape {
+                dense: 3,
+                hidden: 4,
+                bidirectional: true,
+                window: 3,
+            },
+        ] {
+            let w = random_weights(shape, 7);
+            let mut xs: Vec<[f32; 4]> = (0..10)
+                .map(|i| [i as f32 * 0.1, 0.2, -0.3, 0.05 * i as f32])
+                .collect();
+            let a = run(&w, &xs);
+            xs[6] = [5.0, -5.0, 5.0, -5.0];
+            let b = run(&w, &xs);
+            assert_eq!(a[..6], b[..6], "{shape:?}");
+            assert_ne!(a[6], b[6], "{shape:?}");
+        }
+    }
+
+    #[test]
+    fn windowed_net_forgets_steps_older_than_its_window() {
+        let shape = NetShape {
+            dense: 2,
+            hidden: 3,
+            bidirectional: true,
+            window: 2,
+        };
+        let w = random_weights(shape, 3);
+        let base: Vec<[f32; 4]> = (0..6).map(|i| [0.1 * i as f32, 0.0, 0.1, -0.1]).collect();
+        let mut other = base.clone();
+        other[1] = [3.0, 3.0, 3.0, 3.0];
+        let (a, b) = (run(&w, &base), run(&w, &other));
+        assert_ne!(a[2], b[2]);
+        assert_eq!(a[3..], b[3..]);
+    }
+}

@@ -1,0 +1,206 @@
+//! Behaviour tests across modules: training, evaluation, the plant.
+
+use burn::tensor::{Device, Tensor, TensorData};
+use twintune_control::BatchPlant;
+
+use crate::model::SurrogateNet;
+use crate::net::{N_INPUTS, NetShape};
+use crate::*;
+
+fn quick_cfg() -> TrainConfig {
+    TrainConfig {
+        epochs: 2,
+        batch_size: 4,
+        seq_len: 8,
+        patience: 5,
+        ..TrainConfig::default()
+    }
+}
+
+fn trained() -> ModelFile {
+    train(&toy::dataset(300, 1), &quick_cfg(), |_| {}).unwrap()
+}
+
+#[test]
+fn training_reports_every_epoch_and_stores_metrics() {
+    let mut reports = Vec::new();
+    let m = train(&toy::dataset(300, 1), &quick_cfg(), |r| {
+        reports.push(r.clone())
+    })
+    .unwrap();
+    assert_eq!(
+        reports.iter().map(|r| r.epoch).collect::<Vec<_>>(),
+        vec![1, 2]
+    );
+    assert!(
+        reports
+            .iter()
+            .all(|r| r.train_loss.is_finite() && r.valid_mae.is_finite())
+    );
+    assert_eq!(m.metrics().epochs_run, 2);
+    assert!(m.metrics().valid_samples > 0 && m.metrics().train_samples > m.metrics().valid_samples);
+    assert_eq!(m.preset(), Preset::Compact);
+}
+
+#[test]
+fn training_is_reproducible_for_a_seed() {
+    // Weights, not ids: the id also covers the measured training time.
+    assert_eq!(trained().weights(), trained().weights());
+}
+
+#[test]
+fn too_little_data_is_refused() {
+    let err = train(&toy::dataset(30, 1), &TrainConfig::default(), |_| {}).unwrap_err();
+    assert!(matches!(err, SurrogateError::Data(_)), "{err}");
+}
+
+#[test]
+fn preset_parses_and_rejects_unknown_names() {
+    assert_eq!("paper".parse::<Preset>().unwrap(), Preset::Paper);
+    assert_eq!("compact".parse::<Preset>().unwrap(), Preset::Compact);
+    assert!(
+        "huge"
+            .parse::<Preset>()
+            .unwrap_err()
+            .to_string()
+            .contains("huge")
+    );
+}
+
+#[test]
+fn burn_forward_matches_the_f32_inference_path() {
+    let m = trained();
+    let w = m.weights();
+    let device = Device::flex();
+    let net = SurrogateNet::from_weights(w, &device);
+    let xs: Vec<[f32; N_INPUTS]> = (0..12)
+        .map(|i| [(i as f32 * 0.7).sin(), 0.1 * i as f32, -0.2, 0.3])
+        .collect();
+    let flat: Vec<f32> = xs.iter().flatten().copied().collect();
+    let h = w.shape.hidden;
+    let zeros = || Tensor::<2>::zeros([1, h], &device);
+    let (y, _) = net.forward_seq(
+        Tensor::<3>::from_data(TensorData::new(flat, [1, xs.len(), N_INPUTS]), &device),
+        (zeros(), zeros()),
+        h,
+    );
+    let burn_out: Vec<f32> = y.into_data().try_to_vec::<f32>().unwrap();
+    let mut st = w.new_state();
+    let mut sc = w.new_scratch();
+    for (x, b) in xs.iter().zip(&burn_out) {
+        let o = w.step(&mut st, x, &mut sc);
+        assert!((o - b).abs() < 1e-4, "{o} vs {b}");
+    }
+}
+
+#[test]
+fn burn_window_forward_matches_the_f32_inference_path() {
+    let shape = NetShape {
+        dense: 3,
+        hidden: 4,
+        bidirectional: true,
+        window: 3,
+    };
+    let w = crate::net::tests_support::random_weights(shape, 9);
+    let device = Device::flex();
+    let net = SurrogateNet::from_weights(&w, &device);
+    let xs: Vec<[f32; N_INPUTS]> = (0..5)
+        .map(|i| [0.3 * i as f32, -0.1, 0.2 * i as f32, 0.5])
+        .collect();
+    let mut st = w.new_state();
+    let mut sc = w.new_scratch();
+    let outs: Vec<f32> = xs.iter().map(|x| w.step(&mut st, x, &mut sc)).collect();
+    let window: Vec<f32> = xs[2..5].iter().flatten().copied().collect();
+    let y = net.forward_window(
+        Tensor::<3>::from_data(TensorData::new(window, [1, 3, N_INPUTS]), &device),
+        4,
+    );
+    let b = y.into_data().try_to_vec::<f32>().unwrap()[0];
+    assert!((outs[4] - b).abs() < 1e-4, "{} vs {b}", outs[4]);
+}
+
+#[test]
+fn evaluation_reports_both_errors_and_series_and_plots_svg() {
+    let m = trained();
+    let data = toy::dataset(120, 2);
+    let r = evaluate(&m, &data).unwrap();
+    assert_eq!(r.samples, 119);
+    assert_eq!(
+        (r.measured.len(), r.teacher_forced.len(), r.free_run.len()),
+        (119, 119, 119)
+    );
+    assert_eq!(r.measured[0], data.samples[1].position_um);
+    assert!(r.teacher_forced_error_pct.is_finite() && r.free_run_error_pct.is_finite());
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("fig6.svg");
+    plot_validation(&r, &path, 50).unwrap();
+    let svg = std::fs::read_to_string(&path).unwrap();
+    assert!(
+        svg.starts_with("<svg") && svg.contains("free run"),
+        "{}",
+        &svg[..100]
+    );
+}
+
+#[test]
+fn plant_starts_at_initial_position_and_holds_on_no_event() {
+    let m = trained();
+    let mut p = SurrogatePlant::new(&m, 2).unwrap();
+    let mut y = [0.0; 2];
+    p.measure(&mut y).unwrap();
+    assert_eq!(y, [m.normalisation().y_initial; 2]);
+    p.step(&[Some(300.0), Some(300.0)], &mut y).unwrap();
+    let after = y;
+    assert_ne!(after[0], m.normalisation().y_initial);
+    // Candidate 1 fires no event for a few iterations: it must not move, and
+    // its state must not advance, so its next pulse matches candidate 0's.
+    for _ in 0..3 {
+        p.step(&[Some(-250.0), None], &mut y).unwrap();
+        assert_eq!(y[1], after[1]);
+    }
+    let mut q = SurrogatePlant::new(&m, 1).unwrap();
+    let mut z = [0.0];
+    q.step(&[Some(300.0)], &mut z).unwrap();
+    q.step(&[Some(-250.0)], &mut z).unwrap();
+    p.step(&[None, Some(-250.0)], &mut y).unwrap();
+    assert_eq!(y[1], z[0]);
+}
+
+#[test]
+fn batched_plant_equals_per_candidate_runs() {
+    let m = trained();
+    let b = 70; // more than one rayon chunk
+    let volts = |k: usize, i: usize| -> Option<f64> {
+        if (k + i) % 5 == 0 {
+            None
+        } else {
+            Some(((k * 37 + i * 101) % 800) as f64 - 400.0)
+        }
+    };
+    let mut batch = SurrogatePlant::new(&m, b).unwrap();
+    let mut y = vec![0.0; b];
+    let mut hist = vec![Vec::new(); b];
+    for k in 0..20 {
+        let v: Vec<_> = (0..b).map(|i| volts(k, i)).collect();
+        batch.step(&v, &mut y).unwrap();
+        for i in 0..b {
+            hist[i].push(y[i]);
+        }
+    }
+    for i in [0, 33, 69] {
+        let mut single = SurrogatePlant::new(&m, 1).unwrap();
+        let mut z = [0.0];
+        for k in 0..20 {
+            single.step(&[volts(k, i)], &mut z).unwrap();
+            assert_eq!(z[0], hist[i][k], "candidate {i} iteration {k}");
+        }
+    }
+}
+
+#[test]
+fn plant_refuses_wrong_batch_length() {
+    let m = trained();
+    let mut p = SurrogatePlant::new(&m, 3).unwrap();
+    let err = p.step(&[Some(1.0)], &mut [0.0; 3]).unwrap_err();
+    assert!(err.to_string().contains("3"), "{err}");
+}

@@ -1,0 +1,345 @@
+//! Training with burn: RMSprop on the MSE of the normalised increment, MAE as
+//! the metric, a trailing held-out validation split and early stopping.
+//!
+//! Compact (stateful) models train by truncated BPTT: the training series is
+//! cut into `batch_size` contiguous streams, each walked in chunks of
+//! `seq_len` steps with the LSTM state carried (detached) from chunk to chunk,
+//! which is how the plant runs the model: state carried across iterations.
+//! Windowed (paper) models train on shuffled windows of the preset's length.
+
+use std::time::Instant;
+
+use burn::optim::{GradientsParams, RmsPropConfig};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use twintune_control::Dataset;
+
+use crate::file::{ModelFile, Normalisation, TrainingMetrics};
+use crate::model::SurrogateNet;
+use crate::net::{N_INPUTS, NetShape, NetWeights};
+use crate::{SurrogateError, TrainConfig};
+
+/// One epoch's numbers, on the normalised increment.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct EpochReport {
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub train_mae: f64,
+    pub valid_loss: f64,
+    pub valid_mae: f64,
+}
+
+/// Normalised model inputs and targets of a dataset, one per step n >= 1
+/// (sample 0 gives the initial position; positions before it repeat it).
+pub(crate) struct Steps {
+    pub x: Vec<[f32; N_INPUTS]>,
+    pub t: Vec<f32>,
+}
+
+pub(crate) fn history(data: &Dataset, n: usize, k: usize) -> f64 {
+    data.samples[n.saturating_sub(k)].position_um
+}
+
+pub(crate) fn steps(data: &Dataset, norm: &Normalisation) -> Steps {
+    let n = data.samples.len();
+    let mut x = Vec::with_capacity(n);
+    let mut t = Vec::with_capacity(n);
+    for i in 1..n {
+        let s = &data.samples[i];
+        x.push(norm.inputs(
+            s.voltage_v,
+            history(data, i, 1),
+            history(data, i, 2),
+            history(data, i, 3),
+        ));
+        t.push(norm.target(s.position_um, history(data, i, 1)));
+    }
+    Steps { x, t }
+}
+
+fn mean_std(v: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+    let n = v.clone().count().max(1) as f64;
+    let mean = v.clone().sum::<f64>() / n;
+    let var = v.map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+    // A constant column (e.g. a toy that never moves) must not divide by zero.
+    (mean, var.sqrt().max(1e-6))
+}
+
+pub(crate) fn normalisation(data: &Dataset) -> Normalisation {
+    let s = &data.samples;
+    let (v_mean, v_std) = mean_std(s.iter().map(|s| s.voltage_v));
+    let (y_mean, y_std) = mean_std(s.iter().map(|s| s.position_um));
+    let (dy_mean, dy_std) = mean_std(s.windows(2).map(|w| w[1].position_um - w[0].position_um));
+    Normalisation {
+        v_mean,
+        v_std,
+        y_mean,
+        y_std,
+        dy_mean,
+        dy_std,
+        y_initial: s[0].position_um,
+    }
+}
+
+fn check(cfg: &TrainConfig, data: &Dataset) -> Result<(), SurrogateError> {
+    let bad = |field, message: String| Err(SurrogateError::Config { field, message });
+    if cfg.epochs == 0 {
+        return bad("epochs", "must be at least 1".into());
+    }
+    if cfg.batch_size == 0 {
+        return bad("batch_size", "must be at least 1".into());
+    }
+    if cfg.seq_len == 0 {
+        return bad("seq_len", "must be at least 1".into());
+    }
+    if !(cfg.learning_rate.is_finite() && cfg.learning_rate > 0.0) {
+        return bad(
+            "learning_rate",
+            format!("must be positive, got {}", cfg.learning_rate),
+        );
+    }
+    if !(cfg.validation_fraction > 0.0 && cfg.validation_fraction < 1.0) {
+        return bad(
+            "validation_fraction",
+            format!("must be in (0, 1), got {}", cfg.validation_fraction),
+        );
+    }
+    let shape = cfg.preset.shape();
+    let need = (cfg.batch_size * cfg.seq_len).max(shape.window + cfg.batch_size);
+    let have = ((data.len().saturating_sub(1)) as f64 * (1.0 - cfg.validation_fraction)) as usize;
+    if have < need || data.len() < 20 {
+        return Err(SurrogateError::Data(format!(
+            "{} samples leave {have} training steps, batch_size x seq_len needs {need}",
+            data.len()
+        )));
+    }
+    Ok(())
+}
+
+/// Teacher-forced MSE and MAE of the inference path over `steps[from..]`,
+/// the state warmed up on everything before `from`.
+pub(crate) fn valid_metrics(w: &NetWeights, st: &Steps, from: usize) -> (f64, f64) {
+    let mut state = w.new_state();
+    let mut sc = w.new_scratch();
+    let (mut se, mut ae, mut n) = (0.0, 0.0, 0usize);
+    for (i, x) in st.x.iter().enumerate() {
+        let out = w.step(&mut state, x, &mut sc);
+        if i >= from {
+            let e = (out - st.t[i]) as f64;
+            se += e * e;
+            ae += e.abs();
+            n += 1;
+        }
+    }
+    (se / n.max(1) as f64, ae / n.max(1) as f64)
+}
+
+fn device() -> Device {
+    #[cfg(feature = "cuda")]
+    {
+        return Device::cuda(0).autodiff();
+    }
+    #[cfg(all(feature = "wgpu", not(feature = "cuda")))]
+    {
+        return Device::wgpu(Default::default()).autodiff();
+    }
+    #[allow(unreachable_code)]
+    Device::flex().autodiff()
+}
+
+/// Trains a surrogate on `data`; `on_epoch` is called after every epoch.
+pub fn train(
+    data: &Dataset,
+    cfg: &TrainConfig,
+    mut on_epoch: impl FnMut(&EpochReport),
+) -> Result<ModelFile, SurrogateError> {
+    check(cfg, data)?;
+    let started = Instant::now();
+    let shape = cfg.preset.shape();
+    let norm = normalisation(data);
+    let st = steps(data, &norm);
+    let n_train = ((st.x.len() as f64) * (1.0 - cfg.validation_fraction)) as usize;
+    let device = device();
+    device.seed(cfg.seed);
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut model = SurrogateNet::init(&shape, &device);
+    let mut optim = RmsPropConfig::new().with_momentum(0.0).init();
+    let mut best: Option<(f64, NetWeights, EpochReport)> = None;
+    let mut since_best = 0;
+    let mut last = None;
+    for epoch in 1..=cfg.epochs {
+        let (loss, mae);
+        (model, loss, mae) = if shape.window == 0 {
+            epoch_stateful(
+                model,
+                &mut optim,
+                &st.x[..n_train],
+                &st.t[..n_train],
+                cfg,
+                &shape,
+                &device,
+                &mut rng,
+            )
+        } else {
+            epoch_windowed(
+                model, &mut optim, &st, n_train, cfg, &shape, &device, &mut rng,
+            )
+        };
+        let w = model.to_weights(shape);
+        let (valid_loss, valid_mae) = valid_metrics(&w, &st, n_train);
+        let report = EpochReport {
+            epoch,
+            train_loss: loss,
+            train_mae: mae,
+            valid_loss,
+            valid_mae,
+        };
+        on_epoch(&report);
+        last = Some(report.clone());
+        if valid_loss.is_finite() && best.as_ref().is_none_or(|(b, _, _)| valid_loss < *b) {
+            best = Some((valid_loss, w, report));
+            since_best = 0;
+        } else {
+            since_best += 1;
+            if since_best >= cfg.patience {
+                break;
+            }
+        }
+    }
+    let last = last.expect("at least one epoch");
+    let (_, weights, best_report) = best.ok_or_else(|| {
+        SurrogateError::Data("training diverged: validation loss never finite".to_string())
+    })?;
+    let metrics = TrainingMetrics {
+        epochs_run: last.epoch,
+        best_epoch: best_report.epoch,
+        train_loss: best_report.train_loss,
+        train_mae: best_report.train_mae,
+        valid_loss: best_report.valid_loss,
+        valid_mae: best_report.valid_mae,
+        train_samples: n_train,
+        valid_samples: st.x.len() - n_train,
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    Ok(ModelFile::new(
+        cfg.preset,
+        cfg.clone(),
+        norm,
+        metrics,
+        weights,
+    ))
+}
+
+/// [`train`] with an indicatif bar showing epoch, loss and MAE.
+pub fn train_with_progress(data: &Dataset, cfg: &TrainConfig) -> Result<ModelFile, SurrogateError> {
+    let bar = indicatif::ProgressBar::new(cfg.epochs as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} epoch {pos}/{len} {msg} [{elapsed_precise}, eta {eta}]",
+        )
+        .expect("valid template"),
+    );
+    let out = train(data, cfg, |r| {
+        bar.set_position(r.epoch as u64);
+        bar.set_message(format!(
+            "loss {:.4} mae {:.4} | valid loss {:.4} mae {:.4}",
+            r.train_loss, r.train_mae, r.valid_loss, r.valid_mae
+        ));
+    });
+    bar.finish();
+    out
+}
+
+type Optim = burn::optim::ModuleOptimizer;
+
+fn scalar(t: Tensor<1>) -> f64 {
+    t.into_scalar::<f32>() as f64
+}
+
+#[allow(clippy::too_many_arguments)]
+fn epoch_stateful(
+    mut model: SurrogateNet,
+    optim: &mut Optim,
+    x: &[[f32; N_INPUTS]],
+    t: &[f32],
+    cfg: &TrainConfig,
+    shape: &NetShape,
+    device: &Device,
+    rng: &mut ChaCha8Rng,
+) -> (SurrogateNet, f64, f64) {
+    use rand::Rng;
+    let (b, l, h) = (cfg.batch_size, cfg.seq_len, shape.hidden);
+    // A random shift per epoch so chunk boundaries fall elsewhere each time.
+    let shift = rng.random_range(0..l.min(x.len() / b - l).max(1));
+    let stream = (x.len() - shift) / b;
+    let chunks = stream / l;
+    let mut state = (
+        Tensor::<2>::zeros([b, h], device),
+        Tensor::<2>::zeros([b, h], device),
+    );
+    let (mut loss_sum, mut mae_sum) = (0.0, 0.0);
+    let mut xs = vec![0f32; b * l * N_INPUTS];
+    let mut ts = vec![0f32; b * l];
+    for c in 0..chunks {
+        for s in 0..b {
+            for k in 0..l {
+                let i = shift + s * stream + c * l + k;
+                xs[(s * l + k) * N_INPUTS..(s * l + k + 1) * N_INPUTS].copy_from_slice(&x[i]);
+                ts[s * l + k] = t[i];
+            }
+        }
+        let xt = Tensor::<3>::from_data(TensorData::new(xs.clone(), [b, l, N_INPUTS]), device);
+        let tt = Tensor::<2>::from_data(TensorData::new(ts.clone(), [b, l]), device);
+        let (y, (hn, cn)) = model.forward_seq(xt, state, h);
+        let err = y - tt;
+        let loss = err.clone().square().mean();
+        mae_sum += scalar(err.abs().mean().detach());
+        loss_sum += scalar(loss.clone().detach());
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(cfg.learning_rate, model, grads);
+        state = (hn.detach(), cn.detach());
+    }
+    let n = chunks.max(1) as f64;
+    (model, loss_sum / n, mae_sum / n)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn epoch_windowed(
+    mut model: SurrogateNet,
+    optim: &mut Optim,
+    st: &Steps,
+    n_train: usize,
+    cfg: &TrainConfig,
+    shape: &NetShape,
+    device: &Device,
+    rng: &mut ChaCha8Rng,
+) -> (SurrogateNet, f64, f64) {
+    let (b, w) = (cfg.batch_size, shape.window);
+    // Window ending at step i covers steps i+1-w ..= i.
+    let mut ends: Vec<usize> = (w - 1..n_train).collect();
+    ends.shuffle(rng);
+    let (mut loss_sum, mut mae_sum, mut n) = (0.0, 0.0, 0usize);
+    for batch in ends.chunks(b) {
+        let bs = batch.len();
+        let mut xs = Vec::with_capacity(bs * w * N_INPUTS);
+        let mut ts = Vec::with_capacity(bs);
+        for &e in batch {
+            for i in e + 1 - w..=e {
+                xs.extend_from_slice(&st.x[i]);
+            }
+            ts.push(st.t[e]);
+        }
+        let xt = Tensor::<3>::from_data(TensorData::new(xs, [bs, w, N_INPUTS]), device);
+        let tt = Tensor::<1>::from_data(TensorData::new(ts, [bs]), device);
+        let err = model.forward_window(xt, shape.hidden) - tt;
+        let loss = err.clone().square().mean();
+        mae_sum += scalar(err.abs().mean().detach());
+        loss_sum += scalar(loss.clone().detach());
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(cfg.learning_rate, model, grads);
+        n += 1;
+    }
+    (model, loss_sum / n.max(1) as f64, mae_sum / n.max(1) as f64)
+}
