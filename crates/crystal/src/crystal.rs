@@ -1,0 +1,809 @@
+//! One simulated Ni-Mn-Ga crystal: an ensemble of twin domains (hysterons)
+//! driven by pulses, with its own clock, temperature, sensor and ageing.
+//!
+//! Model (PLANT.md): domain i has weight w_i, contraction threshold a_i,
+//! expansion threshold b_i and contracted fraction s_i in [0, 1].
+//! - V > 0: every unpinned domain with a_i < V gets
+//!   s_i += (1 - s_i) * (1 - exp(-(V - a_i) / kappa_C)).
+//! - V < 0: every unpinned domain with b_i < |V| gets
+//!   s_i *= exp(-(|V| - b_i) / kappa_E).
+//! - reading = stroke * sum(w_i s_i) + shift * (T - ambient) + noise, quantised.
+//!
+//! The per-pulse fractions give non-saturation (Fig. 3), the thresholds give
+//! hysteresis with return-point memory, b > a and kappa_E > kappa_C give the
+//! asymmetry. The reading is calibrated at ambient: the thermal shift is zero
+//! when the crystal is at the fan's temperature.
+
+use std::sync::Arc;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+use crate::params::{CrystalError, CrystalParams, SwitchParams};
+
+/// Stream of the run RNG that draws pulse jitter and pinning; the sensor has
+/// its own stream so that extra readings never change the physics.
+const PULSE_STREAM: u64 = 0;
+const SENSOR_STREAM: u64 = 1;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FireError {
+    #[error("{volts} V is beyond the voltage limit of +-{vmax} V")]
+    Limit { volts: f64, vmax: f64 },
+    #[error(
+        "{since_last_ms} ms since the last pulse, the minimum interval is {min_interval_ms} ms"
+    )]
+    Busy {
+        since_last_ms: u64,
+        min_interval_ms: u64,
+    },
+}
+
+/// What is fixed by the crystal file: the domains, shared by every run (and
+/// every member of a batch) through an `Arc`, so cloning a crystal is cheap.
+#[derive(Debug)]
+struct Domains {
+    /// Contraction thresholds, ascending; every per-domain vector uses this order.
+    a: Vec<f64>,
+    /// Weights, sum 1.
+    w: Vec<f64>,
+    /// Domain indices sorted by ascending expansion threshold b (on |V|), and
+    /// the b values in that order, so an expansion pulse only walks the
+    /// domains it reaches.
+    b_order: Vec<u32>,
+    b_sorted: Vec<f64>,
+}
+
+impl Domains {
+    fn draw(p: &CrystalParams) -> Domains {
+        let mut rng = ChaCha8Rng::seed_from_u64(p.domain_seed);
+        let n = p.domains;
+        let mut rows: Vec<(f64, f64, f64)> = Vec::with_capacity(n);
+        for _ in 0..n {
+            let a = truncated_normal(&mut rng, &p.contraction);
+            let b = truncated_normal(&mut rng, &p.expansion);
+            let u: f64 = rng.random();
+            let w = 1.0 + p.weight_spread * (2.0 * u - 1.0);
+            rows.push((a, b, w));
+        }
+        rows.sort_by(|x, y| x.0.total_cmp(&y.0));
+        let total: f64 = rows.iter().map(|r| r.2).sum();
+        let a: Vec<f64> = rows.iter().map(|r| r.0).collect();
+        let b: Vec<f64> = rows.iter().map(|r| r.1).collect();
+        let w: Vec<f64> = rows.iter().map(|r| r.2 / total).collect();
+        let mut b_order: Vec<u32> = (0..n as u32).collect();
+        b_order.sort_by(|&i, &j| b[i as usize].total_cmp(&b[j as usize]));
+        let b_sorted = b_order.iter().map(|&i| b[i as usize]).collect();
+        Domains {
+            a,
+            w,
+            b_order,
+            b_sorted,
+        }
+    }
+}
+
+/// Normal(mean, sd) restricted to [min, max] by rejection; validation keeps the
+/// mean inside the interval, so acceptance is at least about a third and the
+/// uniform fallback is only a guard against an endless loop.
+fn truncated_normal(rng: &mut ChaCha8Rng, sw: &SwitchParams) -> f64 {
+    let (lo, hi) = (sw.threshold_min_volts, sw.threshold_max_volts);
+    if sw.threshold_sd_volts == 0.0 {
+        return sw.threshold_mean_volts.clamp(lo, hi);
+    }
+    for _ in 0..1000 {
+        let z: f64 = rng.sample(StandardNormal);
+        let x = sw.threshold_mean_volts + sw.threshold_sd_volts * z;
+        if (lo..=hi).contains(&x) {
+            return x;
+        }
+    }
+    lo + (hi - lo) * rng.random::<f64>()
+}
+
+/// A simulated crystal with its own virtual clock (ms since creation). Time
+/// only passes in [`Crystal::wait_ms`]; a pulse itself is instantaneous.
+#[derive(Debug, Clone)]
+pub struct Crystal {
+    params: CrystalParams,
+    domains: Arc<Domains>,
+    /// Contracted fraction per domain, in domain order.
+    s: Vec<f64>,
+    /// Pinned (micro-fractured) domains keep their s forever.
+    pinned: Vec<bool>,
+    pinned_count: usize,
+    /// Cached sum of w_i s_i, recomputed after every pulse.
+    fraction: f64,
+    temperature_c: f64,
+    now_ms: u64,
+    last_fire_ms: Option<u64>,
+    pulses_fired: u64,
+    pulse_rng: ChaCha8Rng,
+    sensor_rng: ChaCha8Rng,
+}
+
+impl Crystal {
+    /// A fresh crystal of the file `params`; `seed` drives the run noise
+    /// (sensor, capacitor jitter, pinning). Panics if `params` fail
+    /// [`CrystalParams::validate`]; use [`Crystal::try_new`] to get the error.
+    pub fn new(params: &CrystalParams, seed: u64) -> Crystal {
+        match Crystal::try_new(params, seed) {
+            Ok(c) => c,
+            Err(e) => panic!("invalid crystal parameters: {e}"),
+        }
+    }
+
+    pub fn try_new(params: &CrystalParams, seed: u64) -> Result<Crystal, CrystalError> {
+        params.validate(&format!("crystal {}", params.name))?;
+        let domains = Arc::new(Domains::draw(params));
+        let n = params.domains;
+        let mut pulse_rng = ChaCha8Rng::seed_from_u64(seed);
+        pulse_rng.set_stream(PULSE_STREAM);
+        let mut sensor_rng = ChaCha8Rng::seed_from_u64(seed);
+        sensor_rng.set_stream(SENSOR_STREAM);
+        let mut c = Crystal {
+            params: params.clone(),
+            domains,
+            s: vec![params.initial_contracted_fraction; n],
+            pinned: vec![false; n],
+            pinned_count: 0,
+            fraction: 0.0,
+            temperature_c: params.thermal.ambient_c,
+            now_ms: 0,
+            last_fire_ms: None,
+            pulses_fired: 0,
+            pulse_rng,
+            sensor_rng,
+        };
+        c.fraction = c.sum_fraction();
+        Ok(c)
+    }
+
+    pub fn params(&self) -> &CrystalParams {
+        &self.params
+    }
+
+    /// `sim-<name>-<16 hex digits of a hash of the crystal file>`: one token,
+    /// stable across runs and builds, different for any parameter change.
+    pub fn device_id(&self) -> String {
+        format!(
+            "sim-{}-{:016x}",
+            self.params.name,
+            fnv1a64(self.params.to_toml_string().as_bytes())
+        )
+    }
+
+    pub fn vmax(&self) -> f64 {
+        self.params.vmax_volts
+    }
+
+    pub fn min_interval_ms(&self) -> u64 {
+        self.params.min_interval_ms
+    }
+
+    /// Virtual clock, ms since the crystal was created.
+    pub fn now_ms(&self) -> u64 {
+        self.now_ms
+    }
+
+    /// Milliseconds until a pulse is allowed (0: ready now).
+    pub fn ready_in_ms(&self) -> u64 {
+        match self.last_fire_ms {
+            Some(last) => (last + self.params.min_interval_ms).saturating_sub(self.now_ms),
+            None => 0,
+        }
+    }
+
+    /// Checks a pulse against the hard limits without firing it.
+    pub fn check_fire(&self, volts: f64) -> Result<(), FireError> {
+        if !volts.is_finite() || volts.abs() > self.params.vmax_volts {
+            return Err(FireError::Limit {
+                volts,
+                vmax: self.params.vmax_volts,
+            });
+        }
+        if let Some(last) = self.last_fire_ms {
+            let since = self.now_ms - last;
+            if since < self.params.min_interval_ms {
+                return Err(FireError::Busy {
+                    since_last_ms: since,
+                    min_interval_ms: self.params.min_interval_ms,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Fires one pulse of `volts` (+ contraction, - expansion). On error
+    /// nothing happens: no movement, no heat, no RNG draw.
+    pub fn fire(&mut self, volts: f64) -> Result<(), FireError> {
+        self.check_fire(volts)?;
+        // exactly two pulse-stream draws per pulse (plus one when a domain
+        // gets pinned), so the noise depends only on this crystal's history
+        let z: f64 = self.pulse_rng.sample(StandardNormal);
+        let u: f64 = self.pulse_rng.random();
+        let v = volts * (1.0 + self.params.pulse.jitter_fraction * z);
+        let d = &*self.domains;
+        if v > 0.0 {
+            let inv_kappa = 1.0 / self.params.contraction.kappa_volts;
+            // a is ascending: stop at the first domain the pulse does not reach
+            for i in 0..d.a.len() {
+                let a = d.a[i];
+                if a >= v {
+                    break;
+                }
+                if !self.pinned[i] {
+                    let s = self.s[i];
+                    self.s[i] = s + (1.0 - s) * (1.0 - (-(v - a) * inv_kappa).exp());
+                }
+            }
+        } else if v < 0.0 {
+            let m = -v;
+            let inv_kappa = 1.0 / self.params.expansion.kappa_volts;
+            for k in 0..d.b_sorted.len() {
+                let b = d.b_sorted[k];
+                if b >= m {
+                    break;
+                }
+                let i = d.b_order[k] as usize;
+                if !self.pinned[i] {
+                    self.s[i] *= (-(m - b) * inv_kappa).exp();
+                }
+            }
+        }
+        let p_pin = (self.params.ageing.pin_probability_per_v2 * v * v).min(1.0);
+        if u < p_pin {
+            self.pin_one();
+        }
+        self.fraction = self.sum_fraction();
+        self.temperature_c += self.params.thermal.heating_k_per_v2 * v * v;
+        self.last_fire_ms = Some(self.now_ms);
+        self.pulses_fired += 1;
+        Ok(())
+    }
+
+    /// Pins one unpinned domain, uniformly chosen: a micro-fracture.
+    fn pin_one(&mut self) {
+        let free = self.pinned.len() - self.pinned_count;
+        if free == 0 {
+            return;
+        }
+        let k = self.pulse_rng.random_range(0..free);
+        if let Some(p) = self.pinned.iter_mut().filter(|p| !**p).nth(k) {
+            *p = true;
+            self.pinned_count += 1;
+        }
+    }
+
+    fn sum_fraction(&self) -> f64 {
+        self.domains.w.iter().zip(&self.s).map(|(w, s)| w * s).sum()
+    }
+
+    /// Lets `ms` pass: the fan cools the crystal toward ambient (exact
+    /// first-order decay, so many short waits equal one long one).
+    pub fn wait_ms(&mut self, ms: u64) {
+        self.now_ms = self.now_ms.saturating_add(ms);
+        let th = &self.params.thermal;
+        let decay = (-(ms as f64) / (1000.0 * th.cooling_tau_s)).exp();
+        self.temperature_c = th.ambient_c + (self.temperature_c - th.ambient_c) * decay;
+    }
+
+    /// One sensor reading in um: position plus thermal shift plus gaussian
+    /// noise, quantised to the sensor resolution. Takes no time.
+    pub fn measure(&mut self) -> f64 {
+        let z: f64 = self.sensor_rng.sample(StandardNormal);
+        let sensor = &self.params.sensor;
+        let y = self.noise_free_reading_um() + sensor.noise_sd_um * z;
+        (y / sensor.resolution_um).round() * sensor.resolution_um
+    }
+
+    /// Mechanical position in um (twin state only): no noise, no thermal shift.
+    pub fn true_position_um(&self) -> f64 {
+        self.params.stroke_um * self.fraction
+    }
+
+    /// What a perfect sensor would read: position plus thermal shift.
+    pub fn noise_free_reading_um(&self) -> f64 {
+        self.true_position_um() + self.thermal_shift_um()
+    }
+
+    /// Shift of the reading from thermal expansion (0 at ambient).
+    pub fn thermal_shift_um(&self) -> f64 {
+        self.params.thermal.shift_um_per_k * (self.temperature_c - self.params.thermal.ambient_c)
+    }
+
+    pub fn temperature_c(&self) -> f64 {
+        self.temperature_c
+    }
+
+    pub fn pulses_fired(&self) -> u64 {
+        self.pulses_fired
+    }
+
+    /// Number of domains frozen by ageing.
+    pub fn pinned_domains(&self) -> usize {
+        self.pinned_count
+    }
+
+    /// Stroke still movable: the weight of the unpinned domains times stroke.
+    pub fn movable_stroke_um(&self) -> f64 {
+        let free: f64 = self
+            .domains
+            .w
+            .iter()
+            .zip(&self.pinned)
+            .filter(|(_, p)| !**p)
+            .map(|(w, _)| w)
+            .sum();
+        self.params.stroke_um * free
+    }
+}
+
+/// FNV-1a, 64 bit: tiny, stable across Rust versions (unlike `DefaultHasher`).
+fn fnv1a64(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::CONTROL_ITERATION_MS;
+
+    fn crystal() -> Crystal {
+        Crystal::new(&CrystalParams::default_crystal(), 1)
+    }
+
+    /// A crystal without sensor noise, jitter or ageing, for exact shapes.
+    fn quiet() -> Crystal {
+        let mut p = CrystalParams::default_crystal();
+        p.pulse.jitter_fraction = 0.0;
+        p.sensor.noise_sd_um = 0.0;
+        p.ageing.pin_probability_per_v2 = 0.0;
+        Crystal::new(&p, 1)
+    }
+
+    /// Fires `volts` and waits one control iteration.
+    fn pulse(c: &mut Crystal, volts: f64) -> f64 {
+        c.fire(volts).unwrap();
+        c.wait_ms(CONTROL_ITERATION_MS);
+        c.true_position_um()
+    }
+
+    fn pulses(c: &mut Crystal, volts: f64, n: usize) -> f64 {
+        for _ in 0..n {
+            pulse(c, volts);
+        }
+        c.true_position_um()
+    }
+
+    #[test]
+    fn set_and_forget_position_holds_without_pulses() {
+        let mut c = quiet();
+        let y = pulses(&mut c, 220.0, 3);
+        assert!(y > 10.0);
+        c.wait_ms(3_600_000);
+        assert_eq!(c.true_position_um(), y);
+        // once cooled, the reading equals the held position
+        assert!((c.measure() - y).abs() <= c.params().sensor.resolution_um);
+    }
+
+    #[test]
+    fn contraction_raises_and_expansion_lowers_the_position() {
+        let mut c = quiet();
+        let y0 = c.true_position_um();
+        let y1 = pulse(&mut c, 250.0);
+        assert!(y1 > y0 + 10.0, "{y0} -> {y1}");
+        let y2 = pulse(&mut c, -350.0);
+        assert!(y2 < y1 - 10.0, "{y1} -> {y2}");
+    }
+
+    #[test]
+    fn expansion_needs_higher_voltage_than_contraction() {
+        // same |V|, saturated: contraction from fully expanded moves more than
+        // expansion from fully contracted
+        for v in [200.0, 250.0, 300.0] {
+            let mut up = quiet();
+            let gained = pulses(&mut up, v, 30);
+            let mut p = up.params().clone();
+            p.initial_contracted_fraction = 1.0;
+            let mut down = Crystal::new(&p, 1);
+            let lost = p.stroke_um - pulses(&mut down, -v, 30);
+            assert!(
+                gained > lost + 10.0,
+                "at {v} V: contraction {gained}, expansion {lost}"
+            );
+        }
+    }
+
+    #[test]
+    fn hysteresis_same_voltage_from_below_and_above_differs() {
+        let mut c = quiet();
+        // from below: contract at 200 V
+        let from_below = pulses(&mut c, 200.0, 20);
+        // go above, then return to the same command
+        pulses(&mut c, 320.0, 20);
+        let from_above = pulses(&mut c, 200.0, 20);
+        assert!(
+            from_above > from_below + 20.0,
+            "below {from_below}, above {from_above}"
+        );
+        // and on the way down: a moderate expansion barely undoes a contraction
+        let after_small_expansion = pulses(&mut c, -150.0, 20);
+        assert!(from_above - after_small_expansion < 0.3 * (from_above - from_below));
+    }
+
+    #[test]
+    fn return_point_memory_after_a_minor_loop() {
+        let mut c = quiet();
+        pulses(&mut c, -400.0, 30);
+        let reversal = pulses(&mut c, 260.0, 40);
+        let inside = pulses(&mut c, -280.0, 40);
+        assert!(
+            reversal - inside > 15.0,
+            "minor loop too small: {reversal} -> {inside}"
+        );
+        let back = pulses(&mut c, 260.0, 40);
+        assert!(
+            (back - reversal).abs() < 0.02 * (reversal - inside),
+            "reversal {reversal}, inside {inside}, back {back}"
+        );
+    }
+
+    #[test]
+    fn non_saturation_repeated_pulses_add_less_each_time() {
+        let mut c = quiet();
+        let mut last = c.true_position_um();
+        let mut last_inc = f64::INFINITY;
+        for k in 0..8 {
+            let y = pulse(&mut c, 210.0);
+            let inc = y - last;
+            assert!(inc > 0.0, "pulse {k}: no increase");
+            assert!(
+                inc < last_inc,
+                "pulse {k}: increment {inc} not below {last_inc}"
+            );
+            last = y;
+            last_inc = inc;
+        }
+        // the second pulse still adds a visible amount (not a relay model)
+        let mut d = quiet();
+        let first = pulse(&mut d, 210.0);
+        let second = pulse(&mut d, 210.0) - first;
+        assert!(second > 0.1 * first, "first {first}, second {second}");
+        // and it does saturate
+        let sat = pulses(&mut d, 210.0, 200);
+        let more = pulse(&mut d, 210.0) - sat;
+        assert!(more < 1e-3, "{more}");
+    }
+
+    #[test]
+    fn sub_threshold_pulses_move_almost_nothing() {
+        let mut c = quiet();
+        // fresh crystal: below every contraction threshold
+        let y = pulses(&mut c, 50.0, 10);
+        assert!(y.abs() < 0.01, "{y}");
+        // below the thresholds of the current state: after saturating at 260 V,
+        // 150 V pulses only reach domains that are already contracted
+        let held = pulses(&mut c, 260.0, 40);
+        let after = pulses(&mut c, 150.0, 10);
+        assert!((after - held).abs() < 0.05, "{held} -> {after}");
+        // same for an expansion weaker than every expansion threshold
+        let after_e = pulses(&mut c, -80.0, 10);
+        assert!((after_e - held).abs() < 0.05, "{held} -> {after_e}");
+    }
+
+    #[test]
+    fn sensor_noise_and_resolution_readings_are_quantised_and_vary() {
+        let mut c = crystal();
+        pulses(&mut c, 230.0, 5);
+        c.wait_ms(3_600_000);
+        let res = c.params().sensor.resolution_um;
+        let readings: Vec<f64> = (0..200).map(|_| c.measure()).collect();
+        for r in &readings {
+            let steps = r / res;
+            assert!(
+                (steps - steps.round()).abs() < 1e-6,
+                "{r} not a multiple of {res}"
+            );
+        }
+        let distinct = {
+            let mut v: Vec<i64> = readings.iter().map(|r| (r / res).round() as i64).collect();
+            v.sort();
+            v.dedup();
+            v.len()
+        };
+        assert!(
+            distinct >= 3,
+            "readings do not vary: {distinct} distinct values"
+        );
+        let mean = readings.iter().sum::<f64>() / readings.len() as f64;
+        let sd = (readings.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / readings.len() as f64)
+            .sqrt();
+        assert!((mean - c.true_position_um()).abs() < 0.05, "mean {mean}");
+        let want = c.params().sensor.noise_sd_um;
+        assert!(
+            sd > 0.5 * want && sd < 2.0 * want,
+            "sd {sd}, configured {want}"
+        );
+    }
+
+    #[test]
+    fn thermal_shift_follows_heating_and_cooling() {
+        let mut p = CrystalParams::default_crystal();
+        p.sensor.noise_sd_um = 0.0;
+        let mut c = Crystal::new(&p, 3);
+        let amb = p.thermal.ambient_c;
+        // strong pulses that move nothing more once saturated: only heat remains
+        pulses(&mut c, -400.0, 10);
+        c.wait_ms(3_600_000);
+        let cold = c.measure();
+        let y = c.true_position_um();
+        for _ in 0..5 {
+            c.fire(-400.0).unwrap();
+            c.wait_ms(p.min_interval_ms);
+        }
+        let dt = c.temperature_c() - amb;
+        let expect_dt = 5.0 * p.thermal.heating_k_per_v2 * 400.0 * 400.0;
+        assert!(
+            dt > 0.5 * expect_dt && dt < 1.1 * expect_dt,
+            "dT {dt}, about {expect_dt}"
+        );
+        let hot = c.measure();
+        let shift = p.thermal.shift_um_per_k * dt;
+        assert!(shift.abs() > 1.0, "shift too small to test: {shift}");
+        let moved = c.true_position_um() - y;
+        assert!(
+            (hot - cold - moved - shift).abs() <= 2.0 * p.sensor.resolution_um,
+            "cold {cold}, hot {hot}, expected shift {shift}"
+        );
+        // the fan brings it back
+        c.wait_ms((10.0 * 1000.0 * p.thermal.cooling_tau_s) as u64);
+        assert!((c.temperature_c() - amb).abs() < 1e-3 * dt.max(1.0));
+        assert!((c.measure() - c.true_position_um()).abs() <= p.sensor.resolution_um);
+    }
+
+    #[test]
+    fn cooling_is_first_order_and_split_waits_agree() {
+        let mut a = quiet();
+        a.fire(400.0).unwrap();
+        let mut b = a.clone();
+        let t0 = a.temperature_c() - a.params().thermal.ambient_c;
+        let tau_ms = 1000.0 * a.params().thermal.cooling_tau_s;
+        a.wait_ms(tau_ms as u64);
+        for _ in 0..10 {
+            b.wait_ms(tau_ms as u64 / 10);
+        }
+        let amb = a.params().thermal.ambient_c;
+        assert!(((a.temperature_c() - amb) / t0 - (-1.0f64).exp()).abs() < 1e-3);
+        assert!((a.temperature_c() - b.temperature_c()).abs() < 1e-9);
+    }
+
+    #[test]
+    fn ageing_shrinks_the_stroke() {
+        let mut p = CrystalParams::default_crystal();
+        p.pulse.jitter_fraction = 0.0;
+        p.sensor.noise_sd_um = 0.0;
+        // strong ageing so a test sees months of micro-fractures in 400 pulses
+        p.ageing.pin_probability_per_v2 = 1.0e-6;
+        // measured on a copy that does not age during the measurement itself
+        let stroke = |c: &mut Crystal| {
+            let mut probe = c.clone();
+            probe.params.ageing.pin_probability_per_v2 = 0.0;
+            let lo = pulses(&mut probe, -400.0, 30);
+            let hi = pulses(&mut probe, 400.0, 30);
+            hi - lo
+        };
+        let mut fresh = Crystal::new(&p, 5);
+        let mut aged = fresh.clone();
+        let before = stroke(&mut fresh);
+        for k in 0..400 {
+            pulse(&mut aged, if k % 2 == 0 { 380.0 } else { -380.0 });
+        }
+        assert!(aged.pinned_domains() > 0);
+        let after = stroke(&mut aged);
+        assert!(after < before - 5.0, "stroke {before} -> {after}");
+        assert!(aged.movable_stroke_um() < p.stroke_um);
+        // without ageing the same history leaves the stroke as it was
+        p.ageing.pin_probability_per_v2 = 0.0;
+        let mut ageless = Crystal::new(&p, 5);
+        for k in 0..400 {
+            pulse(&mut ageless, if k % 2 == 0 { 380.0 } else { -380.0 });
+        }
+        // (a little residue of the history stays in the highest thresholds)
+        let ageless_stroke = stroke(&mut ageless);
+        assert!(
+            (ageless_stroke - before).abs() < 0.02 * before,
+            "{before} -> {ageless_stroke}"
+        );
+    }
+
+    #[test]
+    fn default_crystal_ages_slowly() {
+        // the paper rebuilds the model every 6 months: one data collection of
+        // 13,000 random pulses must not wreck the crystal
+        let mut c = crystal();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for _ in 0..13_000 {
+            c.fire(rng.random_range(-400.0..400.0)).unwrap();
+            c.wait_ms(CONTROL_ITERATION_MS);
+        }
+        let lost = 1.0 - c.movable_stroke_um() / c.params().stroke_um;
+        assert!(lost > 0.0 && lost < 0.15, "lost {lost} of the stroke");
+    }
+
+    #[test]
+    fn capacitor_jitter_varies_the_effect_of_equal_pulses() {
+        let p = CrystalParams::default_crystal();
+        let moved = |seed: u64| {
+            let mut c = Crystal::new(&p, seed);
+            pulse(&mut c, 200.0)
+        };
+        let ys: Vec<f64> = (0..20).map(moved).collect();
+        let mean = ys.iter().sum::<f64>() / 20.0;
+        let spread = ys.iter().map(|y| (y - mean).abs()).fold(0.0, f64::max);
+        assert!(spread > 0.01, "no jitter: {ys:?}");
+        // about 1 % on the amplitude, not a different pulse
+        assert!(spread < 0.2 * mean, "jitter too large: {ys:?}");
+        let mut q = p.clone();
+        q.pulse.jitter_fraction = 0.0;
+        let a = pulse(&mut Crystal::new(&q, 1), 200.0);
+        let b = pulse(&mut Crystal::new(&q, 2), 200.0);
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn clock_and_min_interval_refuse_early_pulses() {
+        let mut c = crystal();
+        assert_eq!(c.now_ms(), 0);
+        c.fire(100.0).unwrap();
+        c.wait_ms(499);
+        assert_eq!(
+            c.fire(100.0),
+            Err(FireError::Busy {
+                since_last_ms: 499,
+                min_interval_ms: 500
+            })
+        );
+        assert_eq!(c.pulses_fired(), 1);
+        assert_eq!(c.ready_in_ms(), 1);
+        c.wait_ms(1);
+        assert_eq!(c.now_ms(), 500);
+        c.fire(100.0).unwrap();
+        assert_eq!(c.pulses_fired(), 2);
+    }
+
+    #[test]
+    fn limit_refuses_out_of_range_and_non_finite_pulses_without_effect() {
+        let mut c = crystal();
+        let before = c.clone();
+        for v in [400.5, -401.0, f64::NAN, f64::INFINITY] {
+            assert!(matches!(c.fire(v), Err(FireError::Limit { .. })), "{v}");
+        }
+        assert_eq!(c.pulses_fired(), 0);
+        assert_eq!(c.temperature_c(), before.temperature_c());
+        // no RNG was consumed: the next pulse matches an untouched crystal's
+        let mut d = before;
+        c.fire(300.0).unwrap();
+        d.fire(300.0).unwrap();
+        assert_eq!(c.true_position_um(), d.true_position_um());
+        assert_eq!(c.measure(), d.measure());
+        c.wait_ms(500);
+        assert!(c.fire(-400.0).is_ok());
+    }
+
+    #[test]
+    fn seed_reproducibility_same_seed_same_run_other_seed_other_noise() {
+        let run = |seed: u64| {
+            let mut c = Crystal::new(&CrystalParams::default_crystal(), seed);
+            let mut out = Vec::new();
+            for k in 0..50 {
+                let v = if k % 3 == 0 { -330.0 } else { 240.0 };
+                c.fire(v).unwrap();
+                c.wait_ms(CONTROL_ITERATION_MS);
+                out.push(c.measure());
+            }
+            out
+        };
+        assert_eq!(run(11), run(11));
+        assert_ne!(run(11), run(12));
+    }
+
+    #[test]
+    fn domain_seed_fixes_the_crystal_independently_of_the_run_seed() {
+        let p = CrystalParams::default_crystal();
+        let a = Crystal::new(&p, 1);
+        let b = Crystal::new(&p, 2);
+        assert_eq!(a.domains.a, b.domains.a);
+        assert_eq!(a.device_id(), b.device_id());
+        let mut q = p.clone();
+        q.domain_seed += 1;
+        let c = Crystal::new(&q, 1);
+        assert_ne!(a.domains.a, c.domains.a);
+        assert_ne!(a.device_id(), c.device_id());
+    }
+
+    #[test]
+    fn extra_readings_do_not_change_the_physics() {
+        let mut a = crystal();
+        let mut b = crystal();
+        for k in 0..20 {
+            let v = if k % 2 == 0 { 250.0 } else { -300.0 };
+            a.fire(v).unwrap();
+            b.fire(v).unwrap();
+            for _ in 0..5 {
+                b.measure();
+            }
+            a.wait_ms(3000);
+            b.wait_ms(3000);
+        }
+        assert_eq!(a.true_position_um(), b.true_position_um());
+    }
+
+    #[test]
+    fn initial_fraction_sets_the_start_position() {
+        let mut p = CrystalParams::default_crystal();
+        assert_eq!(Crystal::new(&p, 1).true_position_um(), 0.0);
+        p.initial_contracted_fraction = 0.4;
+        let y = Crystal::new(&p, 1).true_position_um();
+        assert!((y - 0.4 * p.stroke_um).abs() < 1e-9, "{y}");
+    }
+
+    #[test]
+    fn device_id_is_one_token_naming_the_crystal() {
+        let id = crystal().device_id();
+        assert!(id.starts_with("sim-default-"), "{id}");
+        assert!(!id.contains(char::is_whitespace));
+        assert_eq!(id.len(), "sim-default-".len() + 16);
+    }
+
+    #[test]
+    fn paper_reference_40_and_100_um_reachable_open_loop() {
+        for p in [
+            CrystalParams::default_crystal(),
+            CrystalParams::load(
+                &std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("../../examples/crystal-b.toml"),
+            )
+            .unwrap(),
+        ] {
+            let mut c = Crystal::new(&p, 7);
+            for target in [40.0, 100.0, 40.0, 100.0] {
+                let y = staircase(&mut c, target);
+                assert!(
+                    (y - target).abs() < 1.0,
+                    "{}: aimed at {target}, got {y}",
+                    p.name
+                );
+            }
+        }
+    }
+
+    /// Open-loop staircase: repeat a pulse until it stops moving the reading
+    /// (non-saturation), then 1 V more; stop at the first reading past the
+    /// target.
+    fn staircase(c: &mut Crystal, target: f64) -> f64 {
+        let up = target > c.measure();
+        let mut v: f64 = 40.0;
+        let mut last = c.measure();
+        for _ in 0..5000 {
+            let y = c.measure();
+            if (up && y >= target - 0.4) || (!up && y <= target + 0.4) {
+                return y;
+            }
+            c.fire(if up { v } else { -v }).unwrap();
+            c.wait_ms(CONTROL_ITERATION_MS);
+            let moved = (c.measure() - last).abs();
+            last = c.measure();
+            if moved < 0.3 {
+                v = (v + 1.0).min(c.vmax());
+            }
+        }
+        c.measure()
+    }
+}
