@@ -1,0 +1,532 @@
+//! The campaign spec: what to tune (reference, loop, P[0], Lambda), how
+//! (chains, populations, budgets) and on which plant. Read from TOML by the CLI
+//! (see `examples/campaign.toml`), carried as `pb::CampaignSpec`, validated in
+//! full by the coordinator before anything is stored.
+
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec};
+use twintune_optim::{Bounds, Ga, GaConfig, OptimError, Optimizer, RandomWalk, RandomWalkConfig};
+
+/// A rejected spec; `field` is the TOML path of the culprit (`bounds.kp_c`,
+/// `random_walk.budget`, `reference`).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct SpecError {
+    pub field: String,
+    pub message: String,
+}
+
+impl SpecError {
+    pub fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
+        SpecError {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+}
+
+/// The plant candidates are evaluated on.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlantSpec {
+    /// A surrogate uploaded with `twintune model upload`, by content id.
+    Model { id: String },
+    /// The text of a crystal file; workers simulate that crystal.
+    Crystal { toml: String },
+}
+
+/// Lambda: `[min, max]` per parameter.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParamBounds {
+    pub kp_c: [f64; 2],
+    pub ki_c: [f64; 2],
+    pub kp_e: [f64; 2],
+    pub ki_e: [f64; 2],
+    pub eps_c: [f64; 2],
+    pub eps_e: [f64; 2],
+    pub sigma_c: [f64; 2],
+    pub sigma_e: [f64; 2],
+}
+
+impl ParamBounds {
+    /// In [`PARAM_NAMES`] order.
+    pub fn to_array(&self) -> [[f64; 2]; 8] {
+        [
+            self.kp_c,
+            self.ki_c,
+            self.kp_e,
+            self.ki_e,
+            self.eps_c,
+            self.eps_e,
+            self.sigma_c,
+            self.sigma_e,
+        ]
+    }
+
+    pub fn from_array(a: [[f64; 2]; 8]) -> Self {
+        ParamBounds {
+            kp_c: a[0],
+            ki_c: a[1],
+            kp_e: a[2],
+            ki_e: a[3],
+            eps_c: a[4],
+            eps_e: a[5],
+            sigma_c: a[6],
+            sigma_e: a[7],
+        }
+    }
+
+    pub fn to_bounds(&self) -> Result<Bounds, SpecError> {
+        let a = self.to_array();
+        Bounds::new(
+            a.iter().map(|b| b[0]).collect(),
+            a.iter().map(|b| b[1]).collect(),
+            &PARAM_NAMES,
+        )
+        .map_err(|e| SpecError::new("bounds", e.to_string()))
+    }
+}
+
+impl Default for ParamBounds {
+    /// A Lambda around the paper's optimum, wide enough for the walk to move.
+    fn default() -> Self {
+        ParamBounds {
+            kp_c: [0.0, 10.0],
+            ki_c: [0.0, 500.0],
+            kp_e: [0.0, 10.0],
+            ki_e: [0.0, 100.0],
+            eps_c: [0.0, 5.0],
+            eps_e: [0.0, 5.0],
+            sigma_c: [0.0, 0.5],
+            sigma_e: [0.0, 0.5],
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CampaignSpec {
+    pub name: String,
+    pub reference: ReferenceSpec,
+    /// Control iterations per evaluation run.
+    pub iterations: usize,
+    pub loop_config: LoopConfig,
+    /// P[0]: chain 0 and every GA population start from it.
+    pub start: ControllerParams,
+    pub bounds: ParamBounds,
+    pub chains: u32,
+    pub populations: u32,
+    /// Per chain.
+    pub random_walk: RandomWalkConfig,
+    /// Per population.
+    pub ga: GaConfig,
+    pub plant: PlantSpec,
+    /// Seeds the optimisers and the simulated plant.
+    pub seed: u64,
+}
+
+/// The TOML file as written by a user; [`CampaignSpec::from_toml_file`] turns
+/// it into a spec (reading the crystal file and a CSV reference).
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CampaignFile {
+    name: String,
+    #[serde(default)]
+    reference: ReferenceSpec,
+    #[serde(default = "default_iterations")]
+    iterations: usize,
+    #[serde(default, rename = "loop")]
+    loop_config: LoopConfig,
+    #[serde(default = "default_start")]
+    start: ControllerParams,
+    #[serde(default)]
+    bounds: ParamBounds,
+    #[serde(default = "default_chains")]
+    chains: u32,
+    #[serde(default)]
+    populations: u32,
+    #[serde(default)]
+    random_walk: RandomWalkConfig,
+    #[serde(default)]
+    ga: GaConfig,
+    #[serde(default)]
+    seed: u64,
+    model: Option<String>,
+    crystal: Option<PathBuf>,
+}
+
+fn default_iterations() -> usize {
+    1000
+}
+
+fn default_start() -> ControllerParams {
+    ControllerParams::PAPER_SIMULATED
+}
+
+fn default_chains() -> u32 {
+    8
+}
+
+fn optim_field(prefix: &str, e: OptimError) -> SpecError {
+    match e {
+        OptimError::Config { field, reason } => SpecError::new(format!("{prefix}.{field}"), reason),
+        other => SpecError::new(prefix, other.to_string()),
+    }
+}
+
+impl CampaignSpec {
+    /// Reads a campaign file; `crystal = PATH` and a `csv` reference path are
+    /// resolved relative to the file's directory. Does not validate.
+    pub fn from_toml_file(path: &Path) -> Result<CampaignSpec, SpecError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| SpecError::new("file", format!("reading {}: {e}", path.display())))?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        Self::from_toml_str(&text, &path.display().to_string(), base)
+    }
+
+    /// As [`Self::from_toml_file`] with the text given; `origin` names it in
+    /// errors and `base` resolves relative paths.
+    pub fn from_toml_str(text: &str, origin: &str, base: &Path) -> Result<CampaignSpec, SpecError> {
+        let f: CampaignFile = toml::from_str(text).map_err(|e| {
+            SpecError::new("file", format!("{origin}: {}", e.to_string().trim_end()))
+        })?;
+        let plant = match (f.model, f.crystal) {
+            (Some(_), Some(_)) => {
+                return Err(SpecError::new(
+                    "model",
+                    "give either model or crystal, not both",
+                ));
+            }
+            (None, None) => {
+                return Err(SpecError::new(
+                    "model",
+                    "give the plant: model = \"<id>\" or crystal = \"file.toml\"",
+                ));
+            }
+            (Some(id), None) => PlantSpec::Model { id },
+            (None, Some(p)) => {
+                let p = base.join(p);
+                let toml = std::fs::read_to_string(&p).map_err(|e| {
+                    SpecError::new("crystal", format!("reading {}: {e}", p.display()))
+                })?;
+                PlantSpec::Crystal { toml }
+            }
+        };
+        // A CSV reference becomes the equivalent one-iteration steps, so the
+        // wire and the workers never need the file.
+        let reference = match f.reference {
+            ReferenceSpec::Csv { path } => {
+                let path = base.join(path);
+                let r = Reference::build(&ReferenceSpec::Csv { path }, f.iterations)
+                    .map_err(|e| SpecError::new("reference", e.to_string()))?;
+                ReferenceSpec::Steps {
+                    levels_um: r.values_um().to_vec(),
+                    hold: 1,
+                }
+            }
+            other => other,
+        };
+        Ok(CampaignSpec {
+            name: f.name,
+            reference,
+            iterations: f.iterations,
+            loop_config: f.loop_config,
+            start: f.start,
+            bounds: f.bounds,
+            chains: f.chains,
+            populations: f.populations,
+            random_walk: f.random_walk,
+            ga: f.ga,
+            plant,
+            seed: f.seed,
+        })
+    }
+
+    /// Every check that does not need the plant's content (the coordinator
+    /// parses the crystal and looks the model up).
+    pub fn validate(&self) -> Result<(), SpecError> {
+        if self.name.trim().is_empty() {
+            return Err(SpecError::new("name", "must not be empty"));
+        }
+        if self.name.len() > 200 {
+            return Err(SpecError::new("name", "must be at most 200 bytes"));
+        }
+        if self.iterations == 0 || self.iterations > 1_000_000 {
+            return Err(SpecError::new(
+                "iterations",
+                format!("must be in 1..=1000000, got {}", self.iterations),
+            ));
+        }
+        if matches!(self.reference, ReferenceSpec::Csv { .. }) {
+            return Err(SpecError::new(
+                "reference.kind",
+                "csv references are read by the CLI; send their values as steps",
+            ));
+        }
+        Reference::build(&self.reference, self.iterations)
+            .map_err(|e| SpecError::new("reference", e.to_string()))?;
+        self.loop_config
+            .validate()
+            .map_err(|e| SpecError::new(format!("loop.{}", e.field), e.message))?;
+        for (name, [lo, hi]) in PARAM_NAMES.iter().zip(self.bounds.to_array()) {
+            if !(lo.is_finite() && hi.is_finite()) {
+                return Err(SpecError::new(
+                    format!("bounds.{name}"),
+                    format!("[{lo}, {hi}] is not finite"),
+                ));
+            }
+            if lo >= hi {
+                return Err(SpecError::new(
+                    format!("bounds.{name}"),
+                    format!("min {lo} must be below max {hi}"),
+                ));
+            }
+            if lo < 0.0 {
+                return Err(SpecError::new(
+                    format!("bounds.{name}"),
+                    format!("min {lo} must be >= 0"),
+                ));
+            }
+        }
+        let bounds = self.bounds.to_bounds()?;
+        self.start
+            .validate()
+            .map_err(|e| SpecError::new("start", e.to_string()))?;
+        for ((name, v), [lo, hi]) in PARAM_NAMES
+            .iter()
+            .zip(self.start.to_array())
+            .zip(self.bounds.to_array())
+        {
+            if v < lo || v > hi {
+                return Err(SpecError::new(
+                    format!("start.{name}"),
+                    format!("{v} is outside its bounds [{lo}, {hi}]"),
+                ));
+            }
+        }
+        bounds
+            .validate()
+            .map_err(|e| SpecError::new("bounds", e.to_string()))?;
+        if self.chains == 0 && self.populations == 0 {
+            return Err(SpecError::new(
+                "chains",
+                "need at least one chain or one population",
+            ));
+        }
+        if self.chains > 10_000 || self.populations > 1_000 {
+            return Err(SpecError::new(
+                "chains",
+                "at most 10000 chains and 1000 populations",
+            ));
+        }
+        if self.chains > 0 {
+            self.random_walk
+                .validate()
+                .map_err(|e| optim_field("random_walk", e))?;
+        }
+        if self.populations > 0 {
+            self.ga.validate().map_err(|e| optim_field("ga", e))?;
+        }
+        match &self.plant {
+            PlantSpec::Model { id } => {
+                if id.is_empty()
+                    || !id
+                        .chars()
+                        .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+                {
+                    return Err(SpecError::new("model", format!("{id:?} is not a model id")));
+                }
+            }
+            PlantSpec::Crystal { toml } => {
+                if toml.trim().is_empty() {
+                    return Err(SpecError::new("crystal", "crystal file is empty"));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The campaign's optimisers: chains first (`chain-0` starts at P[0],
+    /// the others spread over Lambda), then GA populations seeded with P[0].
+    pub fn optimizers(&self) -> Result<Vec<Optimizer>, SpecError> {
+        let bounds = self.bounds.to_bounds()?;
+        let start = self.start.to_array().to_vec();
+        let mut out: Vec<Optimizer> = Vec::new();
+        if self.chains > 0 {
+            let chains = RandomWalk::chains(
+                &self.random_walk,
+                &bounds,
+                Some(start.clone()),
+                self.seed,
+                self.chains,
+            )
+            .map_err(|e| optim_field("random_walk", e))?;
+            out.extend(chains.into_iter().map(Optimizer::from));
+        }
+        for p in 0..self.populations {
+            let ga = Ga::new(
+                self.ga.clone(),
+                bounds.clone(),
+                Some(start.clone()),
+                self.seed,
+                p,
+            )
+            .map_err(|e| optim_field("ga", e))?;
+            out.push(ga.into());
+        }
+        Ok(out)
+    }
+
+    /// Name of optimiser `index` as [`Self::optimizers`] orders them.
+    pub fn optimizer_name(&self, index: usize) -> String {
+        if index < self.chains as usize {
+            format!("chain-{index}")
+        } else {
+            format!("population-{}", index - self.chains as usize)
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    pub fn spec() -> CampaignSpec {
+        CampaignSpec {
+            name: "t".into(),
+            reference: ReferenceSpec::PulseTrain {
+                low_um: 40.0,
+                high_um: 100.0,
+                period: 20,
+            },
+            iterations: 50,
+            loop_config: LoopConfig::default(),
+            start: ControllerParams::PAPER_SIMULATED,
+            bounds: ParamBounds::default(),
+            chains: 3,
+            populations: 1,
+            random_walk: RandomWalkConfig {
+                budget: 10,
+                ..RandomWalkConfig::default()
+            },
+            ga: GaConfig {
+                population_size: 4,
+                generations: 2,
+                budget: 8,
+                tournament_size: 2,
+                elitism: 1,
+                ..GaConfig::default()
+            },
+            plant: PlantSpec::Crystal {
+                toml: "x = 1".into(),
+            },
+            seed: 7,
+        }
+    }
+
+    fn field_of(s: &CampaignSpec) -> String {
+        s.validate().unwrap_err().field
+    }
+
+    #[test]
+    fn valid_spec_passes_and_builds_every_optimizer() {
+        let s = spec();
+        s.validate().unwrap();
+        let opts = s.optimizers().unwrap();
+        assert_eq!(opts.len(), 4);
+        assert_eq!(opts[0].kind(), "random_walk");
+        assert_eq!(opts[3].kind(), "ga");
+        assert_eq!(s.optimizer_name(2), "chain-2");
+        assert_eq!(s.optimizer_name(3), "population-0");
+    }
+
+    #[test]
+    fn invalid_fields_are_named() {
+        let mut s = spec();
+        s.bounds.ki_e = [5.0, 1.0];
+        assert_eq!(field_of(&s), "bounds.ki_e");
+        let mut s = spec();
+        s.start.kp_c = 50.0;
+        assert_eq!(field_of(&s), "start.kp_c");
+        let mut s = spec();
+        s.random_walk.budget = 0;
+        assert_eq!(field_of(&s), "random_walk.budget");
+        let mut s = spec();
+        s.ga.population_size = 1;
+        assert_eq!(field_of(&s), "ga.population_size");
+        let mut s = spec();
+        s.iterations = 0;
+        assert_eq!(field_of(&s), "iterations");
+        let mut s = spec();
+        s.loop_config.weights.ke = -1.0;
+        assert_eq!(field_of(&s), "loop.weights.ke");
+        let mut s = spec();
+        s.chains = 0;
+        s.populations = 0;
+        assert_eq!(field_of(&s), "chains");
+        let mut s = spec();
+        s.plant = PlantSpec::Model { id: "a b".into() };
+        assert_eq!(field_of(&s), "model");
+        let mut s = spec();
+        s.reference = ReferenceSpec::Steps {
+            levels_um: vec![],
+            hold: 3,
+        };
+        assert_eq!(field_of(&s), "reference");
+    }
+
+    #[test]
+    fn toml_file_reads_the_crystal_beside_it() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("c.toml"), "stroke = 1\n").unwrap();
+        let text = r#"
+name = "demo"
+iterations = 100
+chains = 2
+crystal = "c.toml"
+[reference]
+kind = "pulse_train"
+low_um = 40.0
+high_um = 100.0
+period = 50
+[random_walk]
+budget = 20
+"#;
+        let s = CampaignSpec::from_toml_str(text, "demo.toml", dir.path()).unwrap();
+        assert_eq!(
+            s.plant,
+            PlantSpec::Crystal {
+                toml: "stroke = 1\n".into()
+            }
+        );
+        assert_eq!(s.random_walk.budget, 20);
+        assert_eq!(s.start, ControllerParams::PAPER_SIMULATED);
+        assert_eq!(s.chains, 2);
+    }
+
+    #[test]
+    fn toml_without_plant_or_with_unknown_field_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let e = CampaignSpec::from_toml_str("name = \"x\"\n", "a.toml", dir.path()).unwrap_err();
+        assert_eq!(e.field, "model");
+        let e = CampaignSpec::from_toml_str(
+            "name = \"x\"\nmodel = \"m\"\nchainz = 3\n",
+            "a.toml",
+            dir.path(),
+        )
+        .unwrap_err();
+        assert!(e.message.contains("chainz"), "{e}");
+        assert!(e.message.contains("a.toml"), "{e}");
+    }
+
+    #[test]
+    fn example_campaign_file_is_valid() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/campaign.toml");
+        let s = CampaignSpec::from_toml_file(&path).unwrap();
+        s.validate().unwrap();
+        assert_eq!(s.iterations, 1000);
+        assert_eq!(s.loop_config.weights.ke, 20.0);
+        assert!(matches!(s.plant, PlantSpec::Crystal { .. }));
+    }
+}

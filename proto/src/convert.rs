@@ -1,0 +1,348 @@
+//! Wire <-> domain conversions. Decoding names the field at fault, as
+//! `SpecError`, so the coordinator answers INVALID_ARGUMENT with it.
+
+use crate::campaign::{CampaignSpec, ParamBounds, PlantSpec, SpecError};
+use crate::pb;
+use twintune_control::closed_loop::CostWeights;
+use twintune_control::controller::ControlLaw;
+use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, ReferenceSpec, RunMetrics};
+use twintune_store::CampaignState;
+
+fn usize_field(field: &str, v: u64) -> Result<usize, SpecError> {
+    usize::try_from(v).map_err(|_| SpecError::new(field, format!("{v} is too large")))
+}
+
+impl TryFrom<&ReferenceSpec> for pb::ReferenceSpec {
+    type Error = SpecError;
+
+    fn try_from(r: &ReferenceSpec) -> Result<Self, SpecError> {
+        use pb::reference_spec::Kind;
+        let kind = match r {
+            ReferenceSpec::PulseTrain {
+                low_um,
+                high_um,
+                period,
+            } => Kind::PulseTrain(pb::PulseTrain {
+                low_um: *low_um,
+                high_um: *high_um,
+                period: *period as u64,
+            }),
+            ReferenceSpec::Steps { levels_um, hold } => Kind::Steps(pb::Steps {
+                levels_um: levels_um.clone(),
+                hold: *hold as u64,
+            }),
+            ReferenceSpec::RandomPlateaus {
+                low_um,
+                high_um,
+                min_hold,
+                max_hold,
+                seed,
+            } => Kind::RandomPlateaus(pb::RandomPlateaus {
+                low_um: *low_um,
+                high_um: *high_um,
+                min_hold: *min_hold as u64,
+                max_hold: *max_hold as u64,
+                seed: *seed,
+            }),
+            ReferenceSpec::Csv { .. } => {
+                return Err(SpecError::new(
+                    "reference.kind",
+                    "csv references travel as their values (steps); read the file first",
+                ));
+            }
+        };
+        Ok(pb::ReferenceSpec { kind: Some(kind) })
+    }
+}
+
+impl TryFrom<pb::ReferenceSpec> for ReferenceSpec {
+    type Error = SpecError;
+
+    fn try_from(r: pb::ReferenceSpec) -> Result<Self, SpecError> {
+        use pb::reference_spec::Kind;
+        Ok(match r.kind {
+            None => return Err(SpecError::new("reference", "missing")),
+            Some(Kind::PulseTrain(p)) => ReferenceSpec::PulseTrain {
+                low_um: p.low_um,
+                high_um: p.high_um,
+                period: usize_field("reference.period", p.period)?,
+            },
+            Some(Kind::Steps(s)) => ReferenceSpec::Steps {
+                levels_um: s.levels_um,
+                hold: usize_field("reference.hold", s.hold)?,
+            },
+            Some(Kind::RandomPlateaus(p)) => ReferenceSpec::RandomPlateaus {
+                low_um: p.low_um,
+                high_um: p.high_um,
+                min_hold: usize_field("reference.min_hold", p.min_hold)?,
+                max_hold: usize_field("reference.max_hold", p.max_hold)?,
+                seed: p.seed,
+            },
+        })
+    }
+}
+
+impl From<&LoopConfig> for pb::LoopConfig {
+    fn from(c: &LoopConfig) -> Self {
+        pb::LoopConfig {
+            e_min_um: c.law.e_min_um,
+            vmax_volts: c.law.vmax_volts,
+            integral_dt_s: c.law.integral_dt_s,
+            ke: c.weights.ke,
+            ku: c.weights.ku,
+            kn: c.weights.kn,
+        }
+    }
+}
+
+impl From<pb::LoopConfig> for LoopConfig {
+    fn from(c: pb::LoopConfig) -> Self {
+        LoopConfig {
+            law: ControlLaw {
+                e_min_um: c.e_min_um,
+                vmax_volts: c.vmax_volts,
+                integral_dt_s: c.integral_dt_s,
+            },
+            weights: CostWeights {
+                ke: c.ke,
+                ku: c.ku,
+                kn: c.kn,
+            },
+        }
+    }
+}
+
+impl From<&PlantSpec> for pb::PlantSpec {
+    fn from(p: &PlantSpec) -> Self {
+        use pb::plant_spec::Plant;
+        pb::PlantSpec {
+            plant: Some(match p {
+                PlantSpec::Model { id } => Plant::ModelId(id.clone()),
+                PlantSpec::Crystal { toml } => Plant::CrystalToml(toml.clone()),
+            }),
+        }
+    }
+}
+
+impl TryFrom<pb::PlantSpec> for PlantSpec {
+    type Error = SpecError;
+
+    fn try_from(p: pb::PlantSpec) -> Result<Self, SpecError> {
+        use pb::plant_spec::Plant;
+        match p.plant {
+            Some(Plant::ModelId(id)) => Ok(PlantSpec::Model { id }),
+            Some(Plant::CrystalToml(toml)) => Ok(PlantSpec::Crystal { toml }),
+            None => Err(SpecError::new(
+                "model",
+                "missing plant: model id or crystal",
+            )),
+        }
+    }
+}
+
+impl TryFrom<&CampaignSpec> for pb::CampaignSpec {
+    type Error = SpecError;
+
+    fn try_from(s: &CampaignSpec) -> Result<Self, SpecError> {
+        Ok(pb::CampaignSpec {
+            name: s.name.clone(),
+            reference: Some((&s.reference).try_into()?),
+            iterations: s.iterations as u64,
+            r#loop: Some((&s.loop_config).into()),
+            start: s.start.to_array().to_vec(),
+            bounds: PARAM_NAMES
+                .iter()
+                .zip(s.bounds.to_array())
+                .map(|(name, [low, high])| pb::Bound {
+                    name: name.to_string(),
+                    low,
+                    high,
+                })
+                .collect(),
+            chains: s.chains,
+            populations: s.populations,
+            random_walk_json: serde_json::to_string(&s.random_walk).expect("config serialises"),
+            ga_json: serde_json::to_string(&s.ga).expect("config serialises"),
+            plant: Some((&s.plant).into()),
+            seed: s.seed,
+        })
+    }
+}
+
+impl TryFrom<pb::CampaignSpec> for CampaignSpec {
+    type Error = SpecError;
+
+    fn try_from(s: pb::CampaignSpec) -> Result<Self, SpecError> {
+        let start: [f64; 8] = s.start.as_slice().try_into().map_err(|_| {
+            SpecError::new(
+                "start",
+                format!(
+                    "expected 8 values ({}), got {}",
+                    PARAM_NAMES.join(", "),
+                    s.start.len()
+                ),
+            )
+        })?;
+        let mut bounds: [Option<[f64; 2]>; 8] = [None; 8];
+        for b in &s.bounds {
+            let Some(i) = PARAM_NAMES.iter().position(|n| *n == b.name) else {
+                return Err(SpecError::new(
+                    format!("bounds.{}", b.name),
+                    "unknown parameter",
+                ));
+            };
+            if bounds[i].replace([b.low, b.high]).is_some() {
+                return Err(SpecError::new(format!("bounds.{}", b.name), "given twice"));
+            }
+        }
+        let mut full = [[0.0; 2]; 8];
+        for (i, b) in bounds.iter().enumerate() {
+            full[i] =
+                b.ok_or_else(|| SpecError::new(format!("bounds.{}", PARAM_NAMES[i]), "missing"))?;
+        }
+        Ok(CampaignSpec {
+            name: s.name,
+            reference: s
+                .reference
+                .ok_or_else(|| SpecError::new("reference", "missing"))?
+                .try_into()?,
+            iterations: usize_field("iterations", s.iterations)?,
+            loop_config: s
+                .r#loop
+                .ok_or_else(|| SpecError::new("loop", "missing"))?
+                .into(),
+            start: ControllerParams::from_array(start),
+            bounds: ParamBounds::from_array(full),
+            chains: s.chains,
+            populations: s.populations,
+            random_walk: serde_json::from_str(&s.random_walk_json)
+                .map_err(|e| SpecError::new("random_walk", e.to_string()))?,
+            ga: serde_json::from_str(&s.ga_json)
+                .map_err(|e| SpecError::new("ga", e.to_string()))?,
+            plant: s
+                .plant
+                .ok_or_else(|| SpecError::new("model", "missing plant"))?
+                .try_into()?,
+            seed: s.seed,
+        })
+    }
+}
+
+impl From<CampaignState> for pb::CampaignState {
+    fn from(s: CampaignState) -> Self {
+        match s {
+            CampaignState::Running => pb::CampaignState::Running,
+            CampaignState::Done => pb::CampaignState::Done,
+            CampaignState::Cancelled => pb::CampaignState::Cancelled,
+            CampaignState::Failed => pb::CampaignState::Failed,
+        }
+    }
+}
+
+impl pb::CampaignState {
+    /// Lowercase name for people and JSON output.
+    pub fn label(self) -> &'static str {
+        match self {
+            pb::CampaignState::Unspecified => "unspecified",
+            pb::CampaignState::Running => "running",
+            pb::CampaignState::Done => "done",
+            pb::CampaignState::Cancelled => "cancelled",
+            pb::CampaignState::Failed => "failed",
+        }
+    }
+
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            pb::CampaignState::Done | pb::CampaignState::Cancelled | pb::CampaignState::Failed
+        )
+    }
+}
+
+impl From<twintune_store::ArtifactKind> for pb::ArtifactKind {
+    fn from(k: twintune_store::ArtifactKind) -> Self {
+        match k {
+            twintune_store::ArtifactKind::Model => pb::ArtifactKind::Model,
+            twintune_store::ArtifactKind::Dataset => pb::ArtifactKind::Dataset,
+        }
+    }
+}
+
+impl TryFrom<pb::ArtifactKind> for twintune_store::ArtifactKind {
+    type Error = SpecError;
+
+    fn try_from(k: pb::ArtifactKind) -> Result<Self, SpecError> {
+        match k {
+            pb::ArtifactKind::Model => Ok(twintune_store::ArtifactKind::Model),
+            pb::ArtifactKind::Dataset => Ok(twintune_store::ArtifactKind::Dataset),
+            pb::ArtifactKind::Unspecified => {
+                Err(SpecError::new("kind", "artifact kind unspecified"))
+            }
+        }
+    }
+}
+
+impl From<&twintune_store::ArtifactInfo> for pb::ArtifactInfo {
+    fn from(a: &twintune_store::ArtifactInfo) -> Self {
+        pb::ArtifactInfo {
+            kind: pb::ArtifactKind::from(a.kind) as i32,
+            id: a.id.clone(),
+            size: a.size,
+            name: a.name.clone(),
+            created_unix_ms: a.created_unix_ms,
+        }
+    }
+}
+
+pub fn metrics_to_pb(m: &RunMetrics) -> pb::CandidateMetrics {
+    pb::CandidateMetrics {
+        events: m.events,
+        iterations: m.iterations,
+        mean_abs_error_um: m.mean_abs_error_um,
+        plateau_end_error_um: m.plateau_end_error_um,
+        sum_abs_u: m.sum_abs_u,
+    }
+}
+
+pub fn metrics_from_pb(cost: f64, m: &pb::CandidateMetrics) -> RunMetrics {
+    RunMetrics {
+        cost,
+        events: m.events,
+        iterations: m.iterations,
+        mean_abs_error_um: m.mean_abs_error_um,
+        plateau_end_error_um: m.plateau_end_error_um,
+        sum_abs_u: m.sum_abs_u,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::campaign::tests::spec;
+
+    #[test]
+    fn campaign_spec_round_trips_through_the_wire() {
+        let s = spec();
+        let wire: pb::CampaignSpec = (&s).try_into().unwrap();
+        let back: CampaignSpec = wire.try_into().unwrap();
+        assert_eq!(back, s);
+    }
+
+    #[test]
+    fn wire_spec_with_missing_bound_names_it() {
+        let mut wire: pb::CampaignSpec = (&spec()).try_into().unwrap();
+        wire.bounds.retain(|b| b.name != "sigma_e");
+        let e = CampaignSpec::try_from(wire).unwrap_err();
+        assert_eq!(e.field, "bounds.sigma_e");
+    }
+
+    #[test]
+    fn wire_spec_with_short_start_or_no_reference_is_refused() {
+        let mut wire: pb::CampaignSpec = (&spec()).try_into().unwrap();
+        wire.start.pop();
+        assert_eq!(CampaignSpec::try_from(wire).unwrap_err().field, "start");
+        let mut wire: pb::CampaignSpec = (&spec()).try_into().unwrap();
+        wire.reference = None;
+        assert_eq!(CampaignSpec::try_from(wire).unwrap_err().field, "reference");
+    }
+}

@@ -1,0 +1,90 @@
+//! The errors a twintune service returns, and the one place they become
+//! `tonic::Status` codes.
+
+use crate::SpecError;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ServiceError {
+    /// The request is wrong; `field` names the offending field.
+    #[error("invalid {field}: {message}")]
+    InvalidArgument { field: String, message: String },
+    #[error("{what} {id} not found")]
+    NotFound { what: &'static str, id: String },
+    #[error("{0}")]
+    FailedPrecondition(String),
+    /// The coordinator is draining or its store is unreachable; retry later.
+    #[error("unavailable: {0}")]
+    Unavailable(String),
+    #[error("internal: {0}")]
+    Internal(String),
+}
+
+impl ServiceError {
+    pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
+        ServiceError::InvalidArgument {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+
+    pub fn code(&self) -> tonic::Code {
+        match self {
+            ServiceError::InvalidArgument { .. } => tonic::Code::InvalidArgument,
+            ServiceError::NotFound { .. } => tonic::Code::NotFound,
+            ServiceError::FailedPrecondition(_) => tonic::Code::FailedPrecondition,
+            ServiceError::Unavailable(_) => tonic::Code::Unavailable,
+            ServiceError::Internal(_) => tonic::Code::Internal,
+        }
+    }
+}
+
+impl From<SpecError> for ServiceError {
+    fn from(e: SpecError) -> Self {
+        ServiceError::InvalidArgument {
+            field: e.field,
+            message: e.message,
+        }
+    }
+}
+
+impl From<ServiceError> for tonic::Status {
+    fn from(e: ServiceError) -> Self {
+        tonic::Status::new(e.code(), e.to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn invalid_argument_status_names_the_field() {
+        let s: tonic::Status =
+            ServiceError::invalid("bounds.kp_c", "min 3 must be below max 1").into();
+        assert_eq!(s.code(), tonic::Code::InvalidArgument);
+        assert!(s.message().contains("bounds.kp_c"), "{}", s.message());
+    }
+
+    #[test]
+    fn each_error_kind_has_its_own_code() {
+        let codes = [
+            ServiceError::NotFound {
+                what: "campaign",
+                id: "x".into(),
+            }
+            .code(),
+            ServiceError::FailedPrecondition("x".into()).code(),
+            ServiceError::Unavailable("x".into()).code(),
+            ServiceError::Internal("x".into()).code(),
+        ];
+        assert_eq!(
+            codes,
+            [
+                tonic::Code::NotFound,
+                tonic::Code::FailedPrecondition,
+                tonic::Code::Unavailable,
+                tonic::Code::Internal
+            ]
+        );
+    }
+}
