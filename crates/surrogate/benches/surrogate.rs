@@ -1,1 +1,120 @@
-fn main() {}
+//! Surrogate throughput and training time.
+//!
+//! `cargo bench -p twintune-surrogate` prints: closed-loop evaluations/s (1000
+//! iterations, P controller with set-and-forget dead band) at batch 1, 64,
+//! 256, 1024 for both presets, FLOPs per evaluation, achieved GFLOP/s, this
+//! machine's dense f32 matmul GFLOP/s (burn flex), and training time on 13,000
+//! toy-actuator samples. Env: `BENCH_PAPER_EPOCHS` (default 1),
+//! `BENCH_COMPACT_EPOCHS` (default 150), `BENCH_PAPER_ITERS` (default 20:
+//! the paper preset is timed over fewer iterations and scaled to 1000).
+
+use std::time::Instant;
+
+use burn::tensor::{Device, Tensor};
+use twintune_control::BatchPlant;
+use twintune_surrogate::{Preset, SurrogatePlant, TrainConfig, evaluate, toy, train};
+
+fn env(name: &str, default: usize) -> usize {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+/// Runs `iters` closed-loop iterations of a P controller on `batch` candidates
+/// tracking a 40/100 um pulse train; returns seconds.
+fn closed_loop(plant: &mut SurrogatePlant, iters: usize) -> f64 {
+    let b = plant.batch_size();
+    let mut y = vec![0.0; b];
+    let mut v = vec![None; b];
+    plant.measure(&mut y).unwrap();
+    let start = Instant::now();
+    for n in 0..iters {
+        let r = if (n / 50) % 2 == 0 { 40.0 } else { 100.0 };
+        for (i, (vi, yi)) in v.iter_mut().zip(&y).enumerate() {
+            let e = r - yi;
+            let kp = 8.0 + i as f64 * 0.01;
+            *vi = if e.abs() < 0.5 {
+                None
+            } else {
+                Some((kp * e).clamp(-400.0, 400.0))
+            };
+        }
+        plant.step(&v, &mut y).unwrap();
+    }
+    start.elapsed().as_secs_f64()
+}
+
+fn matmul_gflops() -> f64 {
+    let device = Device::flex();
+    let n: usize = 1024;
+    let a = Tensor::<2>::ones([n, n], &device);
+    let b = Tensor::<2>::ones([n, n], &device);
+    let _ = a.clone().matmul(b.clone()).into_data();
+    let reps = 5;
+    let start = Instant::now();
+    for _ in 0..reps {
+        let _ = a.clone().matmul(b.clone()).into_data();
+    }
+    2.0 * (n * n * n * reps) as f64 / start.elapsed().as_secs_f64() / 1e9
+}
+
+fn main() {
+    println!(
+        "dense f32 matmul 1024^3 (burn flex): {:.1} GFLOP/s",
+        matmul_gflops()
+    );
+    let data = toy::dataset(13_000, 11);
+    let fresh = toy::dataset(13_000, 12);
+    for preset in [Preset::Compact, Preset::Paper] {
+        let epochs = match preset {
+            Preset::Compact => env("BENCH_COMPACT_EPOCHS", 150),
+            Preset::Paper => env("BENCH_PAPER_EPOCHS", 1),
+        };
+        let cfg = TrainConfig {
+            preset,
+            epochs,
+            ..TrainConfig::default()
+        };
+        let start = Instant::now();
+        let mut per_epoch = Vec::new();
+        let mut last = Instant::now();
+        let model = train(&data, &cfg, |r| {
+            per_epoch.push(last.elapsed().as_secs_f64());
+            last = Instant::now();
+            if r.epoch % 10 == 0 || r.epoch == 1 {
+                eprintln!("  {preset} epoch {} valid mae {:.4}", r.epoch, r.valid_mae);
+            }
+        })
+        .unwrap();
+        let secs = start.elapsed().as_secs_f64();
+        let m = model.metrics();
+        println!(
+            "{preset}: trained {} epochs (best {}) on 13000 samples in {secs:.1} s, {:.2} s/epoch",
+            m.epochs_run,
+            m.best_epoch,
+            per_epoch.iter().sum::<f64>() / per_epoch.len().max(1) as f64
+        );
+        let r = evaluate(&model, &fresh).unwrap();
+        println!(
+            "{preset}: fresh 13000-sample toy set: teacher forced {:.2} %, free run {:.2} %",
+            r.teacher_forced_error_pct, r.free_run_error_pct
+        );
+        let iters = match preset {
+            Preset::Compact => 1000,
+            Preset::Paper => env("BENCH_PAPER_ITERS", 20),
+        };
+        let flops_per_eval = 2.0 * model.shape().macs_per_step() as f64 * 1000.0;
+        for batch in [1, 64, 256, 1024] {
+            let mut plant = SurrogatePlant::new(&model, batch).unwrap();
+            let secs = closed_loop(&mut plant, iters) * 1000.0 / iters as f64;
+            let evals = batch as f64 / secs;
+            println!(
+                "{preset} batch {batch:>4}: {evals:>10.1} evaluations/s (1000 iterations), \
+                 {:.3e} FLOP/evaluation, {:.2} GFLOP/s",
+                flops_per_eval,
+                evals * flops_per_eval / 1e9
+            );
+        }
+    }
+}

@@ -134,9 +134,35 @@ impl NetWeights {
     }
 }
 
-#[inline]
+/// tanh as a clamped rational function (the coefficients of Eigen's float
+/// tanh, error ~1e-7): branch-free, so the gate loops vectorise, and several
+/// times cheaper than libm's, which dominated the step time.
+#[inline(always)]
+pub(crate) fn fast_tanh(x: f32) -> f32 {
+    const A: [f32; 7] = [
+        4.893_524_6e-3,
+        6.372_619_3e-4,
+        1.485_722_4e-5,
+        5.122_297e-8,
+        -8.604_672e-11,
+        2.000_188e-13,
+        -2.760_768_5e-16,
+    ];
+    const B: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347_1e-4, 1.198_258_4e-6];
+    let x = x.clamp(-7.905_311, 7.905_311);
+    let x2 = x * x;
+    let mut p = A[6];
+    for a in A[..6].iter().rev() {
+        p = p * x2 + a;
+    }
+    let p = p * x;
+    let q = ((B[3] * x2 + B[2]) * x2 + B[1]) * x2 + B[0];
+    p / q
+}
+
+#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    0.5 + 0.5 * fast_tanh(0.5 * x)
 }
 
 /// `z[..] += a * w[..]`, the inner loop of every product here; written over
@@ -149,6 +175,7 @@ fn axpy(z: &mut [f32], a: f32, w: &[f32]) {
 }
 
 /// Branch features of one step: `feat[k*D + j] = tanh(w[k,j] * x[k] + b[k,j])`.
+#[inline(always)]
 pub fn branch_features(w: &NetWeights, x: &[f32; N_INPUTS], feat: &mut [f32]) {
     let d = w.shape.dense;
     for k in 0..N_INPUTS {
@@ -157,12 +184,13 @@ pub fn branch_features(w: &NetWeights, x: &[f32; N_INPUTS], feat: &mut [f32]) {
             &w.branch_b[k * d..(k + 1) * d],
         );
         for j in 0..d {
-            feat[k * d + j] = (wk[j] * x[k] + bk[j]).tanh();
+            feat[k * d + j] = fast_tanh(wk[j] * x[k] + bk[j]);
         }
     }
 }
 
 /// `z = b + feat · wx`, [4H].
+#[inline(always)]
 pub fn project(l: &LstmWeights, feat: &[f32], z: &mut [f32]) {
     let g = z.len();
     z.copy_from_slice(&l.b);
@@ -184,13 +212,16 @@ pub fn cell(l: &LstmWeights, zx: &[f32], h: &mut [f32], c: &mut [f32], z: &mut [
             axpy(z, a, &l.wh[i * g..(i + 1) * g]);
         }
     }
+    let (zi, rest) = z.split_at(hd);
+    let (zf, rest) = rest.split_at(hd);
+    let (zg, zo) = rest.split_at(hd);
     for j in 0..hd {
-        let ig = sigmoid(z[j]);
-        let fg = sigmoid(z[hd + j]);
-        let gg = z[2 * hd + j].tanh();
-        let og = sigmoid(z[3 * hd + j]);
+        let ig = sigmoid(zi[j]);
+        let fg = sigmoid(zf[j]);
+        let gg = fast_tanh(zg[j]);
+        let og = sigmoid(zo[j]);
         c[j] = fg * c[j] + ig * gg;
-        h[j] = og * c[j].tanh();
+        h[j] = og * fast_tanh(c[j]);
     }
 }
 
@@ -247,6 +278,31 @@ impl NetWeights {
     /// Advances one candidate by one step on normalised inputs and returns the
     /// normalised output. Depends only on this and earlier inputs (causal).
     pub fn step(&self, st: &mut CandidateState, x: &[f32; N_INPUTS], sc: &mut Scratch) -> f32 {
+        #[cfg(target_arch = "x86_64")]
+        {
+            // The workspace builds for baseline x86-64 (SSE2); AVX2+FMA roughly
+            // doubles the products where the CPU has them.
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                // SAFETY: the features were just detected on this CPU.
+                return unsafe { self.step_avx2(st, x, sc) };
+            }
+        }
+        self.step_impl(st, x, sc)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn step_avx2(
+        &self,
+        st: &mut CandidateState,
+        x: &[f32; N_INPUTS],
+        sc: &mut Scratch,
+    ) -> f32 {
+        self.step_impl(st, x, sc)
+    }
+
+    #[inline(always)]
+    fn step_impl(&self, st: &mut CandidateState, x: &[f32; N_INPUTS], sc: &mut Scratch) -> f32 {
         let s = self.shape;
         branch_features(self, x, &mut sc.feat);
         if s.window == 0 {
@@ -287,6 +343,7 @@ impl NetWeights {
     }
 }
 
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
@@ -315,6 +372,16 @@ mod tests {
         let mut st = w.new_state();
         let mut sc = w.new_scratch();
         xs.iter().map(|x| w.step(&mut st, x, &mut sc)).collect()
+    }
+
+    #[test]
+    fn fast_tanh_matches_libm() {
+        let worst = (-2000..=2000)
+            .map(|i| i as f32 * 0.005)
+            .map(|x| (fast_tanh(x) - x.tanh()).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 2e-6, "{worst}");
+        assert!((fast_tanh(50.0) - 1.0).abs() < 1e-6 && (fast_tanh(-50.0) + 1.0).abs() < 1e-6);
     }
 
     #[test]
