@@ -5,7 +5,7 @@
 //! 256, 1024 for both presets, FLOPs per evaluation, achieved GFLOP/s, this
 //! machine's dense f32 matmul GFLOP/s (burn flex), and training time on 13,000
 //! toy-actuator samples. Env: `BENCH_PAPER_EPOCHS` (default 1),
-//! `BENCH_COMPACT_EPOCHS` (default 150), `BENCH_PAPER_ITERS` (default 20:
+//! `BENCH_COMPACT_EPOCHS` (default 150), `BENCH_PRESETS` (default `compact,paper`), `BENCH_PAPER_ITERS` (default 20:
 //! the paper preset is timed over fewer iterations and scaled to 1000).
 
 use std::time::Instant;
@@ -22,8 +22,10 @@ fn env(name: &str, default: usize) -> usize {
 }
 
 /// Runs `iters` closed-loop iterations of a P controller on `batch` candidates
-/// tracking a 40/100 um pulse train; returns seconds.
-fn closed_loop(plant: &mut SurrogatePlant, iters: usize) -> f64 {
+/// tracking a 40/100 um pulse train; returns seconds and the fraction of
+/// candidate-iterations that fired (only those run the network).
+fn closed_loop(plant: &mut SurrogatePlant, iters: usize) -> (f64, f64) {
+    let mut fired = 0usize;
     let b = plant.batch_size();
     let mut y = vec![0.0; b];
     let mut v = vec![None; b];
@@ -40,9 +42,13 @@ fn closed_loop(plant: &mut SurrogatePlant, iters: usize) -> f64 {
                 Some((kp * e).clamp(-400.0, 400.0))
             };
         }
+        fired += v.iter().filter(|v| v.is_some()).count();
         plant.step(&v, &mut y).unwrap();
     }
-    start.elapsed().as_secs_f64()
+    (
+        start.elapsed().as_secs_f64(),
+        fired as f64 / (iters * b) as f64,
+    )
 }
 
 fn matmul_gflops() -> f64 {
@@ -66,7 +72,11 @@ fn main() {
     );
     let data = toy::dataset(13_000, 11);
     let fresh = toy::dataset(13_000, 12);
-    for preset in [Preset::Compact, Preset::Paper] {
+    let presets = std::env::var("BENCH_PRESETS").unwrap_or_else(|_| "compact,paper".into());
+    for preset in presets
+        .split(',')
+        .map(|p| p.parse::<Preset>().expect("BENCH_PRESETS"))
+    {
         let epochs = match preset {
             Preset::Compact => env("BENCH_COMPACT_EPOCHS", 150),
             Preset::Paper => env("BENCH_PAPER_EPOCHS", 1),
@@ -107,13 +117,14 @@ fn main() {
         let flops_per_eval = 2.0 * model.shape().macs_per_step() as f64 * 1000.0;
         for batch in [1, 64, 256, 1024] {
             let mut plant = SurrogatePlant::new(&model, batch).unwrap();
-            let secs = closed_loop(&mut plant, iters) * 1000.0 / iters as f64;
-            let evals = batch as f64 / secs;
+            let (secs, fired) = closed_loop(&mut plant, iters);
+            let evals = batch as f64 / (secs * 1000.0 / iters as f64);
             println!(
                 "{preset} batch {batch:>4}: {evals:>10.1} evaluations/s (1000 iterations), \
-                 {:.3e} FLOP/evaluation, {:.2} GFLOP/s",
-                flops_per_eval,
-                evals * flops_per_eval / 1e9
+                 {:.3e} FLOP/evaluation at {:.0} % fired, {:.2} GFLOP/s",
+                flops_per_eval * fired,
+                fired * 100.0,
+                evals * flops_per_eval * fired / 1e9
             );
         }
     }
