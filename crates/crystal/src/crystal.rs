@@ -483,6 +483,31 @@ mod tests {
     }
 
     #[test]
+    fn fig3_saturated_deformation_grows_with_voltage_in_both_directions() {
+        // each voltage repeated to saturation on a fresh crystal, as in Fig. 3
+        let mut last_c = -1.0;
+        let mut last_e = -1.0;
+        let full = CrystalParams::default_crystal().stroke_um;
+        for v in [80.0, 140.0, 200.0, 260.0, 320.0, 380.0] {
+            let c = pulses(&mut quiet(), v, 40);
+            let mut p = quiet().params().clone();
+            p.initial_contracted_fraction = 1.0;
+            let e = full - pulses(&mut Crystal::new(&p, 1), -v, 40);
+            assert!(
+                c > last_c && e >= last_e,
+                "at {v} V: contraction {c}, expansion {e}"
+            );
+            last_c = c;
+            last_e = e;
+        }
+        // the whole stroke is within the power system's range
+        assert!(
+            last_c > 0.97 * full && last_e > 0.9 * full,
+            "{last_c} {last_e}"
+        );
+    }
+
+    #[test]
     fn sub_threshold_pulses_move_almost_nothing() {
         let mut c = quiet();
         // fresh crystal: below every contraction threshold
