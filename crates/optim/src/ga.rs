@@ -369,3 +369,220 @@ impl Ga {
         &self.bounds
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn bounds() -> Bounds {
+        Bounds::new(vec![0.0; 4], vec![10.0; 4], &["a", "b", "c", "d"]).unwrap()
+    }
+
+    fn tell_all(ga: &mut Ga, f: impl Fn(&[f64]) -> f64) -> TellOutcome {
+        let evals: Vec<Evaluation> = ga
+            .ask()
+            .iter()
+            .map(|c| Evaluation {
+                id: c.id,
+                cost: f(&c.params),
+            })
+            .collect();
+        ga.tell(&evals)
+    }
+
+    fn sum(p: &[f64]) -> f64 {
+        p.iter().sum()
+    }
+
+    #[test]
+    fn initial_population_holds_the_seed_point_and_spreads_over_lambda() {
+        let cfg = GaConfig {
+            population_size: 10,
+            ..Default::default()
+        };
+        let mut ga = Ga::new(cfg, bounds(), Some(vec![1.0; 4]), 3, 0).unwrap();
+        let c = ga.ask();
+        assert_eq!(c.len(), 10);
+        assert_eq!(c[0].params, vec![1.0; 4]);
+        let mut firsts: Vec<u32> = c[1..].iter().map(|c| c.params[0] as u32).collect();
+        firsts.sort();
+        firsts.dedup();
+        assert!(firsts.len() >= 8, "hypercube spread: {firsts:?}");
+        assert_eq!(ga.ask(), c, "ask is idempotent");
+    }
+
+    #[test]
+    fn elites_survive_and_children_fill_the_generation() {
+        let cfg = GaConfig {
+            population_size: 10,
+            elitism: 2,
+            ..Default::default()
+        };
+        let mut ga = Ga::new(cfg, bounds(), Some(vec![0.0; 4]), 3, 0).unwrap();
+        let first = ga.ask();
+        assert!(tell_all(&mut ga, sum).improved);
+        assert_eq!(ga.best(), Some((vec![0.0; 4], 0.0)));
+        assert_eq!(ga.ask().len(), 8, "population minus elites");
+        tell_all(&mut ga, |_| 50.0);
+        // the parents of generation 2 start with generation 0's two best
+        let mut by_cost: Vec<&Candidate> = first.iter().collect();
+        by_cost.sort_by(|a, b| sum(&a.params).total_cmp(&sum(&b.params)));
+        assert_eq!(ga.parents[0].params, by_cost[0].params);
+        assert_eq!(ga.parents[1].params, by_cost[1].params);
+        assert_eq!(ga.parents.len(), 10);
+        assert_eq!(ga.best().unwrap().1, 0.0, "worse children keep the best");
+    }
+
+    #[test]
+    fn blx_children_stay_in_the_extended_parent_box_and_in_lambda() {
+        let cfg = GaConfig {
+            crossover_rate: 1.0,
+            mutation_rate: 0.0,
+            blx_alpha: 0.5,
+            ..Default::default()
+        };
+        let mut ga = Ga::new(cfg, bounds(), None, 4, 0).unwrap();
+        let (a, b) = (vec![2.0, 4.0, 9.0, 5.0], vec![4.0, 2.0, 9.5, 5.0]);
+        ga.parents = vec![
+            Member {
+                params: a.clone(),
+                cost: Some(1.0),
+            },
+            Member {
+                params: b.clone(),
+                cost: Some(1.0),
+            },
+        ];
+        let mut rng = stream_rng(1, Stream::Genetic, 0, 1);
+        let mut outside = 0;
+        for _ in 0..2000 {
+            let c = ga.breed(&mut rng);
+            for i in 0..4 {
+                let (lo, hi) = (a[i].min(b[i]), a[i].max(b[i]));
+                let ext = 0.5 * (hi - lo);
+                let x = c[i];
+                assert!(x >= lo - ext && x <= (hi + ext).min(10.0), "gene {i}: {x}");
+                if x < lo || x > hi {
+                    outside += 1;
+                }
+            }
+            assert_eq!(c[3], 5.0, "equal parents give the same gene");
+        }
+        // the alpha extension is used (about half the draws on genes 0-2
+        // for a crossover of a and b)
+        assert!(outside > 1000, "{outside}");
+    }
+
+    #[test]
+    fn stops_at_generations_or_budget() {
+        let cfg = GaConfig {
+            population_size: 10,
+            generations: 3,
+            elitism: 1,
+            ..Default::default()
+        };
+        let mut ga = Ga::new(cfg.clone(), bounds(), None, 1, 0).unwrap();
+        let mut sizes = vec![];
+        while !ga.is_done() {
+            sizes.push(ga.ask().len());
+            tell_all(&mut ga, sum);
+        }
+        assert_eq!(sizes, vec![10, 9, 9]);
+        assert_eq!(ga.stop_reason(), Some(StopReason::Generations));
+
+        let cfg = GaConfig {
+            budget: 25,
+            generations: 100,
+            ..cfg
+        };
+        let mut ga = Ga::new(cfg, bounds(), None, 1, 0).unwrap();
+        let mut sizes = vec![];
+        while !ga.is_done() {
+            sizes.push(ga.ask().len());
+            tell_all(&mut ga, sum);
+        }
+        assert_eq!(sizes, vec![10, 9, 6]);
+        assert_eq!(ga.evaluations(), 25);
+        assert_eq!(ga.stop_reason(), Some(StopReason::Budget));
+    }
+
+    #[test]
+    fn invalid_config_is_rejected_naming_the_field() {
+        let check = |cfg: GaConfig, field: &str| {
+            let err = Ga::new(cfg, bounds(), None, 0, 0).unwrap_err();
+            assert!(err.to_string().contains(field), "{err} should name {field}");
+        };
+        let d = GaConfig::default;
+        check(
+            GaConfig {
+                population_size: 1,
+                ..d()
+            },
+            "population_size",
+        );
+        check(GaConfig { budget: 0, ..d() }, "budget");
+        check(
+            GaConfig {
+                generations: 0,
+                ..d()
+            },
+            "generations",
+        );
+        check(
+            GaConfig {
+                blx_alpha: f64::NAN,
+                ..d()
+            },
+            "blx_alpha",
+        );
+        check(
+            GaConfig {
+                crossover_rate: 1.5,
+                ..d()
+            },
+            "crossover_rate",
+        );
+        check(
+            GaConfig {
+                mutation_rate: f64::NAN,
+                ..d()
+            },
+            "mutation_rate",
+        );
+        check(
+            GaConfig {
+                mutation_scale: -1.0,
+                ..d()
+            },
+            "mutation_scale",
+        );
+        check(
+            GaConfig {
+                tournament_size: 0,
+                ..d()
+            },
+            "tournament_size",
+        );
+        check(
+            GaConfig {
+                elitism: 100,
+                ..d()
+            },
+            "elitism",
+        );
+    }
+
+    #[test]
+    fn seed_point_outside_lambda_is_rejected() {
+        let err = Ga::new(
+            GaConfig::default(),
+            bounds(),
+            Some(vec![1.0, 1.0, 11.0, 1.0]),
+            0,
+            0,
+        )
+        .unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("seed_point") && msg.contains(" c "), "{msg}");
+    }
+}

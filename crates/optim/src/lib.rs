@@ -144,11 +144,15 @@ impl Optimizer {
     }
 
     /// Restores a state written by [`Optimizer::to_json`], re-checking its
-    /// bounds.
+    /// bounds and config.
     pub fn from_json(json: &str) -> Result<Optimizer, OptimError> {
         let o: Optimizer =
             serde_json::from_str(json).map_err(|e| OptimError::State(e.to_string()))?;
         o.bounds().validate()?;
+        match &o {
+            Optimizer::RandomWalk(w) => w.config().validate()?,
+            Optimizer::Ga(g) => g.config().validate()?,
+        }
         Ok(o)
     }
 }
