@@ -1,1 +1,79 @@
-fn main() {}
+//! `twintune`: the one binary. `main` parses, sets up tracing and dispatches;
+//! every command's work lives in its module or in the role crates.
+
+mod exit;
+mod local;
+mod model;
+mod optimize;
+mod plant;
+
+use clap::{Parser, Subcommand};
+
+use exit::report_and_exit;
+
+#[derive(Parser)]
+#[command(
+    name = "twintune",
+    version,
+    about = "Tune event-based controllers of FSMA actuators by numerical optimisation"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run one closed loop on a crystal, a surrogate model or a device.
+    Simulate(local::SimulateArgs),
+    /// Serve the simulated crystal as a device speaking the rig line protocol v1.
+    RigSim(local::RigSimArgs),
+    /// Measured actuator data.
+    Dataset {
+        #[command(subcommand)]
+        command: local::DatasetCommand,
+    },
+    /// Optimise the controller parameters in simulation (random walk or GA).
+    Optimize(optimize::OptimizeArgs),
+    /// The burn surrogate of the actuator.
+    Model {
+        #[command(subcommand)]
+        command: ModelCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum ModelCommand {
+    /// Train a surrogate on measured data and write one model file.
+    Train(model::TrainArgs),
+    /// Teacher-forced and free-run errors of a model on held-out data (Table 1).
+    Eval(model::EvalArgs),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    init_tracing();
+    let result = match cli.command {
+        Command::Simulate(args) => local::simulate(args),
+        Command::RigSim(args) => local::rig_sim(args),
+        Command::Dataset { command } => local::dataset(command),
+        Command::Optimize(args) => optimize::optimize(args),
+        Command::Model {
+            command: ModelCommand::Train(args),
+        } => model::train(args),
+        Command::Model {
+            command: ModelCommand::Eval(args),
+        } => model::eval(args),
+    };
+    report_and_exit(result)
+}
+
+/// Logs go to stderr so that `--json` output on stdout stays machine-readable.
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+}

@@ -1,0 +1,378 @@
+//! `twintune optimize`: the paper's simulation-based optimisation in one
+//! process, every chain's candidates gathered into one batch per round and
+//! simulated on all cores through the batched closed loop.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, Reference, run_closed_loop};
+use twintune_optim::{
+    Bounds, Candidate, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig,
+};
+
+use crate::exit::{InputContext, input_error};
+use crate::local::build_reference;
+use crate::plant::{PlantArgs, PlantSource};
+
+#[derive(clap::Args)]
+pub struct OptimizeArgs {
+    #[command(flatten)]
+    pub plant: PlantArgs,
+    /// rw (Monte Carlo random walk, eq. 4) or ga (BLX-alpha genetic algorithm).
+    #[arg(long, value_parser = ["rw", "ga"])]
+    pub algo: String,
+    /// Independent random-walk chains, or GA populations.
+    #[arg(long)]
+    pub chains: Option<u32>,
+    /// Evaluations per chain or population.
+    #[arg(long)]
+    pub budget: Option<u64>,
+    /// Optimisation settings (TOML, see examples/optimize.toml).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Worker threads for the simulations [default: all cores].
+    #[arg(long)]
+    pub threads: Option<usize>,
+    #[arg(long)]
+    pub json: bool,
+    /// Per-evaluation history: evaluation,chain,cost,best_cost,<params> (Fig. 7, Fig. 8).
+    #[arg(long, value_name = "FILE.csv")]
+    pub history: Option<PathBuf>,
+}
+
+/// The optimisation settings; every field has the paper's default.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OptimizeConfig {
+    pub iterations: usize,
+    pub reference: String,
+    pub chains: u32,
+    /// The manual P[0]: chain 0 starts here, the others spread over Lambda.
+    pub start: ControllerParams,
+    /// Lambda: [min, max] per parameter.
+    pub bounds: ParamBounds,
+    #[serde(rename = "loop")]
+    pub loop_config: LoopConfig,
+    pub random_walk: RandomWalkConfig,
+    pub ga: GaConfig,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParamBounds {
+    pub kp_c: [f64; 2],
+    pub ki_c: [f64; 2],
+    pub kp_e: [f64; 2],
+    pub ki_e: [f64; 2],
+    pub eps_c: [f64; 2],
+    pub eps_e: [f64; 2],
+    pub sigma_c: [f64; 2],
+    pub sigma_e: [f64; 2],
+}
+
+impl Default for ParamBounds {
+    /// A designer's Lambda around the paper's gains: wide enough to hold both
+    /// of the paper's optima (simulated and refined on the rig) with room.
+    fn default() -> Self {
+        ParamBounds {
+            kp_c: [0.0, 10.0],
+            ki_c: [0.0, 600.0],
+            kp_e: [0.0, 10.0],
+            ki_e: [0.0, 400.0],
+            eps_c: [0.0, 5.0],
+            eps_e: [0.0, 5.0],
+            sigma_c: [0.0, 0.5],
+            sigma_e: [0.0, 0.5],
+        }
+    }
+}
+
+impl ParamBounds {
+    pub fn to_bounds(&self) -> Result<Bounds, twintune_optim::OptimError> {
+        let all = [
+            self.kp_c,
+            self.ki_c,
+            self.kp_e,
+            self.ki_e,
+            self.eps_c,
+            self.eps_e,
+            self.sigma_c,
+            self.sigma_e,
+        ];
+        Bounds::new(
+            all.iter().map(|b| b[0]).collect(),
+            all.iter().map(|b| b[1]).collect(),
+            &PARAM_NAMES,
+        )
+    }
+}
+
+impl Default for OptimizeConfig {
+    fn default() -> Self {
+        OptimizeConfig {
+            iterations: 1000,
+            reference: "pulse:40,100,200".into(),
+            chains: 4,
+            start: ControllerParams::PAPER_SIMULATED,
+            bounds: ParamBounds::default(),
+            loop_config: LoopConfig::default(),
+            random_walk: RandomWalkConfig::default(),
+            ga: GaConfig::default(),
+        }
+    }
+}
+
+pub fn read_config(path: Option<&Path>) -> anyhow::Result<OptimizeConfig> {
+    let Some(path) = path else {
+        return Ok(OptimizeConfig::default());
+    };
+    let what = || format!("optimize config {}", path.display());
+    let text = std::fs::read_to_string(path).input(what())?;
+    let cfg: OptimizeConfig = toml::from_str(&text).input(what())?;
+    Ok(cfg)
+}
+
+#[derive(Serialize)]
+struct ChainResult {
+    chain: u32,
+    best_cost: f64,
+    evaluations: u64,
+    failed_evaluations: u64,
+    best_params: Option<ControllerParams>,
+}
+
+#[derive(Serialize)]
+struct OptimizeOutput {
+    algo: String,
+    plant: String,
+    best_cost: f64,
+    best_params: ControllerParams,
+    initial_cost: f64,
+    evaluations: u64,
+    failed_evaluations: u64,
+    seconds: f64,
+    chains: Vec<ChainResult>,
+}
+
+/// Simulates every candidate in `cands` on `threads` threads, each thread a
+/// batched plant of its share; a failed simulation costs +inf (a failed
+/// evaluation to the optimisers).
+pub fn evaluate_batch(
+    source: &PlantSource,
+    cands: &[ControllerParams],
+    reference: &Reference,
+    cfg: &LoopConfig,
+    seed: u64,
+    threads: usize,
+) -> anyhow::Result<Vec<f64>> {
+    if cands.is_empty() {
+        return Ok(Vec::new());
+    }
+    let chunk = cands.len().div_ceil(threads.max(1));
+    let results: Vec<anyhow::Result<Vec<f64>>> = std::thread::scope(|s| {
+        let handles: Vec<_> = cands
+            .chunks(chunk)
+            .map(|part| {
+                s.spawn(move || -> anyhow::Result<Vec<f64>> {
+                    let mut plant = source.open(part.len(), seed)?;
+                    let m = run_closed_loop(plant.as_mut(), part, reference, cfg)?;
+                    Ok(m.iter().map(|m| m.cost).collect())
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("simulation thread panicked"))
+            .collect()
+    });
+    let mut out = Vec::with_capacity(cands.len());
+    for r in results {
+        out.extend(r?);
+    }
+    Ok(out)
+}
+
+pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
+    let mut cfg = read_config(args.config.as_deref())?;
+    if let Some(n) = args.chains {
+        cfg.chains = n;
+    }
+    if let Some(b) = args.budget {
+        cfg.random_walk.budget = b;
+        cfg.ga.budget = b;
+    }
+    if cfg.chains == 0 {
+        return Err(input_error("chains must be at least 1"));
+    }
+    cfg.loop_config.validate().input("optimize config [loop]")?;
+    cfg.start.validate().input("optimize config start")?;
+    let bounds = cfg.bounds.to_bounds().input("optimize config bounds")?;
+    let source = args.plant.resolve()?;
+    let reference = build_reference(&cfg.reference, cfg.iterations, &source)?;
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let start = cfg.start.to_array().to_vec();
+    let mut opts: Vec<Optimizer> = (0..cfg.chains)
+        .map(|c| -> anyhow::Result<Optimizer> {
+            Ok(match args.algo.as_str() {
+                "rw" => {
+                    // chain 0 from the manual P[0], the others spread over Lambda
+                    let s = (c == 0).then(|| start.clone());
+                    Optimizer::RandomWalk(RandomWalk::new(
+                        cfg.random_walk.clone(),
+                        bounds.clone(),
+                        s,
+                        args.seed,
+                        c,
+                    )?)
+                }
+                _ => Optimizer::Ga(Ga::new(
+                    cfg.ga.clone(),
+                    bounds.clone(),
+                    Some(start.clone()),
+                    args.seed,
+                    c,
+                )?),
+            })
+        })
+        .collect::<anyhow::Result<_>>()
+        .input("optimize config")?;
+
+    let started = std::time::Instant::now();
+    let initial_cost = evaluate_batch(
+        &source,
+        &[cfg.start],
+        &reference,
+        &cfg.loop_config,
+        args.seed,
+        1,
+    )?[0];
+    let total: u64 = opts.iter().map(|o| o.budget()).sum();
+    let bar = indicatif::ProgressBar::new(total).with_style(
+        indicatif::ProgressStyle::with_template(
+            "optimize {bar:40} {pos}/{len} evals {per_sec} best J {msg} eta {eta}",
+        )
+        .expect("valid template"),
+    );
+    if args.json {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let mut history = String::new();
+    if args.history.is_some() {
+        history.push_str("evaluation,chain,cost,best_cost");
+        for n in PARAM_NAMES {
+            history.push(',');
+            history.push_str(n);
+        }
+        history.push('\n');
+    }
+    let mut evaluation = 0u64;
+    let mut best_overall = f64::INFINITY;
+    loop {
+        let asked: Vec<(usize, Vec<Candidate>)> = opts
+            .iter_mut()
+            .enumerate()
+            .filter(|(_, o)| !o.is_done())
+            .map(|(i, o)| (i, o.ask()))
+            .collect();
+        let flat: Vec<(usize, &Candidate)> = asked
+            .iter()
+            .flat_map(|(i, c)| c.iter().map(move |c| (*i, c)))
+            .collect();
+        if flat.is_empty() {
+            break;
+        }
+        let params: Vec<ControllerParams> = flat
+            .iter()
+            .map(|(_, c)| {
+                ControllerParams::from_array(c.params.as_slice().try_into().expect("8 parameters"))
+            })
+            .collect();
+        let costs = evaluate_batch(
+            &source,
+            &params,
+            &reference,
+            &cfg.loop_config,
+            args.seed,
+            threads,
+        )
+        .context("simulating a batch of candidates")?;
+        for (k, ((i, cand), cost)) in flat.iter().zip(&costs).enumerate() {
+            let _ = k;
+            opts[*i].tell(&[Evaluation {
+                id: cand.id,
+                cost: *cost,
+            }]);
+            evaluation += 1;
+            if cost.is_finite() && *cost < best_overall {
+                best_overall = *cost;
+            }
+            if args.history.is_some() {
+                let chain_best = opts[*i].best().map_or(f64::INFINITY, |b| b.1);
+                history.push_str(&format!("{evaluation},{i},{cost},{chain_best}"));
+                for p in &cand.params {
+                    history.push_str(&format!(",{p}"));
+                }
+                history.push('\n');
+            }
+        }
+        bar.inc(costs.len() as u64);
+        bar.set_message(format!("{best_overall:.0}"));
+    }
+    bar.finish_and_clear();
+    if let Some(path) = &args.history {
+        twintune_control::write_atomic(path, history.as_bytes())
+            .with_context(|| format!("writing history {}", path.display()))?;
+    }
+    let chains: Vec<ChainResult> = opts
+        .iter()
+        .enumerate()
+        .map(|(c, o)| {
+            let best = o.best();
+            ChainResult {
+                chain: c as u32,
+                best_cost: best.as_ref().map_or(f64::INFINITY, |b| b.1),
+                evaluations: o.evaluations(),
+                failed_evaluations: o.failed_evaluations(),
+                best_params: best
+                    .map(|b| ControllerParams::from_array(b.0.as_slice().try_into().expect("8"))),
+            }
+        })
+        .collect();
+    let best = chains
+        .iter()
+        .filter(|c| c.best_params.is_some())
+        .min_by(|a, b| a.best_cost.total_cmp(&b.best_cost))
+        .ok_or_else(|| anyhow::anyhow!("no chain produced a finite cost"))?;
+    let out = OptimizeOutput {
+        algo: args.algo.clone(),
+        plant: source.describe(),
+        best_cost: best.best_cost,
+        best_params: best.best_params.expect("filtered"),
+        initial_cost,
+        evaluations: chains.iter().map(|c| c.evaluations).sum(),
+        failed_evaluations: chains.iter().map(|c| c.failed_evaluations).sum(),
+        seconds: started.elapsed().as_secs_f64(),
+        chains,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!("algorithm      {}", out.algo);
+        println!("initial J      {:.1} (P[0])", out.initial_cost);
+        println!("best J         {:.1}", out.best_cost);
+        println!(
+            "evaluations    {} ({} failed) in {:.1} s",
+            out.evaluations, out.failed_evaluations, out.seconds
+        );
+        println!(
+            "best params    {}",
+            toml::to_string(&out.best_params)?.replace('\n', " ")
+        );
+    }
+    Ok(0)
+}
