@@ -1,1 +1,83 @@
-//! placeholder, replaced by the crate's owner
+//! The coordinator: accepts campaigns, runs their chains and populations,
+//! leases batches of candidates to workers, applies each result exactly once
+//! and keeps every piece of state in the [`Store`] so a restarted coordinator
+//! resumes where the last one stopped.
+//!
+//! [`core::Core`] is the plain state machine; [`service`] holds the gRPC
+//! adapters over it; [`run`] wires them to a listener and a store.
+
+pub mod core;
+pub mod service;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::time::Duration;
+
+pub use service::{Coordinator, serve};
+use twintune_store::{DEFAULT_PREFIX, RedisStore};
+
+#[derive(Clone, Debug)]
+pub struct CoordinatorConfig {
+    pub listen: SocketAddr,
+    /// `redis://[user:password@]host:port[/db]`.
+    pub redis_url: String,
+    pub key_prefix: String,
+    /// Most candidates per batch.
+    pub batch_size: usize,
+    /// How long a worker has to answer a batch before it is handed out again.
+    pub lease: Duration,
+}
+
+impl CoordinatorConfig {
+    pub fn new(listen: SocketAddr, redis_url: impl Into<String>) -> Self {
+        CoordinatorConfig {
+            listen,
+            redis_url: redis_url.into(),
+            key_prefix: DEFAULT_PREFIX.to_string(),
+            batch_size: 256,
+            lease: Duration::from_secs(30),
+        }
+    }
+}
+
+/// Connects to Redis, resumes every running campaign, serves until
+/// `shutdown` resolves, then drains (health NOT_SERVING, no new leases,
+/// in-flight results applied and persisted) and returns.
+pub async fn run(
+    config: CoordinatorConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let store = RedisStore::connect(&config.redis_url, &config.key_prefix)
+        .await
+        .with_context(|| format!("connecting to redis at {}", redact(&config.redis_url)))?;
+    let listener = tokio::net::TcpListener::bind(config.listen)
+        .await
+        .with_context(|| format!("binding {}", config.listen))?;
+    tracing::info!(addr = %listener.local_addr()?, "coordinator listening");
+    serve(listener, store, config.batch_size, config.lease, shutdown).await
+}
+
+/// The URL without its password, for logs and errors.
+pub fn redact(url: &str) -> String {
+    match (url.find("://"), url.rfind('@')) {
+        (Some(s), Some(at)) if at > s => {
+            let creds = &url[s + 3..at];
+            let user = creds.split(':').next().unwrap_or("");
+            format!("{}{user}:***{}", &url[..s + 3], &url[at..])
+        }
+        _ => url.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn redact_hides_the_password_only() {
+        assert_eq!(
+            super::redact("redis://u:secret@h:1/0"),
+            "redis://u:***@h:1/0"
+        );
+        assert_eq!(super::redact("redis://h:1"), "redis://h:1");
+    }
+}

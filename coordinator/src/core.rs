@@ -1,0 +1,636 @@
+//! The scheduling state machine, free of network and storage: campaigns and
+//! their optimisers, batches of candidates gathered across campaigns, leases
+//! with deadlines, and the application of results exactly once. The server
+//! wraps it in a mutex and persists the [`Commit`]s it returns, in order.
+
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
+use std::time::{Duration, Instant};
+use twintune_optim::{Candidate, CandidateId, Evaluation, Optimizer};
+use twintune_proto::{CampaignSpec, pb};
+use twintune_store::{CampaignCommit, CampaignRecord, CampaignState, Commit, HistoryEntry};
+
+pub type ConnId = u64;
+
+pub(crate) fn now_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+pub struct Campaign {
+    pub record: CampaignRecord,
+    pub spec: CampaignSpec,
+    pub optimizers: Vec<Optimizer>,
+    pub applied: u64,
+    pub failed: u64,
+    context: pb::EvalContext,
+    /// Candidates in some batch, so they are not handed out twice.
+    inflight: HashSet<(usize, CandidateId)>,
+}
+
+impl Campaign {
+    pub fn new(
+        record: CampaignRecord,
+        spec: CampaignSpec,
+        optimizers: Vec<Optimizer>,
+        applied: u64,
+        failed: u64,
+    ) -> Self {
+        let context = pb::EvalContext {
+            campaign_id: record.id.clone(),
+            plant: Some((&spec.plant).into()),
+            reference: Some(
+                (&spec.reference)
+                    .try_into()
+                    .expect("validated spec has a wire reference"),
+            ),
+            iterations: spec.iterations as u64,
+            r#loop: Some((&spec.loop_config).into()),
+            seed: spec.seed,
+        };
+        Campaign {
+            record,
+            spec,
+            optimizers,
+            applied,
+            failed,
+            context,
+            inflight: HashSet::new(),
+        }
+    }
+
+    pub fn budget(&self) -> u64 {
+        self.optimizers.iter().map(|o| o.budget()).sum()
+    }
+
+    pub fn best(&self) -> Option<f64> {
+        self.optimizers
+            .iter()
+            .filter_map(|o| o.best().map(|b| b.1))
+            .min_by(|a, b| a.total_cmp(b))
+    }
+
+    pub fn status(&self) -> pb::CampaignStatus {
+        pb::CampaignStatus {
+            campaign_id: self.record.id.clone(),
+            name: self.record.name.clone(),
+            state: pb::CampaignState::from(self.record.state) as i32,
+            evaluations: self.applied,
+            budget: self.record.budget,
+            failed_evaluations: self.failed,
+            best_cost: self.best(),
+            created_unix_ms: self.record.created_unix_ms,
+            updated_unix_ms: self.record.updated_unix_ms,
+            message: self.record.message.clone(),
+        }
+    }
+
+    pub fn result(&self) -> pb::CampaignResult {
+        let mut optimizers: Vec<pb::OptimizerBest> = Vec::new();
+        let mut overall = pb::OptimizerBest {
+            optimizer: "overall".into(),
+            evaluations: self.applied,
+            best_cost: None,
+            best_params: vec![],
+        };
+        for (i, o) in self.optimizers.iter().enumerate() {
+            let best = o.best();
+            if let Some((p, c)) = &best {
+                if overall.best_cost.is_none_or(|b| *c < b) {
+                    overall.best_cost = Some(*c);
+                    overall.best_params = p.clone();
+                }
+            }
+            optimizers.push(pb::OptimizerBest {
+                optimizer: self.spec.optimizer_name(i),
+                evaluations: o.evaluations(),
+                best_cost: best.as_ref().map(|b| b.1),
+                best_params: best.map(|b| b.0).unwrap_or_default(),
+            });
+        }
+        pb::CampaignResult {
+            status: Some(self.status()),
+            param_names: twintune_control::PARAM_NAMES
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            optimizers,
+            overall: Some(overall),
+        }
+    }
+
+    fn running(&self) -> bool {
+        self.record.state == CampaignState::Running
+    }
+}
+
+struct Task {
+    campaign: String,
+    optimizer: usize,
+    candidate: Candidate,
+}
+
+struct BatchEntry {
+    tasks: Vec<Task>,
+    lease: Option<(ConnId, Instant)>,
+}
+
+/// What applying one batch result did.
+#[derive(Debug, Default, PartialEq)]
+pub struct Applied {
+    /// The commit to persist (empty when nothing changed).
+    pub commit: Commit,
+    /// Campaigns whose status changed.
+    pub touched: Vec<String>,
+    pub applied: usize,
+    pub ignored: usize,
+}
+
+pub struct Core {
+    pub campaigns: BTreeMap<String, Campaign>,
+    batch_size: usize,
+    lease: Duration,
+    batches: HashMap<String, BatchEntry>,
+    /// Batches whose lease expired or whose worker left, handed out first.
+    requeued: VecDeque<String>,
+    /// Prefix of batch ids, unique per coordinator start so a late result
+    /// from before a restart can never match a new batch.
+    epoch: String,
+    next_batch: u64,
+    /// Round-robin start over campaigns, so one big campaign cannot starve others.
+    cursor: usize,
+    pub draining: bool,
+}
+
+impl Core {
+    pub fn new(batch_size: usize, lease: Duration) -> Self {
+        Core {
+            campaigns: BTreeMap::new(),
+            batch_size: batch_size.max(1),
+            lease,
+            batches: HashMap::new(),
+            requeued: VecDeque::new(),
+            epoch: uuid::Uuid::new_v4().simple().to_string()[..8].to_string(),
+            next_batch: 0,
+            cursor: 0,
+            draining: false,
+        }
+    }
+
+    pub fn insert(&mut self, c: Campaign) {
+        self.campaigns.insert(c.record.id.clone(), c);
+    }
+
+    /// Number of batches leased and not yet answered.
+    pub fn leased(&self) -> usize {
+        self.batches.values().filter(|b| b.lease.is_some()).count()
+    }
+
+    /// A batch for connection `conn`, or None when there is no work (or the
+    /// coordinator is draining).
+    pub fn lease(&mut self, conn: ConnId, now: Instant) -> Option<pb::Batch> {
+        if self.draining {
+            return None;
+        }
+        while let Some(id) = self.requeued.pop_front() {
+            let Some(entry) = self.batches.get_mut(&id) else {
+                continue;
+            };
+            if entry.lease.is_some() {
+                continue;
+            }
+            let campaigns = &self.campaigns;
+            entry
+                .tasks
+                .retain(|t| campaigns.get(&t.campaign).is_some_and(|c| c.running()));
+            if entry.tasks.is_empty() {
+                self.batches.remove(&id);
+                continue;
+            }
+            entry.lease = Some((conn, now + self.lease));
+            return Some(self.wire(&id));
+        }
+        let mut tasks: Vec<Task> = Vec::new();
+        let ids: Vec<String> = self.campaigns.keys().cloned().collect();
+        if ids.is_empty() {
+            return None;
+        }
+        let start = self.cursor % ids.len();
+        self.cursor = self.cursor.wrapping_add(1);
+        'outer: for k in 0..ids.len() {
+            let c = self
+                .campaigns
+                .get_mut(&ids[(start + k) % ids.len()])
+                .expect("listed");
+            if !c.running() {
+                continue;
+            }
+            for (oi, o) in c.optimizers.iter_mut().enumerate() {
+                if o.is_done() {
+                    continue;
+                }
+                for cand in o.ask() {
+                    if tasks.len() >= self.batch_size {
+                        break 'outer;
+                    }
+                    if c.inflight.insert((oi, cand.id)) {
+                        tasks.push(Task {
+                            campaign: c.record.id.clone(),
+                            optimizer: oi,
+                            candidate: cand,
+                        });
+                    }
+                }
+            }
+        }
+        if tasks.is_empty() {
+            return None;
+        }
+        let id = format!("{}-{}", self.epoch, self.next_batch);
+        self.next_batch += 1;
+        self.batches.insert(
+            id.clone(),
+            BatchEntry {
+                tasks,
+                lease: Some((conn, now + self.lease)),
+            },
+        );
+        Some(self.wire(&id))
+    }
+
+    fn wire(&self, id: &str) -> pb::Batch {
+        let entry = &self.batches[id];
+        let mut contexts: Vec<pb::EvalContext> = Vec::new();
+        let mut index: HashMap<&str, u32> = HashMap::new();
+        let mut trace_context = std::collections::HashMap::new();
+        let tasks = entry
+            .tasks
+            .iter()
+            .enumerate()
+            .map(|(i, t)| {
+                let ctx = *index.entry(t.campaign.as_str()).or_insert_with(|| {
+                    let c = &self.campaigns[&t.campaign];
+                    if trace_context.is_empty() {
+                        trace_context = c.record.trace_context.clone().into_iter().collect();
+                    }
+                    contexts.push(c.context.clone());
+                    (contexts.len() - 1) as u32
+                });
+                pb::EvalTask {
+                    context: ctx,
+                    task: i as u64,
+                    params: t.candidate.params.clone(),
+                }
+            })
+            .collect();
+        let deadline = entry
+            .lease
+            .map(|(_, d)| d.saturating_duration_since(Instant::now()))
+            .unwrap_or_default();
+        pb::Batch {
+            batch_id: id.to_string(),
+            deadline_unix_ms: now_ms() + deadline.as_millis() as u64,
+            contexts,
+            tasks,
+            trace_context,
+        }
+    }
+
+    /// Requeues every batch whose lease is past its deadline; returns their ids.
+    pub fn expire(&mut self, now: Instant) -> Vec<String> {
+        let mut out = Vec::new();
+        for (id, b) in self.batches.iter_mut() {
+            if b.lease.is_some_and(|(_, d)| d <= now) {
+                b.lease = None;
+                out.push(id.clone());
+            }
+        }
+        out.sort();
+        self.requeued.extend(out.iter().cloned());
+        out
+    }
+
+    /// Requeues the batches leased to a connection that went away.
+    pub fn release(&mut self, conn: ConnId) -> Vec<String> {
+        let mut out = Vec::new();
+        for (id, b) in self.batches.iter_mut() {
+            if b.lease.is_some_and(|(c, _)| c == conn) {
+                b.lease = None;
+                out.push(id.clone());
+            }
+        }
+        out.sort();
+        // In front: these were handed out first.
+        for id in out.iter().rev() {
+            self.requeued.push_front(id.clone());
+        }
+        out
+    }
+
+    /// Applies the results of batch `id`, exactly once: an unknown batch id (a
+    /// duplicate, or a late answer to a batch that was already answered by
+    /// another worker) changes nothing, and so does a candidate its optimiser
+    /// no longer waits for.
+    pub fn complete(&mut self, id: &str, results: &[pb::CandidateResult]) -> Applied {
+        let mut out = Applied::default();
+        let Some(entry) = self.batches.remove(id) else {
+            out.ignored = results.len();
+            return out;
+        };
+        for t in &entry.tasks {
+            if let Some(c) = self.campaigns.get_mut(&t.campaign) {
+                c.inflight.remove(&(t.optimizer, t.candidate.id));
+            }
+        }
+        // (campaign, optimizer) -> evaluations, in task order.
+        let mut groups: BTreeMap<(String, usize), Vec<(&Task, f64)>> = BTreeMap::new();
+        let mut seen: HashSet<u64> = HashSet::new();
+        for r in results {
+            let Some(t) = entry.tasks.get(r.task as usize) else {
+                out.ignored += 1;
+                continue;
+            };
+            if !seen.insert(r.task) {
+                out.ignored += 1;
+                continue;
+            }
+            let cost = if r.error.is_empty() { r.cost } else { f64::NAN };
+            groups
+                .entry((t.campaign.clone(), t.optimizer))
+                .or_default()
+                .push((t, cost));
+        }
+        let mut commits: BTreeMap<String, CampaignCommit> = BTreeMap::new();
+        for ((cid, oi), evals) in groups {
+            let Some(c) = self.campaigns.get_mut(&cid) else {
+                out.ignored += evals.len();
+                continue;
+            };
+            if !c.running() {
+                out.ignored += evals.len();
+                continue;
+            }
+            let name = c.spec.optimizer_name(oi);
+            let o = &mut c.optimizers[oi];
+            let pending: HashSet<CandidateId> = o.ask().into_iter().map(|p| p.id).collect();
+            let mut best = o.best().map_or(f64::INFINITY, |b| b.1);
+            let mut history = Vec::new();
+            let mut wire = Vec::new();
+            for (t, cost) in &evals {
+                if !pending.contains(&t.candidate.id)
+                    || wire.iter().any(|e: &Evaluation| e.id == t.candidate.id)
+                {
+                    out.ignored += 1;
+                    continue;
+                }
+                if cost.is_finite() && *cost < best {
+                    best = *cost;
+                }
+                wire.push(Evaluation {
+                    id: t.candidate.id,
+                    cost: *cost,
+                });
+                history.push((name.clone(), *cost, best, t.candidate.params.clone()));
+            }
+            let outcome = o.tell(&wire);
+            out.applied += outcome.applied;
+            out.ignored += outcome.ignored;
+            let state = o.to_json();
+            let cc = commits
+                .entry(cid.clone())
+                .or_insert_with(|| CampaignCommit {
+                    id: cid.clone(),
+                    record: None,
+                    optimizers: vec![],
+                    applied: 0,
+                    failed: 0,
+                    history: vec![],
+                });
+            cc.optimizers.push((oi, state));
+            for (optimizer, cost, best_cost, params) in history {
+                cc.history.push(HistoryEntry {
+                    evaluation: c.applied,
+                    optimizer,
+                    cost,
+                    best_cost,
+                    params,
+                    failed: !cost.is_finite(),
+                });
+                c.applied += 1;
+                if !cost.is_finite() {
+                    c.failed += 1;
+                }
+            }
+            cc.applied = c.applied;
+            cc.failed = c.failed;
+        }
+        for (cid, mut cc) in commits {
+            let c = self
+                .campaigns
+                .get_mut(&cid)
+                .expect("committed campaigns exist");
+            if c.optimizers.iter().all(|o| o.is_done()) {
+                c.record.state = CampaignState::Done;
+                c.record.updated_unix_ms = now_ms();
+                cc.record = Some(c.record.clone());
+            }
+            out.touched.push(cid);
+            out.commit.campaigns.push(cc);
+        }
+        out
+    }
+
+    /// Marks a campaign cancelled; its leased candidates are ignored when they
+    /// come back.
+    pub fn cancel(&mut self, id: &str) -> Option<Commit> {
+        let c = self.campaigns.get_mut(id)?;
+        if c.record.state.is_terminal() {
+            return Some(Commit::default());
+        }
+        c.record.state = CampaignState::Cancelled;
+        c.record.message = "cancelled by request".into();
+        c.record.updated_unix_ms = now_ms();
+        Some(Commit {
+            campaigns: vec![CampaignCommit {
+                id: id.to_string(),
+                record: Some(c.record.clone()),
+                optimizers: vec![],
+                applied: c.applied,
+                failed: c.failed,
+                history: vec![],
+            }],
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use twintune_control::{ControllerParams, LoopConfig, ReferenceSpec};
+    use twintune_optim::{GaConfig, RandomWalkConfig};
+    use twintune_proto::{ParamBounds, PlantSpec};
+
+    fn spec(chains: u32, budget: u64) -> CampaignSpec {
+        CampaignSpec {
+            name: "t".into(),
+            reference: ReferenceSpec::PulseTrain {
+                low_um: 40.0,
+                high_um: 100.0,
+                period: 20,
+            },
+            iterations: 40,
+            loop_config: LoopConfig::default(),
+            start: ControllerParams::PAPER_SIMULATED,
+            bounds: ParamBounds::default(),
+            chains,
+            populations: 0,
+            random_walk: RandomWalkConfig {
+                budget,
+                patience: None,
+                ..RandomWalkConfig::default()
+            },
+            ga: GaConfig::default(),
+            plant: PlantSpec::Crystal { toml: "x".into() },
+            seed: 3,
+        }
+    }
+
+    fn campaign(id: &str, chains: u32, budget: u64) -> Campaign {
+        let s = spec(chains, budget);
+        let opts = s.optimizers().unwrap();
+        let budget = opts.iter().map(|o| o.budget()).sum();
+        let record = CampaignRecord {
+            id: id.into(),
+            name: "t".into(),
+            state: CampaignState::Running,
+            spec: serde_json::to_value(&s).unwrap(),
+            budget,
+            created_unix_ms: 0,
+            updated_unix_ms: 0,
+            message: String::new(),
+            trace_context: Default::default(),
+        };
+        Campaign::new(record, s, opts, 0, 0)
+    }
+
+    fn answer(b: &pb::Batch) -> Vec<pb::CandidateResult> {
+        b.tasks
+            .iter()
+            .map(|t| pb::CandidateResult {
+                task: t.task,
+                cost: t.params.iter().sum(),
+                metrics: None,
+                error: String::new(),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn batches_gather_candidates_across_campaigns_without_duplicates() {
+        let mut core = Core::new(64, Duration::from_secs(5));
+        core.insert(campaign("a", 3, 5));
+        core.insert(campaign("b", 2, 5));
+        let now = Instant::now();
+        let b = core.lease(1, now).unwrap();
+        assert_eq!(b.tasks.len(), 5, "one pending candidate per chain");
+        assert_eq!(b.contexts.len(), 2);
+        assert!(
+            core.lease(2, now).is_none(),
+            "every pending candidate is already leased"
+        );
+    }
+
+    #[test]
+    fn duplicate_and_late_results_are_applied_once() {
+        let mut core = Core::new(64, Duration::from_secs(5));
+        core.insert(campaign("a", 2, 5));
+        let b = core.lease(1, Instant::now()).unwrap();
+        let r = answer(&b);
+        let first = core.complete(&b.batch_id, &r);
+        assert_eq!(first.applied, 2);
+        assert_eq!(first.commit.campaigns[0].history.len(), 2);
+        let again = core.complete(&b.batch_id, &r);
+        assert_eq!(again.applied, 0);
+        assert!(again.commit.campaigns.is_empty());
+        assert_eq!(core.campaigns["a"].applied, 2);
+    }
+
+    #[test]
+    fn expired_lease_is_redispatched_and_answered_once() {
+        let mut core = Core::new(64, Duration::from_millis(10));
+        core.insert(campaign("a", 2, 5));
+        let t0 = Instant::now();
+        let b = core.lease(1, t0).unwrap();
+        assert!(core.lease(2, t0).is_none());
+        assert_eq!(
+            core.expire(t0 + Duration::from_millis(20)),
+            vec![b.batch_id.clone()]
+        );
+        let again = core.lease(2, t0 + Duration::from_millis(20)).unwrap();
+        assert_eq!(again.batch_id, b.batch_id);
+        assert_eq!(core.complete(&again.batch_id, &answer(&again)).applied, 2);
+        // The first worker's late answer is harmless.
+        assert_eq!(core.complete(&b.batch_id, &answer(&b)).applied, 0);
+        assert_eq!(core.campaigns["a"].applied, 2);
+    }
+
+    #[test]
+    fn released_worker_batches_go_to_the_next_worker() {
+        let mut core = Core::new(64, Duration::from_secs(5));
+        core.insert(campaign("a", 2, 5));
+        let now = Instant::now();
+        let b = core.lease(7, now).unwrap();
+        assert_eq!(core.release(7), vec![b.batch_id.clone()]);
+        assert_eq!(core.lease(8, now).unwrap().batch_id, b.batch_id);
+    }
+
+    #[test]
+    fn campaign_runs_to_budget_exactly_and_is_done() {
+        let mut core = Core::new(4, Duration::from_secs(5));
+        core.insert(campaign("a", 3, 7));
+        let mut history = 0;
+        let mut guard = 0;
+        while let Some(b) = core.lease(1, Instant::now()) {
+            let a = core.complete(&b.batch_id, &answer(&b));
+            history += a
+                .commit
+                .campaigns
+                .iter()
+                .map(|c| c.history.len())
+                .sum::<usize>();
+            guard += 1;
+            assert!(guard < 1000);
+        }
+        let c = &core.campaigns["a"];
+        assert_eq!(c.applied, 21);
+        assert_eq!(history, 21);
+        assert_eq!(c.record.state, CampaignState::Done);
+        assert_eq!(c.result().optimizers.len(), 3);
+    }
+
+    #[test]
+    fn draining_core_leases_nothing_and_cancelled_results_are_ignored() {
+        let mut core = Core::new(64, Duration::from_secs(5));
+        core.insert(campaign("a", 2, 5));
+        let b = core.lease(1, Instant::now()).unwrap();
+        core.cancel("a").unwrap();
+        assert_eq!(core.complete(&b.batch_id, &answer(&b)).applied, 0);
+        core.insert(campaign("b", 2, 5));
+        core.draining = true;
+        assert!(core.lease(1, Instant::now()).is_none());
+    }
+
+    #[test]
+    fn failed_evaluations_are_counted() {
+        let mut core = Core::new(64, Duration::from_secs(5));
+        core.insert(campaign("a", 1, 5));
+        let b = core.lease(1, Instant::now()).unwrap();
+        let mut r = answer(&b);
+        r[0].error = "plant: model exploded".into();
+        let a = core.complete(&b.batch_id, &r);
+        assert_eq!(a.applied, 1);
+        assert!(a.commit.campaigns[0].history[0].failed);
+        assert_eq!(core.campaigns["a"].failed, 1);
+    }
+}

@@ -1,0 +1,668 @@
+//! gRPC adapters over [`Core`]: thin handlers, one committer task that
+//! persists commits in the order the core produced them, a lease reaper, and
+//! the drain on shutdown.
+
+use crate::core::{Campaign, ConnId, Core, now_ms};
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::{Notify, broadcast, mpsc};
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::{Stream, StreamExt};
+use tokio_util::sync::CancellationToken;
+use tonic::{Request, Response, Status};
+use twintune_optim::Optimizer;
+use twintune_proto::pb::campaign_service_server::{CampaignService, CampaignServiceServer};
+use twintune_proto::pb::model_service_server::{ModelService, ModelServiceServer};
+use twintune_proto::pb::worker_service_server::{WorkerService, WorkerServiceServer};
+use twintune_proto::{CampaignSpec, MAX_MESSAGE_BYTES, PlantSpec, ServiceError, pb};
+use twintune_store::{
+    ArtifactInfo, ArtifactKind, CampaignRecord, CampaignState, Commit, Store, WorkerInfo,
+};
+
+type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
+
+/// Everything the handlers share. The core sits behind a std Mutex: nothing
+/// async happens while it is held, and commits are queued while holding it so
+/// the committer sees them in the order they were made.
+pub struct Coordinator<S: Store> {
+    core: Mutex<Core>,
+    store: S,
+    commits: mpsc::UnboundedSender<Commit>,
+    /// Commits queued and not yet persisted, for the drain.
+    unpersisted: Arc<AtomicU64>,
+    work: Notify,
+    progress: broadcast::Sender<pb::CampaignStatus>,
+    next_conn: AtomicU64,
+    lease: Duration,
+    stop: CancellationToken,
+}
+
+fn store_err(e: twintune_store::StoreError) -> Status {
+    ServiceError::Unavailable(format!("state store: {e}")).into()
+}
+
+impl<S: Store + Clone> Coordinator<S> {
+    /// Loads every running campaign from `store` and starts the committer.
+    pub async fn start(store: S, batch_size: usize, lease: Duration) -> anyhow::Result<Arc<Self>> {
+        let mut core = Core::new(batch_size, lease);
+        for rec in store.campaigns().await? {
+            if rec.state != CampaignState::Running {
+                continue;
+            }
+            let Some(snap) = store.campaign_snapshot(&rec.id).await? else {
+                continue;
+            };
+            let spec: CampaignSpec = serde_json::from_value(snap.record.spec.clone())
+                .map_err(|e| anyhow::anyhow!("campaign {}: stored spec: {e}", rec.id))?;
+            let opts = snap
+                .optimizers
+                .iter()
+                .map(|s| Optimizer::from_json(s))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| anyhow::anyhow!("campaign {}: stored optimizer: {e}", rec.id))?;
+            tracing::info!(campaign = %rec.id, applied = snap.applied, "resuming campaign");
+            core.insert(Campaign::new(
+                snap.record,
+                spec,
+                opts,
+                snap.applied,
+                snap.failed,
+            ));
+        }
+        let (tx, mut rx) = mpsc::unbounded_channel::<Commit>();
+        let unpersisted = Arc::new(AtomicU64::new(0));
+        let (progress, _) = broadcast::channel(1024);
+        let me = Arc::new(Coordinator {
+            core: Mutex::new(core),
+            store: store.clone(),
+            commits: tx,
+            unpersisted: unpersisted.clone(),
+            work: Notify::new(),
+            progress,
+            next_conn: AtomicU64::new(1),
+            lease,
+            stop: CancellationToken::new(),
+        });
+        tokio::spawn(async move {
+            while let Some(commit) = rx.recv().await {
+                let mut backoff = Duration::from_millis(20);
+                // Retried until it lands: commits are absolute and idempotent,
+                // and dropping one would lose applied results.
+                while let Err(e) = store.commit(&commit).await {
+                    tracing::warn!(error = %e, "persisting commit failed, retrying");
+                    tokio::time::sleep(backoff).await;
+                    backoff = (backoff * 2).min(Duration::from_secs(2));
+                }
+                unpersisted.fetch_sub(1, Ordering::SeqCst);
+            }
+        });
+        Ok(me)
+    }
+
+    fn core(&self) -> std::sync::MutexGuard<'_, Core> {
+        self.core.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn queue_commit(&self, commit: Commit) {
+        if commit.campaigns.is_empty() {
+            return;
+        }
+        self.unpersisted.fetch_add(1, Ordering::SeqCst);
+        let _ = self.commits.send(commit);
+    }
+
+    pub async fn submit(&self, spec: pb::CampaignSpec) -> Result<String, ServiceError> {
+        let spec = CampaignSpec::try_from(spec)?;
+        spec.validate()?;
+        match &spec.plant {
+            PlantSpec::Crystal { toml } => {
+                twintune_crystal::CrystalParams::from_toml_str(toml, "crystal")
+                    .map_err(|e| ServiceError::invalid("crystal", e.to_string()))?;
+            }
+            PlantSpec::Model { id } => {
+                let found = self
+                    .store
+                    .artifact(ArtifactKind::Model, id)
+                    .await
+                    .map_err(|e| ServiceError::Unavailable(e.to_string()))?;
+                if found.is_none() {
+                    return Err(ServiceError::invalid(
+                        "model",
+                        format!("no model {id}; upload it with `twintune model upload`"),
+                    ));
+                }
+            }
+        }
+        let opts = spec.optimizers()?;
+        let id = uuid::Uuid::new_v4().to_string();
+        let now = now_ms();
+        let record = CampaignRecord {
+            id: id.clone(),
+            name: spec.name.clone(),
+            state: CampaignState::Running,
+            spec: serde_json::to_value(&spec).map_err(|e| ServiceError::Internal(e.to_string()))?,
+            budget: opts.iter().map(|o| o.budget()).sum(),
+            created_unix_ms: now,
+            updated_unix_ms: now,
+            message: String::new(),
+            trace_context: Default::default(),
+        };
+        let states: Vec<String> = opts.iter().map(|o| o.to_json()).collect();
+        self.store
+            .create_campaign(&record, &states)
+            .await
+            .map_err(|e| ServiceError::Unavailable(e.to_string()))?;
+        tracing::info!(campaign = %id, budget = record.budget, "campaign submitted");
+        let status = {
+            let c = Campaign::new(record, spec, opts, 0, 0);
+            let s = c.status();
+            self.core().insert(c);
+            s
+        };
+        let _ = self.progress.send(status);
+        self.work.notify_waiters();
+        Ok(id)
+    }
+
+    /// Status from memory for campaigns this coordinator runs, else from the store.
+    pub async fn status(&self, id: &str) -> Result<pb::CampaignStatus, ServiceError> {
+        if let Some(s) = self.core().campaigns.get(id).map(|c| c.status()) {
+            return Ok(s);
+        }
+        let snap = self
+            .store
+            .campaign_snapshot(id)
+            .await
+            .map_err(|e| ServiceError::Unavailable(e.to_string()))?
+            .ok_or(ServiceError::NotFound {
+                what: "campaign",
+                id: id.to_string(),
+            })?;
+        let c = self.load(snap)?;
+        Ok(c.status())
+    }
+
+    fn load(&self, snap: twintune_store::CampaignSnapshot) -> Result<Campaign, ServiceError> {
+        let spec: CampaignSpec = serde_json::from_value(snap.record.spec.clone())
+            .map_err(|e| ServiceError::Internal(e.to_string()))?;
+        let opts = snap
+            .optimizers
+            .iter()
+            .map(|s| Optimizer::from_json(s))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| ServiceError::Internal(e.to_string()))?;
+        Ok(Campaign::new(
+            snap.record,
+            spec,
+            opts,
+            snap.applied,
+            snap.failed,
+        ))
+    }
+
+    pub async fn result(&self, id: &str) -> Result<pb::CampaignResult, ServiceError> {
+        if let Some(r) = self.core().campaigns.get(id).map(|c| c.result()) {
+            return Ok(r);
+        }
+        let snap = self
+            .store
+            .campaign_snapshot(id)
+            .await
+            .map_err(|e| ServiceError::Unavailable(e.to_string()))?
+            .ok_or(ServiceError::NotFound {
+                what: "campaign",
+                id: id.to_string(),
+            })?;
+        Ok(self.load(snap)?.result())
+    }
+
+    pub async fn list(&self) -> Result<Vec<pb::CampaignStatus>, ServiceError> {
+        let records = self
+            .store
+            .campaigns()
+            .await
+            .map_err(|e| ServiceError::Unavailable(e.to_string()))?;
+        let mut out = Vec::with_capacity(records.len());
+        for r in records {
+            out.push(self.status(&r.id).await?);
+        }
+        Ok(out)
+    }
+
+    pub fn cancel(&self, id: &str) -> Result<pb::CampaignStatus, ServiceError> {
+        let status = {
+            let mut core = self.core();
+            let commit = core.cancel(id).ok_or(ServiceError::NotFound {
+                what: "campaign",
+                id: id.to_string(),
+            })?;
+            self.queue_commit(commit);
+            core.campaigns[id].status()
+        };
+        let _ = self.progress.send(status.clone());
+        Ok(status)
+    }
+
+    /// Applies a worker's answer and queues its commit.
+    pub fn complete(&self, result: &pb::BatchResult) {
+        let statuses: Vec<pb::CampaignStatus> = {
+            let mut core = self.core();
+            let applied = core.complete(&result.batch_id, &result.results);
+            if applied.ignored > 0 {
+                tracing::debug!(batch = %result.batch_id, ignored = applied.ignored, "ignored stale results");
+            }
+            let touched = applied.touched.clone();
+            self.queue_commit(applied.commit);
+            touched
+                .iter()
+                .filter_map(|id| core.campaigns.get(id).map(|c| c.status()))
+                .collect()
+        };
+        for s in statuses {
+            let _ = self.progress.send(s);
+        }
+        self.work.notify_waiters();
+    }
+
+    pub fn lease(&self, conn: ConnId) -> Option<pb::Batch> {
+        self.core().lease(conn, Instant::now())
+    }
+
+    fn release(&self, conn: ConnId) {
+        let ids = self.core().release(conn);
+        if !ids.is_empty() {
+            tracing::warn!(
+                conn,
+                batches = ids.len(),
+                "worker left, its batches go back to the queue"
+            );
+            self.work.notify_waiters();
+        }
+    }
+
+    /// One worker session: Hello, then Ready credits and results in, batches out.
+    async fn session(
+        self: Arc<Self>,
+        mut inbound: tonic::Streaming<pb::WorkerMessage>,
+        out: mpsc::Sender<Result<pb::CoordinatorMessage, Status>>,
+    ) {
+        let conn = self.next_conn.fetch_add(1, Ordering::Relaxed);
+        let mut credits: u64 = 0;
+        let mut worker = String::new();
+        let mut poll = tokio::time::interval(Duration::from_millis(100));
+        loop {
+            // Hand out what we can before waiting again.
+            while credits > 0 && !worker.is_empty() {
+                let Some(batch) = self.lease(conn) else { break };
+                credits -= 1;
+                let msg = pb::CoordinatorMessage {
+                    msg: Some(pb::coordinator_message::Msg::Batch(batch)),
+                };
+                if out.send(Ok(msg)).await.is_err() {
+                    break;
+                }
+            }
+            let notified = self.work.notified();
+            tokio::select! {
+                _ = self.stop.cancelled() => break,
+                _ = notified => {}
+                _ = poll.tick() => {}
+                msg = inbound.next() => {
+                    use pb::worker_message::Msg;
+                    match msg {
+                        None | Some(Err(_)) => break,
+                        Some(Ok(pb::WorkerMessage { msg: None })) => {}
+                        Some(Ok(pb::WorkerMessage { msg: Some(Msg::Hello(h)) })) => {
+                            worker = if h.worker_id.is_empty() { format!("conn-{conn}") } else { h.worker_id.clone() };
+                            tracing::info!(worker = %worker, threads = h.threads, "worker connected");
+                            let info = WorkerInfo {
+                                id: worker.clone(),
+                                hostname: h.hostname,
+                                threads: h.threads,
+                                registered_unix_ms: now_ms(),
+                            };
+                            if let Err(e) = self.store.register_worker(&info, self.lease * 2).await {
+                                tracing::warn!(error = %e, "registering worker failed");
+                            }
+                            let welcome = pb::CoordinatorMessage {
+                                msg: Some(pb::coordinator_message::Msg::Welcome(pb::CoordinatorWelcome {
+                                    coordinator_id: String::new(),
+                                    lease_ms: self.lease.as_millis() as u64,
+                                })),
+                            };
+                            if out.send(Ok(welcome)).await.is_err() {
+                                break;
+                            }
+                        }
+                        Some(Ok(pb::WorkerMessage { msg: Some(Msg::Ready(r)) })) => credits += r.credits as u64,
+                        Some(Ok(pb::WorkerMessage { msg: Some(Msg::Result(r)) })) => self.complete(&r),
+                    }
+                }
+            }
+        }
+        self.release(conn);
+        tracing::info!(worker = %worker, "worker session ended");
+    }
+
+    /// Requeues expired leases until stopped.
+    async fn reaper(self: Arc<Self>) {
+        let period = (self.lease / 4).max(Duration::from_millis(10));
+        let mut tick = tokio::time::interval(period);
+        loop {
+            tokio::select! {
+                _ = self.stop.cancelled() => return,
+                _ = tick.tick() => {}
+            }
+            let expired = self.core().expire(Instant::now());
+            if !expired.is_empty() {
+                tracing::warn!(batches = ?expired, "leases expired, batches go back to the queue");
+                self.work.notify_waiters();
+            }
+        }
+    }
+
+    /// Stops leasing, waits for the leased batches to come back (at most one
+    /// lease period) and for every commit to be persisted.
+    pub async fn drain(&self) {
+        self.core().draining = true;
+        let deadline = Instant::now() + self.lease;
+        while self.core().leased() > 0 && Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        while self.unpersisted.load(Ordering::SeqCst) > 0 {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    }
+}
+
+/// The gRPC face; a cheap handle over the shared coordinator.
+pub struct Handle<S: Store>(Arc<Coordinator<S>>);
+
+impl<S: Store> Clone for Handle<S> {
+    fn clone(&self) -> Self {
+        Handle(self.0.clone())
+    }
+}
+
+fn id_field(id: &str) -> Result<(), Status> {
+    if id.is_empty() {
+        return Err(ServiceError::invalid("campaign_id", "must not be empty").into());
+    }
+    Ok(())
+}
+
+#[tonic::async_trait]
+impl<S: Store + Clone> CampaignService for Handle<S> {
+    async fn submit(
+        &self,
+        req: Request<pb::SubmitCampaignRequest>,
+    ) -> Result<Response<pb::SubmitCampaignResponse>, Status> {
+        let spec = req
+            .into_inner()
+            .spec
+            .ok_or_else(|| ServiceError::invalid("spec", "missing"))?;
+        let campaign_id = self.0.submit(spec).await?;
+        Ok(Response::new(pb::SubmitCampaignResponse { campaign_id }))
+    }
+
+    async fn get(
+        &self,
+        req: Request<pb::GetCampaignRequest>,
+    ) -> Result<Response<pb::CampaignStatus>, Status> {
+        let id = req.into_inner().campaign_id;
+        id_field(&id)?;
+        Ok(Response::new(self.0.status(&id).await?))
+    }
+
+    async fn list(
+        &self,
+        _: Request<pb::ListCampaignsRequest>,
+    ) -> Result<Response<pb::ListCampaignsResponse>, Status> {
+        Ok(Response::new(pb::ListCampaignsResponse {
+            campaigns: self.0.list().await?,
+        }))
+    }
+
+    type WatchStream = BoxStream<pb::CampaignStatus>;
+
+    async fn watch(
+        &self,
+        req: Request<pb::WatchCampaignRequest>,
+    ) -> Result<Response<Self::WatchStream>, Status> {
+        let id = req.into_inner().campaign_id;
+        id_field(&id)?;
+        let mut rx = self.0.progress.subscribe();
+        let first = self.0.status(&id).await?;
+        let me = self.0.clone();
+        let stream = async_stream_like(first, move |tx| async move {
+            loop {
+                tokio::select! {
+                    _ = me.stop.cancelled() => return,
+                    m = rx.recv() => match m {
+                        Ok(s) if s.campaign_id == id => {
+                            let done = pb::CampaignState::try_from(s.state).is_ok_and(|s| s.is_terminal());
+                            if tx.send(Ok(s)).await.is_err() || done {
+                                return;
+                            }
+                        }
+                        Ok(_) => {}
+                        Err(broadcast::error::RecvError::Lagged(_)) => {
+                            // Fell behind: the latest status says it all.
+                            match me.status(&id).await {
+                                Ok(s) => if tx.send(Ok(s)).await.is_err() { return },
+                                Err(e) => { let _ = tx.send(Err(e.into())).await; return }
+                            }
+                        }
+                        Err(broadcast::error::RecvError::Closed) => return,
+                    }
+                }
+            }
+        });
+        Ok(Response::new(stream))
+    }
+
+    async fn cancel(
+        &self,
+        req: Request<pb::CancelCampaignRequest>,
+    ) -> Result<Response<pb::CampaignStatus>, Status> {
+        let id = req.into_inner().campaign_id;
+        id_field(&id)?;
+        Ok(Response::new(self.0.cancel(&id)?))
+    }
+
+    async fn result(
+        &self,
+        req: Request<pb::CampaignResultRequest>,
+    ) -> Result<Response<pb::CampaignResult>, Status> {
+        let id = req.into_inner().campaign_id;
+        id_field(&id)?;
+        Ok(Response::new(self.0.result(&id).await?))
+    }
+}
+
+/// A stream that yields `first`, then whatever `body` sends, ending when the
+/// body returns.
+fn async_stream_like<T, F, Fut>(first: T, body: F) -> BoxStream<T>
+where
+    T: Send + 'static,
+    F: FnOnce(mpsc::Sender<Result<T, Status>>) -> Fut,
+    Fut: Future<Output = ()> + Send + 'static,
+{
+    let (tx, rx) = mpsc::channel(64);
+    let fut = body(tx.clone());
+    tokio::spawn(async move {
+        if tx.send(Ok(first)).await.is_ok() {
+            fut.await;
+        }
+    });
+    Box::pin(ReceiverStream::new(rx))
+}
+
+#[tonic::async_trait]
+impl<S: Store + Clone> WorkerService for Handle<S> {
+    type SessionStream = BoxStream<pb::CoordinatorMessage>;
+
+    async fn session(
+        &self,
+        req: Request<tonic::Streaming<pb::WorkerMessage>>,
+    ) -> Result<Response<Self::SessionStream>, Status> {
+        if self.0.core().draining {
+            return Err(ServiceError::Unavailable("coordinator is draining".into()).into());
+        }
+        let (tx, rx) = mpsc::channel(16);
+        tokio::spawn(self.0.clone().session(req.into_inner(), tx));
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+}
+
+fn kind_of(k: i32) -> Result<ArtifactKind, Status> {
+    let k = pb::ArtifactKind::try_from(k)
+        .map_err(|_| ServiceError::invalid("kind", format!("unknown kind {k}")))?;
+    Ok(ArtifactKind::try_from(k).map_err(ServiceError::from)?)
+}
+
+#[tonic::async_trait]
+impl<S: Store + Clone> ModelService for Handle<S> {
+    async fn upload(
+        &self,
+        req: Request<pb::UploadArtifactRequest>,
+    ) -> Result<Response<pb::ArtifactInfo>, Status> {
+        let r = req.into_inner();
+        let kind = kind_of(r.kind)?;
+        if r.id.is_empty()
+            || !r
+                .id
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            return Err(
+                ServiceError::invalid("id", format!("{:?} is not a content id", r.id)).into(),
+            );
+        }
+        if r.data.is_empty() {
+            return Err(ServiceError::invalid("data", "empty artifact").into());
+        }
+        let info = ArtifactInfo {
+            kind,
+            id: r.id,
+            size: r.data.len() as u64,
+            name: r.name,
+            created_unix_ms: now_ms(),
+        };
+        self.0
+            .store
+            .put_artifact(&info, &r.data)
+            .await
+            .map_err(store_err)?;
+        Ok(Response::new((&info).into()))
+    }
+
+    async fn download(
+        &self,
+        req: Request<pb::DownloadArtifactRequest>,
+    ) -> Result<Response<pb::Artifact>, Status> {
+        let r = req.into_inner();
+        let kind = kind_of(r.kind)?;
+        let (info, data) = self
+            .0
+            .store
+            .artifact(kind, &r.id)
+            .await
+            .map_err(store_err)?
+            .ok_or(ServiceError::NotFound {
+                what: kind.as_str(),
+                id: r.id,
+            })?;
+        Ok(Response::new(pb::Artifact {
+            info: Some((&info).into()),
+            data,
+        }))
+    }
+
+    async fn list(
+        &self,
+        req: Request<pb::ListArtifactsRequest>,
+    ) -> Result<Response<pb::ListArtifactsResponse>, Status> {
+        let kind = kind_of(req.into_inner().kind)?;
+        let all = self.0.store.artifacts(kind).await.map_err(store_err)?;
+        Ok(Response::new(pb::ListArtifactsResponse {
+            artifacts: all.iter().map(pb::ArtifactInfo::from).collect(),
+        }))
+    }
+}
+
+/// Serves every service (plus health and reflection) on `listener` until
+/// `shutdown`, then drains and returns.
+pub async fn serve<S: Store + Clone>(
+    listener: tokio::net::TcpListener,
+    store: S,
+    batch_size: usize,
+    lease: Duration,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let coord = Coordinator::start(store, batch_size, lease).await?;
+    tokio::spawn(coord.clone().reaper());
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_serving::<CampaignServiceServer<Handle<S>>>()
+        .await;
+    health.set_serving::<WorkerServiceServer<Handle<S>>>().await;
+    health
+        .set_service_status("", tonic_health::ServingStatus::Serving)
+        .await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let h = Handle(coord.clone());
+    let server_stop = CancellationToken::new();
+    let drain = {
+        let coord = coord.clone();
+        let server_stop = server_stop.clone();
+        async move {
+            shutdown.await;
+            tracing::info!("draining: no new leases, waiting for in-flight batches");
+            health
+                .set_not_serving::<CampaignServiceServer<Handle<S>>>()
+                .await;
+            health
+                .set_not_serving::<WorkerServiceServer<Handle<S>>>()
+                .await;
+            health
+                .set_service_status("", tonic_health::ServingStatus::NotServing)
+                .await;
+            coord.drain().await;
+            // Ends worker sessions and watches so the server can stop.
+            coord.stop.cancel();
+            server_stop.cancel();
+        }
+    };
+    tokio::spawn(drain);
+    tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(
+            CampaignServiceServer::new(h.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
+        .add_service(
+            WorkerServiceServer::new(h.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
+        .add_service(
+            ModelServiceServer::new(h)
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
+        .serve_with_incoming_shutdown(
+            tokio_stream::wrappers::TcpListenerStream::new(listener),
+            server_stop.cancelled_owned(),
+        )
+        .await?;
+    tracing::info!("coordinator stopped");
+    Ok(())
+}
