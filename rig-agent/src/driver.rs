@@ -1151,7 +1151,11 @@ mod tests {
         _rt: tokio::runtime::Runtime,
     }
 
-    fn start_rig_sim(params: &CrystalParams, seed: u64) -> RigSim {
+    fn start_rig_sim(
+        params: &CrystalParams,
+        seed: u64,
+        mode: twintune_rig_sim::ClockMode,
+    ) -> RigSim {
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .enable_all()
@@ -1162,7 +1166,6 @@ mod tests {
             .unwrap();
         let port = listener.local_addr().unwrap().port();
         let (stop, rx) = tokio::sync::oneshot::channel::<()>();
-        let mode = twintune_rig_sim::ClockMode::default();
         rt.spawn(twintune_rig_sim::serve(
             listener,
             params.clone(),
@@ -1218,7 +1221,7 @@ mod tests {
 
         let in_process = run(&mut CrystalBatch::new(&params, seed, 1), &commands);
 
-        let sim = start_rig_sim(&params, seed);
+        let sim = start_rig_sim(&params, seed, twintune_rig_sim::ClockMode::default());
         let config = RigConfig {
             limits: agent,
             cooling: Duration::ZERO,
@@ -1247,6 +1250,42 @@ mod tests {
             "rig-sim over TCP diverged from the in-process crystal"
         );
         assert_eq!(sim_in_process, in_process);
+    }
+
+    #[test]
+    fn realtime_device_min_interval_is_enforced_before_the_wire() {
+        let params = CrystalParams::default_crystal();
+        let mode = twintune_rig_sim::ClockMode::Realtime {
+            settle: Duration::from_millis(5),
+        };
+        let sim = start_rig_sim(&params, 1, mode);
+        let agent = SafetyLimits {
+            vmax_volts: 400.0,
+            min_interval: Duration::ZERO,
+            max_pulses_per_trial: 10,
+        };
+        let driver =
+            LineDriver::connect_tcp("127.0.0.1", sim.port, Duration::from_secs(5)).unwrap();
+        let mut plant = DevicePlant::open(driver, agent, Duration::ZERO).unwrap();
+        assert_eq!(
+            plant.safety().limits().min_interval,
+            Duration::from_millis(500),
+            "the device's interval is the tighter"
+        );
+        let mut y = [0.0];
+        plant.step(&[Some(200.0)], &mut y).unwrap();
+        match plant.step(&[Some(200.0)], &mut y) {
+            Err(PlantError::Refused { reason, .. }) => {
+                assert!(reason.contains("minimum interval"), "{reason}")
+            }
+            other => panic!("expected a local refusal, got {other:?}"),
+        }
+        assert_eq!(
+            plant.safety().pulses_this_trial(),
+            1,
+            "the refused pulse was not counted"
+        );
+        plant.close().unwrap();
     }
 
     #[test]
