@@ -15,6 +15,38 @@
 //! Costs: lower is better; a NaN or infinite cost is a failed evaluation
 //! (counted, never best). `evaluations()` counts every applied result,
 //! failed ones included, and the budget is in those units.
+//!
+//! ```
+//! use twintune_optim::*;
+//! let bounds = Bounds::new(vec![0.0; 2], vec![1.0; 2], &["kp_c", "ki_c"])?;
+//! let cfg = RandomWalkConfig { budget: 200, ..Default::default() };
+//! let mut opts: Vec<Optimizer> = RandomWalk::chains(&cfg, &bounds, Some(vec![0.9, 0.9]), 7, 4)?
+//!     .into_iter()
+//!     .map(Optimizer::from)
+//!     .collect();
+//! let sphere = |p: &[f64]| p.iter().map(|x| (x - 0.5).powi(2)).sum::<f64>();
+//! run_to_completion(
+//!     &mut opts,
+//!     |batch| batch.iter().map(|c| sphere(&c.params)).collect(),
+//!     |_chain, _cand, _cost, _best| {},
+//! )?;
+//! assert!(opts.iter().all(|o| o.is_done()));
+//! let state = opts[0].to_json(); // what the coordinator persists
+//! assert_eq!(Optimizer::from_json(&state)?, opts[0]);
+//! # Ok::<(), OptimError>(())
+//! ```
+//!
+//! Tested on 8-dimensional functions with bounds (`tests/known_functions.rs`,
+//! fixed seeds; optimum 0 for all):
+//!
+//! | function, bounds          | random walk                                   | GA (defaults otherwise)                   |
+//! |---------------------------|-----------------------------------------------|-------------------------------------------|
+//! | sphere, [-5, 5]           | 1 chain, 3000 evals: f < 1e-2                 | pop 50, 5000 evals: f < 1e-2              |
+//! | Rosenbrock, [-2.048, 2.048] | 4 chains x 20000 evals: f < 1                | pop 100, 40000 evals: f < 10              |
+//! | Rastrigin, [-5.12, 5.12]  | 32 chains x 2500, step_scale 0.3: f < 10      | pop 100, 20000 evals: f < 5               |
+//!
+//! The walk is local (as in the paper): on Rastrigin it relies on many
+//! chains spread over Lambda.
 
 mod batch;
 mod bounds;
