@@ -1,0 +1,278 @@
+//! Cross-process tests of the local commands: the real `twintune` binary
+//! (built by `cargo build -p twintune`, as scripts/test.sh does first).
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("workspace root")
+        .to_path_buf()
+}
+
+fn twintune() -> Command {
+    let target = std::env::var_os("CARGO_TARGET_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo().join("target"));
+    let bin = target.join("debug").join("twintune");
+    assert!(
+        bin.exists(),
+        "{} missing: run `cargo build -p twintune` first (scripts/test.sh does)",
+        bin.display()
+    );
+    let mut c = Command::new(bin);
+    c.current_dir(repo());
+    c
+}
+
+fn run(args: &[&str]) -> Output {
+    twintune().args(args).output().expect("running twintune")
+}
+
+fn json(out: &Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("json on stdout")
+}
+
+/// A `twintune rig-sim` on a free port, killed on drop.
+struct RigSim {
+    child: Child,
+    addr: String,
+}
+
+impl RigSim {
+    fn start(extra: &[&str]) -> RigSim {
+        let mut child = twintune()
+            .args(["rig-sim", "--listen", "127.0.0.1:0"])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("spawning rig-sim");
+        // The first stdout line names the bound address; reading it is the wait.
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().expect("stdout"))
+            .read_line(&mut line)
+            .expect("reading rig-sim banner");
+        let addr = line.trim().rsplit(' ').next().expect("address").to_string();
+        assert!(addr.contains(':'), "unexpected banner {line:?}");
+        RigSim { child, addr }
+    }
+}
+
+impl Drop for RigSim {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+#[test]
+fn same_seed_gives_the_same_closed_loop_in_process_and_over_tcp() {
+    let sim = RigSim::start(&["--seed", "7", "--crystal", "examples/crystal-b.toml"]);
+    let common = [
+        "--params",
+        "examples/params.toml",
+        "--iterations",
+        "300",
+        "--seed",
+        "7",
+        "--json",
+    ];
+    let over_tcp = json(&run(&[
+        &["simulate", "--device", &format!("tcp://{}", sim.addr)][..],
+        &common[..],
+    ]
+    .concat()));
+    let in_process = json(&run(&[
+        &["simulate", "--crystal", "examples/crystal-b.toml"][..],
+        &common[..],
+    ]
+    .concat()));
+    for key in [
+        "cost",
+        "events",
+        "iterations",
+        "mean_abs_error_um",
+        "plateau_end_error_um",
+    ] {
+        assert_eq!(
+            over_tcp[key], in_process[key],
+            "{key} differs: tcp {over_tcp} vs in-process {in_process}"
+        );
+    }
+    assert!(over_tcp["events"].as_u64().unwrap() > 0);
+}
+
+#[test]
+fn simulate_json_and_trace_hold_the_documented_fields() {
+    let dir = tempfile::tempdir().unwrap();
+    let trace = dir.path().join("trace.csv");
+    let out = json(&run(&[
+        "simulate",
+        "--params",
+        "examples/params.toml",
+        "--iterations",
+        "200",
+        "--json",
+        "--trace",
+        trace.to_str().unwrap(),
+    ]));
+    for key in [
+        "cost",
+        "events",
+        "iterations",
+        "mean_abs_error_um",
+        "plateau_end_error_um",
+    ] {
+        assert!(out[key].is_number(), "{key} missing in {out}");
+    }
+    assert_eq!(out["iterations"], 200);
+    let text = std::fs::read_to_string(&trace).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next(),
+        Some("iteration,reference_um,position_um,u_volts,event")
+    );
+    let rows: Vec<&str> = lines.collect();
+    assert_eq!(rows.len(), 200);
+    let events = rows.iter().filter(|r| r.ends_with(",1")).count() as u64;
+    assert_eq!(events, out["events"].as_u64().unwrap());
+}
+
+#[test]
+fn dataset_collect_over_tcp_matches_in_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = RigSim::start(&["--seed", "3"]);
+    let a = dir.path().join("tcp.csv");
+    let b = dir.path().join("local.csv");
+    let url = format!("tcp://{}", sim.addr);
+    let o = run(&[
+        "dataset",
+        "collect",
+        "--device",
+        &url,
+        "--samples",
+        "50",
+        "--seed",
+        "3",
+        "--out",
+        a.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(&[
+        "dataset",
+        "collect",
+        "--samples",
+        "50",
+        "--seed",
+        "3",
+        "--out",
+        b.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cols = |p: &Path| -> Vec<(String, String)> {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let f: Vec<&str> = l.split(',').collect();
+                (f[0].to_string(), f[1].to_string())
+            })
+            .collect()
+    };
+    let (ta, tb) = (cols(&a), cols(&b));
+    assert_eq!(ta.len(), 51);
+    assert_eq!(ta[0], ("voltage_v".to_string(), "position_um".to_string()));
+    assert_eq!(ta, tb, "voltages and positions must agree");
+}
+
+#[test]
+fn bad_input_exits_2_naming_the_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad_params = dir.path().join("p.toml");
+    std::fs::write(&bad_params, "kp_c = 1.0\nki_c = nan\nkp_e = 1\nki_e = 1\neps_c = 1\neps_e = 1\nsigma_c = 0\nsigma_e = 0\n").unwrap();
+    let unknown = dir.path().join("u.toml");
+    std::fs::write(&unknown, "kp_c = 1.0\nki_c = 1\nkp_e = 1\nki_e = 1\neps_c = 1\neps_e = 1\nsigma_c = 0\nsigma_e = 0\nkd = 3\n").unwrap();
+    let bad_crystal = dir.path().join("c.toml");
+    std::fs::write(
+        &bad_crystal,
+        std::fs::read_to_string(repo().join("examples/crystal.toml"))
+            .unwrap()
+            .replace("stroke_um = 150.0", "stroke_um = -150.0"),
+    )
+    .unwrap();
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (
+            vec![
+                "simulate".into(),
+                "--params".into(),
+                bad_params.display().to_string(),
+            ],
+            "ki_c",
+        ),
+        (
+            vec![
+                "simulate".into(),
+                "--params".into(),
+                unknown.display().to_string(),
+            ],
+            "kd",
+        ),
+        (
+            vec![
+                "simulate".into(),
+                "--params".into(),
+                "examples/params.toml".into(),
+                "--crystal".into(),
+                bad_crystal.display().to_string(),
+            ],
+            "stroke_um",
+        ),
+        (
+            vec![
+                "simulate".into(),
+                "--params".into(),
+                "examples/params.toml".into(),
+                "--reference".into(),
+                "pulse:40,900,200".into(),
+            ],
+            "outside the stroke",
+        ),
+        (
+            vec![
+                "simulate".into(),
+                "--params".into(),
+                "examples/params.toml".into(),
+                "--device".into(),
+                "udp://x".into(),
+            ],
+            "udp://x",
+        ),
+        (
+            vec![
+                "dataset".into(),
+                "collect".into(),
+                "--samples".into(),
+                "0".into(),
+                "--out".into(),
+                "x.csv".into(),
+            ],
+            "--samples",
+        ),
+    ];
+    for (args, needle) in cases {
+        let o = twintune().args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(
+            err.contains(needle),
+            "{args:?}: error must name {needle:?}: {err}"
+        );
+    }
+}
