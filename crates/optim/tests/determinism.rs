@@ -15,7 +15,7 @@ fn cost(p: &[f64]) -> f64 {
         .enumerate()
         .map(|(i, x)| (x - 0.1 * i as f64).powi(2))
         .sum();
-    if (s * 1e6) as u64 % 17 == 0 {
+    if ((s * 1e6) as u64).is_multiple_of(17) {
         f64::NAN
     } else {
         s
@@ -244,7 +244,7 @@ fn results_after_done_are_ignored() {
 #[test]
 fn driver_reports_running_best_and_rejects_short_cost_vectors() {
     let mut opts = vec![walk(), ga()];
-    let mut seen = vec![Vec::new(), Vec::new()];
+    let mut seen = [Vec::new(), Vec::new()];
     run_to_completion(
         &mut opts,
         |b| b.iter().map(|c| cost(&c.params)).collect(),
