@@ -1,0 +1,196 @@
+//! One batch, evaluated: the candidates of each campaign run as one batched
+//! closed loop on that campaign's plant.
+
+use std::sync::Arc;
+use twintune_control::{
+    BatchPlant, ControllerParams, LoopConfig, Reference, ReferenceSpec, run_closed_loop,
+};
+use twintune_crystal::{CrystalBatch, CrystalParams};
+use twintune_proto::{metrics_to_pb, pb};
+use twintune_surrogate::{ModelFile, SurrogatePlant};
+
+/// The plant of one campaign, ready to instantiate at any batch size.
+pub enum PlantSource {
+    Crystal(CrystalParams),
+    Model(Arc<ModelFile>),
+}
+
+fn failed(task: u64, error: String) -> pb::CandidateResult {
+    pb::CandidateResult {
+        task,
+        cost: f64::NAN,
+        metrics: None,
+        error,
+    }
+}
+
+/// Results for every task of `batch`; `sources[i]` is the plant of
+/// `batch.contexts[i]` (or why it could not be had).
+pub fn evaluate_batch(
+    batch: &pb::Batch,
+    sources: &[Result<PlantSource, String>],
+) -> Vec<pb::CandidateResult> {
+    let mut out = Vec::with_capacity(batch.tasks.len());
+    for (ci, ctx) in batch.contexts.iter().enumerate() {
+        let tasks: Vec<&pb::EvalTask> = batch
+            .tasks
+            .iter()
+            .filter(|t| t.context as usize == ci)
+            .collect();
+        if tasks.is_empty() {
+            continue;
+        }
+        match run_group(ctx, sources.get(ci), &tasks) {
+            Ok(mut r) => out.append(&mut r),
+            Err(e) => out.extend(tasks.iter().map(|t| failed(t.task, e.clone()))),
+        }
+    }
+    // Tasks pointing at no context.
+    for t in &batch.tasks {
+        if t.context as usize >= batch.contexts.len() {
+            out.push(failed(
+                t.task,
+                format!("task {} names missing context {}", t.task, t.context),
+            ));
+        }
+    }
+    out
+}
+
+fn run_group(
+    ctx: &pb::EvalContext,
+    source: Option<&Result<PlantSource, String>>,
+    tasks: &[&pb::EvalTask],
+) -> Result<Vec<pb::CandidateResult>, String> {
+    let source = source
+        .ok_or("no plant for context")?
+        .as_ref()
+        .map_err(|e| e.clone())?;
+    let spec: ReferenceSpec = ctx
+        .reference
+        .clone()
+        .ok_or("context has no reference")?
+        .try_into()
+        .map_err(|e: twintune_proto::SpecError| e.to_string())?;
+    let reference = Reference::build(&spec, ctx.iterations as usize).map_err(|e| e.to_string())?;
+    let cfg: LoopConfig = ctx.r#loop.ok_or("context has no loop config")?.into();
+    // Invalid parameter vectors fail alone; the rest run together.
+    let mut out = Vec::new();
+    let mut good: Vec<(u64, ControllerParams)> = Vec::new();
+    for t in tasks {
+        match ControllerParams::from_slice(&t.params) {
+            Ok(p) => good.push((t.task, p)),
+            Err(e) => out.push(failed(t.task, e.to_string())),
+        }
+    }
+    if good.is_empty() {
+        return Ok(out);
+    }
+    let params: Vec<ControllerParams> = good.iter().map(|g| g.1).collect();
+    let mut plant: Box<dyn BatchPlant> = match source {
+        PlantSource::Crystal(c) => Box::new(CrystalBatch::new(c, ctx.seed, params.len())),
+        PlantSource::Model(m) => {
+            Box::new(SurrogatePlant::new(m, params.len()).map_err(|e| e.to_string())?)
+        }
+    };
+    let metrics =
+        run_closed_loop(plant.as_mut(), &params, &reference, &cfg).map_err(|e| e.to_string())?;
+    for ((task, _), m) in good.iter().zip(metrics) {
+        out.push(pb::CandidateResult {
+            task: *task,
+            cost: m.cost,
+            metrics: Some(metrics_to_pb(&m)),
+            error: String::new(),
+        });
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn batch(params: Vec<Vec<f64>>) -> pb::Batch {
+        let crystal = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../examples/crystal.toml"
+        ))
+        .unwrap();
+        pb::Batch {
+            batch_id: "b".into(),
+            deadline_unix_ms: 0,
+            contexts: vec![pb::EvalContext {
+                campaign_id: "c".into(),
+                plant: Some(pb::PlantSpec {
+                    plant: Some(pb::plant_spec::Plant::CrystalToml(crystal)),
+                }),
+                reference: Some(pb::ReferenceSpec {
+                    kind: Some(pb::reference_spec::Kind::PulseTrain(pb::PulseTrain {
+                        low_um: 40.0,
+                        high_um: 100.0,
+                        period: 20,
+                    })),
+                }),
+                iterations: 40,
+                r#loop: Some((&LoopConfig::default()).into()),
+                seed: 1,
+            }],
+            tasks: params
+                .into_iter()
+                .enumerate()
+                .map(|(i, params)| pb::EvalTask {
+                    context: 0,
+                    task: i as u64,
+                    params,
+                })
+                .collect(),
+            trace_context: Default::default(),
+        }
+    }
+
+    fn sources(b: &pb::Batch) -> Vec<Result<PlantSource, String>> {
+        b.contexts
+            .iter()
+            .map(
+                |c| match c.plant.as_ref().unwrap().plant.as_ref().unwrap() {
+                    pb::plant_spec::Plant::CrystalToml(t) => Ok(PlantSource::Crystal(
+                        CrystalParams::from_toml_str(t, "t").unwrap(),
+                    )),
+                    _ => unreachable!(),
+                },
+            )
+            .collect()
+    }
+
+    #[test]
+    fn every_task_gets_a_finite_cost_and_metrics() {
+        let p = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
+        let b = batch(vec![p.clone(), p]);
+        let r = evaluate_batch(&b, &sources(&b));
+        assert_eq!(r.len(), 2);
+        for x in &r {
+            assert!(x.error.is_empty(), "{}", x.error);
+            assert!(x.cost.is_finite() && x.cost > 0.0);
+            assert_eq!(x.metrics.unwrap().iterations, 40);
+        }
+    }
+
+    #[test]
+    fn bad_parameter_vector_fails_alone() {
+        let p = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
+        let b = batch(vec![p, vec![1.0; 3]]);
+        let r = evaluate_batch(&b, &sources(&b));
+        let bad = r.iter().find(|x| x.task == 1).unwrap();
+        assert!(bad.error.contains("8"), "{}", bad.error);
+        assert!(r.iter().find(|x| x.task == 0).unwrap().error.is_empty());
+    }
+
+    #[test]
+    fn missing_plant_fails_every_task_of_its_context() {
+        let p = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
+        let b = batch(vec![p.clone(), p]);
+        let r = evaluate_batch(&b, &[Err("model m: download: not found".into())]);
+        assert_eq!(r.len(), 2);
+        assert!(r.iter().all(|x| x.error.contains("not found")));
+    }
+}
