@@ -1,0 +1,140 @@
+//! Cross-process tests: real redis-server, coordinator and workers.
+//! Needs `cargo build -p twintune` first (see twintune_tests::twintune_bin).
+
+use std::time::Duration;
+use twintune_tests::*;
+
+fn submit(url: &str, file: &std::path::Path) -> String {
+    let out = cli(url, &["campaign", "submit", file.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "submit failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap().trim().to_string()
+}
+
+fn field(v: &serde_json::Value, name: &str) -> u64 {
+    v[name]
+        .as_u64()
+        .unwrap_or_else(|| panic!("status lacks {name}: {v}"))
+}
+
+fn wait_done(url: &str, id: &str, timeout: Duration) -> serde_json::Value {
+    let mut last = serde_json::Value::Null;
+    wait_until("the campaign to finish", timeout, || {
+        if let Some(s) = status(url, id) {
+            let done = s["state"] == "done";
+            last = s;
+            return done;
+        }
+        false
+    });
+    last
+}
+
+fn history_len(redis: &Redis, id: &str) -> u64 {
+    redis
+        .cli(&["XLEN", &format!("twintune:campaign:{id}:history")])
+        .parse()
+        .unwrap()
+}
+
+#[test]
+fn campaign_runs_from_submit_to_result_on_two_workers() {
+    let redis = Redis::start();
+    let coord = Coordinator::start(
+        &redis,
+        free_port(),
+        &["--batch-size", "4", "--lease-ms", "5000"],
+    );
+    let _w1 = worker(&coord.url(), "w1");
+    let _w2 = worker(&coord.url(), "w2");
+    let dir = tempfile::tempdir().unwrap();
+    let id = submit(&coord.url(), &small_campaign(dir.path(), 4, 10));
+    let s = wait_done(&coord.url(), &id, Duration::from_secs(60));
+    assert_eq!(field(&s, "evaluations"), 40);
+    assert_eq!(field(&s, "budget"), 40);
+    assert_eq!(history_len(&redis, &id), 40);
+    let out = cli(&coord.url(), &["campaign", "result", &id, "--json"]);
+    assert!(out.status.success());
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["optimizers"].as_array().unwrap().len(), 4);
+    assert!(r["overall"]["best_cost"].as_f64().unwrap().is_finite());
+    assert_eq!(r["overall"]["best_params"].as_object().unwrap().len(), 8);
+}
+
+#[test]
+fn invalid_campaign_is_refused_with_its_field_and_exit_code_2() {
+    let redis = Redis::start();
+    let coord = Coordinator::start(&redis, free_port(), &[]);
+    let dir = tempfile::tempdir().unwrap();
+    let p = small_campaign(dir.path(), 2, 5);
+    let text = std::fs::read_to_string(&p).unwrap() + "[bounds]\nkp_c = [5.0, 1.0]\n";
+    std::fs::write(&p, text).unwrap();
+    let out = cli(&coord.url(), &["campaign", "submit", p.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("bounds"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(redis.cli(&["KEYS", "twintune:campaign:*"]), "");
+}
+
+#[test]
+fn killed_worker_loses_nothing_and_nothing_is_counted_twice() {
+    let redis = Redis::start();
+    let coord = Coordinator::start(
+        &redis,
+        free_port(),
+        &["--batch-size", "2", "--lease-ms", "1000"],
+    );
+    let mut w1 = worker(&coord.url(), "w1");
+    let dir = tempfile::tempdir().unwrap();
+    let id = submit(&coord.url(), &small_campaign(dir.path(), 4, 15));
+    wait_until("some evaluations", Duration::from_secs(30), || {
+        status(&coord.url(), &id).is_some_and(|s| field(&s, "evaluations") >= 4)
+    });
+    w1.kill();
+    let _w2 = worker(&coord.url(), "w2");
+    let s = wait_done(&coord.url(), &id, Duration::from_secs(60));
+    assert_eq!(field(&s, "evaluations"), 60);
+    assert_eq!(history_len(&redis, &id), 60);
+}
+
+#[test]
+fn killed_coordinator_resumes_from_redis_and_applies_every_result_once() {
+    let redis = Redis::start();
+    let port = free_port();
+    let mut coord = Coordinator::start(&redis, port, &["--batch-size", "2", "--lease-ms", "2000"]);
+    let _w = worker(&coord.url(), "w1");
+    let dir = tempfile::tempdir().unwrap();
+    let id = submit(&coord.url(), &small_campaign(dir.path(), 3, 20));
+    wait_until("some evaluations", Duration::from_secs(30), || {
+        status(&coord.url(), &id).is_some_and(|s| field(&s, "evaluations") >= 6)
+    });
+    coord.proc.kill();
+    let coord = Coordinator::start(&redis, port, &["--batch-size", "2", "--lease-ms", "2000"]);
+    let s = wait_done(&coord.url(), &id, Duration::from_secs(60));
+    assert_eq!(field(&s, "evaluations"), 60);
+    assert_eq!(history_len(&redis, &id), 60);
+}
+
+#[test]
+fn sigterm_drains_and_exits_cleanly() {
+    let redis = Redis::start();
+    let mut coord = Coordinator::start(&redis, free_port(), &["--lease-ms", "2000"]);
+    let _w = worker(&coord.url(), "w1");
+    let dir = tempfile::tempdir().unwrap();
+    let id = submit(&coord.url(), &small_campaign(dir.path(), 2, 200));
+    wait_until("some evaluations", Duration::from_secs(30), || {
+        status(&coord.url(), &id).is_some_and(|s| field(&s, "evaluations") >= 2)
+    });
+    assert_eq!(coord.proc.terminate(Duration::from_secs(10)), Some(0));
+    let applied: u64 = redis
+        .cli(&["HGET", &format!("twintune:campaign:{id}:counts"), "applied"])
+        .parse()
+        .unwrap();
+    assert_eq!(history_len(&redis, &id), applied);
+}
