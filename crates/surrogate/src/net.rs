@@ -212,18 +212,13 @@ pub fn cell(l: &LstmWeights, zx: &[f32], h: &mut [f32], c: &mut [f32], z: &mut [
             axpy(z, a, &l.wh[i * g..(i + 1) * g]);
         }
     }
-    let (zi, rest) = z.split_at(hd);
-    let (zf, rest) = rest.split_at(hd);
-    let (zg, zo) = rest.split_at(hd);
-    for j in 0..hd {
-        let ig = sigmoid(zi[j]);
-        let fg = sigmoid(zf[j]);
-        let gg = fast_tanh(zg[j]);
-        let og = sigmoid(zo[j]);
-        c[j] = fg * c[j] + ig * gg;
-        h[j] = og * fast_tanh(c[j]);
-    }
+    gates(z, h, c);
 }
+
+/// Candidates a block pass advances at once: every weight row loaded serves
+/// this many candidates, which is what makes a batch cheaper per candidate
+/// than one candidate alone (a lone step streams all weights for one use each).
+pub const BLOCK: usize = 4;
 
 /// Per-candidate recurrent state of the inference path.
 #[derive(Clone, Debug)]
@@ -247,6 +242,11 @@ pub struct Scratch {
     h: Vec<f32>,
     c: Vec<f32>,
     hcat: Vec<f32>,
+    /// Block pass inputs transposed, `[features + H, BLOCK]`: row i holds
+    /// input i of every candidate in the block.
+    xt: Vec<f32>,
+    /// Block pass gate pre-activations, `[BLOCK, 4H]`.
+    zb: Vec<f32>,
 }
 
 impl NetWeights {
@@ -272,45 +272,156 @@ impl NetWeights {
             h: vec![0.0; s.hidden],
             c: vec![0.0; s.hidden],
             hcat: vec![0.0; s.hidden * s.directions()],
+            xt: vec![0.0; (s.features() + s.hidden) * BLOCK],
+            zb: vec![0.0; BLOCK * g],
         }
     }
 
     /// Advances one candidate by one step on normalised inputs and returns the
     /// normalised output. Depends only on this and earlier inputs (causal).
     pub fn step(&self, st: &mut CandidateState, x: &[f32; N_INPUTS], sc: &mut Scratch) -> f32 {
+        if self.shape.window == 0 {
+            // The same kernel as the batched plant, so a lone candidate and a
+            // batch agree bitwise.
+            let mut out = [0.0];
+            self.advance_stateful(
+                &[0],
+                std::slice::from_ref(x),
+                &mut st.h,
+                &mut st.c,
+                &mut out,
+                sc,
+            );
+            return out[0];
+        }
         #[cfg(target_arch = "x86_64")]
         {
             // The workspace builds for baseline x86-64 (SSE2); AVX2+FMA roughly
             // doubles the products where the CPU has them.
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            if has_avx2_fma() {
                 // SAFETY: the features were just detected on this CPU.
-                return unsafe { self.step_avx2(st, x, sc) };
+                return unsafe { self.step_windowed_avx2(st, x, sc) };
             }
         }
-        self.step_impl(st, x, sc)
+        self.step_windowed(st, x, sc)
+    }
+
+    /// Advances the stateful (`window == 0`) candidates `idx` by one step:
+    /// candidate `idx[k]` has inputs `xs[k]`, its state in rows `idx[k]` of `h`
+    /// and `c` (`[n, H]` each, contiguous), and gets its output in `out[k]`.
+    /// The result of a candidate does not depend on which others it shares a
+    /// block with: every output element is summed in the same order.
+    pub fn advance_stateful(
+        &self,
+        idx: &[u32],
+        xs: &[[f32; N_INPUTS]],
+        h: &mut [f32],
+        c: &mut [f32],
+        out: &mut [f32],
+        sc: &mut Scratch,
+    ) {
+        assert_eq!(self.shape.window, 0, "advance_stateful on a windowed net");
+        assert!(idx.len() == xs.len() && idx.len() == out.len());
+        #[cfg(target_arch = "x86_64")]
+        {
+            if has_avx2_fma() {
+                // SAFETY: the features were just detected on this CPU.
+                return unsafe { self.advance_avx2(idx, xs, h, c, out, sc) };
+            }
+        }
+        self.advance_impl::<false>(idx, xs, h, c, out, sc)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn step_avx2(
+    unsafe fn advance_avx2(
+        &self,
+        idx: &[u32],
+        xs: &[[f32; N_INPUTS]],
+        h: &mut [f32],
+        c: &mut [f32],
+        out: &mut [f32],
+        sc: &mut Scratch,
+    ) {
+        self.advance_impl::<true>(idx, xs, h, c, out, sc)
+    }
+
+    #[inline(always)]
+    fn advance_impl<const FUSED: bool>(
+        &self,
+        idx: &[u32],
+        xs: &[[f32; N_INPUTS]],
+        h: &mut [f32],
+        c: &mut [f32],
+        out: &mut [f32],
+        sc: &mut Scratch,
+    ) {
+        let mut at = 0;
+        while at < idx.len() {
+            let (i, x, o) = (&idx[at..], &xs[at..], &mut out[at..]);
+            at += match i.len() {
+                n if n >= 4 => self.block::<4, 16, FUSED>(i, x, h, c, o, sc),
+                n if n >= 2 => self.block::<2, 32, FUSED>(i, x, h, c, o, sc),
+                _ => self.block::<1, 64, FUSED>(i, x, h, c, o, sc),
+            };
+        }
+    }
+
+    /// One pass over the weights for the first K candidates of `idx`; returns K.
+    #[inline(always)]
+    fn block<const K: usize, const T: usize, const FUSED: bool>(
+        &self,
+        idx: &[u32],
+        xs: &[[f32; N_INPUTS]],
+        h: &mut [f32],
+        c: &mut [f32],
+        out: &mut [f32],
+        sc: &mut Scratch,
+    ) -> usize {
+        let hd = self.shape.hidden;
+        let g = 4 * hd;
+        let f = self.shape.features();
+        let l = &self.lstm[0];
+        for k in 0..K {
+            branch_features(self, &xs[k], &mut sc.feat);
+            let row = idx[k] as usize * hd;
+            for (i, &a) in sc.feat.iter().enumerate() {
+                sc.xt[i * K + k] = a;
+            }
+            for (i, &a) in h[row..row + hd].iter().enumerate() {
+                sc.xt[(f + i) * K + k] = a;
+            }
+            sc.zb[k * g..(k + 1) * g].copy_from_slice(&l.b);
+        }
+        let zb = &mut sc.zb[..K * g];
+        // Input products first, then recurrent: the order the unbatched
+        // projection + cell used, so each element's sum is unchanged.
+        accumulate::<K, T, FUSED>(&l.wx, &sc.xt[..f * K], zb, g);
+        accumulate::<K, T, FUSED>(&l.wh, &sc.xt[f * K..(f + hd) * K], zb, g);
+        for k in 0..K {
+            let row = idx[k] as usize * hd;
+            let (hk, ck) = (&mut h[row..row + hd], &mut c[row..row + hd]);
+            gates(&zb[k * g..(k + 1) * g], hk, ck);
+            out[k] = self.out_b + dot(&self.out_w, hk);
+        }
+        K
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn step_windowed_avx2(
         &self,
         st: &mut CandidateState,
         x: &[f32; N_INPUTS],
         sc: &mut Scratch,
     ) -> f32 {
-        self.step_impl(st, x, sc)
+        self.step_windowed(st, x, sc)
     }
 
     #[inline(always)]
-    fn step_impl(&self, st: &mut CandidateState, x: &[f32; N_INPUTS], sc: &mut Scratch) -> f32 {
+    fn step_windowed(&self, st: &mut CandidateState, x: &[f32; N_INPUTS], sc: &mut Scratch) -> f32 {
         let s = self.shape;
         branch_features(self, x, &mut sc.feat);
-        if s.window == 0 {
-            let l = &self.lstm[0];
-            project(l, &sc.feat, &mut sc.zx);
-            cell(l, &sc.zx, &mut st.h, &mut st.c, &mut sc.z);
-            return self.out_b + dot(&self.out_w, &st.h);
-        }
         let g = 4 * s.hidden;
         let dirs = s.directions();
         // Cache this step's input projections in the ring buffer: the window
@@ -340,6 +451,85 @@ impl NetWeights {
             sc.hcat[d * s.hidden..(d + 1) * s.hidden].copy_from_slice(&sc.h);
         }
         self.out_b + dot(&self.out_w, &sc.hcat)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn has_avx2_fma() -> bool {
+    std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+}
+
+#[inline(always)]
+fn madd<const FUSED: bool>(a: f32, b: f32, acc: f32) -> f32 {
+    // Fused only inside the AVX2+FMA entry points, where it is one instruction
+    // (elsewhere `mul_add` would be a libm call).
+    if FUSED {
+        a.mul_add(b, acc)
+    } else {
+        acc + a * b
+    }
+}
+
+/// `z[k, :] += Σ_i xt[i, k] * w[i, :]` for K candidates, i ascending: a small
+/// GEMM, register-tiled so each loaded weight row serves all K candidates.
+/// `w` is `[n, g]`, `xt` `[n, K]`, `z` `[K, g]`. The tile is T outputs wide,
+/// K * T = 64 accumulators (8 AVX2 vectors): enough independent chains to hide
+/// the FMA latency, few enough to stay in registers.
+#[inline(always)]
+fn accumulate<const K: usize, const T: usize, const FUSED: bool>(
+    w: &[f32],
+    xt: &[f32],
+    z: &mut [f32],
+    g: usize,
+) {
+    let tiles = g / T;
+    for t in 0..tiles {
+        let j0 = t * T;
+        let mut acc = [[0.0f32; T]; K];
+        for (k, a) in acc.iter_mut().enumerate() {
+            a.copy_from_slice(&z[k * g + j0..k * g + j0 + T]);
+        }
+        for (wr, xk) in w.chunks_exact(g).zip(xt.chunks_exact(K)) {
+            let wt: &[f32; T] = wr[j0..j0 + T].try_into().expect("tile");
+            for (a, &x) in acc.iter_mut().zip(xk) {
+                for (al, &wl) in a.iter_mut().zip(wt) {
+                    *al = madd::<FUSED>(x, wl, *al);
+                }
+            }
+        }
+        for (k, a) in acc.iter().enumerate() {
+            z[k * g + j0..k * g + j0 + T].copy_from_slice(a);
+        }
+    }
+    // Shapes whose 4H is no multiple of the tile: the rest column by column,
+    // same order.
+    for j in tiles * T..g {
+        for k in 0..K {
+            let mut s = z[k * g + j];
+            for (wr, xk) in w.chunks_exact(g).zip(xt.chunks_exact(K)) {
+                s = madd::<FUSED>(xk[k], wr[j], s);
+            }
+            z[k * g + j] = s;
+        }
+    }
+}
+
+/// LSTM gates from the pre-activations `z` ([4H], order i, f, g, o); updates
+/// `h` and `c` ([H]) in place.
+#[inline(always)]
+fn gates(z: &[f32], h: &mut [f32], c: &mut [f32]) {
+    let hd = h.len();
+    let (zi, rest) = z.split_at(hd);
+    let (zf, rest) = rest.split_at(hd);
+    let (zg, zo) = rest.split_at(hd);
+    for j in 0..hd {
+        let ig = sigmoid(zi[j]);
+        let fg = sigmoid(zf[j]);
+        let gg = fast_tanh(zg[j]);
+        let og = sigmoid(zo[j]);
+        c[j] = fg * c[j] + ig * gg;
+        h[j] = og * fast_tanh(c[j]);
     }
 }
 
@@ -409,6 +599,48 @@ mod tests {
             let b = run(&w, &xs);
             assert_eq!(a[..6], b[..6], "{shape:?}");
             assert_ne!(a[6], b[6], "{shape:?}");
+        }
+    }
+
+    #[test]
+    fn block_pass_gives_each_candidate_its_lone_result_bitwise() {
+        // hidden 3: 4H = 12 is below every tile (column tail only); 8: tiles
+        // and no tail; 5: 4H = 20, tiles for K = 4 plus a tail.
+        for hidden in [3, 8, 5] {
+            let shape = NetShape {
+                dense: 2,
+                hidden,
+                bidirectional: false,
+                window: 0,
+            };
+            let w = random_weights(shape, 11);
+            let n = 7; // blocks of 4, 2 and 1
+            let (mut h, mut c) = (vec![0.0; n * hidden], vec![0.0; n * hidden]);
+            let mut sc = w.new_scratch();
+            let mut lone: Vec<_> = (0..n).map(|_| w.new_state()).collect();
+            let idx: Vec<u32> = (0..n as u32).collect();
+            for step in 0..4 {
+                let xs: Vec<[f32; 4]> = (0..n)
+                    .map(|k| {
+                        [
+                            0.3 * k as f32 - 0.5,
+                            0.1 * step as f32,
+                            -0.2,
+                            0.05 * k as f32,
+                        ]
+                    })
+                    .collect();
+                let mut out = vec![0.0; n];
+                w.advance_stateful(&idx, &xs, &mut h, &mut c, &mut out, &mut sc);
+                for k in 0..n {
+                    assert_eq!(
+                        out[k],
+                        w.step(&mut lone[k], &xs[k], &mut sc),
+                        "hidden {hidden} candidate {k}"
+                    );
+                }
+            }
+            assert_eq!(h[hidden..2 * hidden], lone[1].h[..]);
         }
     }
 
