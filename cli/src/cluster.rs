@@ -1,0 +1,467 @@
+//! Cluster commands: `coordinator`, `worker`, `campaign ...`, `model upload`
+//! and `model list`. Each handler returns the process exit code: 0 success,
+//! 1 failure, 2 usage (a campaign file or argument the coordinator refused).
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
+use twintune_proto::pb::model_service_client::ModelServiceClient;
+use twintune_proto::{CampaignSpec, MAX_MESSAGE_BYTES, pb};
+
+pub const DEFAULT_COORDINATOR: &str = "http://127.0.0.1:50051";
+
+#[derive(Args, Debug, Clone)]
+pub struct CoordinatorAddr {
+    /// Coordinator URL.
+    #[arg(long, env = "TWINTUNE_COORDINATOR", default_value = DEFAULT_COORDINATOR, global = true)]
+    pub coordinator: String,
+}
+
+#[derive(Args, Debug)]
+pub struct CoordinatorArgs {
+    /// Address to serve gRPC on.
+    #[arg(long, default_value = "0.0.0.0:50051")]
+    pub listen: std::net::SocketAddr,
+    /// Redis URL, `redis://[user:password@]host:port[/db]`.
+    #[arg(long, env = "TWINTUNE_REDIS", default_value = "redis://127.0.0.1:6379")]
+    pub redis: String,
+    /// Prefix of every Redis key.
+    #[arg(long, default_value = twintune_store::DEFAULT_PREFIX)]
+    pub key_prefix: String,
+    /// Most candidates per batch leased to a worker.
+    #[arg(long, default_value_t = 256)]
+    pub batch_size: usize,
+    /// Milliseconds a worker has to answer a batch before it is handed out again.
+    #[arg(long, default_value_t = 30_000)]
+    pub lease_ms: u64,
+}
+
+#[derive(Args, Debug)]
+pub struct WorkerArgs {
+    /// Coordinator URL.
+    #[arg(long, env = "TWINTUNE_COORDINATOR", default_value = DEFAULT_COORDINATOR)]
+    pub coordinator: String,
+    /// Batches evaluated at once.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// Name in the worker registry (default: random).
+    #[arg(long)]
+    pub id: Option<String>,
+}
+
+#[derive(Args, Debug)]
+pub struct CampaignArgs {
+    #[command(flatten)]
+    pub addr: CoordinatorAddr,
+    #[command(subcommand)]
+    pub command: CampaignCommand,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum CampaignCommand {
+    /// Submit a campaign file (see examples/campaign.toml); prints its id.
+    Submit {
+        file: PathBuf,
+        /// Follow its progress until it ends.
+        #[arg(long)]
+        watch: bool,
+    },
+    /// Progress bars until the campaign ends.
+    Watch {
+        id: String,
+    },
+    /// State, evaluations and best cost.
+    Status {
+        id: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Every campaign.
+    List {
+        #[arg(long)]
+        json: bool,
+    },
+    Cancel {
+        id: String,
+    },
+    /// Best parameters and cost per chain, population and overall.
+    Result {
+        id: String,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Args, Debug)]
+pub struct ModelUploadArgs {
+    #[command(flatten)]
+    pub addr: CoordinatorAddr,
+    /// A model file written by `twintune model train`.
+    pub file: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct ModelListArgs {
+    #[command(flatten)]
+    pub addr: CoordinatorAddr,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// SIGTERM or Ctrl-C.
+pub async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .expect("installing SIGTERM handler");
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = tokio::signal::ctrl_c() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+pub async fn coordinator(args: CoordinatorArgs) -> anyhow::Result<i32> {
+    let mut cfg = twintune_coordinator::CoordinatorConfig::new(args.listen, args.redis);
+    cfg.key_prefix = args.key_prefix;
+    cfg.batch_size = args.batch_size.max(1);
+    cfg.lease = Duration::from_millis(args.lease_ms.max(1));
+    twintune_coordinator::run(cfg, shutdown_signal()).await?;
+    Ok(0)
+}
+
+pub async fn worker(args: WorkerArgs) -> anyhow::Result<i32> {
+    let mut cfg = twintune_worker::WorkerConfig::new(args.coordinator);
+    cfg.threads = args.threads.max(1);
+    if let Some(id) = args.id {
+        cfg.worker_id = id;
+    }
+    twintune_worker::run(cfg, shutdown_signal()).await?;
+    Ok(0)
+}
+
+async fn channel(url: &str) -> anyhow::Result<tonic::transport::Channel> {
+    tonic::transport::Endpoint::from_shared(url.to_string())
+        .with_context(|| format!("coordinator url {url}"))?
+        .connect_timeout(Duration::from_secs(5))
+        .connect()
+        .await
+        .with_context(|| format!("connecting to coordinator {url}"))
+}
+
+async fn campaigns(url: &str) -> anyhow::Result<CampaignServiceClient<tonic::transport::Channel>> {
+    Ok(CampaignServiceClient::new(channel(url).await?))
+}
+
+/// Exit code for a refused call: 2 for the caller's mistake, else an error.
+fn refused(s: tonic::Status, what: &str) -> anyhow::Result<i32> {
+    match s.code() {
+        tonic::Code::InvalidArgument => {
+            eprintln!("error: {what}: {}", s.message());
+            Ok(2)
+        }
+        tonic::Code::NotFound => {
+            eprintln!("error: {what}: {}", s.message());
+            Ok(1)
+        }
+        _ => Err(anyhow::anyhow!("{what}: {} ({:?})", s.message(), s.code())),
+    }
+}
+
+fn state_of(s: &pb::CampaignStatus) -> pb::CampaignState {
+    pb::CampaignState::try_from(s.state).unwrap_or(pb::CampaignState::Unspecified)
+}
+
+fn status_json(s: &pb::CampaignStatus) -> serde_json::Value {
+    serde_json::json!({
+        "campaign_id": s.campaign_id,
+        "name": s.name,
+        "state": state_of(s).label(),
+        "evaluations": s.evaluations,
+        "budget": s.budget,
+        "failed_evaluations": s.failed_evaluations,
+        "best_cost": s.best_cost,
+        "created_unix_ms": s.created_unix_ms,
+        "updated_unix_ms": s.updated_unix_ms,
+        "message": s.message,
+    })
+}
+
+fn status_line(s: &pb::CampaignStatus) -> String {
+    format!(
+        "{}  {:<9} {:>8}/{:<8} best J {}  {}",
+        s.campaign_id,
+        state_of(s).label(),
+        s.evaluations,
+        s.budget,
+        s.best_cost.map_or("-".to_string(), |c| format!("{c:.3}")),
+        s.name
+    )
+}
+
+pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
+    let url = args.addr.coordinator;
+    match args.command {
+        CampaignCommand::Submit {
+            file,
+            watch: follow,
+        } => {
+            let spec =
+                match CampaignSpec::from_toml_file(&file).and_then(|s| s.validate().map(|_| s)) {
+                    Ok(s) => s,
+                    Err(e) => {
+                        eprintln!("error: campaign {}: {e}", file.display());
+                        return Ok(2);
+                    }
+                };
+            let wire = match pb::CampaignSpec::try_from(&spec) {
+                Ok(w) => w,
+                Err(e) => {
+                    eprintln!("error: campaign {}: {e}", file.display());
+                    return Ok(2);
+                }
+            };
+            let mut c = campaigns(&url).await?;
+            let id = match c
+                .submit(pb::SubmitCampaignRequest { spec: Some(wire) })
+                .await
+            {
+                Ok(r) => r.into_inner().campaign_id,
+                Err(s) => return refused(s, &format!("campaign {}", file.display())),
+            };
+            println!("{id}");
+            if follow {
+                return watch(&mut c, &id).await;
+            }
+            Ok(0)
+        }
+        CampaignCommand::Watch { id } => watch(&mut campaigns(&url).await?, &id).await,
+        CampaignCommand::Status { id, json } => {
+            let s = match campaigns(&url)
+                .await?
+                .get(pb::GetCampaignRequest {
+                    campaign_id: id.clone(),
+                })
+                .await
+            {
+                Ok(s) => s.into_inner(),
+                Err(s) => return refused(s, &format!("campaign {id}")),
+            };
+            if json {
+                println!("{}", serde_json::to_string_pretty(&status_json(&s))?);
+            } else {
+                println!("{}", status_line(&s));
+            }
+            Ok(0)
+        }
+        CampaignCommand::List { json } => {
+            let all = campaigns(&url)
+                .await?
+                .list(pb::ListCampaignsRequest {})
+                .await?
+                .into_inner()
+                .campaigns;
+            if json {
+                let v: Vec<serde_json::Value> = all.iter().map(status_json).collect();
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                for s in &all {
+                    println!("{}", status_line(s));
+                }
+            }
+            Ok(0)
+        }
+        CampaignCommand::Cancel { id } => {
+            match campaigns(&url)
+                .await?
+                .cancel(pb::CancelCampaignRequest {
+                    campaign_id: id.clone(),
+                })
+                .await
+            {
+                Ok(s) => {
+                    println!("{}", status_line(&s.into_inner()));
+                    Ok(0)
+                }
+                Err(s) => refused(s, &format!("campaign {id}")),
+            }
+        }
+        CampaignCommand::Result { id, json } => {
+            let r = match campaigns(&url)
+                .await?
+                .result(pb::CampaignResultRequest {
+                    campaign_id: id.clone(),
+                })
+                .await
+            {
+                Ok(r) => r.into_inner(),
+                Err(s) => return refused(s, &format!("campaign {id}")),
+            };
+            let best = |b: &pb::OptimizerBest| {
+                let params: serde_json::Map<String, serde_json::Value> = r
+                    .param_names
+                    .iter()
+                    .zip(&b.best_params)
+                    .map(|(n, v)| (n.clone(), serde_json::json!(v)))
+                    .collect();
+                serde_json::json!({
+                    "optimizer": b.optimizer,
+                    "evaluations": b.evaluations,
+                    "best_cost": b.best_cost,
+                    "best_params": params,
+                })
+            };
+            if json {
+                let v = serde_json::json!({
+                    "status": r.status.as_ref().map(status_json),
+                    "optimizers": r.optimizers.iter().map(best).collect::<Vec<_>>(),
+                    "overall": r.overall.as_ref().map(best),
+                });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                if let Some(s) = &r.status {
+                    println!("{}", status_line(s));
+                }
+                for b in r.optimizers.iter().chain(r.overall.iter()) {
+                    let p: Vec<String> = r
+                        .param_names
+                        .iter()
+                        .zip(&b.best_params)
+                        .map(|(n, v)| format!("{n}={v:.4}"))
+                        .collect();
+                    println!(
+                        "{:<14} {:>8} evals  J {}  {}",
+                        b.optimizer,
+                        b.evaluations,
+                        b.best_cost.map_or("-".into(), |c| format!("{c:.3}")),
+                        p.join(" ")
+                    );
+                }
+            }
+            Ok(0)
+        }
+    }
+}
+
+/// Progress bar (evaluations done/budget, evals/s, best J) until the
+/// campaign ends; exit code 0 when done, 1 when cancelled or failed.
+async fn watch(
+    c: &mut CampaignServiceClient<tonic::transport::Channel>,
+    id: &str,
+) -> anyhow::Result<i32> {
+    let mut stream = match c
+        .watch(pb::WatchCampaignRequest {
+            campaign_id: id.to_string(),
+        })
+        .await
+    {
+        Ok(s) => s.into_inner(),
+        Err(s) => return refused(s, &format!("campaign {id}")),
+    };
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} evals  {msg}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    let started = Instant::now();
+    let mut first: Option<u64> = None;
+    let mut last: Option<pb::CampaignStatus> = None;
+    while let Some(s) = stream
+        .message()
+        .await
+        .with_context(|| format!("watching campaign {id}"))?
+    {
+        bar.set_length(s.budget);
+        bar.set_position(s.evaluations);
+        let base = *first.get_or_insert(s.evaluations);
+        let rate = (s.evaluations - base) as f64 / started.elapsed().as_secs_f64().max(1e-3);
+        bar.set_message(format!(
+            "{rate:.1} evals/s  best J {}",
+            s.best_cost.map_or("-".into(), |c| format!("{c:.3}"))
+        ));
+        let done = state_of(&s).is_terminal();
+        last = Some(s);
+        if done {
+            break;
+        }
+    }
+    bar.finish();
+    let Some(s) = last else {
+        anyhow::bail!("campaign {id}: the coordinator closed the watch before any status")
+    };
+    println!("{}", status_line(&s));
+    Ok(match state_of(&s) {
+        pb::CampaignState::Done => 0,
+        pb::CampaignState::Running => {
+            eprintln!(
+                "error: campaign {id}: the coordinator closed the watch while it was running"
+            );
+            1
+        }
+        _ => 1,
+    })
+}
+
+pub async fn model_upload(args: ModelUploadArgs) -> anyhow::Result<i32> {
+    let bytes = std::fs::read(&args.file)
+        .with_context(|| format!("reading model file {}", args.file.display()))?;
+    let model =
+        match twintune_surrogate::ModelFile::from_bytes(&bytes, &args.file.display().to_string()) {
+            Ok(m) => m,
+            Err(e) => {
+                eprintln!("error: {e}");
+                return Ok(2);
+            }
+        };
+    let mut c = ModelServiceClient::new(channel(&args.addr.coordinator).await?)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES);
+    let name = args
+        .file
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    match c
+        .upload(pb::UploadArtifactRequest {
+            kind: pb::ArtifactKind::Model as i32,
+            id: model.id().to_string(),
+            name,
+            data: bytes,
+        })
+        .await
+    {
+        Ok(info) => {
+            println!("{}", info.into_inner().id);
+            Ok(0)
+        }
+        Err(s) => refused(s, &format!("model {}", args.file.display())),
+    }
+}
+
+pub async fn model_list(args: ModelListArgs) -> anyhow::Result<i32> {
+    let mut c = ModelServiceClient::new(channel(&args.addr.coordinator).await?);
+    let all = c
+        .list(pb::ListArtifactsRequest {
+            kind: pb::ArtifactKind::Model as i32,
+        })
+        .await?
+        .into_inner()
+        .artifacts;
+    if args.json {
+        let v: Vec<serde_json::Value> = all
+            .iter()
+            .map(|a| serde_json::json!({"id": a.id, "name": a.name, "size": a.size, "created_unix_ms": a.created_unix_ms}))
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        for a in &all {
+            println!("{}  {:>10} bytes  {}", a.id, a.size, a.name);
+        }
+    }
+    Ok(0)
+}
