@@ -1,6 +1,7 @@
 //! `twintune`: the one binary. `main` parses, sets up tracing and dispatches;
 //! every command's work lives in its module or in the role crates.
 
+mod cluster;
 mod exit;
 mod local;
 mod model;
@@ -33,6 +34,12 @@ enum Command {
         #[command(subcommand)]
         command: local::DatasetCommand,
     },
+    /// Run the coordinator: campaigns, chains and populations, leases to workers, state in Redis.
+    Coordinator(cluster::CoordinatorArgs),
+    /// Run a stateless worker that evaluates batches for a coordinator.
+    Worker(cluster::WorkerArgs),
+    /// Submit, watch and inspect tuning campaigns on a coordinator.
+    Campaign(cluster::CampaignArgs),
     /// Optimise the controller parameters in simulation (random walk or GA).
     Optimize(optimize::OptimizeArgs),
     /// The burn surrogate of the actuator.
@@ -48,6 +55,10 @@ enum ModelCommand {
     Train(model::TrainArgs),
     /// Teacher-forced and free-run errors of a model on held-out data (Table 1).
     Eval(model::EvalArgs),
+    /// Upload a model file to a coordinator (stored by its content hash).
+    Upload(cluster::ModelUploadArgs),
+    /// Models stored on a coordinator.
+    List(cluster::ModelListArgs),
 }
 
 fn main() {
@@ -64,8 +75,25 @@ fn main() {
         Command::Model {
             command: ModelCommand::Eval(args),
         } => model::eval(args),
+        Command::Model {
+            command: ModelCommand::Upload(args),
+        } => block_on(cluster::model_upload(args)),
+        Command::Model {
+            command: ModelCommand::List(args),
+        } => block_on(cluster::model_list(args)),
+        Command::Coordinator(args) => block_on(cluster::coordinator(args)),
+        Command::Worker(args) => block_on(cluster::worker(args)),
+        Command::Campaign(args) => block_on(cluster::campaign(args)),
     };
     report_and_exit(result)
+}
+
+/// Runs an async command on a multi-threaded runtime.
+fn block_on(fut: impl std::future::Future<Output = anyhow::Result<i32>>) -> anyhow::Result<i32> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?
+        .block_on(fut)
 }
 
 /// Logs go to stderr so that `--json` output on stdout stays machine-readable.
