@@ -189,8 +189,13 @@ impl Crystal {
 
     /// Milliseconds until a pulse is allowed (0: ready now).
     pub fn ready_in_ms(&self) -> u64 {
+        // from the time since the last pulse, as check_fire counts it: the
+        // sum last + interval overflowed for a late pulse and a long interval
         match self.last_fire_ms {
-            Some(last) => (last + self.params.min_interval_ms).saturating_sub(self.now_ms),
+            Some(last) => self
+                .params
+                .min_interval_ms
+                .saturating_sub(self.now_ms - last),
             None => 0,
         }
     }
@@ -806,6 +811,50 @@ mod tests {
                     p.name
                 );
             }
+        }
+    }
+
+    #[test]
+    fn ready_time_does_not_overflow_on_a_late_clock() {
+        // fuzz (crystal_file): a long interval fired late overflowed
+        // last + min_interval in ready_in_ms
+        let mut p = CrystalParams::default_crystal();
+        p.min_interval_ms = 1_000_000_000;
+        let mut c = Crystal::new(&p, 1);
+        c.wait_ms(u64::MAX - 10);
+        c.fire(100.0).unwrap();
+        assert_eq!(c.ready_in_ms(), 1_000_000_000);
+        assert!(matches!(c.fire(100.0), Err(FireError::Busy { .. })));
+        c.wait_ms(5);
+        assert_eq!(c.ready_in_ms(), 1_000_000_000 - 5);
+    }
+
+    #[test]
+    fn largest_allowed_magnitudes_keep_every_reading_finite() {
+        let mut p = CrystalParams::default_crystal();
+        let m = crate::MAX_MAGNITUDE;
+        p.stroke_um = m;
+        p.vmax_volts = m;
+        p.min_interval_ms = 1;
+        p.contraction.threshold_max_volts = m;
+        p.expansion.threshold_max_volts = m;
+        p.contraction.kappa_volts = m;
+        p.pulse.jitter_fraction = 0.2;
+        p.thermal.ambient_c = -m;
+        p.thermal.heating_k_per_v2 = m;
+        p.thermal.cooling_tau_s = m;
+        p.thermal.shift_um_per_k = -m;
+        p.sensor.noise_sd_um = m;
+        p.sensor.resolution_um = crate::MIN_RESOLUTION_UM;
+        p.ageing.pin_probability_per_v2 = m;
+        let mut c = Crystal::new(&p, 3);
+        for k in 0..2000 {
+            c.fire(if k % 3 == 0 { -m } else { m }).unwrap();
+            c.wait_ms(1);
+            let y = c.measure();
+            assert!(y.is_finite(), "pulse {k}: reading {y}");
+            assert!(c.temperature_c().is_finite(), "pulse {k}");
+            assert!(c.true_position_um().is_finite(), "pulse {k}");
         }
     }
 

@@ -14,8 +14,8 @@ mod params;
 pub use batch::CrystalBatch;
 pub use crystal::{Crystal, FireError};
 pub use params::{
-    AgeingParams, CrystalError, CrystalParams, MAX_DOMAINS, MIN_KAPPA_VOLTS, PulseParams,
-    SensorParams, SwitchParams, ThermalParams,
+    AgeingParams, CrystalError, CrystalParams, MAX_DOMAINS, MAX_MAGNITUDE, MIN_KAPPA_VOLTS,
+    MIN_RESOLUTION_UM, PulseParams, SensorParams, SwitchParams, ThermalParams,
 };
 
 /// One control iteration on the paper's rig: 500 ms for the power system to

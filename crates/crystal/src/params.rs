@@ -19,6 +19,17 @@ pub const MAX_DOMAINS: usize = 100_000;
 /// `exp` underflows); the model needs a smooth per-pulse fraction.
 pub const MIN_KAPPA_VOLTS: f64 = 0.1;
 
+/// Largest magnitude of any number in a crystal file (volts, um, kelvin,
+/// seconds, ms). Within it the model's arithmetic stays finite over any run:
+/// `V^2`, heating, thermal shift and the quantised reading are all far below
+/// f64 overflow (a 1e200 V limit made `V^2` infinite, and with it the
+/// temperature, or NaN as `0 * inf` without heating).
+pub const MAX_MAGNITUDE: f64 = 1e9;
+
+/// Finest sensor resolution: the reading is divided by it before rounding,
+/// and a subnormal step turned every reading into infinity.
+pub const MIN_RESOLUTION_UM: f64 = 1e-9;
+
 /// All parameters of one simulated crystal (see `examples/crystal.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -180,13 +191,7 @@ impl CrystalParams {
             field,
             reason,
         };
-        let finite = |field: &'static str, v: f64| {
-            if v.is_finite() {
-                Ok(())
-            } else {
-                Err(bad(field, format!("must be finite, got {v}")))
-            }
-        };
+        let finite = |field: &'static str, v: f64| check_magnitude(field, v, &bad);
         let positive = |field: &'static str, v: f64| {
             finite(field, v)?;
             if v > 0.0 {
@@ -242,8 +247,14 @@ impl CrystalParams {
         }
         positive("stroke_um", self.stroke_um)?;
         positive("vmax_volts", self.vmax_volts)?;
-        if self.min_interval_ms == 0 {
-            return Err(bad("min_interval_ms", "must be > 0, got 0".to_string()));
+        if self.min_interval_ms == 0 || self.min_interval_ms as f64 > MAX_MAGNITUDE {
+            return Err(bad(
+                "min_interval_ms",
+                format!(
+                    "must be in 1..={MAX_MAGNITUDE:e}, got {}",
+                    self.min_interval_ms
+                ),
+            ));
         }
         non_negative(
             "initial_contracted_fraction",
@@ -289,11 +300,36 @@ impl CrystalParams {
         finite("thermal.shift_um_per_k", self.thermal.shift_um_per_k)?;
         non_negative("sensor.noise_sd_um", self.sensor.noise_sd_um)?;
         positive("sensor.resolution_um", self.sensor.resolution_um)?;
+        if self.sensor.resolution_um < MIN_RESOLUTION_UM {
+            return Err(bad(
+                "sensor.resolution_um",
+                format!(
+                    "must be >= {MIN_RESOLUTION_UM:e}, got {}",
+                    self.sensor.resolution_um
+                ),
+            ));
+        }
         non_negative(
             "ageing.pin_probability_per_v2",
             self.ageing.pin_probability_per_v2,
         )?;
         Ok(())
+    }
+}
+
+/// Finite and within [`MAX_MAGNITUDE`].
+fn check_magnitude(
+    field: &'static str,
+    v: f64,
+    bad: &dyn Fn(&'static str, String) -> CrystalError,
+) -> Result<(), CrystalError> {
+    if v.is_finite() && v.abs() <= MAX_MAGNITUDE {
+        Ok(())
+    } else {
+        Err(bad(
+            field,
+            format!("must be finite and within +-{MAX_MAGNITUDE:e}, got {v}"),
+        ))
     }
 }
 
@@ -328,9 +364,7 @@ impl SwitchParams {
             (max_f, self.threshold_max_volts),
             (kappa_f, self.kappa_volts),
         ] {
-            if !v.is_finite() {
-                return Err(bad(field, format!("must be finite, got {v}")));
-            }
+            check_magnitude(field, v, bad)?;
         }
         let in_range = |field: &'static str, v: f64| {
             if v > 0.0 && v <= vmax {
@@ -574,6 +608,50 @@ mod tests {
             .to_string();
         assert!(msg.starts_with("lab.toml: "), "{msg}");
         assert!(msg.contains("min_interval_ms"), "{msg}");
+    }
+
+    #[test]
+    fn magnitudes_that_overflow_the_model_are_rejected() {
+        // inputs of the crystal_file fuzz target (fuzz/) that validated and
+        // then gave an infinite or NaN reading, temperature or clock
+        let cases: &[(&str, &str, &str, &str)] = &[
+            // V^2 overflows: infinite temperature and reading
+            ("", "vmax_volts", "1e200", "vmax_volts"),
+            ("", "stroke_um", "1.7e308", "stroke_um"),
+            ("sensor", "noise_sd_um", "1e308", "sensor.noise_sd_um"),
+            // the reading is divided by the resolution before rounding
+            ("sensor", "resolution_um", "5e-324", "sensor.resolution_um"),
+            ("sensor", "resolution_um", "1e-10", "sensor.resolution_um"),
+            (
+                "thermal",
+                "heating_k_per_v2",
+                "1e305",
+                "thermal.heating_k_per_v2",
+            ),
+            (
+                "thermal",
+                "shift_um_per_k",
+                "-1e300",
+                "thermal.shift_um_per_k",
+            ),
+            ("thermal", "ambient_c", "1.7e308", "thermal.ambient_c"),
+            ("expansion", "kappa_volts", "1e10", "expansion.kappa_volts"),
+            // the ready time overflowed u64 after three pulses
+            (
+                "",
+                "min_interval_ms",
+                "9223372036854775807",
+                "min_interval_ms",
+            ),
+        ];
+        for (section, key, value, field) in cases {
+            let (_, got, reason) = invalid_field(&with_line(section, key, value));
+            assert_eq!(got, *field, "{key} = {value}: {reason}");
+        }
+        // the bounds themselves are allowed
+        let text = with_line("", "min_interval_ms", "1000000000");
+        let text = text.replace("resolution_um = 0.05", "resolution_um = 1e-9");
+        CrystalParams::from_toml_str(&text, "t.toml").unwrap();
     }
 
     #[test]
