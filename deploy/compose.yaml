@@ -1,9 +1,12 @@
 # A one-machine twintune cluster: Redis (AOF), the coordinator, two workers, a
 # simulated rig (rig-sim) with its rig agent, and tracing (OpenTelemetry
 # Collector -> Jaeger). From the repository root:
+#   export TWINTUNE_OPERATOR_TOKEN=$(openssl rand -hex 24) \
+#          TWINTUNE_WORKER_TOKEN=$(openssl rand -hex 24) TWINTUNE_RIG_TOKEN=$(openssl rand -hex 24)
 #   docker compose -f deploy/compose.yaml up --build
-# then, from the host:
-#   TWINTUNE_COORDINATOR=http://127.0.0.1:50051 twintune campaign submit examples/campaign.toml --watch
+# then, from the host (the operator token is the one campaign commands send):
+#   TWINTUNE_TOKEN=$TWINTUNE_OPERATOR_TOKEN TWINTUNE_COORDINATOR=http://127.0.0.1:50051 \
+#     twintune campaign submit examples/campaign.toml --watch
 # Jaeger's UI: http://127.0.0.1:16686, coordinator metrics: http://127.0.0.1:9090/metrics
 name: twintune
 
@@ -31,6 +34,9 @@ services:
     command: [coordinator, --listen, 0.0.0.0:50051, --metrics, 0.0.0.0:9090]
     environment:
       TWINTUNE_REDIS: redis://redis:6379/0
+      TWINTUNE_OPERATOR_TOKEN: ${TWINTUNE_OPERATOR_TOKEN:?export the three TWINTUNE_*_TOKEN variables first}
+      TWINTUNE_WORKER_TOKEN: ${TWINTUNE_WORKER_TOKEN:?export the three TWINTUNE_*_TOKEN variables first}
+      TWINTUNE_RIG_TOKEN: ${TWINTUNE_RIG_TOKEN:?export the three TWINTUNE_*_TOKEN variables first}
       OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4317
       OTEL_SERVICE_NAME: twintune-coordinator
       RUST_LOG: info
@@ -42,9 +48,10 @@ services:
         condition: service_healthy
       otel-collector:
         condition: service_started
-    # The image has no gRPC health probe; listing campaigns is a real RPC.
+    # The image has no gRPC health probe; listing campaigns is a real RPC
+    # (with the operator token, as any campaign call).
     healthcheck:
-      test: [CMD, twintune, campaign, --coordinator, "http://127.0.0.1:50051", list]
+      test: [CMD-SHELL, "TWINTUNE_TOKEN=$$TWINTUNE_OPERATOR_TOKEN twintune campaign --coordinator http://127.0.0.1:50051 list"]
       interval: 5s
       timeout: 5s
       retries: 12
@@ -60,6 +67,7 @@ services:
     command: [worker, --threads, "2"]
     environment:
       TWINTUNE_COORDINATOR: http://coordinator:50051
+      TWINTUNE_TOKEN: ${TWINTUNE_WORKER_TOKEN:?export the three TWINTUNE_*_TOKEN variables first}
       OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4317
       OTEL_SERVICE_NAME: twintune-worker
       RUST_LOG: info
@@ -90,6 +98,7 @@ services:
     command: [rig-agent, --rig-id, sim-1, --device, "tcp://rig-sim:7878", --time-scale, "100"]
     environment:
       TWINTUNE_COORDINATOR: http://coordinator:50051
+      TWINTUNE_TOKEN: ${TWINTUNE_RIG_TOKEN:?export the three TWINTUNE_*_TOKEN variables first}
       OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4317
       OTEL_SERVICE_NAME: twintune-rig-agent
       RUST_LOG: info

@@ -17,12 +17,20 @@ pub struct CoordinatorAddr {
     /// Coordinator URL.
     #[arg(long, env = "TWINTUNE_COORDINATOR", default_value = DEFAULT_COORDINATOR, global = true)]
     pub coordinator: String,
+    #[command(flatten)]
+    pub auth: crate::auth::ClientAuthArgs,
+}
+
+impl CoordinatorAddr {
+    pub async fn channel(&self) -> anyhow::Result<twintune_security::AuthChannel> {
+        self.auth.connect(&self.coordinator).await
+    }
 }
 
 #[derive(Args, Debug)]
 pub struct CoordinatorArgs {
-    /// Address to serve gRPC on.
-    #[arg(long, default_value = "0.0.0.0:50051")]
+    /// Address to serve gRPC on (a non-loopback one needs tokens; see --tokens-file).
+    #[arg(long, default_value = "127.0.0.1:50051")]
     pub listen: std::net::SocketAddr,
     /// Redis URL, `redis://[user:password@]host:port[/db]`.
     #[arg(long, env = "TWINTUNE_REDIS", default_value = "redis://127.0.0.1:6379")]
@@ -39,6 +47,20 @@ pub struct CoordinatorArgs {
     /// Serve Prometheus metrics on http://ADDR/metrics (default: off).
     #[arg(long, value_name = "ADDR")]
     pub metrics: Option<std::net::SocketAddr>,
+    /// Most campaigns running at once; a submit beyond it gets RESOURCE_EXHAUSTED.
+    #[arg(long, default_value_t = twintune_coordinator::Limits::default().max_running_campaigns)]
+    pub max_campaigns: usize,
+    /// Most random-walk chains in one campaign.
+    #[arg(long, default_value_t = twintune_coordinator::Limits::default().max_chains)]
+    pub max_chains: u32,
+    /// Most GA populations in one campaign.
+    #[arg(long, default_value_t = twintune_coordinator::Limits::default().max_populations)]
+    pub max_populations: u32,
+    /// Most evaluations (all budgets together) in one campaign.
+    #[arg(long, default_value_t = twintune_coordinator::Limits::default().max_evaluations)]
+    pub max_evaluations: u64,
+    #[command(flatten)]
+    pub auth: crate::auth::ServerAuthArgs,
 }
 
 #[derive(Args, Debug)]
@@ -52,6 +74,8 @@ pub struct WorkerArgs {
     /// Name in the worker registry (default: random).
     #[arg(long)]
     pub id: Option<String>,
+    #[command(flatten)]
+    pub auth: crate::auth::ClientAuthArgs,
 }
 
 #[derive(Args, Debug)]
@@ -143,6 +167,14 @@ pub async fn coordinator(args: CoordinatorArgs) -> anyhow::Result<i32> {
     cfg.batch_size = args.batch_size.max(1);
     cfg.lease = Duration::from_millis(args.lease_ms.max(1));
     cfg.metrics = args.metrics;
+    cfg.limits = twintune_coordinator::Limits {
+        max_running_campaigns: args.max_campaigns,
+        max_chains: args.max_chains,
+        max_populations: args.max_populations,
+        max_evaluations: args.max_evaluations,
+    };
+    cfg.security = args.auth.security()?;
+    cfg.allow_unauthenticated = args.auth.allow_unauthenticated;
     twintune_coordinator::run(cfg, shutdown_signal()).await?;
     Ok(0)
 }
@@ -150,6 +182,7 @@ pub async fn coordinator(args: CoordinatorArgs) -> anyhow::Result<i32> {
 pub async fn worker(args: WorkerArgs) -> anyhow::Result<i32> {
     let mut cfg = twintune_worker::WorkerConfig::new(args.coordinator);
     cfg.threads = args.threads.max(1);
+    cfg.security = args.auth.security()?;
     if let Some(id) = args.id {
         cfg.worker_id = id;
     }
@@ -157,17 +190,10 @@ pub async fn worker(args: WorkerArgs) -> anyhow::Result<i32> {
     Ok(0)
 }
 
-pub async fn channel(url: &str) -> anyhow::Result<tonic::transport::Channel> {
-    tonic::transport::Endpoint::from_shared(url.to_string())
-        .with_context(|| format!("coordinator url {url}"))?
-        .connect_timeout(Duration::from_secs(5))
-        .connect()
-        .await
-        .with_context(|| format!("connecting to coordinator {url}"))
-}
-
-async fn campaigns(url: &str) -> anyhow::Result<CampaignServiceClient<tonic::transport::Channel>> {
-    Ok(CampaignServiceClient::new(channel(url).await?))
+async fn campaigns(
+    addr: &CoordinatorAddr,
+) -> anyhow::Result<CampaignServiceClient<twintune_security::AuthChannel>> {
+    Ok(CampaignServiceClient::new(addr.channel().await?))
 }
 
 /// Exit code for a refused call: 2 for the caller's mistake, else an error.
@@ -286,7 +312,7 @@ fn status_line(s: &pb::CampaignStatus) -> String {
 }
 
 pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
-    let url = args.addr.coordinator;
+    let addr = args.addr;
     match args.command {
         CampaignCommand::Submit {
             file,
@@ -307,16 +333,22 @@ pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
                     return Ok(2);
                 }
             };
-            let ch = channel(&url).await?;
-            // The campaign's trace continues ours when this process is traced.
-            let mut c = CampaignServiceClient::with_interceptor(
-                ch.clone(),
-                twintune_telemetry::InjectTraceContext,
+            let ch = addr.channel().await?;
+            // The campaign's trace continues ours when this process is traced:
+            // the W3C context goes in the request's metadata (the token is
+            // added by the channel).
+            let mut c = CampaignServiceClient::new(ch.clone());
+            let (metadata, _, ()) = tonic::service::Interceptor::call(
+                &mut twintune_telemetry::InjectTraceContext,
+                tonic::Request::new(()),
+            )?
+            .into_parts();
+            let req = tonic::Request::from_parts(
+                metadata,
+                Default::default(),
+                pb::SubmitCampaignRequest { spec: Some(wire) },
             );
-            let id = match c
-                .submit(pb::SubmitCampaignRequest { spec: Some(wire) })
-                .await
-            {
+            let id = match c.submit(req).await {
                 Ok(r) => r.into_inner().campaign_id,
                 Err(s) => return refused(s, &format!("campaign {}", file.display())),
             };
@@ -326,7 +358,7 @@ pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
             }
             Ok(0)
         }
-        CampaignCommand::Watch { id } => watch(&mut campaigns(&url).await?, &id).await,
+        CampaignCommand::Watch { id } => watch(&mut campaigns(&addr).await?, &id).await,
         CampaignCommand::Report { id, out, crystal } => {
             let crystal = match &crystal {
                 Some(p) => Some(twintune_crystal::CrystalParams::load(p).map_err(|e| {
@@ -334,7 +366,7 @@ pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
                 })?),
                 None => None,
             };
-            let g = match crate::report::gather(channel(&url).await?, &id).await {
+            let g = match crate::report::gather(addr.channel().await?, &id).await {
                 Ok(g) => g,
                 Err(e) => {
                     if let Some(s) = e.downcast_ref::<tonic::Status>() {
@@ -358,7 +390,7 @@ pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
             Ok(0)
         }
         CampaignCommand::Status { id, json } => {
-            let s = match campaigns(&url)
+            let s = match campaigns(&addr)
                 .await?
                 .get(pb::GetCampaignRequest {
                     campaign_id: id.clone(),
@@ -376,12 +408,14 @@ pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
             Ok(0)
         }
         CampaignCommand::List { json } => {
-            let all = campaigns(&url)
+            let all = match campaigns(&addr)
                 .await?
                 .list(pb::ListCampaignsRequest {})
-                .await?
-                .into_inner()
-                .campaigns;
+                .await
+            {
+                Ok(r) => r.into_inner().campaigns,
+                Err(s) => return refused(s, "campaign list"),
+            };
             if json {
                 let v: Vec<serde_json::Value> = all.iter().map(status_json).collect();
                 println!("{}", serde_json::to_string_pretty(&v)?);
@@ -393,7 +427,7 @@ pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
             Ok(0)
         }
         CampaignCommand::Cancel { id } => {
-            match campaigns(&url)
+            match campaigns(&addr)
                 .await?
                 .cancel(pb::CancelCampaignRequest {
                     campaign_id: id.clone(),
@@ -408,7 +442,7 @@ pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
             }
         }
         CampaignCommand::Result { id, json } => {
-            let r = match campaigns(&url)
+            let r = match campaigns(&addr)
                 .await?
                 .result(pb::CampaignResultRequest {
                     campaign_id: id.clone(),
@@ -432,7 +466,7 @@ pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
                     "best_params": params,
                 })
             };
-            let trials = match campaigns(&url)
+            let trials = match campaigns(&addr)
                 .await?
                 .trials(pb::CampaignTrialsRequest {
                     campaign_id: id.clone(),
@@ -494,7 +528,7 @@ pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
 /// Progress bar (evaluations done/budget, evals/s, best J) until the
 /// campaign ends; exit code 0 when done, 1 when cancelled or failed.
 async fn watch(
-    c: &mut CampaignServiceClient<tonic::transport::Channel>,
+    c: &mut CampaignServiceClient<twintune_security::AuthChannel>,
     id: &str,
 ) -> anyhow::Result<i32> {
     Ok(watch_phases(c, id).await?.0)
@@ -502,7 +536,7 @@ async fn watch(
 
 /// As `watch`, also returning the seconds each phase took, in order.
 pub async fn watch_phases(
-    c: &mut CampaignServiceClient<tonic::transport::Channel>,
+    c: &mut CampaignServiceClient<twintune_security::AuthChannel>,
     id: &str,
 ) -> anyhow::Result<(i32, Vec<(String, f64)>)> {
     let mut stream = match c
@@ -630,7 +664,7 @@ pub async fn model_upload(args: ModelUploadArgs) -> anyhow::Result<i32> {
                 return Ok(2);
             }
         };
-    let mut c = ModelServiceClient::new(channel(&args.addr.coordinator).await?)
+    let mut c = ModelServiceClient::new(args.addr.channel().await?)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
         .max_decoding_message_size(MAX_MESSAGE_BYTES);
     let name = args
@@ -657,14 +691,16 @@ pub async fn model_upload(args: ModelUploadArgs) -> anyhow::Result<i32> {
 }
 
 pub async fn model_list(args: ModelListArgs) -> anyhow::Result<i32> {
-    let mut c = ModelServiceClient::new(channel(&args.addr.coordinator).await?);
-    let all = c
+    let mut c = ModelServiceClient::new(args.addr.channel().await?);
+    let all = match c
         .list(pb::ListArtifactsRequest {
             kind: pb::ArtifactKind::Model as i32,
         })
-        .await?
-        .into_inner()
-        .artifacts;
+        .await
+    {
+        Ok(r) => r.into_inner().artifacts,
+        Err(s) => return refused(s, "model list"),
+    };
     if args.json {
         let v: Vec<serde_json::Value> = all
             .iter()

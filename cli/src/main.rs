@@ -1,6 +1,7 @@
 //! `twintune`: the one binary. `main` parses, sets up tracing and dispatches;
 //! every command's work lives in its module or in the role crates.
 
+mod auth;
 mod cluster;
 mod exit;
 mod local;

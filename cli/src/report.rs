@@ -27,7 +27,7 @@ pub struct Gathered {
     pub dataset: Option<Dataset>,
 }
 
-pub async fn gather(channel: tonic::transport::Channel, id: &str) -> anyhow::Result<Gathered> {
+pub async fn gather(channel: twintune_security::AuthChannel, id: &str) -> anyhow::Result<Gathered> {
     let mut c = CampaignServiceClient::new(channel.clone())
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);

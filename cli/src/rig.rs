@@ -4,7 +4,6 @@
 
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-use anyhow::Context;
 use clap::{Args, Subcommand};
 use serde::Serialize;
 use twintune_proto::pb::rig_service_client::RigServiceClient;
@@ -19,6 +18,8 @@ pub struct RigAgentArgs {
     /// Coordinator URL.
     #[arg(long, env = "TWINTUNE_COORDINATOR", default_value = DEFAULT_COORDINATOR)]
     pub coordinator: String,
+    #[command(flatten)]
+    pub auth: crate::auth::ClientAuthArgs,
     /// Name of this rig in the cluster (1-64 of letters, digits, '-', '_', '.').
     #[arg(long)]
     pub rig_id: String,
@@ -100,6 +101,7 @@ impl RigAgentArgs {
         config.device_timeout = Duration::from_millis(self.device_timeout_ms);
         config.sim_seed = self.seed;
         config.reset_estop = self.reset_estop;
+        config.security = self.auth.security()?;
         Ok(config)
     }
 }
@@ -239,15 +241,9 @@ fn table(rigs: &[pb::RigStatus], now_ms: u64) -> String {
 }
 
 pub async fn rig(args: RigArgs) -> anyhow::Result<i32> {
-    let url = args.addr.coordinator;
     match args.command {
         RigCommand::List { json } => {
-            let channel = tonic::transport::Endpoint::from_shared(url.clone())
-                .input(format!("coordinator url {url}"))?
-                .connect_timeout(Duration::from_secs(5))
-                .connect()
-                .await
-                .with_context(|| format!("connecting to coordinator {url}"))?;
+            let channel = args.addr.channel().await?;
             let rigs = RigServiceClient::new(channel)
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .list(pb::ListRigsRequest {})

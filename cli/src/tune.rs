@@ -14,6 +14,7 @@ use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 use twintune_proto::pb::rig_service_client::RigServiceClient;
 use twintune_proto::{CampaignSpec, MAX_MESSAGE_BYTES, pb};
 use twintune_rig_agent::{AgentConfig, DeviceUrl};
+use twintune_security::{ClientSecurity, Role, Secret, Tokens};
 
 use crate::exit::input_error;
 
@@ -137,17 +138,28 @@ async fn run(
         .context("binding a loopback port for the in-process coordinator")?;
     let url = format!("http://{}", listener.local_addr()?);
     let store = twintune_store::MemoryStore::new();
+    // Fresh tokens per run: the in-process pieces authenticate to each other
+    // exactly as a cluster's do, and nothing else on this machine can join.
+    let token = |_| format!("{:032x}", rand::Rng::random::<u128>(&mut rand::rng()));
+    let (op, wk, rg): (String, String, String) = (token(0), token(1), token(2));
+    let tokens = Tokens::from_pairs([
+        (Role::Operator, op.as_str(), "tune"),
+        (Role::Worker, wk.as_str(), "tune"),
+        (Role::Rig, rg.as_str(), "tune"),
+    ])?;
+    let client = |t: &str| ClientSecurity::new(Some(Secret::from(t)), None);
+    let mut opts = twintune_coordinator::ServeOptions::new(256, Duration::from_secs(300));
+    opts.security.tokens = tokens;
     let coordinator = tokio::spawn({
         let stop = stop.clone();
-        twintune_coordinator::serve(listener, store, 256, Duration::from_secs(300), async move {
-            stop.cancelled().await
-        })
+        twintune_coordinator::serve(listener, store, opts, async move { stop.cancelled().await })
     });
     let mut tasks = Vec::new();
     for i in 0..workers {
         let mut cfg = twintune_worker::WorkerConfig::new(url.clone());
         cfg.threads = 1;
         cfg.worker_id = format!("local-{i}");
+        cfg.security = client(&wk)?;
         let stop = stop.clone();
         tasks.push(tokio::spawn(async move {
             twintune_worker::run(cfg, stop.cancelled_owned()).await
@@ -155,6 +167,7 @@ async fn run(
     }
     let rig_id = spec.rig.as_ref().expect("checked").id.clone();
     let mut agent_cfg = AgentConfig::new(url.clone(), rig_id.clone(), device.clone());
+    agent_cfg.security = client(&rg)?;
     let pacing = match (&device, args.time_scale) {
         (DeviceUrl::Sim { .. }, None) if args.device.is_none() => Some(0.0),
         (_, Some(x)) => Some(1.0 / x),
@@ -188,7 +201,7 @@ async fn run(
     });
     let outcome = async {
         // The rig must be there before the campaign is worth submitting.
-        let channel = crate::cluster::channel(&url).await?;
+        let channel = client(&op)?.connect(&url).await?;
         let mut rigs = RigServiceClient::new(channel.clone());
         let registered = async {
             loop {

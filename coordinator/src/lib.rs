@@ -15,7 +15,7 @@ use std::future::Future;
 use std::net::SocketAddr;
 use std::time::Duration;
 
-pub use service::{Coordinator, serve, serve_with_metrics};
+pub use service::{Coordinator, Limits, ServeOptions, serve};
 use twintune_store::{DEFAULT_PREFIX, RedisStore};
 
 #[derive(Clone, Debug)]
@@ -30,6 +30,10 @@ pub struct CoordinatorConfig {
     pub lease: Duration,
     /// Where to serve Prometheus text on `GET /metrics`; `None`: nowhere.
     pub metrics: Option<SocketAddr>,
+    pub limits: Limits,
+    pub security: twintune_security::ServerSecurity,
+    /// Serve a non-loopback address without tokens (a trusted network only).
+    pub allow_unauthenticated: bool,
 }
 
 impl CoordinatorConfig {
@@ -41,6 +45,9 @@ impl CoordinatorConfig {
             batch_size: 256,
             lease: Duration::from_secs(30),
             metrics: None,
+            limits: Limits::default(),
+            security: Default::default(),
+            allow_unauthenticated: false,
         }
     }
 }
@@ -53,6 +60,24 @@ pub async fn run(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     use anyhow::Context;
+    if config.security.tokens.is_empty() {
+        if !config.listen.ip().is_loopback() && !config.allow_unauthenticated {
+            anyhow::bail!(
+                "refusing to serve {} without authentication: set TWINTUNE_OPERATOR_TOKEN, TWINTUNE_WORKER_TOKEN and TWINTUNE_RIG_TOKEN (or --tokens-file), or pass --allow-unauthenticated on a trusted network",
+                config.listen
+            );
+        }
+        tracing::warn!(listen = %config.listen, "authentication is off: no tokens configured");
+    } else {
+        let missing: Vec<&str> = twintune_security::Role::ALL
+            .into_iter()
+            .filter(|r| !config.security.tokens.roles().contains(r))
+            .map(|r| r.as_str())
+            .collect();
+        if !missing.is_empty() {
+            tracing::warn!(roles = ?missing, "no token for these roles: nobody can act as them");
+        }
+    }
     let store = RedisStore::connect(&config.redis_url, &config.key_prefix)
         .await
         .with_context(|| format!("connecting to redis at {}", redact(&config.redis_url)))?;
@@ -70,15 +95,14 @@ pub async fn run(
         }
         None => None,
     };
-    serve_with_metrics(
-        listener,
+    let opts = ServeOptions {
+        batch_size: config.batch_size,
+        lease: config.lease,
+        limits: config.limits,
         metrics,
-        store,
-        config.batch_size,
-        config.lease,
-        shutdown,
-    )
-    .await
+        security: config.security,
+    };
+    serve(listener, store, opts, shutdown).await
 }
 
 /// The URL without its password, for logs and errors.

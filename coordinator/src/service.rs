@@ -40,8 +40,67 @@ pub struct Coordinator<S: Store> {
     progress: broadcast::Sender<pb::CampaignStatus>,
     next_conn: AtomicU64,
     lease: Duration,
+    limits: Limits,
     stop: CancellationToken,
     pub metrics: crate::metrics::Metrics,
+}
+
+/// What one coordinator accepts, so one submitter cannot exhaust it. Checked
+/// on submit, before anything is stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Limits {
+    /// Campaigns running at once (ended ones do not count).
+    pub max_running_campaigns: usize,
+    pub max_chains: u32,
+    pub max_populations: u32,
+    /// Evaluations one campaign may ask for (all budgets together).
+    pub max_evaluations: u64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_running_campaigns: 100,
+            max_chains: 1024,
+            max_populations: 64,
+            max_evaluations: 10_000_000,
+        }
+    }
+}
+
+impl Limits {
+    /// The spec against the per-campaign limits; `budget` is the sum of its
+    /// optimisers' budgets.
+    pub fn check(&self, spec: &CampaignSpec, budget: u64) -> Result<(), ServiceError> {
+        if spec.chains > self.max_chains {
+            return Err(ServiceError::invalid(
+                "chains",
+                format!(
+                    "{} is above this coordinator's limit of {} (--max-chains)",
+                    spec.chains, self.max_chains
+                ),
+            ));
+        }
+        if spec.populations > self.max_populations {
+            return Err(ServiceError::invalid(
+                "populations",
+                format!(
+                    "{} is above this coordinator's limit of {} (--max-populations)",
+                    spec.populations, self.max_populations
+                ),
+            ));
+        }
+        if budget > self.max_evaluations {
+            return Err(ServiceError::invalid(
+                "random_walk.budget",
+                format!(
+                    "the campaign asks for {budget} evaluations, above this coordinator's limit of {} (--max-evaluations)",
+                    self.max_evaluations
+                ),
+            ));
+        }
+        Ok(())
+    }
 }
 
 fn store_err(e: twintune_store::StoreError) -> Status {
@@ -50,7 +109,12 @@ fn store_err(e: twintune_store::StoreError) -> Status {
 
 impl<S: Store + Clone> Coordinator<S> {
     /// Loads every running campaign from `store` and starts the committer.
-    pub async fn start(store: S, batch_size: usize, lease: Duration) -> anyhow::Result<Arc<Self>> {
+    pub async fn start(
+        store: S,
+        batch_size: usize,
+        lease: Duration,
+        limits: Limits,
+    ) -> anyhow::Result<Arc<Self>> {
         let mut core = Core::new(batch_size, lease);
         let mut recovered: Vec<Commit> = Vec::new();
         for rec in store.campaigns().await? {
@@ -107,6 +171,7 @@ impl<S: Store + Clone> Coordinator<S> {
             progress,
             next_conn: AtomicU64::new(1),
             lease,
+            limits,
             stop: CancellationToken::new(),
             metrics: crate::metrics::Metrics::default(),
         });
@@ -244,6 +309,19 @@ impl<S: Store + Clone> Coordinator<S> {
             _ => None,
         };
         let opts = spec.optimizers()?;
+        self.limits
+            .check(&spec, opts.iter().map(|o| o.budget()).sum())?;
+        let running = self
+            .core()
+            .campaigns
+            .values()
+            .filter(|c| c.record.state == CampaignState::Running)
+            .count();
+        if running >= self.limits.max_running_campaigns {
+            return Err(ServiceError::ResourceExhausted(format!(
+                "{running} campaigns are running, this coordinator's limit (--max-campaigns); wait for one to end or cancel one"
+            )));
+        }
         let id = uuid::Uuid::new_v4().to_string();
         tracing::Span::current().record("campaign", id.as_str());
         let now = now_ms();
@@ -1131,28 +1209,47 @@ impl<S: Store + Clone> ModelService for Handle<S> {
     }
 }
 
-/// Serves every service (plus health and reflection) on `listener` until
-/// `shutdown`, then drains and returns.
+/// How [`serve`] runs: batching, leases, limits, metrics and security.
+pub struct ServeOptions {
+    /// Most candidates per batch.
+    pub batch_size: usize,
+    /// How long a worker has to answer a batch before it is handed out again.
+    pub lease: Duration,
+    pub limits: Limits,
+    /// Where to serve Prometheus text on `GET /metrics`.
+    pub metrics: Option<tokio::net::TcpListener>,
+    pub security: twintune_security::ServerSecurity,
+}
+
+impl ServeOptions {
+    pub fn new(batch_size: usize, lease: Duration) -> ServeOptions {
+        ServeOptions {
+            batch_size,
+            lease,
+            limits: Limits::default(),
+            metrics: None,
+            security: Default::default(),
+        }
+    }
+}
+
+/// Serves every service (plus health, and reflection when enabled) on
+/// `listener` until `shutdown`, then drains and returns. Every call passes
+/// the token check first (none when no tokens are configured).
 pub async fn serve<S: Store + Clone>(
     listener: tokio::net::TcpListener,
     store: S,
-    batch_size: usize,
-    lease: Duration,
+    opts: ServeOptions,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    serve_with_metrics(listener, None, store, batch_size, lease, shutdown).await
-}
-
-/// As [`serve`], with Prometheus text on `GET /metrics` at `metrics`.
-pub async fn serve_with_metrics<S: Store + Clone>(
-    listener: tokio::net::TcpListener,
-    metrics: Option<tokio::net::TcpListener>,
-    store: S,
-    batch_size: usize,
-    lease: Duration,
-    shutdown: impl Future<Output = ()> + Send + 'static,
-) -> anyhow::Result<()> {
-    let coord = Coordinator::start(store, batch_size, lease).await?;
+    let ServeOptions {
+        batch_size,
+        lease,
+        limits,
+        metrics,
+        security,
+    } = opts;
+    let coord = Coordinator::start(store, batch_size, lease, limits).await?;
     tokio::spawn(coord.clone().reaper());
     if let Some(l) = metrics {
         let c = coord.clone();
@@ -1171,9 +1268,15 @@ pub async fn serve_with_metrics<S: Store + Clone>(
     health
         .set_service_status("", tonic_health::ServingStatus::Serving)
         .await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    let reflection = if security.reflection {
+        Some(
+            tonic_reflection::server::Builder::configure()
+                .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+                .build_v1()?,
+        )
+    } else {
+        None
+    };
     let h = Handle(coord.clone());
     let server_stop = CancellationToken::new();
     let drain = {
@@ -1201,9 +1304,16 @@ pub async fn serve_with_metrics<S: Store + Clone>(
         }
     };
     tokio::spawn(drain);
-    tonic::transport::Server::builder()
+    let mut server = tonic::transport::Server::builder();
+    if let Some(tls) = security.tls {
+        server = server
+            .tls_config(tls)
+            .map_err(|e| anyhow::anyhow!("tls: {}", twintune_security::error_chain(&e)))?;
+    }
+    server
+        .layer(twintune_security::AuthLayer::new(security.tokens))
         .add_service(health_service)
-        .add_service(reflection)
+        .add_optional_service(reflection)
         .add_service(
             CampaignServiceServer::new(h.clone())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
@@ -1234,4 +1344,42 @@ pub async fn serve_with_metrics<S: Store + Clone>(
         .await?;
     tracing::info!("coordinator stopped");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Limits;
+    use twintune_proto::ServiceError;
+
+    #[test]
+    fn limits_name_the_field_and_the_flag_that_raises_them() {
+        let limits = Limits {
+            max_running_campaigns: 1,
+            max_chains: 4,
+            max_populations: 1,
+            max_evaluations: 100,
+        };
+        let mut spec = crate::core::tests::spec(4, 25);
+        assert_eq!(limits.check(&spec, 100), Ok(()));
+        let e = limits.check(&spec, 101).unwrap_err();
+        assert!(
+            e.to_string().contains("101 evaluations")
+                && e.to_string().contains("--max-evaluations"),
+            "{e}"
+        );
+        spec.chains = 5;
+        match limits.check(&spec, 10).unwrap_err() {
+            ServiceError::InvalidArgument { field, message } => {
+                assert_eq!(field, "chains");
+                assert!(message.contains("--max-chains"), "{message}");
+            }
+            other => panic!("{other:?}"),
+        }
+        spec.chains = 1;
+        spec.populations = 2;
+        assert!(matches!(
+            limits.check(&spec, 10),
+            Err(ServiceError::InvalidArgument { field, .. }) if field == "populations"
+        ));
+    }
 }

@@ -12,6 +12,9 @@ pub enum ServiceError {
     NotFound { what: &'static str, id: String },
     #[error("{0}")]
     FailedPrecondition(String),
+    /// A configured limit is reached (running campaigns); retry later.
+    #[error("resource exhausted: {0}")]
+    ResourceExhausted(String),
     /// The coordinator is draining or its store is unreachable; retry later.
     #[error("unavailable: {0}")]
     Unavailable(String),
@@ -32,6 +35,7 @@ impl ServiceError {
             ServiceError::InvalidArgument { .. } => tonic::Code::InvalidArgument,
             ServiceError::NotFound { .. } => tonic::Code::NotFound,
             ServiceError::FailedPrecondition(_) => tonic::Code::FailedPrecondition,
+            ServiceError::ResourceExhausted(_) => tonic::Code::ResourceExhausted,
             ServiceError::Unavailable(_) => tonic::Code::Unavailable,
             ServiceError::Internal(_) => tonic::Code::Internal,
         }

@@ -47,6 +47,10 @@ pub const BACKOFF_START: Duration = Duration::from_millis(200);
 pub const BACKOFF_MAX: Duration = Duration::from_secs(5);
 /// Heartbeat when the coordinator's welcome gives none.
 pub const DEFAULT_HEARTBEAT: Duration = Duration::from_secs(1);
+/// HTTP/2 ping period on the coordinator connection.
+pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(2);
+/// How long a ping may go unanswered before the connection counts as lost.
+pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(3);
 /// How long the agent waits for the welcome after opening the session.
 const WELCOME_TIMEOUT: Duration = Duration::from_secs(10);
 /// How long a stopping agent waits for the coordinator to end the session.
@@ -72,6 +76,8 @@ pub struct AgentConfig {
     /// Send `RESET` when opening the device, clearing an e-stop left by an
     /// earlier session.
     pub reset_estop: bool,
+    /// Token and TLS for the coordinator connection.
+    pub security: twintune_security::ClientSecurity,
 }
 
 impl AgentConfig {
@@ -96,6 +102,7 @@ impl AgentConfig {
             device_timeout: Duration::from_secs(10),
             sim_seed: 0,
             reset_estop: false,
+            security: twintune_security::ClientSecurity::none(),
         }
     }
 }
@@ -109,13 +116,14 @@ pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> any
             config.rig_id
         );
     }
-    let endpoint = tonic::transport::Endpoint::from_shared(config.coordinator.clone())
-        .with_context(|| format!("coordinator url {}", config.coordinator))?
-        .connect_timeout(Duration::from_secs(5))
-        // A coordinator that vanished without closing the connection is
-        // noticed within about 10 s.
-        .http2_keep_alive_interval(Duration::from_secs(5))
-        .keep_alive_timeout(Duration::from_secs(5))
+    let endpoint = config
+        .security
+        .endpoint(&config.coordinator)?
+        // A coordinator that vanished without closing the connection (a
+        // silent partition) is noticed within KEEPALIVE_DETECT: at the rig's
+        // 3 s control iteration, at most two more pulses.
+        .http2_keep_alive_interval(KEEPALIVE_INTERVAL)
+        .keep_alive_timeout(KEEPALIVE_TIMEOUT)
         .keep_alive_while_idle(true);
     let rig_config = RigConfig {
         limits: config.limits,
@@ -151,6 +159,7 @@ pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> any
     };
     info!(rig = %hello.rig_id, device = %hello.device_id, crystal = %hello.crystal, iteration_ms = hello.iteration_ms, "rig agent starting");
     let mut agent = Agent {
+        security: config.security.clone(),
         device,
         hello,
         running: None,
@@ -269,6 +278,7 @@ enum SessionEnd {
 }
 
 struct Agent {
+    security: twintune_security::ClientSecurity,
     device: DeviceHandle,
     hello: pb::RigHello,
     running: Option<RunningJob>,
@@ -389,7 +399,7 @@ impl Agent {
             msg: Some(pb::rig_message::Msg::Hello(self.hello.clone())),
         })
         .await?;
-        let mut client = RigServiceClient::new(channel)
+        let mut client = RigServiceClient::new(self.security.wrap(channel))
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
         let opened = async {

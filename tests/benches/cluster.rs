@@ -207,8 +207,7 @@ impl Cluster {
             let serve = twintune_coordinator::serve(
                 listener,
                 store.clone(),
-                batch_size,
-                LEASE,
+                twintune_coordinator::ServeOptions::new(batch_size, LEASE),
                 stop.clone().cancelled_owned(),
             );
             async move { serve.await.expect("coordinator serves and drains") }

@@ -78,6 +78,24 @@ impl Proc {
             .expect("process running")
     }
 
+    /// Sends `signal` (`STOP`, `CONT`, `TERM`, ...) without waiting.
+    pub fn signal(&self, signal: &str) {
+        let ok = Command::new("kill")
+            .args([&format!("-{signal}"), &self.pid().to_string()])
+            .status()
+            .is_ok_and(|s| s.success());
+        assert!(ok, "kill -{signal} {} ({})", self.pid(), self.name);
+    }
+
+    /// Whether the process has exited, and with what code.
+    pub fn exited(&mut self) -> Option<Option<i32>> {
+        let c = self.child.as_mut()?;
+        match c.try_wait() {
+            Ok(Some(s)) => Some(s.code()),
+            _ => None,
+        }
+    }
+
     /// SIGKILL, no chance to clean up.
     pub fn kill(&mut self) {
         if let Some(mut c) = self.child.take() {
@@ -115,29 +133,71 @@ impl Drop for Proc {
 
 pub struct Redis {
     pub port: u16,
-    _proc: Proc,
+    proc: Proc,
+    /// With AOF: the directory its files live in.
+    aof_dir: Option<PathBuf>,
 }
 
 impl Redis {
     pub fn start() -> Redis {
         let port = free_port();
-        let p = Proc::spawn(
-            "redis-server",
-            Command::new("redis-server").args([
-                "--port",
-                &port.to_string(),
-                "--save",
-                "",
+        let proc = Self::spawn(port, None);
+        Redis {
+            port,
+            proc,
+            aof_dir: None,
+        }
+    }
+
+    /// With the append-only file in `dir`, fsynced on every write
+    /// (`appendfsync always`): what Redis acknowledged is on disk.
+    pub fn start_aof(dir: &std::path::Path) -> Redis {
+        let port = free_port();
+        let proc = Self::spawn(port, Some(dir));
+        Redis {
+            port,
+            proc,
+            aof_dir: Some(dir.to_path_buf()),
+        }
+    }
+
+    fn spawn(port: u16, aof: Option<&std::path::Path>) -> Proc {
+        let mut cmd = Command::new("redis-server");
+        cmd.args(["--port", &port.to_string(), "--save", ""]);
+        match aof {
+            Some(dir) => cmd.args([
                 "--appendonly",
-                "no",
+                "yes",
+                "--appendfsync",
+                "always",
+                "--dir",
+                dir.to_str().expect("utf-8 dir"),
             ]),
-        );
+            None => cmd.args(["--appendonly", "no"]),
+        };
+        let p = Proc::spawn("redis-server", &mut cmd);
         wait_until(
             "redis-server to accept connections",
             Duration::from_secs(10),
-            || std::net::TcpStream::connect(("127.0.0.1", port)).is_ok(),
+            || {
+                Command::new("redis-cli")
+                    .args(["-p", &port.to_string(), "PING"])
+                    .output()
+                    .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "PONG")
+            },
         );
-        Redis { port, _proc: p }
+        p
+    }
+
+    /// SIGKILL: no shutdown save, only what the AOF already holds survives.
+    pub fn kill(&mut self) {
+        self.proc.kill();
+    }
+
+    /// Starts it again on the same port (and AOF directory).
+    pub fn restart(&mut self) {
+        self.proc.kill();
+        self.proc = Self::spawn(self.port, self.aof_dir.as_deref());
     }
 
     pub fn url(&self) -> String {
@@ -254,4 +314,104 @@ patience = {budget}
     let p = dir.join("campaign.toml");
     std::fs::write(&p, text).expect("writing campaign file");
     p
+}
+
+/// A TCP proxy on a free port in front of `upstream`, for cutting a link
+/// without killing either end: [`Proxy::blackhole`] keeps the sockets open
+/// and drops every byte (a silent partition), [`Proxy::heal`] forwards again
+/// and closes the black-holed connections so both ends reconnect afresh.
+pub struct Proxy {
+    pub port: u16,
+    state: std::sync::Arc<ProxyState>,
+}
+
+#[derive(Default)]
+struct ProxyState {
+    /// Bumped by every blackhole: a connection of an older generation is dead.
+    generation: std::sync::atomic::AtomicU64,
+    blackholed: std::sync::atomic::AtomicBool,
+    conns: std::sync::Mutex<Vec<(u64, std::net::TcpStream)>>,
+}
+
+impl Proxy {
+    pub fn start(upstream: u16) -> Proxy {
+        use std::sync::atomic::Ordering;
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("binding the proxy");
+        let port = listener.local_addr().unwrap().port();
+        let state = std::sync::Arc::new(ProxyState::default());
+        let st = state.clone();
+        std::thread::spawn(move || {
+            for down in listener.incoming() {
+                let Ok(down) = down else { continue };
+                if st.blackholed.load(Ordering::SeqCst) {
+                    // Accept and say nothing, like a dead link.
+                    st.conns.lock().unwrap().push((u64::MAX, down));
+                    continue;
+                }
+                let Ok(up) = std::net::TcpStream::connect(("127.0.0.1", upstream)) else {
+                    continue;
+                };
+                let _ = down.set_nodelay(true);
+                let _ = up.set_nodelay(true);
+                let generation = st.generation.load(Ordering::SeqCst);
+                {
+                    let mut conns = st.conns.lock().unwrap();
+                    conns.push((generation, down.try_clone().unwrap()));
+                    conns.push((generation, up.try_clone().unwrap()));
+                }
+                for (mut from, mut to) in [
+                    (down.try_clone().unwrap(), up.try_clone().unwrap()),
+                    (up, down),
+                ] {
+                    let st = st.clone();
+                    std::thread::spawn(move || {
+                        use std::io::{Read, Write};
+                        let mut buf = [0u8; 16384];
+                        loop {
+                            let n = match from.read(&mut buf) {
+                                Ok(0) | Err(_) => break,
+                                Ok(n) => n,
+                            };
+                            // Black-holed (now or since): swallow the bytes.
+                            if st.generation.load(Ordering::SeqCst) != generation {
+                                continue;
+                            }
+                            if to.write_all(&buf[..n]).is_err() {
+                                break;
+                            }
+                        }
+                        // A close passes only on a live link: through a
+                        // black hole nothing does, not even a FIN.
+                        if st.generation.load(Ordering::SeqCst) == generation {
+                            let _ = to.shutdown(std::net::Shutdown::Write);
+                        }
+                    });
+                }
+            }
+        });
+        Proxy { port, state }
+    }
+
+    /// From now on nothing passes, and nothing is closed either.
+    pub fn blackhole(&self) {
+        use std::sync::atomic::Ordering;
+        self.state.blackholed.store(true, Ordering::SeqCst);
+        self.state.generation.fetch_add(1, Ordering::SeqCst);
+    }
+
+    /// Forwards new connections again and resets the dead ones.
+    pub fn heal(&self) {
+        use std::sync::atomic::Ordering;
+        self.state.blackholed.store(false, Ordering::SeqCst);
+        let current = self.state.generation.load(Ordering::SeqCst);
+        let mut conns = self.state.conns.lock().unwrap();
+        conns.retain(|(g, c)| {
+            if *g != current {
+                let _ = c.shutdown(std::net::Shutdown::Both);
+                false
+            } else {
+                true
+            }
+        });
+    }
 }

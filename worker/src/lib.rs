@@ -29,6 +29,8 @@ pub struct WorkerConfig {
     /// Batches evaluated at once.
     pub threads: usize,
     pub worker_id: String,
+    /// Token and TLS for the coordinator connection.
+    pub security: twintune_security::ClientSecurity,
 }
 
 impl WorkerConfig {
@@ -37,6 +39,7 @@ impl WorkerConfig {
             coordinator: coordinator.into(),
             threads: 1,
             worker_id: format!("worker-{}", &uuid::Uuid::new_v4().simple().to_string()[..8]),
+            security: twintune_security::ClientSecurity::none(),
         }
     }
 }
@@ -50,7 +53,7 @@ pub enum WorkerError {
 /// Models by content id, fetched once from the coordinator.
 #[derive(Clone)]
 struct ModelCache {
-    channel: tonic::transport::Channel,
+    channel: twintune_security::AuthChannel,
     models: Arc<Mutex<HashMap<String, Arc<ModelFile>>>>,
 }
 
@@ -100,29 +103,47 @@ pub async fn run(
     config: WorkerConfig,
     shutdown: impl Future<Output = ()> + Send,
 ) -> anyhow::Result<()> {
-    let endpoint = tonic::transport::Endpoint::from_shared(config.coordinator.clone())
-        .map_err(|e| anyhow::anyhow!("coordinator url {}: {e}", config.coordinator))?
-        .connect_timeout(Duration::from_secs(5));
+    let endpoint = config.security.endpoint(&config.coordinator)?;
     let models: Arc<Mutex<HashMap<String, Arc<ModelFile>>>> = Arc::default();
     let mut backoff = Duration::from_millis(50);
     tokio::pin!(shutdown);
+    let stop = tokio_util::sync::CancellationToken::new();
     loop {
-        let attempt = async {
-            let channel = endpoint.connect().await?;
-            backoff = Duration::from_millis(50);
-            session(&config, channel, models.clone()).await
-        };
-        tokio::select! {
+        let mut connected = false;
+        let mut attempt = Box::pin(async {
+            let channel = config.security.wrap(endpoint.connect().await?);
+            connected = true;
+            session(&config, channel, models.clone(), &stop).await
+        });
+        let r = tokio::select! {
+            r = &mut attempt => r,
             _ = &mut shutdown => {
-                tracing::info!("worker stopping");
+                // Drain: take no new batch, finish and send the running ones;
+                // batches that were only queued go back to the coordinator
+                // when the session closes.
+                tracing::info!("worker draining");
+                stop.cancel();
+                match tokio::time::timeout(DRAIN_TIMEOUT, attempt).await {
+                    Ok(_) => tracing::info!("worker drained"),
+                    Err(_) => tracing::warn!(timeout_s = DRAIN_TIMEOUT.as_secs(), "drain timed out; the coordinator re-leases what was running"),
+                }
                 return Ok(());
             }
-            r = attempt => {
-                match r {
-                    Ok(()) => tracing::info!("coordinator closed the session, reconnecting"),
-                    Err(e) => tracing::warn!(error = %e, "coordinator session failed, reconnecting"),
-                }
+        };
+        drop(attempt);
+        if connected {
+            backoff = Duration::from_millis(50);
+        }
+        match r {
+            Ok(()) => tracing::info!("coordinator closed the session, reconnecting"),
+            // A refused token does not get better by retrying.
+            Err(e) if refused(&e) => {
+                return Err(e.context(format!(
+                    "the coordinator {} refused this worker",
+                    config.coordinator
+                )));
             }
+            Err(e) => tracing::warn!(error = %e, "coordinator session failed, reconnecting"),
         }
         tokio::select! {
             _ = &mut shutdown => return Ok(()),
@@ -132,10 +153,24 @@ pub async fn run(
     }
 }
 
+/// UNAUTHENTICATED or PERMISSION_DENIED: the token is wrong for this role.
+fn refused(e: &anyhow::Error) -> bool {
+    e.downcast_ref::<tonic::Status>().is_some_and(|s| {
+        matches!(
+            s.code(),
+            tonic::Code::Unauthenticated | tonic::Code::PermissionDenied
+        )
+    })
+}
+
+/// Longest a stopping worker waits for its running batches.
+pub const DRAIN_TIMEOUT: Duration = Duration::from_secs(30);
+
 async fn session(
     config: &WorkerConfig,
-    channel: tonic::transport::Channel,
+    channel: twintune_security::AuthChannel,
     models: Arc<Mutex<HashMap<String, Arc<ModelFile>>>>,
+    stop: &tokio_util::sync::CancellationToken,
 ) -> anyhow::Result<()> {
     let cache = ModelCache {
         channel: channel.clone(),
@@ -170,16 +205,30 @@ async fn session(
         .session(tokio_stream::wrappers::ReceiverStream::new(rx))
         .await?
         .into_inner();
-    while let Some(msg) = inbound.next().await {
-        let msg = msg?;
+    let mut running = tokio::task::JoinSet::new();
+    loop {
+        let msg = tokio::select! {
+            biased;
+            _ = stop.cancelled() => break,
+            m = inbound.next() => match m {
+                Some(m) => m?,
+                None => return Ok(()),
+            },
+        };
+        // Reap finished tasks so the set stays small.
+        while running.try_join_next().is_some() {}
         match msg.msg {
             Some(pb::coordinator_message::Msg::Batch(batch)) => {
                 let tx = tx.clone();
                 let cache = cache.clone();
                 let slots = slots.clone();
-                tokio::spawn(async move {
+                running.spawn(async move {
                     let batch_id = batch.batch_id.clone();
-                    let permit = slots.acquire_owned().await;
+                    // Closed: the worker is stopping and this batch had not
+                    // started; the coordinator re-leases it.
+                    let Ok(permit) = slots.acquire_owned().await else {
+                        return;
+                    };
                     let results = evaluate(batch, &cache).await;
                     drop(permit);
                     let _ = tx
@@ -197,8 +246,10 @@ async fn session(
             Some(pb::coordinator_message::Msg::Train(job)) => {
                 let tx = tx.clone();
                 let slots = slots.clone();
-                tokio::spawn(async move {
-                    let _permit = slots.acquire_owned().await;
+                running.spawn(async move {
+                    let Ok(_permit) = slots.acquire_owned().await else {
+                        return;
+                    };
                     tracing::info!(job = %job.job_id, campaign = %job.campaign_id, "training job");
                     let job_id = job.job_id.clone();
                     let result = tokio::task::spawn_blocking(move || train::run_train_job(&job))
@@ -226,6 +277,13 @@ async fn session(
             None => {}
         }
     }
+    // Stopping: the batches already running finish and their results go
+    // out; then our side of the stream ends and the coordinator closes its
+    // side once it has read everything.
+    slots.close();
+    while running.join_next().await.is_some() {}
+    drop(tx);
+    while let Some(Ok(_)) = inbound.next().await {}
     Ok(())
 }
 

@@ -75,12 +75,26 @@ fn check_unit(field: &'static str, v: f64) -> Result<(), OptimError> {
     }
 }
 
+/// Largest GA population accepted.
+pub const MAX_POPULATION: u32 = 100_000;
+
 impl GaConfig {
     pub fn validate(&self) -> Result<(), OptimError> {
         if self.population_size < 2 {
             return Err(config_err(
                 "population_size",
                 format!("must be at least 2, got {}", self.population_size),
+            ));
+        }
+        // The first generation is drawn whole: an unbounded size would be an
+        // unbounded allocation (found by fuzz/campaign_spec: 4e9 members).
+        if self.population_size > MAX_POPULATION {
+            return Err(config_err(
+                "population_size",
+                format!(
+                    "must be at most {MAX_POPULATION}, got {}",
+                    self.population_size
+                ),
             ));
         }
         if self.generations == 0 {
@@ -516,6 +530,13 @@ mod tests {
         check(
             GaConfig {
                 population_size: 1,
+                ..d()
+            },
+            "population_size",
+        );
+        check(
+            GaConfig {
+                population_size: 4_000_000_000,
                 ..d()
             },
             "population_size",

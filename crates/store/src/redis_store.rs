@@ -578,4 +578,109 @@ mod tests {
         let bad = s.url.replace("redis://", "redis://tt:wrong@");
         assert!(RedisStore::connect(&bad, "acl:").await.is_err());
     }
+
+    async fn acl_user(s: &Server, rules: &[&str]) -> String {
+        let mut conn = store(s).await.conn.clone();
+        let mut args = vec!["SETUSER", "tt", "reset", "on", ">secret"];
+        args.extend_from_slice(rules);
+        let _: () = redis::cmd("ACL")
+            .arg(&args)
+            .query_async(&mut conn)
+            .await
+            .unwrap();
+        s.url.replace("redis://", "redis://tt:secret@")
+    }
+
+    /// The rules of the deployment's ACL user, read from
+    /// deploy/k8s/redis/render-acl.sh, with its key prefix swapped for `prefix`.
+    fn deployed_acl_rules(prefix: &str) -> Vec<String> {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../deploy/k8s/redis/render-acl.sh"
+        );
+        let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{path}: {e}"));
+        let line = text
+            .lines()
+            .find(|l| l.starts_with("user twintune on "))
+            .unwrap_or_else(|| panic!("{path}: no `user twintune on` line"));
+        // After the password hash: `... | cut -d' ' -f1) RULES`.
+        let rules = line
+            .split_once("-f1) ")
+            .unwrap_or_else(|| panic!("{path}: the twintune user line changed shape"))
+            .1;
+        rules
+            .split_whitespace()
+            .map(|t| t.replace("~twintune:*", &format!("~{prefix}*")))
+            .collect()
+    }
+
+    /// The deployment's ACL user (deploy/k8s/redis): keys under the project
+    /// prefix and the commands the store uses, nothing else. The whole store
+    /// contract must hold for it.
+    #[tokio::test]
+    async fn the_whole_contract_holds_for_the_deployed_acl_user() {
+        let s = server().await;
+        // Each contract check needs a fresh store: one prefix each, all
+        // under the user's one key pattern.
+        let rules = deployed_acl_rules("lim");
+        assert!(rules.iter().any(|r| r == "~lim*"), "{rules:?}");
+        let url = acl_user(&s, &[]).await;
+        let mut conn = store(&s).await.conn.clone();
+        for rule in &rules {
+            let r: redis::RedisResult<()> = redis::cmd("ACL")
+                .arg(&["SETUSER", "tt", rule.as_str()])
+                .query_async(&mut conn)
+                .await;
+            match r {
+                Ok(()) => {}
+                // The deployment's Redis (7.4) knows commands an older test
+                // server may not (CLIENT SETINFO is 7.2); the client does not
+                // need them where they do not exist.
+                Err(e) if e.to_string().contains("Unknown command") => {
+                    eprintln!("this redis-server does not know {rule}: skipped");
+                }
+                Err(e) => panic!("ACL rule {rule}: {e}"),
+            }
+        }
+        let mut stores = Vec::new();
+        for n in 1..=5 {
+            stores.push(
+                RedisStore::connect(&url, &format!("lim{n}:"))
+                    .await
+                    .unwrap(),
+            );
+        }
+        contract::commit_applies_states_count_and_history_together(&stores[0]).await;
+        contract::create_twice_is_refused_and_list_is_ordered(&stores[1]).await;
+        contract::artifacts_round_trip_by_kind(&stores[2]).await;
+        contract::trials_rigs_and_crystal_models_round_trip(&stores[3]).await;
+        let st = &stores[4];
+        // Outside the prefix it can do nothing.
+        let mut conn = st.conn.clone();
+        let r: redis::RedisResult<()> = conn.set("other:key", "x").await;
+        assert!(r.is_err_and(|e| e.to_string().to_lowercase().contains("noperm")));
+    }
+
+    /// A permission error inside the MULTI must fail the commit, never be
+    /// collected and dropped (the coordinator retries a failed commit; a
+    /// dropped one would lose applied results silently).
+    #[tokio::test]
+    async fn a_commit_the_acl_refuses_is_an_error_not_a_silent_loss() {
+        let s = server().await;
+        // May create campaigns but not write hashes.
+        let url = acl_user(
+            &s,
+            &["~ro:*", "+@all", "-hset", "-hmset", "-evalsha", "-eval"],
+        )
+        .await;
+        let st = RedisStore::connect(&url, "ro:").await.unwrap();
+        let mut commit = Commit::default();
+        commit.campaigns.push(crate::CampaignCommit {
+            id: "c".into(),
+            applied: 3,
+            ..Default::default()
+        });
+        let e = st.commit(&commit).await.unwrap_err().to_string();
+        assert!(e.to_lowercase().contains("noperm"), "{e}");
+    }
 }

@@ -58,6 +58,22 @@ spec:
                 secretKeyRef:
                   name: twintune-redis
                   key: url
+            # One bearer token per role (Secret twintune-tokens, from tokens.env).
+            - name: TWINTUNE_OPERATOR_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: twintune-tokens
+                  key: operator
+            - name: TWINTUNE_WORKER_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: twintune-tokens
+                  key: worker
+            - name: TWINTUNE_RIG_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: twintune-tokens
+                  key: rig
             - name: OTEL_EXPORTER_OTLP_ENDPOINT
               value: http://twintune-otel-collector:4317
             - name: OTEL_SERVICE_NAME

@@ -50,6 +50,13 @@ spec:
                   fieldPath: metadata.name
             - name: TWINTUNE_COORDINATOR
               value: http://twintune-coordinator:50051
+            # The worker role's token: it may open worker sessions and
+            # download models, nothing else.
+            - name: TWINTUNE_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: twintune-tokens
+                  key: worker
             # Surrogate evaluation runs on rayon, which would otherwise start
             # a thread per node core and be throttled by the CPU limit.
             - name: RAYON_NUM_THREADS
