@@ -311,6 +311,81 @@ fn a_rig_agent_killed_mid_trial_leaves_an_aborted_trial_and_the_campaign_resumes
     );
 }
 
+/// Fault: the link between a rig agent and the coordinator goes silent
+/// mid-trial (no FIN, no RST: a partition). What must hold: the agent
+/// notices within its keepalive (2 s ping + 3 s timeout) and fires no pulse
+/// after that; the coordinator stores the trial as aborted; once the link
+/// heals the agent reconnects and the campaign completes without running
+/// the aborted trial again (abort_policy = skip).
+#[test]
+fn a_rig_agent_cut_off_mid_trial_fires_no_pulse_once_it_notices_and_nothing_is_repeated() {
+    let redis = Redis::start();
+    let coord = Coordinator::start(&redis, free_port(), &["--batch-size", "8"]);
+    let url = coord.url();
+    let _w = worker(&url, "w1");
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let log = dir.path().join("pulses.log");
+    let _sim = rig_sim("examples/crystal.toml", port, &log);
+    let link = Proxy::start(coord.port);
+    let via = format!("http://127.0.0.1:{}", link.port);
+    // 10 ms per iteration: a 1000-iteration trial lasts about 10 s.
+    let _agent = rig_agent(&via, "rig-c", port, &["--sleep-ms", "10"]);
+    let id = submit(&url, &rig_campaign(dir.path(), "rig-c", 300, 1000, 1));
+    wait_until(
+        "the first trial to fire pulses",
+        Duration::from_secs(240),
+        || {
+            let s = status(&url, &id).unwrap();
+            assert_eq!(s["state"], "running", "{s}");
+            s["phase"] == "validate" && pulses(&log).len() > 300 + 5
+        },
+    );
+    link.blackhole();
+    let cut = unix_ms();
+    let aborted = wait_until_value("the trial to be stored as aborted", || {
+        let r = result(&url, &id);
+        let t = r["rig"]["trial_log"].as_array()?.first()?.clone();
+        (t["state"] == "aborted").then_some(t)
+    });
+    assert_eq!(aborted["phase"], "initial");
+    // Noticed within the keepalive: 5 s, plus scheduling slack.
+    let bound = cut + 5_000 + 1_000;
+    wait_until(
+        "the agent to notice the cut",
+        Duration::from_secs(10),
+        || unix_ms() > bound,
+    );
+    let fired = pulses(&log);
+    let last = fired.last().unwrap().0;
+    assert!(
+        last <= bound,
+        "a pulse {} ms after the cut (bound {} ms)",
+        last - cut,
+        bound - cut
+    );
+    eprintln!("last pulse {} ms after the cut", last.saturating_sub(cut));
+    link.heal();
+    wait_state(&url, &id, "done", Duration::from_secs(240));
+    let trials = result(&url, &id)["rig"]["trial_log"]
+        .as_array()
+        .unwrap()
+        .clone();
+    let phases: Vec<(&str, &str)> = trials
+        .iter()
+        .map(|t| (t["phase"].as_str().unwrap(), t["state"].as_str().unwrap()))
+        .collect();
+    assert_eq!(
+        phases,
+        [
+            ("initial", "aborted"),
+            ("validate", "done"),
+            ("refine", "done"),
+            ("check", "done")
+        ]
+    );
+}
+
 #[test]
 fn a_rig_below_the_campaigns_voltage_never_sees_a_pulse_above_its_limit() {
     let redis = Redis::start();

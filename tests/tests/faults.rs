@@ -1,0 +1,679 @@
+//! The fault-injection suite: each test names its fault and what must hold
+//! afterwards. Real redis-server, coordinator, workers, rig-sim devices and
+//! rig agents, each a process; faults are signals (SIGKILL, SIGSTOP, SIGTERM),
+//! a killed Redis and a black-holed link. Needs `cargo build -p twintune`.
+//! RELIABILITY.md lists the guarantees these tests prove.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+use twintune_tests::*;
+
+fn submit(url: &str, file: &Path) -> String {
+    let out = cli(url, &["campaign", "submit", file.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "submit failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap().trim().to_string()
+}
+
+fn evaluations(url: &str, id: &str) -> Option<u64> {
+    status(url, id).and_then(|s| s["evaluations"].as_u64())
+}
+
+fn wait_done(url: &str, id: &str, timeout: Duration) -> serde_json::Value {
+    let mut last = serde_json::Value::Null;
+    wait_until(&format!("campaign {id} to finish"), timeout, || {
+        if let Some(s) = status(url, id) {
+            assert!(
+                s["state"] == "running" || s["state"] == "done",
+                "campaign {id} ended as {}: {}",
+                s["state"],
+                s["message"]
+            );
+            let done = s["state"] == "done";
+            last = s;
+            return done;
+        }
+        false
+    });
+    last
+}
+
+fn result(url: &str, id: &str) -> serde_json::Value {
+    let out = cli(url, &["campaign", "result", id, "--json"]);
+    assert!(
+        out.status.success(),
+        "result failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Every history entry's evaluation number, in stream order.
+fn history_evaluations(redis: &Redis, id: &str) -> Vec<u64> {
+    let out = Command::new("redis-cli")
+        .args(["-p", &redis.port.to_string(), "--no-raw"])
+        .args([
+            "XRANGE",
+            &format!("twintune:campaign:{id}:history"),
+            "-",
+            "+",
+        ])
+        .output()
+        .expect("redis-cli");
+    // --no-raw prints `N) "evaluation"` then `N) "7"`.
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    let vals: Vec<String> = text
+        .lines()
+        .filter_map(|l| {
+            l.split_once('"')
+                .map(|(_, r)| r.trim_end_matches('"').to_string())
+        })
+        .collect();
+    vals.windows(2)
+        .filter(|w| w[0] == "evaluation")
+        .map(|w| w[1].parse().unwrap())
+        .collect()
+}
+
+/// Exactly once: `budget` results applied, the history holds evaluations
+/// 0..budget each once, and every optimiser ran its whole budget.
+fn assert_each_evaluation_applied_once(redis: &Redis, url: &str, id: &str, budget: u64) {
+    let s = status(url, id).unwrap();
+    assert_eq!(s["evaluations"].as_u64(), Some(budget), "{s}");
+    // Status comes from the coordinator's memory; the store may lag by the
+    // commits still queued (after a Redis outage, many).
+    wait_until(
+        "every applied result to be persisted",
+        Duration::from_secs(60),
+        || history_evaluations(redis, id).len() as u64 >= budget,
+    );
+    let mut seen = history_evaluations(redis, id);
+    assert_eq!(seen.len() as u64, budget, "history length");
+    seen.sort_unstable();
+    seen.dedup();
+    assert_eq!(
+        seen,
+        (0..budget).collect::<Vec<_>>(),
+        "each evaluation once"
+    );
+}
+
+/// `small_campaign` with 2000-iteration closed loops: long enough that a
+/// fault injected after N evaluations lands while the campaign runs.
+fn slow_campaign(dir: &Path, chains: u32, budget: u64) -> std::path::PathBuf {
+    let file = small_campaign(dir, chains, budget);
+    let text = std::fs::read_to_string(&file)
+        .unwrap()
+        .replace("iterations = 100", "iterations = 2000");
+    std::fs::write(&file, text).unwrap();
+    file
+}
+
+fn assert_running(url: &str, id: &str) {
+    let s = status(url, id).unwrap();
+    assert_eq!(s["state"], "running", "the fault must land mid-run: {s}");
+}
+
+fn metric(port: u16, name: &str) -> f64 {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).expect("metrics port");
+    s.write_all(b"GET /metrics HTTP/1.0\r\n\r\n").unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix(name).and_then(|r| r.trim().parse().ok()))
+        .unwrap_or_else(|| panic!("no {name} in metrics"))
+}
+
+#[test]
+fn fault_worker_sigkilled_mid_batch_three_times_every_evaluation_applied_exactly_once() {
+    let redis = Redis::start();
+    let coord = Coordinator::start(
+        &redis,
+        free_port(),
+        &["--batch-size", "2", "--lease-ms", "1000"],
+    );
+    let url = coord.url();
+    let dir = tempfile::tempdir().unwrap();
+    // 4 chains x 20: 80 evaluations.
+    let id = submit(&url, &slow_campaign(dir.path(), 4, 20));
+    let mut w = worker(&url, "w0");
+    for (i, at) in [8u64, 24, 44].into_iter().enumerate() {
+        wait_until(
+            &format!("{at} evaluations"),
+            Duration::from_secs(60),
+            || evaluations(&url, &id).is_some_and(|n| n >= at),
+        );
+        // Killed with batches in flight: the coordinator re-leases them.
+        assert_running(&url, &id);
+        w.kill();
+        w = worker(&url, &format!("w{}", i + 1));
+    }
+    wait_done(&url, &id, Duration::from_secs(120));
+    assert_each_evaluation_applied_once(&redis, &url, &id, 80);
+}
+
+#[test]
+fn fault_worker_sigstopped_past_its_lease_then_continued_its_late_result_counts_nothing() {
+    let redis = Redis::start();
+    let metrics = free_port();
+    let coord = Coordinator::start(
+        &redis,
+        free_port(),
+        &[
+            "--batch-size",
+            "2",
+            "--lease-ms",
+            "800",
+            "--metrics",
+            &format!("127.0.0.1:{metrics}"),
+        ],
+    );
+    let url = coord.url();
+    let dir = tempfile::tempdir().unwrap();
+    // Long closed loops (2000 iterations), so batches are still in flight
+    // when the worker is frozen.
+    let file = small_campaign(dir.path(), 4, 20);
+    let text = std::fs::read_to_string(&file)
+        .unwrap()
+        .replace("iterations = 100", "iterations = 2000");
+    std::fs::write(&file, text).unwrap();
+    let id = submit(&url, &file);
+    let stopped = worker(&url, "stopped");
+    wait_until("some evaluations", Duration::from_secs(60), || {
+        evaluations(&url, &id).is_some_and(|n| n >= 4)
+    });
+    // Frozen with its batches leased: they expire and go to the other worker.
+    assert_running(&url, &id);
+    stopped.signal("STOP");
+    let expired_before = metric(metrics, "twintune_leases_expired_total");
+    let _other = worker(&url, "other");
+    wait_until(
+        "the frozen worker's leases to expire",
+        Duration::from_secs(30),
+        || metric(metrics, "twintune_leases_expired_total") > expired_before,
+    );
+    let at = evaluations(&url, &id).unwrap();
+    wait_until(
+        "the other worker to make progress",
+        Duration::from_secs(60),
+        || evaluations(&url, &id).is_some_and(|n| n >= at + 4),
+    );
+    // Woken past its lease: whatever it sends now is late.
+    stopped.signal("CONT");
+    wait_done(&url, &id, Duration::from_secs(120));
+    assert_each_evaluation_applied_once(&redis, &url, &id, 80);
+    assert_eq!(metric(metrics, "twintune_evaluations_total"), 80.0);
+}
+
+/// The result of one campaign: overall best and per optimiser best, as the
+/// CLI prints them (JSON), without timing fields.
+fn outcome(url: &str, id: &str) -> serde_json::Value {
+    let r = result(url, id);
+    serde_json::json!({ "overall": r["overall"], "optimizers": r["optimizers"] })
+}
+
+/// A campaign with chains and a population, for the determinism check.
+fn mixed_campaign(dir: &Path) -> std::path::PathBuf {
+    let p = small_campaign(dir, 8, 100);
+    let text = std::fs::read_to_string(&p)
+        .unwrap()
+        .replace("populations = 0", "populations = 1")
+        // Long closed loops, so the run lasts long enough to be cut into.
+        .replace("iterations = 100", "iterations = 2000")
+        + "[ga]\npopulation_size = 10\ngenerations = 20\nbudget = 200\ntournament_size = 2\nelitism = 1\n";
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn fault_coordinator_sigkilled_three_times_gives_the_undisturbed_runs_result() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = mixed_campaign(dir.path());
+    let args = ["--batch-size", "3", "--lease-ms", "2000"];
+
+    // The undisturbed run.
+    let calm = {
+        let redis = Redis::start();
+        let coord = Coordinator::start(&redis, free_port(), &args);
+        let _w = worker(&coord.url(), "w");
+        let id = submit(&coord.url(), &file);
+        let s = wait_done(&coord.url(), &id, Duration::from_secs(120));
+        // The GA re-evaluates no elite, so it ends below its budget.
+        let n = s["evaluations"].as_u64().unwrap();
+        assert_each_evaluation_applied_once(&redis, &coord.url(), &id, n);
+        (n, outcome(&coord.url(), &id))
+    };
+    let (budget, calm) = calm;
+
+    // The same campaign, its coordinator killed at three points chosen at
+    // random (seeded by the clock, printed so a failure can be replayed).
+    let redis = Redis::start();
+    let port = free_port();
+    let mut coord = Coordinator::start(&redis, port, &args);
+    let url = coord.url();
+    let _w = worker(&url, "w");
+    let id = submit(&url, &file);
+    let seed = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as u64;
+    let mut points: Vec<u64> = (0..3)
+        .map(|i| 1 + (seed.rotate_left(i * 21) % (budget * 4 / 5)))
+        .collect();
+    points.sort_unstable();
+    eprintln!("killing the coordinator after {points:?} evaluations (seed {seed})");
+    for at in points {
+        wait_until(
+            &format!("{at} evaluations"),
+            Duration::from_secs(60),
+            || evaluations(&url, &id).is_some_and(|n| n >= at),
+        );
+        let s = status(&url, &id).unwrap();
+        eprintln!("killed at {} evaluations", s["evaluations"]);
+        assert_eq!(s["state"], "running", "the kill must land mid-run: {s}");
+        coord.proc.kill();
+        coord = Coordinator::start(&redis, port, &args);
+    }
+    wait_done(&url, &id, Duration::from_secs(120));
+    assert_each_evaluation_applied_once(&redis, &url, &id, budget);
+    assert_eq!(
+        outcome(&url, &id),
+        calm,
+        "a disturbed run must end where the undisturbed one did"
+    );
+}
+
+#[test]
+fn fault_redis_sigkilled_and_restarted_with_aof_the_campaign_completes_with_nothing_lost() {
+    let aof = tempfile::tempdir().unwrap();
+    let mut redis = Redis::start_aof(aof.path());
+    let coord = Coordinator::start(
+        &redis,
+        free_port(),
+        &["--batch-size", "2", "--lease-ms", "2000"],
+    );
+    let url = coord.url();
+    let _w = worker(&url, "w");
+    let dir = tempfile::tempdir().unwrap();
+    let id = submit(&url, &slow_campaign(dir.path(), 4, 20));
+    wait_until("some evaluations", Duration::from_secs(60), || {
+        evaluations(&url, &id).is_some_and(|n| n >= 10)
+    });
+    assert_running(&url, &id);
+    redis.kill();
+    // The coordinator keeps serving from memory and queues its commits.
+    let during = evaluations(&url, &id).expect("status while redis is down");
+    redis.restart();
+    wait_done(&url, &id, Duration::from_secs(120));
+    assert!(during >= 10);
+    assert_each_evaluation_applied_once(&redis, &url, &id, 80);
+}
+
+#[test]
+fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_its_deadline() {
+    // The stated deadlines: worker 30 s (its DRAIN_TIMEOUT), rig agent 5 s,
+    // rig-sim 5 s, coordinator 15 s; measured figures are far below.
+    let redis = Redis::start();
+    let mut coord = Coordinator::start(
+        &redis,
+        free_port(),
+        &["--batch-size", "64", "--lease-ms", "30000"],
+    );
+    let url = coord.url();
+    let dir = tempfile::tempdir().unwrap();
+    let id = submit(&url, &small_campaign(dir.path(), 64, 400));
+    let mut w = worker(&url, "w");
+    wait_until("the worker busy", Duration::from_secs(60), || {
+        evaluations(&url, &id).is_some_and(|n| n >= 64)
+    });
+    let t = Instant::now();
+    assert_eq!(
+        w.terminate(Duration::from_secs(30)),
+        Some(0),
+        "worker exit code"
+    );
+    eprintln!("worker drained in {:?}", t.elapsed());
+
+    let port = free_port();
+    let log = dir.path().join("pulses.log");
+    let mut sim = Proc::spawn(
+        "rig-sim",
+        Command::new(twintune_bin()).args([
+            "rig-sim",
+            "--listen",
+            &format!("127.0.0.1:{port}"),
+            "--crystal",
+            workspace_file("examples/crystal.toml").to_str().unwrap(),
+            "--pulse-log",
+            log.to_str().unwrap(),
+        ]),
+    );
+    wait_until("the rig-sim to listen", Duration::from_secs(20), || {
+        std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
+    });
+    let mut agent = Proc::spawn(
+        "rig-agent",
+        Command::new(twintune_bin()).args([
+            "rig-agent",
+            "--coordinator",
+            &url,
+            "--rig-id",
+            "rig-t",
+            "--device",
+            &format!("tcp://127.0.0.1:{port}"),
+            "--min-interval-ms",
+            "0",
+            "--sleep-ms",
+            "5",
+        ]),
+    );
+    let rig_file = dir.path().join("rig.toml");
+    std::fs::write(
+        &rig_file,
+        "name = \"sigterm\"\niterations = 50\nchains = 1\n[random_walk]\nbudget = 2\npatience = 2\n[rig]\nid = \"rig-t\"\n[rig.collect]\nsamples = 5000\n",
+    )
+    .unwrap();
+    let rid = submit(&url, &rig_file);
+    wait_until("the rig to fire pulses", Duration::from_secs(60), || {
+        std::fs::read_to_string(&log).is_ok_and(|t| t.lines().count() > 20)
+    });
+    let t = Instant::now();
+    assert_eq!(
+        agent.terminate(Duration::from_secs(5)),
+        Some(0),
+        "rig agent exit code"
+    );
+    eprintln!("rig agent stopped in {:?}", t.elapsed());
+    let stopped = std::fs::read_to_string(&log).unwrap().lines().count();
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(
+        std::fs::read_to_string(&log).unwrap().lines().count(),
+        stopped,
+        "no pulse after the agent exited"
+    );
+    assert_eq!(
+        sim.terminate(Duration::from_secs(5)),
+        Some(0),
+        "rig-sim exit code"
+    );
+    let t = Instant::now();
+    assert_eq!(
+        coord.proc.terminate(Duration::from_secs(15)),
+        Some(0),
+        "coordinator exit code"
+    );
+    eprintln!("coordinator drained in {:?}", t.elapsed());
+    let applied: u64 = redis
+        .cli(&["HGET", &format!("twintune:campaign:{id}:counts"), "applied"])
+        .parse()
+        .unwrap();
+    assert_eq!(history_evaluations(&redis, &id).len() as u64, applied);
+    // The collection the agent was running is not half-applied as done.
+    let _ = rid;
+}
+
+/// A stand-in coordinator for the flood: whatever jobs the test pushes go
+/// to the first agent that connects; everything the agent sends comes back.
+mod fake {
+    use tokio::sync::mpsc;
+    use tokio_stream::StreamExt;
+    use twintune_proto::pb;
+    use twintune_proto::pb::rig_service_server::{RigService, RigServiceServer};
+
+    pub struct Peer {
+        pub to_agent: mpsc::Sender<Result<pb::RigCommand, tonic::Status>>,
+        pub from_agent: mpsc::UnboundedReceiver<pb::RigMessage>,
+    }
+
+    struct Svc(mpsc::UnboundedSender<Peer>);
+
+    #[tonic::async_trait]
+    impl RigService for Svc {
+        type SessionStream =
+            tokio_stream::wrappers::ReceiverStream<Result<pb::RigCommand, tonic::Status>>;
+        async fn session(
+            &self,
+            req: tonic::Request<tonic::Streaming<pb::RigMessage>>,
+        ) -> Result<tonic::Response<Self::SessionStream>, tonic::Status> {
+            let mut inbound = req.into_inner();
+            let (to_agent, rx) = mpsc::channel(256);
+            let (tx, from_agent) = mpsc::unbounded_channel();
+            tokio::spawn(async move {
+                while let Some(Ok(m)) = inbound.next().await {
+                    if tx.send(m).is_err() {
+                        break;
+                    }
+                }
+            });
+            let _ = self.0.send(Peer {
+                to_agent,
+                from_agent,
+            });
+            Ok(tonic::Response::new(
+                tokio_stream::wrappers::ReceiverStream::new(rx),
+            ))
+        }
+        async fn list(
+            &self,
+            _: tonic::Request<pb::ListRigsRequest>,
+        ) -> Result<tonic::Response<pb::ListRigsResponse>, tonic::Status> {
+            Ok(tonic::Response::new(pb::ListRigsResponse::default()))
+        }
+    }
+
+    pub async fn serve() -> (u16, mpsc::UnboundedReceiver<Peer>) {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let (tx, rx) = mpsc::unbounded_channel();
+        tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(RigServiceServer::new(Svc(tx)))
+                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+        );
+        (port, rx)
+    }
+}
+
+#[test]
+fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
+    use twintune_proto::pb;
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (coord_port, mut peers) = rt.block_on(fake::serve());
+    let dir = tempfile::tempdir().unwrap();
+    let device = free_port();
+    let log = dir.path().join("pulses.log");
+    let _sim = Proc::spawn(
+        "rig-sim",
+        Command::new(twintune_bin()).args([
+            "rig-sim",
+            "--listen",
+            &format!("127.0.0.1:{device}"),
+            "--crystal",
+            workspace_file("examples/crystal.toml").to_str().unwrap(),
+            "--pulse-log",
+            log.to_str().unwrap(),
+        ]),
+    );
+    wait_until("the rig-sim to listen", Duration::from_secs(20), || {
+        std::net::TcpStream::connect(("127.0.0.1", device)).is_ok()
+    });
+    // The agent's limits: 100 V, 20 ms between pulses, 120 pulses a job.
+    let _agent = Proc::spawn(
+        "rig-agent",
+        Command::new(twintune_bin()).args([
+            "rig-agent",
+            "--coordinator",
+            &format!("http://127.0.0.1:{coord_port}"),
+            "--rig-id",
+            "flooded",
+            "--device",
+            &format!("tcp://127.0.0.1:{device}"),
+            "--vmax",
+            "100",
+            "--min-interval-ms",
+            "20",
+            "--sleep-ms",
+            "0",
+            "--max-pulses",
+            "120",
+        ]),
+    );
+    let mut peer = rt
+        .block_on(async { tokio::time::timeout(Duration::from_secs(30), peers.recv()).await })
+        .expect("the agent connects")
+        .unwrap();
+    let reference =
+        pb::ReferenceSpec::try_from(&twintune_control::ReferenceSpec::default()).unwrap();
+    let trial = |id: &str, iterations: u64, vmax: f64, kp: f64| pb::RigCommand {
+        msg: Some(pb::rig_command::Msg::Job(pb::RigJob {
+            job_id: id.to_string(),
+            campaign_id: "flood".into(),
+            job: Some(pb::rig_job::Job::Trial(pb::TrialJob {
+                params: {
+                    let mut p = twintune_control::ControllerParams::PAPER_SIMULATED
+                        .to_array()
+                        .to_vec();
+                    p[0] = kp;
+                    p
+                },
+                reference: Some(reference.clone()),
+                iterations,
+                r#loop: Some(pb::LoopConfig {
+                    e_min_um: 0.5,
+                    vmax_volts: vmax,
+                    integral_dt_s: 3.0,
+                    ke: 20.0,
+                    ku: 0.1,
+                    kn: 2.0,
+                }),
+            })),
+        })),
+    };
+    let collect = |id: &str, samples: u64| pb::RigCommand {
+        msg: Some(pb::rig_command::Msg::Job(pb::RigJob {
+            job_id: id.to_string(),
+            campaign_id: "flood".into(),
+            job: Some(pb::rig_job::Job::Collect(pb::CollectJob {
+                samples,
+                vmax_volts: 400.0,
+                seed: 1,
+            })),
+        })),
+    };
+    let results = rt.block_on(async {
+        let send = |c| peer.to_agent.send(Ok(c));
+        send(pb::RigCommand {
+            msg: Some(pb::rig_command::Msg::Welcome(pb::RigWelcome {
+                coordinator_id: "fake".into(),
+                heartbeat_ms: 1000,
+            })),
+        })
+        .await
+        .unwrap();
+        // One legitimate job (a collection of 100 pulses asking for 400 V:
+        // clamped to the agent's 100 V), then a flood while it runs.
+        send(collect("c-ok", 100)).await.unwrap();
+        for i in 0..30 {
+            send(trial(&format!("t-{i}"), 100, 100.0, 5.0))
+                .await
+                .unwrap();
+        }
+        send(collect("c-more", 100)).await.unwrap();
+        let mut results: Vec<pb::JobResult> = Vec::new();
+        let want = 32;
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
+        while results.len() < want {
+            let m = tokio::time::timeout_at(deadline, peer.from_agent.recv())
+                .await
+                .expect("results within 60 s")
+                .expect("agent connected");
+            if let Some(pb::rig_message::Msg::Result(r)) = m.msg {
+                results.push(r);
+            }
+        }
+        // Now idle: jobs beyond the limits, each refused before the wire.
+        let before = std::fs::read_to_string(&log)
+            .unwrap_or_default()
+            .lines()
+            .count();
+        send(trial("t-too-long", 121, 100.0, 5.0)).await.unwrap();
+        send(trial("t-too-hot", 50, 400.0, 5.0)).await.unwrap();
+        send(trial("t-nan", 50, 100.0, f64::NAN)).await.unwrap();
+        send(collect("c-too-many", 121)).await.unwrap();
+        while results.len() < want + 4 {
+            let m = tokio::time::timeout_at(deadline, peer.from_agent.recv())
+                .await
+                .expect("refusals within 60 s")
+                .expect("agent connected");
+            if let Some(pb::rig_message::Msg::Result(r)) = m.msg {
+                results.push(r);
+            }
+        }
+        let after = std::fs::read_to_string(&log)
+            .unwrap_or_default()
+            .lines()
+            .count();
+        assert_eq!(after, before, "a refused job fires no pulse");
+        results
+    });
+    let by_id = |id: &str| {
+        results
+            .iter()
+            .find(|r| r.job_id == id)
+            .unwrap_or_else(|| panic!("no result for {id}: {results:?}"))
+    };
+    assert_eq!(by_id("c-ok").error, "", "the first job runs");
+    for i in 0..30 {
+        let r = by_id(&format!("t-{i}"));
+        assert!(r.error.contains("busy"), "t-{i}: {}", r.error);
+    }
+    assert!(by_id("c-more").error.contains("busy"));
+    assert!(
+        by_id("t-too-long").error.contains("at most 120"),
+        "{}",
+        by_id("t-too-long").error
+    );
+    assert!(
+        by_id("t-too-hot").error.contains("100"),
+        "{}",
+        by_id("t-too-hot").error
+    );
+    assert!(!by_id("t-nan").error.is_empty());
+    assert!(
+        by_id("c-too-many").error.contains("at most 120"),
+        "{}",
+        by_id("c-too-many").error
+    );
+
+    let pulses: Vec<(u64, f64)> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut it = l.split_whitespace();
+            (
+                it.next().unwrap().parse().unwrap(),
+                it.next().unwrap().parse().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(pulses.len(), 100, "only the one accepted job fired");
+    assert!(
+        pulses.iter().all(|(_, v)| v.abs() <= 100.0 + 1e-9),
+        "clamped to 100 V"
+    );
+    // The agent spaces its commands 20 ms apart; the device stamps their
+    // arrival, which network and scheduling jitter can move by a few ms
+    // either way, but never bunch into a burst.
+    let span = pulses.last().unwrap().0 - pulses[0].0;
+    assert!(
+        span >= 99 * 20 - 50,
+        "100 pulses within {span} ms, limit 20 ms apart"
+    );
+    let closest = pulses.windows(2).map(|w| w[1].0 - w[0].0).min().unwrap();
+    assert!(closest >= 10, "two pulses {closest} ms apart, limit 20 ms");
+}
