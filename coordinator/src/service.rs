@@ -45,6 +45,9 @@ pub struct Coordinator<S: Store> {
     pub metrics: crate::metrics::Metrics,
 }
 
+/// Commits queued for the store beyond which no new batch is leased.
+pub const MAX_UNPERSISTED_COMMITS: u64 = 1024;
+
 /// What one coordinator accepts, so one submitter cannot exhaust it. Checked
 /// on submit, before anything is stored.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -503,6 +506,12 @@ impl<S: Store + Clone> Coordinator<S> {
     }
 
     pub fn lease(&self, conn: ConnId) -> Option<pb::Batch> {
+        // Backpressure: while the store is away, commits queue in memory;
+        // past this many no batch goes out, so an outage costs bounded memory
+        // and the workers idle until the queue drains.
+        if self.unpersisted.load(Ordering::SeqCst) >= MAX_UNPERSISTED_COMMITS {
+            return None;
+        }
         let mut batch = self.core().lease(conn, Instant::now())?;
         // Opened only once there is a batch: a span closed unused would still
         // be exported, once per idle poll of every worker.

@@ -6,8 +6,8 @@
 //!
 //! `cargo build --release -p twintune && TWINTUNE_BIN=target/release/twintune \
 //!   cargo bench -p twintune-tests --bench load`
-//! Env: LOAD_CAMPAIGNS (20), LOAD_WORKERS (4), LOAD_BUDGET (chain budget, 40),
-//! LOAD_ITERATIONS (closed-loop iterations per evaluation, 200).
+//! Env: LOAD_CAMPAIGNS (20), LOAD_WORKERS (4), LOAD_BUDGET (chain budget, 400),
+//! LOAD_ITERATIONS (closed-loop iterations per evaluation, 1000).
 
 use std::time::{Duration, Instant};
 use twintune_proto::pb;
@@ -36,8 +36,8 @@ fn rss_kib(pid: u32) -> u64 {
 fn main() {
     let campaigns = env("LOAD_CAMPAIGNS", 20) as usize;
     let workers = env("LOAD_WORKERS", 4) as usize;
-    let budget = env("LOAD_BUDGET", 40);
-    let iterations = env("LOAD_ITERATIONS", 200);
+    let budget = env("LOAD_BUDGET", 400);
+    let iterations = env("LOAD_ITERATIONS", 1000);
     let dir = tempfile::tempdir().unwrap();
     let crystal = workspace_file("examples/crystal.toml");
     let file = dir.path().join("load.toml");
@@ -125,6 +125,7 @@ elitism = 1
         let all = futures::future::join_all(submits).await;
         all.into_iter().unzip::<_, _, Vec<String>, Vec<Duration>>()
     });
+    let mut total = 0u64;
     for id in &ids {
         wait_until(
             "every campaign to finish",
@@ -136,8 +137,12 @@ elitism = 1
                 })
             },
         );
+        // The GA re-evaluates no elite, so a campaign ends a little below
+        // its budget; what it applied is what the status says.
         let s = status(&url, id).unwrap();
-        assert_eq!(s["evaluations"].as_u64(), Some(per_campaign), "{s}");
+        let n = s["evaluations"].as_u64().unwrap();
+        assert!(n > 16 * budget && n <= per_campaign, "{s}");
+        total += n;
     }
     let elapsed = started.elapsed();
     let end_rss = rss_kib(coord_pid);
@@ -147,11 +152,10 @@ elitism = 1
     let pct = |q: f64| {
         latencies[((latencies.len() as f64 * q).ceil() as usize).clamp(1, latencies.len()) - 1]
     };
-    let total = per_campaign * campaigns as u64;
     println!(
         "load: {campaigns} campaigns x (16 chains + 2 GA populations), {workers} workers, {iterations} iterations per evaluation"
     );
-    println!("  evaluations      {total} ({per_campaign} per campaign), all applied");
+    println!("  evaluations      {total} applied (budget {per_campaign} per campaign)");
     println!(
         "  all complete in  {:.1} s ({:.0} evaluations/s)",
         elapsed.as_secs_f64(),
