@@ -279,13 +279,17 @@ fn dataset_csv(samples: &[pb::Sample]) -> Vec<u8> {
     out.into_bytes()
 }
 
+/// The rows as stored; a row with a non-finite value (a broken sensor, a bad
+/// agent) is dropped: JSON has no NaN, and the trace must load again.
 fn trace_rows(rows: &[pb::TraceRow]) -> impl Iterator<Item = TraceRow> + '_ {
-    rows.iter().map(|r| TraceRow {
-        r_um: r.r_um,
-        y_um: r.y_um,
-        u_volts: r.u_volts,
-        event: r.event,
-    })
+    rows.iter()
+        .filter(|r| r.r_um.is_finite() && r.y_um.is_finite() && r.u_volts.is_finite())
+        .map(|r| TraceRow {
+            r_um: r.r_um,
+            y_um: r.y_um,
+            u_volts: r.u_volts,
+            event: r.event,
+        })
 }
 
 impl Core {
@@ -385,7 +389,12 @@ impl Core {
             && matches!(run.job.as_ref().map(|j| &j.state), Some(JobState::Collect))
         {
             let room = (run.plan.collect.samples as usize).saturating_sub(run.samples.len());
-            run.samples.extend(p.samples.iter().take(room).cloned());
+            // A non-finite sample would poison the dataset and the model.
+            let finite = p
+                .samples
+                .iter()
+                .filter(|x| x.voltage_v.is_finite() && x.position_um.is_finite());
+            run.samples.extend(finite.take(room).cloned());
         }
     }
 
@@ -431,7 +440,18 @@ impl Core {
                 rows,
                 started_unix_ms,
             } => {
-                let (state, cost, metrics) = if r.error.is_empty() {
+                let finite = r.cost.is_finite()
+                    && r.metrics.as_ref().is_none_or(|m| {
+                        m.mean_abs_error_um.is_finite()
+                            && m.plateau_end_error_um.is_finite()
+                            && m.sum_abs_u.is_finite()
+                    });
+                let error = if r.error.is_empty() && !finite {
+                    format!("rig {rig} reported a non-finite cost or metric")
+                } else {
+                    r.error.clone()
+                };
+                let (state, cost, metrics) = if error.is_empty() {
                     let m = r
                         .metrics
                         .as_ref()
@@ -440,15 +460,7 @@ impl Core {
                 } else {
                     (TrialState::Failed, None, None)
                 };
-                finish_trial(
-                    c,
-                    state,
-                    cost,
-                    metrics,
-                    r.error.clone(),
-                    rows,
-                    started_unix_ms,
-                )
+                finish_trial(c, state, cost, metrics, error, rows, started_unix_ms)
             }
         };
         Some((cid, commit))
@@ -1195,6 +1207,43 @@ mod tests {
         )
         .unwrap()
         .1
+    }
+
+    #[test]
+    fn non_finite_rows_are_dropped_and_a_non_finite_cost_fails_the_trial() {
+        let mut core = core_with(spec(AbortPolicy::Skip));
+        collect_and_train(&mut core);
+        optimize(&mut core);
+        let (j, _) = core.rig_job("rig-a", 9).expect("the first trial");
+        let nan_row = pb::TraceRow {
+            y_um: f64::NAN,
+            ..Default::default()
+        };
+        core.rig_trial_progress(
+            "rig-a",
+            &pb::TrialProgress {
+                job_id: j.job_id.clone(),
+                rows: vec![pb::TraceRow::default(), nan_row, pb::TraceRow::default()],
+            },
+        );
+        let (_, commit) = core
+            .rig_result(
+                "rig-a",
+                &pb::JobResult {
+                    job_id: j.job_id.clone(),
+                    cost: f64::NAN,
+                    ..Default::default()
+                },
+            )
+            .unwrap();
+        let stored = &commit.campaigns[0].trials[0];
+        assert_eq!(stored.state, TrialState::Failed);
+        assert!(stored.message.contains("non-finite"), "{}", stored.message);
+        assert_eq!(stored.trace.len(), 2, "the NaN row is not stored");
+        // What is stored loads again (JSON has no NaN).
+        let json = serde_json::to_string(stored).unwrap();
+        let back: twintune_store::TrialRecord = serde_json::from_str(&json).unwrap();
+        assert_eq!(&back, stored);
     }
 
     #[test]
