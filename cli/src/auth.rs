@@ -130,17 +130,23 @@ impl ServerAuthArgs {
             _ => None,
         })
         .input("tokens")?;
-        let tls = match (&self.tls_cert, &self.tls_key) {
-            (Some(c), Some(k)) => Some(
-                twintune_security::tls::server_tls(c, k, self.tls_client_ca.as_deref())
-                    .input("tls")?,
+        let (tls, metrics_tls) = match (&self.tls_cert, &self.tls_key) {
+            (Some(c), Some(k)) => (
+                Some(
+                    twintune_security::tls::server_tls(c, k, self.tls_client_ca.as_deref())
+                        .input("tls")?,
+                ),
+                Some(
+                    twintune_security::tls::rustls_server(c, k, self.tls_client_ca.as_deref())
+                        .input("tls")?,
+                ),
             ),
             (None, None) if self.tls_client_ca.is_some() => {
                 return Err(crate::exit::input_error(
                     "--tls-client-ca needs --tls-cert and --tls-key (mutual TLS is TLS first)",
                 ));
             }
-            (None, None) => None,
+            (None, None) => (None, None),
             _ => {
                 return Err(crate::exit::input_error(
                     "give --tls-cert and --tls-key together",
@@ -150,6 +156,7 @@ impl ServerAuthArgs {
         Ok(ServerSecurity {
             tokens,
             tls,
+            metrics_tls,
             reflection: self.enable_reflection,
         })
     }

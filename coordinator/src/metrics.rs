@@ -181,18 +181,22 @@ fn escape(s: &str) -> String {
         .replace('\n', "\\n")
 }
 
-/// Answers `GET /metrics` with `body()`, anything else with 404. One request
-/// per connection: scrapers reconnect, and nothing here needs keep-alive.
+/// Answers `GET /metrics` with `body()`, anything else with 404, over TLS
+/// when `tls` is given (the gRPC listener's certificate, and its client CA
+/// when mutual). One request per connection: scrapers reconnect, and nothing
+/// here needs keep-alive.
 pub async fn serve_metrics<F>(
     listener: tokio::net::TcpListener,
+    tls: Option<std::sync::Arc<tokio_rustls::rustls::ServerConfig>>,
     body: F,
     stop: tokio_util::sync::CancellationToken,
 ) where
     F: Fn() -> String + Send + Sync + 'static,
 {
     let body = std::sync::Arc::new(body);
+    let acceptor = tls.map(tokio_rustls::TlsAcceptor::from);
     loop {
-        let (mut sock, _) = tokio::select! {
+        let (sock, _) = tokio::select! {
             _ = stop.cancelled() => return,
             r = listener.accept() => match r {
                 Ok(s) => s,
@@ -204,47 +208,62 @@ pub async fn serve_metrics<F>(
             },
         };
         let body = body.clone();
+        let acceptor = acceptor.clone();
         tokio::spawn(async move {
-            let mut buf = vec![0u8; 2048];
-            let mut n = 0;
-            // Read up to the end of the request head (or 2 KiB).
-            while n < buf.len() {
-                match tokio::time::timeout(
-                    std::time::Duration::from_secs(5),
-                    sock.read(&mut buf[n..]),
-                )
-                .await
-                {
-                    Ok(Ok(0)) | Err(_) | Ok(Err(_)) => break,
-                    Ok(Ok(k)) => {
-                        n += k;
-                        if buf[..n].windows(4).any(|w| w == b"\r\n\r\n") {
-                            break;
-                        }
+            match acceptor {
+                None => answer(sock, &*body).await,
+                Some(a) => {
+                    let handshake =
+                        tokio::time::timeout(std::time::Duration::from_secs(5), a.accept(sock));
+                    match handshake.await {
+                        Ok(Ok(s)) => answer(s, &*body).await,
+                        Ok(Err(e)) => tracing::debug!(error = %e, "metrics tls handshake failed"),
+                        Err(_) => tracing::debug!("metrics tls handshake timed out"),
                     }
                 }
             }
-            let head = String::from_utf8_lossy(&buf[..n]);
-            let path = head.split_whitespace().nth(1).unwrap_or("");
-            let ok =
-                head.starts_with("GET ") && (path == "/metrics" || path.starts_with("/metrics?"));
-            let (status, ctype, text) = if ok {
-                ("200 OK", "text/plain; version=0.0.4; charset=utf-8", body())
-            } else {
-                (
-                    "404 Not Found",
-                    "text/plain; charset=utf-8",
-                    "only GET /metrics is served\n".to_string(),
-                )
-            };
-            let resp = format!(
-                "HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{text}",
-                text.len()
-            );
-            let _ = sock.write_all(resp.as_bytes()).await;
-            let _ = sock.shutdown().await;
         });
     }
+}
+
+async fn answer<S>(mut sock: S, body: &(dyn Fn() -> String + Send + Sync))
+where
+    S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin,
+{
+    let mut buf = vec![0u8; 2048];
+    let mut n = 0;
+    // Read up to the end of the request head (or 2 KiB).
+    while n < buf.len() {
+        match tokio::time::timeout(std::time::Duration::from_secs(5), sock.read(&mut buf[n..]))
+            .await
+        {
+            Ok(Ok(0)) | Err(_) | Ok(Err(_)) => break,
+            Ok(Ok(k)) => {
+                n += k;
+                if buf[..n].windows(4).any(|w| w == b"\r\n\r\n") {
+                    break;
+                }
+            }
+        }
+    }
+    let head = String::from_utf8_lossy(&buf[..n]);
+    let path = head.split_whitespace().nth(1).unwrap_or("");
+    let ok = head.starts_with("GET ") && (path == "/metrics" || path.starts_with("/metrics?"));
+    let (status, ctype, text) = if ok {
+        ("200 OK", "text/plain; version=0.0.4; charset=utf-8", body())
+    } else {
+        (
+            "404 Not Found",
+            "text/plain; charset=utf-8",
+            "only GET /metrics is served\n".to_string(),
+        )
+    };
+    let resp = format!(
+        "HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{text}",
+        text.len()
+    );
+    let _ = sock.write_all(resp.as_bytes()).await;
+    let _ = sock.shutdown().await;
 }
 
 #[cfg(test)]
@@ -276,7 +295,7 @@ mod tests {
         let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = l.local_addr().unwrap();
         let stop = tokio_util::sync::CancellationToken::new();
-        tokio::spawn(serve_metrics(l, || "x 1\n".to_string(), stop.clone()));
+        tokio::spawn(serve_metrics(l, None, || "x 1\n".to_string(), stop.clone()));
         let get = |path: &'static str| async move {
             let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
             s.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes())

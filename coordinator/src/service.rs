@@ -1264,6 +1264,7 @@ pub async fn serve<S: Store + Clone>(
         let c = coord.clone();
         tokio::spawn(crate::metrics::serve_metrics(
             l,
+            security.metrics_tls.clone(),
             move || c.metrics_text(),
             coord.stop.clone(),
         ));

@@ -206,6 +206,10 @@ impl Pki {
         let ca = |name: &str| {
             let key = KeyPair::generate().unwrap();
             let mut p = CertificateParams::new(Vec::<String>::new()).unwrap();
+            // Distinct names: OpenSSL (curl) takes a leaf whose subject equals
+            // its issuer for self-signed.
+            p.distinguished_name
+                .push(rcgen::DnType::CommonName, format!("twintune test {name}"));
             p.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
             p.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign];
             let cert = p.self_signed(&key).unwrap();
@@ -217,6 +221,8 @@ impl Pki {
         let leaf = |name: &str, san: &str, usage: ExtendedKeyUsagePurpose, by: &Issuer<KeyPair>| {
             let key = KeyPair::generate().unwrap();
             let mut p = CertificateParams::new(vec![san.to_string()]).unwrap();
+            p.distinguished_name
+                .push(rcgen::DnType::CommonName, format!("twintune test {name}"));
             p.extended_key_usages = vec![usage];
             let cert = p.signed_by(&key, by).unwrap();
             write(&format!("{name}.pem"), cert.pem());
@@ -254,10 +260,14 @@ fn mutual_tls_lets_in_only_clients_with_a_certificate_from_the_ca() {
     let pki = Pki::new();
     let redis = Redis::start();
     let port = free_port();
+    let metrics = free_port();
+    let metrics_addr = format!("127.0.0.1:{metrics}");
     let coord = Coordinator::start_with_env(
         &redis,
         port,
         &[
+            "--metrics",
+            &metrics_addr,
             "--tls-cert",
             &pki.path("server.pem"),
             "--tls-key",
@@ -320,6 +330,41 @@ fn mutual_tls_lets_in_only_clients_with_a_certificate_from_the_ca() {
     assert!(
         !out.status.success(),
         "a server the client cannot verify was trusted"
+    );
+
+    // The metrics listener has the same TLS, client certificate included.
+    let curl = |args: &[&str]| {
+        Command::new("curl")
+            .args(["-sS", "--max-time", "10"])
+            .args(args)
+            .output()
+            .expect("curl on PATH")
+    };
+    let url = format!("https://127.0.0.1:{metrics}/metrics");
+    let scraped = curl(&[
+        "--cacert",
+        &pki.path("ca.pem"),
+        "--cert",
+        &pki.path("client.pem"),
+        "--key",
+        &pki.path("client.key"),
+        &url,
+    ]);
+    let text = String::from_utf8_lossy(&scraped.stdout);
+    assert!(
+        text.contains("twintune_evaluations_total"),
+        "{text} {}",
+        stderr(&scraped)
+    );
+    let no_cert = curl(&["--cacert", &pki.path("ca.pem"), &url]);
+    assert!(
+        !String::from_utf8_lossy(&no_cert.stdout).contains("twintune_"),
+        "metrics without a client certificate"
+    );
+    let plain = curl(&[&format!("http://127.0.0.1:{metrics}/metrics")]);
+    assert!(
+        !String::from_utf8_lossy(&plain.stdout).contains("twintune_"),
+        "metrics in plain text"
     );
 }
 

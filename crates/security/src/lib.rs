@@ -25,6 +25,8 @@ pub use tokens::{Role, Secret, Tokens, client_token};
 pub struct ServerSecurity {
     pub tokens: Tokens,
     pub tls: Option<tonic::transport::ServerTlsConfig>,
+    /// The same TLS for the metrics listener.
+    pub metrics_tls: Option<std::sync::Arc<rustls::ServerConfig>>,
     /// Serve gRPC reflection (operators only, like everything not named in
     /// the policy).
     pub reflection: bool,

@@ -75,3 +75,52 @@ pub fn client_tls(
     }
     Ok(tls)
 }
+
+/// The same certificate, key and client CA as a rustls server config, for
+/// listeners tonic does not own (the Prometheus metrics endpoint).
+pub fn rustls_server(
+    cert: &Path,
+    key: &Path,
+    client_ca: Option<&Path>,
+) -> Result<std::sync::Arc<rustls::ServerConfig>, SecurityError> {
+    use rustls::pki_types::pem::PemObject;
+    use rustls::pki_types::{CertificateDer, PrivateKeyDer};
+    let bad = |path: &Path, message: String| SecurityError::Tls {
+        path: path.display().to_string(),
+        message,
+    };
+    let certs: Vec<CertificateDer<'static>> =
+        CertificateDer::pem_slice_iter(&read_pem(cert, "certificate chain")?)
+            .collect::<Result<_, _>>()
+            .map_err(|e| bad(cert, format!("certificate chain: {e}")))?;
+    let key_der = PrivateKeyDer::from_pem_slice(&read_pem(key, "private key")?)
+        .map_err(|e| bad(key, format!("private key: {e}")))?;
+    // ring, as tonic's `tls-ring` uses for gRPC: deprecated in rustls for
+    // lacking post-quantum key exchange, but aws-lc-rs needs a C toolchain
+    // (cmake) this project does not ask for; both listeners stay alike.
+    #[allow(deprecated)]
+    let provider = std::sync::Arc::new(rustls::crypto::ring::default_provider());
+    let builder = rustls::ServerConfig::builder_with_provider(provider.clone())
+        .with_safe_default_protocol_versions()
+        .map_err(|e| bad(cert, e.to_string()))?;
+    let builder = match client_ca {
+        Some(ca) => {
+            let mut roots = rustls::RootCertStore::empty();
+            for c in CertificateDer::pem_slice_iter(&read_pem(ca, "client CA certificate")?) {
+                let c = c.map_err(|e| bad(ca, e.to_string()))?;
+                roots.add(c).map_err(|e| bad(ca, e.to_string()))?;
+            }
+            let verifier =
+                rustls::server::WebPkiClientVerifier::builder_with_provider(roots.into(), provider)
+                    .build()
+                    .map_err(|e| bad(ca, e.to_string()))?;
+            builder.with_client_cert_verifier(verifier)
+        }
+        None => builder.with_no_client_auth(),
+    };
+    let mut config = builder
+        .with_single_cert(certs, key_der)
+        .map_err(|e| bad(key, format!("does not match the certificate: {e}")))?;
+    config.alpn_protocols = vec![b"http/1.1".to_vec()];
+    Ok(std::sync::Arc::new(config))
+}
