@@ -331,6 +331,9 @@ impl Agent {
                 }
             }
             self.abort_running("connection to the coordinator lost", false);
+            // The next session starts idle: a job offered right after the
+            // reconnect must not be refused as busy with the aborted one.
+            self.wait_job_end().await;
             if *stop.borrow() {
                 break;
             }
@@ -342,6 +345,12 @@ impl Agent {
         }
         // Shutdown with no session: stop the job and wait for its end.
         self.abort_running("agent shutting down", false);
+        self.wait_job_end().await;
+    }
+
+    /// Waits for the running job (already told to abort) to end on the
+    /// device thread: it stops before its next pulse.
+    async fn wait_job_end(&mut self) {
         while let Some(r) = &mut self.running {
             match r.events.recv().await {
                 Some(JobEvent::Done { result, .. }) => {
