@@ -311,6 +311,9 @@ impl<S: Store + Clone> Coordinator<S> {
             ),
             _ => None,
         };
+        // Chains and populations first: building the optimisers allocates
+        // them (and each population's first generation).
+        self.limits.check(&spec, 0)?;
         let opts = spec.optimizers()?;
         self.limits
             .check(&spec, opts.iter().map(|o| o.budget()).sum())?;

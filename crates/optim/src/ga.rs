@@ -76,7 +76,7 @@ fn check_unit(field: &'static str, v: f64) -> Result<(), OptimError> {
 }
 
 /// Largest GA population accepted.
-pub const MAX_POPULATION: u32 = 100_000;
+pub const MAX_POPULATION: u32 = 10_000;
 
 impl GaConfig {
     pub fn validate(&self) -> Result<(), OptimError> {
