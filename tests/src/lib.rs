@@ -415,3 +415,60 @@ impl Proxy {
         });
     }
 }
+
+/// `campaign submit FILE`; the campaign id (the submit must succeed).
+pub fn submit(url: &str, file: &std::path::Path) -> String {
+    let out = cli(url, &["campaign", "submit", file.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "submit failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap().trim().to_string()
+}
+
+/// `campaign result ID --json`, parsed.
+pub fn result(url: &str, id: &str) -> serde_json::Value {
+    let out = cli(url, &["campaign", "result", id, "--json"]);
+    assert!(
+        out.status.success(),
+        "result failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// A `twintune rig-sim` on `port` with crystal file `crystal` (workspace
+/// relative), logging every pulse to `log`; returns once it listens.
+pub fn rig_sim(crystal: &str, port: u16, log: &std::path::Path) -> Proc {
+    let p = Proc::spawn(
+        &format!("rig-sim-{port}"),
+        Command::new(twintune_bin()).args([
+            "rig-sim",
+            "--listen",
+            &format!("127.0.0.1:{port}"),
+            "--crystal",
+            workspace_file(crystal).to_str().unwrap(),
+            "--pulse-log",
+            log.to_str().unwrap(),
+        ]),
+    );
+    wait_until("the rig-sim to listen", Duration::from_secs(20), || {
+        std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
+    });
+    p
+}
+
+/// (unix ms, volts) of every pulse the device fired.
+pub fn pulses(log: &std::path::Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(log)
+        .unwrap_or_default()
+        .lines()
+        .map(|l| {
+            let mut it = l.split_whitespace();
+            let t = it.next().unwrap().parse().unwrap();
+            let v = it.next().unwrap().parse().unwrap();
+            (t, v)
+        })
+        .collect()
+}

@@ -4,16 +4,6 @@
 use std::time::Duration;
 use twintune_tests::*;
 
-fn submit(url: &str, file: &std::path::Path) -> String {
-    let out = cli(url, &["campaign", "submit", file.to_str().unwrap()]);
-    assert!(
-        out.status.success(),
-        "submit failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap().trim().to_string()
-}
-
 fn field(v: &serde_json::Value, name: &str) -> u64 {
     v[name]
         .as_u64()

@@ -9,16 +9,6 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 use twintune_tests::*;
 
-fn submit(url: &str, file: &Path) -> String {
-    let out = cli(url, &["campaign", "submit", file.to_str().unwrap()]);
-    assert!(
-        out.status.success(),
-        "submit failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap().trim().to_string()
-}
-
 fn evaluations(url: &str, id: &str) -> Option<u64> {
     status(url, id).and_then(|s| s["evaluations"].as_u64())
 }
@@ -40,16 +30,6 @@ fn wait_done(url: &str, id: &str, timeout: Duration) -> serde_json::Value {
         false
     });
     last
-}
-
-fn result(url: &str, id: &str) -> serde_json::Value {
-    let out = cli(url, &["campaign", "result", id, "--json"]);
-    assert!(
-        out.status.success(),
-        "result failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
 }
 
 /// Every history entry's evaluation number, in stream order.
@@ -341,21 +321,7 @@ fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_
 
     let port = free_port();
     let log = dir.path().join("pulses.log");
-    let mut sim = Proc::spawn(
-        "rig-sim",
-        Command::new(twintune_bin()).args([
-            "rig-sim",
-            "--listen",
-            &format!("127.0.0.1:{port}"),
-            "--crystal",
-            workspace_file("examples/crystal.toml").to_str().unwrap(),
-            "--pulse-log",
-            log.to_str().unwrap(),
-        ]),
-    );
-    wait_until("the rig-sim to listen", Duration::from_secs(20), || {
-        std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
-    });
+    let mut sim = rig_sim("examples/crystal.toml", port, &log);
     let mut agent = Proc::spawn(
         "rig-agent",
         Command::new(twintune_bin()).args([
@@ -487,21 +453,7 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
     let dir = tempfile::tempdir().unwrap();
     let device = free_port();
     let log = dir.path().join("pulses.log");
-    let _sim = Proc::spawn(
-        "rig-sim",
-        Command::new(twintune_bin()).args([
-            "rig-sim",
-            "--listen",
-            &format!("127.0.0.1:{device}"),
-            "--crystal",
-            workspace_file("examples/crystal.toml").to_str().unwrap(),
-            "--pulse-log",
-            log.to_str().unwrap(),
-        ]),
-    );
-    wait_until("the rig-sim to listen", Duration::from_secs(20), || {
-        std::net::TcpStream::connect(("127.0.0.1", device)).is_ok()
-    });
+    let _sim = rig_sim("examples/crystal.toml", device, &log);
     // The agent's limits: 100 V, 20 ms between pulses, 120 pulses a job.
     let _agent = Proc::spawn(
         "rig-agent",
@@ -650,17 +602,7 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
         by_id("c-too-many").error
     );
 
-    let pulses: Vec<(u64, f64)> = std::fs::read_to_string(&log)
-        .unwrap()
-        .lines()
-        .map(|l| {
-            let mut it = l.split_whitespace();
-            (
-                it.next().unwrap().parse().unwrap(),
-                it.next().unwrap().parse().unwrap(),
-            )
-        })
-        .collect();
+    let pulses = pulses(&log);
     assert_eq!(pulses.len(), 100, "only the one accepted job fired");
     assert!(
         pulses.iter().all(|(_, v)| v.abs() <= 100.0 + 1e-9),

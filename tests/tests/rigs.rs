@@ -8,25 +8,6 @@ use std::process::Command;
 use std::time::Duration;
 use twintune_tests::*;
 
-fn rig_sim(crystal: &str, port: u16, log: &Path) -> Proc {
-    let p = Proc::spawn(
-        &format!("rig-sim-{port}"),
-        Command::new(twintune_bin()).args([
-            "rig-sim",
-            "--listen",
-            &format!("127.0.0.1:{port}"),
-            "--crystal",
-            workspace_file(crystal).to_str().unwrap(),
-            "--pulse-log",
-            log.to_str().unwrap(),
-        ]),
-    );
-    wait_until("the rig-sim to listen", Duration::from_secs(20), || {
-        std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
-    });
-    p
-}
-
 fn rig_agent(coord: &str, rig: &str, device_port: u16, extra: &[&str]) -> Proc {
     Proc::spawn(
         rig,
@@ -86,16 +67,6 @@ trials = {trials}
     p
 }
 
-fn submit(url: &str, file: &Path) -> String {
-    let out = cli(url, &["campaign", "submit", file.to_str().unwrap()]);
-    assert!(
-        out.status.success(),
-        "submit failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap().trim().to_string()
-}
-
 fn wait_state(url: &str, id: &str, state: &str, timeout: Duration) -> serde_json::Value {
     let mut last = serde_json::Value::Null;
     wait_until(&format!("campaign {id} to be {state}"), timeout, || {
@@ -113,30 +84,6 @@ fn wait_state(url: &str, id: &str, state: &str, timeout: Duration) -> serde_json
         false
     });
     last
-}
-
-fn result(url: &str, id: &str) -> serde_json::Value {
-    let out = cli(url, &["campaign", "result", id, "--json"]);
-    assert!(
-        out.status.success(),
-        "result failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
-}
-
-/// (unix ms, volts) of every pulse the device fired.
-fn pulses(log: &Path) -> Vec<(u64, f64)> {
-    std::fs::read_to_string(log)
-        .unwrap_or_default()
-        .lines()
-        .map(|l| {
-            let mut it = l.split_whitespace();
-            let t = it.next().unwrap().parse().unwrap();
-            let v = it.next().unwrap().parse().unwrap();
-            (t, v)
-        })
-        .collect()
 }
 
 fn rigs(url: &str) -> Vec<serde_json::Value> {
@@ -257,22 +204,10 @@ fn a_rig_agent_killed_mid_trial_leaves_an_aborted_trial_and_the_campaign_resumes
     // 10 ms per iteration: a 400-iteration trial lasts about 4 s.
     let mut agent = rig_agent(&url, "rig-k", port, &["--sleep-ms", "10"]);
     let id = submit(&url, &rig_campaign(dir.path(), "rig-k", 300, 400, 1));
-    wait_until(
-        "the first trial to fire pulses",
-        Duration::from_secs(240),
-        || {
-            let s = status(&url, &id).unwrap();
-            assert_eq!(s["state"], "running", "{s}");
-            s["phase"] == "validate" && pulses(&log).len() > 300 + 5
-        },
-    );
+    wait_first_trial_firing(&url, &id, &log, 300);
     agent.kill();
     let killed = unix_ms();
-    let aborted = wait_until_value("the trial to be stored as aborted", || {
-        let r = result(&url, &id);
-        let t = r["rig"]["trial_log"].as_array()?.first()?.clone();
-        (t["state"] == "aborted").then_some(t)
-    });
+    let aborted = first_trial_aborted(&url, &id);
     assert_eq!(aborted["phase"], "initial");
     assert!(
         aborted["iterations_run"].as_u64().unwrap() > 0,
@@ -291,17 +226,13 @@ fn a_rig_agent_killed_mid_trial_leaves_an_aborted_trial_and_the_campaign_resumes
     assert_eq!(s["state"], "running", "the campaign waits for its rig: {s}");
     let _agent = rig_agent(&url, "rig-k", port, &["--sleep-ms", "0"]);
     wait_state(&url, &id, "done", Duration::from_secs(120));
-    let trials = result(&url, &id)["rig"]["trial_log"]
-        .as_array()
-        .unwrap()
-        .clone();
-    let phases: Vec<(&str, &str)> = trials
-        .iter()
-        .map(|t| (t["phase"].as_str().unwrap(), t["state"].as_str().unwrap()))
-        .collect();
+    let phases = trial_phases(&url, &id);
     // abort_policy = skip: the aborted trial is not run again.
     assert_eq!(
-        phases,
+        phases
+            .iter()
+            .map(|(p, s)| (p.as_str(), s.as_str()))
+            .collect::<Vec<_>>(),
         [
             ("initial", "aborted"),
             ("validate", "done"),
@@ -332,22 +263,10 @@ fn a_rig_agent_cut_off_mid_trial_fires_no_pulse_once_it_notices_and_nothing_is_r
     // 10 ms per iteration: a 1000-iteration trial lasts about 10 s.
     let _agent = rig_agent(&via, "rig-c", port, &["--sleep-ms", "10"]);
     let id = submit(&url, &rig_campaign(dir.path(), "rig-c", 300, 1000, 1));
-    wait_until(
-        "the first trial to fire pulses",
-        Duration::from_secs(240),
-        || {
-            let s = status(&url, &id).unwrap();
-            assert_eq!(s["state"], "running", "{s}");
-            s["phase"] == "validate" && pulses(&log).len() > 300 + 5
-        },
-    );
+    wait_first_trial_firing(&url, &id, &log, 300);
     link.blackhole();
     let cut = unix_ms();
-    let aborted = wait_until_value("the trial to be stored as aborted", || {
-        let r = result(&url, &id);
-        let t = r["rig"]["trial_log"].as_array()?.first()?.clone();
-        (t["state"] == "aborted").then_some(t)
-    });
+    let aborted = first_trial_aborted(&url, &id);
     assert_eq!(aborted["phase"], "initial");
     // Noticed within the keepalive: 5 s, plus scheduling slack.
     let bound = cut + 5_000 + 1_000;
@@ -367,16 +286,12 @@ fn a_rig_agent_cut_off_mid_trial_fires_no_pulse_once_it_notices_and_nothing_is_r
     eprintln!("last pulse {} ms after the cut", last.saturating_sub(cut));
     link.heal();
     wait_state(&url, &id, "done", Duration::from_secs(240));
-    let trials = result(&url, &id)["rig"]["trial_log"]
-        .as_array()
-        .unwrap()
-        .clone();
-    let phases: Vec<(&str, &str)> = trials
-        .iter()
-        .map(|t| (t["phase"].as_str().unwrap(), t["state"].as_str().unwrap()))
-        .collect();
+    let phases = trial_phases(&url, &id);
     assert_eq!(
-        phases,
+        phases
+            .iter()
+            .map(|(p, s)| (p.as_str(), s.as_str()))
+            .collect::<Vec<_>>(),
         [
             ("initial", "aborted"),
             ("validate", "done"),
@@ -420,4 +335,42 @@ fn wait_until_value<T>(what: &str, mut f: impl FnMut() -> Option<T>) -> T {
         out.is_some()
     });
     out.unwrap()
+}
+
+/// Waits until the campaign is validating on the rig and its first trial
+/// has fired past the `samples` of the collection.
+fn wait_first_trial_firing(url: &str, id: &str, log: &Path, samples: usize) {
+    wait_until(
+        "the first trial to fire pulses",
+        Duration::from_secs(240),
+        || {
+            let s = status(url, id).unwrap();
+            assert_eq!(s["state"], "running", "{s}");
+            s["phase"] == "validate" && pulses(log).len() > samples + 5
+        },
+    );
+}
+
+/// The first trial of the campaign once it is stored as aborted.
+fn first_trial_aborted(url: &str, id: &str) -> serde_json::Value {
+    wait_until_value("the trial to be stored as aborted", || {
+        let r = result(url, id);
+        let t = r["rig"]["trial_log"].as_array()?.first()?.clone();
+        (t["state"] == "aborted").then_some(t)
+    })
+}
+
+/// (phase, state) of every trial of the campaign, in order.
+fn trial_phases(url: &str, id: &str) -> Vec<(String, String)> {
+    result(url, id)["rig"]["trial_log"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| {
+            (
+                t["phase"].as_str().unwrap().to_string(),
+                t["state"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect()
 }
