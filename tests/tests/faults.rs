@@ -616,6 +616,13 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
         span >= 99 * 20 - 50,
         "100 pulses within {span} ms, limit 20 ms apart"
     );
-    let closest = pulses.windows(2).map(|w| w[1].0 - w[0].0).min().unwrap();
-    assert!(closest >= 10, "two pulses {closest} ms apart, limit 20 ms");
+    // One late arrival shortens one gap (seen: under a loaded machine a
+    // single gap fell below 10 ms); a burst would bunch several pulses, so
+    // every five consecutive pulses must span at least four intervals less
+    // one interval of jitter.
+    let tightest = pulses.windows(5).map(|w| w[4].0 - w[0].0).min().unwrap();
+    assert!(
+        tightest >= 3 * 20,
+        "5 pulses within {tightest} ms, limit 20 ms apart"
+    );
 }
