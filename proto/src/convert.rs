@@ -4,7 +4,7 @@
 use crate::campaign::{CampaignSpec, ParamBounds, PlantSpec, SpecError};
 use crate::pb;
 use twintune_control::closed_loop::CostWeights;
-use twintune_control::controller::ControlLaw;
+use twintune_control::controller::{ControlLaw, DeadbandIntegral};
 use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, ReferenceSpec, RunMetrics};
 use twintune_store::CampaignState;
 
@@ -91,6 +91,7 @@ impl From<&LoopConfig> for pb::LoopConfig {
             ke: c.weights.ke,
             ku: c.weights.ku,
             kn: c.weights.kn,
+            clear_integral_in_deadband: c.law.deadband_integral == DeadbandIntegral::Clear,
         }
     }
 }
@@ -102,6 +103,11 @@ impl From<pb::LoopConfig> for LoopConfig {
                 e_min_um: c.e_min_um,
                 vmax_volts: c.vmax_volts,
                 integral_dt_s: c.integral_dt_s,
+                deadband_integral: if c.clear_integral_in_deadband {
+                    DeadbandIntegral::Clear
+                } else {
+                    DeadbandIntegral::Freeze
+                },
             },
             weights: CostWeights {
                 ke: c.ke,

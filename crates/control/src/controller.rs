@@ -6,17 +6,29 @@
 //! At control iteration n, with reference r_n and measured position y_n:
 //!
 //! 1. e_n = r_n - y_n.
-//! 2. **Set-and-forget deadband**: if |e_n| < e_min (0.5 um) nothing is fired,
-//!    the integral restarts (S = 0) and the last applied action is cleared
-//!    (u_k = 0): the crystal holds its position without energy.
+//! 2. **Set-and-forget deadband**: if |e_n| < e_min (0.5 um) nothing is fired
+//!    and the last applied action is cleared (u_k = 0): the crystal holds its
+//!    position without energy. The integral is frozen, neither grown nor
+//!    cleared, so the pulse that last moved the crystal is remembered.
 //! 3. **Integral**: the paper writes the integral term as `Ki * e_{n-1}`. We
 //!    read `e_{n-1}` as the integrated error *up to the previous iteration*,
-//!    S_{n-1} = dt * sum_{j=n0}^{n-1} e_j, where n0 is the iteration the error
-//!    last left the deadband or changed sign and dt = `integral_dt_s`. The
-//!    integral restarts on a sign change because a pulsed set-and-forget
-//!    actuator holds whatever it reached: the integral only has to grow the
-//!    pulse until it moves the crystal in the wanted direction, and a wound-up
-//!    integral from the other direction would only fire pulses the wrong way.
+//!    S_{n-1} = dt * sum e_j over the iterations outside the deadband since
+//!    the integral last restarted, with dt = `integral_dt_s`. It restarts
+//!    (S = 0) when the error's sign is opposite to the integral's: a pulsed
+//!    set-and-forget actuator holds whatever it reached, so the integral only
+//!    has to grow the pulse until it moves the crystal in the wanted
+//!    direction, and one wound up in the other direction would only fire
+//!    pulses the wrong way.
+//!
+//!    Why frozen and not cleared in the deadband (`deadband_integral`,
+//!    `clear` restores the older behaviour): pulses below the crystal's
+//!    switching thresholds move nothing. When thermal drift or noise takes the
+//!    error out of the deadband again in the same direction, a cleared
+//!    integral would have to ramp up from zero through pulses that do nothing
+//!    (an event each) and the error would sit just outside the deadband for
+//!    tens of iterations. Measured on the simulated crystal (GA on the true
+//!    crystal, 12 fresh noise seeds): clearing ended plateaus at 0.5 to 0.8 um,
+//!    freezing at 0.3 to 0.5 um with fewer events (see RESULTS.md).
 //! 4. **Asymmetric PI** (eq. 2): u_C = Kp_C e_n + Ki_C S_{n-1} and
 //!    u_E = Kp_E e_n + Ki_E S_{n-1}. Eq. 2 picks the gains by the sign of
 //!    u_n itself; we take the self-consistent branch: u_n = u_C if u_C > 0,
@@ -41,6 +53,22 @@ pub struct ControlLaw {
     pub vmax_volts: f64,
     /// Integration step of the integral term (s).
     pub integral_dt_s: f64,
+    /// What the integral does while the error is inside the deadband.
+    pub deadband_integral: DeadbandIntegral,
+}
+
+/// The integral term's behaviour inside the set-and-forget deadband (see the
+/// module documentation, step 2).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DeadbandIntegral {
+    /// Kept as it was, so a correction in the same direction resumes from the
+    /// pulse that last moved the crystal (the default).
+    #[default]
+    Freeze,
+    /// Restarted from zero on entering the deadband (this project's reading
+    /// before 2026-12-13; kept to reproduce earlier results).
+    Clear,
 }
 
 impl Default for ControlLaw {
@@ -51,6 +79,7 @@ impl Default for ControlLaw {
             // The scale in which the paper's gains (Ki ~ 1e1..1e2) grow the pulse
             // by volts per iteration per micrometre of error.
             integral_dt_s: 0.01,
+            deadband_integral: DeadbandIntegral::Freeze,
         }
     }
 }
@@ -62,7 +91,6 @@ pub struct BatchController {
     params: Vec<ControllerParams>,
     law: ControlLaw,
     integral: Vec<f64>,
-    last_error: Vec<f64>,
     last_applied: Vec<f64>,
 }
 
@@ -73,7 +101,6 @@ impl BatchController {
             params: params.to_vec(),
             law,
             integral: vec![0.0; b],
-            last_error: vec![0.0; b],
             last_applied: vec![0.0; b],
         }
     }
@@ -90,13 +117,15 @@ impl BatchController {
             let e = errors[b];
             let p = &self.params[b];
             if e.abs() < law.e_min_um || !e.is_finite() {
-                self.integral[b] = 0.0;
+                // set and forget: nothing fired
                 self.last_applied[b] = 0.0;
-                self.last_error[b] = e;
+                if law.deadband_integral == DeadbandIntegral::Clear {
+                    self.integral[b] = 0.0;
+                }
                 out[b] = None;
                 continue;
             }
-            if e.signum() != self.last_error[b].signum() {
+            if self.integral[b] != 0.0 && e.signum() != self.integral[b].signum() {
                 self.integral[b] = 0.0;
             }
             let s = self.integral[b];
@@ -114,7 +143,6 @@ impl BatchController {
             if !saturated_along_error {
                 self.integral[b] = s + law.integral_dt_s * e;
             }
-            self.last_error[b] = e;
             let (sigma, eps) = if u > 0.0 {
                 (p.sigma_c, p.eps_c)
             } else {
@@ -226,6 +254,30 @@ mod tests {
         let mut c = BatchController::new(&[p(100.0, 0.0, 0.0, 0.0)], ControlLaw::default());
         assert_eq!(one(&mut c, 50.0), Some(400.0));
         assert_eq!(one(&mut c, -50.0), Some(-400.0));
+    }
+
+    #[test]
+    fn integral_is_frozen_in_the_deadband() {
+        let mut c = BatchController::new(&[p(2.0, 100.0, 0.0, 0.0)], ControlLaw::default());
+        assert_eq!(one(&mut c, 10.0), Some(20.0)); // S = 0.1 after this
+        assert_eq!(one(&mut c, 0.2), None);
+        assert_eq!(one(&mut c, -0.3), None); // a sign change inside the band clears nothing
+        // out again in the same direction: the pulse resumes from the kept
+        // integral (2*10 + 100*0.1 = 30), not from the proportional 20
+        let u = one(&mut c, 10.0).unwrap();
+        assert!((u - 30.0).abs() < 1e-9, "{u}");
+    }
+
+    #[test]
+    fn clear_mode_restarts_the_integral_in_the_deadband() {
+        let law = ControlLaw {
+            deadband_integral: DeadbandIntegral::Clear,
+            ..ControlLaw::default()
+        };
+        let mut c = BatchController::new(&[p(2.0, 100.0, 0.0, 0.0)], law);
+        assert_eq!(one(&mut c, 10.0), Some(20.0));
+        assert_eq!(one(&mut c, 0.2), None);
+        assert_eq!(one(&mut c, 10.0), Some(20.0)); // proportional only: S was cleared
     }
 
     #[test]
