@@ -1,0 +1,100 @@
+//! Is the integral better cleared or frozen in the set-and-forget deadband?
+//! Measured on the simulated crystal itself (no surrogate, no rig), so the
+//! answer is about the control law alone.
+//!
+//! For each crystal file, each `deadband_integral` mode and each of three
+//! optimiser seeds: a BLX-alpha GA (60 x 40) and a random walk (600) tune the
+//! eight parameters on the crystal with the paper's J, Lambda and reference;
+//! the tuned controller then runs on 12 noise seeds it was not tuned on.
+//! Printed per run: how many of the 12 runs end every plateau within 0.5 um
+//! with at most 25 % of iterations firing, and the median plateau-end error
+//! and events.
+//!
+//! `cargo run --release -p twintune-crystal --example deadband_integral -- examples/crystal.toml examples/crystal-b.toml`
+
+use rayon::prelude::*;
+use twintune_control::{
+    ControlLaw, ControllerParams, DeadbandIntegral, LoopConfig, PARAM_NAMES, Reference,
+    ReferenceSpec, RunMetrics, run_closed_loop,
+};
+use twintune_crystal::{CrystalBatch, CrystalParams};
+use twintune_optim::{Bounds, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig};
+
+const FRESH_SEEDS: std::ops::Range<u64> = 1000..1012;
+
+fn run(cp: &CrystalParams, seed: u64, params: &[ControllerParams], r: &Reference, cfg: &LoopConfig) -> Vec<RunMetrics> {
+    let mut plant = CrystalBatch::new(cp, seed, params.len());
+    run_closed_loop(&mut plant, params, r, cfg).expect("the crystal accepts every clamped pulse")
+}
+
+/// Drives one optimiser to its end; every candidate runs on noise seed `seed`.
+fn drive(opt: &mut Optimizer, cp: &CrystalParams, seed: u64, r: &Reference, cfg: &LoopConfig) {
+    while !opt.is_done() {
+        let cands = opt.ask();
+        let params: Vec<ControllerParams> = cands
+            .iter()
+            .map(|c| ControllerParams::from_slice(&c.params).expect("inside Lambda"))
+            .collect();
+        let metrics: Vec<RunMetrics> = params.par_chunks(16).flat_map_iter(|c| run(cp, seed, c, r, cfg)).collect();
+        let evals: Vec<Evaluation> = cands.iter().zip(&metrics).map(|(c, m)| Evaluation { id: c.id, cost: m.cost }).collect();
+        opt.tell(&evals);
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn main() {
+    let files: Vec<String> = std::env::args().skip(1).collect();
+    if files.is_empty() {
+        eprintln!("usage: deadband_integral CRYSTAL.toml [CRYSTAL.toml ...]");
+        std::process::exit(2);
+    }
+    let r = Reference::build(&ReferenceSpec::paper(), 1000).expect("the paper's reference");
+    // examples/tune.toml's Lambda and P[0]
+    let bounds = Bounds::new(
+        vec![0.0; 8],
+        vec![10.0, 600.0, 10.0, 400.0, 5.0, 5.0, 0.5, 0.5],
+        &PARAM_NAMES,
+    )
+    .expect("valid bounds");
+    let p0 = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
+    println!("crystal | deadband_integral | seed | J (tuning seed) | pass of 12 | median plateau-end um | median events | median mean abs error um | median J");
+    for file in &files {
+        let cp = match CrystalParams::load(std::path::Path::new(file)) {
+            Ok(cp) => cp,
+            Err(e) => {
+                eprintln!("error: {e}");
+                std::process::exit(2);
+            }
+        };
+        for mode in [DeadbandIntegral::Clear, DeadbandIntegral::Freeze] {
+            let cfg = LoopConfig {
+                law: ControlLaw { deadband_integral: mode, ..ControlLaw::default() },
+                ..LoopConfig::default()
+            };
+            for seed in 1..=3u64 {
+                let ga = GaConfig { population_size: 60, generations: 40, budget: 2400, ..GaConfig::default() };
+                let mut opt = Optimizer::Ga(Ga::new(ga, bounds.clone(), Some(p0.clone()), seed, 0).expect("valid GA"));
+                drive(&mut opt, &cp, seed, &r, &cfg);
+                let (best, _) = opt.best().expect("a best after the budget");
+                let rw = RandomWalkConfig { budget: 600, ..RandomWalkConfig::default() };
+                let mut opt = Optimizer::RandomWalk(RandomWalk::new(rw, bounds.clone(), Some(best), seed, 0).expect("valid walk"));
+                drive(&mut opt, &cp, seed, &r, &cfg);
+                let (best, cost) = opt.best().expect("a best after the budget");
+                let p = ControllerParams::from_slice(&best).expect("inside Lambda");
+                let fresh: Vec<RunMetrics> = FRESH_SEEDS.into_par_iter().map(|s| run(&cp, s, &[p], &r, &cfg)[0]).collect();
+                let pass = fresh.iter().filter(|m| m.plateau_end_error_um < 0.5 && m.events * 4 <= m.iterations).count();
+                println!(
+                    "{file} | {mode:?} | {seed} | {cost:.0} | {pass} | {:.2} | {:.0} | {:.2} | {:.0}",
+                    median(fresh.iter().map(|m| m.plateau_end_error_um).collect()),
+                    median(fresh.iter().map(|m| m.events as f64).collect()),
+                    median(fresh.iter().map(|m| m.mean_abs_error_um).collect()),
+                    median(fresh.iter().map(|m| m.cost).collect()),
+                );
+            }
+        }
+    }
+}
