@@ -460,6 +460,7 @@ impl Core {
                     failed: 0,
                     history: vec![],
                     trials: vec![],
+                    samples: vec![],
                 });
             cc.optimizers.push((oi, state));
             for (optimizer, cost, best_cost, params) in history {
@@ -515,6 +516,7 @@ impl Core {
                 failed: c.failed,
                 history: vec![],
                 trials: vec![],
+                samples: vec![],
             }],
             ..Default::default()
         })

@@ -16,8 +16,8 @@ use twintune_control::RunMetrics;
 use twintune_optim::{Evaluation, RandomWalk, RandomWalkConfig, Shrink};
 use twintune_proto::{AbortPolicy, RigPlan, pb};
 use twintune_store::{
-    ArtifactInfo, ArtifactKind, CampaignCommit, CampaignState, Commit, CrystalModel, RigInfo,
-    TraceRow, TrialRecord, TrialState,
+    ArtifactInfo, ArtifactKind, CampaignCommit, CampaignState, CollectedSample, Commit,
+    CrystalModel, RigInfo, SampleChunk, TraceRow, TrialRecord, TrialState,
 };
 
 use crate::core::{Campaign, ConnId, Core, now_ms};
@@ -178,6 +178,22 @@ impl RigRun {
     /// The stored dataset, for a training job after a coordinator restart.
     pub fn set_dataset(&mut self, csv: Vec<u8>) {
         self.dataset_csv = Some(std::sync::Arc::new(csv));
+    }
+
+    /// The samples stored by an unfinished collection, after a coordinator
+    /// restart; the collection goes on from there.
+    pub fn set_samples(&mut self, stored: &[CollectedSample]) {
+        let wanted = self.plan.collect.samples as usize;
+        self.samples = stored
+            .iter()
+            .take(wanted)
+            .map(|x| pb::Sample {
+                voltage_v: x.voltage_v,
+                position_um: x.position_um,
+                t_ms: x.t_ms,
+            })
+            .collect();
+        self.progress.samples_collected = self.samples.len() as u64;
     }
 
     fn save_refine(&mut self) {
@@ -383,19 +399,48 @@ impl Core {
         (age_ms <= max_age_ms).then(|| m.clone())
     }
 
-    /// Samples a collection streamed.
-    pub fn rig_collect_progress(&mut self, rig: &str, p: &pb::CollectProgress) {
-        if let Some(run) = self.job_run(rig, &p.job_id)
-            && matches!(run.job.as_ref().map(|j| &j.state), Some(JobState::Collect))
-        {
-            let room = (run.plan.collect.samples as usize).saturating_sub(run.samples.len());
-            // A non-finite sample would poison the dataset and the model.
-            let finite = p
-                .samples
-                .iter()
-                .filter(|x| x.voltage_v.is_finite() && x.position_um.is_finite());
-            run.samples.extend(finite.take(room).cloned());
+    /// Samples a collection streamed; returns the commit that stores them
+    /// (a collection is hours of pulses on a real rig: a coordinator restart
+    /// resumes it from what is stored instead of starting again).
+    pub fn rig_collect_progress(&mut self, rig: &str, p: &pb::CollectProgress) -> Option<Commit> {
+        let cid = self.rigs.get(rig)?.busy.as_ref()?.0.clone();
+        let run = self.job_run(rig, &p.job_id)?;
+        if !matches!(run.job.as_ref().map(|j| &j.state), Some(JobState::Collect)) {
+            return None;
         }
+        let room = (run.plan.collect.samples as usize).saturating_sub(run.samples.len());
+        // A non-finite sample would poison the dataset and the model.
+        let finite: Vec<pb::Sample> = p
+            .samples
+            .iter()
+            .filter(|x| x.voltage_v.is_finite() && x.position_um.is_finite())
+            .take(room)
+            .cloned()
+            .collect();
+        if finite.is_empty() {
+            return None;
+        }
+        let start = run.samples.len() as u64;
+        let chunk = SampleChunk {
+            start,
+            samples: finite
+                .iter()
+                .map(|x| CollectedSample {
+                    voltage_v: x.voltage_v,
+                    position_um: x.position_um,
+                    t_ms: x.t_ms,
+                })
+                .collect(),
+        };
+        run.samples.extend(finite);
+        Some(Commit {
+            campaigns: vec![CampaignCommit {
+                id: cid,
+                samples: vec![chunk],
+                ..CampaignCommit::default()
+            }],
+            ..Commit::default()
+        })
     }
 
     pub fn rig_trial_progress(&mut self, rig: &str, p: &pb::TrialProgress) {
@@ -1334,6 +1379,60 @@ mod tests {
             "skip: not re-run"
         );
         assert_eq!(p.progress.initial_cost, None);
+    }
+
+    #[test]
+    fn collected_samples_are_committed_as_they_arrive_and_a_restart_resumes_from_them() {
+        let mut core = core_with(spec(AbortPolicy::Skip));
+        let j = job(&mut core);
+        let mut stored: Vec<SampleChunk> = Vec::new();
+        for k in 0..2 {
+            let mut chunk = samples(30);
+            chunk[0].position_um = f64::NAN; // dropped, never stored
+            let commit = core
+                .rig_collect_progress(
+                    "rig-a",
+                    &pb::CollectProgress {
+                        job_id: j.job_id.clone(),
+                        samples: chunk,
+                    },
+                )
+                .expect("samples to store");
+            let c = &commit.campaigns[0];
+            assert_eq!(c.id, "c");
+            assert_eq!(c.samples.len(), 1);
+            assert_eq!(c.samples[0].start, 29 * k, "absolute start index");
+            assert_eq!(c.samples[0].samples.len(), 29);
+            stored.extend(c.samples.iter().cloned());
+        }
+        // a stale job id stores nothing
+        assert!(
+            core.rig_collect_progress(
+                "rig-a",
+                &pb::CollectProgress {
+                    job_id: "old".into(),
+                    samples: samples(5),
+                },
+            )
+            .is_none()
+        );
+        // A new coordinator: the campaign as stored, its samples from the store.
+        let mut core = core_with(spec(AbortPolicy::Skip));
+        let all: Vec<CollectedSample> = stored.iter().flat_map(|c| c.samples.clone()).collect();
+        core.campaigns
+            .get_mut("c")
+            .unwrap()
+            .rig
+            .as_mut()
+            .unwrap()
+            .set_samples(&all);
+        let j = job(&mut core);
+        let Some(pb::rig_job::Job::Collect(cj)) = &j.job else {
+            panic!("the collection goes on: {j:?}")
+        };
+        assert_eq!(cj.samples, 120 - 58, "only what is missing");
+        let run = core.campaigns["c"].rig.as_ref().unwrap();
+        assert_eq!(run.to_pb().samples_collected, 58);
     }
 
     #[test]

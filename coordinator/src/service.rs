@@ -154,6 +154,15 @@ impl<S: Store + Clone> Coordinator<S> {
                     })?;
                 run.set_dataset(data);
             }
+            if let Some(run) = c.rig.as_mut()
+                && run.progress.phase == crate::rigs::Phase::Collect
+            {
+                let stored = store.samples(&rec.id).await?;
+                if !stored.is_empty() {
+                    tracing::info!(campaign = %rec.id, samples = stored.len(), "resuming the collection from its stored samples");
+                }
+                run.set_samples(&stored);
+            }
             core.insert(c);
         }
         for m in store.crystal_models().await? {
@@ -807,7 +816,9 @@ impl<S: Store + Clone> Coordinator<S> {
                         Some(Ok(pb::RigMessage { msg: Some(Msg::CollectProgress(p)) })) => {
                             let status = {
                                 let mut core = self.core();
-                                core.rig_collect_progress(&rig, &p);
+                                if let Some(commit) = core.rig_collect_progress(&rig, &p) {
+                                    self.queue_commit(commit);
+                                }
                                 core.rigs.get(&rig).and_then(|e| e.busy.as_ref()).and_then(|(cid, _)| core.campaigns.get(cid)).map(|c| c.status())
                             };
                             if let Some(s) = status {

@@ -242,6 +242,55 @@ fn a_rig_agent_killed_mid_trial_leaves_an_aborted_trial_and_the_campaign_resumes
     );
 }
 
+/// Fault: the coordinator is SIGKILLed in the middle of a data collection.
+/// What must hold: the collection goes on from the samples already stored
+/// in Redis when a new coordinator starts, so the device fires only the
+/// pulses still missing (plus at most the few whose samples were in flight
+/// when it died), not the whole collection again; the dataset has exactly
+/// the planned number of samples and the campaign finishes.
+#[test]
+fn a_coordinator_killed_mid_collection_resumes_it_from_the_stored_samples() {
+    let redis = Redis::start();
+    let port = free_port();
+    let args = ["--batch-size", "8"];
+    let mut coord = Coordinator::start(&redis, port, &args);
+    let url = coord.url();
+    let _w = worker(&url, "w1");
+    let dir = tempfile::tempdir().unwrap();
+    let dev = free_port();
+    let log = dir.path().join("pulses.log");
+    let _sim = rig_sim("examples/crystal.toml", dev, &log);
+    // 5 ms after each pulse: the collection of 600 lasts a few seconds.
+    let _agent = rig_agent(&url, "rig-c", dev, &["--sleep-ms", "5"]);
+    let samples = 600u64;
+    let id = submit(&url, &rig_campaign(dir.path(), "rig-c", samples, 100, 1));
+    let at_kill = wait_until_value("200 samples collected", || {
+        let s = status(&url, &id)?;
+        let n = s["rig"]["samples_collected"].as_u64()?;
+        (s["phase"] == "collect" && n >= 200).then_some(n)
+    });
+    coord.proc.kill();
+    coord = Coordinator::start(&redis, port, &args);
+    let s = wait_state(&coord.url(), &id, "done", Duration::from_secs(300));
+    assert_eq!(s["rig"]["samples_collected"], samples, "{s}");
+    let events: u64 = result(&url, &id)["rig"]["trial_log"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["events"].as_u64().unwrap())
+        .sum();
+    let collection_pulses = pulses(&log).len() as u64 - events;
+    let lost = collection_pulses - samples;
+    eprintln!("{at_kill} samples seen before the kill, {lost} pulses whose samples were lost");
+    // Starting again from zero would have re-fired every one of the
+    // `at_kill` samples seen before the kill.
+    assert!(
+        lost < 150 && lost < at_kill,
+        "{collection_pulses} collection pulses for {samples} samples \
+         ({at_kill} seen before the kill): the collection was not resumed"
+    );
+}
+
 /// Fault: the link between a rig agent and the coordinator goes silent
 /// mid-trial (no FIN, no RST: a partition). What must hold: the agent
 /// notices within its keepalive (2 s ping + 3 s timeout) and fires no pulse

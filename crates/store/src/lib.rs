@@ -105,6 +105,13 @@ pub trait Store: Send + Sync + 'static {
     /// A campaign's rig trials by index.
     fn trials(&self, campaign: &str) -> impl Future<Output = StoreResult<Vec<TrialRecord>>> + Send;
 
+    /// The samples a campaign's collection has stored so far, in order: the
+    /// chunks from the first one on for as long as they follow each other.
+    fn samples(
+        &self,
+        campaign: &str,
+    ) -> impl Future<Output = StoreResult<Vec<CollectedSample>>> + Send;
+
     /// Records a rig's registration (kept without expiry).
     fn put_rig(&self, info: &RigInfo) -> impl Future<Output = StoreResult<()>> + Send;
 
@@ -117,6 +124,22 @@ pub trait Store: Send + Sync + 'static {
     ) -> impl Future<Output = StoreResult<()>> + Send;
 
     fn crystal_models(&self) -> impl Future<Output = StoreResult<Vec<CrystalModel>>> + Send;
+}
+
+/// Chunks in any order (replays included) to the samples they hold from
+/// index 0 on, up to the first gap.
+pub(crate) fn contiguous(mut chunks: Vec<SampleChunk>) -> Vec<CollectedSample> {
+    chunks.sort_by_key(|c| c.start);
+    let mut out: Vec<CollectedSample> = Vec::new();
+    for c in chunks {
+        let have = out.len() as u64;
+        if c.start > have {
+            break;
+        }
+        let skip = (have - c.start) as usize;
+        out.extend(c.samples.iter().skip(skip).copied());
+    }
+    out
 }
 
 pub(crate) fn decode<T: serde::de::DeserializeOwned>(what: &str, text: &str) -> StoreResult<T> {
@@ -164,6 +187,46 @@ pub(crate) mod contract {
         }
     }
 
+    fn sample(i: u64) -> CollectedSample {
+        CollectedSample {
+            voltage_v: i as f64,
+            position_um: 0.5 * i as f64,
+            t_ms: 3000 * i,
+        }
+    }
+
+    fn chunk(start: u64, len: u64) -> SampleChunk {
+        SampleChunk {
+            start,
+            samples: (start..start + len).map(sample).collect(),
+        }
+    }
+
+    pub async fn samples_load_in_order_and_replays_add_nothing(s: &impl Store) {
+        s.create_campaign(&record("c1", 1), &[]).await.unwrap();
+        let with = |chunks: Vec<SampleChunk>| Commit {
+            campaigns: vec![CampaignCommit {
+                id: "c1".into(),
+                samples: chunks,
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        assert!(s.samples("c1").await.unwrap().is_empty());
+        s.commit(&with(vec![chunk(0, 50), chunk(50, 50)]))
+            .await
+            .unwrap();
+        s.commit(&with(vec![chunk(100, 7)])).await.unwrap();
+        // a replayed commit (the committer retries after an outage)
+        s.commit(&with(vec![chunk(50, 50)])).await.unwrap();
+        let got = s.samples("c1").await.unwrap();
+        assert_eq!(got, (0..107).map(sample).collect::<Vec<_>>());
+        // a chunk past a gap is not part of the collection
+        s.commit(&with(vec![chunk(200, 5)])).await.unwrap();
+        assert_eq!(s.samples("c1").await.unwrap().len(), 107);
+        assert!(s.samples("unknown").await.unwrap().is_empty());
+    }
+
     pub async fn commit_applies_states_count_and_history_together(s: &impl Store) {
         s.create_campaign(&record("c1", 1), &["{\"a\":0}".into(), "{\"b\":0}".into()])
             .await
@@ -179,6 +242,7 @@ pub(crate) mod contract {
                 failed: 0,
                 history: vec![entry(0, 5.0), entry(1, 4.0)],
                 trials: vec![],
+                samples: vec![],
             }],
             ..Default::default()
         };

@@ -13,6 +13,7 @@ struct Campaign {
     failed: u64,
     history: Vec<HistoryEntry>,
     trials: std::collections::BTreeMap<u64, TrialRecord>,
+    samples: std::collections::BTreeMap<u64, Vec<CollectedSample>>,
 }
 
 #[derive(Default)]
@@ -130,8 +131,29 @@ impl Store for MemoryStore {
             for t in &c.trials {
                 stored.trials.insert(t.index, t.clone());
             }
+            for chunk in &c.samples {
+                stored.samples.insert(chunk.start, chunk.samples.clone());
+            }
         }
         Ok(())
+    }
+
+    async fn samples(&self, campaign: &str) -> StoreResult<Vec<CollectedSample>> {
+        let chunks = self
+            .lock()
+            .campaigns
+            .get(campaign)
+            .map(|c| {
+                c.samples
+                    .iter()
+                    .map(|(&start, samples)| SampleChunk {
+                        start,
+                        samples: samples.clone(),
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        Ok(crate::contiguous(chunks))
     }
 
     async fn trials(&self, campaign: &str) -> StoreResult<Vec<TrialRecord>> {
@@ -258,6 +280,11 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn samples_load_in_order_and_replays_add_nothing() {
+        contract::samples_load_in_order_and_replays_add_nothing(&MemoryStore::new()).await;
+    }
+
+    #[tokio::test]
     async fn workers_expire_after_ttl() {
         contract::workers_expire_after_ttl(&MemoryStore::new()).await;
     }
@@ -278,6 +305,7 @@ mod tests {
                     failed: 0,
                     history: vec![contract::entry(0, 1.0)],
                     trials: vec![],
+                    samples: vec![],
                 },
                 CampaignCommit {
                     id: "nope".into(),
@@ -287,6 +315,7 @@ mod tests {
                     failed: 0,
                     history: vec![],
                     trials: vec![],
+                    samples: vec![],
                 },
             ],
             ..Default::default()

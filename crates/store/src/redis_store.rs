@@ -261,6 +261,14 @@ impl Store for RedisStore {
                     .collect();
                 pipe.hset_multiple(self.campaign_key(&c.id, "trials"), &items);
             }
+            if !c.samples.is_empty() {
+                let items: Vec<(String, String)> = c
+                    .samples
+                    .iter()
+                    .map(|chunk| (chunk.start.to_string(), encode(&chunk.samples)))
+                    .collect();
+                pipe.hset_multiple(self.campaign_key(&c.id, "samples"), &items);
+            }
         }
         if pipe.is_empty() {
             return Ok(());
@@ -401,6 +409,26 @@ impl Store for RedisStore {
         Ok(out)
     }
 
+    async fn samples(&self, campaign: &str) -> StoreResult<Vec<CollectedSample>> {
+        let mut conn = self.conn.clone();
+        let all: std::collections::HashMap<String, String> =
+            conn.hgetall(self.campaign_key(campaign, "samples")).await?;
+        let what = format!("samples of campaign {campaign}");
+        let chunks = all
+            .iter()
+            .map(|(start, text)| {
+                let start = start
+                    .parse::<u64>()
+                    .map_err(|_| StoreError::Corrupt(format!("{what}: chunk key {start:?}")))?;
+                Ok(SampleChunk {
+                    start,
+                    samples: decode(&what, text)?,
+                })
+            })
+            .collect::<StoreResult<Vec<_>>>()?;
+        Ok(crate::contiguous(chunks))
+    }
+
     async fn put_rig(&self, info: &RigInfo) -> StoreResult<()> {
         let mut conn = self.conn.clone();
         let _: () = conn.hset(self.key("rigs"), &info.id, encode(info)).await?;
@@ -517,6 +545,12 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn samples_load_in_order_and_replays_add_nothing() {
+        let s = server().await;
+        contract::samples_load_in_order_and_replays_add_nothing(&store(&s).await).await;
+    }
+
+    #[tokio::test]
     async fn workers_expire_after_ttl() {
         let s = server().await;
         contract::workers_expire_after_ttl(&store(&s).await).await;
@@ -538,6 +572,7 @@ mod tests {
                 failed: 0,
                 history: vec![contract::entry(0, 3.5)],
                 trials: vec![],
+                samples: vec![],
             }],
             ..Default::default()
         };
@@ -643,7 +678,7 @@ mod tests {
             }
         }
         let mut stores = Vec::new();
-        for n in 1..=5 {
+        for n in 1..=6 {
             stores.push(
                 RedisStore::connect(&url, &format!("lim{n}:"))
                     .await
@@ -654,6 +689,7 @@ mod tests {
         contract::create_twice_is_refused_and_list_is_ordered(&stores[1]).await;
         contract::artifacts_round_trip_by_kind(&stores[2]).await;
         contract::trials_rigs_and_crystal_models_round_trip(&stores[3]).await;
+        contract::samples_load_in_order_and_replays_add_nothing(&stores[5]).await;
         let st = &stores[4];
         // Outside the prefix it can do nothing.
         let mut conn = st.conn.clone();

@@ -79,6 +79,24 @@ pub struct CampaignCommit {
     pub history: Vec<HistoryEntry>,
     /// Rig trials written (or rewritten, by index) with this commit.
     pub trials: Vec<TrialRecord>,
+    /// Collected samples, each chunk written at its absolute start index (so
+    /// replaying a commit rewrites the same chunk instead of adding one).
+    pub samples: Vec<SampleChunk>,
+}
+
+/// One pulse of a rig's data collection and the position it gave.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CollectedSample {
+    pub voltage_v: f64,
+    pub position_um: f64,
+    pub t_ms: u64,
+}
+
+/// Samples `start..start + samples.len()` of a campaign's collection.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SampleChunk {
+    pub start: u64,
+    pub samples: Vec<CollectedSample>,
 }
 
 /// One iteration of a rig trial's trace.
