@@ -10,7 +10,9 @@
 //!    (a) evaluated in-process through the worker's batch path
 //!    (`twintune_worker::evaluate_batch`) on batches composed as the
 //!    coordinator composes them, (b) through the coordinator and one real
-//!    worker (`twintune_worker::run`, threads 1), (c) two real workers.
+//!    worker (`twintune_worker::run`, threads 1), (c) two real workers,
+//!    (d) one and two `twintune worker --threads 1` processes of the release
+//!    binary (`cargo build --release -p twintune` first, or `TWINTUNE_BIN`).
 //!
 //! `cargo bench -p twintune-tests --bench cluster` prints markdown tables.
 //! Env: `BENCH_QUICK=1` (smaller campaigns, ~30 s in all),
@@ -18,6 +20,7 @@
 //! `BENCH_DISPATCH_EVALS` (per chain), `BENCH_PROPOSALS` (random-walk
 //! proposals per step), `BENCH_CREDITS` (fake worker credits),
 //! `BENCH_REAL_CHAINS`, `BENCH_REAL_EVALS`, `BENCH_TRAIN_EPOCHS`,
+//! `BENCH_REPEAT` (interleaved rounds of the real-plant paths, medians),
 //! `BENCH_NODELAY=off|on|both` (TCP_NODELAY on the coordinator's
 //! connections; `off` is how `twintune coordinator` runs today).
 
@@ -39,6 +42,7 @@ use twintune_proto::pb::worker_service_client::WorkerServiceClient;
 use twintune_proto::{CampaignSpec, MAX_MESSAGE_BYTES, ParamBounds, PlantSpec, pb};
 use twintune_store::{MemoryStore, Store};
 use twintune_surrogate::{ModelFile, Preset, TrainConfig};
+use twintune_tests::Proc;
 use twintune_worker::{PlantSource, WorkerConfig, evaluate_batch};
 
 /// Long enough that no lease expires during a run: a requeued batch would
@@ -81,7 +85,12 @@ impl Stopwatch {
 
 /// utime + stime of this process; NaN where /proc is not there.
 fn process_cpu_seconds() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+    cpu_seconds_of("self")
+}
+
+/// utime + stime of process `pid` ("self" for this one), from /proc.
+fn cpu_seconds_of(pid: &str) -> f64 {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
         return f64::NAN;
     };
     // The fields after the parenthesised command name; utime and stime are
@@ -658,6 +667,9 @@ async fn prefetching_worker(
 enum Workers {
     /// `twintune_worker::run`, threads 1 each.
     Real(usize),
+    /// `twintune worker --threads 1` processes of the release binary, as a
+    /// cluster runs them: the worker has its own runtime and threads.
+    Process(usize),
     /// One [`prefetching_worker`].
     Prefetching,
 }
@@ -686,8 +698,23 @@ async fn through_cluster(
     }
     let n = match workers {
         Workers::Real(n) => n,
-        Workers::Prefetching => 0,
+        Workers::Process(_) | Workers::Prefetching => 0,
     };
+    let mut procs = Vec::new();
+    if let Workers::Process(k) = workers {
+        let bin = release_bin();
+        for i in 0..k {
+            let id = format!("bench-proc-{i}");
+            procs.push(Proc::spawn(
+                &id,
+                std::process::Command::new(&bin)
+                    .args(["worker", "--coordinator", &cluster.url, "--id", &id])
+                    .args(["--threads", "1"])
+                    .env("RUST_LOG", "warn"),
+            ));
+        }
+        cluster.wait_workers(k).await;
+    }
     let stop = CancellationToken::new();
     let mut tasks = Vec::new();
     for k in 0..n {
@@ -712,7 +739,15 @@ async fn through_cluster(
     } else {
         None
     };
-    let (status, took) = run_campaign(cluster.channel().await, spec).await;
+    let (status, mut took) = run_campaign(cluster.channel().await, spec).await;
+    // The worker processes' CPU counts too (they were idle before submit).
+    for p in &procs {
+        took.cpu += cpu_seconds_of(&p.pid().to_string());
+    }
+    for mut p in procs {
+        let code = p.terminate(Duration::from_secs(30));
+        assert_eq!(code, Some(0), "{} exits cleanly on SIGTERM", p.name);
+    }
     stop.cancel();
     for t in tasks {
         t.await.expect("worker task").expect("worker stops cleanly");
@@ -722,6 +757,24 @@ async fn through_cluster(
         t.await.expect("prefetching worker task");
     }
     (status.evaluations, took)
+}
+
+/// `$TWINTUNE_BIN`, else the release binary (`cargo build --release -p
+/// twintune`) under the target directory.
+fn release_bin() -> std::path::PathBuf {
+    if let Ok(p) = std::env::var("TWINTUNE_BIN") {
+        return p.into();
+    }
+    let target = std::env::var_os("CARGO_TARGET_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target"));
+    let p = target.join("release/twintune");
+    assert!(
+        p.exists(),
+        "{} missing: run `cargo build --release -p twintune` first",
+        p.display()
+    );
+    p
 }
 
 /// A compact surrogate of the default crystal, trained here.
@@ -762,71 +815,119 @@ fn read_crystal() -> String {
     .expect("reading examples/crystal.toml")
 }
 
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    }
+}
+
+fn path_name(workers: Workers, nodelay: bool) -> String {
+    let nd = on_off(nodelay);
+    match workers {
+        Workers::Real(1) => format!("(b) coordinator (TCP_NODELAY {nd}) + 1 worker (threads 1)"),
+        Workers::Real(k) => format!("(c) coordinator (TCP_NODELAY {nd}) + {k} workers (threads 1)"),
+        Workers::Process(k) => format!(
+            "(d) coordinator (TCP_NODELAY {nd}) + {k} `twintune worker --threads 1` process{}",
+            if k == 1 { "" } else { "es" }
+        ),
+        Workers::Prefetching => format!(
+            "(b') coordinator (TCP_NODELAY {nd}) + 1 prefetching bench worker (2 credits, 1 batch at a time)"
+        ),
+    }
+}
+
+/// `BENCH_REPEAT` rounds (default 1), each running (a) and then every
+/// cluster path once, so that a slow spell of this shared machine hits
+/// every path alike; each path's ratio is taken against the (a) of its own
+/// round, and the table shows the median and the range over rounds.
 async fn real_part(name: &str, plant: RealPlant, evals_default: u64) {
     let chains = env_usize("BENCH_REAL_CHAINS", 128) as u32;
     let evals = env_usize("BENCH_REAL_EVALS", evals_default as usize) as u64;
+    let repeats = env_usize("BENCH_REPEAT", 1).max(1);
     let s = spec("real", plant.spec(), chains, evals, 1, 1000);
-    let (a_n, a, fired) = tokio::task::spawn_blocking({
-        let s = s.clone();
-        let plant = plant.clone();
-        move || in_process(&s, &plant, REAL_BATCH)
-    })
-    .await
-    .expect("in-process run");
-    let mut rows = vec![(
+    let variants: Vec<(Workers, bool)> = nodelay_variants()
+        .into_iter()
+        .flat_map(|nd| {
+            [
+                Workers::Real(1),
+                Workers::Real(2),
+                Workers::Prefetching,
+                Workers::Process(1),
+                Workers::Process(2),
+            ]
+            .map(|w| (w, nd))
+        })
+        .collect();
+    // rows[0] is (a); per row, per round: (evaluations, elapsed, ratio to that round's (a))
+    let mut rows: Vec<(String, Vec<(u64, Elapsed, f64)>)> = vec![(
         "(a) in-process, evaluate_batch, 1 thread".to_string(),
-        a_n,
-        a,
+        vec![],
     )];
-    for nodelay in nodelay_variants() {
-        for workers in [Workers::Real(1), Workers::Real(2), Workers::Prefetching] {
+    rows.extend(variants.iter().map(|&(w, nd)| (path_name(w, nd), vec![])));
+    let mut fired = 0.0;
+    let mut a_batch_ms = Vec::new();
+    for _ in 0..repeats {
+        let (a_n, a, f) = tokio::task::spawn_blocking({
+            let s = s.clone();
+            let plant = plant.clone();
+            move || in_process(&s, &plant, REAL_BATCH)
+        })
+        .await
+        .expect("in-process run");
+        fired = f;
+        let a_rate = a_n as f64 / a.wall;
+        a_batch_ms.push(a.wall / a_n.div_ceil(REAL_BATCH as u64) as f64 * 1e3);
+        rows[0].1.push((a_n, a, 1.0));
+        for (i, &(workers, nodelay)) in variants.iter().enumerate() {
             let (n, took) = through_cluster(&s, &plant, workers, nodelay).await;
-            let nd = on_off(nodelay);
-            let path = match workers {
-                Workers::Real(1) => {
-                    format!("(b) coordinator (TCP_NODELAY {nd}) + 1 worker (threads 1)")
-                }
-                Workers::Real(k) => {
-                    format!("(c) coordinator (TCP_NODELAY {nd}) + {k} workers (threads 1)")
-                }
-                Workers::Prefetching => format!(
-                    "(b') coordinator (TCP_NODELAY {nd}) + 1 prefetching bench worker (2 credits, 1 batch at a time)"
-                ),
-            };
-            rows.push((path, n, took));
+            rows[i + 1].1.push((n, took, n as f64 / took.wall / a_rate));
         }
     }
-    let a_rate = a_n as f64 / a.wall;
-    let batches = a_n.div_ceil(REAL_BATCH as u64) as f64;
     println!(
         "\n## overhead on a real plant: {name}, 1000 iterations per evaluation \
          ({:.0} % fired in (a)), batch {REAL_BATCH}\n\
          campaign: {chains} chains x {evals} evaluations, 1 proposal per step; \
-         (a) takes {:.2} ms per batch\n",
+         (a) takes {:.2} ms per batch (median); {repeats} round(s), medians, ratio range over rounds in brackets\n",
         fired * 100.0,
-        a.wall / batches * 1e3
+        median(a_batch_ms),
     );
     println!(
         "| path | evaluations | wall s | cpu s | evaluations/s | vs (a) | wall, cpu ms per batch over (a) |"
     );
     println!("| --- | --- | --- | --- | --- | --- | --- |");
-    for (path, n, took) in rows {
-        let rate = n as f64 / took.wall;
+    let a_wall = median(rows[0].1.iter().map(|r| r.1.wall).collect());
+    let a_cpu = median(rows[0].1.iter().map(|r| r.1.cpu).collect());
+    let batches = rows[0].1[0].0.div_ceil(REAL_BATCH as u64) as f64;
+    for (path, runs) in &rows {
+        let wall = median(runs.iter().map(|r| r.1.wall).collect());
+        let cpu = median(runs.iter().map(|r| r.1.cpu).collect());
+        let rate = median(runs.iter().map(|r| r.0 as f64 / r.1.wall).collect());
+        let ratios: Vec<f64> = runs.iter().map(|r| r.2 * 100.0).collect();
+        let lo = ratios.iter().cloned().fold(f64::INFINITY, f64::min);
+        let hi = ratios.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let ratio = median(ratios);
         // Per batch only where batches run one at a time, as in (a).
-        let over = if path.starts_with("(c)") {
+        let over = if path.starts_with("(c)") || path.contains("2 `twintune worker") {
             "-".to_string()
         } else {
             format!(
                 "{:.2}, {:.2}",
-                (took.wall - a.wall) / batches * 1e3,
-                (took.cpu - a.cpu) / batches * 1e3
+                (wall - a_wall) / batches * 1e3,
+                (cpu - a_cpu) / batches * 1e3
             )
         };
+        let range = if runs.len() > 1 {
+            format!(" [{lo:.1}-{hi:.1}]")
+        } else {
+            String::new()
+        };
         println!(
-            "| {path} | {n} | {:.2} | {:.2} | {rate:.0} | {:.1} % | {over} |",
-            took.wall,
-            took.cpu,
-            rate / a_rate * 100.0,
+            "| {path} | {} | {wall:.2} | {cpu:.2} | {rate:.0} | {ratio:.1} %{range} | {over} |",
+            runs[0].0,
         );
     }
 }

@@ -22,7 +22,13 @@ use twintune_optim::{Bounds, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, Ra
 
 const FRESH_SEEDS: std::ops::Range<u64> = 1000..1012;
 
-fn run(cp: &CrystalParams, seed: u64, params: &[ControllerParams], r: &Reference, cfg: &LoopConfig) -> Vec<RunMetrics> {
+fn run(
+    cp: &CrystalParams,
+    seed: u64,
+    params: &[ControllerParams],
+    r: &Reference,
+    cfg: &LoopConfig,
+) -> Vec<RunMetrics> {
     let mut plant = CrystalBatch::new(cp, seed, params.len());
     run_closed_loop(&mut plant, params, r, cfg).expect("the crystal accepts every clamped pulse")
 }
@@ -35,8 +41,18 @@ fn drive(opt: &mut Optimizer, cp: &CrystalParams, seed: u64, r: &Reference, cfg:
             .iter()
             .map(|c| ControllerParams::from_slice(&c.params).expect("inside Lambda"))
             .collect();
-        let metrics: Vec<RunMetrics> = params.par_chunks(16).flat_map_iter(|c| run(cp, seed, c, r, cfg)).collect();
-        let evals: Vec<Evaluation> = cands.iter().zip(&metrics).map(|(c, m)| Evaluation { id: c.id, cost: m.cost }).collect();
+        let metrics: Vec<RunMetrics> = params
+            .par_chunks(16)
+            .flat_map_iter(|c| run(cp, seed, c, r, cfg))
+            .collect();
+        let evals: Vec<Evaluation> = cands
+            .iter()
+            .zip(&metrics)
+            .map(|(c, m)| Evaluation {
+                id: c.id,
+                cost: m.cost,
+            })
+            .collect();
         opt.tell(&evals);
     }
 }
@@ -61,7 +77,9 @@ fn main() {
     )
     .expect("valid bounds");
     let p0 = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
-    println!("crystal | deadband_integral | seed | J (tuning seed) | pass of 12 | median plateau-end um | median events | median mean abs error um | median J");
+    println!(
+        "crystal | deadband_integral | seed | J (tuning seed) | pass of 12 | median plateau-end um | median events | median mean abs error um | median J"
+    );
     for file in &files {
         let cp = match CrystalParams::load(std::path::Path::new(file)) {
             Ok(cp) => cp,
@@ -72,21 +90,42 @@ fn main() {
         };
         for mode in [DeadbandIntegral::Clear, DeadbandIntegral::Freeze] {
             let cfg = LoopConfig {
-                law: ControlLaw { deadband_integral: mode, ..ControlLaw::default() },
+                law: ControlLaw {
+                    deadband_integral: mode,
+                    ..ControlLaw::default()
+                },
                 ..LoopConfig::default()
             };
             for seed in 1..=3u64 {
-                let ga = GaConfig { population_size: 60, generations: 40, budget: 2400, ..GaConfig::default() };
-                let mut opt = Optimizer::Ga(Ga::new(ga, bounds.clone(), Some(p0.clone()), seed, 0).expect("valid GA"));
+                let ga = GaConfig {
+                    population_size: 60,
+                    generations: 40,
+                    budget: 2400,
+                    ..GaConfig::default()
+                };
+                let mut opt = Optimizer::Ga(
+                    Ga::new(ga, bounds.clone(), Some(p0.clone()), seed, 0).expect("valid GA"),
+                );
                 drive(&mut opt, &cp, seed, &r, &cfg);
                 let (best, _) = opt.best().expect("a best after the budget");
-                let rw = RandomWalkConfig { budget: 600, ..RandomWalkConfig::default() };
-                let mut opt = Optimizer::RandomWalk(RandomWalk::new(rw, bounds.clone(), Some(best), seed, 0).expect("valid walk"));
+                let rw = RandomWalkConfig {
+                    budget: 600,
+                    ..RandomWalkConfig::default()
+                };
+                let mut opt = Optimizer::RandomWalk(
+                    RandomWalk::new(rw, bounds.clone(), Some(best), seed, 0).expect("valid walk"),
+                );
                 drive(&mut opt, &cp, seed, &r, &cfg);
                 let (best, cost) = opt.best().expect("a best after the budget");
                 let p = ControllerParams::from_slice(&best).expect("inside Lambda");
-                let fresh: Vec<RunMetrics> = FRESH_SEEDS.into_par_iter().map(|s| run(&cp, s, &[p], &r, &cfg)[0]).collect();
-                let pass = fresh.iter().filter(|m| m.plateau_end_error_um < 0.5 && m.events * 4 <= m.iterations).count();
+                let fresh: Vec<RunMetrics> = FRESH_SEEDS
+                    .into_par_iter()
+                    .map(|s| run(&cp, s, &[p], &r, &cfg)[0])
+                    .collect();
+                let pass = fresh
+                    .iter()
+                    .filter(|m| m.plateau_end_error_um < 0.5 && m.events * 4 <= m.iterations)
+                    .count();
                 println!(
                     "{file} | {mode:?} | {seed} | {cost:.0} | {pass} | {:.2} | {:.0} | {:.2} | {:.0}",
                     median(fresh.iter().map(|m| m.plateau_end_error_um).collect()),
