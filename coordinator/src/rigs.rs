@@ -264,8 +264,16 @@ impl RigEntry {
 
 fn campaign_commit(c: &Campaign) -> CampaignCommit {
     CampaignCommit {
-        id: c.record.id.clone(),
         record: Some(c.record.clone()),
+        ..campaign_counts(c)
+    }
+}
+
+/// A commit of the campaign that changes nothing but what is added to it;
+/// it carries the counts because a store writes them with every commit.
+fn campaign_counts(c: &Campaign) -> CampaignCommit {
+    CampaignCommit {
+        id: c.record.id.clone(),
         applied: c.applied,
         failed: c.failed,
         ..CampaignCommit::default()
@@ -433,11 +441,12 @@ impl Core {
                 .collect(),
         };
         run.samples.extend(finite);
+        // The counts go with every campaign commit (they are absolute).
+        let c = self.campaigns.get(&cid)?;
         Some(Commit {
             campaigns: vec![CampaignCommit {
-                id: cid,
                 samples: vec![chunk],
-                ..CampaignCommit::default()
+                ..campaign_counts(c)
             }],
             ..Commit::default()
         })
@@ -1385,6 +1394,8 @@ mod tests {
     fn collected_samples_are_committed_as_they_arrive_and_a_restart_resumes_from_them() {
         let mut core = core_with(spec(AbortPolicy::Skip));
         let j = job(&mut core);
+        // (a store overwrites the counts with those of any commit)
+        core.campaigns.get_mut("c").unwrap().applied = 7;
         let mut stored: Vec<SampleChunk> = Vec::new();
         for k in 0..2 {
             let mut chunk = samples(30);
@@ -1400,6 +1411,12 @@ mod tests {
                 .expect("samples to store");
             let c = &commit.campaigns[0];
             assert_eq!(c.id, "c");
+            assert_eq!(
+                (c.applied, c.failed),
+                (7, 0),
+                "the counts a store writes with every commit are the campaign's"
+            );
+            assert!(c.record.is_none());
             assert_eq!(c.samples.len(), 1);
             assert_eq!(c.samples[0].start, 29 * k, "absolute start index");
             assert_eq!(c.samples[0].samples.len(), 29);
