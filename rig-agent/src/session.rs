@@ -165,20 +165,38 @@ pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> any
         running: None,
     };
     let (stop_tx, stop_rx) = watch::channel(false);
-    {
+    let served = {
         let main = agent.serve(endpoint, stop_rx);
         tokio::pin!(main, shutdown);
         tokio::select! {
             _ = &mut shutdown => {
                 let _ = stop_tx.send(true);
-                main.await;
+                main.await
             }
-            () = &mut main => {}
+            r = &mut main => r,
         }
-    }
+    };
     agent.device.close().await;
     info!("rig agent stopped");
-    Ok(())
+    served.with_context(|| {
+        format!(
+            "the coordinator {} refused this rig agent",
+            config.coordinator
+        )
+    })
+}
+
+/// UNAUTHENTICATED or PERMISSION_DENIED: the token is wrong for this role,
+/// and retrying will not make it right.
+fn refused(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<tonic::Status>().is_some_and(|s| {
+            matches!(
+                s.code(),
+                tonic::Code::Unauthenticated | tonic::Code::PermissionDenied
+            )
+        })
+    })
 }
 
 fn millis(d: Duration) -> u64 {
@@ -314,17 +332,24 @@ fn result_msg(result: pb::JobResult) -> pb::RigMessage {
 }
 
 impl Agent {
+    /// Sessions until stopped; an error only when the coordinator refuses
+    /// the agent's token.
     async fn serve(
         &mut self,
         endpoint: tonic::transport::Endpoint,
         mut stop: watch::Receiver<bool>,
-    ) {
+    ) -> anyhow::Result<()> {
         let mut backoff = BACKOFF_START;
+        let mut refusal = None;
         loop {
             match self.session(&endpoint, &mut stop, &mut backoff).await {
                 Ok(SessionEnd::Stopped) => break,
                 Ok(SessionEnd::Closed) => {
                     info!(coordinator = %endpoint.uri(), "coordinator closed the session");
+                }
+                Err(e) if refused(&e) => {
+                    refusal = Some(e);
+                    break;
                 }
                 Err(e) => {
                     warn!(coordinator = %endpoint.uri(), error = %format!("{e:#}"), retry_ms = millis(backoff), "coordinator session failed");
@@ -346,6 +371,7 @@ impl Agent {
         // Shutdown with no session: stop the job and wait for its end.
         self.abort_running("agent shutting down", false);
         self.wait_job_end().await;
+        refusal.map_or(Ok(()), Err)
     }
 
     /// Waits for the running job (already told to abort) to end on the

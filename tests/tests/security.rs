@@ -113,6 +113,25 @@ fn each_role_token_opens_its_own_services_and_no_other() {
     );
     assert_eq!(wrong_worker.exited(), Some(Some(1)));
 
+    // So is a rig agent holding the worker token (it sends its device ESTOP
+    // and closes it first; it never gets a job).
+    let dir = tempfile::tempdir().unwrap();
+    let dev = free_port();
+    let _sim = rig_sim("examples/crystal.toml", dev, &dir.path().join("pulses.log"));
+    let mut wrong_agent = Proc::spawn(
+        "wrong-agent",
+        Command::new(twintune_bin())
+            .args(["rig-agent", "--coordinator", &url, "--rig-id", "r1"])
+            .args(["--device", &format!("tcp://127.0.0.1:{dev}")])
+            .env("TWINTUNE_TOKEN", WORKER),
+    );
+    wait_until(
+        "the refused rig agent to exit",
+        Duration::from_secs(20),
+        || wrong_agent.exited().is_some(),
+    );
+    assert_eq!(wrong_agent.exited(), Some(Some(1)));
+
     // With the right tokens the whole path works.
     let _w = worker_with_env(&url, "w", &[("TWINTUNE_TOKEN", WORKER)]);
     let dir = tempfile::tempdir().unwrap();
