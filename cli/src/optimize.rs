@@ -8,8 +8,9 @@ use anyhow::Context;
 use serde::{Deserialize, Serialize};
 use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, Reference, run_closed_loop};
 use twintune_optim::{
-    Bounds, Candidate, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig,
+    Candidate, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig,
 };
+use twintune_proto::ParamBounds;
 
 use crate::exit::{InputContext, input_error};
 use crate::local::build_reference;
@@ -58,56 +59,6 @@ pub struct OptimizeConfig {
     pub loop_config: LoopConfig,
     pub random_walk: RandomWalkConfig,
     pub ga: GaConfig,
-}
-
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ParamBounds {
-    pub kp_c: [f64; 2],
-    pub ki_c: [f64; 2],
-    pub kp_e: [f64; 2],
-    pub ki_e: [f64; 2],
-    pub eps_c: [f64; 2],
-    pub eps_e: [f64; 2],
-    pub sigma_c: [f64; 2],
-    pub sigma_e: [f64; 2],
-}
-
-impl Default for ParamBounds {
-    /// A designer's Lambda around the paper's gains: wide enough to hold both
-    /// of the paper's optima (simulated and refined on the rig) with room.
-    fn default() -> Self {
-        ParamBounds {
-            kp_c: [0.0, 10.0],
-            ki_c: [0.0, 600.0],
-            kp_e: [0.0, 10.0],
-            ki_e: [0.0, 400.0],
-            eps_c: [0.0, 5.0],
-            eps_e: [0.0, 5.0],
-            sigma_c: [0.0, 0.5],
-            sigma_e: [0.0, 0.5],
-        }
-    }
-}
-
-impl ParamBounds {
-    pub fn to_bounds(&self) -> Result<Bounds, twintune_optim::OptimError> {
-        let all = [
-            self.kp_c,
-            self.ki_c,
-            self.kp_e,
-            self.ki_e,
-            self.eps_c,
-            self.eps_e,
-            self.sigma_c,
-            self.sigma_e,
-        ];
-        Bounds::new(
-            all.iter().map(|b| b[0]).collect(),
-            all.iter().map(|b| b[1]).collect(),
-            &PARAM_NAMES,
-        )
-    }
 }
 
 impl Default for OptimizeConfig {
@@ -209,7 +160,7 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
     }
     cfg.loop_config.validate().input("optimize config [loop]")?;
     cfg.start.validate().input("optimize config start")?;
-    let bounds = cfg.bounds.to_bounds().input("optimize config bounds")?;
+    let bounds = cfg.bounds.to_bounds().input("optimize config")?;
     let source = args.plant.resolve()?;
     let reference = build_reference(&cfg.reference, cfg.iterations, &source)?;
     let threads = args

@@ -6,7 +6,9 @@
 use crate::rig::RigPlan;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec};
+use twintune_control::{
+    ControllerParams, DEFAULT_LAMBDA, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec,
+};
 use twintune_optim::{Bounds, Ga, GaConfig, OptimError, Optimizer, RandomWalk, RandomWalkConfig};
 
 /// A rejected spec; `field` is the TOML path of the culprit (`bounds.kp_c`,
@@ -94,19 +96,8 @@ impl ParamBounds {
 }
 
 impl Default for ParamBounds {
-    /// A Lambda around the paper's optimum, wide enough for the walk to move.
     fn default() -> Self {
-        ParamBounds {
-            kp_c: [0.0, 10.0],
-            ki_c: [0.0, 600.0],
-            kp_e: [0.0, 10.0],
-            // Wide enough for the paper's refined ki_e (197.71).
-            ki_e: [0.0, 400.0],
-            eps_c: [0.0, 5.0],
-            eps_e: [0.0, 5.0],
-            sigma_c: [0.0, 0.5],
-            sigma_e: [0.0, 0.5],
-        }
+        ParamBounds::from_array(DEFAULT_LAMBDA)
     }
 }
 

@@ -16,7 +16,7 @@ pub use closed_loop::{
 };
 pub use controller::{BatchController, ControlLaw, DeadbandIntegral};
 pub use dataset::{Dataset, DatasetError, Sample};
-pub use params::{ControllerParams, PARAM_NAMES, ParamsError};
+pub use params::{ControllerParams, DEFAULT_LAMBDA, PARAM_NAMES, ParamsError};
 pub use plant::{BatchPlant, PlantError};
 pub use reference::{Reference, ReferenceError, ReferenceSpec};
 

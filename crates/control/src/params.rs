@@ -23,6 +23,21 @@ pub struct ControllerParams {
     pub sigma_e: f64,
 }
 
+/// The default Lambda, `[min, max]` per parameter in [`PARAM_NAMES`] order:
+/// a designer's box around the paper's gains, wide enough to hold both of
+/// the paper's optima (simulated, and refined on the rig: ki_e 197.71) with
+/// room for the walk to move.
+pub const DEFAULT_LAMBDA: [[f64; 2]; 8] = [
+    [0.0, 10.0],  // kp_c
+    [0.0, 600.0], // ki_c
+    [0.0, 10.0],  // kp_e
+    [0.0, 400.0], // ki_e
+    [0.0, 5.0],   // eps_c
+    [0.0, 5.0],   // eps_e
+    [0.0, 0.5],   // sigma_c
+    [0.0, 0.5],   // sigma_e
+];
+
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum ParamsError {
     #[error("parameter {name} is not finite ({value})")]

@@ -14,8 +14,8 @@
 
 use rayon::prelude::*;
 use twintune_control::{
-    ControlLaw, ControllerParams, DeadbandIntegral, LoopConfig, PARAM_NAMES, Reference,
-    ReferenceSpec, RunMetrics, run_closed_loop,
+    ControlLaw, ControllerParams, DEFAULT_LAMBDA, DeadbandIntegral, LoopConfig, PARAM_NAMES,
+    Reference, ReferenceSpec, RunMetrics, run_closed_loop,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
 use twintune_optim::{Bounds, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig};
@@ -69,10 +69,10 @@ fn main() {
         std::process::exit(2);
     }
     let r = Reference::build(&ReferenceSpec::paper(), 1000).expect("the paper's reference");
-    // examples/tune.toml's Lambda and P[0]
+    // the default Lambda (examples/tune.toml's too)
     let bounds = Bounds::new(
-        vec![0.0; 8],
-        vec![10.0, 600.0, 10.0, 400.0, 5.0, 5.0, 0.5, 0.5],
+        DEFAULT_LAMBDA.iter().map(|b| b[0]).collect(),
+        DEFAULT_LAMBDA.iter().map(|b| b[1]).collect(),
         &PARAM_NAMES,
     )
     .expect("valid bounds");
