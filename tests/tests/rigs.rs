@@ -226,20 +226,7 @@ fn a_rig_agent_killed_mid_trial_leaves_an_aborted_trial_and_the_campaign_resumes
     assert_eq!(s["state"], "running", "the campaign waits for its rig: {s}");
     let _agent = rig_agent(&url, "rig-k", port, &["--sleep-ms", "0"]);
     wait_state(&url, &id, "done", Duration::from_secs(120));
-    let phases = trial_phases(&url, &id);
-    // abort_policy = skip: the aborted trial is not run again.
-    assert_eq!(
-        phases
-            .iter()
-            .map(|(p, s)| (p.as_str(), s.as_str()))
-            .collect::<Vec<_>>(),
-        [
-            ("initial", "aborted"),
-            ("validate", "done"),
-            ("refine", "done"),
-            ("check", "done")
-        ]
-    );
+    assert_only_the_initial_trial_aborted(&url, &id);
 }
 
 /// Fault: the coordinator is SIGKILLed in the middle of a data collection.
@@ -335,19 +322,7 @@ fn a_rig_agent_cut_off_mid_trial_fires_no_pulse_once_it_notices_and_nothing_is_r
     eprintln!("last pulse {} ms after the cut", last.saturating_sub(cut));
     link.heal();
     wait_state(&url, &id, "done", Duration::from_secs(240));
-    let phases = trial_phases(&url, &id);
-    assert_eq!(
-        phases
-            .iter()
-            .map(|(p, s)| (p.as_str(), s.as_str()))
-            .collect::<Vec<_>>(),
-        [
-            ("initial", "aborted"),
-            ("validate", "done"),
-            ("refine", "done"),
-            ("check", "done")
-        ]
-    );
+    assert_only_the_initial_trial_aborted(&url, &id);
 }
 
 #[test]
@@ -407,6 +382,24 @@ fn first_trial_aborted(url: &str, id: &str) -> serde_json::Value {
         let t = r["rig"]["trial_log"].as_array()?.first()?.clone();
         (t["state"] == "aborted").then_some(t)
     })
+}
+
+/// The campaign's trials once it is done: the initial one aborted and, under
+/// abort_policy = skip, not run again; the others done.
+fn assert_only_the_initial_trial_aborted(url: &str, id: &str) {
+    let phases = trial_phases(url, id);
+    assert_eq!(
+        phases
+            .iter()
+            .map(|(p, s)| (p.as_str(), s.as_str()))
+            .collect::<Vec<_>>(),
+        [
+            ("initial", "aborted"),
+            ("validate", "done"),
+            ("refine", "done"),
+            ("check", "done")
+        ]
+    );
 }
 
 /// (phase, state) of every trial of the campaign, in order.

@@ -26,9 +26,11 @@
 //!    error out of the deadband again in the same direction, a cleared
 //!    integral would have to ramp up from zero through pulses that do nothing
 //!    (an event each) and the error would sit just outside the deadband for
-//!    tens of iterations. Measured on the simulated crystal (GA on the true
-//!    crystal, 12 fresh noise seeds): clearing ended plateaus at 0.5 to 0.8 um,
-//!    freezing at 0.3 to 0.5 um with fewer events (see RESULTS.md).
+//!    tens of iterations. Measured on the simulated crystal (tuned on the
+//!    true crystal, then 12 fresh noise seeds, five crystal files): 100 of
+//!    180 runs ended every plateau within 0.5 um with at most 25 % events
+//!    when frozen, 8 of 180 when cleared; transients get worse (see
+//!    RESULTS.md, "Plateau ends").
 //! 4. **Asymmetric PI** (eq. 2): u_C = Kp_C e_n + Ki_C S_{n-1} and
 //!    u_E = Kp_E e_n + Ki_E S_{n-1}. Eq. 2 picks the gains by the sign of
 //!    u_n itself; we take the self-consistent branch: u_n = u_C if u_C > 0,
