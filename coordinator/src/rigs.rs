@@ -111,7 +111,7 @@ pub struct RigRun {
     pub plan: RigPlan,
     pub progress: RigProgress,
     /// Samples collected so far (kept in memory until the collection ends).
-    pub(crate) samples: Vec<pb::Sample>,
+    pub(crate) samples: Vec<CollectedSample>,
     /// The collected data, once stored, for the training job.
     pub(crate) dataset_csv: Option<std::sync::Arc<Vec<u8>>>,
     pub(crate) job: Option<InFlight>,
@@ -184,15 +184,7 @@ impl RigRun {
     /// restart; the collection goes on from there.
     pub fn set_samples(&mut self, stored: &[CollectedSample]) {
         let wanted = self.plan.collect.samples as usize;
-        self.samples = stored
-            .iter()
-            .take(wanted)
-            .map(|x| pb::Sample {
-                voltage_v: x.voltage_v,
-                position_um: x.position_um,
-                t_ms: x.t_ms,
-            })
-            .collect();
+        self.samples = stored.iter().take(wanted).copied().collect();
         self.progress.samples_collected = self.samples.len() as u64;
     }
 
@@ -295,7 +287,7 @@ fn commit_progress(c: &mut Campaign, trials: Vec<TrialRecord>) -> Commit {
     }
 }
 
-fn dataset_csv(samples: &[pb::Sample]) -> Vec<u8> {
+fn dataset_csv(samples: &[CollectedSample]) -> Vec<u8> {
     let mut out = String::from("voltage_v,position_um,t_ms\n");
     for s in samples {
         out.push_str(&format!("{},{},{}\n", s.voltage_v, s.position_um, s.t_ms));
@@ -418,27 +410,19 @@ impl Core {
         }
         let room = (run.plan.collect.samples as usize).saturating_sub(run.samples.len());
         // A non-finite sample would poison the dataset and the model.
-        let finite: Vec<pb::Sample> = p
+        let finite: Vec<CollectedSample> = p
             .samples
             .iter()
             .filter(|x| x.voltage_v.is_finite() && x.position_um.is_finite())
             .take(room)
-            .cloned()
+            .map(CollectedSample::from)
             .collect();
         if finite.is_empty() {
             return None;
         }
-        let start = run.samples.len() as u64;
         let chunk = SampleChunk {
-            start,
-            samples: finite
-                .iter()
-                .map(|x| CollectedSample {
-                    voltage_v: x.voltage_v,
-                    position_um: x.position_um,
-                    t_ms: x.t_ms,
-                })
-                .collect(),
+            start: run.samples.len() as u64,
+            samples: finite.clone(),
         };
         run.samples.extend(finite);
         // The counts go with every campaign commit (they are absolute).

@@ -248,6 +248,16 @@ impl TryFrom<pb::CampaignSpec> for CampaignSpec {
     }
 }
 
+impl From<&pb::Sample> for twintune_store::CollectedSample {
+    fn from(s: &pb::Sample) -> Self {
+        twintune_store::CollectedSample {
+            voltage_v: s.voltage_v,
+            position_um: s.position_um,
+            t_ms: s.t_ms,
+        }
+    }
+}
+
 impl From<CampaignState> for pb::CampaignState {
     fn from(s: CampaignState) -> Self {
         match s {
