@@ -42,7 +42,7 @@ use twintune_proto::pb::worker_service_client::WorkerServiceClient;
 use twintune_proto::{CampaignSpec, MAX_MESSAGE_BYTES, ParamBounds, PlantSpec, pb};
 use twintune_store::{MemoryStore, Store};
 use twintune_surrogate::{ModelFile, Preset, TrainConfig};
-use twintune_tests::Proc;
+use twintune_tests::{Proc, twintune_bin_of};
 use twintune_worker::{PlantSource, WorkerConfig, evaluate_batch};
 
 /// Long enough that no lease expires during a run: a requeued batch would
@@ -702,7 +702,7 @@ async fn through_cluster(
     };
     let mut procs = Vec::new();
     if let Workers::Process(k) = workers {
-        let bin = release_bin();
+        let bin = twintune_bin_of("release", "cargo build --release -p twintune");
         for i in 0..k {
             let id = format!("bench-proc-{i}");
             procs.push(Proc::spawn(
@@ -757,24 +757,6 @@ async fn through_cluster(
         t.await.expect("prefetching worker task");
     }
     (status.evaluations, took)
-}
-
-/// `$TWINTUNE_BIN`, else the release binary (`cargo build --release -p
-/// twintune`) under the target directory.
-fn release_bin() -> std::path::PathBuf {
-    if let Ok(p) = std::env::var("TWINTUNE_BIN") {
-        return p.into();
-    }
-    let target = std::env::var_os("CARGO_TARGET_DIR")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target"));
-    let p = target.join("release/twintune");
-    assert!(
-        p.exists(),
-        "{} missing: run `cargo build --release -p twintune` first",
-        p.display()
-    );
-    p
 }
 
 /// A compact surrogate of the default crystal, trained here.

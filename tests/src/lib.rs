@@ -29,6 +29,12 @@ pub fn wait_until(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool)
 }
 
 pub fn twintune_bin() -> PathBuf {
+    twintune_bin_of("debug", "cargo build -p twintune")
+}
+
+/// `$TWINTUNE_BIN`, else the binary of build profile `profile` (`debug`,
+/// `release`) under the target directory; `build` is the command that makes it.
+pub fn twintune_bin_of(profile: &str, build: &str) -> PathBuf {
     if let Ok(p) = std::env::var("TWINTUNE_BIN") {
         return PathBuf::from(p);
     }
@@ -36,12 +42,8 @@ pub fn twintune_bin() -> PathBuf {
     let target = std::env::var_os("CARGO_TARGET_DIR")
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target"));
-    let p = target.join("debug/twintune");
-    assert!(
-        p.exists(),
-        "{} missing: run `cargo build -p twintune` first",
-        p.display()
-    );
+    let p = target.join(profile).join("twintune");
+    assert!(p.exists(), "{} missing: run `{build}` first", p.display());
     p
 }
 
