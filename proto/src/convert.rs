@@ -4,7 +4,7 @@
 use crate::campaign::{CampaignSpec, ParamBounds, PlantSpec, SpecError};
 use crate::pb;
 use twintune_control::closed_loop::CostWeights;
-use twintune_control::controller::{ControlLaw, DeadbandIntegral};
+use twintune_control::controller::{ControlLaw, DeadbandIntegral, ReversalIntegral};
 use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, ReferenceSpec, RunMetrics};
 use twintune_store::CampaignState;
 
@@ -92,6 +92,7 @@ impl From<&LoopConfig> for pb::LoopConfig {
             ku: c.weights.ku,
             kn: c.weights.kn,
             clear_integral_in_deadband: c.law.deadband_integral == DeadbandIntegral::Clear,
+            restart_integral_on_reversal: c.law.reversal_integral == ReversalIntegral::Restart,
         }
     }
 }
@@ -107,6 +108,11 @@ impl From<pb::LoopConfig> for LoopConfig {
                     DeadbandIntegral::Clear
                 } else {
                     DeadbandIntegral::Freeze
+                },
+                reversal_integral: if c.restart_integral_on_reversal {
+                    ReversalIntegral::Restart
+                } else {
+                    ReversalIntegral::ResumeHalf
                 },
             },
             weights: CostWeights {

@@ -14,11 +14,24 @@
 //!    read `e_{n-1}` as the integrated error *up to the previous iteration*,
 //!    S_{n-1} = dt * sum e_j over the iterations outside the deadband since
 //!    the integral last restarted, with dt = `integral_dt_s`. It restarts
-//!    (S = 0) when the error's sign is opposite to the integral's: a pulsed
+//!    when the error's sign is opposite to the integral's: a pulsed
 //!    set-and-forget actuator holds whatever it reached, so the integral only
 //!    has to grow the pulse until it moves the crystal in the wanted
 //!    direction, and one wound up in the other direction would only fire
 //!    pulses the wrong way.
+//!
+//!    Where it restarts (`reversal_integral`): the integral each direction
+//!    had when the controller last left that direction is remembered, and on
+//!    a reversal the integral resumes at half of the new direction's memory
+//!    (`resume_half`, the default) instead of zero (`restart`, the older
+//!    behaviour). The remembered integral fired the pulse that carried the
+//!    crystal past the reference, and zero fires one that moves nothing (the
+//!    switching thresholds are tens to hundreds of volts above Kp e), so the
+//!    threshold lies between the two and the midpoint is the bisection step.
+//!    A full resume repeats the overshoot and the loop cycles; from zero,
+//!    every reversal ramps up through pulses that do nothing, an event each.
+//!    Measured on five simulated crystals (RESULTS.md, "Reversals"): fewer
+//!    than half the events, a lower J and more plateaus ending in the band.
 //!
 //!    Why frozen and not cleared in the deadband (`deadband_integral`,
 //!    `clear` restores the older behaviour): pulses below the crystal's
@@ -57,6 +70,8 @@ pub struct ControlLaw {
     pub integral_dt_s: f64,
     /// What the integral does while the error is inside the deadband.
     pub deadband_integral: DeadbandIntegral,
+    /// Where the integral restarts when the error reverses direction.
+    pub reversal_integral: ReversalIntegral,
 }
 
 /// The integral term's behaviour inside the set-and-forget deadband (see the
@@ -73,6 +88,21 @@ pub enum DeadbandIntegral {
     Clear,
 }
 
+/// Where the integral restarts when the error's sign turns against it (see
+/// the module documentation, step 3).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReversalIntegral {
+    /// At half the integral the new direction had when it was last left:
+    /// between the pulse that moved nothing and the one that overshot (the
+    /// default).
+    #[default]
+    ResumeHalf,
+    /// At zero (this project's law before 2026-12-13, second change; kept to
+    /// reproduce earlier results).
+    Restart,
+}
+
 impl Default for ControlLaw {
     fn default() -> Self {
         ControlLaw {
@@ -82,6 +112,7 @@ impl Default for ControlLaw {
             // by volts per iteration per micrometre of error.
             integral_dt_s: 0.01,
             deadband_integral: DeadbandIntegral::Freeze,
+            reversal_integral: ReversalIntegral::ResumeHalf,
         }
     }
 }
@@ -94,6 +125,14 @@ pub struct BatchController {
     law: ControlLaw,
     integral: Vec<f64>,
     last_applied: Vec<f64>,
+    /// The integral each lane had when it last left contraction ([0], >= 0)
+    /// and expansion ([1], <= 0).
+    left_at: Vec<[f64; 2]>,
+}
+
+/// Index into `left_at` of the direction a signed value points to.
+fn direction(x: f64) -> usize {
+    if x > 0.0 { 0 } else { 1 }
 }
 
 impl BatchController {
@@ -104,6 +143,7 @@ impl BatchController {
             law,
             integral: vec![0.0; b],
             last_applied: vec![0.0; b],
+            left_at: vec![[0.0; 2]; b],
         }
     }
 
@@ -128,7 +168,12 @@ impl BatchController {
                 continue;
             }
             if self.integral[b] != 0.0 && e.signum() != self.integral[b].signum() {
-                self.integral[b] = 0.0;
+                let left = self.integral[b];
+                self.left_at[b][direction(left)] = left;
+                self.integral[b] = match law.reversal_integral {
+                    ReversalIntegral::ResumeHalf => 0.5 * self.left_at[b][direction(e)],
+                    ReversalIntegral::Restart => 0.0,
+                };
             }
             let s = self.integral[b];
             let u_c = p.kp_c * e + p.ki_c * s;
@@ -280,6 +325,37 @@ mod tests {
         assert_eq!(one(&mut c, 10.0), Some(20.0));
         assert_eq!(one(&mut c, 0.2), None);
         assert_eq!(one(&mut c, 10.0), Some(20.0)); // proportional only: S was cleared
+    }
+
+    #[test]
+    fn a_reversal_resumes_at_half_the_integral_that_direction_was_left_with() {
+        let mut c = BatchController::new(&[p(0.0, 1000.0, 0.0, 0.0)], ControlLaw::default());
+        one(&mut c, 10.0); // S = 0.1
+        one(&mut c, 10.0); // S = 0.2, contraction left with it below
+        // first expansion ever: nothing remembered, S restarts from 0
+        // (u = 0, no event) and grows to -0.1
+        assert_eq!(one(&mut c, -10.0), None);
+        let u = one(&mut c, -10.0).unwrap(); // 1000 * -0.1
+        assert!((u + 100.0).abs() < 1e-9, "{u}");
+        // back to contraction: S resumes at 0.2 / 2 = 0.1 (u = 100 V)
+        let u = one(&mut c, 10.0).unwrap();
+        assert!((u - 100.0).abs() < 1e-9, "{u}");
+        // and expansion again at half of the -0.2 it was left with
+        let u = one(&mut c, -10.0).unwrap();
+        assert!((u + 100.0).abs() < 1e-9, "{u}");
+    }
+
+    #[test]
+    fn restart_mode_restarts_the_integral_on_sign_change() {
+        let law = ControlLaw {
+            reversal_integral: ReversalIntegral::Restart,
+            ..ControlLaw::default()
+        };
+        let mut c = BatchController::new(&[p(0.0, 1000.0, 0.0, 0.0)], law);
+        one(&mut c, 10.0);
+        one(&mut c, -10.0);
+        // contraction again: S restarts at 0, not at the remembered 0.1
+        assert_eq!(one(&mut c, 10.0), None);
     }
 
     #[test]

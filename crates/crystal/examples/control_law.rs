@@ -1,21 +1,24 @@
-//! Is the integral better cleared or frozen in the set-and-forget deadband?
-//! Measured on the simulated crystal itself (no surrogate, no rig), so the
-//! answer is about the control law alone.
+//! Which integral law ends plateaus in the band with the fewest events? The
+//! three laws this project has had, measured on the simulated crystal itself
+//! (no surrogate, no rig), so the answer is about the control law alone:
+//! `clear/restart` (the integral cleared in the deadband and restarted at
+//! zero on a reversal), `freeze/restart` (frozen in the deadband) and
+//! `freeze/resume_half` (also resumed at half the new direction's memory on
+//! a reversal, the default).
 //!
-//! For each crystal file, each `deadband_integral` mode and each of three
-//! optimiser seeds: a BLX-alpha GA (60 x 40) and a random walk (600) tune the
+//! For each crystal file, each law and each of three optimiser seeds: a BLX-alpha GA (60 x 40) and a random walk (600) tune the
 //! eight parameters on the crystal with the paper's J, Lambda and reference;
 //! the tuned controller then runs on 12 noise seeds it was not tuned on.
 //! Printed per run: how many of the 12 runs end every plateau within 0.5 um
 //! with at most 25 % of iterations firing, and the median plateau-end error
 //! and events.
 //!
-//! `cargo run --release -p twintune-crystal --example deadband_integral -- examples/crystal.toml examples/crystal-b.toml`
+//! `cargo run --release -p twintune-crystal --example control_law -- examples/crystal.toml examples/crystal-b.toml`
 
 use rayon::prelude::*;
 use twintune_control::{
     ControlLaw, ControllerParams, DEFAULT_LAMBDA, DeadbandIntegral, LoopConfig, PARAM_NAMES,
-    Reference, ReferenceSpec, RunMetrics, run_closed_loop,
+    Reference, ReferenceSpec, ReversalIntegral, RunMetrics, run_closed_loop,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
 use twintune_optim::{Bounds, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig};
@@ -65,7 +68,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn main() {
     let files: Vec<String> = std::env::args().skip(1).collect();
     if files.is_empty() {
-        eprintln!("usage: deadband_integral CRYSTAL.toml [CRYSTAL.toml ...]");
+        eprintln!("usage: control_law CRYSTAL.toml [CRYSTAL.toml ...]");
         std::process::exit(2);
     }
     let r = Reference::build(&ReferenceSpec::paper(), 1000).expect("the paper's reference");
@@ -78,7 +81,7 @@ fn main() {
     .expect("valid bounds");
     let p0 = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
     println!(
-        "crystal | deadband_integral | seed | J (tuning seed) | pass of 12 | median plateau-end um | median events | median mean abs error um | median J"
+        "crystal | law | seed | J (tuning seed) | pass of 12 | median plateau-end um | median events | median mean abs error um | median J"
     );
     for file in &files {
         let cp = match CrystalParams::load(std::path::Path::new(file)) {
@@ -88,10 +91,17 @@ fn main() {
                 std::process::exit(2);
             }
         };
-        for mode in [DeadbandIntegral::Clear, DeadbandIntegral::Freeze] {
+        let laws = [
+            (DeadbandIntegral::Clear, ReversalIntegral::Restart),
+            (DeadbandIntegral::Freeze, ReversalIntegral::Restart),
+            (DeadbandIntegral::Freeze, ReversalIntegral::ResumeHalf),
+        ];
+        for (deadband, reversal) in laws {
+            let mode = format!("{deadband:?}/{reversal:?}");
             let cfg = LoopConfig {
                 law: ControlLaw {
-                    deadband_integral: mode,
+                    deadband_integral: deadband,
+                    reversal_integral: reversal,
                     ..ControlLaw::default()
                 },
                 ..LoopConfig::default()
@@ -127,7 +137,7 @@ fn main() {
                     .filter(|m| m.plateau_end_error_um < 0.5 && m.events * 4 <= m.iterations)
                     .count();
                 println!(
-                    "{file} | {mode:?} | {seed} | {cost:.0} | {pass} | {:.2} | {:.0} | {:.2} | {:.0}",
+                    "{file} | {mode} | {seed} | {cost:.0} | {pass} | {:.2} | {:.0} | {:.2} | {:.0}",
                     median(fresh.iter().map(|m| m.plateau_end_error_um).collect()),
                     median(fresh.iter().map(|m| m.events as f64).collect()),
                     median(fresh.iter().map(|m| m.mean_abs_error_um).collect()),
