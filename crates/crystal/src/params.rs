@@ -475,13 +475,23 @@ mod tests {
 
     #[test]
     fn example_crystals_put_the_paper_reference_inside_the_stroke() {
-        for p in [
-            CrystalParams::default_crystal(),
-            CrystalParams::load(
-                &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/crystal-b.toml"),
-            )
-            .unwrap(),
-        ] {
+        let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples");
+        let files = ["crystal-b.toml", "heldout/c1.toml", "heldout/c2.toml"]
+            .into_iter()
+            .chain(["heldout/c3.toml", "heldout/c4.toml", "heldout/c5.toml"]);
+        let loaded = files
+            .map(|f| CrystalParams::load(&examples.join(f)).unwrap_or_else(|e| panic!("{f}: {e}")));
+        let all: Vec<CrystalParams> = std::iter::once(CrystalParams::default_crystal())
+            .chain(loaded)
+            .collect();
+        // the held-out files are other crystals, not copies of one another
+        for (i, a) in all.iter().enumerate() {
+            for b in &all[i + 1..] {
+                assert_ne!(a.name, b.name);
+                assert_ne!(a.domain_seed, b.domain_seed, "{} and {}", a.name, b.name);
+            }
+        }
+        for p in all {
             assert!(
                 p.stroke_um() > 100.0 * 1.2,
                 "{}: stroke {}",
