@@ -4,7 +4,7 @@
 use crate::campaign::{CampaignSpec, ParamBounds, PlantSpec, SpecError};
 use crate::pb;
 use twintune_control::closed_loop::CostWeights;
-use twintune_control::controller::{ControlLaw, DeadbandIntegral, ReversalIntegral};
+use twintune_control::controller::{ControlLaw, DeadbandIntegral, IntegralRestart};
 use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, ReferenceSpec, RunMetrics};
 use twintune_store::CampaignState;
 
@@ -92,7 +92,7 @@ impl From<&LoopConfig> for pb::LoopConfig {
             ku: c.weights.ku,
             kn: c.weights.kn,
             clear_integral_in_deadband: c.law.deadband_integral == DeadbandIntegral::Clear,
-            restart_integral_on_reversal: c.law.reversal_integral == ReversalIntegral::Restart,
+            restart_integral_from_zero: c.law.integral_restart == IntegralRestart::Zero,
         }
     }
 }
@@ -109,10 +109,10 @@ impl From<pb::LoopConfig> for LoopConfig {
                 } else {
                     DeadbandIntegral::Freeze
                 },
-                reversal_integral: if c.restart_integral_on_reversal {
-                    ReversalIntegral::Restart
+                integral_restart: if c.restart_integral_from_zero {
+                    IntegralRestart::Zero
                 } else {
-                    ReversalIntegral::ResumeHalf
+                    IntegralRestart::Bisect
                 },
             },
             weights: CostWeights {

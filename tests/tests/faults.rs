@@ -503,7 +503,7 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
                     ku: 0.1,
                     kn: 2.0,
                     clear_integral_in_deadband: false,
-                    restart_integral_on_reversal: false,
+                    restart_integral_from_zero: false,
                 }),
             })),
         })),

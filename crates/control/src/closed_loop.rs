@@ -156,7 +156,7 @@ pub fn run_closed_loop_observed(
         for i in 0..b {
             errors[i] = r - y[i];
         }
-        ctrl.update(&errors, &mut volts);
+        ctrl.update(r, &errors, &mut volts);
         let plateau_end = ends.get(next_end) == Some(&n);
         for i in 0..b {
             let e = errors[i].abs();

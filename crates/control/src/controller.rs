@@ -5,6 +5,10 @@
 //!
 //! At control iteration n, with reference r_n and measured position y_n:
 //!
+//! 0. **Reference step**: when r_n differs from r_{n-1} by at least e_min,
+//!    a new move starts and the integral restarts at zero (under the
+//!    default `integral_restart = "bisect"`, see 3).
+//!
 //! 1. e_n = r_n - y_n.
 //! 2. **Set-and-forget deadband**: if |e_n| < e_min (0.5 um) nothing is fired
 //!    and the last applied action is cleared (u_k = 0): the crystal holds its
@@ -20,18 +24,24 @@
 //!    direction, and one wound up in the other direction would only fire
 //!    pulses the wrong way.
 //!
-//!    Where it restarts (`reversal_integral`): the integral each direction
-//!    had when the controller last left that direction is remembered, and on
-//!    a reversal the integral resumes at half of the new direction's memory
-//!    (`resume_half`, the default) instead of zero (`restart`, the older
-//!    behaviour). The remembered integral fired the pulse that carried the
-//!    crystal past the reference, and zero fires one that moves nothing (the
-//!    switching thresholds are tens to hundreds of volts above Kp e), so the
-//!    threshold lies between the two and the midpoint is the bisection step.
-//!    A full resume repeats the overshoot and the loop cycles; from zero,
-//!    every reversal ramps up through pulses that do nothing, an event each.
-//!    Measured on five simulated crystals (RESULTS.md, "Reversals"): fewer
-//!    than half the events, a lower J and more plateaus ending in the band.
+//!    Where it restarts (`integral_restart`). Under `bisect`, the default,
+//!    the integral each direction had when the controller last left that
+//!    direction is remembered; on a reversal the integral resumes at half of
+//!    the new direction's memory, and on a reference step (0) it restarts at
+//!    zero, the memory kept. The remembered integral fired the pulse that
+//!    carried the crystal past the reference, and zero fires one that moves
+//!    nothing (the switching thresholds are tens to hundreds of volts above
+//!    Kp e), so the threshold lies between the two and the midpoint is the
+//!    bisection step. A full resume repeats the overshoot and the loop
+//!    cycles; from zero (`zero`, the older law: zero on a reversal, nothing
+//!    on a reference step), every reversal ramps up through pulses that do
+//!    nothing, an event each. The integral is about holding the previous
+//!    set point, so a step starts from the proportional term alone; carried
+//!    into a large step it adds to a pulse that is already large, and with
+//!    the resumed memory it was seen to drive a limit cycle between the ends
+//!    of the stroke. Measured on seven simulated crystals (RESULTS.md,
+//!    "Reversals"): fewer than half the events, a lower J and more plateaus
+//!    ending in the band.
 //!
 //!    Why frozen and not cleared in the deadband (`deadband_integral`,
 //!    `clear` restores the older behaviour): pulses below the crystal's
@@ -70,8 +80,8 @@ pub struct ControlLaw {
     pub integral_dt_s: f64,
     /// What the integral does while the error is inside the deadband.
     pub deadband_integral: DeadbandIntegral,
-    /// Where the integral restarts when the error reverses direction.
-    pub reversal_integral: ReversalIntegral,
+    /// Where the integral restarts on a reversal and on a reference step.
+    pub integral_restart: IntegralRestart,
 }
 
 /// The integral term's behaviour inside the set-and-forget deadband (see the
@@ -88,19 +98,19 @@ pub enum DeadbandIntegral {
     Clear,
 }
 
-/// Where the integral restarts when the error's sign turns against it (see
-/// the module documentation, step 3).
+/// Where the integral restarts when the error's sign turns against it and
+/// when the reference steps (see the module documentation, steps 0 and 3).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum ReversalIntegral {
-    /// At half the integral the new direction had when it was last left:
-    /// between the pulse that moved nothing and the one that overshot (the
-    /// default).
+pub enum IntegralRestart {
+    /// On a reversal at half the integral the new direction had when it was
+    /// last left (between the pulse that moved nothing and the one that
+    /// overshot); on a reference step at zero (the default).
     #[default]
-    ResumeHalf,
-    /// At zero (this project's law before 2026-12-13, second change; kept to
-    /// reproduce earlier results).
-    Restart,
+    Bisect,
+    /// At zero on a reversal, kept on a reference step (this project's law
+    /// until 2026-12-13; kept to reproduce earlier results).
+    Zero,
 }
 
 impl Default for ControlLaw {
@@ -112,7 +122,7 @@ impl Default for ControlLaw {
             // by volts per iteration per micrometre of error.
             integral_dt_s: 0.01,
             deadband_integral: DeadbandIntegral::Freeze,
-            reversal_integral: ReversalIntegral::ResumeHalf,
+            integral_restart: IntegralRestart::Bisect,
         }
     }
 }
@@ -128,6 +138,8 @@ pub struct BatchController {
     /// The integral each lane had when it last left contraction ([0], >= 0)
     /// and expansion ([1], <= 0).
     left_at: Vec<[f64; 2]>,
+    /// The reference of the previous update, to see steps.
+    last_reference: Option<f64>,
 }
 
 /// Index into `left_at` of the direction a signed value points to.
@@ -144,6 +156,7 @@ impl BatchController {
             integral: vec![0.0; b],
             last_applied: vec![0.0; b],
             left_at: vec![[0.0; 2]; b],
+            last_reference: None,
         }
     }
 
@@ -151,10 +164,19 @@ impl BatchController {
         self.params.len()
     }
 
-    /// One iteration for every lane: `errors[b]` = r - y of lane b; writes the
-    /// pulse to fire (or `None`) into `out`.
-    pub fn update(&mut self, errors: &[f64], out: &mut [Option<f64>]) {
+    /// One iteration for every lane: `reference_um` = r, shared by all lanes,
+    /// and `errors[b]` = r - y of lane b; writes the pulse to fire (or
+    /// `None`) into `out`.
+    pub fn update(&mut self, reference_um: f64, errors: &[f64], out: &mut [Option<f64>]) {
         let law = self.law;
+        let step = self
+            .last_reference
+            .is_some_and(|r| (reference_um - r).abs() >= law.e_min_um);
+        self.last_reference = Some(reference_um);
+        if step && law.integral_restart == IntegralRestart::Bisect {
+            // a new move: the memory of each direction is kept
+            self.integral.fill(0.0);
+        }
         for b in 0..self.params.len() {
             let e = errors[b];
             let p = &self.params[b];
@@ -170,9 +192,9 @@ impl BatchController {
             if self.integral[b] != 0.0 && e.signum() != self.integral[b].signum() {
                 let left = self.integral[b];
                 self.left_at[b][direction(left)] = left;
-                self.integral[b] = match law.reversal_integral {
-                    ReversalIntegral::ResumeHalf => 0.5 * self.left_at[b][direction(e)],
-                    ReversalIntegral::Restart => 0.0,
+                self.integral[b] = match law.integral_restart {
+                    IntegralRestart::Bisect => 0.5 * self.left_at[b][direction(e)],
+                    IntegralRestart::Zero => 0.0,
                 };
             }
             let s = self.integral[b];
@@ -223,9 +245,14 @@ mod tests {
         }
     }
 
+    /// One update at a constant reference.
     fn one(ctrl: &mut BatchController, e: f64) -> Option<f64> {
+        at(ctrl, 100.0, e)
+    }
+
+    fn at(ctrl: &mut BatchController, reference: f64, e: f64) -> Option<f64> {
         let mut out = [None];
-        ctrl.update(&[e], &mut out);
+        ctrl.update(reference, &[e], &mut out);
         out[0]
     }
 
@@ -346,9 +373,26 @@ mod tests {
     }
 
     #[test]
-    fn restart_mode_restarts_the_integral_on_sign_change() {
+    fn a_reference_step_restarts_the_integral_and_keeps_the_memory() {
+        let mut c = BatchController::new(&[p(0.0, 1000.0, 0.0, 0.0)], ControlLaw::default());
+        at(&mut c, 40.0, 10.0); // S = 0.1
+        at(&mut c, 40.0, 10.0); // S = 0.2
+        at(&mut c, 40.0, -10.0); // reversal: contraction left with 0.2, S = -0.1
+        // a step of less than e_min is not a new move: S = -0.1 carries on
+        let u = at(&mut c, 40.3, -10.0).unwrap();
+        assert!((u + 100.0).abs() < 1e-9, "{u}");
+        // a step: S restarts at 0, so u = 0 and nothing fires
+        assert_eq!(at(&mut c, 100.0, -10.0), None);
+        // the contraction memory survived the step: the reversal resumes at
+        // 0.2 / 2
+        let u = at(&mut c, 100.0, 10.0).unwrap();
+        assert!((u - 100.0).abs() < 1e-9, "{u}");
+    }
+
+    #[test]
+    fn zero_mode_restarts_the_integral_on_sign_change_and_keeps_it_on_a_step() {
         let law = ControlLaw {
-            reversal_integral: ReversalIntegral::Restart,
+            integral_restart: IntegralRestart::Zero,
             ..ControlLaw::default()
         };
         let mut c = BatchController::new(&[p(0.0, 1000.0, 0.0, 0.0)], law);
@@ -356,6 +400,9 @@ mod tests {
         one(&mut c, -10.0);
         // contraction again: S restarts at 0, not at the remembered 0.1
         assert_eq!(one(&mut c, 10.0), None);
+        // S = 0.1 now, and a reference step keeps it
+        let u = at(&mut c, 40.0, 10.0).unwrap();
+        assert!((u - 100.0).abs() < 1e-9, "{u}");
     }
 
     #[test]

@@ -1,10 +1,10 @@
 //! Which integral law ends plateaus in the band with the fewest events? The
 //! three laws this project has had, measured on the simulated crystal itself
 //! (no surrogate, no rig), so the answer is about the control law alone:
-//! `clear/restart` (the integral cleared in the deadband and restarted at
-//! zero on a reversal), `freeze/restart` (frozen in the deadband) and
-//! `freeze/resume_half` (also resumed at half the new direction's memory on
-//! a reversal, the default).
+//! `Clear/Zero` (the integral cleared in the deadband and restarted at zero
+//! on a reversal), `Freeze/Zero` (frozen in the deadband) and `Freeze/Bisect`
+//! (also resumed at half the new direction's memory on a reversal and
+//! restarted on a reference step, the default).
 //!
 //! For each crystal file, each law and each of three optimiser seeds: a BLX-alpha GA (60 x 40) and a random walk (600) tune the
 //! eight parameters on the crystal with the paper's J, Lambda and reference;
@@ -17,8 +17,8 @@
 
 use rayon::prelude::*;
 use twintune_control::{
-    ControlLaw, ControllerParams, DEFAULT_LAMBDA, DeadbandIntegral, LoopConfig, PARAM_NAMES,
-    Reference, ReferenceSpec, ReversalIntegral, RunMetrics, run_closed_loop,
+    ControlLaw, ControllerParams, DEFAULT_LAMBDA, DeadbandIntegral, IntegralRestart, LoopConfig,
+    PARAM_NAMES, Reference, ReferenceSpec, RunMetrics, run_closed_loop,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
 use twintune_optim::{Bounds, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig};
@@ -92,16 +92,16 @@ fn main() {
             }
         };
         let laws = [
-            (DeadbandIntegral::Clear, ReversalIntegral::Restart),
-            (DeadbandIntegral::Freeze, ReversalIntegral::Restart),
-            (DeadbandIntegral::Freeze, ReversalIntegral::ResumeHalf),
+            (DeadbandIntegral::Clear, IntegralRestart::Zero),
+            (DeadbandIntegral::Freeze, IntegralRestart::Zero),
+            (DeadbandIntegral::Freeze, IntegralRestart::Bisect),
         ];
-        for (deadband, reversal) in laws {
-            let mode = format!("{deadband:?}/{reversal:?}");
+        for (deadband, restart) in laws {
+            let mode = format!("{deadband:?}/{restart:?}");
             let cfg = LoopConfig {
                 law: ControlLaw {
                     deadband_integral: deadband,
-                    reversal_integral: reversal,
+                    integral_restart: restart,
                     ..ControlLaw::default()
                 },
                 ..LoopConfig::default()
