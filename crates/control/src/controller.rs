@@ -40,8 +40,8 @@
 //!    into a large step it adds to a pulse that is already large, and with
 //!    the resumed memory it was seen to drive a limit cycle between the ends
 //!    of the stroke. Measured on seven simulated crystals (RESULTS.md,
-//!    "Reversals"): fewer than half the events, a lower J and more plateaus
-//!    ending in the band.
+//!    "Reversals and reference steps"): about half the events, a J lower
+//!    than under either older law and more plateaus ending in the band.
 //!
 //!    Why frozen and not cleared in the deadband (`deadband_integral`,
 //!    `clear` restores the older behaviour): pulses below the crystal's
@@ -52,7 +52,8 @@
 //!    tens of iterations. Measured on the simulated crystal (tuned on the
 //!    true crystal, then 12 fresh noise seeds, five crystal files): 100 of
 //!    180 runs ended every plateau within 0.5 um with at most 25 % events
-//!    when frozen, 8 of 180 when cleared; transients get worse (see
+//!    when frozen, 8 of 180 when cleared, both under `integral_restart =
+//!    "zero"`; transients got worse, which the bisect restart undid (see
 //!    RESULTS.md, "Plateau ends").
 //! 4. **Asymmetric PI** (eq. 2): u_C = Kp_C e_n + Ki_C S_{n-1} and
 //!    u_E = Kp_E e_n + Ki_E S_{n-1}. Eq. 2 picks the gains by the sign of
