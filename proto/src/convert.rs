@@ -4,7 +4,7 @@
 use crate::campaign::{CampaignSpec, ParamBounds, PlantSpec, SpecError};
 use crate::pb;
 use twintune_control::closed_loop::CostWeights;
-use twintune_control::controller::{ControlLaw, DeadbandIntegral, IntegralRestart};
+use twintune_control::controller::{ControlLaw, DeadbandIntegral, IntegralRestart, SettleBand};
 use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, ReferenceSpec, RunMetrics};
 use twintune_store::CampaignState;
 
@@ -93,6 +93,7 @@ impl From<&LoopConfig> for pb::LoopConfig {
             kn: c.weights.kn,
             clear_integral_in_deadband: c.law.deadband_integral == DeadbandIntegral::Clear,
             restart_integral_from_zero: c.law.integral_restart == IntegralRestart::Zero,
+            settle_in_half_band: c.law.settle_band == SettleBand::Half,
         }
     }
 }
@@ -113,6 +114,11 @@ impl From<pb::LoopConfig> for LoopConfig {
                     IntegralRestart::Zero
                 } else {
                     IntegralRestart::Bisect
+                },
+                settle_band: if c.settle_in_half_band {
+                    SettleBand::Half
+                } else {
+                    SettleBand::None
                 },
             },
             weights: CostWeights {
@@ -363,6 +369,29 @@ mod tests {
         let wire: pb::CampaignSpec = (&s).try_into().unwrap();
         let back: CampaignSpec = wire.try_into().unwrap();
         assert_eq!(back, s);
+    }
+
+    #[test]
+    fn every_law_setting_round_trips_through_the_wire() {
+        let defaults = LoopConfig::default();
+        let others = LoopConfig {
+            law: ControlLaw {
+                deadband_integral: DeadbandIntegral::Clear,
+                integral_restart: IntegralRestart::Zero,
+                settle_band: SettleBand::Half,
+                ..ControlLaw::default()
+            },
+            ..LoopConfig::default()
+        };
+        for c in [defaults, others] {
+            let wire = pb::LoopConfig::from(&c);
+            assert_eq!(LoopConfig::from(wire), c);
+        }
+        // a sender that predates a setting leaves it false: the default law
+        let old = pb::LoopConfig::from(&defaults);
+        assert!(!old.clear_integral_in_deadband);
+        assert!(!old.restart_integral_from_zero);
+        assert!(!old.settle_in_half_band);
     }
 
     #[test]

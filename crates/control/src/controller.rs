@@ -14,6 +14,18 @@
 //!    and the last applied action is cleared (u_k = 0): the crystal holds its
 //!    position without energy. The integral is frozen, neither grown nor
 //!    cleared, so the pulse that last moved the crystal is remembered.
+//!
+//!    With `settle_band = "half"` (an option; the default `none` is the
+//!    paper's reading) the deadband has hysteresis: a controller woken by
+//!    |e_n| >= e_min keeps acting until |e_n| < e_min / 2, and only then
+//!    holds. Stopping at the first reading inside the band leaves the crystal
+//!    near its edge, where sensor noise and the thermal drift take the
+//!    reading out again; half the band leaves the same margin on both sides
+//!    of the settled error. It is not the default because the measurements
+//!    disagree (RESULTS.md, "Settle band"): more runs pass when the crystal is
+//!    the one tuned on, but under plant mismatch (a fresh crystal running
+//!    parameters refined on an aged one) settling into the narrower band
+//!    costs two to four times the events.
 //! 3. **Integral**: the paper writes the integral term as `Ki * e_{n-1}`. We
 //!    read `e_{n-1}` as the integrated error *up to the previous iteration*,
 //!    S_{n-1} = dt * sum e_j over the iterations outside the deadband since
@@ -83,6 +95,31 @@ pub struct ControlLaw {
     pub deadband_integral: DeadbandIntegral,
     /// Where the integral restarts on a reversal and on a reference step.
     pub integral_restart: IntegralRestart,
+    /// Where a woken controller stops acting.
+    pub settle_band: SettleBand,
+}
+
+/// Where a controller that the error woke stops acting (see the module
+/// documentation, step 2).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SettleBand {
+    /// As soon as the error is inside the deadband (the paper's reading, the
+    /// default).
+    #[default]
+    None,
+    /// Inside half the deadband.
+    Half,
+}
+
+impl SettleBand {
+    /// The fraction of e_min below which a woken controller holds.
+    fn fraction(self) -> f64 {
+        match self {
+            SettleBand::Half => 0.5,
+            SettleBand::None => 1.0,
+        }
+    }
 }
 
 /// The integral term's behaviour inside the set-and-forget deadband (see the
@@ -124,6 +161,7 @@ impl Default for ControlLaw {
             integral_dt_s: 0.01,
             deadband_integral: DeadbandIntegral::Freeze,
             integral_restart: IntegralRestart::Bisect,
+            settle_band: SettleBand::None,
         }
     }
 }
@@ -141,6 +179,8 @@ pub struct BatchController {
     left_at: Vec<[f64; 2]>,
     /// The reference of the previous update, to see steps.
     last_reference: Option<f64>,
+    /// Lanes woken by the error and not yet settled.
+    active: Vec<bool>,
 }
 
 /// Index into `left_at` of the direction a signed value points to.
@@ -158,6 +198,7 @@ impl BatchController {
             last_applied: vec![0.0; b],
             left_at: vec![[0.0; 2]; b],
             last_reference: None,
+            active: vec![false; b],
         }
     }
 
@@ -178,10 +219,16 @@ impl BatchController {
             // a new move: the memory of each direction is kept
             self.integral.fill(0.0);
         }
+        let settle_um = law.settle_band.fraction() * law.e_min_um;
         for b in 0..self.params.len() {
             let e = errors[b];
             let p = &self.params[b];
-            if e.abs() < law.e_min_um || !e.is_finite() {
+            if e.abs() >= law.e_min_um {
+                self.active[b] = true;
+            } else if e.abs() < settle_um {
+                self.active[b] = false;
+            }
+            if !self.active[b] || !e.is_finite() {
                 // set and forget: nothing fired
                 self.last_applied[b] = 0.0;
                 if law.deadband_integral == DeadbandIntegral::Clear {
@@ -263,6 +310,25 @@ mod tests {
         assert_eq!(one(&mut c, 0.49), None);
         assert_eq!(one(&mut c, -0.49), None);
         assert!(one(&mut c, 0.6).is_some());
+    }
+
+    #[test]
+    fn a_woken_controller_acts_until_half_the_deadband() {
+        let half = ControlLaw {
+            settle_band: SettleBand::Half,
+            ..ControlLaw::default()
+        };
+        let mut c = BatchController::new(&[p(2.0, 0.0, 0.0, 0.0)], half);
+        assert_eq!(one(&mut c, 0.4), None); // not woken: inside the band
+        assert_eq!(one(&mut c, 0.6), Some(1.2)); // woken
+        // still acting inside the band, until below 0.25
+        assert_eq!(one(&mut c, 0.4), Some(0.8));
+        assert_eq!(one(&mut c, 0.2), None);
+        assert_eq!(one(&mut c, 0.4), None); // settled: holds inside the band
+        // the default stops at the band's edge
+        let mut c = BatchController::new(&[p(2.0, 0.0, 0.0, 0.0)], ControlLaw::default());
+        assert_eq!(one(&mut c, 0.6), Some(1.2));
+        assert_eq!(one(&mut c, 0.4), None);
     }
 
     #[test]

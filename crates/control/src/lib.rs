@@ -14,7 +14,7 @@ pub use closed_loop::{
     CostWeights, LoopConfig, LoopConfigError, RunMetrics, TraceRow, run_closed_loop,
     run_closed_loop_observed, run_closed_loop_traced,
 };
-pub use controller::{BatchController, ControlLaw, DeadbandIntegral, IntegralRestart};
+pub use controller::{BatchController, ControlLaw, DeadbandIntegral, IntegralRestart, SettleBand};
 pub use dataset::{Dataset, DatasetError, Sample};
 pub use params::{ControllerParams, DEFAULT_LAMBDA, PARAM_NAMES, ParamsError};
 pub use plant::{BatchPlant, PlantError};

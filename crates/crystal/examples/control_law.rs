@@ -1,10 +1,12 @@
-//! Which integral law ends plateaus in the band with the fewest events? The
-//! three laws this project has had, measured on the simulated crystal itself
-//! (no surrogate, no rig), so the answer is about the control law alone:
-//! `Clear/Zero` (the integral cleared in the deadband and restarted at zero
-//! on a reversal), `Freeze/Zero` (frozen in the deadband) and `Freeze/Bisect`
-//! (also resumed at half the new direction's memory on a reversal and
-//! restarted on a reference step, the default).
+//! Which law ends plateaus in the band with the fewest events? The four laws
+//! this project has had, measured on the simulated crystal itself (no
+//! surrogate, no rig), so the answer is about the control law alone:
+//! `Clear/Zero/None` (the integral cleared in the deadband and restarted at
+//! zero on a reversal), `Freeze/Zero/None` (frozen in the deadband),
+//! `Freeze/Bisect/None` (also resumed at half the new direction's memory on
+//! a reversal and restarted on a reference step, the default) and
+//! `Freeze/Bisect/Half` (also acting until inside half the deadband, an
+//! option).
 //!
 //! For each crystal file, each law and each of three optimiser seeds: a BLX-alpha GA (60 x 40) and a random walk (600) tune the
 //! eight parameters on the crystal with the paper's J, Lambda and reference;
@@ -18,7 +20,7 @@
 use rayon::prelude::*;
 use twintune_control::{
     ControlLaw, ControllerParams, DEFAULT_LAMBDA, DeadbandIntegral, IntegralRestart, LoopConfig,
-    PARAM_NAMES, Reference, ReferenceSpec, RunMetrics, run_closed_loop,
+    PARAM_NAMES, Reference, ReferenceSpec, RunMetrics, SettleBand, run_closed_loop,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
 use twintune_optim::{Bounds, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig};
@@ -92,16 +94,34 @@ fn main() {
             }
         };
         let laws = [
-            (DeadbandIntegral::Clear, IntegralRestart::Zero),
-            (DeadbandIntegral::Freeze, IntegralRestart::Zero),
-            (DeadbandIntegral::Freeze, IntegralRestart::Bisect),
+            (
+                DeadbandIntegral::Clear,
+                IntegralRestart::Zero,
+                SettleBand::None,
+            ),
+            (
+                DeadbandIntegral::Freeze,
+                IntegralRestart::Zero,
+                SettleBand::None,
+            ),
+            (
+                DeadbandIntegral::Freeze,
+                IntegralRestart::Bisect,
+                SettleBand::None,
+            ),
+            (
+                DeadbandIntegral::Freeze,
+                IntegralRestart::Bisect,
+                SettleBand::Half,
+            ),
         ];
-        for (deadband, restart) in laws {
-            let mode = format!("{deadband:?}/{restart:?}");
+        for (deadband, restart, settle) in laws {
+            let mode = format!("{deadband:?}/{restart:?}/{settle:?}");
             let cfg = LoopConfig {
                 law: ControlLaw {
                     deadband_integral: deadband,
                     integral_restart: restart,
+                    settle_band: settle,
                     ..ControlLaw::default()
                 },
                 ..LoopConfig::default()
