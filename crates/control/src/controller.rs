@@ -25,7 +25,7 @@
 //!    disagree (RESULTS.md, "Settle band"): more runs pass when the crystal is
 //!    the one tuned on, but under plant mismatch (a fresh crystal running
 //!    parameters refined on an aged one) settling into the narrower band
-//!    costs two to four times the events.
+//!    costs events (a median of 216 per run against 149).
 //! 3. **Integral**: the paper writes the integral term as `Ki * e_{n-1}`. We
 //!    read `e_{n-1}` as the integrated error *up to the previous iteration*,
 //!    S_{n-1} = dt * sum e_j over the iterations outside the deadband since
