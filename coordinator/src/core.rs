@@ -461,6 +461,7 @@ impl Core {
                     history: vec![],
                     trials: vec![],
                     samples: vec![],
+                    drop_samples: false,
                 });
             cc.optimizers.push((oi, state));
             for (optimizer, cost, best_cost, params) in history {
@@ -517,6 +518,7 @@ impl Core {
                 history: vec![],
                 trials: vec![],
                 samples: vec![],
+                drop_samples: false,
             }],
             ..Default::default()
         })

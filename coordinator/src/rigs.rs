@@ -985,6 +985,11 @@ fn finish_collect(c: &mut Campaign) -> Commit {
     let csv = std::sync::Arc::new(csv);
     run.dataset_csv = Some(csv.clone());
     let mut commit = commit_progress(c, vec![]);
+    // the dataset is stored with this same commit, so the samples it was
+    // made of can go (loaded only while collecting, see service.rs)
+    for cc in &mut commit.campaigns {
+        cc.drop_samples = true;
+    }
     commit.artifacts.push((info, csv.as_ref().clone()));
     commit
 }
@@ -1182,6 +1187,10 @@ mod tests {
         assert_eq!(info.labels["rig"], "rig-a");
         assert_eq!(info.labels["crystal"], "xtal-a");
         assert_eq!(data.iter().filter(|b| **b == b'\n').count(), 121);
+        assert!(
+            commit.campaigns.iter().all(|c| c.drop_samples),
+            "the commit that stores the dataset deletes its samples"
+        );
         assert_eq!(core.campaigns["c"].phase(), Phase::Train);
         assert!(
             core.lease(1, Instant::now()).is_none(),
@@ -1404,6 +1413,7 @@ mod tests {
             assert_eq!(c.samples.len(), 1);
             assert_eq!(c.samples[0].start, 29 * k, "absolute start index");
             assert_eq!(c.samples[0].samples.len(), 29);
+            assert!(!c.drop_samples, "a chunk mid-collection keeps the rest");
             stored.extend(c.samples.iter().cloned());
         }
         // a stale job id stores nothing

@@ -225,6 +225,20 @@ pub(crate) mod contract {
         s.commit(&with(vec![chunk(200, 5)])).await.unwrap();
         assert_eq!(s.samples("c1").await.unwrap().len(), 107);
         assert!(s.samples("unknown").await.unwrap().is_empty());
+        // the collection ends: its samples go with the commit that stores
+        // the dataset, and a replay of that commit deletes nothing more
+        let end = Commit {
+            campaigns: vec![CampaignCommit {
+                id: "c1".into(),
+                drop_samples: true,
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        s.commit(&end).await.unwrap();
+        assert!(s.samples("c1").await.unwrap().is_empty());
+        s.commit(&end).await.unwrap();
+        assert!(s.samples("c1").await.unwrap().is_empty());
     }
 
     pub async fn commit_applies_states_count_and_history_together(s: &impl Store) {
@@ -243,6 +257,7 @@ pub(crate) mod contract {
                 history: vec![entry(0, 5.0), entry(1, 4.0)],
                 trials: vec![],
                 samples: vec![],
+                drop_samples: false,
             }],
             ..Default::default()
         };

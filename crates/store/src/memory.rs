@@ -134,6 +134,9 @@ impl Store for MemoryStore {
             for chunk in &c.samples {
                 stored.samples.insert(chunk.start, chunk.samples.clone());
             }
+            if c.drop_samples {
+                stored.samples.clear();
+            }
         }
         Ok(())
     }
@@ -306,6 +309,7 @@ mod tests {
                     history: vec![contract::entry(0, 1.0)],
                     trials: vec![],
                     samples: vec![],
+                    drop_samples: false,
                 },
                 CampaignCommit {
                     id: "nope".into(),
@@ -316,6 +320,7 @@ mod tests {
                     history: vec![],
                     trials: vec![],
                     samples: vec![],
+                    drop_samples: false,
                 },
             ],
             ..Default::default()

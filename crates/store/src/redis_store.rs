@@ -269,6 +269,9 @@ impl Store for RedisStore {
                     .collect();
                 pipe.hset_multiple(self.campaign_key(&c.id, "samples"), &items);
             }
+            if c.drop_samples {
+                pipe.del(self.campaign_key(&c.id, "samples"));
+            }
         }
         if pipe.is_empty() {
             return Ok(());
@@ -573,6 +576,7 @@ mod tests {
                 history: vec![contract::entry(0, 3.5)],
                 trials: vec![],
                 samples: vec![],
+                drop_samples: false,
             }],
             ..Default::default()
         };

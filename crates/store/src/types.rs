@@ -82,6 +82,9 @@ pub struct CampaignCommit {
     /// Collected samples, each chunk written at its absolute start index (so
     /// replaying a commit rewrites the same chunk instead of adding one).
     pub samples: Vec<SampleChunk>,
+    /// The collection is over and its dataset is an artifact of this same
+    /// commit: the campaign's samples are deleted (after any written above).
+    pub drop_samples: bool,
 }
 
 /// One pulse of a rig's data collection and the position it gave.

@@ -15,13 +15,14 @@ done
 umask 077
 # default: off, so every client names a user.
 # twintune: the coordinator. Only keys under the default --key-prefix
-# (twintune:), and only the commands the Redis store sends: strings, hashes,
+# (twintune:), and only the commands the Redis store sends: strings, hashes
+# (DEL only for a finished collection's samples),
 # the campaign index (sorted set), history (stream), MULTI/EXEC pipelines and
 # the campaign-creation script.
 # admin: operators (redis-cli, backups).
 cat > "$out.tmp" <<ACL
 user default off resetpass resetkeys resetchannels -@all
-user twintune on #$(printf '%s' "$REDIS_TWINTUNE_PASSWORD" | sha256sum | cut -d' ' -f1) resetkeys ~twintune:* resetchannels -@all +ping +hello +select +client|setinfo +client|setname +get +set +mget +exists +hget +hset +hsetnx +hmset +hgetall +zadd +zrange +xadd +xrange +xlen +scan +multi +exec +discard +eval +evalsha +script|load +script|exists
+user twintune on #$(printf '%s' "$REDIS_TWINTUNE_PASSWORD" | sha256sum | cut -d' ' -f1) resetkeys ~twintune:* resetchannels -@all +ping +hello +select +client|setinfo +client|setname +get +set +mget +exists +hget +hset +hsetnx +hmset +hgetall +del +zadd +zrange +xadd +xrange +xlen +scan +multi +exec +discard +eval +evalsha +script|load +script|exists
 user admin on #$(printf '%s' "$REDIS_ADMIN_PASSWORD" | sha256sum | cut -d' ' -f1) ~* &* +@all
 ACL
 mv "$out.tmp" "$out"
