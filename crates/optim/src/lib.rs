@@ -9,6 +9,10 @@
 //!   so a run depends neither on the order results arrive in nor on how they
 //!   were split into `tell` calls, and a state restored from JSON continues
 //!   bit-identically ([`Optimizer::to_json`]).
+//! - [`Bo`]: noise-aware Bayesian optimisation (a GP on log cost, noisy
+//!   expected improvement in a trust region around the start) for a few
+//!   expensive rig trials; its own state machine, one candidate per step,
+//!   not an [`Optimizer`] kind.
 //! - [`Optimizer`]: either kind, as the coordinator stores it.
 //! - [`run_to_completion`]: a synchronous driver for single-process runs.
 //!
@@ -49,12 +53,14 @@
 //! chains spread over Lambda.
 
 mod batch;
+mod bo;
 mod bounds;
 mod error;
 mod ga;
 mod rng;
 mod rw;
 
+pub use bo::{Bo, BoConfig};
 pub use bounds::Bounds;
 pub use error::OptimError;
 pub use ga::{Ga, GaConfig};

@@ -19,6 +19,7 @@ pub(crate) enum Stream {
     Genetic = 0x4741,
     Start = 0x5354,
     Hypercube = 0x4c48,
+    Bo = 0x424f,
 }
 
 #[inline]
