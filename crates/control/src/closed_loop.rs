@@ -134,6 +134,21 @@ pub fn run_closed_loop_observed(
     cfg: &LoopConfig,
     observe: &mut dyn FnMut(usize, TraceRow),
 ) -> Result<Vec<RunMetrics>, PlantError> {
+    run_closed_loop_pruned(plant, params, reference, cfg, observe, None).map(|(m, _)| m)
+}
+
+/// As [`run_closed_loop_observed`], stopping before the next iteration once
+/// the partial J of every lane exceeds `prune_above` (J only grows along a
+/// run, so such a run cannot end below it). Returns the metrics of the
+/// iterations run (`iterations` says how many) and whether it stopped early.
+pub fn run_closed_loop_pruned(
+    plant: &mut dyn BatchPlant,
+    params: &[ControllerParams],
+    reference: &Reference,
+    cfg: &LoopConfig,
+    observe: &mut dyn FnMut(usize, TraceRow),
+    prune_above: Option<f64>,
+) -> Result<(Vec<RunMetrics>, bool), PlantError> {
     let b = params.len();
     if plant.batch_size() != b {
         return Err(PlantError::BatchMismatch {
@@ -153,6 +168,13 @@ pub fn run_closed_loop_observed(
 
     plant.measure(&mut y)?;
     for (n, &r) in reference.values_um().iter().enumerate() {
+        // Checked before the controller acts, so every event counted was
+        // fired and every iteration counted was stepped.
+        if let Some(limit) = prune_above
+            && metrics.iter().all(|m| m.cost > limit)
+        {
+            return Ok((finish(metrics, sum_abs_e, n as u64), true));
+        }
         for i in 0..b {
             errors[i] = r - y[i];
         }
@@ -187,7 +209,10 @@ pub fn run_closed_loop_observed(
         }
         plant.step(&volts, &mut y)?;
     }
-    let iterations = reference.len() as u64;
+    Ok((finish(metrics, sum_abs_e, reference.len() as u64), false))
+}
+
+fn finish(mut metrics: Vec<RunMetrics>, sum_abs_e: Vec<f64>, iterations: u64) -> Vec<RunMetrics> {
     for (m, s) in metrics.iter_mut().zip(sum_abs_e) {
         m.iterations = iterations;
         m.mean_abs_error_um = s / iterations as f64;
@@ -195,7 +220,7 @@ pub fn run_closed_loop_observed(
             m.cost = f64::INFINITY;
         }
     }
-    Ok(metrics)
+    metrics
 }
 
 #[cfg(test)]
@@ -271,6 +296,67 @@ mod tests {
             assert_eq!(single[0], all[i]);
         }
         assert_ne!(all[0], all[1]);
+    }
+
+    /// Counts steps, to see that a pruned run fires nothing more.
+    struct Counting {
+        inner: Integrator,
+        steps: usize,
+    }
+
+    impl BatchPlant for Counting {
+        fn batch_size(&self) -> usize {
+            self.inner.batch_size()
+        }
+        fn measure(&mut self, out: &mut [f64]) -> Result<(), PlantError> {
+            self.inner.measure(out)
+        }
+        fn step(&mut self, volts: &[Option<f64>], out: &mut [f64]) -> Result<(), PlantError> {
+            self.steps += 1;
+            self.inner.step(volts, out)
+        }
+    }
+
+    #[test]
+    fn a_pruned_run_stops_once_its_partial_cost_passes_the_limit() {
+        // kp = 0 never moves: J grows by Ke * 10 = 200 per iteration.
+        let reference = Reference::build(&"steps:100:10".parse().unwrap(), 100).unwrap();
+        let cfg = LoopConfig::default();
+        let mut plant = Counting {
+            inner: Integrator { pos: vec![0.0] },
+            steps: 0,
+        };
+        let mut rows = 0;
+        let (m, pruned) = run_closed_loop_pruned(
+            &mut plant,
+            &[p_only(0.0)],
+            &reference,
+            &cfg,
+            &mut |_, _| rows += 1,
+            Some(1000.0),
+        )
+        .unwrap();
+        assert!(pruned);
+        // 200 * 6 = 1200 > 1000 after the sixth iteration: no seventh
+        assert_eq!(m[0].iterations, 6);
+        assert_eq!(rows, 6);
+        assert_eq!(plant.steps, 6);
+        assert!((m[0].cost - 1200.0).abs() < 1e-9);
+        // a limit never reached changes nothing
+        let mut again = Integrator { pos: vec![0.0] };
+        let (full, pruned) = run_closed_loop_pruned(
+            &mut again,
+            &[p_only(0.0)],
+            &reference,
+            &cfg,
+            &mut |_, _| {},
+            Some(1e9),
+        )
+        .unwrap();
+        assert!(!pruned);
+        let mut plain = Integrator { pos: vec![0.0] };
+        let unpruned = run_closed_loop(&mut plain, &[p_only(0.0)], &reference, &cfg).unwrap();
+        assert_eq!(full, unpruned);
     }
 
     #[test]

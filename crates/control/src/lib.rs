@@ -9,16 +9,18 @@ pub mod dataset;
 pub mod params;
 pub mod plant;
 pub mod reference;
+pub mod rerun;
 
 pub use closed_loop::{
     CostWeights, LoopConfig, LoopConfigError, RunMetrics, TraceRow, run_closed_loop,
-    run_closed_loop_observed, run_closed_loop_traced,
+    run_closed_loop_observed, run_closed_loop_pruned, run_closed_loop_traced,
 };
 pub use controller::{BatchController, ControlLaw, DeadbandIntegral, IntegralRestart, SettleBand};
 pub use dataset::{Dataset, DatasetError, Sample};
 pub use params::{ControllerParams, DEFAULT_LAMBDA, PARAM_NAMES, ParamsError};
 pub use plant::{BatchPlant, PlantError};
 pub use reference::{Reference, ReferenceError, ReferenceSpec};
+pub use rerun::{Rerun, RerunStats, rerun_stats};
 
 /// Writes `bytes` to `path` through a sibling temporary file and a rename, so
 /// readers never see a half-written file.
