@@ -247,8 +247,11 @@ fn rig_json(r: &pb::RigProgress) -> serde_json::Value {
         "initial_cost": r.initial_cost,
         "validated_cost": r.validated_cost,
         "final_cost": r.final_cost,
+        "final_cost_sd": r.final_cost_sd,
+        "final_runs": r.final_runs,
         "final_params": crate::report::named(&r.final_params),
         "check_cost": r.check_cost,
+        "time": crate::report::rig_time_json(r),
     })
 }
 
@@ -258,6 +261,7 @@ fn trial_state(t: &pb::Trial) -> &'static str {
         pb::TrialState::Done => "done",
         pb::TrialState::Failed => "failed",
         pb::TrialState::Aborted => "aborted",
+        pb::TrialState::Pruned => "pruned",
         pb::TrialState::Unspecified => "unknown",
     }
 }
@@ -296,6 +300,41 @@ fn trial_line(t: &pb::Trial) -> String {
             format!("  ({})", t.message)
         }
     )
+}
+
+/// How long the rig work left in `phase` takes: at the rig's own pace
+/// (its minimum interval plus cooling) and at the paper's 3 s per
+/// iteration. None outside the rig phases.
+fn rig_time_estimate(phase: &str, r: &pb::RigProgress, iterations: u64) -> Option<String> {
+    let (what, units) = match phase {
+        "collect" => {
+            let left = r.samples_wanted.saturating_sub(r.samples_collected);
+            (format!("{left} pulses"), left)
+        }
+        "validate" | "refine" | "confirm" | "check" => {
+            let left = r.trials_planned.saturating_sub(r.trials_done);
+            (
+                format!("up to {left} trials of {iterations} iterations"),
+                left * iterations,
+            )
+        }
+        _ => return None,
+    };
+    let hours = |ms_per: f64| units as f64 * ms_per / 3_600_000.0;
+    let pace = if r.iteration_ms > 0 {
+        format!(
+            "{:.1} h at this rig's pace ({} ms per iteration)",
+            hours(r.iteration_ms as f64),
+            r.iteration_ms
+        )
+    } else {
+        "the rig runs on its own clock".to_string()
+    };
+    Some(format!(
+        "{phase}: {what} left on rig {}: {pace}, {:.1} h at the paper's 3 s per iteration",
+        r.rig_id,
+        hours(crate::report::PAPER_ITERATION_S * 1000.0)
+    ))
 }
 
 fn status_line(s: &pb::CampaignStatus) -> String {
@@ -480,7 +519,7 @@ pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
             if json {
                 let rig = r.status.as_ref().and_then(|s| s.rig.as_ref()).map(|p| {
                     let mut v = rig_json(p);
-                    let fin = crate::report::final_trial(&trials);
+                    let fin = crate::report::final_trial(&trials, &p.final_params);
                     let m = fin.and_then(|t| t.metrics.clone());
                     v["trials"] = serde_json::json!(trials.len());
                     v["plateau_end_error_um"] =
@@ -548,14 +587,31 @@ pub async fn watch_phases(
         Ok(s) => s.into_inner(),
         Err(s) => return Ok((refused(s, &format!("campaign {id}"))?, Vec::new())),
     };
+    // Iterations per trial, for the rig-time estimates.
+    let iterations = c
+        .result(pb::CampaignResultRequest {
+            campaign_id: id.to_string(),
+        })
+        .await
+        .ok()
+        .and_then(|r| r.into_inner().spec)
+        .map_or(0, |s| s.iterations);
     let mut phases: Vec<(String, f64)> = Vec::new();
     let mut phase_started = Instant::now();
+    // The phase whose rig-time estimate was printed, and where it started.
+    let mut estimated = String::new();
+    let mut phase_from = (0u64, 0u64);
     let bar = indicatif::ProgressBar::new(0);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{prefix:>9} {bar:40} {pos}/{len} {msg}")
-            .expect("static template")
-            .progress_chars("=> "),
-    );
+    let plain = indicatif::ProgressStyle::with_template("{prefix:>9} {bar:40} {pos}/{len} {msg}")
+        .expect("static template")
+        .progress_chars("=> ");
+    // Rig phases: the rate and the time left, from the bar's own clock.
+    let paced = indicatif::ProgressStyle::with_template(
+        "{prefix:>9} {bar:40} {pos}/{len} {per_sec} left {eta} {msg}",
+    )
+    .expect("static template")
+    .progress_chars("=> ");
+    bar.set_style(plain.clone());
     let started = Instant::now();
     let mut first: Option<u64> = None;
     let mut last: Option<pb::CampaignStatus> = None;
@@ -574,8 +630,33 @@ pub async fn watch_phases(
             }
             phase_started = Instant::now();
             phase = s.phase.clone();
+            bar.reset();
+            phase_from = s
+                .rig
+                .as_ref()
+                .map_or((0, 0), |r| (r.samples_collected, r.trials_done));
+            bar.set_style(
+                if matches!(
+                    phase.as_str(),
+                    "collect" | "validate" | "refine" | "confirm" | "check"
+                ) {
+                    paced.clone()
+                } else {
+                    plain.clone()
+                },
+            );
         }
         bar.set_prefix(phase.clone());
+        // Once per rig phase, when the rig's pace is known: it registered a
+        // pace with its first job, or it moved on its own clock.
+        if let Some(r) = s.rig.as_ref()
+            && estimated != s.phase
+            && (r.iteration_ms > 0 || (r.samples_collected, r.trials_done) != phase_from)
+            && let Some(line) = rig_time_estimate(&s.phase, r, iterations)
+        {
+            bar.println(line);
+            estimated = s.phase.clone();
+        }
         let best = s.best_cost.map_or("-".into(), |c| format!("{c:.3}"));
         match (phase.as_str(), s.rig.as_ref()) {
             ("collect", Some(r)) => {
@@ -588,7 +669,7 @@ pub async fn watch_phases(
                 bar.set_position(0);
                 bar.set_message(format!("training on {} samples", r.samples_collected));
             }
-            ("validate" | "refine" | "done", Some(r)) => {
+            ("validate" | "refine" | "confirm" | "check" | "done", Some(r)) => {
                 bar.set_length(r.trials_planned);
                 bar.set_position(r.trials_done);
                 bar.set_message(format!(

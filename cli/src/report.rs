@@ -150,14 +150,132 @@ fn done(t: &pb::Trial) -> bool {
     t.state == pb::TrialState::Done as i32 && t.cost.is_some()
 }
 
-/// The rig trial of the final parameters: the cheapest finished
-/// validate/refine trial (what the refinement walk keeps).
-pub fn final_trial(trials: &[pb::Trial]) -> Option<&pb::Trial> {
+/// A rig trial that stands for the final parameters: the median-cost
+/// confirmation re-run of them (a re-run, not the lucky trial that selected
+/// them); without confirmations, the cheapest finished validate/refine
+/// trial.
+pub fn final_trial<'a>(trials: &'a [pb::Trial], final_params: &[f64]) -> Option<&'a pb::Trial> {
+    let mut reruns: Vec<&pb::Trial> = trials
+        .iter()
+        .filter(|t| t.phase == "confirm" && t.params == final_params && done(t))
+        .collect();
+    if !reruns.is_empty() {
+        reruns.sort_by(|a, b| a.cost.unwrap().total_cmp(&b.cost.unwrap()));
+        return Some(reruns[(reruns.len() - 1) / 2]);
+    }
     trials
         .iter()
         .filter(|t| matches!(t.phase.as_str(), "validate" | "refine") && done(t))
         .min_by(|a, b| a.cost.unwrap().total_cmp(&b.cost.unwrap()))
 }
+
+/// One candidate of the confirm stage in `result.json` (`rig.confirm`).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ConfirmJson {
+    /// "refined", "simulated optimum", "refined #2", ...
+    pub source: String,
+    pub params: serde_json::Value,
+    /// Per re-run, in order; null for one that failed or was aborted.
+    pub costs: Vec<Option<f64>>,
+    pub events: Vec<Option<u64>>,
+    pub plateau_end_error_um: Vec<Option<f64>>,
+    pub mean: Option<f64>,
+    pub sd: Option<f64>,
+    /// Re-runs that ended every plateau within e_min with at most
+    /// `rig.confirm.max_event_ratio` of the iterations firing.
+    pub passes: u64,
+    pub runs: u64,
+    /// The campaign kept this one (the best mean).
+    pub chosen: bool,
+}
+
+/// The confirm stage from the campaign's trials: confirmation re-runs
+/// grouped by parameters, in the order they were first run.
+pub fn confirm_json(g: &Gathered, final_params: &[f64]) -> Vec<ConfirmJson> {
+    let (e_min, ratio) = (
+        g.spec.loop_config.law.e_min_um,
+        g.spec
+            .rig
+            .as_ref()
+            .map_or(0.25, |r| r.confirm.max_event_ratio),
+    );
+    let validated = g
+        .trials
+        .iter()
+        .find(|t| t.phase == "validate")
+        .map(|t| &t.params);
+    let mut groups: Vec<(Vec<f64>, Vec<&pb::Trial>)> = Vec::new();
+    for t in g.trials.iter().filter(|t| t.phase == "confirm") {
+        match groups.iter_mut().find(|(p, _)| *p == t.params) {
+            Some((_, v)) => v.push(t),
+            None => groups.push((t.params.clone(), vec![t])),
+        }
+    }
+    let mut refined = 0;
+    groups
+        .into_iter()
+        .map(|(params, runs)| {
+            let source = if Some(&params) == validated {
+                "simulated optimum".to_string()
+            } else {
+                refined += 1;
+                if refined == 1 {
+                    "refined".to_string()
+                } else {
+                    format!("refined #{refined}")
+                }
+            };
+            let ok = |t: &&pb::Trial| done(t).then_some(t.metrics).flatten();
+            let reruns: Vec<twintune_control::Rerun> = runs
+                .iter()
+                .filter_map(|t| {
+                    ok(t).map(|m| twintune_control::Rerun {
+                        cost: t.cost.unwrap_or(f64::NAN),
+                        events: m.events,
+                        iterations: m.iterations,
+                        plateau_end_error_um: m.plateau_end_error_um,
+                    })
+                })
+                .collect();
+            let stats = twintune_control::rerun_stats(&reruns, e_min, ratio);
+            ConfirmJson {
+                source,
+                params: named(&params),
+                costs: runs
+                    .iter()
+                    .map(|t| done(t).then_some(t.cost).flatten())
+                    .collect(),
+                events: runs.iter().map(|t| ok(t).map(|m| m.events)).collect(),
+                plateau_end_error_um: runs
+                    .iter()
+                    .map(|t| ok(t).map(|m| m.plateau_end_error_um))
+                    .collect(),
+                mean: stats.map(|s| s.mean_cost),
+                sd: stats.map(|s| s.sd_cost),
+                passes: stats.map_or(0, |s| s.passes),
+                runs: stats.map_or(0, |s| s.runs),
+                chosen: params == final_params,
+            }
+        })
+        .collect()
+}
+
+/// `rig.time`: what the campaign spent of the rig.
+pub fn rig_time_json(rig: &pb::RigProgress) -> serde_json::Value {
+    let iterations = rig.collection_pulses + rig.trial_iterations;
+    serde_json::json!({
+        "collection_pulses": rig.collection_pulses,
+        "trial_iterations": rig.trial_iterations,
+        "pruned_trials": rig.pruned_trials,
+        "rig_iterations": iterations,
+        "iteration_ms": rig.iteration_ms,
+        "seconds_at_pace": iterations as f64 * rig.iteration_ms as f64 / 1000.0,
+        "hours_at_paper_pace": iterations as f64 * PAPER_ITERATION_S / 3600.0,
+    })
+}
+
+/// The paper's rig: about 3 s per control iteration (pulse, then cooling).
+pub const PAPER_ITERATION_S: f64 = 3.0;
 
 /// Table 1: the model on the held-out tail of its own dataset.
 fn validation(g: &Gathered) -> Option<(ModelValidation, f64, f64)> {
@@ -316,7 +434,32 @@ pub fn build(
     let validated = g.trials.iter().find(|t| t.phase == "validate" && done(t));
     let initial = g.trials.iter().find(|t| t.phase == "initial" && done(t));
     let check = g.trials.iter().find(|t| t.phase == "check" && done(t));
-    let fin = final_trial(&g.trials);
+    let fin = final_trial(&g.trials, &rig.final_params);
+    let confirm = confirm_json(g, &rig.final_params);
+    let chosen = confirm.iter().find(|c| c.chosen);
+    let (e_min, ratio) = (
+        g.spec.loop_config.law.e_min_um,
+        g.spec
+            .rig
+            .as_ref()
+            .map_or(0.25, |r| r.confirm.max_event_ratio),
+    );
+    let winner_stats = chosen.and_then(|_| {
+        let reruns: Vec<twintune_control::Rerun> = g
+            .trials
+            .iter()
+            .filter(|t| t.phase == "confirm" && t.params == rig.final_params && done(t))
+            .filter_map(|t| {
+                t.metrics.as_ref().map(|m| twintune_control::Rerun {
+                    cost: t.cost.unwrap_or(f64::NAN),
+                    events: m.events,
+                    iterations: m.iterations,
+                    plateau_end_error_um: m.plateau_end_error_um,
+                })
+            })
+            .collect();
+        twintune_control::rerun_stats(&reruns, e_min, ratio)
+    });
     let (model_val, tf, fr) = match validation(g) {
         Some((m, tf, fr)) => (Some(m), Some(tf), Some(fr)),
         None => (None, rig.teacher_forced_error_pct, rig.free_run_error_pct),
@@ -352,6 +495,12 @@ pub fn build(
             "samples": rig.samples_collected,
             "teacher_forced_error_pct": tf,
             "free_run_error_pct": fr,
+            // adaptive collection: the held-out error at each checkpoint
+            "learning_curve": rig.learning_curve.iter().map(|l| serde_json::json!({
+                "samples": l.samples,
+                "free_run_error_pct": l.free_run_error_pct,
+                "free_run_error_se_pct": l.free_run_error_se_pct,
+            })).collect::<Vec<_>>(),
         },
         "optimize": {
             "random_walk": agg("chain-"),
@@ -364,11 +513,21 @@ pub fn build(
             "initial_cost": rig.initial_cost,
             "validated_cost": rig.validated_cost,
             "final_cost": rig.final_cost,
+            "final_cost_sd": rig.final_cost_sd,
+            "final_runs": rig.final_runs,
+            "final_passes": winner_stats.map(|s| s.passes),
             "trials": g.trials.len(),
+            "pruned_trials": rig.pruned_trials,
             "final_params": named(&rig.final_params),
-            "plateau_end_error_um": fm.as_ref().map(|m| m.plateau_end_error_um),
-            "events": fm.as_ref().map(|m| m.events),
+            "plateau_end_error_um": winner_stats
+                .map(|s| s.median_plateau_end_error_um)
+                .or(fm.as_ref().map(|m| m.plateau_end_error_um)),
+            "events": winner_stats
+                .map(|s| s.median_events.round() as u64)
+                .or(fm.as_ref().map(|m| m.events)),
             "iterations": fm.as_ref().map(|m| m.iterations),
+            "confirm": confirm,
+            "time": rig_time_json(&rig),
             "initial": metrics_json(initial),
             "validated": metrics_json(validated),
             "final": metrics_json(fin),
@@ -392,7 +551,11 @@ pub fn build(
     {
         rig_runs.push(trial_run(
             t,
-            "refined parameters on the rig (after refinement)",
+            if t.phase == "confirm" {
+                "final parameters on the rig (the median of their confirmation re-runs)"
+            } else {
+                "refined parameters on the rig (after refinement)"
+            },
         ));
     }
     let events_per_1000 = fm
@@ -443,14 +606,29 @@ pub fn build(
             paper: "within the 0.5 um deadband".into(),
         },
         Comparison {
-            quantity: "rig cost J: P[0] / simulated optimum / refined".into(),
+            quantity: "rig cost J: P[0] / simulated optimum / final (mean of re-runs)".into(),
             this_run: format!(
-                "{} / {} / {}",
+                "{} / {} / {}{}",
                 opt(rig.initial_cost, 0),
                 opt(rig.validated_cost, 0),
-                opt(rig.final_cost, 0)
+                opt(rig.final_cost, 0),
+                match rig.final_cost_sd {
+                    Some(sd) if rig.final_runs > 0 =>
+                        format!(" +- {sd:.0} (sd of {} re-runs)", rig.final_runs),
+                    _ => String::new(),
+                }
             ),
             paper: "refinement lowers J of the simulated optimum".into(),
+        },
+        Comparison {
+            quantity: "rig time: collection pulses + trial iterations".into(),
+            this_run: format!(
+                "{} + {} = {:.1} h at 3 s per iteration",
+                rig.collection_pulses,
+                rig.trial_iterations,
+                (rig.collection_pulses + rig.trial_iterations) as f64 * PAPER_ITERATION_S / 3600.0
+            ),
+            paper: "13,000 pulses + about 22 trials".into(),
         },
     ];
     let report = ReportData {

@@ -296,17 +296,44 @@ fn print_summary(r: &serde_json::Value) {
         f(&r["optimize"]["ga"]["best_cost"], 1),
         r["optimize"]["ga"]["evaluations"]
     );
+    let rig = &r["rig"];
     println!(
-        "rig         J of P[0] {}, of the simulated optimum {}, after refinement {} ({} trials)",
-        f(&r["rig"]["initial_cost"], 1),
-        f(&r["rig"]["validated_cost"], 1),
-        f(&r["rig"]["final_cost"], 1),
-        r["rig"]["trials"]
+        "rig         J of P[0] {}, of the simulated optimum {} ({} trials, {} pruned)",
+        f(&rig["initial_cost"], 1),
+        f(&rig["validated_cost"], 1),
+        rig["trials"],
+        rig["pruned_trials"]
     );
+    if let Some(cands) = rig["confirm"].as_array().filter(|c| !c.is_empty()) {
+        let each: Vec<String> = cands
+            .iter()
+            .map(|c| {
+                format!(
+                    "{} {} +- {} ({}/{} pass)",
+                    c["source"].as_str().unwrap_or("?"),
+                    f(&c["mean"], 1),
+                    f(&c["sd"], 1),
+                    c["passes"],
+                    c["runs"]
+                )
+            })
+            .collect();
+        println!("confirm     mean J +- sd of re-runs: {}", each.join("; "));
+    }
     println!(
-        "final       plateau-end error {} um, {} events in {} iterations",
-        f(&r["rig"]["plateau_end_error_um"], 2),
-        r["rig"]["events"],
-        r["rig"]["iterations"]
+        "final       J {} +- {} (mean +- sd of {} re-runs), plateau-end error {} um, {} events in {} iterations (medians)",
+        f(&rig["final_cost"], 1),
+        f(&rig["final_cost_sd"], 1),
+        rig["final_runs"],
+        f(&rig["plateau_end_error_um"], 2),
+        rig["events"],
+        rig["iterations"]
+    );
+    let t = &rig["time"];
+    println!(
+        "rig time    {} pulses + {} trial iterations = {} h at the paper's 3 s per iteration",
+        t["collection_pulses"],
+        t["trial_iterations"],
+        f(&t["hours_at_paper_pace"], 1)
     );
 }

@@ -7,20 +7,26 @@
 //! Phases: `collect` (skipped when the rig's crystal has a fresh model) ->
 //! `train` (a worker job) -> `optimize` (the simulated chains and
 //! populations) -> `validate` (P[0], then the simulated optimum, on the rig)
-//! -> `refine` (the random walk continued on the rig) -> `done`.
+//! -> `refine` (`rig.refine.method` on the rig, trials pruned once they
+//! cannot win) -> `confirm` (the leading candidates re-run, interleaved; the
+//! best mean wins) -> `check` (the winner on random plateaus) -> `done`.
+//! The transitions are in [`next_trial`]; the refiner and the confirm
+//! stage's bookkeeping in [`crate::refine`].
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
+use twintune_control::Rerun;
 use twintune_control::RunMetrics;
-use twintune_optim::{Evaluation, RandomWalk, RandomWalkConfig, Shrink};
 use twintune_proto::{AbortPolicy, RigPlan, pb};
 use twintune_store::{
     ArtifactInfo, ArtifactKind, CampaignCommit, CampaignState, CollectedSample, Commit,
     CrystalModel, RigInfo, SampleChunk, TraceRow, TrialRecord, TrialState,
 };
 
+use crate::collect::{LearningPoint, first_target, next_target};
 use crate::core::{Campaign, ConnId, Core, now_ms};
+use crate::refine::{ConfirmProgress, Refiner, pruned_estimate};
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -31,6 +37,8 @@ pub enum Phase {
     Optimize,
     Validate,
     Refine,
+    Confirm,
+    Check,
     Done,
 }
 
@@ -42,6 +50,8 @@ impl Phase {
             Phase::Optimize => "optimize",
             Phase::Validate => "validate",
             Phase::Refine => "refine",
+            Phase::Confirm => "confirm",
+            Phase::Check => "check",
             Phase::Done => "done",
         }
     }
@@ -53,7 +63,7 @@ impl Phase {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PendingTrial {
     pub index: u64,
-    /// "initial", "validate", "refine".
+    /// "initial", "validate", "refine", "confirm", "check".
     pub phase: String,
     pub params: Vec<f64>,
     /// Refinement candidate id in the walk, to tell it the result.
@@ -61,6 +71,12 @@ pub struct PendingTrial {
     /// A reference other than the campaign's (the check trial).
     #[serde(default)]
     pub reference: Option<twintune_control::ReferenceSpec>,
+    /// The confirm stage's candidate this trial re-runs.
+    #[serde(default)]
+    pub confirm: Option<usize>,
+    /// The agent stops the trial once its partial J exceeds this.
+    #[serde(default)]
+    pub prune_above: Option<f64>,
 }
 
 /// The stored progress of the hardware phases (`CampaignRecord::rig`).
@@ -72,6 +88,11 @@ pub struct RigProgress {
     pub dataset_id: String,
     pub model_id: String,
     pub samples_collected: u64,
+    /// The collection's current checkpoint (adaptive collection); 0 until
+    /// the first one is set.
+    pub collect_target: u64,
+    /// The held-out error at each checkpoint so far.
+    pub learning_curve: Vec<LearningPoint>,
     pub teacher_forced_error_pct: Option<f64>,
     pub free_run_error_pct: Option<f64>,
     /// Trials started so far; the next trial's index.
@@ -85,11 +106,22 @@ pub struct RigProgress {
     pub validated_cost: Option<f64>,
     /// The simulated optimum the validation ran.
     pub validated_params: Vec<f64>,
-    /// The refinement walk's state (`RandomWalk` JSON).
+    /// The refinement optimiser's state ([`Refiner`] JSON).
     pub refine: Option<String>,
     pub running: Option<PendingTrial>,
     /// A trial to run again (abort policy `rerun`).
     pub rerun: Option<PendingTrial>,
+    /// The confirm stage, once refinement is over.
+    pub confirm: Option<ConfirmProgress>,
+    /// Parameters of pruned trials: their cost is partial, they are never
+    /// a candidate for confirmation.
+    pub pruned_params: Vec<Vec<f64>>,
+    /// Rig time spent: pulses of collection and iterations of trials
+    /// (partial ones included), and the rig's wall ms per iteration.
+    pub collection_pulses: u64,
+    pub trial_iterations: u64,
+    pub pruned_trials: u64,
+    pub iteration_ms: u64,
 }
 
 /// A rig job in flight, in memory only: what it streamed so far.
@@ -117,17 +149,13 @@ pub struct RigRun {
     pub(crate) job: Option<InFlight>,
     /// Training job id and the worker connection holding it.
     pub(crate) train: Option<(String, ConnId)>,
-    pub(crate) refine: Option<RandomWalk>,
+    pub(crate) refine: Option<Refiner>,
 }
 
 impl RigRun {
     pub fn new(plan: RigPlan, progress: RigProgress) -> Result<RigRun, String> {
         let refine = match &progress.refine {
-            Some(s) => match twintune_optim::Optimizer::from_json(s) {
-                Ok(twintune_optim::Optimizer::RandomWalk(rw)) => Some(rw),
-                Ok(_) => return Err("stored refinement is not a random walk".into()),
-                Err(e) => return Err(format!("stored refinement: {e}")),
-            },
+            Some(s) => Some(Refiner::from_json(s).map_err(|e| format!("stored refinement: {e}"))?),
             None => None,
         };
         Ok(RigRun {
@@ -144,6 +172,7 @@ impl RigRun {
     pub fn to_pb(&self) -> pb::RigProgress {
         let p = &self.progress;
         let (final_cost, final_params) = self.final_best();
+        let confirmed = self.confirmed();
         pb::RigProgress {
             rig_id: self.plan.id.clone(),
             crystal: p.crystal.clone(),
@@ -160,12 +189,48 @@ impl RigRun {
             final_cost,
             final_params,
             check_cost: p.check_cost,
+            learning_curve: p
+                .learning_curve
+                .iter()
+                .map(|l| pb::LearningPoint {
+                    samples: l.samples,
+                    free_run_error_pct: l.free_run_error_pct,
+                    free_run_error_se_pct: l.free_run_error_se_pct,
+                })
+                .collect(),
+            final_cost_sd: confirmed.map(|s| s.sd_cost),
+            final_runs: confirmed.map_or(0, |s| s.runs),
+            collection_pulses: p.collection_pulses,
+            trial_iterations: p.trial_iterations,
+            pruned_trials: p.pruned_trials,
+            iteration_ms: p.iteration_ms,
         }
     }
 
-    /// The best rig cost so far and its parameters: the refinement walk's
-    /// incumbent (which starts at the validated optimum).
+    /// The sample count the collection runs to now: its current checkpoint.
+    pub fn collect_target(&self) -> u64 {
+        match self.progress.collect_target {
+            0 => first_target(self.plan.collect.chunk(), self.plan.collect.samples),
+            t => t,
+        }
+    }
+
+    /// The confirm stage's winner and the statistics of its re-runs.
+    fn confirm_winner(&self) -> Option<(usize, twintune_control::RerunStats)> {
+        self.progress.confirm.as_ref()?.winner()
+    }
+
+    fn confirmed(&self) -> Option<twintune_control::RerunStats> {
+        self.confirm_winner().map(|w| w.1)
+    }
+
+    /// The best rig cost so far and its parameters: once confirmations
+    /// finished, the confirmed winner with the mean of its re-runs; before,
+    /// the refiner's incumbent (which starts at the validated optimum).
     pub fn final_best(&self) -> (Option<f64>, Vec<f64>) {
+        if let (Some(confirm), Some((w, stats))) = (&self.progress.confirm, self.confirm_winner()) {
+            return (Some(stats.mean_cost), confirm.candidates[w].params.clone());
+        }
         if let Some((p, c)) = self.refine.as_ref().and_then(|r| r.best()) {
             return (Some(c), p);
         }
@@ -189,10 +254,7 @@ impl RigRun {
     }
 
     fn save_refine(&mut self) {
-        self.progress.refine = self
-            .refine
-            .as_ref()
-            .map(|r| twintune_optim::Optimizer::from(r.clone()).to_json());
+        self.progress.refine = self.refine.as_ref().map(Refiner::to_json);
     }
 }
 
@@ -321,7 +383,11 @@ impl Core {
                         r.plan.id == rig
                             && matches!(
                                 r.progress.phase,
-                                Phase::Collect | Phase::Validate | Phase::Refine
+                                Phase::Collect
+                                    | Phase::Validate
+                                    | Phase::Refine
+                                    | Phase::Confirm
+                                    | Phase::Check
                             )
                     })
             })
@@ -408,7 +474,7 @@ impl Core {
         if !matches!(run.job.as_ref().map(|j| &j.state), Some(JobState::Collect)) {
             return None;
         }
-        let room = (run.plan.collect.samples as usize).saturating_sub(run.samples.len());
+        let room = (run.collect_target() as usize).saturating_sub(run.samples.len());
         // A non-finite sample would poison the dataset and the model.
         let finite: Vec<CollectedSample> = p
             .samples
@@ -424,6 +490,7 @@ impl Core {
             start: run.samples.len() as u64,
             samples: finite.clone(),
         };
+        run.progress.collection_pulses += finite.len() as u64;
         run.samples.extend(finite);
         // The counts go with every campaign commit (they are absolute).
         let c = self.campaigns.get(&cid)?;
@@ -484,8 +551,15 @@ impl Core {
                             && m.plateau_end_error_um.is_finite()
                             && m.sum_abs_u.is_finite()
                     });
+                let prunable = run
+                    .progress
+                    .running
+                    .as_ref()
+                    .is_some_and(|t| t.prune_above.is_some());
                 let error = if r.error.is_empty() && !finite {
                     format!("rig {rig} reported a non-finite cost or metric")
+                } else if r.error.is_empty() && r.pruned && !prunable {
+                    format!("rig {rig} pruned a trial that was sent without a prune limit")
                 } else {
                     r.error.clone()
                 };
@@ -494,7 +568,12 @@ impl Core {
                         .metrics
                         .as_ref()
                         .map(|m| twintune_proto::metrics_from_pb(r.cost, m));
-                    (TrialState::Done, Some(r.cost), m)
+                    let state = if r.pruned {
+                        TrialState::Pruned
+                    } else {
+                        TrialState::Done
+                    };
+                    (state, Some(r.cost), m)
                 } else {
                     (TrialState::Failed, None, None)
                 };
@@ -605,9 +684,36 @@ impl Core {
             let msg = format!("training returned no usable model (id {:?})", r.model_id);
             return Some((cid, fail(c, msg)));
         }
+        let run = c.rig.as_mut().expect("checked");
+        run.progress.learning_curve.push(LearningPoint {
+            samples: run.progress.samples_collected,
+            free_run_error_pct: r.free_run_error_pct,
+            free_run_error_se_pct: r.free_run_error_se_pct,
+        });
+        if let Some(next) = next_target(
+            &run.progress.learning_curve,
+            run.plan.collect.chunk(),
+            run.plan.collect.samples,
+        ) {
+            tracing::info!(
+                campaign = %cid,
+                samples = run.progress.samples_collected,
+                free_run_error_pct = r.free_run_error_pct,
+                se = r.free_run_error_se_pct,
+                next,
+                "the model still improves with more data: collecting more"
+            );
+            run.progress.collect_target = next;
+            run.progress.phase = Phase::Collect;
+            run.dataset_csv = None;
+            return Some((cid, commit_progress(c, vec![])));
+        }
         let id = r.model_id.clone();
         let now = now_ms();
         let run = c.rig.as_mut().expect("checked");
+        // kept for more chunks until now; the dataset artifact holds them
+        let adaptive_samples = !run.samples.is_empty();
+        run.samples = Vec::new();
         run.progress.model_id = id.clone();
         run.progress.teacher_forced_error_pct = Some(r.teacher_forced_error_pct);
         run.progress.free_run_error_pct = Some(r.free_run_error_pct);
@@ -632,6 +738,11 @@ impl Core {
         self.crystal_models.insert(crystal.clone(), model.clone());
         c.set_model(&id);
         let mut commit = commit_progress(c, vec![]);
+        if adaptive_samples {
+            for cc in &mut commit.campaigns {
+                cc.drop_samples = true;
+            }
+        }
         commit.artifacts.push((
             ArtifactInfo {
                 kind: ArtifactKind::Model,
@@ -711,6 +822,7 @@ fn next_rig_job(
     if run.job.is_some() {
         return None;
     }
+    run.progress.iteration_ms = rig.iteration_ms;
     if run.progress.crystal.is_empty() || run.progress.phase == Phase::Collect {
         run.progress.crystal = rig.crystal.clone();
     }
@@ -720,7 +832,8 @@ fn next_rig_job(
     }
     let job = match run.progress.phase {
         Phase::Collect => {
-            if let Some(m) = fresh {
+            // (a collection under way keeps going: its own model comes)
+            if let Some(m) = fresh.filter(|_| run.progress.learning_curve.is_empty()) {
                 tracing::info!(campaign = %c.record.id, crystal = %m.crystal, model = %m.model_id, "fresh model for the rig's crystal, skipping collect and train");
                 run.progress.model_id = m.model_id.clone();
                 run.progress.dataset_id = m.dataset_id.clone();
@@ -731,18 +844,20 @@ fn next_rig_job(
                 return Some(Next::Changed(commit_progress(c, vec![])));
             }
             let have = run.samples.len() as u64;
+            let target = run.collect_target();
+            run.progress.collect_target = target;
             run.job = Some(InFlight {
                 job_id: job_id.to_string(),
                 state: JobState::Collect,
             });
             pb::rig_job::Job::Collect(pb::CollectJob {
-                samples: run.plan.collect.samples - have,
+                samples: target.saturating_sub(have).max(1),
                 vmax_volts: run.plan.collect.vmax_volts.min(rig.vmax_volts),
                 // A resumed collection draws new voltages, not the same ones again.
                 seed: run.plan.collect.seed.wrapping_add(have),
             })
         }
-        Phase::Validate | Phase::Refine => {
+        Phase::Validate | Phase::Refine | Phase::Confirm | Phase::Check => {
             if c.spec.loop_config.law.vmax_volts > rig.vmax_volts + 1e-9 {
                 let msg = format!(
                     "loop.vmax_volts {} V is above rig {}'s limit of {} V",
@@ -758,6 +873,7 @@ fn next_rig_job(
                 return Some(Next::Changed(commit_progress(c, vec![])));
             };
             let params = trial.params.clone();
+            let prune_above = trial.prune_above;
             let reference = trial
                 .reference
                 .clone()
@@ -797,6 +913,7 @@ fn next_rig_job(
                     ),
                     iterations: c.spec.iterations as u64,
                     r#loop: Some((&c.spec.loop_config).into()),
+                    prune_above,
                 })),
             };
             return Some(Next::Job(job, commit));
@@ -814,7 +931,8 @@ fn next_rig_job(
     ))
 }
 
-/// The next trial of the validate/refine phases, or None when they are over.
+/// The next trial of the rig phases, or None when they are over; moves
+/// the phase on as each one ends (validate -> refine -> confirm -> check).
 fn next_trial(
     run: &mut RigRun,
     spec: &twintune_proto::CampaignSpec,
@@ -825,53 +943,100 @@ fn next_trial(
         t.index = index;
         return Some(t);
     }
+    let trial = |phase: &str, params: Vec<f64>| PendingTrial {
+        index,
+        phase: phase.into(),
+        params,
+        candidate: None,
+        reference: None,
+        confirm: None,
+        prune_above: None,
+    };
     if run.progress.phase == Phase::Validate {
         if run.plan.initial_trial && !run.progress.initial_done {
-            return Some(PendingTrial {
-                index,
-                phase: "initial".into(),
-                params: spec.start.to_array().to_vec(),
-                candidate: None,
-                reference: None,
-            });
+            return Some(trial("initial", spec.start.to_array().to_vec()));
         }
         if !run.progress.validate_done {
-            return Some(PendingTrial {
-                index,
-                phase: "validate".into(),
-                params: run.progress.validated_params.clone(),
-                candidate: None,
-                reference: None,
-            });
+            return Some(trial("validate", run.progress.validated_params.clone()));
         }
         start_refine(run, spec, seed);
     }
-    if let Some(rw) = run.refine.as_mut()
-        && !rw.is_done()
-        && let Some(cand) = rw.ask().into_iter().next()
-    {
-        return Some(PendingTrial {
-            index,
-            phase: "refine".into(),
-            params: cand.params,
-            candidate: Some(cand.id),
-            reference: None,
+    if run.progress.phase == Phase::Refine {
+        let limit = run.plan.refine.prune.then_some(()).and_then(|()| {
+            let (_, best) = run.refine.as_ref()?.best()?;
+            Some(best * (1.0 + run.plan.refine.prune_margin))
         });
+        if let Some(r) = run.refine.as_mut()
+            && !r.is_done()
+            && let Some(cand) = r.ask()
+        {
+            return Some(PendingTrial {
+                candidate: Some(cand.id),
+                prune_above: limit.filter(|l| l.is_finite()),
+                ..trial("refine", cand.params)
+            });
+        }
+        start_confirm(run);
     }
-    if run.plan.check_trial && !run.progress.check_done {
+    if run.progress.phase == Phase::Confirm {
+        if let Some(confirm) = run.progress.confirm.as_mut()
+            && let Some(i) = confirm.next()
+        {
+            confirm.started += 1;
+            let params = confirm.candidates[i].params.clone();
+            return Some(PendingTrial {
+                confirm: Some(i),
+                ..trial("confirm", params)
+            });
+        }
+        if run.progress.confirm.as_ref().is_some_and(|c| !c.finished()) {
+            // A confirmation is still out (cannot happen with one trial at a
+            // time, but never move on past an unrecorded re-run).
+            return None;
+        }
+        run.progress.phase = Phase::Check;
+    }
+    if run.progress.phase == Phase::Check && run.plan.check_trial && !run.progress.check_done {
         let (_, params) = run.final_best();
         if params.is_empty() {
             return None;
         }
         return Some(PendingTrial {
-            index,
-            phase: "check".into(),
-            params,
-            candidate: None,
             reference: Some(check_reference(spec)),
+            ..trial("check", params)
         });
     }
     None
+}
+
+/// The confirm stage's candidates, once refinement is over.
+fn start_confirm(run: &mut RigRun) {
+    run.progress.phase = Phase::Confirm;
+    let refined = run.refine.as_ref().and_then(|r| r.best()).map(|b| b.0);
+    let ranking = run
+        .refine
+        .as_ref()
+        .map(Refiner::ranking)
+        .unwrap_or_default();
+    let simulated = if run.progress.validated_cost.is_some() {
+        run.progress.validated_params.clone()
+    } else {
+        Vec::new()
+    };
+    let confirm = ConfirmProgress::new(
+        &run.plan.confirm,
+        refined.as_deref(),
+        &simulated,
+        &ranking,
+        &run.progress.pruned_params,
+    );
+    tracing::info!(
+        rig = %run.plan.id,
+        candidates = confirm.candidates.len(),
+        repeats = confirm.repeats,
+        "refinement over, confirming the leading candidates"
+    );
+    run.progress.confirm = Some(confirm);
 }
 
 /// Random plateaus over the campaign reference's range, holds between a
@@ -902,12 +1067,12 @@ fn check_reference(spec: &twintune_proto::CampaignSpec) -> twintune_control::Ref
     }
 }
 
-/// The walk continued on the rig from the validated optimum, its first point
-/// answered by the validation trial itself (no repeat on the hardware).
+/// The refiner from the validated optimum, its first point answered by the
+/// validation trial itself (no repeat on the hardware).
 fn start_refine(run: &mut RigRun, spec: &twintune_proto::CampaignSpec, seed: u64) {
     run.progress.phase = Phase::Refine;
     let Some(cost) = run.progress.validated_cost else {
-        // Validation gave no cost (failed or aborted under `skip`): walking
+        // Validation gave no cost (failed or aborted under `skip`): refining
         // from an unmeasured point would re-run it, so refinement is skipped.
         tracing::warn!(rig = %run.plan.id, "no validated cost, refinement skipped");
         run.refine = None;
@@ -917,43 +1082,17 @@ fn start_refine(run: &mut RigRun, spec: &twintune_proto::CampaignSpec, seed: u64
         run.refine = None;
         return;
     }
-    let scale = run.plan.refine.step_scale;
-    let cfg = RandomWalkConfig {
-        budget: run.plan.refine.trials + 1,
-        step_scale: scale,
-        patience: None,
-        shrink: Some(Shrink {
-            after: 5,
-            factor: 0.5,
-            min_scale: (scale / 16.0).max(1e-6),
-        }),
-        proposals_per_step: 1,
-    };
     let bounds = spec.bounds.to_bounds().expect("validated bounds");
-    let mut rw = match RandomWalk::new(
-        cfg,
-        bounds.clone(),
-        Some(
-            run.progress
-                .validated_params
-                .iter()
-                .enumerate()
-                .map(|(i, x)| bounds.clip(i, *x))
-                .collect(),
-        ),
-        seed ^ 0x72_1e_f1_4e,
-        0,
+    match Refiner::start(
+        &run.plan.refine,
+        &bounds,
+        &run.progress.validated_params,
+        cost,
+        seed,
     ) {
-        Ok(rw) => rw,
-        Err(e) => {
-            tracing::warn!(error = %e, "refinement walk could not start");
-            return;
-        }
-    };
-    if let Some(first) = rw.ask().into_iter().next() {
-        rw.tell(&[Evaluation { id: first.id, cost }]);
+        Ok(r) => run.refine = Some(r),
+        Err(e) => tracing::warn!(error = %e, "refinement could not start"),
     }
-    run.refine = Some(rw);
 }
 
 fn finish_collect(c: &mut Campaign) -> Commit {
@@ -981,14 +1120,19 @@ fn finish_collect(c: &mut Campaign) -> Commit {
     run.progress.dataset_id = id;
     run.progress.samples_collected = run.samples.len() as u64;
     run.progress.phase = Phase::Train;
-    run.samples = Vec::new();
+    // The last checkpoint: nothing more will be collected.
+    let last = run.collect_target() >= run.plan.collect.samples;
+    if last {
+        run.samples = Vec::new();
+    }
     let csv = std::sync::Arc::new(csv);
     run.dataset_csv = Some(csv.clone());
     let mut commit = commit_progress(c, vec![]);
     // the dataset is stored with this same commit, so the samples it was
-    // made of can go (loaded only while collecting, see service.rs)
+    // made of can go (loaded only while collecting, see service.rs); an
+    // adaptive collection keeps them until its model is good enough
     for cc in &mut commit.campaigns {
-        cc.drop_samples = true;
+        cc.drop_samples = last;
     }
     commit.artifacts.push((info, csv.as_ref().clone()));
     commit
@@ -1008,6 +1152,11 @@ fn finish_trial(
         return Commit::default();
     };
     run.progress.trials_done += 1;
+    let ran = metrics
+        .as_ref()
+        .map_or(0, |m| m.iterations)
+        .max(rows.len() as u64);
+    run.progress.trial_iterations += ran;
     let aborted = state == TrialState::Aborted;
     let rerun = aborted && run.plan.abort_policy == AbortPolicy::Rerun;
     if rerun {
@@ -1026,12 +1175,27 @@ fn finish_trial(
                 run.progress.check_done = true;
                 run.progress.check_cost = cost;
             }
+            "confirm" => {
+                let rerun = match (state, cost, &metrics) {
+                    (TrialState::Done, Some(_), Some(m)) => Some(Rerun::from(m)),
+                    _ => None,
+                };
+                if let (Some(confirm), Some(i)) = (run.progress.confirm.as_mut(), trial.confirm) {
+                    confirm.record(i, rerun);
+                }
+            }
             _ => {
-                if let (Some(rw), Some(id)) = (run.refine.as_mut(), trial.candidate) {
-                    rw.tell(&[Evaluation {
-                        id,
-                        cost: cost.unwrap_or(f64::NAN),
-                    }]);
+                let told = match (state, cost, trial.prune_above) {
+                    (TrialState::Pruned, Some(partial), Some(limit)) => {
+                        run.progress.pruned_trials += 1;
+                        run.progress.pruned_params.push(trial.params.clone());
+                        pruned_estimate(partial, ran, c.spec.iterations as u64, limit)
+                    }
+                    (TrialState::Done, Some(c), _) => c,
+                    _ => f64::NAN,
+                };
+                if let (Some(r), Some(id)) = (run.refine.as_mut(), trial.candidate) {
+                    r.tell(id, told);
                 }
             }
         }
@@ -1098,7 +1262,8 @@ mod tests {
                 },
                 refine: RefinePlan {
                     trials: 3,
-                    step_scale: 0.02,
+                    method: "random_walk".into(),
+                    ..RefinePlan::default()
                 },
                 ..RigPlan::default()
             }),
@@ -1205,6 +1370,7 @@ mod tests {
                 model_id: "m1".into(),
                 teacher_forced_error_pct: 0.5,
                 free_run_error_pct: 1.5,
+                free_run_error_se_pct: 0.1,
                 error: String::new(),
             })
             .unwrap();
@@ -1233,6 +1399,10 @@ mod tests {
     }
 
     fn trial_result(core: &mut Core, j: &pb::RigJob, cost: f64) -> Commit {
+        trial_result_pruned(core, j, cost, false)
+    }
+
+    fn trial_result_pruned(core: &mut Core, j: &pb::RigJob, cost: f64, pruned: bool) -> Commit {
         core.rig_trial_progress(
             "rig-a",
             &pb::TrialProgress {
@@ -1246,14 +1416,34 @@ mod tests {
                 job_id: j.job_id.clone(),
                 cost,
                 metrics: Some(pb::CandidateMetrics {
-                    iterations: 40,
+                    iterations: if pruned { 4 } else { 40 },
+                    events: 2,
+                    plateau_end_error_um: 0.1,
                     ..Default::default()
                 }),
                 error: String::new(),
+                pruned,
             },
         )
         .unwrap()
         .1
+    }
+
+    fn trial_of(j: &pb::RigJob) -> Option<&pb::TrialJob> {
+        match &j.job {
+            Some(pb::rig_job::Job::Trial(t)) => Some(t),
+            _ => None,
+        }
+    }
+
+    /// The next trial job, skipping phase moves that dispatch nothing.
+    fn next_trial_job(core: &mut Core) -> Option<pb::RigJob> {
+        loop {
+            let (j, _) = core.rig_job("rig-a", 9)?;
+            if trial_of(&j).is_some() {
+                return Some(j);
+            }
+        }
     }
 
     #[test]
@@ -1294,18 +1484,21 @@ mod tests {
     }
 
     #[test]
-    fn campaign_runs_every_phase_and_refinement_keeps_the_best() {
+    fn campaign_runs_every_phase_and_keeps_the_best_confirmed_mean() {
         let mut core = core_with(spec(AbortPolicy::Skip));
         collect_and_train(&mut core);
         optimize(&mut core);
         let mut phases = Vec::new();
-        let mut costs = [500.0, 300.0, 250.0, 400.0, 200.0, 900.0].into_iter();
-        loop {
-            let next = core.rig_job("rig-a", 9);
-            let Some((j, _)) = next else { break };
-            let Some(pb::rig_job::Job::Trial(t)) = &j.job else {
-                continue;
-            };
+        let mut sent: Vec<(String, Vec<f64>, Option<f64>)> = Vec::new();
+        // initial, validate, three refine trials (250 and 200 accepted), then
+        // re-runs: the refined point (luckily 200 in refinement) costs 260,
+        // 270, 280 when it runs again, the simulated optimum 250, 255, 245.
+        let mut costs = [
+            500.0, 300.0, 250.0, 400.0, 200.0, 260.0, 250.0, 270.0, 255.0, 280.0, 245.0, 900.0,
+        ]
+        .into_iter();
+        while let Some(j) = next_trial_job(&mut core) {
+            let t = trial_of(&j).unwrap();
             assert_eq!(t.params.len(), 8);
             assert!(
                 core.rig_job("rig-a", 9).is_none(),
@@ -1316,24 +1509,226 @@ mod tests {
             assert_eq!(stored.state, TrialState::Done);
             assert_eq!(stored.trace.len(), 4);
             phases.push(stored.phase.clone());
+            sent.push((stored.phase.clone(), t.params.clone(), t.prune_above));
         }
         assert_eq!(
             phases,
-            ["initial", "validate", "refine", "refine", "refine", "check"]
+            [
+                "initial", "validate", "refine", "refine", "refine", "confirm", "confirm",
+                "confirm", "confirm", "confirm", "confirm", "check"
+            ]
         );
+        let validated = sent[1].1.clone();
+        let refined = sent[4].1.clone();
+        let confirms: Vec<&Vec<f64>> = sent
+            .iter()
+            .filter(|s| s.0 == "confirm")
+            .map(|s| &s.1)
+            .collect();
+        assert_eq!(
+            confirms,
+            [
+                &refined, &validated, &refined, &validated, &refined, &validated
+            ],
+            "interleaved, the refined best first"
+        );
+        assert!(
+            sent.iter()
+                .filter(|s| s.0 == "refine")
+                .all(|s| s.2.is_some()),
+            "refinement trials carry a prune limit"
+        );
+        assert!(
+            sent.iter()
+                .filter(|s| s.0 != "refine")
+                .all(|s| s.2.is_none()),
+            "confirmations and the other trials are never pruned"
+        );
+        // the first refine trial is limited by the validated cost, + 25 %
+        assert_eq!(sent[2].2, Some(300.0 * 1.25));
         let c = &core.campaigns["c"];
         assert_eq!(c.record.state, CampaignState::Done);
         let p = c.rig.as_ref().unwrap().to_pb();
         assert_eq!(p.initial_cost, Some(500.0));
         assert_eq!(p.validated_cost, Some(300.0));
-        assert_eq!(p.final_cost, Some(200.0));
-        assert_eq!(p.trials_done, 6);
+        assert_eq!(
+            p.final_cost,
+            Some(250.0),
+            "the best mean of re-runs, not the luckiest refinement trial (200)"
+        );
+        assert_eq!(p.final_params, validated);
+        assert_eq!(p.final_runs, 3);
+        assert!((p.final_cost_sd.unwrap() - 5.0).abs() < 1e-9);
+        assert_eq!(sent[11].1, validated, "the check runs the confirmed winner");
+        assert_eq!(p.trials_done, 12);
+        assert_eq!(p.trials_planned, 12);
+        assert_eq!(p.collection_pulses, 120);
+        assert_eq!(p.trial_iterations, 12 * 40);
+        assert_eq!(p.iteration_ms, 3000);
         let check = &c.rig.as_ref().unwrap().progress;
         assert_eq!(
             check.check_cost,
             Some(900.0),
             "the check does not change the final cost"
         );
+    }
+
+    #[test]
+    fn a_pruned_trial_is_stored_as_pruned_and_never_confirmed_or_completed() {
+        let mut core = core_with(spec(AbortPolicy::Skip));
+        collect_and_train(&mut core);
+        optimize(&mut core);
+        let mut pruned_params = None;
+        let mut n = 0;
+        while let Some(j) = next_trial_job(&mut core) {
+            let t = trial_of(&j).unwrap().clone();
+            n += 1;
+            // the first refinement trial stops at its limit
+            let prune = n == 3;
+            if prune {
+                assert!(t.prune_above.is_some());
+                pruned_params = Some(t.params.clone());
+            }
+            let cost = if prune { 380.0 } else { 300.0 };
+            let commit = trial_result_pruned(&mut core, &j, cost, prune);
+            let stored = &commit.campaigns[0].trials[0];
+            if prune {
+                assert_eq!(stored.state, TrialState::Pruned);
+                assert_eq!(stored.trace.len(), 4, "the partial trace is kept");
+                assert_eq!(stored.cost, Some(380.0), "the partial cost is kept");
+            } else {
+                assert_eq!(stored.state, TrialState::Done);
+                assert_ne!(
+                    Some(&stored.params),
+                    pruned_params.as_ref().filter(|_| stored.phase == "confirm")
+                );
+            }
+        }
+        let run = core.campaigns["c"].rig.as_ref().unwrap();
+        assert_eq!(run.progress.pruned_trials, 1);
+        let confirm = run.progress.confirm.as_ref().unwrap();
+        assert!(
+            confirm
+                .candidates
+                .iter()
+                .all(|c| Some(&c.params) != pruned_params.as_ref()),
+            "a pruned point is never a candidate"
+        );
+        // its partial iterations count as rig time
+        let p = run.to_pb();
+        assert_eq!(p.trial_iterations, (n - 1) * 40 + 4);
+    }
+
+    #[test]
+    fn a_pruned_result_for_a_trial_sent_without_a_limit_fails_it() {
+        let mut core = core_with(spec(AbortPolicy::Skip));
+        collect_and_train(&mut core);
+        optimize(&mut core);
+        let j = next_trial_job(&mut core).unwrap();
+        assert_eq!(
+            trial_of(&j).unwrap().prune_above,
+            None,
+            "P[0] is not pruned"
+        );
+        let commit = trial_result_pruned(&mut core, &j, 10.0, true);
+        let stored = &commit.campaigns[0].trials[0];
+        assert_eq!(stored.state, TrialState::Failed);
+        assert!(
+            stored.message.contains("without a prune limit"),
+            "{}",
+            stored.message
+        );
+    }
+
+    #[test]
+    fn a_restart_during_confirm_resumes_without_re_running_a_finished_confirmation() {
+        let mut core = core_with(spec(AbortPolicy::Skip));
+        collect_and_train(&mut core);
+        optimize(&mut core);
+        let mut sent: Vec<(u64, String)> = Vec::new();
+        let mut confirms_done = 0;
+        // run until two confirmations are done and a third is on the rig
+        loop {
+            let j = next_trial_job(&mut core).unwrap();
+            let phase = core.campaigns["c"]
+                .rig
+                .as_ref()
+                .unwrap()
+                .progress
+                .running
+                .as_ref()
+                .unwrap()
+                .phase
+                .clone();
+            if phase == "confirm" && confirms_done == 2 {
+                break;
+            }
+            // each trial cheaper than the last: refinement moves, two candidates
+            let t = trial_result(&mut core, &j, 400.0 - sent.len() as f64);
+            sent.push((t.campaigns[0].trials[0].index, phase.clone()));
+            if phase == "confirm" {
+                confirms_done += 1;
+            }
+        }
+        // A new coordinator from what was stored (the record is what every
+        // commit wrote), the running confirmation left aborted.
+        let old = &core.campaigns["c"];
+        let (record, spec) = (old.record.clone(), old.spec.clone());
+        let opts = old.optimizers.clone();
+        let mut c = Campaign::new(record, spec, opts, old.applied, old.failed).unwrap();
+        let commit = recover(&mut c).expect("the running trial is aborted");
+        let aborted = &commit.campaigns[0].trials[0];
+        assert_eq!(aborted.state, TrialState::Aborted);
+        assert_eq!(aborted.phase, "confirm");
+        let mut core = Core::new(64, Duration::from_secs(5));
+        core.insert(c);
+        core.rig_connected(rig_info(), 9);
+        let mut after = Vec::new();
+        while let Some(j) = next_trial_job(&mut core) {
+            let phase = core.campaigns["c"]
+                .rig
+                .as_ref()
+                .unwrap()
+                .progress
+                .running
+                .as_ref()
+                .unwrap()
+                .phase
+                .clone();
+            let t = trial_result(&mut core, &j, 300.0);
+            after.push((t.campaigns[0].trials[0].index, phase));
+        }
+        let confirms_after = after.iter().filter(|a| a.1 == "confirm").count();
+        assert_eq!(
+            confirms_after, 3,
+            "of six confirmations two were done and one aborted: three are left"
+        );
+        assert!(
+            after.iter().all(|a| a.0 > sent.last().unwrap().0 + 1),
+            "new trial indices only"
+        );
+        let run = core.campaigns["c"].rig.as_ref().unwrap();
+        let confirm = run.progress.confirm.as_ref().unwrap();
+        assert_eq!(confirm.started, 6);
+        assert_eq!(
+            confirm
+                .candidates
+                .iter()
+                .map(|c| c.runs.len())
+                .sum::<usize>(),
+            6
+        );
+        assert_eq!(
+            confirm
+                .candidates
+                .iter()
+                .flat_map(|c| &c.runs)
+                .filter(|r| r.is_none())
+                .count(),
+            1,
+            "the aborted confirmation is recorded as such, not run again"
+        );
+        assert_eq!(core.campaigns["c"].record.state, CampaignState::Done);
     }
 
     #[test]

@@ -153,6 +153,12 @@ impl<S: Store + Clone> Coordinator<S> {
                         anyhow::anyhow!("campaign {}: dataset {id} is missing", rec.id)
                     })?;
                 run.set_dataset(data);
+                // An adaptive collection may go on after this training: its
+                // samples so far stay stored until its model is final.
+                let stored = store.samples(&rec.id).await?;
+                if !stored.is_empty() {
+                    run.set_samples(&stored);
+                }
             }
             if let Some(run) = c.rig.as_mut()
                 && run.progress.phase == crate::rigs::Phase::Collect
@@ -907,6 +913,7 @@ fn trial_pb(t: twintune_store::TrialRecord, with_trace: bool) -> pb::Trial {
             S::Done => pb::TrialState::Done,
             S::Failed => pb::TrialState::Failed,
             S::Aborted => pb::TrialState::Aborted,
+            S::Pruned => pb::TrialState::Pruned,
         } as i32,
         cost: t.cost,
         metrics: metrics.as_ref().map(twintune_proto::metrics_to_pb),

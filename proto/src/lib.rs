@@ -12,7 +12,9 @@ pub mod rig;
 pub use campaign::{CampaignSpec, ParamBounds, PlantSpec, SpecError};
 pub use convert::{metrics_from_pb, metrics_to_pb};
 pub use error::ServiceError;
-pub use rig::{AbortPolicy, CollectPlan, RefinePlan, RigPlan, TrainPlan};
+pub use rig::{
+    AbortPolicy, CollectPlan, ConfirmPlan, REFINE_METHODS, RefinePlan, RigPlan, TrainPlan,
+};
 
 /// Generated code; nothing else in the workspace names prost or tonic types
 /// for these messages except through here.

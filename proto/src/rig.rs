@@ -22,8 +22,14 @@ pub enum AbortPolicy {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CollectPlan {
-    /// Random-voltage pulses to collect (the paper: 13,000).
+    /// Random-voltage pulses to collect at most (the paper: 13,000).
     pub samples: u64,
+    /// Adaptive collection: collect in chunks of this many pulses, train
+    /// after each, and stop once a chunk no longer improves the held-out
+    /// free-run error beyond its standard error (`samples` is the cap).
+    /// 0 collects all `samples` at once. Default: 1000 pulses, or all of
+    /// `samples` when fewer.
+    pub chunk: Option<u64>,
     /// Voltages uniform in [-vmax_volts, vmax_volts]; must be within the
     /// rig's own limit.
     pub vmax_volts: f64,
@@ -34,6 +40,7 @@ impl Default for CollectPlan {
     fn default() -> Self {
         CollectPlan {
             samples: 13_000,
+            chunk: None,
             vmax_volts: 400.0,
             seed: 0,
         }
@@ -64,21 +71,71 @@ impl Default for TrainPlan {
     }
 }
 
+/// The refinement methods `rig.refine.method` names.
+pub const REFINE_METHODS: [&str; 2] = ["bo", "random_walk"];
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RefinePlan {
-    /// Trials of the random walk on the rig after validation (the paper: ~20).
+    /// Trials on the rig after validation (the paper: ~20), confirmations
+    /// not counted.
     pub trials: u64,
-    /// Proposal half-width as a fraction of each bound's width. Smaller than
-    /// in simulation: the walk starts at the simulated optimum.
+    /// "bo" (a noise-aware Gaussian-process optimiser in a trust region
+    /// around the simulated optimum, `twintune_optim::Bo`) or "random_walk"
+    /// (the paper's walk continued on the rig, kept as the baseline).
+    pub method: String,
+    /// Random walk: proposal half-width as a fraction of each bound's
+    /// width. Smaller than in simulation: the walk starts at the simulated
+    /// optimum.
     pub step_scale: f64,
+    /// Bo: half-width of the trust region around the simulated optimum, as
+    /// a fraction of each bound's width (the box stock samplers are given).
+    pub width: f64,
+    /// Stop a refinement trial once its partial J (which only grows along
+    /// a trial) exceeds the incumbent's J by this fraction; the trial is
+    /// stored as pruned with its partial trace. Confirmations are never
+    /// pruned. Negative is refused; pruning is off with `prune = false`.
+    pub prune: bool,
+    pub prune_margin: f64,
 }
 
 impl Default for RefinePlan {
     fn default() -> Self {
         RefinePlan {
             trials: 20,
+            method: "bo".into(),
             step_scale: 0.02,
+            width: 0.1,
+            prune: true,
+            prune_margin: 0.25,
+        }
+    }
+}
+
+/// `[rig.confirm]`: after refinement the leading candidates (the refined
+/// best and the simulated optimum at least) are re-run `repeats` times
+/// each, interleaved, and the campaign keeps the one with the best mean of
+/// those re-runs; the minimum of noisy trials is luck, the mean of re-runs
+/// is what the controller costs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ConfirmPlan {
+    /// Re-runs per candidate, at least 1.
+    pub repeats: u64,
+    /// Candidates re-run: the refined best, the simulated optimum, then the
+    /// next best refinement trials; 1 to 10.
+    pub candidates: u64,
+    /// A re-run passes when every plateau ends within `loop.e_min_um` and at
+    /// most this fraction of its iterations fire (the project's target).
+    pub max_event_ratio: f64,
+}
+
+impl Default for ConfirmPlan {
+    fn default() -> Self {
+        ConfirmPlan {
+            repeats: 3,
+            candidates: 2,
+            max_event_ratio: 0.25,
         }
     }
 }
@@ -102,6 +159,7 @@ pub struct RigPlan {
     pub collect: CollectPlan,
     pub train: TrainPlan,
     pub refine: RefinePlan,
+    pub confirm: ConfirmPlan,
 }
 
 impl Default for RigPlan {
@@ -115,6 +173,7 @@ impl Default for RigPlan {
             collect: CollectPlan::default(),
             train: TrainPlan::default(),
             refine: RefinePlan::default(),
+            confirm: ConfirmPlan::default(),
         }
     }
 }
@@ -126,6 +185,13 @@ pub fn valid_label(s: &str) -> bool {
         && s.len() <= 64
         && s.chars()
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+}
+
+impl CollectPlan {
+    /// Pulses per chunk; 0 for one collection of everything.
+    pub fn chunk(&self) -> u64 {
+        self.chunk.unwrap_or(1000.min(self.samples))
+    }
 }
 
 impl RigPlan {
@@ -149,6 +215,26 @@ impl RigPlan {
             return Err(SpecError::new(
                 "rig.collect.samples",
                 format!("must be in 100..=1000000, got {}", self.collect.samples),
+            ));
+        }
+        if let Some(chunk) = self.collect.chunk
+            && chunk > self.collect.samples
+        {
+            return Err(SpecError::new(
+                "rig.collect.chunk",
+                format!(
+                    "{chunk} is above rig.collect.samples = {}, the cap of the collection",
+                    self.collect.samples
+                ),
+            ));
+        }
+        if let Some(chunk) = self.collect.chunk
+            && chunk > 0
+            && chunk < 100
+        {
+            return Err(SpecError::new(
+                "rig.collect.chunk",
+                format!("must be 0 (all at once) or at least 100 pulses, got {chunk}"),
             ));
         }
         if !(self.collect.vmax_volts.is_finite() && self.collect.vmax_volts > 0.0) {
@@ -196,13 +282,59 @@ impl RigPlan {
                 format!("must be in (0, 1], got {}", self.refine.step_scale),
             ));
         }
+        if !REFINE_METHODS.contains(&self.refine.method.as_str()) {
+            return Err(SpecError::new(
+                "rig.refine.method",
+                format!(
+                    "unknown method {:?}, expected one of {}",
+                    self.refine.method,
+                    REFINE_METHODS.map(|m| format!("{m:?}")).join(", ")
+                ),
+            ));
+        }
+        if !(self.refine.width.is_finite() && self.refine.width > 0.0 && self.refine.width <= 1.0) {
+            return Err(SpecError::new(
+                "rig.refine.width",
+                format!("must be in (0, 1], got {}", self.refine.width),
+            ));
+        }
+        if !(self.refine.prune_margin.is_finite() && self.refine.prune_margin >= 0.0) {
+            return Err(SpecError::new(
+                "rig.refine.prune_margin",
+                format!("must be finite and >= 0, got {}", self.refine.prune_margin),
+            ));
+        }
+        if !(1..=100).contains(&self.confirm.repeats) {
+            return Err(SpecError::new(
+                "rig.confirm.repeats",
+                format!("must be in 1..=100, got {}", self.confirm.repeats),
+            ));
+        }
+        if !(1..=10).contains(&self.confirm.candidates) {
+            return Err(SpecError::new(
+                "rig.confirm.candidates",
+                format!("must be in 1..=10, got {}", self.confirm.candidates),
+            ));
+        }
+        let r = self.confirm.max_event_ratio;
+        if !(r.is_finite() && r > 0.0 && r <= 1.0) {
+            return Err(SpecError::new(
+                "rig.confirm.max_event_ratio",
+                format!("must be in (0, 1], got {r}"),
+            ));
+        }
         Ok(())
     }
 
     /// Trials the campaign plans on the rig: P[0] (if asked), the simulated
-    /// optimum, then the refinement walk.
+    /// optimum, the refinement, the confirmations (at most; fewer when
+    /// refinement found fewer distinct candidates), then the check.
     pub fn trials_planned(&self) -> u64 {
-        u64::from(self.initial_trial) + 1 + self.refine.trials + u64::from(self.check_trial)
+        u64::from(self.initial_trial)
+            + 1
+            + self.refine.trials
+            + self.confirm.candidates * self.confirm.repeats
+            + u64::from(self.check_trial)
     }
 }
 
@@ -217,7 +349,7 @@ mod tests {
         p.id = "rig-a".into();
         p.validate().unwrap();
         assert_eq!(p.collect.samples, 13_000);
-        assert_eq!(p.trials_planned(), 23);
+        assert_eq!(p.trials_planned(), 29);
     }
 
     #[test]
@@ -235,6 +367,33 @@ mod tests {
         let mut p = ok.clone();
         p.refine.step_scale = f64::NAN;
         assert_eq!(p.validate().unwrap_err().field, "rig.refine.step_scale");
+        let mut p = ok.clone();
+        p.collect.chunk = Some(20_000);
+        assert_eq!(p.validate().unwrap_err().field, "rig.collect.chunk");
+        p.collect.chunk = Some(10);
+        assert_eq!(p.validate().unwrap_err().field, "rig.collect.chunk");
+        p.collect.chunk = Some(0);
+        p.validate().unwrap();
+        assert_eq!(p.collect.chunk(), 0);
+        p.collect.chunk = None;
+        assert_eq!(p.collect.chunk(), 1000);
+        p.collect.samples = 300;
+        assert_eq!(p.collect.chunk(), 300, "a short collection is one chunk");
+        let mut p = ok.clone();
+        p.refine.method = "hill_climb".into();
+        assert_eq!(p.validate().unwrap_err().field, "rig.refine.method");
+        let mut p = ok.clone();
+        p.refine.prune_margin = -0.1;
+        assert_eq!(p.validate().unwrap_err().field, "rig.refine.prune_margin");
+        let mut p = ok.clone();
+        p.confirm.repeats = 0;
+        assert_eq!(p.validate().unwrap_err().field, "rig.confirm.repeats");
+        let mut p = ok.clone();
+        p.confirm.candidates = 0;
+        assert_eq!(p.validate().unwrap_err().field, "rig.confirm.candidates");
+        let mut p = ok.clone();
+        p.refine.width = 0.0;
+        assert_eq!(p.validate().unwrap_err().field, "rig.refine.width");
         let mut p = ok;
         p.id = "a b".into();
         assert_eq!(p.validate().unwrap_err().field, "rig.id");

@@ -41,7 +41,7 @@ use tokio::sync::{mpsc, oneshot};
 use tracing::{info, warn};
 use twintune_control::{
     BatchPlant, ControllerParams, LoopConfig, PARAM_NAMES, PlantError, Reference, ReferenceSpec,
-    RunMetrics, TraceRow, run_closed_loop_observed,
+    RunMetrics, TraceRow, run_closed_loop_pruned,
 };
 use twintune_line_protocol::ErrorCode;
 use twintune_proto::{metrics_to_pb, pb};
@@ -114,6 +114,8 @@ pub enum Job {
         params: ControllerParams,
         reference: Reference,
         cfg: LoopConfig,
+        /// Stop once the partial J exceeds this (the coordinator's prune rule).
+        prune_above: Option<f64>,
     },
 }
 
@@ -180,10 +182,16 @@ impl Job {
                         cfg.law.vmax_volts, limits.vmax_volts
                     ));
                 }
+                if let Some(limit) = t.prune_above
+                    && limit.is_nan()
+                {
+                    return Err(format!("trial prune_above must be a number, got {limit}"));
+                }
                 Ok(Job::Trial {
                     params,
                     reference,
                     cfg,
+                    prune_above: t.prune_above,
                 })
             }
         }
@@ -687,7 +695,7 @@ impl Worker {
             after_step: &mut emit_row,
         };
         info!(job = %job_id, total = job.total(), "job started");
-        let outcome: Result<Option<RunMetrics>, PlantError> = match job {
+        let outcome: Result<Option<(RunMetrics, bool)>, PlantError> = match job {
             Job::Collect {
                 samples,
                 vmax_volts,
@@ -700,22 +708,28 @@ impl Worker {
                 params,
                 reference,
                 cfg,
-            } => run_closed_loop_observed(
+                prune_above,
+            } => run_closed_loop_pruned(
                 &mut guarded,
                 &[params],
                 &reference,
                 &cfg,
                 &mut |_, row| pending.set(Some(row)),
+                prune_above,
             )
-            .map(|m| Some(m[0])),
+            .map(|(m, pruned)| Some((m[0], pruned))),
         };
         match outcome {
             Ok(metrics) => {
                 info!(job = %job_id, "job done");
                 let mut result = fail(String::new());
-                if let Some(m) = metrics {
+                if let Some((m, pruned)) = metrics {
+                    if pruned {
+                        info!(job = %job_id, iterations = m.iterations, cost = m.cost, "trial pruned");
+                    }
                     result.cost = m.cost;
                     result.metrics = Some(metrics_to_pb(&m));
+                    result.pruned = pruned;
                 }
                 result
             }
@@ -887,6 +901,7 @@ pub(crate) mod tests {
                 },
                 ..Default::default()
             })),
+            prune_above: None,
         })
     }
 
@@ -1068,6 +1083,53 @@ pub(crate) mod tests {
         assert!(!fired.is_empty());
         assert_eq!(sim.pulses(), fired, "every event row fired once, in order");
         assert!(result.cost.is_finite() && result.cost > 0.0);
+        device.close().await;
+    }
+
+    #[tokio::test]
+    async fn a_trial_past_its_prune_limit_stops_and_fires_nothing_more() {
+        let sim = Sim::start().await;
+        let device = DeviceHandle::open(sim.url(), config(400.0, Duration::ZERO), false)
+            .await
+            .unwrap();
+        let full =
+            Job::from_pb(Some(trial_pb(paper(), 120, 400.0)), &device.opened().limits).unwrap();
+        let (_, _, whole) = run_job(&device, "t0", full).await;
+        assert!(!whole.pruned, "no limit, no pruning");
+        let before = sim.pulses().len();
+        // a limit of a third of what the whole trial costs
+        let limit = whole.cost / 3.0;
+        let pb::rig_job::Job::Trial(mut t) = trial_pb(paper(), 120, 400.0) else {
+            panic!()
+        };
+        t.prune_above = Some(limit);
+        let job = Job::from_pb(Some(pb::rig_job::Job::Trial(t)), &device.opened().limits).unwrap();
+        let (_, rows, result) = run_job(&device, "t1", job).await;
+        assert_eq!(result.error, "");
+        assert!(result.pruned);
+        let m = result.metrics.unwrap();
+        assert!(m.iterations < 120, "stopped early: {m:?}");
+        assert_eq!(
+            rows.len() as u64,
+            m.iterations,
+            "every row run was streamed"
+        );
+        assert!(result.cost > limit, "it stops only once past the limit");
+        let fired: Vec<f64> = rows.iter().filter(|r| r.event).map(|r| r.u_volts).collect();
+        assert_eq!(m.events as usize, fired.len());
+        assert_eq!(
+            sim.pulses()[before..],
+            fired[..],
+            "exactly the counted events were fired, nothing after the stop"
+        );
+        // NaN is no limit
+        let pb::rig_job::Job::Trial(mut t) = trial_pb(paper(), 10, 400.0) else {
+            panic!()
+        };
+        t.prune_above = Some(f64::NAN);
+        let err =
+            Job::from_pb(Some(pb::rig_job::Job::Trial(t)), &device.opened().limits).unwrap_err();
+        assert!(err.contains("prune_above"), "{err}");
         device.close().await;
     }
 

@@ -506,6 +506,7 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
                     restart_integral_from_zero: false,
                     settle_in_half_band: false,
                 }),
+                prune_above: None,
             })),
         })),
     };

@@ -266,6 +266,38 @@ fn bad_input_exits_2_naming_the_problem() {
             "--samples",
         ),
     ];
+    // Bad rig-phase settings of `tune` are refused before anything runs
+    // (no device is opened: the in-process crystal is never built).
+    let tune_config = std::fs::read_to_string(repo().join("examples/tune.toml")).unwrap();
+    let mut cases = cases;
+    for (line, bad, field) in [
+        (
+            "method = \"bo\"",
+            "method = \"hill_climb\"",
+            "rig.refine.method",
+        ),
+        (
+            "prune_margin = 0.25",
+            "prune_margin = -0.5",
+            "rig.refine.prune_margin",
+        ),
+        ("repeats = 3", "repeats = 0", "rig.confirm.repeats"),
+    ] {
+        assert!(tune_config.contains(line), "examples/tune.toml has {line}");
+        let text = tune_config.replace(line, bad);
+        let f = dir.path().join(format!("{}.toml", field.replace('.', "_")));
+        std::fs::write(&f, text).unwrap();
+        cases.push((
+            vec![
+                "tune".into(),
+                "--config".into(),
+                f.display().to_string(),
+                "--out".into(),
+                dir.path().join("out").display().to_string(),
+            ],
+            field,
+        ));
+    }
     for (args, needle) in cases {
         let o = twintune().args(&args).output().unwrap();
         let err = String::from_utf8_lossy(&o.stderr);

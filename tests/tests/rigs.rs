@@ -28,8 +28,27 @@ fn rig_agent(coord: &str, rig: &str, device_port: u16, extra: &[&str]) -> Proc {
 }
 
 /// A small rig campaign: collect, train a few epochs, optimise a little,
-/// then P[0], the simulated optimum and `trials` refinement trials on the rig.
+/// then P[0], the simulated optimum and `trials` refinement trials on the
+/// rig, one confirmation re-run of each leading candidate, and the check.
 fn rig_campaign(dir: &Path, rig: &str, samples: u64, iterations: u64, trials: u64) -> PathBuf {
+    rig_campaign_with(
+        dir,
+        rig,
+        samples,
+        iterations,
+        trials,
+        "[rig.confirm]\nrepeats = 1\n",
+    )
+}
+
+fn rig_campaign_with(
+    dir: &Path,
+    rig: &str,
+    samples: u64,
+    iterations: u64,
+    trials: u64,
+    extra: &str,
+) -> PathBuf {
     let text = format!(
         r#"name = "on {rig}"
 iterations = {iterations}
@@ -60,7 +79,7 @@ epochs = 3
 seed = 1
 [rig.refine]
 trials = {trials}
-"#
+{extra}"#
     );
     let p = dir.join(format!("{rig}.toml"));
     std::fs::write(&p, text).expect("writing campaign file");
@@ -139,14 +158,8 @@ fn two_rigs_each_collect_train_optimise_and_refine_their_own_campaign() {
     for (r, id) in [(ra, "rig-a"), (rb, "rig-b")] {
         assert_eq!(r["rig_id"], id);
         assert_eq!(r["samples_collected"], samples);
-        assert_eq!(
-            r["trials_done"], 5,
-            "P[0], the optimum, 2 refinements, the check: {r}"
-        );
         assert!(r["free_run_error_pct"].as_f64().unwrap().is_finite());
-        let validated = r["validated_cost"].as_f64().unwrap();
-        let fin = r["final_cost"].as_f64().unwrap();
-        assert!(fin <= validated, "refinement never ends worse: {r}");
+        assert_eq!(r["final_runs"], 1, "one confirmation re-run: {r}");
     }
     assert_ne!(
         ra["crystal"], rb["crystal"],
@@ -173,15 +186,29 @@ fn two_rigs_each_collect_train_optimise_and_refine_their_own_campaign() {
     for (log, res) in [(&log_a, result(&url, &a)), (&log_b, result(&url, &b))] {
         let fired = pulses(log);
         let trials = res["rig"]["trial_log"].as_array().unwrap();
-        assert_eq!(trials.len(), 5);
-        let phases: Vec<&str> = trials
+        assert_eq!(res["rig"]["trials_done"], trials.len());
+        let phases: Vec<(String, String)> = trials
             .iter()
-            .map(|t| t["phase"].as_str().unwrap())
+            .map(|t| {
+                (
+                    t["phase"].as_str().unwrap().to_string(),
+                    t["state"].as_str().unwrap().to_string(),
+                )
+            })
             .collect();
-        assert_eq!(phases, ["initial", "validate", "refine", "refine", "check"]);
+        assert_rig_phases(&phases, "done", 2);
+        // every pulse fired is one the trials counted, pruned ones included
         let events: u64 = trials.iter().map(|t| t["events"].as_u64().unwrap()).sum();
         assert_eq!(fired.len() as u64, samples + events);
-        assert!(trials.iter().all(|t| t["state"] == "done"));
+        // the final cost is the mean of the final parameters' re-runs
+        let fin = &res["rig"]["final_params"];
+        let reruns: Vec<f64> = trials
+            .iter()
+            .filter(|t| t["phase"] == "confirm" && &t["params"] == fin)
+            .map(|t| t["cost"].as_f64().unwrap())
+            .collect();
+        assert_eq!(reruns.len(), 1);
+        assert_eq!(res["rig"]["final_cost"].as_f64(), Some(reruns[0]));
     }
     let all = rigs(&url);
     for id in ["rig-a", "rig-b"] {
@@ -189,6 +216,125 @@ fn two_rigs_each_collect_train_optimise_and_refine_their_own_campaign() {
         assert_eq!(r["state"], "idle");
         assert!(!r["device_id"].as_str().unwrap().is_empty());
     }
+}
+
+#[test]
+fn a_rig_campaign_prunes_confirms_interleaved_and_a_restart_mid_confirm_repeats_nothing() {
+    let redis = Redis::start();
+    let port = free_port();
+    let args = ["--batch-size", "8"];
+    let mut coord = Coordinator::start(&redis, port, &args);
+    let url = coord.url();
+    let _w = worker(&url, "w1");
+    let dir = tempfile::tempdir().unwrap();
+    let dev = free_port();
+    let log = dir.path().join("pulses.log");
+    let _sim = rig_sim("examples/crystal-b.toml", dev, &log);
+    // 5 ms after each iteration: a trial of 100 lasts about half a second.
+    let _agent = rig_agent(&url, "rig-p", dev, &["--sleep-ms", "5"]);
+    // margin 0: a refinement trial stops as soon as it cannot beat the
+    // incumbent; the Bo's first points, spread over +-10 % of Lambda, do not
+    let campaign = rig_campaign_with(
+        dir.path(),
+        "rig-p",
+        300,
+        100,
+        4,
+        "prune_margin = 0.0\n[rig.confirm]\nrepeats = 2\ncandidates = 2\n",
+    );
+    let id = submit(&url, &campaign);
+    let before = wait_until_value("a confirmation to finish", || {
+        let r = result(&url, &id);
+        let log = r["rig"]["trial_log"].as_array()?.clone();
+        let done = log
+            .iter()
+            .filter(|t| t["phase"] == "confirm" && t["state"] == "done")
+            .count();
+        (done >= 1).then_some(log)
+    });
+    coord.proc.kill();
+    coord = Coordinator::start(&redis, port, &args);
+    let s = wait_state(&coord.url(), &id, "done", Duration::from_secs(300));
+    let r = result(&coord.url(), &id);
+    let trials = r["rig"]["trial_log"].as_array().unwrap().clone();
+    // what was finished before the kill is stored as it was, never re-run
+    for t in before.iter().filter(|t| t["state"] != "running") {
+        assert_eq!(&trials[t["index"].as_u64().unwrap() as usize], t);
+    }
+    let refines: Vec<&serde_json::Value> =
+        trials.iter().filter(|t| t["phase"] == "refine").collect();
+    assert_eq!(refines.len(), 4);
+    let pruned: Vec<&&serde_json::Value> =
+        refines.iter().filter(|t| t["state"] == "pruned").collect();
+    assert!(
+        !pruned.is_empty(),
+        "no refinement trial was pruned: {trials:?}"
+    );
+    for t in &pruned {
+        assert!(
+            t["iterations_run"].as_u64().unwrap() < 100,
+            "a pruned trial stops early and keeps its partial trace: {t}"
+        );
+        assert!(t["cost"].as_f64().unwrap() > 0.0);
+    }
+    assert_eq!(
+        s["rig"]["time"]["pruned_trials"].as_u64(),
+        Some(pruned.len() as u64)
+    );
+    // confirmations: two candidates, two rounds, in turn; at most the one on
+    // the rig at the kill aborted, none repeated
+    let confirms: Vec<&serde_json::Value> =
+        trials.iter().filter(|t| t["phase"] == "confirm").collect();
+    let mut candidates: Vec<&serde_json::Value> = Vec::new();
+    for c in &confirms {
+        if !candidates.contains(&&c["params"]) {
+            candidates.push(&c["params"]);
+        }
+    }
+    assert!((1..=2).contains(&candidates.len()), "{confirms:?}");
+    assert_eq!(confirms.len(), candidates.len() * 2, "{confirms:?}");
+    for (k, c) in confirms.iter().enumerate() {
+        assert_eq!(
+            &c["params"],
+            candidates[k % candidates.len()],
+            "interleaved: {confirms:?}"
+        );
+        assert_ne!(c["state"], "pruned", "confirmations are never pruned");
+    }
+    assert!(confirms.iter().filter(|c| c["state"] == "aborted").count() <= 1);
+    for t in &pruned {
+        assert!(
+            !candidates.contains(&&t["params"]),
+            "a pruned point is never confirmed"
+        );
+    }
+    // the final cost is the mean of the final parameters' finished re-runs
+    let fin = &r["rig"]["final_params"];
+    let reruns: Vec<f64> = confirms
+        .iter()
+        .filter(|t| &t["params"] == fin && t["state"] == "done")
+        .map(|t| t["cost"].as_f64().unwrap())
+        .collect();
+    assert!(!reruns.is_empty());
+    let mean = reruns.iter().sum::<f64>() / reruns.len() as f64;
+    let reported = r["rig"]["final_cost"].as_f64().unwrap();
+    assert!(
+        (reported - mean).abs() < 1e-6 * mean,
+        "{reported} vs {mean}"
+    );
+    assert_eq!(r["rig"]["final_runs"].as_u64(), Some(reruns.len() as u64));
+    // rig time: every collection pulse and trial iteration, partial ones too
+    let time = &r["rig"]["time"];
+    assert_eq!(time["collection_pulses"], 300);
+    let iterations: u64 = trials
+        .iter()
+        .map(|t| t["iterations_run"].as_u64().unwrap())
+        .sum();
+    assert!(
+        time["trial_iterations"].as_u64().unwrap() >= iterations,
+        "{time} against {iterations} rows stored"
+    );
+    assert_eq!(s["phase"], "done");
 }
 
 #[test]
@@ -387,19 +533,37 @@ fn first_trial_aborted(url: &str, id: &str) -> serde_json::Value {
 /// The campaign's trials once it is done: the initial one aborted and, under
 /// abort_policy = skip, not run again; the others done.
 fn assert_only_the_initial_trial_aborted(url: &str, id: &str) {
-    let phases = trial_phases(url, id);
-    assert_eq!(
-        phases
-            .iter()
-            .map(|(p, s)| (p.as_str(), s.as_str()))
-            .collect::<Vec<_>>(),
-        [
-            ("initial", "aborted"),
-            ("validate", "done"),
-            ("refine", "done"),
-            ("check", "done")
-        ]
-    );
+    assert_rig_phases(&trial_phases(url, id), "aborted", 1);
+}
+
+/// The trials of a campaign with `refines` refinement trials and one
+/// confirmation re-run per candidate: the initial one in `initial_state`,
+/// validate, the refinements (done or pruned), one or two confirmations
+/// (the refined best and the simulated optimum, one when refinement kept
+/// the optimum), the check; nothing repeated.
+fn assert_rig_phases(phases: &[(String, String)], initial_state: &str, refines: usize) {
+    let p: Vec<(&str, &str)> = phases
+        .iter()
+        .map(|(p, s)| (p.as_str(), s.as_str()))
+        .collect();
+    let confirms = p.len().saturating_sub(3 + refines);
+    assert!((1..=2).contains(&confirms), "{p:?}");
+    assert_eq!(p[0], ("initial", initial_state), "{p:?}");
+    assert_eq!(p[1], ("validate", "done"), "{p:?}");
+    for r in &p[2..2 + refines] {
+        assert!(
+            r.0 == "refine" && (r.1 == "done" || r.1 == "pruned"),
+            "{p:?}"
+        );
+    }
+    for c in &p[2 + refines..2 + refines + confirms] {
+        assert_eq!(
+            *c,
+            ("confirm", "done"),
+            "confirmations are never pruned: {p:?}"
+        );
+    }
+    assert_eq!(p[p.len() - 1], ("check", "done"), "{p:?}");
 }
 
 /// (phase, state) of every trial of the campaign, in order.

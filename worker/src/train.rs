@@ -79,6 +79,30 @@ fn train_job(job: &pb::TrainJob) -> Result<pb::TrainResult, String> {
     .map_err(|e| format!("training on {origin}: {e}"))?;
     let report =
         evaluate(&model, &test_data).map_err(|e| format!("evaluating on {origin}: {e}"))?;
+    // How precise that figure is: the two halves of the held-out data are
+    // two estimates of it; their mean's standard error is half their gap.
+    let half = test_data.len() / 2;
+    let se = if half >= 2 {
+        let (a, b) = test_data.samples.split_at(half);
+        let ea = evaluate(
+            &model,
+            &Dataset {
+                samples: a.to_vec(),
+            },
+        );
+        let eb = evaluate(
+            &model,
+            &Dataset {
+                samples: b.to_vec(),
+            },
+        );
+        match (ea, eb) {
+            (Ok(a), Ok(b)) => (a.free_run_error_pct - b.free_run_error_pct).abs() / 2.0,
+            _ => 0.0,
+        }
+    } else {
+        0.0
+    };
     tracing::info!(
         model = %model.id(),
         teacher_forced = report.teacher_forced_error_pct,
@@ -91,6 +115,7 @@ fn train_job(job: &pb::TrainJob) -> Result<pb::TrainResult, String> {
         model: model.to_bytes(),
         teacher_forced_error_pct: report.teacher_forced_error_pct,
         free_run_error_pct: report.free_run_error_pct,
+        free_run_error_se_pct: se,
         error: String::new(),
     })
 }

@@ -118,6 +118,8 @@ pub enum TrialState {
     Done,
     Failed,
     Aborted,
+    /// Stopped early by the prune rule; cost and trace are partial.
+    Pruned,
 }
 
 /// One closed-loop experiment on a rig, kept whatever its outcome.
@@ -125,7 +127,7 @@ pub enum TrialState {
 pub struct TrialRecord {
     /// 0-based, in the order the campaign started them.
     pub index: u64,
-    /// "initial", "validate" or "refine".
+    /// "initial", "validate", "refine", "confirm" or "check".
     pub phase: String,
     pub rig_id: String,
     pub params: Vec<f64>,
