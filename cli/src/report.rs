@@ -395,7 +395,15 @@ fn histories(g: &Gathered) -> Vec<OptimizerHistory> {
         .iter()
         .filter(|t| matches!(t.phase.as_str(), "validate" | "refine"))
     {
-        let cost = t.cost.unwrap_or(f64::INFINITY);
+        // a shorter refinement trial in whole-run units; pruned and failed
+        // ones have no whole cost
+        let whole = g.spec.iterations as f64;
+        let ran = t.metrics.as_ref().map_or(whole, |m| m.iterations.max(1) as f64);
+        let cost = if done(t) {
+            t.cost.unwrap_or(f64::INFINITY) * whole / ran
+        } else {
+            f64::INFINITY
+        };
         let best = rig.best_cost.last().copied().unwrap_or(f64::INFINITY);
         if cost < best {
             rig.best_cost.push(cost);

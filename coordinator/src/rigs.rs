@@ -77,6 +77,9 @@ pub struct PendingTrial {
     /// The agent stops the trial once its partial J exceeds this.
     #[serde(default)]
     pub prune_above: Option<f64>,
+    /// Iterations when shorter than the campaign's (refinement trials).
+    #[serde(default)]
+    pub iterations: Option<u64>,
 }
 
 /// The stored progress of the hardware phases (`CampaignRecord::rig`).
@@ -874,6 +877,7 @@ fn next_rig_job(
             };
             let params = trial.params.clone();
             let prune_above = trial.prune_above;
+            let iterations = trial.iterations.unwrap_or(c.spec.iterations as u64);
             let reference = trial
                 .reference
                 .clone()
@@ -911,7 +915,7 @@ fn next_rig_job(
                             .try_into()
                             .expect("validated spec has a wire reference"),
                     ),
-                    iterations: c.spec.iterations as u64,
+                    iterations,
                     r#loop: Some((&c.spec.loop_config).into()),
                     prune_above,
                 })),
@@ -951,6 +955,7 @@ fn next_trial(
         reference: None,
         confirm: None,
         prune_above: None,
+        iterations: None,
     };
     if run.progress.phase == Phase::Validate {
         if run.plan.initial_trial && !run.progress.initial_done {
@@ -962,9 +967,12 @@ fn next_trial(
         start_refine(run, spec, seed);
     }
     if run.progress.phase == Phase::Refine {
+        // The refiner's costs are in whole-run units; a shorter trial's J
+        // is compared after scaling by its share of the run.
+        let (whole, short) = (spec.iterations as f64, spec.refine_iterations() as f64);
         let limit = run.plan.refine.prune.then_some(()).and_then(|()| {
             let (_, best) = run.refine.as_ref()?.best()?;
-            Some(best * (1.0 + run.plan.refine.prune_margin))
+            Some(best * (1.0 + run.plan.refine.prune_margin) * short / whole)
         });
         if let Some(r) = run.refine.as_mut()
             && !r.is_done()
@@ -973,6 +981,7 @@ fn next_trial(
             return Some(PendingTrial {
                 candidate: Some(cand.id),
                 prune_above: limit.filter(|l| l.is_finite()),
+                iterations: (short < whole).then_some(short as u64),
                 ..trial("refine", cand.params)
             });
         }
@@ -1185,13 +1194,16 @@ fn finish_trial(
                 }
             }
             _ => {
+                // in whole-run units, like the validation trial it started from
+                let whole = c.spec.iterations as u64;
+                let scale = whole as f64 / trial.iterations.unwrap_or(whole) as f64;
                 let told = match (state, cost, trial.prune_above) {
                     (TrialState::Pruned, Some(partial), Some(limit)) => {
                         run.progress.pruned_trials += 1;
                         run.progress.pruned_params.push(trial.params.clone());
-                        pruned_estimate(partial, ran, c.spec.iterations as u64, limit)
+                        pruned_estimate(partial, ran, whole, limit * scale)
                     }
-                    (TrialState::Done, Some(c), _) => c,
+                    (TrialState::Done, Some(c), _) => c * scale,
                     _ => f64::NAN,
                 };
                 if let (Some(r), Some(id)) = (run.refine.as_mut(), trial.candidate) {
@@ -1574,6 +1586,91 @@ mod tests {
     }
 
     #[test]
+    fn adaptive_collection_collects_in_chunks_until_the_model_stops_improving() {
+        let mut sp = spec(AbortPolicy::Skip);
+        let plan = sp.rig.as_mut().unwrap();
+        plan.collect.samples = 400;
+        plan.collect.chunk = Some(100);
+        let mut core = core_with(sp);
+        // held-out errors at 100, 200, 300 samples: the third chunk gains
+        // 0.05 against a standard error of 0.14: stop there
+        let mut errors = [(8.0, 0.1), (4.0, 0.1), (3.95, 0.1)].into_iter();
+        let mut asked = Vec::new();
+        loop {
+            let j = job(&mut core);
+            let Some(pb::rig_job::Job::Collect(cj)) = &j.job else {
+                break;
+            };
+            asked.push(cj.samples);
+            let have = core.campaigns["c"].rig.as_ref().unwrap().samples.len();
+            let mut chunk = samples(cj.samples as usize);
+            for (k, s) in chunk.iter_mut().enumerate() {
+                s.position_um = (have + k) as f64;
+            }
+            core.rig_collect_progress(
+                "rig-a",
+                &pb::CollectProgress {
+                    job_id: j.job_id.clone(),
+                    samples: chunk,
+                },
+            )
+            .unwrap();
+            let (_, commit) = core
+                .rig_result(
+                    "rig-a",
+                    &pb::JobResult {
+                        job_id: j.job_id.clone(),
+                        ..Default::default()
+                    },
+                )
+                .unwrap();
+            let (info, data) = &commit.artifacts[0];
+            assert_eq!(info.kind, ArtifactKind::Dataset);
+            assert_eq!(
+                data.iter().filter(|b| **b == b'\n').count(),
+                have + cj.samples as usize + 1,
+                "each checkpoint's dataset holds everything collected so far"
+            );
+            assert!(
+                commit.campaigns.iter().all(|c| !c.drop_samples),
+                "the samples stay stored while more may be collected"
+            );
+            let t = core.train_job(1).expect("training after each chunk");
+            let (err, se) = errors.next().unwrap();
+            let (_, commit) = core
+                .train_result(&pb::TrainResult {
+                    job_id: t.job_id,
+                    model: vec![1, 2, 3, asked.len() as u8],
+                    model_id: format!("m{}", asked.len()),
+                    teacher_forced_error_pct: 0.5,
+                    free_run_error_pct: err,
+                    free_run_error_se_pct: se,
+                    error: String::new(),
+                })
+                .unwrap();
+            let phase = core.campaigns["c"].phase();
+            if phase == Phase::Optimize {
+                assert_eq!(commit.artifacts.len(), 1, "only the final model is stored");
+                assert_eq!(commit.crystal_models.len(), 1);
+                assert!(commit.campaigns.iter().all(|c| c.drop_samples));
+                break;
+            }
+            assert_eq!(phase, Phase::Collect);
+            assert!(commit.artifacts.is_empty() && commit.crystal_models.is_empty());
+        }
+        assert_eq!(asked, [100, 100, 100], "stopped below the cap of 400");
+        let run = core.campaigns["c"].rig.as_ref().unwrap();
+        let p = run.to_pb();
+        assert_eq!(p.samples_collected, 300);
+        assert_eq!(p.collection_pulses, 300);
+        assert_eq!(p.model_id, "m3");
+        assert_eq!(
+            p.learning_curve.iter().map(|l| l.samples).collect::<Vec<_>>(),
+            [100, 200, 300]
+        );
+    }
+
+    #[test]
     fn a_pruned_trial_is_stored_as_pruned_and_never_confirmed_or_completed() {
         let mut core = core_with(spec(AbortPolicy::Skip));
         collect_and_train(&mut core);
@@ -1617,6 +1714,37 @@ mod tests {
         // its partial iterations count as rig time
         let p = run.to_pb();
         assert_eq!(p.trial_iterations, (n - 1) * 40 + 4);
+    }
+
+    #[test]
+    fn refinement_trials_run_two_periods_and_are_scored_at_the_whole_length() {
+        let mut sp = spec(AbortPolicy::Skip);
+        sp.iterations = 100; // five periods of 20
+        let mut core = core_with(sp);
+        collect_and_train(&mut core);
+        optimize(&mut core);
+        let mut sent = Vec::new();
+        // initial 500, validate 300 over 100 iterations; a refinement trial
+        // of 40 iterations costing 100 is 250 over the whole run: accepted
+        let mut costs = [500.0, 300.0, 100.0, 200.0, 200.0].into_iter();
+        while let Some(j) = next_trial_job(&mut core) {
+            let t = trial_of(&j).unwrap().clone();
+            let phase = core.campaigns["c"].rig.as_ref().unwrap().progress.running.as_ref().unwrap().phase.clone();
+            trial_result(&mut core, &j, costs.next().unwrap_or(280.0));
+            sent.push((phase, t.iterations, t.prune_above));
+        }
+        for (phase, iterations, limit) in &sent {
+            if phase == "refine" {
+                assert_eq!(*iterations, 40, "two periods");
+                assert!(limit.is_some());
+            } else {
+                assert_eq!(*iterations, 100, "{phase} runs the whole reference");
+            }
+        }
+        // the first refinement's limit: 300 * 1.25 over 40 of 100 iterations
+        assert!((sent[2].2.unwrap() - 300.0 * 1.25 * 0.4).abs() < 1e-9);
+        // the second's: the accepted 250 (100 scaled), + 25 %, scaled back
+        assert!((sent[3].2.unwrap() - 250.0 * 1.25 * 0.4).abs() < 1e-9);
     }
 
     #[test]

@@ -378,8 +378,36 @@ impl CampaignSpec {
                     ),
                 ));
             }
+            if let Some(n) = rig.refine.iterations
+                && (n == 0 || n as usize > self.iterations)
+            {
+                return Err(SpecError::new(
+                    "rig.refine.iterations",
+                    format!(
+                        "must be in 1..={} (the campaign's iterations), got {n}",
+                        self.iterations
+                    ),
+                ));
+            }
         }
         Ok(())
+    }
+
+    /// Iterations of a refinement trial: `rig.refine.iterations`, or by
+    /// default two periods of a pulse-train reference (the first carries
+    /// the transient from wherever the crystal was, the second is one whole
+    /// steady contraction and expansion), the whole run for any other
+    /// reference. Shorter trials are scored scaled to the whole run's
+    /// length; RESULTS.md measures that they rank candidates alike.
+    pub fn refine_iterations(&self) -> usize {
+        let whole = self.iterations;
+        match (self.rig.as_ref().and_then(|r| r.refine.iterations), &self.reference) {
+            (Some(n), _) => (n as usize).min(whole),
+            (None, ReferenceSpec::PulseTrain { period, .. }) => {
+                (2 * period).clamp(1, whole)
+            }
+            (None, _) => whole,
+        }
     }
 
     /// The campaign's optimisers: chains first (`chain-0` starts at P[0],

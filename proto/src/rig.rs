@@ -97,6 +97,11 @@ pub struct RefinePlan {
     /// pruned. Negative is refused; pruning is off with `prune = false`.
     pub prune: bool,
     pub prune_margin: f64,
+    /// Iterations of a refinement trial (its J is scaled to the campaign's
+    /// iterations); default: two periods of a pulse train, else the whole
+    /// run (`CampaignSpec::refine_iterations`). Confirmations and the other
+    /// trials always run the whole reference.
+    pub iterations: Option<u64>,
 }
 
 impl Default for RefinePlan {
@@ -108,6 +113,7 @@ impl Default for RefinePlan {
             width: 0.1,
             prune: true,
             prune_margin: 0.25,
+            iterations: None,
         }
     }
 }
