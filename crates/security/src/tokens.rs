@@ -172,9 +172,14 @@ impl Tokens {
     /// full, in constant time, so timing tells nothing about how close a
     /// guess was or which role it nearly matched.
     pub fn role_of(&self, presented: &[u8]) -> Option<Role> {
+        use sha2::{Digest, Sha256};
+        // Fixed-length digests: a slice comparison returns early on a length
+        // mismatch, which would tell a guesser the token's length.
+        let presented = Sha256::digest(presented);
         let mut found = None;
         for (role, secret) in &self.tokens {
-            if bool::from(secret.expose().ct_eq(presented)) {
+            let expected = Sha256::digest(secret.expose());
+            if bool::from(expected.as_slice().ct_eq(presented.as_slice())) {
                 found = Some(*role);
             }
         }
