@@ -398,7 +398,10 @@ fn histories(g: &Gathered) -> Vec<OptimizerHistory> {
         // a shorter refinement trial in whole-run units; pruned and failed
         // ones have no whole cost
         let whole = g.spec.iterations as f64;
-        let ran = t.metrics.as_ref().map_or(whole, |m| m.iterations.max(1) as f64);
+        let ran = t
+            .metrics
+            .as_ref()
+            .map_or(whole, |m| m.iterations.max(1) as f64);
         let cost = if done(t) {
             t.cost.unwrap_or(f64::INFINITY) * whole / ran
         } else {
@@ -508,6 +511,8 @@ pub fn build(
                 "samples": l.samples,
                 "free_run_error_pct": l.free_run_error_pct,
                 "free_run_error_se_pct": l.free_run_error_se_pct,
+                "gain_pct": l.gain_pct,
+                "gain_se_pct": l.gain_se_pct,
             })).collect::<Vec<_>>(),
         },
         "optimize": {

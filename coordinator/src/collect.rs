@@ -3,11 +3,13 @@
 //! Every pulse is rig time (about 3 s on a real actuator), and a model's
 //! held-out error stops improving long before the paper's 13,000 pulses on
 //! most crystals. So the collection goes in chunks: collect `chunk` more
-//! pulses, train on everything so far, measure the held-out free-run error
-//! and its standard error (from the two halves of the held-out data), and
-//! stop once the last chunk improved the error by less than twice the
-//! standard error of that improvement: more data of the same kind no longer
-//! makes a measurably better model. `collect.samples` is the cap.
+//! pulses, train on everything so far, and measure what the new chunk
+//! bought: the worker trains the last checkpoint's model again and
+//! compares both on the newest held-out tail, which neither saw, block by
+//! block (a paired comparison, so the held-out data's own variation cancels).
+//! The collection stops once that gain is less than twice its standard
+//! error: more data of the same kind no longer makes a measurably better
+//! model. `collect.samples` is the cap.
 
 use serde::{Deserialize, Serialize};
 
@@ -17,6 +19,12 @@ pub struct LearningPoint {
     pub samples: u64,
     pub free_run_error_pct: f64,
     pub free_run_error_se_pct: f64,
+    /// Free-run error the model of the checkpoint before had on this
+    /// checkpoint's held-out tail, minus this model's; None at the first.
+    #[serde(default)]
+    pub gain_pct: Option<f64>,
+    #[serde(default)]
+    pub gain_se_pct: Option<f64>,
 }
 
 /// The first checkpoint: one chunk, or everything when `chunk` is 0 (off).
@@ -32,8 +40,15 @@ pub fn next_target(curve: &[LearningPoint], chunk: u64, cap: u64) -> Option<u64>
         return None;
     }
     if let [.., prev, last] = curve {
-        let gain = prev.free_run_error_pct - last.free_run_error_pct;
-        let se = (prev.free_run_error_se_pct.powi(2) + last.free_run_error_se_pct.powi(2)).sqrt();
+        // the paired gain; without one (its comparison failed) the two
+        // checkpoints' own errors, each with its own uncertainty
+        let (gain, se) = match (last.gain_pct, last.gain_se_pct) {
+            (Some(g), Some(se)) => (g, se),
+            _ => (
+                prev.free_run_error_pct - last.free_run_error_pct,
+                (prev.free_run_error_se_pct.powi(2) + last.free_run_error_se_pct.powi(2)).sqrt(),
+            ),
+        };
         // A NaN anywhere stops too: nothing says more data would help.
         if gain.is_nan() || se.is_nan() || gain < 2.0 * se {
             return None;
@@ -51,6 +66,8 @@ mod tests {
             samples,
             free_run_error_pct: err,
             free_run_error_se_pct: se,
+            gain_pct: None,
+            gain_se_pct: None,
         }
     }
 
@@ -94,6 +111,20 @@ mod tests {
         assert_eq!(run(0, 13_000, |_| 5.0, |_| 0.1), [13_000]);
         // a chunk above the cap is clamped to it
         assert_eq!(first_target(20_000, 13_000), 13_000);
+    }
+
+    #[test]
+    fn the_paired_gain_decides_when_there_is_one() {
+        // the two errors differ by 1.0 (noisy, unpaired: 2 se = 2.8, stop),
+        // but paired on the same blocks the gain is 0.8 +- 0.1: go on
+        let mut curve = vec![point(1000, 6.0, 1.0), point(2000, 5.0, 1.0)];
+        assert_eq!(next_target(&curve, 1000, 13_000), None);
+        curve[1].gain_pct = Some(0.8);
+        curve[1].gain_se_pct = Some(0.1);
+        assert_eq!(next_target(&curve, 1000, 13_000), Some(3000));
+        // a paired gain within its noise stops
+        curve[1].gain_pct = Some(0.15);
+        assert_eq!(next_target(&curve, 1000, 13_000), None);
     }
 
     #[test]

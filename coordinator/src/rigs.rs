@@ -199,6 +199,8 @@ impl RigRun {
                     samples: l.samples,
                     free_run_error_pct: l.free_run_error_pct,
                     free_run_error_se_pct: l.free_run_error_se_pct,
+                    gain_pct: l.gain_pct,
+                    gain_se_pct: l.gain_se_pct,
                 })
                 .collect(),
             final_cost_sd: confirmed.map(|s| s.sd_cost),
@@ -649,6 +651,8 @@ impl Core {
                 epochs: plan.epochs,
                 seed: plan.seed,
                 holdout_fraction: plan.holdout_fraction,
+                // what the last chunk bought, against the checkpoint before
+                compare_samples: run.progress.learning_curve.last().map_or(0, |l| l.samples),
             });
         }
         None
@@ -692,6 +696,8 @@ impl Core {
             samples: run.progress.samples_collected,
             free_run_error_pct: r.free_run_error_pct,
             free_run_error_se_pct: r.free_run_error_se_pct,
+            gain_pct: r.compared.then_some(r.gain_pct),
+            gain_se_pct: r.compared.then_some(r.gain_se_pct),
         });
         if let Some(next) = next_target(
             &run.progress.learning_curve,
@@ -1384,6 +1390,7 @@ mod tests {
                 free_run_error_pct: 1.5,
                 free_run_error_se_pct: 0.1,
                 error: String::new(),
+                ..Default::default()
             })
             .unwrap();
         assert_eq!(commit.crystal_models[0].crystal, "xtal-a");
@@ -1646,6 +1653,7 @@ mod tests {
                     free_run_error_pct: err,
                     free_run_error_se_pct: se,
                     error: String::new(),
+                    ..Default::default()
                 })
                 .unwrap();
             let phase = core.campaigns["c"].phase();
@@ -1665,7 +1673,10 @@ mod tests {
         assert_eq!(p.collection_pulses, 300);
         assert_eq!(p.model_id, "m3");
         assert_eq!(
-            p.learning_curve.iter().map(|l| l.samples).collect::<Vec<_>>(),
+            p.learning_curve
+                .iter()
+                .map(|l| l.samples)
+                .collect::<Vec<_>>(),
             [100, 200, 300]
         );
     }
@@ -1729,7 +1740,16 @@ mod tests {
         let mut costs = [500.0, 300.0, 100.0, 200.0, 200.0].into_iter();
         while let Some(j) = next_trial_job(&mut core) {
             let t = trial_of(&j).unwrap().clone();
-            let phase = core.campaigns["c"].rig.as_ref().unwrap().progress.running.as_ref().unwrap().phase.clone();
+            let phase = core.campaigns["c"]
+                .rig
+                .as_ref()
+                .unwrap()
+                .progress
+                .running
+                .as_ref()
+                .unwrap()
+                .phase
+                .clone();
             trial_result(&mut core, &j, costs.next().unwrap_or(280.0));
             sent.push((phase, t.iterations, t.prune_above));
         }

@@ -401,11 +401,12 @@ impl CampaignSpec {
     /// length; RESULTS.md measures that they rank candidates alike.
     pub fn refine_iterations(&self) -> usize {
         let whole = self.iterations;
-        match (self.rig.as_ref().and_then(|r| r.refine.iterations), &self.reference) {
+        match (
+            self.rig.as_ref().and_then(|r| r.refine.iterations),
+            &self.reference,
+        ) {
             (Some(n), _) => (n as usize).min(whole),
-            (None, ReferenceSpec::PulseTrain { period, .. }) => {
-                (2 * period).clamp(1, whole)
-            }
+            (None, ReferenceSpec::PulseTrain { period, .. }) => (2 * period).clamp(1, whole),
             (None, _) => whole,
         }
     }

@@ -18,28 +18,53 @@ pub fn run_train_job(job: &pb::TrainJob) -> pb::TrainResult {
     }
 }
 
-fn train_job(job: &pb::TrainJob) -> Result<pb::TrainResult, String> {
-    let origin = format!("dataset of campaign {}", job.campaign_id);
-    let data =
-        Dataset::from_reader(job.dataset_csv.as_slice(), &origin).map_err(|e| e.to_string())?;
+/// Blocks the held-out tail is cut into for the error's uncertainty.
+const BLOCKS: usize = 5;
+
+/// Free-run error of `model` on each of `BLOCKS` consecutive blocks of
+/// `data` (each block free-runs from its own first measured position).
+fn block_errors(model: &twintune_surrogate::ModelFile, data: &Dataset) -> Option<Vec<f64>> {
+    let len = data.len() / BLOCKS;
+    if len < 2 {
+        return None;
+    }
+    (0..BLOCKS)
+        .map(|b| {
+            let block = Dataset {
+                samples: data.samples[b * len..(b + 1) * len].to_vec(),
+            };
+            evaluate(model, &block).ok().map(|r| r.free_run_error_pct)
+        })
+        .collect()
+}
+
+/// Mean and standard error of the mean.
+fn mean_se(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    (mean, (var / n).sqrt())
+}
+
+/// The model trained on the first `n` samples of `data` (its own trailing
+/// holdout left out) and that holdout.
+fn fit(
+    job: &pb::TrainJob,
+    data: &Dataset,
+    n: usize,
+    origin: &str,
+) -> Result<(twintune_surrogate::ModelFile, Dataset), String> {
     let preset: Preset = job
         .preset
         .parse()
         .map_err(|e: twintune_surrogate::SurrogateError| e.to_string())?;
-    if !(job.holdout_fraction > 0.0 && job.holdout_fraction < 0.5) {
-        return Err(format!(
-            "holdout_fraction must be in (0, 0.5), got {}",
-            job.holdout_fraction
-        ));
-    }
-    let n = data.len();
     let holdout = ((n as f64) * job.holdout_fraction).round() as usize;
     if holdout < 2 || n - holdout < 2 {
         return Err(format!(
             "{origin}: {n} samples are too few to train and hold out"
         ));
     }
-    let (train_part, test_part) = data.samples.split_at(n - holdout);
+    let (train_part, test_part) = data.samples[..n].split_at(n - holdout);
     let train_data = Dataset {
         samples: train_part.to_vec(),
     };
@@ -77,36 +102,48 @@ fn train_job(job: &pb::TrainJob) -> Result<pb::TrainResult, String> {
         );
     })
     .map_err(|e| format!("training on {origin}: {e}"))?;
+    Ok((model, test_data))
+}
+
+fn train_job(job: &pb::TrainJob) -> Result<pb::TrainResult, String> {
+    let origin = format!("dataset of campaign {}", job.campaign_id);
+    let data =
+        Dataset::from_reader(job.dataset_csv.as_slice(), &origin).map_err(|e| e.to_string())?;
+    if !(job.holdout_fraction > 0.0 && job.holdout_fraction < 0.5) {
+        return Err(format!(
+            "holdout_fraction must be in (0, 0.5), got {}",
+            job.holdout_fraction
+        ));
+    }
+    let n = data.len();
+    let (model, test_data) = fit(job, &data, n, &origin)?;
     let report =
         evaluate(&model, &test_data).map_err(|e| format!("evaluating on {origin}: {e}"))?;
-    // How precise that figure is: the two halves of the held-out data are
-    // two estimates of it; their mean's standard error is half their gap.
-    let half = test_data.len() / 2;
-    let se = if half >= 2 {
-        let (a, b) = test_data.samples.split_at(half);
-        let ea = evaluate(
-            &model,
-            &Dataset {
-                samples: a.to_vec(),
-            },
-        );
-        let eb = evaluate(
-            &model,
-            &Dataset {
-                samples: b.to_vec(),
-            },
-        );
-        match (ea, eb) {
-            (Ok(a), Ok(b)) => (a.free_run_error_pct - b.free_run_error_pct).abs() / 2.0,
-            _ => 0.0,
+    // How precise that figure is: the standard error over blocks of the
+    // held-out data.
+    let blocks = block_errors(&model, &test_data);
+    let se = blocks.as_deref().map_or(0.0, |b| mean_se(b).1);
+    // Adaptive collection: what the data added since the last checkpoint
+    // bought, measured paired, on this held-out tail that neither model saw.
+    // The earlier model is trained again (same seed, same data: the same
+    // model), so the worker needs no state.
+    let (mut gain, mut gain_se, mut compared) = (0.0, 0.0, false);
+    let prev = job.compare_samples as usize;
+    if prev > 0 && prev < n - test_data.len() {
+        let (earlier, _) = fit(job, &data, prev, &origin)?;
+        if let (Some(new), Some(old)) = (blocks.as_deref(), block_errors(&earlier, &test_data)) {
+            let d: Vec<f64> = old.iter().zip(new).map(|(o, n)| o - n).collect();
+            (gain, gain_se) = mean_se(&d);
+            compared = true;
         }
-    } else {
-        0.0
-    };
+    }
     tracing::info!(
         model = %model.id(),
         teacher_forced = report.teacher_forced_error_pct,
         free_run = report.free_run_error_pct,
+        compared,
+        gain,
+        gain_se,
         "trained"
     );
     Ok(pb::TrainResult {
@@ -117,6 +154,9 @@ fn train_job(job: &pb::TrainJob) -> Result<pb::TrainResult, String> {
         free_run_error_pct: report.free_run_error_pct,
         free_run_error_se_pct: se,
         error: String::new(),
+        compared,
+        gain_pct: gain,
+        gain_se_pct: gain_se,
     })
 }
 
@@ -134,6 +174,7 @@ mod tests {
             epochs: 1,
             seed: 0,
             holdout_fraction: 0.2,
+            compare_samples: 0,
         };
         let r = run_train_job(&job);
         assert!(r.model.is_empty());
@@ -156,9 +197,16 @@ mod tests {
             epochs: 2,
             seed: 0,
             holdout_fraction: 0.2,
+            compare_samples: 200,
         };
         let r = run_train_job(&job);
         assert!(r.error.is_empty(), "{}", r.error);
+        assert!(
+            r.compared,
+            "the model of the first 200 samples was compared"
+        );
+        assert!(r.gain_pct.is_finite() && r.gain_se_pct.is_finite() && r.gain_se_pct >= 0.0);
+        assert!(r.free_run_error_se_pct > 0.0);
         let model = twintune_surrogate::ModelFile::from_bytes(&r.model, "result").unwrap();
         assert_eq!(model.id(), r.model_id);
         assert!(r.free_run_error_pct.is_finite() && r.free_run_error_pct > 0.0);
