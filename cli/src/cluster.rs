@@ -320,6 +320,9 @@ fn rig_time_estimate(phase: &str, r: &pb::RigProgress, iterations: u64) -> Optio
         }
         _ => return None,
     };
+    if units == 0 {
+        return None;
+    }
     let hours = |ms_per: f64| units as f64 * ms_per / 3_600_000.0;
     let pace = if r.iteration_ms > 0 {
         format!(
@@ -654,7 +657,13 @@ pub async fn watch_phases(
             && (r.iteration_ms > 0 || (r.samples_collected, r.trials_done) != phase_from)
             && let Some(line) = rig_time_estimate(&s.phase, r, iterations)
         {
-            bar.println(line);
+            // said even when no bar is drawn (stderr not a terminal): an
+            // hours-long phase should never start silently
+            if bar.is_hidden() {
+                eprintln!("{line}");
+            } else {
+                bar.println(line);
+            }
             estimated = s.phase.clone();
         }
         let best = s.best_cost.map_or("-".into(), |c| format!("{c:.3}"));
@@ -794,4 +803,48 @@ pub async fn model_list(args: ModelListArgs) -> anyhow::Result<i32> {
         }
     }
     Ok(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rig_phases_say_how_long_they_take_at_the_rigs_and_the_papers_pace() {
+        let r = pb::RigProgress {
+            rig_id: "rig-a".into(),
+            samples_wanted: 13_000,
+            samples_collected: 1000,
+            trials_planned: 29,
+            trials_done: 9,
+            iteration_ms: 3000,
+            ..Default::default()
+        };
+        let line = rig_time_estimate("collect", &r, 1000).unwrap();
+        // 12,000 pulses at 3 s: 10 h both ways
+        assert!(line.contains("12000 pulses"), "{line}");
+        assert!(
+            line.contains("10.0 h at this rig's pace (3000 ms"),
+            "{line}"
+        );
+        assert!(line.contains("10.0 h at the paper's 3 s"), "{line}");
+        let line = rig_time_estimate("refine", &r, 1000).unwrap();
+        assert!(
+            line.contains("up to 20 trials of 1000 iterations"),
+            "{line}"
+        );
+        assert!(line.contains("16.7 h"), "{line}");
+        let virtual_clock = pb::RigProgress {
+            iteration_ms: 0,
+            ..r.clone()
+        };
+        let line = rig_time_estimate("confirm", &virtual_clock, 1000).unwrap();
+        assert!(line.contains("its own clock"), "{line}");
+        assert_eq!(rig_time_estimate("optimize", &r, 1000), None);
+        let finished = pb::RigProgress {
+            trials_done: 29,
+            ..r
+        };
+        assert_eq!(rig_time_estimate("check", &finished, 1000), None);
+    }
 }
