@@ -187,18 +187,26 @@ pub struct ConfirmJson {
     pub runs: u64,
     /// The campaign kept this one (the best mean).
     pub chosen: bool,
+    #[serde(skip)]
+    pub stats: Option<twintune_control::RerunStats>,
 }
 
-/// The confirm stage from the campaign's trials: confirmation re-runs
-/// grouped by parameters, in the order they were first run.
-pub fn confirm_json(g: &Gathered, final_params: &[f64]) -> Vec<ConfirmJson> {
-    let (e_min, ratio) = (
+/// What makes a re-run pass: every plateau ends within `loop.e_min_um`, at
+/// most `rig.confirm.max_event_ratio` of the iterations fire.
+fn pass_rule(g: &Gathered) -> (f64, f64) {
+    (
         g.spec.loop_config.law.e_min_um,
         g.spec
             .rig
             .as_ref()
             .map_or(0.25, |r| r.confirm.max_event_ratio),
-    );
+    )
+}
+
+/// The confirm stage from the campaign's trials: confirmation re-runs
+/// grouped by parameters, in the order they were first run.
+pub fn confirm_json(g: &Gathered, final_params: &[f64]) -> Vec<ConfirmJson> {
+    let (e_min, ratio) = pass_rule(g);
     let validated = g
         .trials
         .iter()
@@ -255,6 +263,7 @@ pub fn confirm_json(g: &Gathered, final_params: &[f64]) -> Vec<ConfirmJson> {
                 passes: stats.map_or(0, |s| s.passes),
                 runs: stats.map_or(0, |s| s.runs),
                 chosen: params == final_params,
+                stats,
             }
         })
         .collect()
@@ -448,29 +457,7 @@ pub fn build(
     let fin = final_trial(&g.trials, &rig.final_params);
     let confirm = confirm_json(g, &rig.final_params);
     let chosen = confirm.iter().find(|c| c.chosen);
-    let (e_min, ratio) = (
-        g.spec.loop_config.law.e_min_um,
-        g.spec
-            .rig
-            .as_ref()
-            .map_or(0.25, |r| r.confirm.max_event_ratio),
-    );
-    let winner_stats = chosen.and_then(|_| {
-        let reruns: Vec<twintune_control::Rerun> = g
-            .trials
-            .iter()
-            .filter(|t| t.phase == "confirm" && t.params == rig.final_params && done(t))
-            .filter_map(|t| {
-                t.metrics.as_ref().map(|m| twintune_control::Rerun {
-                    cost: t.cost.unwrap_or(f64::NAN),
-                    events: m.events,
-                    iterations: m.iterations,
-                    plateau_end_error_um: m.plateau_end_error_um,
-                })
-            })
-            .collect();
-        twintune_control::rerun_stats(&reruns, e_min, ratio)
-    });
+    let winner_stats = chosen.and_then(|c| c.stats);
     let (model_val, tf, fr) = match validation(g) {
         Some((m, tf, fr)) => (Some(m), Some(tf), Some(fr)),
         None => (None, rig.teacher_forced_error_pct, rig.free_run_error_pct),
