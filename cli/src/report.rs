@@ -500,6 +500,7 @@ pub fn build(
                 "free_run_error_se_pct": l.free_run_error_se_pct,
                 "gain_pct": l.gain_pct,
                 "gain_se_pct": l.gain_se_pct,
+                "kept_earlier": l.kept_earlier,
             })).collect::<Vec<_>>(),
         },
         "optimize": {

@@ -9,7 +9,8 @@
 //! block (a paired comparison, so the held-out data's own variation cancels).
 //! The collection stops once that gain is less than twice its standard
 //! error: more data of the same kind no longer makes a measurably better
-//! model. `collect.samples` is the cap.
+//! model. `collect.samples` is the cap. When the gain is negative the
+//! worker returns the earlier model: it did better on data neither saw.
 
 use serde::{Deserialize, Serialize};
 
@@ -25,6 +26,9 @@ pub struct LearningPoint {
     pub gain_pct: Option<f64>,
     #[serde(default)]
     pub gain_se_pct: Option<f64>,
+    /// The model of the checkpoint before did better and is the one kept.
+    #[serde(default)]
+    pub kept_earlier: bool,
 }
 
 /// The first checkpoint: one chunk, or everything when `chunk` is 0 (off).
@@ -68,6 +72,7 @@ mod tests {
             free_run_error_se_pct: se,
             gain_pct: None,
             gain_se_pct: None,
+            kept_earlier: false,
         }
     }
 

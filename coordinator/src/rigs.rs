@@ -201,6 +201,7 @@ impl RigRun {
                     free_run_error_se_pct: l.free_run_error_se_pct,
                     gain_pct: l.gain_pct,
                     gain_se_pct: l.gain_se_pct,
+                    kept_earlier: l.kept_earlier,
                 })
                 .collect(),
             final_cost_sd: confirmed.map(|s| s.sd_cost),
@@ -698,6 +699,7 @@ impl Core {
             free_run_error_se_pct: r.free_run_error_se_pct,
             gain_pct: r.compared.then_some(r.gain_pct),
             gain_se_pct: r.compared.then_some(r.gain_se_pct),
+            kept_earlier: r.kept_earlier,
         });
         if let Some(next) = next_target(
             &run.progress.learning_curve,

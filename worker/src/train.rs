@@ -116,18 +116,18 @@ fn train_job(job: &pb::TrainJob) -> Result<pb::TrainResult, String> {
         ));
     }
     let n = data.len();
-    let (model, test_data) = fit(job, &data, n, &origin)?;
-    let report =
+    let (mut model, test_data) = fit(job, &data, n, &origin)?;
+    let mut report =
         evaluate(&model, &test_data).map_err(|e| format!("evaluating on {origin}: {e}"))?;
     // How precise that figure is: the standard error over blocks of the
     // held-out data.
     let blocks = block_errors(&model, &test_data);
-    let se = blocks.as_deref().map_or(0.0, |b| mean_se(b).1);
+    let mut se = blocks.as_deref().map_or(0.0, |b| mean_se(b).1);
     // Adaptive collection: what the data added since the last checkpoint
     // bought, measured paired, on this held-out tail that neither model saw.
     // The earlier model is trained again (same seed, same data: the same
     // model), so the worker needs no state.
-    let (mut gain, mut gain_se, mut compared) = (0.0, 0.0, false);
+    let (mut gain, mut gain_se, mut compared, mut kept_earlier) = (0.0, 0.0, false, false);
     let prev = job.compare_samples as usize;
     if prev > 0 && prev < n - test_data.len() {
         let (earlier, _) = fit(job, &data, prev, &origin)?;
@@ -135,6 +135,15 @@ fn train_job(job: &pb::TrainJob) -> Result<pb::TrainResult, String> {
             let d: Vec<f64> = old.iter().zip(new).map(|(o, n)| o - n).collect();
             (gain, gain_se) = mean_se(&d);
             compared = true;
+            if gain < 0.0 {
+                // The earlier model does better on data neither saw: it is
+                // the one to keep (the collection stops here).
+                report = evaluate(&earlier, &test_data)
+                    .map_err(|e| format!("evaluating on {origin}: {e}"))?;
+                se = mean_se(&old).1;
+                model = earlier;
+                kept_earlier = true;
+            }
         }
     }
     tracing::info!(
@@ -144,6 +153,7 @@ fn train_job(job: &pb::TrainJob) -> Result<pb::TrainResult, String> {
         compared,
         gain,
         gain_se,
+        kept_earlier,
         "trained"
     );
     Ok(pb::TrainResult {
@@ -157,6 +167,7 @@ fn train_job(job: &pb::TrainJob) -> Result<pb::TrainResult, String> {
         compared,
         gain_pct: gain,
         gain_se_pct: gain_se,
+        kept_earlier,
     })
 }
 
