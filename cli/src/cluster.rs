@@ -284,7 +284,7 @@ fn trial_json(t: &pb::Trial) -> serde_json::Value {
 }
 
 fn trial_line(t: &pb::Trial) -> String {
-    let m = t.metrics.clone().unwrap_or_default();
+    let m = t.metrics.unwrap_or_default();
     format!(
         "trial {:>3} {:<8} {:<8} J {:>12}  events {:>4}/{:<5} plateau-end error {:.3} um{}",
         t.index,
@@ -523,7 +523,7 @@ pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
                 let rig = r.status.as_ref().and_then(|s| s.rig.as_ref()).map(|p| {
                     let mut v = rig_json(p);
                     let fin = crate::report::final_trial(&trials, &p.final_params);
-                    let m = fin.and_then(|t| t.metrics.clone());
+                    let m = fin.and_then(|t| t.metrics);
                     v["trials"] = serde_json::json!(trials.len());
                     v["plateau_end_error_um"] =
                         serde_json::json!(m.as_ref().map(|m| m.plateau_end_error_um));

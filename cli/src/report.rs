@@ -327,7 +327,7 @@ fn surrogate_run(g: &Gathered, params: &[f64]) -> Option<Run> {
     let p = params_of(params)?;
     let reference = Reference::build(&g.spec.reference, g.spec.iterations).ok()?;
     let mut plant = SurrogatePlant::new(model, 1).ok()?;
-    let cfg: LoopConfig = g.spec.loop_config.clone();
+    let cfg: LoopConfig = g.spec.loop_config;
     let (m, trace) = run_closed_loop_traced(&mut plant, &[p], &reference, &cfg, 0).ok()?;
     Some(Run {
         label: "simulated optimum on the surrogate".into(),
@@ -432,7 +432,7 @@ fn histories(g: &Gathered) -> Vec<OptimizerHistory> {
 }
 
 fn metrics_json(t: Option<&pb::Trial>) -> serde_json::Value {
-    let m = t.and_then(|t| t.metrics.clone());
+    let m = t.and_then(|t| t.metrics);
     serde_json::json!({
         "cost": t.and_then(|t| t.cost),
         "plateau_end_error_um": m.as_ref().map(|m| m.plateau_end_error_um),
@@ -478,7 +478,7 @@ pub fn build(
         }
         serde_json::json!({ "best_cost": best, "evaluations": evals })
     };
-    let fm = fin.and_then(|t| t.metrics.clone());
+    let fm = fin.and_then(|t| t.metrics);
     let seconds: serde_json::Map<String, serde_json::Value> = phase_seconds
         .iter()
         .map(|(p, s)| (p.clone(), serde_json::json!(s)))
