@@ -408,7 +408,14 @@ impl Core {
                 out.ignored += 1;
                 continue;
             }
-            let cost = if r.error.is_empty() { r.cost } else { f64::NAN };
+            let weights = self
+                .campaigns
+                .get(&t.campaign)
+                .map(|c| c.spec.loop_config.weights);
+            let cost = match weights {
+                Some(w) if r.error.is_empty() && plausible_cost(r, &w) => r.cost,
+                _ => f64::NAN,
+            };
             groups
                 .entry((t.campaign.clone(), t.optimizer))
                 .or_default()
@@ -523,6 +530,21 @@ impl Core {
             ..Default::default()
         })
     }
+}
+
+/// A worker's cost is finite, at least 0 and, when it sends metrics, eq. 3
+/// of them (J = Ke sum|e| + Ku sum|u| + Kn events); anything else counts as
+/// a failed evaluation, so a broken or hostile worker cannot make a bogus
+/// point the best one (and the one the rig trials start from).
+fn plausible_cost(r: &pb::CandidateResult, w: &twintune_control::CostWeights) -> bool {
+    if !(r.cost.is_finite() && r.cost >= 0.0) {
+        return false;
+    }
+    let Some(m) = &r.metrics else { return true };
+    let j = w.ke * m.mean_abs_error_um * m.iterations as f64
+        + w.ku * m.sum_abs_u
+        + w.kn * m.events as f64;
+    j.is_finite() && (j - r.cost).abs() <= 1e-6 * j.abs().max(r.cost.abs()) + 1e-6
 }
 
 #[cfg(test)]
@@ -695,5 +717,48 @@ pub(crate) mod tests {
         assert_eq!(a.applied, 1);
         assert!(a.commit.campaigns[0].history[0].failed);
         assert_eq!(core.campaigns["a"].failed, 1);
+    }
+
+    #[test]
+    fn a_negative_or_inconsistent_cost_is_a_failed_evaluation_never_the_best() {
+        let w = twintune_control::CostWeights::default();
+        let ok = |cost: f64, metrics: Option<pb::CandidateMetrics>| {
+            plausible_cost(
+                &pb::CandidateResult {
+                    task: 0,
+                    cost,
+                    metrics,
+                    error: String::new(),
+                },
+                &w,
+            )
+        };
+        let m = pb::CandidateMetrics {
+            events: 10,
+            iterations: 100,
+            mean_abs_error_um: 2.0,
+            plateau_end_error_um: 0.1,
+            sum_abs_u: 500.0,
+        };
+        // 20 * 2 * 100 + 0.1 * 500 + 2 * 10 = 4070
+        assert!(ok(4070.0, Some(m)));
+        assert!(!ok(4000.0, Some(m)), "disagrees with its own metrics");
+        assert!(!ok(-1e300, None));
+        assert!(!ok(f64::INFINITY, None));
+        assert!(ok(12.0, None));
+        // through complete(): a finite -1e300 counts as failed, not best
+        let mut core = Core::new(64, Duration::from_secs(5));
+        core.insert(campaign("a", 1, 5));
+        let b = core.lease(1, Instant::now()).unwrap();
+        let mut r = answer(&b);
+        r[0].cost = -1e300;
+        core.complete(&b.batch_id, &r);
+        assert_eq!(core.campaigns["a"].failed, 1);
+        assert!(
+            core.campaigns["a"].optimizers[0]
+                .best()
+                .is_none_or(|b| b.1 >= 0.0),
+            "a negative cost never becomes the best"
+        );
     }
 }
