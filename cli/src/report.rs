@@ -237,12 +237,8 @@ pub fn confirm_json(g: &Gathered, final_params: &[f64]) -> Vec<ConfirmJson> {
             let reruns: Vec<twintune_control::Rerun> = runs
                 .iter()
                 .filter_map(|t| {
-                    ok(t).map(|m| twintune_control::Rerun {
-                        cost: t.cost.unwrap_or(f64::NAN),
-                        events: m.events,
-                        iterations: m.iterations,
-                        plateau_end_error_um: m.plateau_end_error_um,
-                    })
+                    let m = twintune_proto::metrics_from_pb(t.cost?, &ok(t)?);
+                    Some(twintune_control::Rerun::from(&m))
                 })
                 .collect();
             let stats = twintune_control::rerun_stats(&reruns, e_min, ratio);

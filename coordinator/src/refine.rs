@@ -13,136 +13,57 @@
 use serde::{Deserialize, Serialize};
 use twintune_control::{Rerun, RerunStats, rerun_stats};
 use twintune_optim::{
-    Bo, BoConfig, Bounds, Candidate, CandidateId, Evaluation, OptimError, RandomWalk,
-    RandomWalkConfig, Shrink,
+    Bo, BoConfig, Bounds, Evaluation, OptimError, Optimizer, RandomWalk, RandomWalkConfig, Shrink,
 };
 use twintune_proto::{ConfirmPlan, RefinePlan};
 
-/// The refinement optimiser. Its JSON form for the random walk is the same
-/// as `twintune_optim::Optimizer`'s, so progress stored before `Bo`
-/// existed still loads.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub enum Refiner {
-    RandomWalk(RandomWalk),
-    Bo(Bo),
-}
-
-impl Refiner {
-    /// The optimiser of `plan.method` from the validated optimum `start`,
-    /// its first point told the validation trial's cost (no repeat on the
-    /// hardware).
-    pub fn start(
-        plan: &RefinePlan,
-        bounds: &Bounds,
-        start: &[f64],
-        start_cost: f64,
-        seed: u64,
-    ) -> Result<Refiner, OptimError> {
-        let start: Vec<f64> = start
-            .iter()
-            .enumerate()
-            .map(|(i, x)| bounds.clip(i, *x))
-            .collect();
-        let mut r = match plan.method.as_str() {
-            "random_walk" => {
-                let scale = plan.step_scale;
-                let cfg = RandomWalkConfig {
-                    budget: plan.trials + 1,
-                    step_scale: scale,
-                    patience: None,
-                    shrink: Some(Shrink {
-                        after: 5,
-                        factor: 0.5,
-                        min_scale: (scale / 16.0).max(1e-6),
-                    }),
-                    proposals_per_step: 1,
-                };
-                Refiner::RandomWalk(RandomWalk::new(
-                    cfg,
-                    bounds.clone(),
-                    Some(start),
-                    seed ^ 0x72_1e_f1_4e,
-                    0,
-                )?)
-            }
-            _ => {
-                let cfg = BoConfig {
-                    budget: plan.trials + 1,
-                    width: plan.width,
-                    ..BoConfig::default()
-                };
-                Refiner::Bo(Bo::new(cfg, bounds.clone(), start, seed ^ 0x42_4f)?)
-            }
-        };
-        if let Some(first) = r.ask() {
-            r.tell(first.id, start_cost);
+/// The refinement optimiser of `plan.method` from the validated optimum
+/// `start`, its first point told the validation trial's cost (no repeat on
+/// the hardware). Stored as any optimiser is (`Optimizer::to_json`).
+pub fn start_refiner(
+    plan: &RefinePlan,
+    bounds: &Bounds,
+    start: &[f64],
+    start_cost: f64,
+    seed: u64,
+) -> Result<Optimizer, OptimError> {
+    let start: Vec<f64> = start
+        .iter()
+        .enumerate()
+        .map(|(i, x)| bounds.clip(i, *x))
+        .collect();
+    let mut r: Optimizer = match plan.method.as_str() {
+        "random_walk" => {
+            let scale = plan.step_scale;
+            let cfg = RandomWalkConfig {
+                budget: plan.trials + 1,
+                step_scale: scale,
+                patience: None,
+                shrink: Some(Shrink {
+                    after: 5,
+                    factor: 0.5,
+                    min_scale: (scale / 16.0).max(1e-6),
+                }),
+                proposals_per_step: 1,
+            };
+            RandomWalk::new(cfg, bounds.clone(), Some(start), seed ^ 0x72_1e_f1_4e, 0)?.into()
         }
-        Ok(r)
-    }
-
-    pub fn ask(&mut self) -> Option<Candidate> {
-        match self {
-            Refiner::RandomWalk(o) => o.ask().into_iter().next(),
-            Refiner::Bo(o) => o.ask().into_iter().next(),
+        _ => {
+            let cfg = BoConfig {
+                budget: plan.trials + 1,
+                width: plan.width,
+                ..BoConfig::default()
+            };
+            Bo::new(cfg, bounds.clone(), start, seed ^ 0x42_4f)?.into()
         }
+    };
+    if let Some(first) = r.ask().into_iter().next() {
+        r.tell(&[Evaluation {
+            id: first.id,
+            cost: start_cost,
+        }]);
     }
-
-    pub fn tell(&mut self, id: CandidateId, cost: f64) {
-        let e = [Evaluation { id, cost }];
-        match self {
-            Refiner::RandomWalk(o) => {
-                o.tell(&e);
-            }
-            Refiner::Bo(o) => {
-                o.tell(&e);
-            }
-        }
-    }
-
-    pub fn is_done(&self) -> bool {
-        match self {
-            Refiner::RandomWalk(o) => o.is_done(),
-            Refiner::Bo(o) => o.is_done(),
-        }
-    }
-
-    /// The incumbent and its cost estimate: the walk's accepted point, or
-    /// the Gaussian process's lowest posterior mean among tried points.
-    pub fn best(&self) -> Option<(Vec<f64>, f64)> {
-        match self {
-            Refiner::RandomWalk(o) => o.best(),
-            Refiner::Bo(o) => o.best(),
-        }
-    }
-
-    /// Tried points, most promising first (the walk knows only its
-    /// incumbent).
-    pub fn ranking(&self) -> Vec<Vec<f64>> {
-        match self {
-            Refiner::RandomWalk(o) => o.best().map(|b| vec![b.0]).unwrap_or_default(),
-            Refiner::Bo(o) => o.posterior_ranking().into_iter().map(|p| p.0).collect(),
-        }
-    }
-
-    pub fn to_json(&self) -> String {
-        serde_json::to_string(self).expect("refiner state serialises")
-    }
-
-    pub fn from_json(json: &str) -> Result<Refiner, OptimError> {
-        let r: Refiner =
-            serde_json::from_str(json).map_err(|e| OptimError::State(e.to_string()))?;
-        match &r {
-            Refiner::RandomWalk(o) => {
-                o.bounds().validate()?;
-                o.config().validate()?;
-            }
-            Refiner::Bo(o) => {
-                o.bounds().validate()?;
-                o.config().validate()?;
-            }
-        }
-        Ok(r)
-    }
+    Ok(r)
 }
 
 /// The cost the refiner is told for a pruned trial: its partial J scaled
@@ -152,6 +73,8 @@ pub fn pruned_estimate(partial: f64, iterations_run: u64, iterations: u64, limit
     let scaled = partial * iterations as f64 / iterations_run.max(1) as f64;
     scaled.max(limit).max(partial)
 }
+
+const SIMULATED: &str = "simulated optimum";
 
 /// One candidate of the confirm stage and its re-runs so far, in order;
 /// `None` for a re-run that failed or was aborted.
@@ -184,7 +107,9 @@ impl ConfirmProgress {
         excluded: &[Vec<f64>],
     ) -> ConfirmProgress {
         let mut out: Vec<ConfirmCandidate> = Vec::new();
-        let mut push = |source: String, p: &[f64]| {
+        // Labels as the report gives them: "simulated optimum", and the
+        // refined ones "refined", "refined #2", ... in order.
+        let mut push = |refined: bool, p: &[f64]| {
             if p.is_empty()
                 || out.len() as u64 >= plan.candidates
                 || out.iter().any(|c| c.params == p)
@@ -192,6 +117,14 @@ impl ConfirmProgress {
             {
                 return;
             }
+            let source = match (
+                refined,
+                out.iter().filter(|c| c.source != SIMULATED).count(),
+            ) {
+                (false, _) => SIMULATED.to_string(),
+                (true, 0) => "refined".to_string(),
+                (true, n) => format!("refined #{}", n + 1),
+            };
             out.push(ConfirmCandidate {
                 source,
                 params: p.to_vec(),
@@ -199,11 +132,11 @@ impl ConfirmProgress {
             });
         };
         if let Some(r) = refined {
-            push("refined".into(), r);
+            push(true, r);
         }
-        push("simulated optimum".into(), simulated);
-        for (k, p) in ranking.iter().enumerate() {
-            push(format!("refined #{}", k + 1), p);
+        push(false, simulated);
+        for p in ranking {
+            push(true, p);
         }
         ConfirmProgress {
             candidates: out,
@@ -349,6 +282,35 @@ mod tests {
         p.record(0, run(50.0));
         assert!(p.finished());
         assert_eq!(p.winner().unwrap().1.runs, 1);
+    }
+
+    #[test]
+    fn a_stored_refiner_of_either_method_continues_as_it_was() {
+        let bounds = Bounds::new(vec![0.0; 8], vec![10.0; 8], &[]).unwrap();
+        for method in ["bo", "random_walk"] {
+            let plan = RefinePlan {
+                method: method.into(),
+                trials: 6,
+                ..RefinePlan::default()
+            };
+            let mut r = start_refiner(&plan, &bounds, &[5.0; 8], 100.0, 7).unwrap();
+            assert_eq!(r.kind(), method);
+            assert_eq!(
+                r.evaluations(),
+                1,
+                "the validation trial answered the start"
+            );
+            for k in 0..3 {
+                let c = r.ask().remove(0);
+                r.tell(&[Evaluation {
+                    id: c.id,
+                    cost: 90.0 + k as f64,
+                }]);
+            }
+            let mut back = Optimizer::from_json(&r.to_json()).unwrap();
+            assert_eq!(back, r);
+            assert_eq!(back.ask(), r.ask(), "{method}: the same next trial");
+        }
     }
 
     #[test]

@@ -18,6 +18,7 @@ use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use twintune_control::Rerun;
 use twintune_control::RunMetrics;
+use twintune_optim::{Evaluation, Optimizer};
 use twintune_proto::{AbortPolicy, RigPlan, pb};
 use twintune_store::{
     ArtifactInfo, ArtifactKind, CampaignCommit, CampaignState, CollectedSample, Commit,
@@ -26,7 +27,7 @@ use twintune_store::{
 
 use crate::collect::{LearningPoint, first_target, next_target};
 use crate::core::{Campaign, ConnId, Core, now_ms};
-use crate::refine::{ConfirmProgress, Refiner, pruned_estimate};
+use crate::refine::{ConfirmProgress, pruned_estimate, start_refiner};
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -109,7 +110,7 @@ pub struct RigProgress {
     pub validated_cost: Option<f64>,
     /// The simulated optimum the validation ran.
     pub validated_params: Vec<f64>,
-    /// The refinement optimiser's state ([`Refiner`] JSON).
+    /// The refinement optimiser's state (`Optimizer` JSON).
     pub refine: Option<String>,
     pub running: Option<PendingTrial>,
     /// A trial to run again (abort policy `rerun`).
@@ -120,10 +121,10 @@ pub struct RigProgress {
     /// a candidate for confirmation.
     pub pruned_params: Vec<Vec<f64>>,
     /// Rig time spent: pulses of collection and iterations of trials
-    /// (partial ones included), and the rig's wall ms per iteration.
+    /// (partial ones included; the pruned ones are `pruned_params`), and
+    /// the rig's wall ms per iteration.
     pub collection_pulses: u64,
     pub trial_iterations: u64,
-    pub pruned_trials: u64,
     pub iteration_ms: u64,
 }
 
@@ -152,13 +153,15 @@ pub struct RigRun {
     pub(crate) job: Option<InFlight>,
     /// Training job id and the worker connection holding it.
     pub(crate) train: Option<(String, ConnId)>,
-    pub(crate) refine: Option<Refiner>,
+    pub(crate) refine: Option<Optimizer>,
 }
 
 impl RigRun {
     pub fn new(plan: RigPlan, progress: RigProgress) -> Result<RigRun, String> {
         let refine = match &progress.refine {
-            Some(s) => Some(Refiner::from_json(s).map_err(|e| format!("stored refinement: {e}"))?),
+            Some(s) => {
+                Some(Optimizer::from_json(s).map_err(|e| format!("stored refinement: {e}"))?)
+            }
             None => None,
         };
         Ok(RigRun {
@@ -208,7 +211,7 @@ impl RigRun {
             final_runs: confirmed.map_or(0, |s| s.runs),
             collection_pulses: p.collection_pulses,
             trial_iterations: p.trial_iterations,
-            pruned_trials: p.pruned_trials,
+            pruned_trials: p.pruned_params.len() as u64,
             iteration_ms: p.iteration_ms,
         }
     }
@@ -260,7 +263,7 @@ impl RigRun {
     }
 
     fn save_refine(&mut self) {
-        self.progress.refine = self.refine.as_ref().map(Refiner::to_json);
+        self.progress.refine = self.refine.as_ref().map(Optimizer::to_json);
     }
 }
 
@@ -978,13 +981,15 @@ fn next_trial(
         // The refiner's costs are in whole-run units; a shorter trial's J
         // is compared after scaling by its share of the run.
         let (whole, short) = (spec.iterations as f64, spec.refine_iterations() as f64);
-        let limit = run.plan.refine.prune.then_some(()).and_then(|()| {
-            let (_, best) = run.refine.as_ref()?.best()?;
-            Some(best * (1.0 + run.plan.refine.prune_margin) * short / whole)
-        });
+        let limit = match run.refine.as_ref().and_then(|r| r.best()) {
+            Some((_, best)) if run.plan.refine.prune => {
+                Some(best * (1.0 + run.plan.refine.prune_margin) * short / whole)
+            }
+            _ => None,
+        };
         if let Some(r) = run.refine.as_mut()
             && !r.is_done()
-            && let Some(cand) = r.ask()
+            && let Some(cand) = r.ask().into_iter().next()
         {
             return Some(PendingTrial {
                 candidate: Some(cand.id),
@@ -1033,7 +1038,7 @@ fn start_confirm(run: &mut RigRun) {
     let ranking = run
         .refine
         .as_ref()
-        .map(Refiner::ranking)
+        .map(Optimizer::ranking)
         .unwrap_or_default();
     let simulated = if run.progress.validated_cost.is_some() {
         run.progress.validated_params.clone()
@@ -1100,7 +1105,7 @@ fn start_refine(run: &mut RigRun, spec: &twintune_proto::CampaignSpec, seed: u64
         return;
     }
     let bounds = spec.bounds.to_bounds().expect("validated bounds");
-    match Refiner::start(
+    match start_refiner(
         &run.plan.refine,
         &bounds,
         &run.progress.validated_params,
@@ -1207,7 +1212,6 @@ fn finish_trial(
                 let scale = whole as f64 / trial.iterations.unwrap_or(whole) as f64;
                 let told = match (state, cost, trial.prune_above) {
                     (TrialState::Pruned, Some(partial), Some(limit)) => {
-                        run.progress.pruned_trials += 1;
                         run.progress.pruned_params.push(trial.params.clone());
                         pruned_estimate(partial, ran, whole, limit * scale)
                     }
@@ -1215,7 +1219,7 @@ fn finish_trial(
                     _ => f64::NAN,
                 };
                 if let (Some(r), Some(id)) = (run.refine.as_mut(), trial.candidate) {
-                    r.tell(id, told);
+                    r.tell(&[Evaluation { id, cost: told }]);
                 }
             }
         }
@@ -1715,7 +1719,7 @@ mod tests {
             }
         }
         let run = core.campaigns["c"].rig.as_ref().unwrap();
-        assert_eq!(run.progress.pruned_trials, 1);
+        assert_eq!(run.to_pb().pruned_trials, 1);
         let confirm = run.progress.confirm.as_ref().unwrap();
         assert!(
             confirm

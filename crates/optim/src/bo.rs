@@ -358,6 +358,14 @@ impl Bo {
     /// config, points and counts.
     pub fn from_json(json: &str) -> Result<Bo, OptimError> {
         let bo: Bo = serde_json::from_str(json).map_err(|e| OptimError::State(e.to_string()))?;
+        bo.validate()?;
+        Ok(bo)
+    }
+
+    /// Re-checks a deserialised state: config, bounds, every point inside
+    /// them, and counts that agree with each other.
+    pub fn validate(&self) -> Result<(), OptimError> {
+        let bo = self;
         bo.cfg.validate()?;
         bo.bounds.validate()?;
         bo.bounds.check_point("start", &bo.start)?;
@@ -387,7 +395,7 @@ impl Bo {
                 bo.cfg.budget
             )));
         }
-        Ok(bo)
+        Ok(())
     }
 }
 

@@ -13,7 +13,7 @@
 //!   expected improvement in a trust region around the start) for a few
 //!   expensive rig trials; its own state machine, one candidate per step,
 //!   not an [`Optimizer`] kind.
-//! - [`Optimizer`]: either kind, as the coordinator stores it.
+//! - [`Optimizer`]: any of them, as the coordinator stores it.
 //! - [`run_to_completion`]: a synchronous driver for single-process runs.
 //!
 //! Costs: lower is better; a NaN or infinite cost is a failed evaluation
@@ -118,11 +118,12 @@ pub enum StopReason {
     Generations,
 }
 
-/// Either kind, as the coordinator stores it.
+/// Any kind, as the coordinator stores it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Optimizer {
     RandomWalk(RandomWalk),
     Ga(Ga),
+    Bo(Bo),
 }
 
 macro_rules! delegate {
@@ -130,6 +131,7 @@ macro_rules! delegate {
         match $self {
             Optimizer::RandomWalk($o) => $e,
             Optimizer::Ga($o) => $e,
+            Optimizer::Bo($o) => $e,
         }
     };
 }
@@ -165,11 +167,21 @@ impl Optimizer {
     pub fn bounds(&self) -> &Bounds {
         delegate!(self, o => o.bounds())
     }
-    /// "random_walk" or "ga".
+    /// "random_walk", "ga" or "bo".
     pub fn kind(&self) -> &'static str {
         match self {
             Optimizer::RandomWalk(_) => "random_walk",
             Optimizer::Ga(_) => "ga",
+            Optimizer::Bo(_) => "bo",
+        }
+    }
+
+    /// Tried points, most promising first: the Gaussian process's posterior
+    /// ranking for `Bo`; the incumbent alone for the others.
+    pub fn ranking(&self) -> Vec<Vec<f64>> {
+        match self {
+            Optimizer::Bo(o) => o.posterior_ranking().into_iter().map(|p| p.0).collect(),
+            _ => self.best().map(|b| vec![b.0]).unwrap_or_default(),
         }
     }
 
@@ -190,6 +202,7 @@ impl Optimizer {
         match &o {
             Optimizer::RandomWalk(w) => w.config().validate()?,
             Optimizer::Ga(g) => g.config().validate()?,
+            Optimizer::Bo(b) => b.validate()?,
         }
         Ok(o)
     }
@@ -204,6 +217,12 @@ impl From<RandomWalk> for Optimizer {
 impl From<Ga> for Optimizer {
     fn from(o: Ga) -> Self {
         Optimizer::Ga(o)
+    }
+}
+
+impl From<Bo> for Optimizer {
+    fn from(o: Bo) -> Self {
+        Optimizer::Bo(o)
     }
 }
 
