@@ -6,11 +6,8 @@
 //! [`core::Core`] is the plain state machine; [`service`] holds the gRPC
 //! adapters over it; [`run`] wires them to a listener and a store.
 
-pub mod collect;
 pub mod core;
 pub mod metrics;
-pub mod refine;
-pub mod rigs;
 pub mod service;
 
 use std::future::Future;

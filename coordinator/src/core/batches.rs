@@ -1,236 +1,16 @@
-//! The scheduling state machine, free of network and storage: campaigns and
-//! their optimisers, batches of candidates gathered across campaigns, leases
-//! with deadlines, and the application of results exactly once. The server
-//! wraps it in a mutex and persists the [`Commit`]s it returns, in order.
+//! The simulated evaluations: candidates gathered across campaigns into
+//! batches, leases with deadlines, and each result applied exactly once.
 
-use crate::rigs::{Phase, RigEntry, RigProgress, RigRun};
-use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
-use std::time::{Duration, Instant};
-use twintune_optim::{Candidate, CandidateId, Evaluation, Optimizer};
-use twintune_proto::{CampaignSpec, PlantSpec, pb};
-use twintune_store::CrystalModel;
-use twintune_store::{CampaignCommit, CampaignRecord, CampaignState, Commit, HistoryEntry};
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::time::Instant;
+use twintune_optim::{CandidateId, Evaluation};
+use twintune_proto::pb;
+use twintune_store::{CampaignCommit, CampaignState, Commit, HistoryEntry};
 
-pub type ConnId = u64;
-
-pub(crate) fn now_ms() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_millis() as u64)
-        .unwrap_or(0)
-}
-
-pub struct Campaign {
-    pub record: CampaignRecord,
-    pub spec: CampaignSpec,
-    pub optimizers: Vec<Optimizer>,
-    pub applied: u64,
-    pub failed: u64,
-    context: pb::EvalContext,
-    /// Candidates in some batch, so they are not handed out twice.
-    inflight: HashSet<(usize, CandidateId)>,
-    /// The hardware phases, for a campaign with a rig.
-    pub rig: Option<RigRun>,
-}
-
-impl Campaign {
-    pub fn new(
-        record: CampaignRecord,
-        spec: CampaignSpec,
-        optimizers: Vec<Optimizer>,
-        applied: u64,
-        failed: u64,
-    ) -> Result<Self, String> {
-        let rig = match &spec.rig {
-            Some(plan) => {
-                let progress: RigProgress = match &record.rig {
-                    Some(v) => serde_json::from_value(v.clone())
-                        .map_err(|e| format!("stored rig progress: {e}"))?,
-                    None => RigProgress::default(),
-                };
-                Some(RigRun::new(plan.clone(), progress)?)
-            }
-            None => None,
-        };
-        let context = pb::EvalContext {
-            campaign_id: record.id.clone(),
-            plant: Some((&spec.plant).into()),
-            reference: Some(
-                (&spec.reference)
-                    .try_into()
-                    .expect("validated spec has a wire reference"),
-            ),
-            iterations: spec.iterations as u64,
-            r#loop: Some((&spec.loop_config).into()),
-            seed: spec.seed,
-        };
-        let mut c = Campaign {
-            record,
-            spec,
-            optimizers,
-            applied,
-            failed,
-            context,
-            inflight: HashSet::new(),
-            rig,
-        };
-        if let Some(id) = c
-            .rig
-            .as_ref()
-            .map(|r| r.progress.model_id.clone())
-            .filter(|id| !id.is_empty())
-        {
-            c.set_model(&id);
-        }
-        Ok(c)
-    }
-
-    /// Optimise on model `id` (the rig crystal's surrogate).
-    pub fn set_model(&mut self, id: &str) {
-        if matches!(self.spec.plant, PlantSpec::FromRig) {
-            self.context.plant = Some((&PlantSpec::Model { id: id.to_string() }).into());
-        }
-    }
-
-    pub fn phase(&self) -> Phase {
-        match &self.rig {
-            Some(r) => r.progress.phase,
-            None if self.record.state == CampaignState::Running => Phase::Optimize,
-            None => Phase::Done,
-        }
-    }
-
-    pub fn budget(&self) -> u64 {
-        self.optimizers.iter().map(|o| o.budget()).sum()
-    }
-
-    pub fn best(&self) -> Option<f64> {
-        self.optimizers
-            .iter()
-            .filter_map(|o| o.best().map(|b| b.1))
-            .min_by(|a, b| a.total_cmp(b))
-    }
-
-    pub fn status(&self) -> pb::CampaignStatus {
-        pb::CampaignStatus {
-            campaign_id: self.record.id.clone(),
-            name: self.record.name.clone(),
-            state: pb::CampaignState::from(self.record.state) as i32,
-            evaluations: self.applied,
-            budget: self.record.budget,
-            failed_evaluations: self.failed,
-            best_cost: self.best(),
-            created_unix_ms: self.record.created_unix_ms,
-            updated_unix_ms: self.record.updated_unix_ms,
-            message: self.record.message.clone(),
-            phase: self.phase().label().to_string(),
-            rig: self.rig.as_ref().map(|r| r.to_pb()),
-        }
-    }
-
-    pub fn result(&self) -> pb::CampaignResult {
-        let mut optimizers: Vec<pb::OptimizerBest> = Vec::new();
-        let mut overall = pb::OptimizerBest {
-            optimizer: "overall".into(),
-            evaluations: self.applied,
-            best_cost: None,
-            best_params: vec![],
-        };
-        for (i, o) in self.optimizers.iter().enumerate() {
-            let best = o.best();
-            if let Some((p, c)) = &best {
-                if overall.best_cost.is_none_or(|b| *c < b) {
-                    overall.best_cost = Some(*c);
-                    overall.best_params = p.clone();
-                }
-            }
-            optimizers.push(pb::OptimizerBest {
-                optimizer: self.spec.optimizer_name(i),
-                evaluations: o.evaluations(),
-                best_cost: best.as_ref().map(|b| b.1),
-                best_params: best.map(|b| b.0).unwrap_or_default(),
-            });
-        }
-        pb::CampaignResult {
-            status: Some(self.status()),
-            param_names: twintune_control::PARAM_NAMES
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
-            optimizers,
-            overall: Some(overall),
-            spec: pb::CampaignSpec::try_from(&self.spec).ok(),
-        }
-    }
-
-    fn running(&self) -> bool {
-        self.record.state == CampaignState::Running
-    }
-
-    /// Whether its simulated candidates may be handed out now.
-    fn simulating(&self) -> bool {
-        self.running() && self.phase() == Phase::Optimize
-    }
-}
-
-struct Task {
-    campaign: String,
-    optimizer: usize,
-    candidate: Candidate,
-}
-
-struct BatchEntry {
-    tasks: Vec<Task>,
-    lease: Option<(ConnId, Instant)>,
-}
-
-/// What applying one batch result did.
-#[derive(Debug, Default, PartialEq)]
-pub struct Applied {
-    /// The commit to persist (empty when nothing changed).
-    pub commit: Commit,
-    /// Campaigns whose status changed.
-    pub touched: Vec<String>,
-    pub applied: usize,
-    pub ignored: usize,
-}
-
-pub struct Core {
-    pub campaigns: BTreeMap<String, Campaign>,
-    batch_size: usize,
-    lease: Duration,
-    batches: HashMap<String, BatchEntry>,
-    /// Batches whose lease expired or whose worker left, handed out first.
-    requeued: VecDeque<String>,
-    /// Prefix of batch ids, unique per coordinator start so a late result
-    /// from before a restart can never match a new batch.
-    pub(crate) epoch: String,
-    pub(crate) next_batch: u64,
-    pub rigs: BTreeMap<String, RigEntry>,
-    /// The current model of each crystal label.
-    pub crystal_models: HashMap<String, CrystalModel>,
-    /// Round-robin start over campaigns, so one big campaign cannot starve others.
-    cursor: usize,
-    pub draining: bool,
-}
+use super::campaign::Campaign;
+use super::{Applied, BatchEntry, ConnId, Core, Task, now_ms};
 
 impl Core {
-    pub fn new(batch_size: usize, lease: Duration) -> Self {
-        Core {
-            campaigns: BTreeMap::new(),
-            batch_size: batch_size.max(1),
-            lease,
-            batches: HashMap::new(),
-            requeued: VecDeque::new(),
-            epoch: uuid::Uuid::new_v4().simple().to_string()[..8].to_string(),
-            next_batch: 0,
-            rigs: BTreeMap::new(),
-            crystal_models: HashMap::new(),
-            cursor: 0,
-            draining: false,
-        }
-    }
-
     pub fn insert(&mut self, c: Campaign) {
         self.campaigns.insert(c.record.id.clone(), c);
     }
@@ -550,9 +330,12 @@ fn plausible_cost(r: &pb::CandidateResult, w: &twintune_control::CostWeights) ->
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use std::time::Duration;
     use twintune_control::{ControllerParams, LoopConfig, ReferenceSpec};
     use twintune_optim::{GaConfig, RandomWalkConfig};
+    use twintune_proto::CampaignSpec;
     use twintune_proto::{ParamBounds, PlantSpec};
+    use twintune_store::CampaignRecord;
 
     pub(crate) fn spec(chains: u32, budget: u64) -> CampaignSpec {
         CampaignSpec {

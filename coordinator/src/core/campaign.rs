@@ -1,0 +1,214 @@
+//! One campaign as the state machine holds it: its stored record, spec and
+//! optimisers, the candidates it has out, and its hardware side; and the
+//! commits that write it back.
+
+use std::collections::HashSet;
+use twintune_optim::{CandidateId, Optimizer};
+use twintune_proto::{CampaignSpec, PlantSpec, pb};
+use twintune_store::{CampaignCommit, CampaignRecord, CampaignState, Commit, TrialRecord};
+
+use super::now_ms;
+use super::rigs::run::{Phase, RigProgress, RigRun};
+
+pub struct Campaign {
+    pub(super) record: CampaignRecord,
+    pub(super) spec: CampaignSpec,
+    pub(super) optimizers: Vec<Optimizer>,
+    pub(super) applied: u64,
+    pub(super) failed: u64,
+    pub(super) context: pb::EvalContext,
+    /// Candidates in some batch, so they are not handed out twice.
+    pub(super) inflight: HashSet<(usize, CandidateId)>,
+    /// The hardware phases, for a campaign with a rig.
+    pub(super) rig: Option<RigRun>,
+}
+
+impl Campaign {
+    pub fn new(
+        record: CampaignRecord,
+        spec: CampaignSpec,
+        optimizers: Vec<Optimizer>,
+        applied: u64,
+        failed: u64,
+    ) -> Result<Self, String> {
+        let rig = match &spec.rig {
+            Some(plan) => {
+                let progress: RigProgress = match &record.rig {
+                    Some(v) => serde_json::from_value(v.clone())
+                        .map_err(|e| format!("stored rig progress: {e}"))?,
+                    None => RigProgress::default(),
+                };
+                Some(RigRun::new(plan.clone(), progress)?)
+            }
+            None => None,
+        };
+        let context = pb::EvalContext {
+            campaign_id: record.id.clone(),
+            plant: Some((&spec.plant).into()),
+            reference: Some(
+                (&spec.reference)
+                    .try_into()
+                    .expect("validated spec has a wire reference"),
+            ),
+            iterations: spec.iterations as u64,
+            r#loop: Some((&spec.loop_config).into()),
+            seed: spec.seed,
+        };
+        let mut c = Campaign {
+            record,
+            spec,
+            optimizers,
+            applied,
+            failed,
+            context,
+            inflight: HashSet::new(),
+            rig,
+        };
+        if let Some(id) = c
+            .rig
+            .as_ref()
+            .map(|r| r.progress.model_id.clone())
+            .filter(|id| !id.is_empty())
+        {
+            c.set_model(&id);
+        }
+        Ok(c)
+    }
+
+    pub fn id(&self) -> &str {
+        &self.record.id
+    }
+
+    pub fn state(&self) -> CampaignState {
+        self.record.state
+    }
+
+    /// The stored trace context the campaign's spans join.
+    pub fn trace_context(&self) -> &std::collections::BTreeMap<String, String> {
+        &self.record.trace_context
+    }
+
+    pub fn rig_mut(&mut self) -> Option<&mut RigRun> {
+        self.rig.as_mut()
+    }
+
+    /// Optimise on model `id` (the rig crystal's surrogate).
+    pub fn set_model(&mut self, id: &str) {
+        if matches!(self.spec.plant, PlantSpec::FromRig) {
+            self.context.plant = Some((&PlantSpec::Model { id: id.to_string() }).into());
+        }
+    }
+
+    pub fn phase(&self) -> Phase {
+        match &self.rig {
+            Some(r) => r.progress.phase,
+            None if self.record.state == CampaignState::Running => Phase::Optimize,
+            None => Phase::Done,
+        }
+    }
+
+    pub fn budget(&self) -> u64 {
+        self.optimizers.iter().map(|o| o.budget()).sum()
+    }
+
+    pub fn best(&self) -> Option<f64> {
+        self.optimizers
+            .iter()
+            .filter_map(|o| o.best().map(|b| b.1))
+            .min_by(|a, b| a.total_cmp(b))
+    }
+
+    pub fn status(&self) -> pb::CampaignStatus {
+        pb::CampaignStatus {
+            campaign_id: self.record.id.clone(),
+            name: self.record.name.clone(),
+            state: pb::CampaignState::from(self.record.state) as i32,
+            evaluations: self.applied,
+            budget: self.record.budget,
+            failed_evaluations: self.failed,
+            best_cost: self.best(),
+            created_unix_ms: self.record.created_unix_ms,
+            updated_unix_ms: self.record.updated_unix_ms,
+            message: self.record.message.clone(),
+            phase: self.phase().label().to_string(),
+            rig: self.rig.as_ref().map(|r| r.to_pb()),
+        }
+    }
+
+    pub fn result(&self) -> pb::CampaignResult {
+        let mut optimizers: Vec<pb::OptimizerBest> = Vec::new();
+        let mut overall = pb::OptimizerBest {
+            optimizer: "overall".into(),
+            evaluations: self.applied,
+            best_cost: None,
+            best_params: vec![],
+        };
+        for (i, o) in self.optimizers.iter().enumerate() {
+            let best = o.best();
+            if let Some((p, c)) = &best {
+                if overall.best_cost.is_none_or(|b| *c < b) {
+                    overall.best_cost = Some(*c);
+                    overall.best_params = p.clone();
+                }
+            }
+            optimizers.push(pb::OptimizerBest {
+                optimizer: self.spec.optimizer_name(i),
+                evaluations: o.evaluations(),
+                best_cost: best.as_ref().map(|b| b.1),
+                best_params: best.map(|b| b.0).unwrap_or_default(),
+            });
+        }
+        pb::CampaignResult {
+            status: Some(self.status()),
+            param_names: twintune_control::PARAM_NAMES
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            optimizers,
+            overall: Some(overall),
+            spec: pb::CampaignSpec::try_from(&self.spec).ok(),
+        }
+    }
+
+    pub(super) fn running(&self) -> bool {
+        self.record.state == CampaignState::Running
+    }
+
+    /// Whether its simulated candidates may be handed out now.
+    pub(super) fn simulating(&self) -> bool {
+        self.running() && self.phase() == Phase::Optimize
+    }
+}
+
+pub(super) fn campaign_commit(c: &Campaign) -> CampaignCommit {
+    CampaignCommit {
+        record: Some(c.record.clone()),
+        ..campaign_counts(c)
+    }
+}
+
+/// A commit of the campaign that changes nothing but what is added to it;
+/// it carries the counts because a store writes them with every commit.
+pub(super) fn campaign_counts(c: &Campaign) -> CampaignCommit {
+    CampaignCommit {
+        id: c.record.id.clone(),
+        applied: c.applied,
+        failed: c.failed,
+        ..CampaignCommit::default()
+    }
+}
+
+/// Writes the campaign's rig progress into its record and returns the commit.
+pub(super) fn commit_progress(c: &mut Campaign, trials: Vec<TrialRecord>) -> Commit {
+    if let Some(run) = &mut c.rig {
+        run.save_refine();
+        c.record.rig = Some(serde_json::to_value(&run.progress).expect("progress serialises"));
+    }
+    c.record.updated_unix_ms = now_ms();
+    let mut cc = campaign_commit(c);
+    cc.trials = trials;
+    Commit {
+        campaigns: vec![cc],
+        ..Commit::default()
+    }
+}

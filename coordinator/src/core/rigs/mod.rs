@@ -1,0 +1,347 @@
+//! The hardware phases of a campaign (the paper's phases 1, 5 and 6) as part
+//! of the scheduling state machine: which job a rig runs next, what a job's
+//! result changes, and what a lost rig leaves behind. Free of network and
+//! storage like the rest of [`crate::core`]; every change comes back as a
+//! [`Commit`] for the server to persist in order.
+//!
+//! Phases: `collect` (skipped when the rig's crystal has a fresh model) ->
+//! `train` (a worker job) -> `optimize` (the simulated chains and
+//! populations) -> `validate` (P[0], then the simulated optimum, on the rig)
+//! -> `refine` (`rig.refine.method` on the rig, trials pruned once they
+//! cannot win) -> `confirm` (the leading candidates re-run, interleaved; the
+//! best mean wins) -> `check` (the winner on random plateaus) -> `done`.
+//! The transitions are in [`phases`]; the refiner and the confirm
+//! stage's bookkeeping in [`refine`], the adaptive collection's rule in
+//! [`collect`], the training job in [`training`].
+
+pub(crate) mod collect;
+pub(crate) mod entry;
+pub(crate) mod phases;
+pub(crate) mod refine;
+pub(crate) mod run;
+#[cfg(test)]
+mod tests;
+mod training;
+
+use std::collections::BTreeMap;
+use twintune_proto::pb;
+use twintune_store::{
+    CampaignCommit, CampaignState, CollectedSample, Commit, CrystalModel, RigInfo, SampleChunk,
+    TraceRow, TrialState,
+};
+
+use super::campaign::{campaign_counts, commit_progress};
+use super::{ConnId, Core, now_ms};
+use entry::RigEntry;
+use phases::{Next, fail, finish_collect, finish_trial, next_rig_job};
+use run::{InFlight, JobState, Phase, RigRun};
+
+fn dataset_csv(samples: &[CollectedSample]) -> Vec<u8> {
+    let mut out = String::from("voltage_v,position_um,t_ms\n");
+    for s in samples {
+        out.push_str(&format!("{},{},{}\n", s.voltage_v, s.position_um, s.t_ms));
+    }
+    out.into_bytes()
+}
+
+/// The rows as stored; a row with a non-finite value (a broken sensor, a bad
+/// agent) is dropped: JSON has no NaN, and the trace must load again.
+fn trace_rows(rows: &[pb::TraceRow]) -> impl Iterator<Item = TraceRow> + '_ {
+    rows.iter()
+        .filter(|r| r.r_um.is_finite() && r.y_um.is_finite() && r.u_volts.is_finite())
+        .map(|r| TraceRow {
+            r_um: r.r_um,
+            y_um: r.y_um,
+            u_volts: r.u_volts,
+            event: r.event,
+        })
+}
+
+impl Core {
+    /// The campaigns waiting on rig `rig`, oldest first: trials for one rig
+    /// queue in campaign order.
+    fn rig_queue(&self, rig: &str) -> Vec<String> {
+        let mut ids: Vec<(&u64, &String)> = self
+            .campaigns
+            .values()
+            .filter(|c| {
+                c.record.state == CampaignState::Running
+                    && c.rig.as_ref().is_some_and(|r| {
+                        r.plan.id == rig
+                            && matches!(
+                                r.progress.phase,
+                                Phase::Collect
+                                    | Phase::Validate
+                                    | Phase::Refine
+                                    | Phase::Confirm
+                                    | Phase::Check
+                            )
+                    })
+            })
+            .map(|c| (&c.record.created_unix_ms, &c.record.id))
+            .collect();
+        ids.sort();
+        ids.into_iter().map(|(_, id)| id.clone()).collect()
+    }
+
+    /// A rig agent registered on connection `conn` (a returning rig replaces
+    /// its old session).
+    pub fn rig_connected(&mut self, info: RigInfo, conn: ConnId) {
+        let id = info.id.clone();
+        let entry = self.rigs.entry(id).or_insert(RigEntry {
+            info: info.clone(),
+            conn: None,
+            telemetry: None,
+            busy: None,
+        });
+        entry.info = info;
+        entry.conn = Some(conn);
+        entry.telemetry = None;
+        entry.busy = None;
+    }
+
+    pub fn rig_telemetry(&mut self, rig: &str, conn: ConnId, t: pb::RigTelemetry) {
+        if let Some(e) = self.rigs.get_mut(rig)
+            && e.conn == Some(conn)
+        {
+            e.telemetry = Some(t);
+            e.info.last_seen_unix_ms = now_ms();
+        }
+    }
+
+    /// The next job for rig `rig` on connection `conn`, with the commit that
+    /// records it (a trial is stored as running before it is sent).
+    pub fn rig_job(&mut self, rig: &str, conn: ConnId) -> Option<(pb::RigJob, Commit)> {
+        if self.draining {
+            return None;
+        }
+        let entry = self.rigs.get(rig)?;
+        if entry.conn != Some(conn) || entry.busy.is_some() {
+            return None;
+        }
+        let info = entry.info.clone();
+        for cid in self.rig_queue(rig) {
+            let job_id = format!("{}-r{}", self.epoch, self.next_batch);
+            let fresh = self.fresh_model(&info.crystal, &cid);
+            let c = self.campaigns.get_mut(&cid).expect("queued");
+            let Some(out) = next_rig_job(c, &info, &job_id, fresh) else {
+                continue;
+            };
+            self.next_batch += 1;
+            match out {
+                Next::Job(job, commit) => {
+                    self.rigs.get_mut(rig).expect("checked").busy = Some((cid, job_id));
+                    return Some((job, commit));
+                }
+                Next::Changed(commit) => {
+                    // A phase moved on without a job (a fresh model was found,
+                    // the campaign failed); the caller persists it and asks again.
+                    return Some((pb::RigJob::default(), commit));
+                }
+            }
+        }
+        None
+    }
+
+    fn fresh_model(&self, crystal: &str, campaign: &str) -> Option<CrystalModel> {
+        let c = self.campaigns.get(campaign)?;
+        let plan = &c.rig.as_ref()?.plan;
+        let m = self.crystal_models.get(crystal)?;
+        let max_age_ms = plan.rebuild_after_days * 86_400_000.0;
+        let age_ms = now_ms().saturating_sub(m.trained_unix_ms) as f64;
+        (age_ms <= max_age_ms).then(|| m.clone())
+    }
+
+    /// Samples a collection streamed; returns the commit that stores them
+    /// (a collection is hours of pulses on a real rig: a coordinator restart
+    /// resumes it from what is stored instead of starting again).
+    pub fn rig_collect_progress(&mut self, rig: &str, p: &pb::CollectProgress) -> Option<Commit> {
+        let cid = self.rigs.get(rig)?.busy.as_ref()?.0.clone();
+        let run = self.job_run(rig, &p.job_id)?;
+        if !matches!(run.job.as_ref().map(|j| &j.state), Some(JobState::Collect)) {
+            return None;
+        }
+        let room = (run.collect_target() as usize).saturating_sub(run.samples.len());
+        // A non-finite sample would poison the dataset and the model.
+        let finite: Vec<CollectedSample> = p
+            .samples
+            .iter()
+            .filter(|x| x.voltage_v.is_finite() && x.position_um.is_finite())
+            .take(room)
+            .map(CollectedSample::from)
+            .collect();
+        if finite.is_empty() {
+            return None;
+        }
+        let chunk = SampleChunk {
+            start: run.samples.len() as u64,
+            samples: finite.clone(),
+        };
+        run.progress.collection_pulses += finite.len() as u64;
+        run.samples.extend(finite);
+        // The counts go with every campaign commit (they are absolute).
+        let c = self.campaigns.get(&cid)?;
+        Some(Commit {
+            campaigns: vec![CampaignCommit {
+                samples: vec![chunk],
+                ..campaign_counts(c)
+            }],
+            ..Commit::default()
+        })
+    }
+
+    pub fn rig_trial_progress(&mut self, rig: &str, p: &pb::TrialProgress) {
+        if let Some(run) = self.job_run(rig, &p.job_id)
+            && let Some(InFlight {
+                state: JobState::Trial { rows, .. },
+                ..
+            }) = &mut run.job
+        {
+            rows.extend(trace_rows(&p.rows));
+        }
+    }
+
+    fn job_run(&mut self, rig: &str, job_id: &str) -> Option<&mut RigRun> {
+        let (cid, jid) = self.rigs.get(rig)?.busy.clone()?;
+        if jid != job_id {
+            return None;
+        }
+        let run = self.campaigns.get_mut(&cid)?.rig.as_mut()?;
+        run.job
+            .as_ref()
+            .is_some_and(|j| j.job_id == job_id)
+            .then_some(run)
+    }
+
+    /// Applies a job's result; an unknown or stale job id changes nothing.
+    pub fn rig_result(&mut self, rig: &str, r: &pb::JobResult) -> Option<(String, Commit)> {
+        self.job_run(rig, &r.job_id)?;
+        let (cid, _) = self.rigs.get_mut(rig)?.busy.take()?;
+        let c = self.campaigns.get_mut(&cid)?;
+        let run = c.rig.as_mut()?;
+        let job = run.job.take()?;
+        let commit = match job.state {
+            JobState::Collect => {
+                if !r.error.is_empty() {
+                    fail(c, format!("collection on rig {rig} failed: {}", r.error))
+                } else {
+                    finish_collect(c)
+                }
+            }
+            JobState::Trial {
+                rows,
+                started_unix_ms,
+            } => {
+                let finite = r.cost.is_finite()
+                    && r.metrics.as_ref().is_none_or(|m| {
+                        m.mean_abs_error_um.is_finite()
+                            && m.plateau_end_error_um.is_finite()
+                            && m.sum_abs_u.is_finite()
+                    });
+                let prunable = run
+                    .progress
+                    .running
+                    .as_ref()
+                    .is_some_and(|t| t.prune_above.is_some());
+                let error = if r.error.is_empty() && !finite {
+                    format!("rig {rig} reported a non-finite cost or metric")
+                } else if r.error.is_empty() && r.pruned && !prunable {
+                    format!("rig {rig} pruned a trial that was sent without a prune limit")
+                } else {
+                    r.error.clone()
+                };
+                let (state, cost, metrics) = if error.is_empty() {
+                    let m = r
+                        .metrics
+                        .as_ref()
+                        .map(|m| twintune_proto::metrics_from_pb(r.cost, m));
+                    let state = if r.pruned {
+                        TrialState::Pruned
+                    } else {
+                        TrialState::Done
+                    };
+                    (state, Some(r.cost), m)
+                } else {
+                    (TrialState::Failed, None, None)
+                };
+                finish_trial(c, state, cost, metrics, error, rows, started_unix_ms)
+            }
+        };
+        Some((cid, commit))
+    }
+
+    /// A rig's session ended: its job is aborted (a trial is stored with its
+    /// partial trace; a collection keeps what arrived and resumes later).
+    pub fn rig_lost(&mut self, rig: &str, conn: ConnId) -> Option<(String, Commit)> {
+        let entry = self.rigs.get_mut(rig)?;
+        if entry.conn != Some(conn) {
+            return None;
+        }
+        entry.conn = None;
+        entry.info.last_seen_unix_ms = now_ms();
+        let (cid, _) = entry.busy.take()?;
+        let c = self.campaigns.get_mut(&cid)?;
+        let run = c.rig.as_mut()?;
+        let job = run.job.take()?;
+        let commit = match job.state {
+            JobState::Collect => {
+                run.progress.samples_collected = run.samples.len() as u64;
+                commit_progress(c, vec![])
+            }
+            JobState::Trial {
+                rows,
+                started_unix_ms,
+            } => finish_trial(
+                c,
+                TrialState::Aborted,
+                None,
+                None,
+                format!("rig {rig} was lost mid-trial; the trial was stopped"),
+                rows,
+                started_unix_ms,
+            ),
+        };
+        Some((cid, commit))
+    }
+
+    /// A training job for a worker on `conn`, if a campaign waits for one.
+    /// The optimisers of campaign `cid` are all done: a rig campaign goes on
+    /// to validation instead of finishing.
+    pub(crate) fn optimizers_done(&mut self, cid: &str) -> bool {
+        let Some(c) = self.campaigns.get_mut(cid) else {
+            return false;
+        };
+        let Some(run) = c.rig.as_mut() else {
+            return false;
+        };
+        if run.progress.phase == Phase::Optimize {
+            run.progress.phase = Phase::Validate;
+            run.progress.validated_params = c
+                .optimizers
+                .iter()
+                .filter_map(|o| o.best())
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .map(|b| b.0)
+                .unwrap_or_else(|| c.spec.start.to_array().to_vec());
+            c.record.rig = Some(serde_json::to_value(&run.progress).expect("progress serialises"));
+        }
+        true
+    }
+
+    pub fn rigs_pb(&self, stored: Vec<RigInfo>) -> Vec<pb::RigStatus> {
+        let mut out: BTreeMap<String, pb::RigStatus> = BTreeMap::new();
+        for info in stored {
+            let e = RigEntry {
+                info,
+                conn: None,
+                telemetry: None,
+                busy: None,
+            };
+            out.insert(e.info.id.clone(), e.to_pb(None));
+        }
+        for (id, e) in &self.rigs {
+            out.insert(id.clone(), e.to_pb(self.busy_for(e)));
+        }
+        out.into_values().collect()
+    }
+}

@@ -1,0 +1,471 @@
+//! The transitions of the hardware phases: which job a campaign wants of
+//! its rig next, what a finished job changes, and what a restart leaves.
+
+use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
+use twintune_control::{Rerun, RunMetrics};
+use twintune_optim::{Evaluation, Optimizer};
+use twintune_proto::{AbortPolicy, pb};
+use twintune_store::{
+    ArtifactInfo, ArtifactKind, CampaignState, Commit, CrystalModel, RigInfo, TraceRow,
+    TrialRecord, TrialState,
+};
+
+use super::dataset_csv;
+use super::refine::{ConfirmProgress, pruned_estimate, start_refiner};
+use super::run::{InFlight, JobState, PendingTrial, Phase, RigRun};
+use crate::core::campaign::{Campaign, commit_progress};
+use crate::core::now_ms;
+
+/// What a campaign wants of a rig now.
+pub(super) enum Next {
+    Job(pb::RigJob, Commit),
+    Changed(Commit),
+}
+
+pub(super) fn fail(c: &mut Campaign, message: String) -> Commit {
+    tracing::warn!(campaign = %c.record.id, %message, "campaign failed");
+    c.record.state = CampaignState::Failed;
+    c.record.message = message;
+    commit_progress(c, vec![])
+}
+
+pub(super) fn next_rig_job(
+    c: &mut Campaign,
+    rig: &RigInfo,
+    job_id: &str,
+    fresh: Option<CrystalModel>,
+) -> Option<Next> {
+    let run = c.rig.as_mut()?;
+    if run.job.is_some() {
+        return None;
+    }
+    run.progress.iteration_ms = rig.iteration_ms;
+    if run.progress.crystal.is_empty() || run.progress.phase == Phase::Collect {
+        run.progress.crystal = rig.crystal.clone();
+    }
+    if run.plan.collect.vmax_volts > rig.vmax_volts + 1e-9 && run.progress.phase == Phase::Collect {
+        // The agent would clamp; say so rather than collect a narrower range silently.
+        tracing::info!(rig = %rig.id, wanted = run.plan.collect.vmax_volts, limit = rig.vmax_volts, "collection voltage clamped to the rig's limit");
+    }
+    let job = match run.progress.phase {
+        Phase::Collect => {
+            // (a collection under way keeps going: its own model comes)
+            if let Some(m) = fresh.filter(|_| run.progress.learning_curve.is_empty()) {
+                tracing::info!(campaign = %c.record.id, crystal = %m.crystal, model = %m.model_id, "fresh model for the rig's crystal, skipping collect and train");
+                run.progress.model_id = m.model_id.clone();
+                run.progress.dataset_id = m.dataset_id.clone();
+                run.progress.teacher_forced_error_pct = Some(m.teacher_forced_error_pct);
+                run.progress.free_run_error_pct = Some(m.free_run_error_pct);
+                run.progress.phase = Phase::Optimize;
+                c.set_model(&m.model_id);
+                return Some(Next::Changed(commit_progress(c, vec![])));
+            }
+            let have = run.samples.len() as u64;
+            let target = run.collect_target();
+            run.progress.collect_target = target;
+            run.job = Some(InFlight {
+                job_id: job_id.to_string(),
+                state: JobState::Collect,
+            });
+            pb::rig_job::Job::Collect(pb::CollectJob {
+                samples: target.saturating_sub(have).max(1),
+                vmax_volts: run.plan.collect.vmax_volts.min(rig.vmax_volts),
+                // A resumed collection draws new voltages, not the same ones again.
+                seed: run.plan.collect.seed.wrapping_add(have),
+            })
+        }
+        Phase::Validate | Phase::Refine | Phase::Confirm | Phase::Check => {
+            if c.spec.loop_config.law.vmax_volts > rig.vmax_volts + 1e-9 {
+                let msg = format!(
+                    "loop.vmax_volts {} V is above rig {}'s limit of {} V",
+                    c.spec.loop_config.law.vmax_volts, rig.id, rig.vmax_volts
+                );
+                return Some(Next::Changed(fail(c, msg)));
+            }
+            let run = c.rig.as_mut().expect("checked");
+            let Some(trial) = next_trial(run, &c.spec, c.spec.seed) else {
+                // Nothing left to try: the campaign is done.
+                run.progress.phase = Phase::Done;
+                c.record.state = CampaignState::Done;
+                return Some(Next::Changed(commit_progress(c, vec![])));
+            };
+            let params = trial.params.clone();
+            let prune_above = trial.prune_above;
+            let iterations = trial.iterations.unwrap_or(c.spec.iterations as u64);
+            let reference = trial
+                .reference
+                .clone()
+                .unwrap_or_else(|| c.spec.reference.clone());
+            let record = TrialRecord {
+                index: trial.index,
+                phase: trial.phase.clone(),
+                rig_id: rig.id.clone(),
+                params: params.clone(),
+                state: TrialState::Running,
+                cost: None,
+                metrics: None,
+                message: String::new(),
+                started_unix_ms: now_ms(),
+                finished_unix_ms: 0,
+                trace: vec![],
+            };
+            run.progress.trials_started = trial.index + 1;
+            run.progress.running = Some(trial);
+            run.job = Some(InFlight {
+                job_id: job_id.to_string(),
+                state: JobState::Trial {
+                    rows: vec![],
+                    started_unix_ms: record.started_unix_ms,
+                },
+            });
+            let commit = commit_progress(c, vec![record]);
+            let job = pb::RigJob {
+                job_id: job_id.to_string(),
+                campaign_id: c.record.id.clone(),
+                job: Some(pb::rig_job::Job::Trial(pb::TrialJob {
+                    params,
+                    reference: Some(
+                        (&reference)
+                            .try_into()
+                            .expect("validated spec has a wire reference"),
+                    ),
+                    iterations,
+                    r#loop: Some((&c.spec.loop_config).into()),
+                    prune_above,
+                })),
+            };
+            return Some(Next::Job(job, commit));
+        }
+        _ => return None,
+    };
+    let commit = commit_progress(c, vec![]);
+    Some(Next::Job(
+        pb::RigJob {
+            job_id: job_id.to_string(),
+            campaign_id: c.record.id.clone(),
+            job: Some(job),
+        },
+        commit,
+    ))
+}
+
+/// The next trial of the rig phases, or None when they are over; moves
+/// the phase on as each one ends (validate -> refine -> confirm -> check).
+fn next_trial(
+    run: &mut RigRun,
+    spec: &twintune_proto::CampaignSpec,
+    seed: u64,
+) -> Option<PendingTrial> {
+    let index = run.progress.trials_started;
+    if let Some(mut t) = run.progress.rerun.take() {
+        t.index = index;
+        return Some(t);
+    }
+    let trial = |phase: &str, params: Vec<f64>| PendingTrial {
+        index,
+        phase: phase.into(),
+        params,
+        candidate: None,
+        reference: None,
+        confirm: None,
+        prune_above: None,
+        iterations: None,
+    };
+    if run.progress.phase == Phase::Validate {
+        if run.plan.initial_trial && !run.progress.initial_done {
+            return Some(trial("initial", spec.start.to_array().to_vec()));
+        }
+        if !run.progress.validate_done {
+            return Some(trial("validate", run.progress.validated_params.clone()));
+        }
+        start_refine(run, spec, seed);
+    }
+    if run.progress.phase == Phase::Refine {
+        // The refiner's costs are in whole-run units; a shorter trial's J
+        // is compared after scaling by its share of the run.
+        let (whole, short) = (spec.iterations as f64, spec.refine_iterations() as f64);
+        let limit = match run.refine.as_ref().and_then(|r| r.best()) {
+            Some((_, best)) if run.plan.refine.prune => {
+                Some(best * (1.0 + run.plan.refine.prune_margin) * short / whole)
+            }
+            _ => None,
+        };
+        if let Some(r) = run.refine.as_mut()
+            && !r.is_done()
+            && let Some(cand) = r.ask().into_iter().next()
+        {
+            return Some(PendingTrial {
+                candidate: Some(cand.id),
+                prune_above: limit.filter(|l| l.is_finite()),
+                iterations: (short < whole).then_some(short as u64),
+                ..trial("refine", cand.params)
+            });
+        }
+        start_confirm(run);
+    }
+    if run.progress.phase == Phase::Confirm {
+        if let Some(confirm) = run.progress.confirm.as_mut()
+            && let Some(i) = confirm.next()
+        {
+            confirm.started += 1;
+            let params = confirm.candidates[i].params.clone();
+            return Some(PendingTrial {
+                confirm: Some(i),
+                ..trial("confirm", params)
+            });
+        }
+        if run.progress.confirm.as_ref().is_some_and(|c| !c.finished()) {
+            // A confirmation is still out (cannot happen with one trial at a
+            // time, but never move on past an unrecorded re-run).
+            return None;
+        }
+        run.progress.phase = Phase::Check;
+    }
+    if run.progress.phase == Phase::Check && run.plan.check_trial && !run.progress.check_done {
+        let (_, params) = run.final_best();
+        if params.is_empty() {
+            return None;
+        }
+        return Some(PendingTrial {
+            reference: Some(check_reference(spec)),
+            ..trial("check", params)
+        });
+    }
+    None
+}
+
+/// The confirm stage's candidates, once refinement is over.
+fn start_confirm(run: &mut RigRun) {
+    run.progress.phase = Phase::Confirm;
+    let refined = run.refine.as_ref().and_then(|r| r.best()).map(|b| b.0);
+    let ranking = run
+        .refine
+        .as_ref()
+        .map(Optimizer::ranking)
+        .unwrap_or_default();
+    let simulated = if run.progress.validated_cost.is_some() {
+        run.progress.validated_params.clone()
+    } else {
+        Vec::new()
+    };
+    let confirm = ConfirmProgress::new(
+        &run.plan.confirm,
+        refined.as_deref(),
+        &simulated,
+        &ranking,
+        &run.progress.pruned_params,
+    );
+    tracing::info!(
+        rig = %run.plan.id,
+        candidates = confirm.candidates.len(),
+        repeats = confirm.repeats,
+        "refinement over, confirming the leading candidates"
+    );
+    run.progress.confirm = Some(confirm);
+}
+
+/// Random plateaus over the campaign reference's range, holds between a
+/// tenth and a half of the reference's own plateau length.
+fn check_reference(spec: &twintune_proto::CampaignSpec) -> twintune_control::ReferenceSpec {
+    use twintune_control::{Reference, ReferenceSpec};
+    let (lo, hi, hold) = match Reference::build(&spec.reference, spec.iterations) {
+        Ok(r) => {
+            let v = r.values_um();
+            let lo = v.iter().cloned().fold(f64::INFINITY, f64::min);
+            let hi = v.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let plateaus = r.plateau_ends().len().max(1);
+            (lo, hi, (spec.iterations / plateaus).max(4))
+        }
+        Err(_) => (40.0, 100.0, 100),
+    };
+    let (lo, hi) = if hi > lo {
+        (lo, hi)
+    } else {
+        (lo - 10.0, lo + 10.0)
+    };
+    ReferenceSpec::RandomPlateaus {
+        low_um: lo,
+        high_um: hi,
+        min_hold: (hold / 2).max(2),
+        max_hold: (hold * 3 / 2).max(3),
+        seed: spec.seed ^ 0x13,
+    }
+}
+
+/// The refiner from the validated optimum, its first point answered by the
+/// validation trial itself (no repeat on the hardware).
+fn start_refine(run: &mut RigRun, spec: &twintune_proto::CampaignSpec, seed: u64) {
+    run.progress.phase = Phase::Refine;
+    let Some(cost) = run.progress.validated_cost else {
+        // Validation gave no cost (failed or aborted under `skip`): refining
+        // from an unmeasured point would re-run it, so refinement is skipped.
+        tracing::warn!(rig = %run.plan.id, "no validated cost, refinement skipped");
+        run.refine = None;
+        return;
+    };
+    if run.plan.refine.trials == 0 {
+        run.refine = None;
+        return;
+    }
+    let bounds = spec.bounds.to_bounds().expect("validated bounds");
+    match start_refiner(
+        &run.plan.refine,
+        &bounds,
+        &run.progress.validated_params,
+        cost,
+        seed,
+    ) {
+        Ok(r) => run.refine = Some(r),
+        Err(e) => tracing::warn!(error = %e, "refinement could not start"),
+    }
+}
+
+pub(super) fn finish_collect(c: &mut Campaign) -> Commit {
+    let run = c.rig.as_mut().expect("rig campaign");
+    let csv = dataset_csv(&run.samples);
+    let id = hex::encode(Sha256::digest(&csv));
+    let now = now_ms();
+    let info = ArtifactInfo {
+        kind: ArtifactKind::Dataset,
+        id: id.clone(),
+        size: csv.len() as u64,
+        name: format!(
+            "{} samples from rig {} ({})",
+            run.samples.len(),
+            run.plan.id,
+            run.progress.crystal
+        ),
+        created_unix_ms: now,
+        labels: BTreeMap::from([
+            ("rig".to_string(), run.plan.id.clone()),
+            ("crystal".to_string(), run.progress.crystal.clone()),
+            ("campaign".to_string(), c.record.id.clone()),
+        ]),
+    };
+    run.progress.dataset_id = id;
+    run.progress.samples_collected = run.samples.len() as u64;
+    run.progress.phase = Phase::Train;
+    // The last checkpoint: nothing more will be collected.
+    let last = run.collect_target() >= run.plan.collect.samples;
+    if last {
+        run.samples = Vec::new();
+    }
+    let csv = std::sync::Arc::new(csv);
+    run.dataset_csv = Some(csv.clone());
+    let mut commit = commit_progress(c, vec![]);
+    // the dataset is stored with this same commit, so the samples it was
+    // made of can go (loaded only while collecting, see service.rs); an
+    // adaptive collection keeps them until its model is good enough
+    for cc in &mut commit.campaigns {
+        cc.drop_samples = last;
+    }
+    commit.artifacts.push((info, csv.as_ref().clone()));
+    commit
+}
+
+pub(super) fn finish_trial(
+    c: &mut Campaign,
+    state: TrialState,
+    cost: Option<f64>,
+    metrics: Option<RunMetrics>,
+    message: String,
+    rows: Vec<TraceRow>,
+    started_unix_ms: u64,
+) -> Commit {
+    let run = c.rig.as_mut().expect("rig campaign");
+    let Some(trial) = run.progress.running.take() else {
+        return Commit::default();
+    };
+    run.progress.trials_done += 1;
+    let ran = metrics
+        .as_ref()
+        .map_or(0, |m| m.iterations)
+        .max(rows.len() as u64);
+    run.progress.trial_iterations += ran;
+    let aborted = state == TrialState::Aborted;
+    let rerun = aborted && run.plan.abort_policy == AbortPolicy::Rerun;
+    if rerun {
+        run.progress.rerun = Some(trial.clone());
+    } else {
+        match trial.phase.as_str() {
+            "initial" => {
+                run.progress.initial_done = true;
+                run.progress.initial_cost = cost;
+            }
+            "validate" => {
+                run.progress.validate_done = true;
+                run.progress.validated_cost = cost;
+            }
+            "check" => {
+                run.progress.check_done = true;
+                run.progress.check_cost = cost;
+            }
+            "confirm" => {
+                let rerun = match (state, cost, &metrics) {
+                    (TrialState::Done, Some(_), Some(m)) => Some(Rerun::from(m)),
+                    _ => None,
+                };
+                if let (Some(confirm), Some(i)) = (run.progress.confirm.as_mut(), trial.confirm) {
+                    confirm.record(i, rerun);
+                }
+            }
+            _ => {
+                // in whole-run units, like the validation trial it started from
+                let whole = c.spec.iterations as u64;
+                let scale = whole as f64 / trial.iterations.unwrap_or(whole) as f64;
+                let told = match (state, cost, trial.prune_above) {
+                    (TrialState::Pruned, Some(partial), Some(limit)) => {
+                        run.progress.pruned_params.push(trial.params.clone());
+                        pruned_estimate(partial, ran, whole, limit * scale)
+                    }
+                    (TrialState::Done, Some(c), _) => c * scale,
+                    _ => f64::NAN,
+                };
+                if let (Some(r), Some(id)) = (run.refine.as_mut(), trial.candidate) {
+                    r.tell(&[Evaluation { id, cost: told }]);
+                }
+            }
+        }
+    }
+    tracing::info!(
+        campaign = %c.record.id,
+        trial = trial.index,
+        phase = %trial.phase,
+        ?state,
+        cost,
+        "rig trial finished"
+    );
+    let record = TrialRecord {
+        index: trial.index,
+        phase: trial.phase,
+        rig_id: run.plan.id.clone(),
+        params: trial.params,
+        state,
+        cost,
+        metrics: metrics.map(|m| serde_json::to_value(m).expect("metrics serialise")),
+        message,
+        started_unix_ms,
+        finished_unix_ms: now_ms(),
+        trace: rows,
+    };
+    commit_progress(c, vec![record])
+}
+
+/// Aborts a trial left running by a coordinator that crashed: it is stored
+/// aborted (its trace was in that coordinator's memory) and, like any
+/// aborted trial, run again only if the policy says so.
+pub(crate) fn recover(c: &mut Campaign) -> Option<Commit> {
+    let run = c.rig.as_mut()?;
+    run.progress.running.as_ref()?;
+    let started = now_ms();
+    Some(finish_trial(
+        c,
+        TrialState::Aborted,
+        None,
+        None,
+        "the coordinator restarted mid-trial; the trial was stopped".into(),
+        vec![],
+        started,
+    ))
+}

@@ -1,0 +1,258 @@
+//! A campaign's hardware side as stored and in memory: the phase, the
+//! stored progress, the trial in flight.
+
+use serde::{Deserialize, Serialize};
+use twintune_optim::Optimizer;
+use twintune_proto::{RigPlan, pb};
+use twintune_store::{CollectedSample, TraceRow};
+
+use super::collect::{LearningPoint, first_target};
+use super::refine::ConfirmProgress;
+use crate::core::ConnId;
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    #[default]
+    Collect,
+    Train,
+    Optimize,
+    Validate,
+    Refine,
+    Confirm,
+    Check,
+    Done,
+}
+
+impl Phase {
+    pub fn label(self) -> &'static str {
+        match self {
+            Phase::Collect => "collect",
+            Phase::Train => "train",
+            Phase::Optimize => "optimize",
+            Phase::Validate => "validate",
+            Phase::Refine => "refine",
+            Phase::Confirm => "confirm",
+            Phase::Check => "check",
+            Phase::Done => "done",
+        }
+    }
+}
+
+/// A trial dispatched and not yet answered, persisted at dispatch so that a
+/// coordinator crash still leaves it recorded (as aborted) and never re-run
+/// unasked.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PendingTrial {
+    pub index: u64,
+    /// "initial", "validate", "refine", "confirm", "check".
+    pub phase: String,
+    pub params: Vec<f64>,
+    /// Refinement candidate id in the walk, to tell it the result.
+    pub candidate: Option<twintune_optim::CandidateId>,
+    /// A reference other than the campaign's (the check trial).
+    #[serde(default)]
+    pub reference: Option<twintune_control::ReferenceSpec>,
+    /// The confirm stage's candidate this trial re-runs.
+    #[serde(default)]
+    pub confirm: Option<usize>,
+    /// The agent stops the trial once its partial J exceeds this.
+    #[serde(default)]
+    pub prune_above: Option<f64>,
+    /// Iterations when shorter than the campaign's (refinement trials).
+    #[serde(default)]
+    pub iterations: Option<u64>,
+}
+
+/// The stored progress of the hardware phases (`CampaignRecord::rig`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RigProgress {
+    pub phase: Phase,
+    pub crystal: String,
+    pub dataset_id: String,
+    pub model_id: String,
+    pub samples_collected: u64,
+    /// The collection's current checkpoint (adaptive collection); 0 until
+    /// the first one is set.
+    pub collect_target: u64,
+    /// The held-out error at each checkpoint so far.
+    pub learning_curve: Vec<LearningPoint>,
+    pub teacher_forced_error_pct: Option<f64>,
+    pub free_run_error_pct: Option<f64>,
+    /// Trials started so far; the next trial's index.
+    pub trials_started: u64,
+    pub trials_done: u64,
+    pub initial_done: bool,
+    pub validate_done: bool,
+    pub check_done: bool,
+    pub check_cost: Option<f64>,
+    pub initial_cost: Option<f64>,
+    pub validated_cost: Option<f64>,
+    /// The simulated optimum the validation ran.
+    pub validated_params: Vec<f64>,
+    /// The refinement optimiser's state (`Optimizer` JSON).
+    pub refine: Option<String>,
+    pub running: Option<PendingTrial>,
+    /// A trial to run again (abort policy `rerun`).
+    pub rerun: Option<PendingTrial>,
+    /// The confirm stage, once refinement is over.
+    pub confirm: Option<ConfirmProgress>,
+    /// Parameters of pruned trials: their cost is partial, they are never
+    /// a candidate for confirmation.
+    pub pruned_params: Vec<Vec<f64>>,
+    /// Rig time spent: pulses of collection and iterations of trials
+    /// (partial ones included; the pruned ones are `pruned_params`), and
+    /// the rig's wall ms per iteration.
+    pub collection_pulses: u64,
+    pub trial_iterations: u64,
+    pub iteration_ms: u64,
+}
+
+/// A rig job in flight, in memory only: what it streamed so far.
+pub(crate) enum JobState {
+    Collect,
+    Trial {
+        rows: Vec<TraceRow>,
+        started_unix_ms: u64,
+    },
+}
+
+pub(crate) struct InFlight {
+    pub job_id: String,
+    pub state: JobState,
+}
+
+/// A campaign's hardware side, beside its optimisers.
+pub struct RigRun {
+    pub(crate) plan: RigPlan,
+    pub(crate) progress: RigProgress,
+    /// Samples collected so far (kept in memory until the collection ends).
+    pub(crate) samples: Vec<CollectedSample>,
+    /// The collected data, once stored, for the training job.
+    pub(crate) dataset_csv: Option<std::sync::Arc<Vec<u8>>>,
+    pub(crate) job: Option<InFlight>,
+    /// Training job id and the worker connection holding it.
+    pub(crate) train: Option<(String, ConnId)>,
+    pub(crate) refine: Option<Optimizer>,
+}
+
+impl RigRun {
+    pub fn new(plan: RigPlan, progress: RigProgress) -> Result<RigRun, String> {
+        let refine = match &progress.refine {
+            Some(s) => {
+                Some(Optimizer::from_json(s).map_err(|e| format!("stored refinement: {e}"))?)
+            }
+            None => None,
+        };
+        Ok(RigRun {
+            plan,
+            progress,
+            samples: Vec::new(),
+            dataset_csv: None,
+            job: None,
+            train: None,
+            refine,
+        })
+    }
+
+    pub fn to_pb(&self) -> pb::RigProgress {
+        let p = &self.progress;
+        let (final_cost, final_params) = self.final_best();
+        let confirmed = self.confirmed();
+        pb::RigProgress {
+            rig_id: self.plan.id.clone(),
+            crystal: p.crystal.clone(),
+            dataset_id: p.dataset_id.clone(),
+            model_id: p.model_id.clone(),
+            samples_collected: p.samples_collected.max(self.samples.len() as u64),
+            samples_wanted: self.plan.collect.samples,
+            teacher_forced_error_pct: p.teacher_forced_error_pct,
+            free_run_error_pct: p.free_run_error_pct,
+            trials_done: p.trials_done,
+            trials_planned: self.plan.trials_planned(),
+            initial_cost: p.initial_cost,
+            validated_cost: p.validated_cost,
+            final_cost,
+            final_params,
+            check_cost: p.check_cost,
+            learning_curve: p
+                .learning_curve
+                .iter()
+                .map(|l| pb::LearningPoint {
+                    samples: l.samples,
+                    free_run_error_pct: l.free_run_error_pct,
+                    free_run_error_se_pct: l.free_run_error_se_pct,
+                    gain_pct: l.gain_pct,
+                    gain_se_pct: l.gain_se_pct,
+                    kept_earlier: l.kept_earlier,
+                })
+                .collect(),
+            final_cost_sd: confirmed.map(|s| s.sd_cost),
+            final_runs: confirmed.map_or(0, |s| s.runs),
+            collection_pulses: p.collection_pulses,
+            trial_iterations: p.trial_iterations,
+            pruned_trials: p.pruned_params.len() as u64,
+            iteration_ms: p.iteration_ms,
+        }
+    }
+
+    pub fn phase(&self) -> Phase {
+        self.progress.phase
+    }
+
+    /// The collected dataset's artifact id ("" before the collection ends).
+    pub fn dataset_id(&self) -> &str {
+        &self.progress.dataset_id
+    }
+
+    /// The sample count the collection runs to now: its current checkpoint.
+    pub fn collect_target(&self) -> u64 {
+        match self.progress.collect_target {
+            0 => first_target(self.plan.collect.chunk(), self.plan.collect.samples),
+            t => t,
+        }
+    }
+
+    /// The confirm stage's winner and the statistics of its re-runs.
+    fn confirm_winner(&self) -> Option<(usize, twintune_control::RerunStats)> {
+        self.progress.confirm.as_ref()?.winner()
+    }
+
+    fn confirmed(&self) -> Option<twintune_control::RerunStats> {
+        self.confirm_winner().map(|w| w.1)
+    }
+
+    /// The best rig cost so far and its parameters: once confirmations
+    /// finished, the confirmed winner with the mean of its re-runs; before,
+    /// the refiner's incumbent (which starts at the validated optimum).
+    pub fn final_best(&self) -> (Option<f64>, Vec<f64>) {
+        if let (Some(confirm), Some((w, stats))) = (&self.progress.confirm, self.confirm_winner()) {
+            return (Some(stats.mean_cost), confirm.candidates[w].params.clone());
+        }
+        if let Some((p, c)) = self.refine.as_ref().and_then(|r| r.best()) {
+            return (Some(c), p);
+        }
+        match self.progress.validated_cost {
+            Some(c) => (Some(c), self.progress.validated_params.clone()),
+            None => (None, Vec::new()),
+        }
+    }
+
+    /// The stored dataset, for a training job after a coordinator restart.
+    pub fn set_dataset(&mut self, csv: Vec<u8>) {
+        self.dataset_csv = Some(std::sync::Arc::new(csv));
+    }
+
+    /// The samples stored by an unfinished collection, after a coordinator
+    /// restart; the collection goes on from there.
+    pub fn set_samples(&mut self, stored: &[CollectedSample]) {
+        let wanted = self.plan.collect.samples as usize;
+        self.samples = stored.iter().take(wanted).copied().collect();
+        self.progress.samples_collected = self.samples.len() as u64;
+    }
+
+    pub(crate) fn save_refine(&mut self) {
+        self.progress.refine = self.refine.as_ref().map(Optimizer::to_json);
+    }
+}

@@ -1,0 +1,806 @@
+//! The hardware phases end to end through the state machine.
+
+use super::phases::recover;
+use super::*;
+use crate::core::Campaign;
+use std::time::{Duration, Instant};
+use twintune_proto::{AbortPolicy, RigPlan};
+use twintune_proto::{CampaignSpec, CollectPlan, PlantSpec, RefinePlan};
+use twintune_store::CampaignRecord;
+use twintune_store::{ArtifactKind, CollectedSample, SampleChunk, TrialState};
+
+fn spec(policy: AbortPolicy) -> CampaignSpec {
+    CampaignSpec {
+        plant: PlantSpec::FromRig,
+        seed: 5,
+        rig: Some(RigPlan {
+            id: "rig-a".into(),
+            abort_policy: policy,
+            collect: CollectPlan {
+                samples: 120,
+                ..CollectPlan::default()
+            },
+            refine: RefinePlan {
+                trials: 3,
+                method: "random_walk".into(),
+                ..RefinePlan::default()
+            },
+            ..RigPlan::default()
+        }),
+        ..crate::core::tests::spec(2, 3)
+    }
+}
+
+fn core_with(spec: CampaignSpec) -> Core {
+    let opts = spec.optimizers().unwrap();
+    let record = CampaignRecord {
+        id: "c".into(),
+        name: "rig".into(),
+        state: CampaignState::Running,
+        spec: serde_json::to_value(&spec).unwrap(),
+        budget: opts.iter().map(|o| o.budget()).sum(),
+        created_unix_ms: 1,
+        updated_unix_ms: 1,
+        message: String::new(),
+        trace_context: Default::default(),
+        rig: None,
+    };
+    let mut core = Core::new(64, Duration::from_secs(5));
+    core.insert(Campaign::new(record, spec, opts, 0, 0).unwrap());
+    core.rig_connected(rig_info(), 9);
+    core
+}
+
+fn rig_info() -> RigInfo {
+    RigInfo {
+        id: "rig-a".into(),
+        device_id: "dev-a".into(),
+        firmware: "1".into(),
+        crystal: "xtal-a".into(),
+        vmax_volts: 400.0,
+        min_interval_ms: 500,
+        max_pulses_per_trial: 5000,
+        iteration_ms: 3000,
+        last_seen_unix_ms: 0,
+    }
+}
+
+fn job(core: &mut Core) -> pb::RigJob {
+    loop {
+        let (job, _) = core.rig_job("rig-a", 9).expect("a job");
+        if job.job.is_some() {
+            return job;
+        }
+    }
+}
+
+fn samples(n: usize) -> Vec<pb::Sample> {
+    (0..n)
+        .map(|i| pb::Sample {
+            voltage_v: 100.0,
+            position_um: i as f64,
+            t_ms: i as u64,
+        })
+        .collect()
+}
+
+/// Collect and train, ending in the optimize phase.
+fn collect_and_train(core: &mut Core) {
+    let j = job(core);
+    let Some(pb::rig_job::Job::Collect(cj)) = &j.job else {
+        panic!("first job is the collection: {j:?}")
+    };
+    assert_eq!(cj.samples, 120);
+    core.rig_collect_progress(
+        "rig-a",
+        &pb::CollectProgress {
+            job_id: j.job_id.clone(),
+            samples: samples(120),
+        },
+    );
+    let (_, commit) = core
+        .rig_result(
+            "rig-a",
+            &pb::JobResult {
+                job_id: j.job_id.clone(),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+    let (info, data) = &commit.artifacts[0];
+    assert_eq!(info.kind, ArtifactKind::Dataset);
+    assert_eq!(info.labels["rig"], "rig-a");
+    assert_eq!(info.labels["crystal"], "xtal-a");
+    assert_eq!(data.iter().filter(|b| **b == b'\n').count(), 121);
+    assert!(
+        commit.campaigns.iter().all(|c| c.drop_samples),
+        "the commit that stores the dataset deletes its samples"
+    );
+    assert_eq!(core.campaigns["c"].phase(), Phase::Train);
+    assert!(
+        core.lease(1, Instant::now()).is_none(),
+        "no simulation before a model"
+    );
+    let t = core.train_job(1).expect("training job");
+    assert!(core.train_job(2).is_none(), "one training job per campaign");
+    let (_, commit) = core
+        .train_result(&pb::TrainResult {
+            job_id: t.job_id,
+            model: vec![1, 2, 3],
+            model_id: "m1".into(),
+            teacher_forced_error_pct: 0.5,
+            free_run_error_pct: 1.5,
+            free_run_error_se_pct: 0.1,
+            error: String::new(),
+            ..Default::default()
+        })
+        .unwrap();
+    assert_eq!(commit.crystal_models[0].crystal, "xtal-a");
+    assert_eq!(core.campaigns["c"].phase(), Phase::Optimize);
+}
+
+fn optimize(core: &mut Core) {
+    while let Some(b) = core.lease(1, Instant::now()) {
+        assert_eq!(
+            b.contexts[0].plant.as_ref().unwrap().plant,
+            Some(pb::plant_spec::Plant::ModelId("m1".into()))
+        );
+        let r: Vec<pb::CandidateResult> = b
+            .tasks
+            .iter()
+            .map(|t| pb::CandidateResult {
+                task: t.task,
+                cost: 100.0 + t.params[0],
+                ..Default::default()
+            })
+            .collect();
+        core.complete(&b.batch_id, &r);
+    }
+    assert_eq!(core.campaigns["c"].phase(), Phase::Validate);
+}
+
+fn trial_result(core: &mut Core, j: &pb::RigJob, cost: f64) -> Commit {
+    trial_result_pruned(core, j, cost, false)
+}
+
+fn trial_result_pruned(core: &mut Core, j: &pb::RigJob, cost: f64, pruned: bool) -> Commit {
+    core.rig_trial_progress(
+        "rig-a",
+        &pb::TrialProgress {
+            job_id: j.job_id.clone(),
+            rows: vec![pb::TraceRow::default(); 4],
+        },
+    );
+    core.rig_result(
+        "rig-a",
+        &pb::JobResult {
+            job_id: j.job_id.clone(),
+            cost,
+            metrics: Some(pb::CandidateMetrics {
+                iterations: if pruned { 4 } else { 40 },
+                events: 2,
+                plateau_end_error_um: 0.1,
+                ..Default::default()
+            }),
+            error: String::new(),
+            pruned,
+        },
+    )
+    .unwrap()
+    .1
+}
+
+fn trial_of(j: &pb::RigJob) -> Option<&pb::TrialJob> {
+    match &j.job {
+        Some(pb::rig_job::Job::Trial(t)) => Some(t),
+        _ => None,
+    }
+}
+
+/// The next trial job, skipping phase moves that dispatch nothing.
+fn next_trial_job(core: &mut Core) -> Option<pb::RigJob> {
+    loop {
+        let (j, _) = core.rig_job("rig-a", 9)?;
+        if trial_of(&j).is_some() {
+            return Some(j);
+        }
+    }
+}
+
+#[test]
+fn non_finite_rows_are_dropped_and_a_non_finite_cost_fails_the_trial() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    collect_and_train(&mut core);
+    optimize(&mut core);
+    let (j, _) = core.rig_job("rig-a", 9).expect("the first trial");
+    let nan_row = pb::TraceRow {
+        y_um: f64::NAN,
+        ..Default::default()
+    };
+    core.rig_trial_progress(
+        "rig-a",
+        &pb::TrialProgress {
+            job_id: j.job_id.clone(),
+            rows: vec![pb::TraceRow::default(), nan_row, pb::TraceRow::default()],
+        },
+    );
+    let (_, commit) = core
+        .rig_result(
+            "rig-a",
+            &pb::JobResult {
+                job_id: j.job_id.clone(),
+                cost: f64::NAN,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+    let stored = &commit.campaigns[0].trials[0];
+    assert_eq!(stored.state, TrialState::Failed);
+    assert!(stored.message.contains("non-finite"), "{}", stored.message);
+    assert_eq!(stored.trace.len(), 2, "the NaN row is not stored");
+    // What is stored loads again (JSON has no NaN).
+    let json = serde_json::to_string(stored).unwrap();
+    let back: twintune_store::TrialRecord = serde_json::from_str(&json).unwrap();
+    assert_eq!(&back, stored);
+}
+
+#[test]
+fn campaign_runs_every_phase_and_keeps_the_best_confirmed_mean() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    collect_and_train(&mut core);
+    optimize(&mut core);
+    let mut phases = Vec::new();
+    let mut sent: Vec<(String, Vec<f64>, Option<f64>)> = Vec::new();
+    // initial, validate, three refine trials (250 and 200 accepted), then
+    // re-runs: the refined point (luckily 200 in refinement) costs 260,
+    // 270, 280 when it runs again, the simulated optimum 250, 255, 245.
+    let mut costs = [
+        500.0, 300.0, 250.0, 400.0, 200.0, 260.0, 250.0, 270.0, 255.0, 280.0, 245.0, 900.0,
+    ]
+    .into_iter();
+    while let Some(j) = next_trial_job(&mut core) {
+        let t = trial_of(&j).unwrap();
+        assert_eq!(t.params.len(), 8);
+        assert!(
+            core.rig_job("rig-a", 9).is_none(),
+            "one job at a time per rig"
+        );
+        let commit = trial_result(&mut core, &j, costs.next().unwrap());
+        let stored = &commit.campaigns[0].trials[0];
+        assert_eq!(stored.state, TrialState::Done);
+        assert_eq!(stored.trace.len(), 4);
+        phases.push(stored.phase.clone());
+        sent.push((stored.phase.clone(), t.params.clone(), t.prune_above));
+    }
+    assert_eq!(
+        phases,
+        [
+            "initial", "validate", "refine", "refine", "refine", "confirm", "confirm", "confirm",
+            "confirm", "confirm", "confirm", "check"
+        ]
+    );
+    let validated = sent[1].1.clone();
+    let refined = sent[4].1.clone();
+    let confirms: Vec<&Vec<f64>> = sent
+        .iter()
+        .filter(|s| s.0 == "confirm")
+        .map(|s| &s.1)
+        .collect();
+    assert_eq!(
+        confirms,
+        [
+            &refined, &validated, &refined, &validated, &refined, &validated
+        ],
+        "interleaved, the refined best first"
+    );
+    assert!(
+        sent.iter()
+            .filter(|s| s.0 == "refine")
+            .all(|s| s.2.is_some()),
+        "refinement trials carry a prune limit"
+    );
+    assert!(
+        sent.iter()
+            .filter(|s| s.0 != "refine")
+            .all(|s| s.2.is_none()),
+        "confirmations and the other trials are never pruned"
+    );
+    // the first refine trial is limited by the validated cost, + 25 %
+    assert_eq!(sent[2].2, Some(300.0 * 1.25));
+    let c = &core.campaigns["c"];
+    assert_eq!(c.record.state, CampaignState::Done);
+    let p = c.rig.as_ref().unwrap().to_pb();
+    assert_eq!(p.initial_cost, Some(500.0));
+    assert_eq!(p.validated_cost, Some(300.0));
+    assert_eq!(
+        p.final_cost,
+        Some(250.0),
+        "the best mean of re-runs, not the luckiest refinement trial (200)"
+    );
+    assert_eq!(p.final_params, validated);
+    assert_eq!(p.final_runs, 3);
+    assert!((p.final_cost_sd.unwrap() - 5.0).abs() < 1e-9);
+    assert_eq!(sent[11].1, validated, "the check runs the confirmed winner");
+    assert_eq!(p.trials_done, 12);
+    assert_eq!(p.trials_planned, 12);
+    assert_eq!(p.collection_pulses, 120);
+    assert_eq!(p.trial_iterations, 12 * 40);
+    assert_eq!(p.iteration_ms, 3000);
+    let check = &c.rig.as_ref().unwrap().progress;
+    assert_eq!(
+        check.check_cost,
+        Some(900.0),
+        "the check does not change the final cost"
+    );
+}
+
+#[test]
+fn adaptive_collection_collects_in_chunks_until_the_model_stops_improving() {
+    let mut sp = spec(AbortPolicy::Skip);
+    let plan = sp.rig.as_mut().unwrap();
+    plan.collect.samples = 400;
+    plan.collect.chunk = Some(100);
+    let mut core = core_with(sp);
+    // held-out errors at 100, 200, 300 samples: the third chunk gains
+    // 0.05 against a standard error of 0.14: stop there
+    let mut errors = [(8.0, 0.1), (4.0, 0.1), (3.95, 0.1)].into_iter();
+    let mut asked = Vec::new();
+    loop {
+        let j = job(&mut core);
+        let Some(pb::rig_job::Job::Collect(cj)) = &j.job else {
+            break;
+        };
+        asked.push(cj.samples);
+        let have = core.campaigns["c"].rig.as_ref().unwrap().samples.len();
+        let mut chunk = samples(cj.samples as usize);
+        for (k, s) in chunk.iter_mut().enumerate() {
+            s.position_um = (have + k) as f64;
+        }
+        core.rig_collect_progress(
+            "rig-a",
+            &pb::CollectProgress {
+                job_id: j.job_id.clone(),
+                samples: chunk,
+            },
+        )
+        .unwrap();
+        let (_, commit) = core
+            .rig_result(
+                "rig-a",
+                &pb::JobResult {
+                    job_id: j.job_id.clone(),
+                    ..Default::default()
+                },
+            )
+            .unwrap();
+        let (info, data) = &commit.artifacts[0];
+        assert_eq!(info.kind, ArtifactKind::Dataset);
+        assert_eq!(
+            data.iter().filter(|b| **b == b'\n').count(),
+            have + cj.samples as usize + 1,
+            "each checkpoint's dataset holds everything collected so far"
+        );
+        assert!(
+            commit.campaigns.iter().all(|c| !c.drop_samples),
+            "the samples stay stored while more may be collected"
+        );
+        let t = core.train_job(1).expect("training after each chunk");
+        let (err, se) = errors.next().unwrap();
+        let (_, commit) = core
+            .train_result(&pb::TrainResult {
+                job_id: t.job_id,
+                model: vec![1, 2, 3, asked.len() as u8],
+                model_id: format!("m{}", asked.len()),
+                teacher_forced_error_pct: 0.5,
+                free_run_error_pct: err,
+                free_run_error_se_pct: se,
+                error: String::new(),
+                ..Default::default()
+            })
+            .unwrap();
+        let phase = core.campaigns["c"].phase();
+        if phase == Phase::Optimize {
+            assert_eq!(commit.artifacts.len(), 1, "only the final model is stored");
+            assert_eq!(commit.crystal_models.len(), 1);
+            assert!(commit.campaigns.iter().all(|c| c.drop_samples));
+            break;
+        }
+        assert_eq!(phase, Phase::Collect);
+        assert!(commit.artifacts.is_empty() && commit.crystal_models.is_empty());
+    }
+    assert_eq!(asked, [100, 100, 100], "stopped below the cap of 400");
+    let run = core.campaigns["c"].rig.as_ref().unwrap();
+    let p = run.to_pb();
+    assert_eq!(p.samples_collected, 300);
+    assert_eq!(p.collection_pulses, 300);
+    assert_eq!(p.model_id, "m3");
+    assert_eq!(
+        p.learning_curve
+            .iter()
+            .map(|l| l.samples)
+            .collect::<Vec<_>>(),
+        [100, 200, 300]
+    );
+}
+
+#[test]
+fn a_pruned_trial_is_stored_as_pruned_and_never_confirmed_or_completed() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    collect_and_train(&mut core);
+    optimize(&mut core);
+    let mut pruned_params = None;
+    let mut n = 0;
+    while let Some(j) = next_trial_job(&mut core) {
+        let t = trial_of(&j).unwrap().clone();
+        n += 1;
+        // the first refinement trial stops at its limit
+        let prune = n == 3;
+        if prune {
+            assert!(t.prune_above.is_some());
+            pruned_params = Some(t.params.clone());
+        }
+        let cost = if prune { 380.0 } else { 300.0 };
+        let commit = trial_result_pruned(&mut core, &j, cost, prune);
+        let stored = &commit.campaigns[0].trials[0];
+        if prune {
+            assert_eq!(stored.state, TrialState::Pruned);
+            assert_eq!(stored.trace.len(), 4, "the partial trace is kept");
+            assert_eq!(stored.cost, Some(380.0), "the partial cost is kept");
+        } else {
+            assert_eq!(stored.state, TrialState::Done);
+            assert_ne!(
+                Some(&stored.params),
+                pruned_params.as_ref().filter(|_| stored.phase == "confirm")
+            );
+        }
+    }
+    let run = core.campaigns["c"].rig.as_ref().unwrap();
+    assert_eq!(run.to_pb().pruned_trials, 1);
+    let confirm = run.progress.confirm.as_ref().unwrap();
+    assert!(
+        confirm
+            .candidates
+            .iter()
+            .all(|c| Some(&c.params) != pruned_params.as_ref()),
+        "a pruned point is never a candidate"
+    );
+    // its partial iterations count as rig time
+    let p = run.to_pb();
+    assert_eq!(p.trial_iterations, (n - 1) * 40 + 4);
+}
+
+#[test]
+fn refinement_trials_run_two_periods_and_are_scored_at_the_whole_length() {
+    let mut sp = spec(AbortPolicy::Skip);
+    sp.iterations = 100; // five periods of 20
+    let mut core = core_with(sp);
+    collect_and_train(&mut core);
+    optimize(&mut core);
+    let mut sent = Vec::new();
+    // initial 500, validate 300 over 100 iterations; a refinement trial
+    // of 40 iterations costing 100 is 250 over the whole run: accepted
+    let mut costs = [500.0, 300.0, 100.0, 200.0, 200.0].into_iter();
+    while let Some(j) = next_trial_job(&mut core) {
+        let t = trial_of(&j).unwrap().clone();
+        let phase = core.campaigns["c"]
+            .rig
+            .as_ref()
+            .unwrap()
+            .progress
+            .running
+            .as_ref()
+            .unwrap()
+            .phase
+            .clone();
+        trial_result(&mut core, &j, costs.next().unwrap_or(280.0));
+        sent.push((phase, t.iterations, t.prune_above));
+    }
+    for (phase, iterations, limit) in &sent {
+        if phase == "refine" {
+            assert_eq!(*iterations, 40, "two periods");
+            assert!(limit.is_some());
+        } else {
+            assert_eq!(*iterations, 100, "{phase} runs the whole reference");
+        }
+    }
+    // the first refinement's limit: 300 * 1.25 over 40 of 100 iterations
+    assert!((sent[2].2.unwrap() - 300.0 * 1.25 * 0.4).abs() < 1e-9);
+    // the second's: the accepted 250 (100 scaled), + 25 %, scaled back
+    assert!((sent[3].2.unwrap() - 250.0 * 1.25 * 0.4).abs() < 1e-9);
+}
+
+#[test]
+fn a_pruned_result_for_a_trial_sent_without_a_limit_fails_it() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    collect_and_train(&mut core);
+    optimize(&mut core);
+    let j = next_trial_job(&mut core).unwrap();
+    assert_eq!(
+        trial_of(&j).unwrap().prune_above,
+        None,
+        "P[0] is not pruned"
+    );
+    let commit = trial_result_pruned(&mut core, &j, 10.0, true);
+    let stored = &commit.campaigns[0].trials[0];
+    assert_eq!(stored.state, TrialState::Failed);
+    assert!(
+        stored.message.contains("without a prune limit"),
+        "{}",
+        stored.message
+    );
+}
+
+#[test]
+fn a_restart_during_confirm_resumes_without_re_running_a_finished_confirmation() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    collect_and_train(&mut core);
+    optimize(&mut core);
+    let mut sent: Vec<(u64, String)> = Vec::new();
+    let mut confirms_done = 0;
+    // run until two confirmations are done and a third is on the rig
+    loop {
+        let j = next_trial_job(&mut core).unwrap();
+        let phase = core.campaigns["c"]
+            .rig
+            .as_ref()
+            .unwrap()
+            .progress
+            .running
+            .as_ref()
+            .unwrap()
+            .phase
+            .clone();
+        if phase == "confirm" && confirms_done == 2 {
+            break;
+        }
+        // each trial cheaper than the last: refinement moves, two candidates
+        let t = trial_result(&mut core, &j, 400.0 - sent.len() as f64);
+        sent.push((t.campaigns[0].trials[0].index, phase.clone()));
+        if phase == "confirm" {
+            confirms_done += 1;
+        }
+    }
+    // A new coordinator from what was stored (the record is what every
+    // commit wrote), the running confirmation left aborted.
+    let old = &core.campaigns["c"];
+    let (record, spec) = (old.record.clone(), old.spec.clone());
+    let opts = old.optimizers.clone();
+    let mut c = Campaign::new(record, spec, opts, old.applied, old.failed).unwrap();
+    let commit = recover(&mut c).expect("the running trial is aborted");
+    let aborted = &commit.campaigns[0].trials[0];
+    assert_eq!(aborted.state, TrialState::Aborted);
+    assert_eq!(aborted.phase, "confirm");
+    let mut core = Core::new(64, Duration::from_secs(5));
+    core.insert(c);
+    core.rig_connected(rig_info(), 9);
+    let mut after = Vec::new();
+    while let Some(j) = next_trial_job(&mut core) {
+        let phase = core.campaigns["c"]
+            .rig
+            .as_ref()
+            .unwrap()
+            .progress
+            .running
+            .as_ref()
+            .unwrap()
+            .phase
+            .clone();
+        let t = trial_result(&mut core, &j, 300.0);
+        after.push((t.campaigns[0].trials[0].index, phase));
+    }
+    let confirms_after = after.iter().filter(|a| a.1 == "confirm").count();
+    assert_eq!(
+        confirms_after, 3,
+        "of six confirmations two were done and one aborted: three are left"
+    );
+    assert!(
+        after.iter().all(|a| a.0 > sent.last().unwrap().0 + 1),
+        "new trial indices only"
+    );
+    let run = core.campaigns["c"].rig.as_ref().unwrap();
+    let confirm = run.progress.confirm.as_ref().unwrap();
+    assert_eq!(confirm.started, 6);
+    assert_eq!(
+        confirm
+            .candidates
+            .iter()
+            .map(|c| c.runs.len())
+            .sum::<usize>(),
+        6
+    );
+    assert_eq!(
+        confirm
+            .candidates
+            .iter()
+            .flat_map(|c| &c.runs)
+            .filter(|r| r.is_none())
+            .count(),
+        1,
+        "the aborted confirmation is recorded as such, not run again"
+    );
+    assert_eq!(core.campaigns["c"].record.state, CampaignState::Done);
+}
+
+#[test]
+fn a_lost_rig_aborts_its_trial_once_and_the_campaign_waits_for_it() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    collect_and_train(&mut core);
+    optimize(&mut core);
+    let j = job(&mut core);
+    core.rig_trial_progress(
+        "rig-a",
+        &pb::TrialProgress {
+            job_id: j.job_id.clone(),
+            rows: vec![pb::TraceRow::default(); 3],
+        },
+    );
+    let (_, commit) = core.rig_lost("rig-a", 9).unwrap();
+    let t = &commit.campaigns[0].trials[0];
+    assert_eq!(t.state, TrialState::Aborted);
+    assert_eq!(t.phase, "initial");
+    assert_eq!(t.trace.len(), 3, "the partial trace is kept");
+    assert!(
+        core.rig_job("rig-a", 9).is_none(),
+        "offline rig gets nothing"
+    );
+    // Its late result is ignored.
+    assert!(
+        core.rig_result(
+            "rig-a",
+            &pb::JobResult {
+                job_id: j.job_id,
+                ..Default::default()
+            }
+        )
+        .is_none()
+    );
+    core.rig_connected(rig_info(), 10);
+    let (next, _) = core.rig_job("rig-a", 10).unwrap();
+    let Some(pb::rig_job::Job::Trial(_)) = &next.job else {
+        panic!("a trial")
+    };
+    let p = core.campaigns["c"].rig.as_ref().unwrap();
+    assert_eq!(
+        p.progress.running.as_ref().unwrap().phase,
+        "validate",
+        "skip: not re-run"
+    );
+    assert_eq!(p.progress.initial_cost, None);
+}
+
+#[test]
+fn collected_samples_are_committed_as_they_arrive_and_a_restart_resumes_from_them() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    let j = job(&mut core);
+    // (a store overwrites the counts with those of any commit)
+    core.campaigns.get_mut("c").unwrap().applied = 7;
+    let mut stored: Vec<SampleChunk> = Vec::new();
+    for k in 0..2 {
+        let mut chunk = samples(30);
+        chunk[0].position_um = f64::NAN; // dropped, never stored
+        let commit = core
+            .rig_collect_progress(
+                "rig-a",
+                &pb::CollectProgress {
+                    job_id: j.job_id.clone(),
+                    samples: chunk,
+                },
+            )
+            .expect("samples to store");
+        let c = &commit.campaigns[0];
+        assert_eq!(c.id, "c");
+        assert_eq!(
+            (c.applied, c.failed),
+            (7, 0),
+            "the counts a store writes with every commit are the campaign's"
+        );
+        assert!(c.record.is_none());
+        assert_eq!(c.samples.len(), 1);
+        assert_eq!(c.samples[0].start, 29 * k, "absolute start index");
+        assert_eq!(c.samples[0].samples.len(), 29);
+        assert!(!c.drop_samples, "a chunk mid-collection keeps the rest");
+        stored.extend(c.samples.iter().cloned());
+    }
+    // a stale job id stores nothing
+    assert!(
+        core.rig_collect_progress(
+            "rig-a",
+            &pb::CollectProgress {
+                job_id: "old".into(),
+                samples: samples(5),
+            },
+        )
+        .is_none()
+    );
+    // A new coordinator: the campaign as stored, its samples from the store.
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    let all: Vec<CollectedSample> = stored.iter().flat_map(|c| c.samples.clone()).collect();
+    core.campaigns
+        .get_mut("c")
+        .unwrap()
+        .rig
+        .as_mut()
+        .unwrap()
+        .set_samples(&all);
+    let j = job(&mut core);
+    let Some(pb::rig_job::Job::Collect(cj)) = &j.job else {
+        panic!("the collection goes on: {j:?}")
+    };
+    assert_eq!(cj.samples, 120 - 58, "only what is missing");
+    let run = core.campaigns["c"].rig.as_ref().unwrap();
+    assert_eq!(run.to_pb().samples_collected, 58);
+}
+
+#[test]
+fn rerun_policy_tries_the_aborted_parameters_again_as_a_new_trial() {
+    let mut core = core_with(spec(AbortPolicy::Rerun));
+    collect_and_train(&mut core);
+    optimize(&mut core);
+    let j = job(&mut core);
+    core.rig_lost("rig-a", 9).unwrap();
+    core.rig_connected(rig_info(), 10);
+    let (_, commit) = core.rig_job("rig-a", 10).unwrap();
+    let t = &commit.campaigns[0].trials[0];
+    assert_eq!(t.index, 1, "a new trial, the aborted one stays as it was");
+    assert_eq!(t.phase, "initial");
+    let Some(pb::rig_job::Job::Trial(first)) = j.job else {
+        panic!()
+    };
+    assert_eq!(t.params, first.params);
+}
+
+#[test]
+fn a_fresh_model_of_the_crystal_skips_collection_and_training() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    core.crystal_models.insert(
+        "xtal-a".into(),
+        CrystalModel {
+            crystal: "xtal-a".into(),
+            model_id: "old".into(),
+            dataset_id: "d".into(),
+            rig_id: "rig-a".into(),
+            trained_unix_ms: now_ms() - 1000,
+            teacher_forced_error_pct: 1.0,
+            free_run_error_pct: 2.0,
+        },
+    );
+    let (j, _) = core.rig_job("rig-a", 9).unwrap();
+    assert!(j.job.is_none());
+    assert_eq!(core.campaigns["c"].phase(), Phase::Optimize);
+    assert_eq!(
+        core.campaigns["c"].rig.as_ref().unwrap().progress.model_id,
+        "old"
+    );
+    // Too old for a campaign that rebuilds after 0 days.
+    let mut s = spec(AbortPolicy::Skip);
+    s.rig.as_mut().unwrap().rebuild_after_days = 0.0;
+    let mut core2 = core_with(s);
+    core2.crystal_models = core.crystal_models.clone();
+    let j = job(&mut core2);
+    assert!(matches!(j.job, Some(pb::rig_job::Job::Collect(_))));
+}
+
+#[test]
+fn a_rig_below_the_loops_vmax_fails_the_campaign_with_a_clear_message() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    collect_and_train(&mut core);
+    optimize(&mut core);
+    core.rig_connected(
+        RigInfo {
+            vmax_volts: 100.0,
+            ..rig_info()
+        },
+        11,
+    );
+    let (j, _) = core.rig_job("rig-a", 11).unwrap();
+    assert!(j.job.is_none());
+    let c = &core.campaigns["c"];
+    assert_eq!(c.record.state, CampaignState::Failed);
+    assert!(
+        c.record
+            .message
+            .contains("above rig rig-a's limit of 100 V"),
+        "{}",
+        c.record.message
+    );
+}

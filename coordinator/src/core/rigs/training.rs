@@ -1,0 +1,159 @@
+//! The training job: the collected data goes to a worker, its model comes
+//! back and the campaign moves on (or collects more).
+
+use std::collections::BTreeMap;
+use twintune_proto::pb;
+use twintune_store::{ArtifactInfo, ArtifactKind, CampaignState, Commit, CrystalModel};
+
+use super::collect::{LearningPoint, next_target};
+use super::phases::fail;
+use super::run::Phase;
+use crate::core::campaign::commit_progress;
+use crate::core::{ConnId, Core, now_ms};
+
+impl Core {
+    pub fn train_job(&mut self, conn: ConnId) -> Option<pb::TrainJob> {
+        if self.draining {
+            return None;
+        }
+        let epoch = self.epoch.clone();
+        for c in self.campaigns.values_mut() {
+            if c.record.state != CampaignState::Running {
+                continue;
+            }
+            let Some(run) = c.rig.as_mut() else { continue };
+            if run.progress.phase != Phase::Train || run.train.is_some() {
+                continue;
+            }
+            let Some(csv) = run.dataset_csv.clone() else {
+                continue;
+            };
+            let job_id = format!("{epoch}-t{}", self.next_batch);
+            self.next_batch += 1;
+            run.train = Some((job_id.clone(), conn));
+            let plan = &run.plan.train;
+            return Some(pb::TrainJob {
+                job_id,
+                campaign_id: c.record.id.clone(),
+                dataset_csv: csv.as_ref().clone(),
+                preset: plan.preset.clone(),
+                epochs: plan.epochs,
+                seed: plan.seed,
+                holdout_fraction: plan.holdout_fraction,
+                // what the last chunk bought, against the checkpoint before
+                compare_samples: run.progress.learning_curve.last().map_or(0, |l| l.samples),
+            });
+        }
+        None
+    }
+
+    /// Training jobs held by a worker that left go back to the queue.
+    pub fn release_train(&mut self, conn: ConnId) -> usize {
+        let mut n = 0;
+        for c in self.campaigns.values_mut() {
+            if let Some(run) = c.rig.as_mut()
+                && run.train.as_ref().is_some_and(|(_, k)| *k == conn)
+            {
+                run.train = None;
+                n += 1;
+            }
+        }
+        n
+    }
+
+    /// Applies a training result: the model is stored, becomes the crystal's
+    /// current model, and the campaign optimises on it.
+    pub fn train_result(&mut self, r: &pb::TrainResult) -> Option<(String, Commit)> {
+        let (cid, c) = self.campaigns.iter_mut().find(|(_, c)| {
+            c.rig
+                .as_ref()
+                .and_then(|run| run.train.as_ref())
+                .is_some_and(|(j, _)| *j == r.job_id)
+        })?;
+        let cid = cid.clone();
+        let run = c.rig.as_mut().expect("found by its rig run");
+        run.train = None;
+        if !r.error.is_empty() {
+            return Some((cid, fail(c, format!("training failed: {}", r.error))));
+        }
+        if r.model.is_empty() || !twintune_proto::rig::valid_label(&r.model_id) {
+            let msg = format!("training returned no usable model (id {:?})", r.model_id);
+            return Some((cid, fail(c, msg)));
+        }
+        let run = c.rig.as_mut().expect("checked");
+        run.progress.learning_curve.push(LearningPoint {
+            samples: run.progress.samples_collected,
+            free_run_error_pct: r.free_run_error_pct,
+            free_run_error_se_pct: r.free_run_error_se_pct,
+            gain_pct: r.compared.then_some(r.gain_pct),
+            gain_se_pct: r.compared.then_some(r.gain_se_pct),
+            kept_earlier: r.kept_earlier,
+        });
+        if let Some(next) = next_target(
+            &run.progress.learning_curve,
+            run.plan.collect.chunk(),
+            run.plan.collect.samples,
+        ) {
+            tracing::info!(
+                campaign = %cid,
+                samples = run.progress.samples_collected,
+                free_run_error_pct = r.free_run_error_pct,
+                se = r.free_run_error_se_pct,
+                next,
+                "the model still improves with more data: collecting more"
+            );
+            run.progress.collect_target = next;
+            run.progress.phase = Phase::Collect;
+            run.dataset_csv = None;
+            return Some((cid, commit_progress(c, vec![])));
+        }
+        let id = r.model_id.clone();
+        let now = now_ms();
+        let run = c.rig.as_mut().expect("checked");
+        // kept for more chunks until now; the dataset artifact holds them
+        let adaptive_samples = !run.samples.is_empty();
+        run.samples = Vec::new();
+        run.progress.model_id = id.clone();
+        run.progress.teacher_forced_error_pct = Some(r.teacher_forced_error_pct);
+        run.progress.free_run_error_pct = Some(r.free_run_error_pct);
+        run.progress.phase = Phase::Optimize;
+        run.dataset_csv = None;
+        let crystal = run.progress.crystal.clone();
+        let labels = BTreeMap::from([
+            ("crystal".to_string(), crystal.clone()),
+            ("rig".to_string(), run.plan.id.clone()),
+            ("campaign".to_string(), cid.clone()),
+            ("dataset".to_string(), run.progress.dataset_id.clone()),
+        ]);
+        let model = CrystalModel {
+            crystal: crystal.clone(),
+            model_id: id.clone(),
+            dataset_id: run.progress.dataset_id.clone(),
+            rig_id: run.plan.id.clone(),
+            trained_unix_ms: now,
+            teacher_forced_error_pct: r.teacher_forced_error_pct,
+            free_run_error_pct: r.free_run_error_pct,
+        };
+        self.crystal_models.insert(crystal.clone(), model.clone());
+        c.set_model(&id);
+        let mut commit = commit_progress(c, vec![]);
+        if adaptive_samples {
+            for cc in &mut commit.campaigns {
+                cc.drop_samples = true;
+            }
+        }
+        commit.artifacts.push((
+            ArtifactInfo {
+                kind: ArtifactKind::Model,
+                id,
+                size: r.model.len() as u64,
+                name: format!("{crystal} (rig {})", model.rig_id),
+                created_unix_ms: now,
+                labels,
+            },
+            r.model.clone(),
+        ));
+        commit.crystal_models.push(model);
+        Some((cid, commit))
+    }
+}

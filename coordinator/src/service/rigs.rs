@@ -1,0 +1,245 @@
+//! The rig side: one session per rig agent, at most one job at a time out,
+//! telemetry, progress and results in; a rig that goes away.
+
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+use tokio_stream::StreamExt;
+use tonic::{Request, Response, Status};
+use twintune_proto::pb::rig_service_server::RigService;
+use twintune_proto::{ServiceError, pb};
+use twintune_store::Store;
+
+use super::session::{self, Flow, Outbox, Session};
+use super::{BoxStream, Coordinator, Handle, store_unavailable};
+use crate::core::{ConnId, now_ms};
+
+/// How often rig agents send telemetry; three missed beats end the session.
+const RIG_HEARTBEAT: Duration = Duration::from_millis(1000);
+
+impl<S: Store + Clone> Coordinator<S> {
+    /// The session's first message, which must be a valid RigHello; the rig
+    /// is recorded and welcomed. `None`: refused (the agent was told why) or
+    /// gone.
+    async fn rig_hello(
+        &self,
+        conn: ConnId,
+        inbound: &mut tonic::Streaming<pb::RigMessage>,
+        out: &Outbox<pb::RigCommand>,
+    ) -> Option<String> {
+        use pb::rig_message::Msg;
+        // The first message must be the hello.
+        let hello = match tokio::time::timeout(Duration::from_secs(10), inbound.next()).await {
+            Ok(Some(Ok(pb::RigMessage {
+                msg: Some(Msg::Hello(h)),
+            }))) => h,
+            _ => {
+                let _ = out
+                    .send(Err(Status::invalid_argument(
+                        "rig session must start with RigHello",
+                    )))
+                    .await;
+                return None;
+            }
+        };
+        if !twintune_proto::rig::valid_label(&hello.rig_id) {
+            let _ = out
+                .send(Err(Status::invalid_argument(format!(
+                    "rig_id {:?} is not a valid rig id",
+                    hello.rig_id
+                ))))
+                .await;
+            return None;
+        }
+        let limits = hello.limits.unwrap_or_default();
+        if !(limits.vmax_volts.is_finite() && limits.vmax_volts >= 0.0) {
+            let _ = out
+                .send(Err(Status::invalid_argument(format!(
+                    "rig {}: limits.vmax_volts {} is not a valid limit",
+                    hello.rig_id, limits.vmax_volts
+                ))))
+                .await;
+            return None;
+        }
+        let rig = hello.rig_id.clone();
+        let info = twintune_store::RigInfo {
+            id: rig.clone(),
+            device_id: hello.device_id.clone(),
+            firmware: hello.firmware.clone(),
+            crystal: if hello.crystal.is_empty() {
+                hello.device_id.clone()
+            } else {
+                hello.crystal.clone()
+            },
+            vmax_volts: limits.vmax_volts,
+            min_interval_ms: limits.min_interval_ms,
+            max_pulses_per_trial: limits.max_pulses_per_trial,
+            iteration_ms: hello.iteration_ms,
+            last_seen_unix_ms: now_ms(),
+        };
+        if let Err(e) = self.store.put_rig(&info).await {
+            tracing::warn!(rig = %rig, error = %e, "recording the rig failed");
+        }
+        tracing::info!(rig = %rig, device = %info.device_id, crystal = %info.crystal, vmax = info.vmax_volts, "rig connected");
+        let welcome = pb::RigCommand {
+            msg: Some(pb::rig_command::Msg::Welcome(pb::RigWelcome {
+                coordinator_id: String::new(),
+                heartbeat_ms: RIG_HEARTBEAT.as_millis() as u64,
+            })),
+        };
+        if out.send(Ok(welcome)).await.is_err() {
+            self.rig_gone(&rig, conn);
+            return None;
+        }
+        self.work.notify_waiters();
+        Some(rig)
+    }
+
+    fn rig_gone(&self, rig: &str, conn: ConnId) {
+        let out = self.core().rig_lost(rig, conn);
+        if let Some((cid, commit)) = out {
+            tracing::warn!(rig = %rig, campaign = %cid, "rig lost mid-job; the job is aborted");
+            self.metrics
+                .rig_trials_aborted
+                .fetch_add(1, Ordering::Relaxed);
+            self.changed(&cid, commit);
+        }
+        tracing::info!(rig = %rig, "rig session ended");
+    }
+
+    pub async fn rigs(&self) -> Result<Vec<pb::RigStatus>, ServiceError> {
+        let stored = self.store.rigs().await.map_err(store_unavailable)?;
+        Ok(self.core().rigs_pb(stored))
+    }
+}
+
+/// One rig agent's session after its hello: at most one job out at a time;
+/// telemetry, job progress and results in; ends after three missed beats.
+struct RigSession<S: Store> {
+    coord: Arc<Coordinator<S>>,
+    conn: ConnId,
+    rig: String,
+    last_heard: Instant,
+}
+
+impl<S: Store + Clone> Session for RigSession<S> {
+    type In = pb::RigMessage;
+    type Out = pb::RigCommand;
+
+    fn poll_every(&self) -> Duration {
+        Duration::from_millis(200)
+    }
+
+    /// Hands out the next job (or applies phase changes that need none).
+    async fn dispatch(&mut self, out: &Outbox<Self::Out>) {
+        let (me, rig) = (&self.coord, &self.rig);
+        loop {
+            let next = me.core().rig_job(rig, self.conn);
+            let Some((job, commit)) = next else { break };
+            let cid = if job.campaign_id.is_empty() {
+                commit
+                    .campaigns
+                    .first()
+                    .map(|c| c.id.clone())
+                    .unwrap_or_default()
+            } else {
+                job.campaign_id.clone()
+            };
+            me.changed(&cid, commit);
+            if job.job.is_none() {
+                continue;
+            }
+            tracing::info!(rig = %rig, job = %job.job_id, campaign = %job.campaign_id, "rig job sent");
+            me.metrics.rig_jobs.fetch_add(1, Ordering::Relaxed);
+            let msg = pb::RigCommand {
+                msg: Some(pb::rig_command::Msg::Job(job)),
+            };
+            let _ = out.send(Ok(msg)).await;
+            break;
+        }
+    }
+
+    fn tick(&mut self) -> Flow {
+        if self.last_heard.elapsed() > RIG_HEARTBEAT * 3 {
+            tracing::warn!(rig = %self.rig, "rig agent missed its heartbeats, ending its session");
+            return Flow::End;
+        }
+        Flow::Continue
+    }
+
+    async fn receive(&mut self, msg: pb::RigMessage, _: &Outbox<Self::Out>) -> Flow {
+        use pb::rig_message::Msg;
+        self.last_heard = Instant::now();
+        let (me, rig, conn) = (&self.coord, self.rig.as_str(), self.conn);
+        match msg.msg {
+            None => {}
+            Some(Msg::Hello(_)) => tracing::warn!(rig = %rig, "second RigHello ignored"),
+            Some(Msg::Telemetry(t)) => me.core().rig_telemetry(rig, conn, t),
+            Some(Msg::CollectProgress(p)) => {
+                let status = {
+                    let mut core = me.core();
+                    if let Some(commit) = core.rig_collect_progress(rig, &p) {
+                        me.queue_commit(commit);
+                    }
+                    core.busy_campaign_status(rig)
+                };
+                if let Some(s) = status {
+                    me.publish(s);
+                }
+            }
+            Some(Msg::TrialProgress(p)) => me.core().rig_trial_progress(rig, &p),
+            Some(Msg::Result(r)) => {
+                let out = me.core().rig_result(rig, &r);
+                match out {
+                    Some((cid, commit)) => {
+                        tracing::info!(rig = %rig, job = %r.job_id, error = %r.error, "rig job finished");
+                        me.changed(&cid, commit);
+                    }
+                    None => {
+                        tracing::debug!(rig = %rig, job = %r.job_id, "ignored a stale rig result")
+                    }
+                }
+            }
+        }
+        Flow::Continue
+    }
+
+    fn end(self) {
+        self.coord.rig_gone(&self.rig, self.conn);
+    }
+}
+
+#[tonic::async_trait]
+impl<S: Store + Clone> RigService for Handle<S> {
+    type SessionStream = BoxStream<pb::RigCommand>;
+
+    async fn session(
+        &self,
+        req: Request<tonic::Streaming<pb::RigMessage>>,
+    ) -> Result<Response<Self::SessionStream>, Status> {
+        let coord = self.0.clone();
+        self.0
+            .open_session(req.into_inner(), move |mut inbound, out| async move {
+                let conn = coord.next_conn.fetch_add(1, Ordering::Relaxed);
+                let Some(rig) = coord.rig_hello(conn, &mut inbound, &out).await else {
+                    return;
+                };
+                let s = RigSession {
+                    coord: coord.clone(),
+                    conn,
+                    rig,
+                    last_heard: Instant::now(),
+                };
+                session::run(s, &coord.stop, &coord.work, inbound, out).await;
+            })
+    }
+
+    async fn list(
+        &self,
+        _: Request<pb::ListRigsRequest>,
+    ) -> Result<Response<pb::ListRigsResponse>, Status> {
+        Ok(Response::new(pb::ListRigsResponse {
+            rigs: self.0.rigs().await?,
+        }))
+    }
+}

@@ -1,0 +1,149 @@
+//! Startup: every running campaign loaded from the store (a trial left
+//! running by a crashed coordinator stored as aborted), then the committer
+//! that persists commits in order.
+
+use std::sync::Arc;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+use tokio::sync::{Notify, broadcast, mpsc};
+use tokio_util::sync::CancellationToken;
+use tracing::Instrument;
+use twintune_optim::Optimizer;
+use twintune_proto::CampaignSpec;
+use twintune_store::{ArtifactKind, CampaignState, Commit, Store};
+
+use super::{Coordinator, Limits};
+use crate::core::{Campaign, Core, Phase};
+
+impl<S: Store + Clone> Coordinator<S> {
+    /// Loads every running campaign from `store` and starts the committer.
+    pub async fn start(
+        store: S,
+        batch_size: usize,
+        lease: Duration,
+        limits: Limits,
+    ) -> anyhow::Result<Arc<Self>> {
+        let mut core = Core::new(batch_size, lease);
+        let mut recovered: Vec<Commit> = Vec::new();
+        for rec in store.campaigns().await? {
+            if rec.state != CampaignState::Running {
+                continue;
+            }
+            let Some(snap) = store.campaign_snapshot(&rec.id).await? else {
+                continue;
+            };
+            let spec: CampaignSpec = serde_json::from_value(snap.record.spec.clone())
+                .map_err(|e| anyhow::anyhow!("campaign {}: stored spec: {e}", rec.id))?;
+            let opts = snap
+                .optimizers
+                .iter()
+                .map(|s| Optimizer::from_json(s))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| anyhow::anyhow!("campaign {}: stored optimizer: {e}", rec.id))?;
+            tracing::info!(campaign = %rec.id, applied = snap.applied, "resuming campaign");
+            let mut c = Campaign::new(snap.record, spec, opts, snap.applied, snap.failed)
+                .map_err(|e| anyhow::anyhow!("campaign {}: {e}", rec.id))?;
+            if let Some(commit) = crate::core::recover(&mut c) {
+                tracing::warn!(campaign = %rec.id, "a rig trial was running when the last coordinator stopped; stored as aborted");
+                recovered.push(commit);
+            }
+            if let Some(run) = c.rig_mut()
+                && run.phase() == Phase::Train
+            {
+                let id = run.dataset_id().to_string();
+                let (_, data) = store
+                    .artifact(ArtifactKind::Dataset, &id)
+                    .await?
+                    .ok_or_else(|| {
+                        anyhow::anyhow!("campaign {}: dataset {id} is missing", rec.id)
+                    })?;
+                run.set_dataset(data);
+                // An adaptive collection may go on after this training: its
+                // samples so far stay stored until its model is final.
+                let stored = store.samples(&rec.id).await?;
+                if !stored.is_empty() {
+                    run.set_samples(&stored);
+                }
+            }
+            if let Some(run) = c.rig_mut()
+                && run.phase() == Phase::Collect
+            {
+                let stored = store.samples(&rec.id).await?;
+                if !stored.is_empty() {
+                    tracing::info!(campaign = %rec.id, samples = stored.len(), "resuming the collection from its stored samples");
+                }
+                run.set_samples(&stored);
+            }
+            core.insert(c);
+        }
+        for m in store.crystal_models().await? {
+            core.add_crystal_model(m);
+        }
+        for commit in &recovered {
+            store.commit(commit).await?;
+        }
+        let (tx, mut rx) = mpsc::unbounded_channel::<Commit>();
+        let unpersisted = Arc::new(AtomicU64::new(0));
+        let (progress, _) = broadcast::channel(1024);
+        let me = Arc::new(Coordinator {
+            core: Mutex::new(core),
+            store: store.clone(),
+            commits: tx,
+            unpersisted: unpersisted.clone(),
+            work: Notify::new(),
+            progress,
+            next_conn: AtomicU64::new(1),
+            lease,
+            limits,
+            stop: CancellationToken::new(),
+            metrics: crate::metrics::Metrics::default(),
+        });
+        // Weak: the committer must not keep the coordinator (and so its own
+        // channel) alive.
+        let coord = Arc::downgrade(&me);
+        tokio::spawn(async move {
+            while let Some(commit) = rx.recv().await {
+                let span = Self::state_write_span(&coord, &commit);
+                async {
+                    let mut backoff = Duration::from_millis(20);
+                    // Retried until it lands: commits are absolute and idempotent,
+                    // and dropping one would lose applied results.
+                    while let Err(e) = store.commit(&commit).await {
+                        tracing::warn!(error = %e, "persisting commit failed, retrying");
+                        tokio::time::sleep(backoff).await;
+                        backoff = (backoff * 2).min(Duration::from_secs(2));
+                    }
+                }
+                .instrument(span)
+                .await;
+                unpersisted.fetch_sub(1, Ordering::SeqCst);
+            }
+        });
+        Ok(me)
+    }
+
+    /// The span of persisting `commit`, in the trace of its first campaign.
+    fn state_write_span(coord: &std::sync::Weak<Self>, commit: &Commit) -> tracing::Span {
+        let span = tracing::info_span!("state_write", campaigns = commit.campaigns.len());
+        if span.is_disabled() {
+            return span;
+        }
+        let Some(first) = commit.campaigns.first() else {
+            return span;
+        };
+        let carrier: std::collections::HashMap<String, String> = match &first.record {
+            Some(r) => r.trace_context.clone().into_iter().collect(),
+            None => coord
+                .upgrade()
+                .and_then(|me| {
+                    me.core()
+                        .campaign(&first.id)
+                        .map(|c| c.trace_context().clone().into_iter().collect())
+                })
+                .unwrap_or_default(),
+        };
+        twintune_telemetry::set_parent_from(&span, &carrier);
+        span
+    }
+}
