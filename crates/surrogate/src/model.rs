@@ -5,11 +5,49 @@
 //! inference path.
 
 use burn::module::{Module, Param};
-use burn::nn::{Linear, LinearConfig};
+use burn::nn::Linear;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor, TensorData};
 
+use rand::Rng;
+
 use crate::net::{LstmWeights, N_INPUTS, NetShape, NetWeights};
+
+/// Uniform in +-1/sqrt(fan_in): burn's `KaimingUniform { gain: 1/sqrt(3) }`,
+/// the default of `LinearConfig`.
+fn uniform(rng: &mut impl Rng, fan_in: usize, n: usize) -> Vec<f32> {
+    let bound = 1.0 / (fan_in as f32).sqrt();
+    (0..n).map(|_| rng.random_range(-bound..bound)).collect()
+}
+
+fn initial_weights(shape: NetShape, rng: &mut impl Rng) -> NetWeights {
+    let (f, g, d, h) = (shape.features(), 4 * shape.hidden, shape.dense, shape.hidden);
+    let mut branch_w = Vec::with_capacity(N_INPUTS * d);
+    let mut branch_b = Vec::with_capacity(N_INPUTS * d);
+    for _ in 0..N_INPUTS {
+        branch_w.extend(uniform(rng, 1, d));
+        branch_b.extend(uniform(rng, 1, d));
+    }
+    let lstm = (0..shape.directions())
+        .map(|_| {
+            let wx = uniform(rng, f, f * g);
+            let wh = uniform(rng, h, h * g);
+            // Forget-gate bias 1: the usual start that lets state persist.
+            let mut b = vec![0.0f32; g];
+            b[h..2 * h].fill(1.0);
+            LstmWeights { wx, wh, b }
+        })
+        .collect();
+    let fan_out = h * shape.directions();
+    NetWeights {
+        shape,
+        branch_w,
+        branch_b,
+        lstm,
+        out_w: uniform(rng, fan_out, fan_out),
+        out_b: uniform(rng, fan_out, 1)[0],
+    }
+}
 
 #[derive(Module, Debug)]
 pub struct LstmCellModule {
@@ -36,37 +74,18 @@ fn tensor_to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 }
 
 impl SurrogateNet {
-    pub fn init(shape: &NetShape, device: &Device) -> SurrogateNet {
-        let f = shape.features();
-        let g = 4 * shape.hidden;
-        let branches = (0..N_INPUTS)
-            .map(|_| LinearConfig::new(1, shape.dense).init(device))
-            .collect();
-        let lstm = (0..shape.directions())
-            .map(|_| {
-                let mut wx = LinearConfig::new(f, g).init(device);
-                // Forget-gate bias 1: the usual start that lets state persist.
-                let mut b = vec![0.0f32; g];
-                b[shape.hidden..2 * shape.hidden].fill(1.0);
-                wx.bias = Some(Param::from_data(TensorData::new(b, [g]), device));
-                LstmCellModule {
-                    wx,
-                    wh: LinearConfig::new(shape.hidden, g)
-                        .with_bias(false)
-                        .init(device),
-                }
-            })
-            .collect();
-        let out = LinearConfig::new(shape.hidden * shape.directions(), 1).init(device);
-        SurrogateNet {
-            branches,
-            lstm,
-            out,
-        }
+    /// Fresh weights drawn from `rng`, burn's default for `Linear` (uniform in
+    /// +-1/sqrt(fan_in), weights and biases alike), forget-gate bias 1.
+    ///
+    /// Drawn here rather than by `LinearConfig::init` because burn's backends
+    /// draw from one process-wide generator (`Backend::seed`): two trainings
+    /// running at once (tests, a worker beside the embedded tune) interleave
+    /// their draws and neither is reproducible for its seed.
+    pub fn init(shape: &NetShape, device: &Device, rng: &mut impl Rng) -> SurrogateNet {
+        Self::from_weights(&initial_weights(*shape, rng), device)
     }
 
-    /// Builds the module from plain weights (used to check the two paths agree).
-    #[cfg_attr(not(test), allow(dead_code))]
+    /// Builds the module from plain weights.
     pub fn from_weights(w: &NetWeights, device: &Device) -> SurrogateNet {
         let s = w.shape;
         let (f, g, d) = (s.features(), 4 * s.hidden, s.dense);

@@ -4,7 +4,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use twintune_control::BatchPlant;
 
 use crate::model::SurrogateNet;
-use crate::net::{N_INPUTS, NetShape};
+use crate::net::{N_INPUTS, NetShape, NetWeights};
 use crate::*;
 
 fn quick_cfg() -> TrainConfig {
@@ -46,6 +46,20 @@ fn training_reports_every_epoch_and_stores_metrics() {
 fn training_is_reproducible_for_a_seed() {
     // Weights, not ids: the id also covers the measured training time.
     assert_eq!(trained().weights(), trained().weights());
+}
+
+#[test]
+fn concurrent_trainings_are_each_reproducible_for_their_seed() {
+    // Four at once on threads: a process-wide generator would interleave
+    // their draws and make them differ.
+    let alone = trained().weights().clone();
+    let together: Vec<NetWeights> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..4).map(|_| s.spawn(|| trained().weights().clone())).collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for w in &together {
+        assert_eq!(w, &alone);
+    }
 }
 
 #[test]

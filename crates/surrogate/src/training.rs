@@ -162,9 +162,10 @@ pub fn train(
     let st = steps(data, &norm);
     let n_train = ((st.x.len() as f64) * (1.0 - cfg.validation_fraction)) as usize;
     let device = device();
-    device.seed(cfg.seed);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-    let mut model = SurrogateNet::init(&shape, &device);
+    // Its own stream, so the batch order does not depend on the net's size.
+    let mut init_rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x1417_0000_0000_0001);
+    let mut model = SurrogateNet::init(&shape, &device, &mut init_rng);
     let mut optim = RmsPropConfig::new().with_momentum(0.0).init();
     let mut best: Option<(f64, NetWeights, EpochReport)> = None;
     let mut since_best = 0;
