@@ -13,7 +13,7 @@ use twintune_store::{
 
 use super::dataset_csv;
 use super::refine::{ConfirmProgress, pruned_estimate, start_refiner};
-use super::run::{InFlight, JobState, PendingTrial, Phase, RigRun};
+use super::run::{InFlight, JobState, PendingTrial, Phase, RigRun, TrialKind};
 use crate::core::campaign::{Campaign, commit_progress};
 use crate::core::now_ms;
 
@@ -99,7 +99,7 @@ pub(super) fn next_rig_job(
                 .unwrap_or_else(|| c.spec.reference.clone());
             let record = TrialRecord {
                 index: trial.index,
-                phase: trial.phase.clone(),
+                phase: trial.phase.label().to_string(),
                 rig_id: rig.id.clone(),
                 params: params.clone(),
                 state: TrialState::Running,
@@ -162,9 +162,9 @@ fn next_trial(
         t.index = index;
         return Some(t);
     }
-    let trial = |phase: &str, params: Vec<f64>| PendingTrial {
+    let trial = |phase: TrialKind, params: Vec<f64>| PendingTrial {
         index,
-        phase: phase.into(),
+        phase,
         params,
         candidate: None,
         reference: None,
@@ -174,10 +174,10 @@ fn next_trial(
     };
     if run.progress.phase == Phase::Validate {
         if run.plan.initial_trial && !run.progress.initial_done {
-            return Some(trial("initial", spec.start.to_array().to_vec()));
+            return Some(trial(TrialKind::Initial, spec.start.to_array().to_vec()));
         }
         if !run.progress.validate_done {
-            return Some(trial("validate", run.progress.validated_params.clone()));
+            return Some(trial(TrialKind::Validate, run.progress.validated_params.clone()));
         }
         start_refine(run, spec, seed);
     }
@@ -199,7 +199,7 @@ fn next_trial(
                 candidate: Some(cand.id),
                 prune_above: limit.filter(|l| l.is_finite()),
                 iterations: (short < whole).then_some(short as u64),
-                ..trial("refine", cand.params)
+                ..trial(TrialKind::Refine, cand.params)
             });
         }
         start_confirm(run);
@@ -212,7 +212,7 @@ fn next_trial(
             let params = confirm.candidates[i].params.clone();
             return Some(PendingTrial {
                 confirm: Some(i),
-                ..trial("confirm", params)
+                ..trial(TrialKind::Confirm, params)
             });
         }
         if run.progress.confirm.as_ref().is_some_and(|c| !c.finished()) {
@@ -229,7 +229,7 @@ fn next_trial(
         }
         return Some(PendingTrial {
             reference: Some(check_reference(spec)),
-            ..trial("check", params)
+            ..trial(TrialKind::Check, params)
         });
     }
     None
@@ -388,20 +388,20 @@ pub(super) fn finish_trial(
     if rerun {
         run.progress.rerun = Some(trial.clone());
     } else {
-        match trial.phase.as_str() {
-            "initial" => {
+        match trial.phase {
+            TrialKind::Initial => {
                 run.progress.initial_done = true;
                 run.progress.initial_cost = cost;
             }
-            "validate" => {
+            TrialKind::Validate => {
                 run.progress.validate_done = true;
                 run.progress.validated_cost = cost;
             }
-            "check" => {
+            TrialKind::Check => {
                 run.progress.check_done = true;
                 run.progress.check_cost = cost;
             }
-            "confirm" => {
+            TrialKind::Confirm => {
                 let rerun = match (state, cost, &metrics) {
                     (TrialState::Done, Some(_), Some(m)) => Some(Rerun::from(m)),
                     _ => None,
@@ -410,7 +410,7 @@ pub(super) fn finish_trial(
                     confirm.record(i, rerun);
                 }
             }
-            _ => {
+            TrialKind::Refine => {
                 // in whole-run units, like the validation trial it started from
                 let whole = c.spec.iterations as u64;
                 let scale = whole as f64 / trial.iterations.unwrap_or(whole) as f64;
@@ -431,14 +431,14 @@ pub(super) fn finish_trial(
     tracing::info!(
         campaign = %c.record.id,
         trial = trial.index,
-        phase = %trial.phase,
+        phase = trial.phase.label(),
         ?state,
         cost,
         "rig trial finished"
     );
     let record = TrialRecord {
         index: trial.index,
-        phase: trial.phase,
+        phase: trial.phase.label().to_string(),
         rig_id: run.plan.id.clone(),
         params: trial.params,
         state,

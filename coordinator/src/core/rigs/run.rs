@@ -39,14 +39,41 @@ impl Phase {
     }
 }
 
+/// What a rig trial is for; stored as its snake-case name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrialKind {
+    /// P[0], the campaign's start, on the rig.
+    Initial,
+    /// The simulated optimum on the rig.
+    Validate,
+    /// A refinement candidate.
+    Refine,
+    /// A re-run of a leading candidate.
+    Confirm,
+    /// The winner on random plateaus.
+    Check,
+}
+
+impl TrialKind {
+    pub fn label(self) -> &'static str {
+        match self {
+            TrialKind::Initial => "initial",
+            TrialKind::Validate => "validate",
+            TrialKind::Refine => "refine",
+            TrialKind::Confirm => "confirm",
+            TrialKind::Check => "check",
+        }
+    }
+}
+
 /// A trial dispatched and not yet answered, persisted at dispatch so that a
 /// coordinator crash still leaves it recorded (as aborted) and never re-run
 /// unasked.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PendingTrial {
     pub index: u64,
-    /// "initial", "validate", "refine", "confirm", "check".
-    pub phase: String,
+    pub phase: TrialKind,
     pub params: Vec<f64>,
     /// Refinement candidate id in the walk, to tell it the result.
     pub candidate: Option<twintune_optim::CandidateId>,

@@ -3,6 +3,7 @@
 use super::phases::recover;
 use super::*;
 use crate::core::Campaign;
+use crate::core::rigs::run::TrialKind;
 use std::time::{Duration, Instant};
 use twintune_proto::{AbortPolicy, RigPlan};
 use twintune_proto::{CampaignSpec, CollectPlan, PlantSpec, RefinePlan};
@@ -491,7 +492,8 @@ fn refinement_trials_run_two_periods_and_are_scored_at_the_whole_length() {
             .as_ref()
             .unwrap()
             .phase
-            .clone();
+            .label()
+            .to_string();
         trial_result(&mut core, &j, costs.next().unwrap_or(280.0));
         sent.push((phase, t.iterations, t.prune_above));
     }
@@ -549,7 +551,8 @@ fn a_restart_during_confirm_resumes_without_re_running_a_finished_confirmation()
             .as_ref()
             .unwrap()
             .phase
-            .clone();
+            .label()
+            .to_string();
         if phase == "confirm" && confirms_done == 2 {
             break;
         }
@@ -584,7 +587,8 @@ fn a_restart_during_confirm_resumes_without_re_running_a_finished_confirmation()
             .as_ref()
             .unwrap()
             .phase
-            .clone();
+            .label()
+            .to_string();
         let t = trial_result(&mut core, &j, 300.0);
         after.push((t.campaigns[0].trials[0].index, phase));
     }
@@ -662,7 +666,7 @@ fn a_lost_rig_aborts_its_trial_once_and_the_campaign_waits_for_it() {
     let p = core.campaigns["c"].rig.as_ref().unwrap();
     assert_eq!(
         p.progress.running.as_ref().unwrap().phase,
-        "validate",
+        TrialKind::Validate,
         "skip: not re-run"
     );
     assert_eq!(p.progress.initial_cost, None);
