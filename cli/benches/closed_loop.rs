@@ -1,23 +1,22 @@
 //! Closed-loop evaluations per second (1000 iterations each, the paper's pulse
 //! train) on the simulated crystal at several batch sizes, one thread.
+//! Criterion reports the time of one batch and evaluations per second.
 //!
 //! `cargo bench -p twintune --bench closed_loop`
 
-use std::time::Instant;
+use std::hint::black_box;
 
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use twintune_control::{ControllerParams, LoopConfig, Reference, ReferenceSpec, run_closed_loop};
 use twintune_crystal::{CrystalBatch, CrystalParams};
 
-fn main() {
+fn closed_loop(c: &mut Criterion) {
     let params = CrystalParams::default_crystal();
     let reference = Reference::build(&ReferenceSpec::paper(), 1000).expect("paper reference");
     let cfg = LoopConfig::default();
-    println!("closed loop on the simulated crystal, 1000 iterations per evaluation, 1 thread");
-    println!(
-        "{:>6} {:>12} {:>14} {:>12}",
-        "batch", "evals", "seconds", "evals/s"
-    );
-    for &batch in &[1usize, 64, 256] {
+    let mut g = c.benchmark_group("closed loop, crystal, 1000 iterations");
+    g.sample_size(10);
+    for batch in [1usize, 64, 256] {
         // Spread the candidates a little so lanes do different work.
         let cands: Vec<ControllerParams> = (0..batch)
             .map(|i| {
@@ -26,25 +25,24 @@ fn main() {
                 p
             })
             .collect();
-        let rounds = (512 / batch).max(2);
-        let mut plant = CrystalBatch::new(&params, 0, batch);
-        run_closed_loop(&mut plant, &cands, &reference, &cfg).expect("warm-up");
-        let t = Instant::now();
-        let mut sink = 0.0;
-        for r in 0..rounds {
-            let mut plant = CrystalBatch::new(&params, r as u64, batch);
-            let m = run_closed_loop(&mut plant, &cands, &reference, &cfg).expect("closed loop");
-            sink += m[0].cost;
-        }
-        let secs = t.elapsed().as_secs_f64();
-        let evals = rounds * batch;
-        println!(
-            "{:>6} {:>12} {:>14.3} {:>12.0}",
-            batch,
-            evals,
-            secs,
-            evals as f64 / secs
-        );
-        std::hint::black_box(sink);
+        g.throughput(Throughput::Elements(batch as u64));
+        let mut seed = 0u64;
+        g.bench_with_input(BenchmarkId::new("batch", batch), &cands, |b, cands| {
+            b.iter_batched(
+                || {
+                    seed += 1;
+                    CrystalBatch::new(&params, seed, cands.len())
+                },
+                |mut plant| {
+                    let m = run_closed_loop(&mut plant, cands, &reference, &cfg).expect("closed loop");
+                    black_box(m[0].cost)
+                },
+                criterion::BatchSize::LargeInput,
+            )
+        });
     }
+    g.finish();
 }
+
+criterion_group!(benches, closed_loop);
+criterion_main!(benches);

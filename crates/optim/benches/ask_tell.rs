@@ -1,12 +1,19 @@
 //! One optimiser step, excluding the simulation: ask + tell for one
-//! candidate, for the random walk (one proposal per step) and the GA
-//! (per-candidate cost of whole generations: breeding, ask, tell, selection).
-//! Plain std::time; run with `cargo bench -p twintune-optim --bench ask_tell`.
+//! candidate, for the random walk (one and eight proposals per step) and
+//! the GA (per-candidate cost of whole generations: breeding, ask, tell,
+//! selection), and the state JSON round trip the coordinator does per step.
+//! Criterion reports the time per candidate (throughput in candidates).
+//!
+//! `cargo bench -p twintune-optim --bench ask_tell`
 
 use std::hint::black_box;
-use std::time::{Duration, Instant};
 
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use twintune_optim::*;
+
+/// Candidates per measured run: small enough for many samples, large enough
+/// that the GA runs several generations.
+const EVALS: u64 = 20_000;
 
 fn cost(p: &[f64]) -> f64 {
     p.iter().map(|x| x * x).sum()
@@ -14,23 +21,6 @@ fn cost(p: &[f64]) -> f64 {
 
 fn bounds() -> Bounds {
     Bounds::new(vec![-5.0; 8], vec![5.0; 8], &[]).unwrap()
-}
-
-/// Nanoseconds per evaluated candidate over `evals` candidates, best of
-/// `repeats` runs (best-of damps noise from other load on the machine).
-fn measure(name: &str, repeats: usize, mut run: impl FnMut() -> u64) {
-    let mut best = Duration::MAX;
-    let mut per = 0.0;
-    for _ in 0..repeats {
-        let t = Instant::now();
-        let n = run();
-        let d = t.elapsed();
-        if d < best {
-            best = d;
-            per = d.as_nanos() as f64 / n as f64;
-        }
-    }
-    println!("{name:<40} {per:>9.0} ns per candidate (ask + tell)");
 }
 
 fn drive(o: &mut Optimizer) -> u64 {
@@ -47,54 +37,58 @@ fn drive(o: &mut Optimizer) -> u64 {
     o.evaluations()
 }
 
-fn main() {
-    let rw_cfg = |k| RandomWalkConfig {
-        budget: 200_000,
+fn random_walk(k: u32) -> Optimizer {
+    let cfg = RandomWalkConfig {
+        budget: EVALS,
         patience: None,
         proposals_per_step: k,
         ..Default::default()
     };
-    for k in [1, 8] {
-        measure(&format!("random walk, 8 params, k = {k}"), 5, || {
-            let mut o: Optimizer = RandomWalk::new(rw_cfg(k), bounds(), None, 1, 0)
-                .unwrap()
-                .into();
-            drive(&mut o)
+    RandomWalk::new(cfg, bounds(), None, 1, 0).unwrap().into()
+}
+
+fn ask_tell(c: &mut Criterion) {
+    let mut g = c.benchmark_group("ask_tell, 8 params");
+    g.throughput(Throughput::Elements(EVALS));
+    for k in [1u32, 8] {
+        g.bench_with_input(BenchmarkId::new("random walk, k", k), &k, |b, &k| {
+            b.iter_batched(|| random_walk(k), |mut o| drive(&mut o), criterion::BatchSize::LargeInput)
         });
     }
     for pop in [100u32, 1000] {
         let cfg = GaConfig {
             population_size: pop,
             generations: u64::MAX,
-            budget: 200_000,
+            budget: EVALS,
             ..Default::default()
         };
-        measure(&format!("ga, 8 params, population {pop}"), 5, || {
-            let mut o: Optimizer = Ga::new(cfg.clone(), bounds(), None, 1, 0).unwrap().into();
-            drive(&mut o)
+        g.bench_with_input(BenchmarkId::new("ga, population", pop), &cfg, |b, cfg| {
+            b.iter_batched(
+                || Optimizer::from(Ga::new(cfg.clone(), bounds(), None, 1, 0).unwrap()),
+                |mut o| drive(&mut o),
+                criterion::BatchSize::LargeInput,
+            )
         });
     }
-    // Persisting a state (what the coordinator does per step, outside the
-    // optimiser's hot path).
-    let mut o: Optimizer = RandomWalk::new(rw_cfg(1), bounds(), None, 1, 0)
-        .unwrap()
-        .into();
+    g.finish();
+}
+
+/// Persisting a state: what the coordinator does per step, outside the
+/// optimiser's hot path.
+fn state_json(c: &mut Criterion) {
+    let mut o = random_walk(1);
     for _ in 0..100 {
-        let c = o.ask();
+        let cand = o.ask();
         o.tell(&[Evaluation {
-            id: c[0].id,
-            cost: cost(&c[0].params),
+            id: cand[0].id,
+            cost: cost(&cand[0].params),
         }]);
     }
-    let json = o.to_json();
-    let t = Instant::now();
-    let n = 20_000;
-    for _ in 0..n {
-        black_box(Optimizer::from_json(black_box(&o.to_json())).unwrap());
-    }
-    println!(
-        "random walk state json round trip         {:>9.0} ns ({} bytes)",
-        t.elapsed().as_nanos() as f64 / n as f64,
-        json.len()
-    );
+    let bytes = o.to_json().len();
+    c.bench_function(&format!("random walk state json round trip ({bytes} bytes)"), |b| {
+        b.iter(|| Optimizer::from_json(black_box(&o.to_json())).unwrap())
+    });
 }
+
+criterion_group!(benches, ask_tell, state_json);
+criterion_main!(benches);
