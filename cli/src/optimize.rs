@@ -10,7 +10,7 @@ use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, Reference, run
 use twintune_optim::{
     Candidate, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig,
 };
-use twintune_proto::ParamBounds;
+use twintune_campaign::ParamBounds;
 
 use crate::exit::{InputContext, input_error};
 use crate::local::build_reference;

@@ -10,7 +10,8 @@ use twintune_control::{
 use twintune_crystal::{Crystal, CrystalParams};
 use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 use twintune_proto::pb::model_service_client::ModelServiceClient;
-use twintune_proto::{CampaignSpec, MAX_MESSAGE_BYTES, pb};
+use twintune_campaign::CampaignSpec;
+use twintune_proto::{MAX_MESSAGE_BYTES, pb};
 use twintune_report::{
     Comparison, ModelValidation, OptimizerHistory, ReportData, Run, Series, write_report,
 };
@@ -88,7 +89,7 @@ pub async fn gather(channel: twintune_security::AuthChannel, id: &str) -> anyhow
     };
     let rig = status.rig.clone().unwrap_or_default();
     let model_id = match &spec.plant {
-        twintune_proto::PlantSpec::Model { id } => id.clone(),
+        twintune_campaign::PlantSpec::Model { id } => id.clone(),
         _ => rig.model_id.clone(),
     };
     let model = if model_id.is_empty() {

@@ -57,7 +57,7 @@ pub struct RigAgentArgs {
 
 impl RigAgentArgs {
     fn config(&self) -> anyhow::Result<AgentConfig> {
-        if !twintune_proto::rig::valid_label(&self.rig_id) {
+        if !twintune_campaign::rig::valid_label(&self.rig_id) {
             return Err(input_error(format!(
                 "--rig-id {:?} is not a label (1-64 of letters, digits, '-', '_', '.')",
                 self.rig_id
@@ -65,7 +65,7 @@ impl RigAgentArgs {
         }
         let device: DeviceUrl = self.device.parse().input("--device")?;
         if let Some(c) = &self.crystal
-            && !twintune_proto::rig::valid_label(c)
+            && !twintune_campaign::rig::valid_label(c)
         {
             return Err(input_error(format!(
                 "--crystal {c:?} is not a label (1-64 of letters, digits, '-', '_', '.')"

@@ -12,7 +12,8 @@ use tokio_util::sync::CancellationToken;
 use twintune_crystal::CrystalParams;
 use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 use twintune_proto::pb::rig_service_client::RigServiceClient;
-use twintune_proto::{CampaignSpec, MAX_MESSAGE_BYTES, pb};
+use twintune_campaign::CampaignSpec;
+use twintune_proto::{MAX_MESSAGE_BYTES, pb};
 use twintune_rig_agent::{AgentConfig, DeviceUrl};
 use twintune_security::{ClientSecurity, Role, Secret, Tokens};
 

@@ -15,7 +15,7 @@ use twintune_control::{Rerun, RerunStats, rerun_stats};
 use twintune_optim::{
     Bo, BoConfig, Bounds, Evaluation, OptimError, Optimizer, RandomWalk, RandomWalkConfig, Shrink,
 };
-use twintune_proto::{ConfirmPlan, RefinePlan};
+use twintune_campaign::{ConfirmPlan, RefinePlan};
 
 /// The refinement optimiser of `plan.method` from the validated optimum
 /// `start`, its first point told the validation trial's cost (no repeat on

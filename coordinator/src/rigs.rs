@@ -19,7 +19,8 @@ use std::collections::BTreeMap;
 use twintune_control::Rerun;
 use twintune_control::RunMetrics;
 use twintune_optim::{Evaluation, Optimizer};
-use twintune_proto::{AbortPolicy, RigPlan, pb};
+use twintune_campaign::{AbortPolicy, RigPlan};
+use twintune_proto::pb;
 use twintune_store::{
     ArtifactInfo, ArtifactKind, CampaignCommit, CampaignState, CollectedSample, Commit,
     CrystalModel, RigInfo, SampleChunk, TraceRow, TrialRecord, TrialState,
@@ -691,7 +692,7 @@ impl Core {
         if !r.error.is_empty() {
             return Some((cid, fail(c, format!("training failed: {}", r.error))));
         }
-        if r.model.is_empty() || !twintune_proto::rig::valid_label(&r.model_id) {
+        if r.model.is_empty() || !twintune_campaign::rig::valid_label(&r.model_id) {
             let msg = format!("training returned no usable model (id {:?})", r.model_id);
             return Some((cid, fail(c, msg)));
         }
@@ -950,7 +951,7 @@ fn next_rig_job(
 /// the phase on as each one ends (validate -> refine -> confirm -> check).
 fn next_trial(
     run: &mut RigRun,
-    spec: &twintune_proto::CampaignSpec,
+    spec: &twintune_campaign::CampaignSpec,
     seed: u64,
 ) -> Option<PendingTrial> {
     let index = run.progress.trials_started;
@@ -1063,7 +1064,7 @@ fn start_confirm(run: &mut RigRun) {
 
 /// Random plateaus over the campaign reference's range, holds between a
 /// tenth and a half of the reference's own plateau length.
-fn check_reference(spec: &twintune_proto::CampaignSpec) -> twintune_control::ReferenceSpec {
+fn check_reference(spec: &twintune_campaign::CampaignSpec) -> twintune_control::ReferenceSpec {
     use twintune_control::{Reference, ReferenceSpec};
     let (lo, hi, hold) = match Reference::build(&spec.reference, spec.iterations) {
         Ok(r) => {
@@ -1091,7 +1092,7 @@ fn check_reference(spec: &twintune_proto::CampaignSpec) -> twintune_control::Ref
 
 /// The refiner from the validated optimum, its first point answered by the
 /// validation trial itself (no repeat on the hardware).
-fn start_refine(run: &mut RigRun, spec: &twintune_proto::CampaignSpec, seed: u64) {
+fn start_refine(run: &mut RigRun, spec: &twintune_campaign::CampaignSpec, seed: u64) {
     run.progress.phase = Phase::Refine;
     let Some(cost) = run.progress.validated_cost else {
         // Validation gave no cost (failed or aborted under `skip`): refining
@@ -1270,7 +1271,7 @@ pub(crate) fn recover(c: &mut Campaign) -> Option<Commit> {
 mod tests {
     use super::*;
     use std::time::{Duration, Instant};
-    use twintune_proto::{CampaignSpec, CollectPlan, PlantSpec, RefinePlan};
+    use twintune_campaign::{CampaignSpec, CollectPlan, PlantSpec, RefinePlan};
     use twintune_store::CampaignRecord;
 
     fn spec(policy: AbortPolicy) -> CampaignSpec {

@@ -19,7 +19,8 @@ use twintune_proto::pb::campaign_service_server::{CampaignService, CampaignServi
 use twintune_proto::pb::model_service_server::{ModelService, ModelServiceServer};
 use twintune_proto::pb::rig_service_server::{RigService, RigServiceServer};
 use twintune_proto::pb::worker_service_server::{WorkerService, WorkerServiceServer};
-use twintune_proto::{CampaignSpec, MAX_MESSAGE_BYTES, PlantSpec, ServiceError, pb};
+use twintune_campaign::{CampaignSpec, PlantSpec};
+use twintune_proto::{MAX_MESSAGE_BYTES, ServiceError, pb};
 use twintune_store::{
     ArtifactInfo, ArtifactKind, CampaignRecord, CampaignState, Commit, Store, WorkerInfo,
 };
@@ -717,7 +718,7 @@ impl<S: Store + Clone> Coordinator<S> {
                 return;
             }
         };
-        if !twintune_proto::rig::valid_label(&hello.rig_id) {
+        if !twintune_campaign::rig::valid_label(&hello.rig_id) {
             let _ = out
                 .send(Err(Status::invalid_argument(format!(
                     "rig_id {:?} is not a valid rig id",

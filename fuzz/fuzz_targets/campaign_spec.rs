@@ -9,12 +9,13 @@ use std::path::{Component, Path};
 
 use libfuzzer_sys::fuzz_target;
 use prost::Message;
-use twintune_proto::{CampaignSpec, pb};
+use twintune_campaign::CampaignSpec;
+use twintune_proto::pb;
 
 /// GA members a spec may ask for before `optimizers()` is skipped: validate
 /// does not bound `ga.population_size`, and every population draws all of its
 /// members up front (up to 4e9 each), which aborts on out-of-memory rather
-/// than failing (reported; the fix belongs in proto or optim).
+/// than failing (reported; the fix belongs in campaign or optim).
 const MAX_GA_MEMBERS: u64 = 1_000_000;
 
 /// Whether a path in the file could leave the nonexistent base directory

@@ -1,12 +1,14 @@
 //! Wire <-> domain conversions. Decoding names the field at fault, as
 //! `SpecError`, so the coordinator answers INVALID_ARGUMENT with it.
 
-use crate::campaign::{CampaignSpec, ParamBounds, PlantSpec, SpecError};
 use crate::pb;
+use twintune_campaign::{
+    ArtifactInfo, ArtifactKind, CampaignSpec, CampaignState, CollectedSample, ParamBounds,
+    PlantSpec, SpecError,
+};
 use twintune_control::closed_loop::CostWeights;
 use twintune_control::controller::{ControlLaw, DeadbandIntegral, IntegralRestart, SettleBand};
 use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, ReferenceSpec, RunMetrics};
-use twintune_store::CampaignState;
 
 fn usize_field(field: &str, v: u64) -> Result<usize, SpecError> {
     usize::try_from(v).map_err(|_| SpecError::new(field, format!("{v} is too large")))
@@ -170,9 +172,9 @@ impl TryFrom<&CampaignSpec> for pb::CampaignSpec {
             iterations: s.iterations as u64,
             r#loop: Some((&s.loop_config).into()),
             start: s.start.to_array().to_vec(),
-            bounds: PARAM_NAMES
+            bounds: s
+                .bounds
                 .iter()
-                .zip(s.bounds.to_array())
                 .map(|(name, [low, high])| pb::Bound {
                     name: name.to_string(),
                     low,
@@ -260,9 +262,9 @@ impl TryFrom<pb::CampaignSpec> for CampaignSpec {
     }
 }
 
-impl From<&pb::Sample> for twintune_store::CollectedSample {
+impl From<&pb::Sample> for CollectedSample {
     fn from(s: &pb::Sample) -> Self {
-        twintune_store::CollectedSample {
+        CollectedSample {
             voltage_v: s.voltage_v,
             position_um: s.position_um,
             t_ms: s.t_ms,
@@ -301,22 +303,22 @@ impl pb::CampaignState {
     }
 }
 
-impl From<twintune_store::ArtifactKind> for pb::ArtifactKind {
-    fn from(k: twintune_store::ArtifactKind) -> Self {
+impl From<ArtifactKind> for pb::ArtifactKind {
+    fn from(k: ArtifactKind) -> Self {
         match k {
-            twintune_store::ArtifactKind::Model => pb::ArtifactKind::Model,
-            twintune_store::ArtifactKind::Dataset => pb::ArtifactKind::Dataset,
+            ArtifactKind::Model => pb::ArtifactKind::Model,
+            ArtifactKind::Dataset => pb::ArtifactKind::Dataset,
         }
     }
 }
 
-impl TryFrom<pb::ArtifactKind> for twintune_store::ArtifactKind {
+impl TryFrom<pb::ArtifactKind> for ArtifactKind {
     type Error = SpecError;
 
     fn try_from(k: pb::ArtifactKind) -> Result<Self, SpecError> {
         match k {
-            pb::ArtifactKind::Model => Ok(twintune_store::ArtifactKind::Model),
-            pb::ArtifactKind::Dataset => Ok(twintune_store::ArtifactKind::Dataset),
+            pb::ArtifactKind::Model => Ok(ArtifactKind::Model),
+            pb::ArtifactKind::Dataset => Ok(ArtifactKind::Dataset),
             pb::ArtifactKind::Unspecified => {
                 Err(SpecError::new("kind", "artifact kind unspecified"))
             }
@@ -324,8 +326,8 @@ impl TryFrom<pb::ArtifactKind> for twintune_store::ArtifactKind {
     }
 }
 
-impl From<&twintune_store::ArtifactInfo> for pb::ArtifactInfo {
-    fn from(a: &twintune_store::ArtifactInfo) -> Self {
+impl From<&ArtifactInfo> for pb::ArtifactInfo {
+    fn from(a: &ArtifactInfo) -> Self {
         pb::ArtifactInfo {
             kind: pb::ArtifactKind::from(a.kind) as i32,
             id: a.id.clone(),
@@ -361,14 +363,22 @@ pub fn metrics_from_pb(cost: f64, m: &pb::CandidateMetrics) -> RunMetrics {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::campaign::tests::spec;
 
     #[test]
     fn campaign_spec_round_trips_through_the_wire() {
-        let s = spec();
+        let s = CampaignSpec::example();
         let wire: pb::CampaignSpec = (&s).try_into().unwrap();
         let back: CampaignSpec = wire.try_into().unwrap();
         assert_eq!(back, s);
+    }
+
+    #[test]
+    fn rig_plan_round_trips_through_the_wire() {
+        let dir = tempfile::tempdir().unwrap();
+        let text = "name = \"r\"\n[rig]\nid = \"rig-a\"\n[rig.collect]\nsamples = 500\n";
+        let s = CampaignSpec::from_toml_str(text, "r.toml", dir.path()).unwrap();
+        let wire = pb::CampaignSpec::try_from(&s).unwrap();
+        assert_eq!(CampaignSpec::try_from(wire).unwrap(), s);
     }
 
     #[test]
@@ -396,7 +406,7 @@ mod tests {
 
     #[test]
     fn wire_spec_with_missing_bound_names_it() {
-        let mut wire: pb::CampaignSpec = (&spec()).try_into().unwrap();
+        let mut wire: pb::CampaignSpec = (&CampaignSpec::example()).try_into().unwrap();
         wire.bounds.retain(|b| b.name != "sigma_e");
         let e = CampaignSpec::try_from(wire).unwrap_err();
         assert_eq!(e.field, "bounds.sigma_e");
@@ -404,10 +414,10 @@ mod tests {
 
     #[test]
     fn wire_spec_with_short_start_or_no_reference_is_refused() {
-        let mut wire: pb::CampaignSpec = (&spec()).try_into().unwrap();
+        let mut wire: pb::CampaignSpec = (&CampaignSpec::example()).try_into().unwrap();
         wire.start.pop();
         assert_eq!(CampaignSpec::try_from(wire).unwrap_err().field, "start");
-        let mut wire: pb::CampaignSpec = (&spec()).try_into().unwrap();
+        let mut wire: pb::CampaignSpec = (&CampaignSpec::example()).try_into().unwrap();
         wire.reference = None;
         assert_eq!(CampaignSpec::try_from(wire).unwrap_err().field, "reference");
     }

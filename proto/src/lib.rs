@@ -1,20 +1,16 @@
 //! The twintune wire (package `twintune.v1`): generated messages and services
-//! behind [`pb`], the campaign spec as the cluster's domain type
-//! ([`campaign::CampaignSpec`], read from TOML by the CLI), conversions
-//! between the two, and the one table mapping service errors to gRPC codes
+//! behind [`pb`], conversions between them and the domain types
+//! (`twintune-campaign`'s spec and records, `twintune-control`'s reference,
+//! loop and metrics), and the one table mapping service errors to gRPC codes
 //! ([`ServiceError`]).
 
-pub mod campaign;
 mod convert;
 mod error;
-pub mod rig;
 
-pub use campaign::{CampaignSpec, ParamBounds, PlantSpec, SpecError};
 pub use convert::{metrics_from_pb, metrics_to_pb};
 pub use error::ServiceError;
-pub use rig::{
-    AbortPolicy, CollectPlan, ConfirmPlan, REFINE_METHODS, RefinePlan, RigPlan, TrainPlan,
-};
+// Decoding fails with the domain's error, naming the field at fault.
+use twintune_campaign::SpecError;
 
 /// Generated code; nothing else in the workspace names prost or tonic types
 /// for these messages except through here.

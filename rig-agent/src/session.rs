@@ -110,7 +110,7 @@ impl AgentConfig {
 /// Serves the coordinator until `shutdown` completes, reconnecting when the
 /// connection drops. Fails only when the configuration or the device is bad.
 pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> anyhow::Result<()> {
-    if !twintune_proto::rig::valid_label(&config.rig_id) {
+    if !twintune_campaign::rig::valid_label(&config.rig_id) {
         anyhow::bail!(
             "rig id {:?} is not a label (1-64 of letters, digits, '-', '_', '.')",
             config.rig_id
@@ -139,7 +139,7 @@ pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> any
         .crystal
         .clone()
         .unwrap_or_else(|| opened.default_crystal.clone());
-    if !twintune_proto::rig::valid_label(&crystal) {
+    if !twintune_campaign::rig::valid_label(&crystal) {
         device.close().await;
         anyhow::bail!(
             "crystal label {crystal:?} is not a label (1-64 of letters, digits, '-', '_', '.'); name it with --crystal"

@@ -33,13 +33,14 @@ use rand::{Rng, SeedableRng};
 use tokio::sync::{mpsc, oneshot};
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
-use twintune_control::{ControllerParams, Dataset, LoopConfig, ReferenceSpec, Sample};
+use twintune_control::{Dataset, ReferenceSpec, Sample};
 use twintune_crystal::{Crystal, CrystalParams};
 use twintune_optim::{Evaluation, RandomWalkConfig};
 use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 use twintune_proto::pb::model_service_client::ModelServiceClient;
 use twintune_proto::pb::worker_service_client::WorkerServiceClient;
-use twintune_proto::{CampaignSpec, MAX_MESSAGE_BYTES, ParamBounds, PlantSpec, pb};
+use twintune_campaign::{CampaignSpec, PlantSpec};
+use twintune_proto::{MAX_MESSAGE_BYTES, pb};
 use twintune_store::{MemoryStore, Store};
 use twintune_surrogate::{ModelFile, Preset, TrainConfig};
 use twintune_tests::{Proc, twintune_bin_of};
@@ -170,9 +171,6 @@ fn spec(
         name: name.into(),
         reference: ReferenceSpec::default(),
         iterations,
-        loop_config: LoopConfig::default(),
-        start: ControllerParams::PAPER_SIMULATED,
-        bounds: ParamBounds::default(),
         chains,
         populations: 0,
         random_walk: RandomWalkConfig {
@@ -185,7 +183,7 @@ fn spec(
         ga: Default::default(),
         plant,
         seed: 7,
-        rig: None,
+        ..CampaignSpec::example()
     }
 }
 

@@ -69,7 +69,7 @@ elitism = 1
         ),
     )
     .unwrap();
-    let spec = twintune_proto::CampaignSpec::from_toml_file(&file).unwrap();
+    let spec = twintune_campaign::CampaignSpec::from_toml_file(&file).unwrap();
     spec.validate().unwrap();
     let wire = pb::CampaignSpec::try_from(&spec).unwrap();
     let per_campaign = 16 * budget + 2 * 40;

@@ -5,6 +5,8 @@
 //! The binary is `$TWINTUNE_BIN` or `target/debug/twintune` of this
 //! workspace; build it first (`cargo build -p twintune`).
 
+pub mod deploy;
+
 use std::path::PathBuf;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};

@@ -71,7 +71,7 @@ fn run_group(
         .clone()
         .ok_or("context has no reference")?
         .try_into()
-        .map_err(|e: twintune_proto::SpecError| e.to_string())?;
+        .map_err(|e: twintune_campaign::SpecError| e.to_string())?;
     let reference = Reference::build(&spec, ctx.iterations as usize).map_err(|e| e.to_string())?;
     let cfg: LoopConfig = ctx.r#loop.ok_or("context has no loop config")?.into();
     // Invalid parameter vectors fail alone; the rest run together.

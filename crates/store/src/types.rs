@@ -1,20 +1,8 @@
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CampaignState {
-    Running,
-    Done,
-    Cancelled,
-    Failed,
-}
-
-impl CampaignState {
-    pub fn is_terminal(self) -> bool {
-        !matches!(self, CampaignState::Running)
-    }
-}
+// The campaign's own records, kept here as they are; the wire converts the
+// same types (twintune-proto), so store and wire never need each other.
+pub use twintune_campaign::{ArtifactInfo, ArtifactKind, CampaignState, CollectedSample};
 
 /// A campaign as stored: its spec (opaque JSON, owned by the coordinator) and
 /// its lifecycle. Counts live beside it ([`CampaignSnapshot::applied`]) so a
@@ -85,14 +73,6 @@ pub struct CampaignCommit {
     /// The collection is over and its dataset is an artifact of this same
     /// commit: the campaign's samples are deleted (after any written above).
     pub drop_samples: bool,
-}
-
-/// One pulse of a rig's data collection and the position it gave.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct CollectedSample {
-    pub voltage_v: f64,
-    pub position_um: f64,
-    pub t_ms: u64,
 }
 
 /// Samples `start..start + samples.len()` of a campaign's collection.
@@ -182,35 +162,6 @@ impl Commit {
     pub fn is_empty(&self) -> bool {
         self.campaigns.is_empty() && self.artifacts.is_empty() && self.crystal_models.is_empty()
     }
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ArtifactKind {
-    Model,
-    Dataset,
-}
-
-impl ArtifactKind {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            ArtifactKind::Model => "model",
-            ArtifactKind::Dataset => "dataset",
-        }
-    }
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ArtifactInfo {
-    pub kind: ArtifactKind,
-    /// Content hash id.
-    pub id: String,
-    pub size: u64,
-    pub name: String,
-    pub created_unix_ms: u64,
-    /// Provenance (`rig`, `crystal`, `campaign`, `dataset`).
-    #[serde(default)]
-    pub labels: BTreeMap<String, String>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -3,31 +3,13 @@
 //! (see `examples/campaign.toml`), carried as `pb::CampaignSpec`, validated in
 //! full by the coordinator before anything is stored.
 
+use crate::SpecError;
+use crate::bounds::ParamBounds;
 use crate::rig::RigPlan;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use twintune_control::{
-    ControllerParams, DEFAULT_LAMBDA, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec,
-};
-use twintune_optim::{Bounds, Ga, GaConfig, OptimError, Optimizer, RandomWalk, RandomWalkConfig};
-
-/// A rejected spec; `field` is the TOML path of the culprit (`bounds.kp_c`,
-/// `random_walk.budget`, `reference`).
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{field}: {message}")]
-pub struct SpecError {
-    pub field: String,
-    pub message: String,
-}
-
-impl SpecError {
-    pub fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
-        SpecError {
-            field: field.into(),
-            message: message.into(),
-        }
-    }
-}
+use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec};
+use twintune_optim::{Ga, GaConfig, OptimError, Optimizer, RandomWalk, RandomWalkConfig};
 
 /// The plant candidates are evaluated on.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -40,65 +22,6 @@ pub enum PlantSpec {
     /// The surrogate of the campaign's rig crystal (`[rig]`): a fresh one is
     /// reused, otherwise the campaign collects data and trains one.
     FromRig,
-}
-
-/// Lambda: `[min, max]` per parameter.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ParamBounds {
-    pub kp_c: [f64; 2],
-    pub ki_c: [f64; 2],
-    pub kp_e: [f64; 2],
-    pub ki_e: [f64; 2],
-    pub eps_c: [f64; 2],
-    pub eps_e: [f64; 2],
-    pub sigma_c: [f64; 2],
-    pub sigma_e: [f64; 2],
-}
-
-impl ParamBounds {
-    /// In [`PARAM_NAMES`] order.
-    pub fn to_array(&self) -> [[f64; 2]; 8] {
-        [
-            self.kp_c,
-            self.ki_c,
-            self.kp_e,
-            self.ki_e,
-            self.eps_c,
-            self.eps_e,
-            self.sigma_c,
-            self.sigma_e,
-        ]
-    }
-
-    pub fn from_array(a: [[f64; 2]; 8]) -> Self {
-        ParamBounds {
-            kp_c: a[0],
-            ki_c: a[1],
-            kp_e: a[2],
-            ki_e: a[3],
-            eps_c: a[4],
-            eps_e: a[5],
-            sigma_c: a[6],
-            sigma_e: a[7],
-        }
-    }
-
-    pub fn to_bounds(&self) -> Result<Bounds, SpecError> {
-        let a = self.to_array();
-        Bounds::new(
-            a.iter().map(|b| b[0]).collect(),
-            a.iter().map(|b| b[1]).collect(),
-            &PARAM_NAMES,
-        )
-        .map_err(|e| SpecError::new("bounds", e.to_string()))
-    }
-}
-
-impl Default for ParamBounds {
-    fn default() -> Self {
-        ParamBounds::from_array(DEFAULT_LAMBDA)
-    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -452,11 +375,13 @@ impl CampaignSpec {
     }
 }
 
-#[cfg(test)]
-pub(crate) mod tests {
-    use super::*;
-
-    pub fn spec() -> CampaignSpec {
+#[cfg(any(test, feature = "test-support"))]
+impl CampaignSpec {
+    /// The one spec literal tests and benches start from: a small valid
+    /// simulated campaign (three chains and one GA population on a crystal
+    /// stub, a short pulse train); override fields with
+    /// `..CampaignSpec::example()`.
+    pub fn example() -> CampaignSpec {
         CampaignSpec {
             name: "t".into(),
             reference: ReferenceSpec::PulseTrain {
@@ -489,6 +414,11 @@ pub(crate) mod tests {
             rig: None,
         }
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
 
     #[test]
     fn rig_section_makes_the_plant_the_rigs_model() {
@@ -501,10 +431,8 @@ pub(crate) mod tests {
         assert_eq!(rig.collect.samples, 500);
         assert_eq!(rig.refine.trials, 20);
         s.validate().unwrap();
-        // Through the wire and back.
-        let wire = crate::pb::CampaignSpec::try_from(&s).unwrap();
-        assert_eq!(CampaignSpec::try_from(wire).unwrap(), s);
-
+        // Through the wire and back: twintune-proto's
+        // `rig_plan_round_trips_through_the_wire`.
         let mut bad = s.clone();
         bad.rig.as_mut().unwrap().id = String::new();
         assert_eq!(field_of(&bad), "rig.id");
@@ -527,7 +455,7 @@ pub(crate) mod tests {
 
     #[test]
     fn valid_spec_passes_and_builds_every_optimizer() {
-        let s = spec();
+        let s = CampaignSpec::example();
         s.validate().unwrap();
         let opts = s.optimizers().unwrap();
         assert_eq!(opts.len(), 4);
@@ -539,32 +467,32 @@ pub(crate) mod tests {
 
     #[test]
     fn invalid_fields_are_named() {
-        let mut s = spec();
-        s.bounds.ki_e = [5.0, 1.0];
+        let mut s = CampaignSpec::example();
+        s.bounds["ki_e"] = [5.0, 1.0];
         assert_eq!(field_of(&s), "bounds.ki_e");
-        let mut s = spec();
+        let mut s = CampaignSpec::example();
         s.start.kp_c = 50.0;
         assert_eq!(field_of(&s), "start.kp_c");
-        let mut s = spec();
+        let mut s = CampaignSpec::example();
         s.random_walk.budget = 0;
         assert_eq!(field_of(&s), "random_walk.budget");
-        let mut s = spec();
+        let mut s = CampaignSpec::example();
         s.ga.population_size = 1;
         assert_eq!(field_of(&s), "ga.population_size");
-        let mut s = spec();
+        let mut s = CampaignSpec::example();
         s.iterations = 0;
         assert_eq!(field_of(&s), "iterations");
-        let mut s = spec();
+        let mut s = CampaignSpec::example();
         s.loop_config.weights.ke = -1.0;
         assert_eq!(field_of(&s), "loop.weights.ke");
-        let mut s = spec();
+        let mut s = CampaignSpec::example();
         s.chains = 0;
         s.populations = 0;
         assert_eq!(field_of(&s), "chains");
-        let mut s = spec();
+        let mut s = CampaignSpec::example();
         s.plant = PlantSpec::Model { id: "a b".into() };
         assert_eq!(field_of(&s), "model");
-        let mut s = spec();
+        let mut s = CampaignSpec::example();
         s.reference = ReferenceSpec::Steps {
             levels_um: vec![],
             hold: 3,
@@ -618,7 +546,7 @@ budget = 20
 
     #[test]
     fn example_campaign_file_is_valid() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/campaign.toml");
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/campaign.toml");
         let s = CampaignSpec::from_toml_file(&path).unwrap();
         s.validate().unwrap();
         assert_eq!(s.iterations, 1000);

@@ -1,0 +1,21 @@
+//! The campaign as the cluster's domain: the spec ([`CampaignSpec`], read from
+//! TOML by the CLI and validated field by field), Lambda ([`ParamBounds`]),
+//! the hardware phases ([`RigPlan`], the `[rig]` section), and the records a
+//! campaign keeps (lifecycle state, artifacts, collected samples) that the
+//! store persists and the wire carries. Knows nothing of gRPC or Redis:
+//! `twintune-proto` converts these to and from the wire, `twintune-store`
+//! keeps them.
+
+mod bounds;
+mod error;
+mod records;
+pub mod rig;
+mod spec;
+
+pub use bounds::ParamBounds;
+pub use error::SpecError;
+pub use records::{ArtifactInfo, ArtifactKind, CampaignState, CollectedSample};
+pub use rig::{
+    AbortPolicy, CollectPlan, ConfirmPlan, REFINE_METHODS, RefinePlan, RigPlan, TrainPlan,
+};
+pub use spec::{CampaignSpec, PlantSpec};
