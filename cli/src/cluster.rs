@@ -6,9 +6,9 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
+use twintune_campaign::CampaignSpec;
 use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 use twintune_proto::pb::model_service_client::ModelServiceClient;
-use twintune_campaign::CampaignSpec;
 use twintune_proto::{MAX_MESSAGE_BYTES, pb};
 
 pub const DEFAULT_COORDINATOR: &str = "http://127.0.0.1:50051";

@@ -6,11 +6,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
+use twintune_campaign::ParamBounds;
 use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, Reference, run_closed_loop};
 use twintune_optim::{
     Candidate, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig,
 };
-use twintune_campaign::ParamBounds;
 
 use crate::exit::{InputContext, input_error};
 use crate::local::build_reference;

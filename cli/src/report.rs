@@ -4,13 +4,13 @@
 
 use anyhow::Context;
 use std::path::Path;
+use twintune_campaign::CampaignSpec;
 use twintune_control::{
     ControllerParams, Dataset, LoopConfig, PARAM_NAMES, Reference, run_closed_loop_traced,
 };
 use twintune_crystal::{Crystal, CrystalParams};
 use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 use twintune_proto::pb::model_service_client::ModelServiceClient;
-use twintune_campaign::CampaignSpec;
 use twintune_proto::{MAX_MESSAGE_BYTES, pb};
 use twintune_report::{
     Comparison, ModelValidation, OptimizerHistory, ReportData, Run, Series, write_report,

@@ -6,8 +6,8 @@
 use crate::rigs::{Phase, RigEntry, RigProgress, RigRun};
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
-use twintune_optim::{Candidate, CandidateId, Evaluation, Optimizer};
 use twintune_campaign::{CampaignSpec, PlantSpec};
+use twintune_optim::{Candidate, CandidateId, Evaluation, Optimizer};
 use twintune_proto::pb;
 use twintune_store::CrystalModel;
 use twintune_store::{CampaignCommit, CampaignRecord, CampaignState, Commit, HistoryEntry};
@@ -551,9 +551,9 @@ fn plausible_cost(r: &pb::CandidateResult, w: &twintune_control::CostWeights) ->
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use twintune_campaign::{ParamBounds, PlantSpec};
     use twintune_control::{ControllerParams, LoopConfig, ReferenceSpec};
     use twintune_optim::{GaConfig, RandomWalkConfig};
-    use twintune_campaign::{ParamBounds, PlantSpec};
 
     pub(crate) fn spec(chains: u32, budget: u64) -> CampaignSpec {
         CampaignSpec {

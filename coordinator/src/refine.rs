@@ -11,11 +11,11 @@
 //! out of its mean, or the selection's luck would be back in it.
 
 use serde::{Deserialize, Serialize};
+use twintune_campaign::{ConfirmPlan, RefinePlan};
 use twintune_control::{Rerun, RerunStats, rerun_stats};
 use twintune_optim::{
     Bo, BoConfig, Bounds, Evaluation, OptimError, Optimizer, RandomWalk, RandomWalkConfig, Shrink,
 };
-use twintune_campaign::{ConfirmPlan, RefinePlan};
 
 /// The refinement optimiser of `plan.method` from the validated optimum
 /// `start`, its first point told the validation trial's cost (no repeat on

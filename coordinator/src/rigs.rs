@@ -16,10 +16,10 @@
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
+use twintune_campaign::{AbortPolicy, RigPlan};
 use twintune_control::Rerun;
 use twintune_control::RunMetrics;
 use twintune_optim::{Evaluation, Optimizer};
-use twintune_campaign::{AbortPolicy, RigPlan};
 use twintune_proto::pb;
 use twintune_store::{
     ArtifactInfo, ArtifactKind, CampaignCommit, CampaignState, CollectedSample, Commit,

@@ -14,12 +14,12 @@ use tokio_stream::{Stream, StreamExt};
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status};
 use tracing::Instrument;
+use twintune_campaign::{CampaignSpec, PlantSpec};
 use twintune_optim::Optimizer;
 use twintune_proto::pb::campaign_service_server::{CampaignService, CampaignServiceServer};
 use twintune_proto::pb::model_service_server::{ModelService, ModelServiceServer};
 use twintune_proto::pb::rig_service_server::{RigService, RigServiceServer};
 use twintune_proto::pb::worker_service_server::{WorkerService, WorkerServiceServer};
-use twintune_campaign::{CampaignSpec, PlantSpec};
 use twintune_proto::{MAX_MESSAGE_BYTES, ServiceError, pb};
 use twintune_store::{
     ArtifactInfo, ArtifactKind, CampaignRecord, CampaignState, Commit, Store, WorkerInfo,

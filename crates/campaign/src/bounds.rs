@@ -155,7 +155,10 @@ impl<'de> Visitor<'de> for BoundsVisitor {
         let mut out = [[0.0; 2]; N];
         for (i, b) in out.iter_mut().enumerate() {
             *b = seq.next_element()?.ok_or_else(|| {
-                de::Error::invalid_length(i, &format!("struct ParamBounds with {N} elements").as_str())
+                de::Error::invalid_length(
+                    i,
+                    &format!("struct ParamBounds with {N} elements").as_str(),
+                )
             })?;
         }
         Ok(ParamBounds(out))
@@ -226,8 +229,12 @@ mod tests {
             assert_eq!(ours.replace("ParamBounds", "Fields"), theirs);
         }
         assert_eq!(
-            serde_json::from_str::<ParamBounds>(twice).unwrap_err().to_string(),
-            serde_json::from_str::<Fields>(twice).unwrap_err().to_string()
+            serde_json::from_str::<ParamBounds>(twice)
+                .unwrap_err()
+                .to_string(),
+            serde_json::from_str::<Fields>(twice)
+                .unwrap_err()
+                .to_string()
         );
     }
 

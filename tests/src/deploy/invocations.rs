@@ -5,7 +5,9 @@
 
 use super::help::{help, top_help};
 use super::k8s::objects;
-use super::{COMPOSE, PROJECT_IMAGE, UNIT, UNIT_ENV, deploy, entries, exists, read, scalar, str_list};
+use super::{
+    COMPOSE, PROJECT_IMAGE, UNIT, UNIT_ENV, deploy, entries, exists, read, scalar, str_list,
+};
 use std::collections::BTreeMap;
 use yaml_rust2::Yaml;
 

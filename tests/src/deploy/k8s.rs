@@ -164,7 +164,12 @@ pub fn build(dir: &str) -> Build {
     b
 }
 
-pub fn collect(dir: &str, files: &mut BTreeSet<String>, b: &mut Build, seen: &mut BTreeSet<String>) {
+pub fn collect(
+    dir: &str,
+    files: &mut BTreeSet<String>,
+    b: &mut Build,
+    seen: &mut BTreeSet<String>,
+) {
     if !seen.insert(dir.to_string()) {
         return;
     }
