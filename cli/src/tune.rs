@@ -9,10 +9,11 @@ use clap::Args;
 use std::path::PathBuf;
 use std::time::Duration;
 use tokio_util::sync::CancellationToken;
+use twintune_campaign::CampaignSpec;
 use twintune_crystal::CrystalParams;
 use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 use twintune_proto::pb::rig_service_client::RigServiceClient;
-use twintune_proto::{CampaignSpec, MAX_MESSAGE_BYTES, pb};
+use twintune_proto::{MAX_MESSAGE_BYTES, pb};
 use twintune_rig_agent::{AgentConfig, DeviceUrl};
 use twintune_security::{ClientSecurity, Role, Secret, Tokens};
 

@@ -333,8 +333,8 @@ pub(crate) mod tests {
     use std::time::Duration;
     use twintune_control::{ControllerParams, LoopConfig, ReferenceSpec};
     use twintune_optim::{GaConfig, RandomWalkConfig};
-    use twintune_proto::CampaignSpec;
-    use twintune_proto::{ParamBounds, PlantSpec};
+    use twintune_campaign::CampaignSpec;
+    use twintune_campaign::{ParamBounds, PlantSpec};
     use twintune_store::CampaignRecord;
 
     pub(crate) fn spec(chains: u32, budget: u64) -> CampaignSpec {

@@ -4,7 +4,8 @@
 
 use std::collections::HashSet;
 use twintune_optim::{CandidateId, Optimizer};
-use twintune_proto::{CampaignSpec, PlantSpec, pb};
+use twintune_campaign::{CampaignSpec, PlantSpec};
+use twintune_proto::pb;
 use twintune_store::{CampaignCommit, CampaignRecord, CampaignState, Commit, TrialRecord};
 
 use super::now_ms;

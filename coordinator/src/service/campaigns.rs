@@ -9,7 +9,8 @@ use tonic::{Request, Response, Status};
 use tracing::Instrument;
 use twintune_optim::Optimizer;
 use twintune_proto::pb::campaign_service_server::CampaignService;
-use twintune_proto::{CampaignSpec, PlantSpec, ServiceError, pb};
+use twintune_campaign::{CampaignSpec, PlantSpec};
+use twintune_proto::{ServiceError, pb};
 use twintune_store::{ArtifactKind, CampaignRecord, CampaignState, Store};
 use twintune_telemetry::FutureExt as _;
 

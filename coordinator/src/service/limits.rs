@@ -1,6 +1,7 @@
 //! What one coordinator accepts, so one submitter cannot exhaust it.
 
-use twintune_proto::{CampaignSpec, ServiceError};
+use twintune_campaign::CampaignSpec;
+use twintune_proto::ServiceError;
 
 /// What one coordinator accepts, so one submitter cannot exhaust it. Checked
 /// on submit, before anything is stored.

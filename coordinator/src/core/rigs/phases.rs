@@ -5,7 +5,8 @@ use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use twintune_control::{Rerun, RunMetrics};
 use twintune_optim::{Evaluation, Optimizer};
-use twintune_proto::{AbortPolicy, pb};
+use twintune_campaign::AbortPolicy;
+use twintune_proto::pb;
 use twintune_store::{
     ArtifactInfo, ArtifactKind, CampaignState, Commit, CrystalModel, RigInfo, TraceRow,
     TrialRecord, TrialState,
@@ -154,7 +155,7 @@ pub(super) fn next_rig_job(
 /// the phase on as each one ends (validate -> refine -> confirm -> check).
 fn next_trial(
     run: &mut RigRun,
-    spec: &twintune_proto::CampaignSpec,
+    spec: &twintune_campaign::CampaignSpec,
     seed: u64,
 ) -> Option<PendingTrial> {
     let index = run.progress.trials_started;
@@ -267,7 +268,7 @@ fn start_confirm(run: &mut RigRun) {
 
 /// Random plateaus over the campaign reference's range, holds between a
 /// tenth and a half of the reference's own plateau length.
-fn check_reference(spec: &twintune_proto::CampaignSpec) -> twintune_control::ReferenceSpec {
+fn check_reference(spec: &twintune_campaign::CampaignSpec) -> twintune_control::ReferenceSpec {
     use twintune_control::{Reference, ReferenceSpec};
     let (lo, hi, hold) = match Reference::build(&spec.reference, spec.iterations) {
         Ok(r) => {
@@ -295,7 +296,7 @@ fn check_reference(spec: &twintune_proto::CampaignSpec) -> twintune_control::Ref
 
 /// The refiner from the validated optimum, its first point answered by the
 /// validation trial itself (no repeat on the hardware).
-fn start_refine(run: &mut RigRun, spec: &twintune_proto::CampaignSpec, seed: u64) {
+fn start_refine(run: &mut RigRun, spec: &twintune_campaign::CampaignSpec, seed: u64) {
     run.progress.phase = Phase::Refine;
     let Some(cost) = run.progress.validated_cost else {
         // Validation gave no cost (failed or aborted under `skip`): refining

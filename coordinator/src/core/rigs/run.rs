@@ -3,7 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 use twintune_optim::Optimizer;
-use twintune_proto::{RigPlan, pb};
+use twintune_campaign::RigPlan;
+use twintune_proto::pb;
 use twintune_store::{CollectedSample, TraceRow};
 
 use super::collect::{LearningPoint, first_target};

@@ -5,8 +5,8 @@ use super::*;
 use crate::core::Campaign;
 use crate::core::rigs::run::TrialKind;
 use std::time::{Duration, Instant};
-use twintune_proto::{AbortPolicy, RigPlan};
-use twintune_proto::{CampaignSpec, CollectPlan, PlantSpec, RefinePlan};
+use twintune_campaign::{AbortPolicy, RigPlan};
+use twintune_campaign::{CampaignSpec, CollectPlan, PlantSpec, RefinePlan};
 use twintune_store::CampaignRecord;
 use twintune_store::{ArtifactKind, CollectedSample, SampleChunk, TrialState};
 
