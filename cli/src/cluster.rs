@@ -1,14 +1,17 @@
-//! Cluster commands: `coordinator`, `worker`, `campaign ...`, `model upload`
-//! and `model list`. Each handler returns the process exit code: 0 success,
-//! 1 failure, 2 usage (a campaign file or argument the coordinator refused).
+//! Cluster commands: `coordinator`, `worker` and `campaign ...`, one small
+//! function per campaign subcommand. Each returns the process exit code (0,
+//! or 1 for a watched campaign that did not finish); a bad campaign file or
+//! a call the coordinator refused is an error, which `main` maps to its exit
+//! code (`crate::exit`).
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
-use twintune_proto::pb::model_service_client::ModelServiceClient;
-use twintune_proto::{CampaignSpec, MAX_MESSAGE_BYTES, pb};
+use twintune_proto::{CampaignSpec, pb};
+
+use crate::exit::input_error;
 
 pub const DEFAULT_COORDINATOR: &str = "http://127.0.0.1:50051";
 
@@ -130,22 +133,6 @@ pub enum CampaignCommand {
     },
 }
 
-#[derive(Args, Debug)]
-pub struct ModelUploadArgs {
-    #[command(flatten)]
-    pub addr: CoordinatorAddr,
-    /// A model file written by `twintune model train`.
-    pub file: PathBuf,
-}
-
-#[derive(Args, Debug)]
-pub struct ModelListArgs {
-    #[command(flatten)]
-    pub addr: CoordinatorAddr,
-    #[arg(long)]
-    pub json: bool,
-}
-
 /// SIGTERM or Ctrl-C.
 pub async fn shutdown_signal() {
     #[cfg(unix)]
@@ -196,18 +183,14 @@ async fn campaigns(
     Ok(CampaignServiceClient::new(addr.channel().await?))
 }
 
-/// Exit code for a refused call: 2 for the caller's mistake, else an error.
-pub fn refused(s: tonic::Status, what: &str) -> anyhow::Result<i32> {
+/// A call the coordinator refused, as the error `main` reports: the
+/// caller's mistake is an input error (exit 2), an unknown id or anything
+/// else a failure (exit 1).
+pub fn refused(s: tonic::Status, what: &str) -> anyhow::Error {
     match s.code() {
-        tonic::Code::InvalidArgument => {
-            eprintln!("error: {what}: {}", s.message());
-            Ok(2)
-        }
-        tonic::Code::NotFound => {
-            eprintln!("error: {what}: {}", s.message());
-            Ok(1)
-        }
-        _ => Err(anyhow::anyhow!("{what}: {} ({:?})", s.message(), s.code())),
+        tonic::Code::InvalidArgument => input_error(format!("{what}: {}", s.message())),
+        tonic::Code::NotFound => anyhow::anyhow!("{what}: {}", s.message()),
+        _ => anyhow::anyhow!("{what}: {} ({:?})", s.message(), s.code()),
     }
 }
 
@@ -251,7 +234,7 @@ fn rig_json(r: &pb::RigProgress) -> serde_json::Value {
         "final_runs": r.final_runs,
         "final_params": crate::report::named(&r.final_params),
         "check_cost": r.check_cost,
-        "time": crate::report::rig_time_json(r),
+        "time": crate::report::rig_time(r),
     })
 }
 
@@ -336,7 +319,7 @@ fn rig_time_estimate(phase: &str, r: &pb::RigProgress, iterations: u64) -> Optio
     Some(format!(
         "{phase}: {what} left on rig {}: {pace}, {:.1} h at the paper's 3 s per iteration",
         r.rig_id,
-        hours(crate::report::PAPER_ITERATION_S * 1000.0)
+        hours(twintune_report::PAPER_ITERATION_S * 1000.0)
     ))
 }
 
@@ -354,222 +337,239 @@ fn status_line(s: &pb::CampaignStatus) -> String {
 }
 
 pub async fn campaign(args: CampaignArgs) -> anyhow::Result<i32> {
-    let addr = args.addr;
+    let addr = &args.addr;
     match args.command {
-        CampaignCommand::Submit {
-            file,
-            watch: follow,
-        } => {
-            let spec =
-                match CampaignSpec::from_toml_file(&file).and_then(|s| s.validate().map(|_| s)) {
-                    Ok(s) => s,
-                    Err(e) => {
-                        eprintln!("error: campaign {}: {e}", file.display());
-                        return Ok(2);
-                    }
-                };
-            let wire = match pb::CampaignSpec::try_from(&spec) {
-                Ok(w) => w,
-                Err(e) => {
-                    eprintln!("error: campaign {}: {e}", file.display());
-                    return Ok(2);
-                }
-            };
-            let ch = addr.channel().await?;
-            // The campaign's trace continues ours when this process is traced:
-            // the W3C context goes in the request's metadata (the token is
-            // added by the channel).
-            let mut c = CampaignServiceClient::new(ch.clone());
-            let (metadata, _, ()) = tonic::service::Interceptor::call(
-                &mut twintune_telemetry::InjectTraceContext,
-                tonic::Request::new(()),
-            )?
-            .into_parts();
-            let req = tonic::Request::from_parts(
-                metadata,
-                Default::default(),
-                pb::SubmitCampaignRequest { spec: Some(wire) },
-            );
-            let id = match c.submit(req).await {
-                Ok(r) => r.into_inner().campaign_id,
-                Err(s) => return refused(s, &format!("campaign {}", file.display())),
-            };
-            println!("{id}");
-            if follow {
-                return watch(&mut CampaignServiceClient::new(ch), &id).await;
-            }
-            Ok(0)
-        }
-        CampaignCommand::Watch { id } => watch(&mut campaigns(&addr).await?, &id).await,
+        CampaignCommand::Submit { file, watch } => submit(addr, &file, watch).await,
+        CampaignCommand::Watch { id } => watch_campaign(&mut campaigns(addr).await?, &id).await,
         CampaignCommand::Report { id, out, crystal } => {
-            let crystal = match &crystal {
-                Some(p) => Some(twintune_crystal::CrystalParams::load(p).map_err(|e| {
-                    crate::exit::input_error(format!("--crystal {}: {e}", p.display()))
-                })?),
-                None => None,
-            };
-            let g = match crate::report::gather(addr.channel().await?, &id).await {
-                Ok(g) => g,
-                Err(e) => {
-                    if let Some(s) = e.downcast_ref::<tonic::Status>() {
-                        return refused(s.clone(), &format!("campaign {id}"));
-                    }
-                    return Err(e);
-                }
-            };
-            let (result, report) = crate::report::build(
-                &g,
-                crystal.as_ref(),
-                &[],
-                &format!("twintune campaign {}", g.status.name),
-            );
-            crate::report::write(&out, &result, &report)?;
-            println!(
-                "wrote {} and {}",
-                out.join("result.json").display(),
-                out.join("report.html").display()
-            );
-            Ok(0)
+            report(addr, &id, &out, crystal.as_deref()).await
         }
-        CampaignCommand::Status { id, json } => {
-            let s = match campaigns(&addr)
-                .await?
-                .get(pb::GetCampaignRequest {
-                    campaign_id: id.clone(),
-                })
-                .await
-            {
-                Ok(s) => s.into_inner(),
-                Err(s) => return refused(s, &format!("campaign {id}")),
-            };
-            if json {
-                println!("{}", serde_json::to_string_pretty(&status_json(&s))?);
-            } else {
-                println!("{}", status_line(&s));
-            }
-            Ok(0)
+        CampaignCommand::Status { id, json } => status(addr, &id, json).await,
+        CampaignCommand::List { json } => list(addr, json).await,
+        CampaignCommand::Cancel { id } => cancel(addr, &id).await,
+        CampaignCommand::Result { id, json } => result(addr, &id, json).await,
+    }
+}
+
+/// A campaign file, validated here so a mistake names its field before
+/// anything is sent.
+fn load_campaign(file: &Path) -> anyhow::Result<pb::CampaignSpec> {
+    let bad = |e: &dyn std::fmt::Display| input_error(format!("campaign {}: {e}", file.display()));
+    let spec = CampaignSpec::from_toml_file(file)
+        .and_then(|s| s.validate().map(|_| s))
+        .map_err(|e| bad(&e))?;
+    pb::CampaignSpec::try_from(&spec).map_err(|e| bad(&e))
+}
+
+async fn submit(addr: &CoordinatorAddr, file: &Path, follow: bool) -> anyhow::Result<i32> {
+    let wire = load_campaign(file)?;
+    let ch = addr.channel().await?;
+    // The campaign's trace continues ours when this process is traced:
+    // the W3C context goes in the request's metadata (the token is
+    // added by the channel).
+    let mut c = CampaignServiceClient::new(ch.clone());
+    let (metadata, _, ()) = tonic::service::Interceptor::call(
+        &mut twintune_telemetry::InjectTraceContext,
+        tonic::Request::new(()),
+    )?
+    .into_parts();
+    let req = tonic::Request::from_parts(
+        metadata,
+        Default::default(),
+        pb::SubmitCampaignRequest { spec: Some(wire) },
+    );
+    let id = c
+        .submit(req)
+        .await
+        .map_err(|s| refused(s, &format!("campaign {}", file.display())))?
+        .into_inner()
+        .campaign_id;
+    println!("{id}");
+    if follow {
+        return watch_campaign(&mut CampaignServiceClient::new(ch), &id).await;
+    }
+    Ok(0)
+}
+
+async fn report(
+    addr: &CoordinatorAddr,
+    id: &str,
+    out: &Path,
+    crystal: Option<&Path>,
+) -> anyhow::Result<i32> {
+    let crystal = crystal
+        .map(|p| {
+            twintune_crystal::CrystalParams::load(p)
+                .map_err(|e| input_error(format!("--crystal {}: {e}", p.display())))
+        })
+        .transpose()?;
+    let g = crate::report::gather(addr.channel().await?, id)
+        .await
+        .map_err(|e| match e.downcast_ref::<tonic::Status>() {
+            Some(s) => refused(s.clone(), &format!("campaign {id}")),
+            None => e,
+        })?;
+    let (result, report) = crate::report::build(
+        &g,
+        crystal.as_ref(),
+        &[],
+        &format!("twintune campaign {}", g.status.name),
+    );
+    crate::report::write(out, &result, &report)?;
+    println!(
+        "wrote {} and {}",
+        out.join("result.json").display(),
+        out.join("report.html").display()
+    );
+    Ok(0)
+}
+
+async fn status(addr: &CoordinatorAddr, id: &str, json: bool) -> anyhow::Result<i32> {
+    let s = campaigns(addr)
+        .await?
+        .get(pb::GetCampaignRequest {
+            campaign_id: id.to_string(),
+        })
+        .await
+        .map_err(|s| refused(s, &format!("campaign {id}")))?
+        .into_inner();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&status_json(&s))?);
+    } else {
+        println!("{}", status_line(&s));
+    }
+    Ok(0)
+}
+
+async fn list(addr: &CoordinatorAddr, json: bool) -> anyhow::Result<i32> {
+    let all = campaigns(addr)
+        .await?
+        .list(pb::ListCampaignsRequest {})
+        .await
+        .map_err(|s| refused(s, "campaign list"))?
+        .into_inner()
+        .campaigns;
+    if json {
+        let v: Vec<serde_json::Value> = all.iter().map(status_json).collect();
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        for s in &all {
+            println!("{}", status_line(s));
         }
-        CampaignCommand::List { json } => {
-            let all = match campaigns(&addr)
-                .await?
-                .list(pb::ListCampaignsRequest {})
-                .await
-            {
-                Ok(r) => r.into_inner().campaigns,
-                Err(s) => return refused(s, "campaign list"),
-            };
-            if json {
-                let v: Vec<serde_json::Value> = all.iter().map(status_json).collect();
-                println!("{}", serde_json::to_string_pretty(&v)?);
-            } else {
-                for s in &all {
-                    println!("{}", status_line(s));
-                }
-            }
-            Ok(0)
-        }
-        CampaignCommand::Cancel { id } => {
-            match campaigns(&addr)
-                .await?
-                .cancel(pb::CancelCampaignRequest {
-                    campaign_id: id.clone(),
-                })
-                .await
-            {
-                Ok(s) => {
-                    println!("{}", status_line(&s.into_inner()));
-                    Ok(0)
-                }
-                Err(s) => refused(s, &format!("campaign {id}")),
-            }
-        }
-        CampaignCommand::Result { id, json } => {
-            let r = match campaigns(&addr)
-                .await?
-                .result(pb::CampaignResultRequest {
-                    campaign_id: id.clone(),
-                })
-                .await
-            {
-                Ok(r) => r.into_inner(),
-                Err(s) => return refused(s, &format!("campaign {id}")),
-            };
-            let best = |b: &pb::OptimizerBest| {
-                let params: serde_json::Map<String, serde_json::Value> = r
-                    .param_names
-                    .iter()
-                    .zip(&b.best_params)
-                    .map(|(n, v)| (n.clone(), serde_json::json!(v)))
-                    .collect();
-                serde_json::json!({
-                    "optimizer": b.optimizer,
-                    "evaluations": b.evaluations,
-                    "best_cost": b.best_cost,
-                    "best_params": params,
-                })
-            };
-            let trials = match campaigns(&addr)
-                .await?
-                .trials(pb::CampaignTrialsRequest {
-                    campaign_id: id.clone(),
-                    with_trace: false,
-                })
-                .await
-            {
-                Ok(t) => t.into_inner().trials,
-                Err(s) => return refused(s, &format!("campaign {id}")),
-            };
-            if json {
-                let rig = r.status.as_ref().and_then(|s| s.rig.as_ref()).map(|p| {
-                    let mut v = rig_json(p);
-                    let fin = crate::report::final_trial(&trials, &p.final_params);
-                    let m = fin.and_then(|t| t.metrics);
-                    v["trials"] = serde_json::json!(trials.len());
-                    v["plateau_end_error_um"] =
-                        serde_json::json!(m.as_ref().map(|m| m.plateau_end_error_um));
-                    v["events"] = serde_json::json!(m.as_ref().map(|m| m.events));
-                    v["iterations"] = serde_json::json!(m.as_ref().map(|m| m.iterations));
-                    v["trial_log"] = trials.iter().map(trial_json).collect();
-                    v
-                });
-                let v = serde_json::json!({
-                    "status": r.status.as_ref().map(status_json),
-                    "optimizers": r.optimizers.iter().map(best).collect::<Vec<_>>(),
-                    "overall": r.overall.as_ref().map(best),
-                    "rig": rig,
-                });
-                println!("{}", serde_json::to_string_pretty(&v)?);
-            } else {
-                for t in &trials {
-                    println!("{}", trial_line(t));
-                }
-                if let Some(s) = &r.status {
-                    println!("{}", status_line(s));
-                }
-                for b in r.optimizers.iter().chain(r.overall.iter()) {
-                    let p: Vec<String> = r
-                        .param_names
-                        .iter()
-                        .zip(&b.best_params)
-                        .map(|(n, v)| format!("{n}={v:.4}"))
-                        .collect();
-                    println!(
-                        "{:<14} {:>8} evals  J {}  {}",
-                        b.optimizer,
-                        b.evaluations,
-                        b.best_cost.map_or("-".into(), |c| format!("{c:.3}")),
-                        p.join(" ")
-                    );
-                }
-            }
-            Ok(0)
-        }
+    }
+    Ok(0)
+}
+
+async fn cancel(addr: &CoordinatorAddr, id: &str) -> anyhow::Result<i32> {
+    let s = campaigns(addr)
+        .await?
+        .cancel(pb::CancelCampaignRequest {
+            campaign_id: id.to_string(),
+        })
+        .await
+        .map_err(|s| refused(s, &format!("campaign {id}")))?
+        .into_inner();
+    println!("{}", status_line(&s));
+    Ok(0)
+}
+
+async fn result(addr: &CoordinatorAddr, id: &str, json: bool) -> anyhow::Result<i32> {
+    let r = campaigns(addr)
+        .await?
+        .result(pb::CampaignResultRequest {
+            campaign_id: id.to_string(),
+        })
+        .await
+        .map_err(|s| refused(s, &format!("campaign {id}")))?
+        .into_inner();
+    let trials = campaigns(addr)
+        .await?
+        .trials(pb::CampaignTrialsRequest {
+            campaign_id: id.to_string(),
+            with_trace: false,
+        })
+        .await
+        .map_err(|s| refused(s, &format!("campaign {id}")))?
+        .into_inner()
+        .trials;
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&result_json(&r, &trials))?
+        );
+    } else {
+        print_result(&r, &trials);
+    }
+    Ok(0)
+}
+
+/// One optimiser's best, its parameters named as the coordinator names them.
+fn best_json(r: &pb::CampaignResult, b: &pb::OptimizerBest) -> serde_json::Value {
+    let params: serde_json::Map<String, serde_json::Value> = r
+        .param_names
+        .iter()
+        .zip(&b.best_params)
+        .map(|(n, v)| (n.clone(), serde_json::json!(v)))
+        .collect();
+    serde_json::json!({
+        "optimizer": b.optimizer,
+        "evaluations": b.evaluations,
+        "best_cost": b.best_cost,
+        "best_params": params,
+    })
+}
+
+/// `campaign result --json`: the status, every optimiser's best and the
+/// rig's progress with the trial log.
+fn result_json(r: &pb::CampaignResult, trials: &[pb::Trial]) -> serde_json::Value {
+    let rig = r.status.as_ref().and_then(|s| s.rig.as_ref()).map(|p| {
+        let mut v = rig_json(p);
+        let fin = crate::report::final_trial(trials, &p.final_params);
+        let m = fin.and_then(|t| t.metrics);
+        v["trials"] = serde_json::json!(trials.len());
+        v["plateau_end_error_um"] = serde_json::json!(m.as_ref().map(|m| m.plateau_end_error_um));
+        v["events"] = serde_json::json!(m.as_ref().map(|m| m.events));
+        v["iterations"] = serde_json::json!(m.as_ref().map(|m| m.iterations));
+        v["trial_log"] = trials.iter().map(trial_json).collect();
+        v
+    });
+    serde_json::json!({
+        "status": r.status.as_ref().map(status_json),
+        "optimizers": r.optimizers.iter().map(|b| best_json(r, b)).collect::<Vec<_>>(),
+        "overall": r.overall.as_ref().map(|b| best_json(r, b)),
+        "rig": rig,
+    })
+}
+
+/// `campaign result`: the trial log, the status line and one line per
+/// optimiser.
+fn print_result(r: &pb::CampaignResult, trials: &[pb::Trial]) {
+    for t in trials {
+        println!("{}", trial_line(t));
+    }
+    if let Some(s) = &r.status {
+        println!("{}", status_line(s));
+    }
+    for b in r.optimizers.iter().chain(r.overall.iter()) {
+        let p: Vec<String> = r
+            .param_names
+            .iter()
+            .zip(&b.best_params)
+            .map(|(n, v)| format!("{n}={v:.4}"))
+            .collect();
+        println!(
+            "{:<14} {:>8} evals  J {}  {}",
+            b.optimizer,
+            b.evaluations,
+            b.best_cost.map_or("-".into(), |c| format!("{c:.3}")),
+            p.join(" ")
+        );
     }
 }
 
 /// Progress bar (evaluations done/budget, evals/s, best J) until the
 /// campaign ends; exit code 0 when done, 1 when cancelled or failed.
-async fn watch(
+async fn watch_campaign(
     c: &mut CampaignServiceClient<twintune_security::AuthChannel>,
     id: &str,
 ) -> anyhow::Result<i32> {
@@ -588,7 +588,7 @@ pub async fn watch_phases(
         .await
     {
         Ok(s) => s.into_inner(),
-        Err(s) => return Ok((refused(s, &format!("campaign {id}"))?, Vec::new())),
+        Err(s) => return Err(refused(s, &format!("campaign {id}"))),
     };
     // Iterations per trial, for the rig-time estimates.
     let iterations = c
@@ -741,68 +741,6 @@ pub async fn watch_phases(
         _ => 1,
     };
     Ok((code, phases))
-}
-
-pub async fn model_upload(args: ModelUploadArgs) -> anyhow::Result<i32> {
-    let bytes = std::fs::read(&args.file)
-        .with_context(|| format!("reading model file {}", args.file.display()))?;
-    let model =
-        match twintune_surrogate::ModelFile::from_bytes(&bytes, &args.file.display().to_string()) {
-            Ok(m) => m,
-            Err(e) => {
-                eprintln!("error: {e}");
-                return Ok(2);
-            }
-        };
-    let mut c = ModelServiceClient::new(args.addr.channel().await?)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES)
-        .max_decoding_message_size(MAX_MESSAGE_BYTES);
-    let name = args
-        .file
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    match c
-        .upload(pb::UploadArtifactRequest {
-            kind: pb::ArtifactKind::Model as i32,
-            id: model.id().to_string(),
-            name,
-            data: bytes,
-            labels: Default::default(),
-        })
-        .await
-    {
-        Ok(info) => {
-            println!("{}", info.into_inner().id);
-            Ok(0)
-        }
-        Err(s) => refused(s, &format!("model {}", args.file.display())),
-    }
-}
-
-pub async fn model_list(args: ModelListArgs) -> anyhow::Result<i32> {
-    let mut c = ModelServiceClient::new(args.addr.channel().await?);
-    let all = match c
-        .list(pb::ListArtifactsRequest {
-            kind: pb::ArtifactKind::Model as i32,
-        })
-        .await
-    {
-        Ok(r) => r.into_inner().artifacts,
-        Err(s) => return refused(s, "model list"),
-    };
-    if args.json {
-        let v: Vec<serde_json::Value> = all
-            .iter()
-            .map(|a| serde_json::json!({"id": a.id, "name": a.name, "size": a.size, "created_unix_ms": a.created_unix_ms}))
-            .collect();
-        println!("{}", serde_json::to_string_pretty(&v)?);
-    } else {
-        for a in &all {
-            println!("{}  {:>10} bytes  {}", a.id, a.size, a.name);
-        }
-    }
-    Ok(0)
 }
 
 #[cfg(test)]

@@ -1,5 +1,7 @@
 //! Exit codes: 0 success, 1 failure, 2 usage or input error (clap uses 2 for
 //! usage errors itself; bad files and values are marked with [`InputError`]).
+//! A command reports an error only by returning it: [`report_and_exit`] is
+//! the one place that prints it and picks the code.
 
 use std::fmt;
 

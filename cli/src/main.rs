@@ -86,9 +86,9 @@ enum ModelCommand {
     /// Teacher-forced and free-run errors of a model on held-out data (Table 1).
     Eval(model::EvalArgs),
     /// Upload a model file to a coordinator (stored by its content hash).
-    Upload(cluster::ModelUploadArgs),
+    Upload(model::UploadArgs),
     /// Models stored on a coordinator.
-    List(cluster::ModelListArgs),
+    List(model::ListArgs),
 }
 
 fn main() {
@@ -109,10 +109,10 @@ fn main() {
         } => model::eval(args),
         Command::Model {
             command: ModelCommand::Upload(args),
-        } => block_on(cluster::model_upload(args)),
+        } => block_on(model::upload(args)),
         Command::Model {
             command: ModelCommand::List(args),
-        } => block_on(cluster::model_list(args)),
+        } => block_on(model::list(args)),
         Command::Coordinator(args) => block_on(cluster::coordinator(args)),
         Command::Worker(args) => block_on(cluster::worker(args)),
         Command::RigAgent(args) => block_on(rig::rig_agent(args)),

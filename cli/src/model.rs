@@ -1,12 +1,16 @@
-//! `twintune model train | eval`: the burn surrogate from measured data.
+//! `twintune model train | eval | upload | list`: the burn surrogate from
+//! measured data, and the models a coordinator stores.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 use twintune_control::Dataset;
+use twintune_proto::pb::model_service_client::ModelServiceClient;
+use twintune_proto::{MAX_MESSAGE_BYTES, pb};
 use twintune_surrogate::{ModelFile, Preset, TrainConfig};
 
-use crate::exit::InputContext;
+use crate::cluster::{CoordinatorAddr, refused};
+use crate::exit::{InputContext, input_error};
 
 #[derive(clap::Args)]
 pub struct TrainArgs {
@@ -43,6 +47,22 @@ pub struct EvalArgs {
     /// Draw Fig. 6 (measured, teacher-forced and free-run positions) as SVG.
     #[arg(long, value_name = "FILE.svg")]
     pub plot: Option<PathBuf>,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct UploadArgs {
+    #[command(flatten)]
+    pub addr: CoordinatorAddr,
+    /// A model file written by `twintune model train`.
+    pub file: PathBuf,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ListArgs {
+    #[command(flatten)]
+    pub addr: CoordinatorAddr,
+    #[arg(long)]
+    pub json: bool,
 }
 
 pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
@@ -113,6 +133,59 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<i32> {
             "free-run prediction error  {:.2} %",
             report.free_run_error_pct
         );
+    }
+    Ok(0)
+}
+
+/// Uploads a model file, checked here first (a file that is no model is an
+/// input error); prints the id the coordinator stored it under.
+pub async fn upload(args: UploadArgs) -> anyhow::Result<i32> {
+    let bytes = std::fs::read(&args.file)
+        .with_context(|| format!("reading model file {}", args.file.display()))?;
+    let model = ModelFile::from_bytes(&bytes, &args.file.display().to_string())
+        .map_err(input_error)?;
+    let mut c = ModelServiceClient::new(args.addr.channel().await?)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES);
+    let name = args
+        .file
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let info = c
+        .upload(pb::UploadArtifactRequest {
+            kind: pb::ArtifactKind::Model as i32,
+            id: model.id().to_string(),
+            name,
+            data: bytes,
+            labels: Default::default(),
+        })
+        .await
+        .map_err(|s| refused(s, &format!("model {}", args.file.display())))?
+        .into_inner();
+    println!("{}", info.id);
+    Ok(0)
+}
+
+pub async fn list(args: ListArgs) -> anyhow::Result<i32> {
+    let all = ModelServiceClient::new(args.addr.channel().await?)
+        .list(pb::ListArtifactsRequest {
+            kind: pb::ArtifactKind::Model as i32,
+        })
+        .await
+        .map_err(|s| refused(s, "model list"))?
+        .into_inner()
+        .artifacts;
+    if args.json {
+        let v: Vec<serde_json::Value> = all
+            .iter()
+            .map(|a| serde_json::json!({"id": a.id, "name": a.name, "size": a.size, "created_unix_ms": a.created_unix_ms}))
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        for a in &all {
+            println!("{}  {:>10} bytes  {}", a.id, a.size, a.name);
+        }
     }
     Ok(0)
 }

@@ -12,7 +12,9 @@ use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 use twintune_proto::pb::model_service_client::ModelServiceClient;
 use twintune_proto::{CampaignSpec, MAX_MESSAGE_BYTES, pb};
 use twintune_report::{
-    Comparison, ModelValidation, OptimizerHistory, ReportData, Run, Series, write_report,
+    Comparison, ConfirmCandidate, LearningPoint, ModelResult, ModelValidation, NamedParams,
+    OptimizeResult, OptimizerHistory, OptimizerSummary, PAPER_ITERATION_S, ReportData, ResultJson,
+    RigResult, RigTime, Run, Series, TrialResult, write_report,
 };
 use twintune_surrogate::{ModelFile, SurrogatePlant, evaluate};
 
@@ -122,17 +124,15 @@ fn params_of(v: &[f64]) -> Option<ControllerParams> {
     Some(ControllerParams::from_array(a))
 }
 
-/// Parameters as a `{name: value}` object; null unless there are all eight.
-pub fn named(v: &[f64]) -> serde_json::Value {
-    if v.len() != PARAM_NAMES.len() {
-        return serde_json::Value::Null;
-    }
-    PARAM_NAMES
-        .iter()
-        .zip(v)
-        .map(|(n, x)| (n.to_string(), serde_json::json!(x)))
-        .collect::<serde_json::Map<_, _>>()
-        .into()
+/// Parameters by name; None (null) unless there are all eight.
+pub fn named(v: &[f64]) -> Option<NamedParams> {
+    (v.len() == PARAM_NAMES.len()).then(|| {
+        PARAM_NAMES
+            .iter()
+            .zip(v)
+            .map(|(n, x)| (n.to_string(), *x))
+            .collect()
+    })
 }
 
 fn trial_run(t: &pb::Trial, label: &str) -> Run {
@@ -169,28 +169,6 @@ pub fn final_trial<'a>(trials: &'a [pb::Trial], final_params: &[f64]) -> Option<
         .min_by(|a, b| a.cost.unwrap().total_cmp(&b.cost.unwrap()))
 }
 
-/// One candidate of the confirm stage in `result.json` (`rig.confirm`).
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct ConfirmJson {
-    /// "refined", "simulated optimum", "refined #2", ...
-    pub source: String,
-    pub params: serde_json::Value,
-    /// Per re-run, in order; null for one that failed or was aborted.
-    pub costs: Vec<Option<f64>>,
-    pub events: Vec<Option<u64>>,
-    pub plateau_end_error_um: Vec<Option<f64>>,
-    pub mean: Option<f64>,
-    pub sd: Option<f64>,
-    /// Re-runs that ended every plateau within e_min with at most
-    /// `rig.confirm.max_event_ratio` of the iterations firing.
-    pub passes: u64,
-    pub runs: u64,
-    /// The campaign kept this one (the best mean).
-    pub chosen: bool,
-    #[serde(skip)]
-    pub stats: Option<twintune_control::RerunStats>,
-}
-
 /// What makes a re-run pass: every plateau ends within `loop.e_min_um`, at
 /// most `rig.confirm.max_event_ratio` of the iterations fire.
 fn pass_rule(g: &Gathered) -> (f64, f64) {
@@ -204,8 +182,12 @@ fn pass_rule(g: &Gathered) -> (f64, f64) {
 }
 
 /// The confirm stage from the campaign's trials: confirmation re-runs
-/// grouped by parameters, in the order they were first run.
-pub fn confirm_json(g: &Gathered, final_params: &[f64]) -> Vec<ConfirmJson> {
+/// grouped by parameters, in the order they were first run, each with the
+/// statistics of its re-runs.
+fn confirm_candidates(
+    g: &Gathered,
+    final_params: &[f64],
+) -> Vec<(ConfirmCandidate, Option<twintune_control::RerunStats>)> {
     let (e_min, ratio) = pass_rule(g);
     let validated = g
         .trials
@@ -242,7 +224,7 @@ pub fn confirm_json(g: &Gathered, final_params: &[f64]) -> Vec<ConfirmJson> {
                 })
                 .collect();
             let stats = twintune_control::rerun_stats(&reruns, e_min, ratio);
-            ConfirmJson {
+            let candidate = ConfirmCandidate {
                 source,
                 params: named(&params),
                 costs: runs
@@ -259,31 +241,24 @@ pub fn confirm_json(g: &Gathered, final_params: &[f64]) -> Vec<ConfirmJson> {
                 passes: stats.map_or(0, |s| s.passes),
                 runs: stats.map_or(0, |s| s.runs),
                 chosen: params == final_params,
-                stats,
-            }
+            };
+            (candidate, stats)
         })
         .collect()
 }
 
 /// `rig.time`: what the campaign spent of the rig.
-pub fn rig_time_json(rig: &pb::RigProgress) -> serde_json::Value {
-    let iterations = rig.collection_pulses + rig.trial_iterations;
-    serde_json::json!({
-        "collection_pulses": rig.collection_pulses,
-        "trial_iterations": rig.trial_iterations,
-        "pruned_trials": rig.pruned_trials,
-        "rig_iterations": iterations,
-        "iteration_ms": rig.iteration_ms,
-        "seconds_at_pace": iterations as f64 * rig.iteration_ms as f64 / 1000.0,
-        "hours_at_paper_pace": iterations as f64 * PAPER_ITERATION_S / 3600.0,
-    })
+pub fn rig_time(rig: &pb::RigProgress) -> RigTime {
+    RigTime::new(
+        rig.collection_pulses,
+        rig.trial_iterations,
+        rig.pruned_trials,
+        rig.iteration_ms,
+    )
 }
 
-/// The paper's rig: about 3 s per control iteration (pulse, then cooling).
-pub const PAPER_ITERATION_S: f64 = 3.0;
-
 /// Table 1: the model on the held-out tail of its own dataset.
-fn validation(g: &Gathered) -> Option<(ModelValidation, f64, f64)> {
+fn validation(g: &Gathered) -> Option<ModelValidation> {
     let model = g.model.as_ref()?;
     let data = g.dataset.as_ref()?;
     let holdout = g
@@ -301,20 +276,16 @@ fn validation(g: &Gathered) -> Option<(ModelValidation, f64, f64)> {
     };
     let r = evaluate(model, &test).ok()?;
     let show = r.measured.len().min(600);
-    Some((
-        ModelValidation {
-            model_id: model.id().to_string(),
-            preset: model.preset().to_string(),
-            training_samples: (n - k) as u64,
-            teacher_forced_error_pct: r.teacher_forced_error_pct,
-            free_run_error_pct: r.free_run_error_pct,
-            measured_um: r.measured[..show].to_vec(),
-            teacher_forced_um: r.teacher_forced[..show].to_vec(),
-            free_run_um: r.free_run[..show].to_vec(),
-        },
-        r.teacher_forced_error_pct,
-        r.free_run_error_pct,
-    ))
+    Some(ModelValidation {
+        model_id: model.id().to_string(),
+        preset: model.preset().to_string(),
+        training_samples: (n - k) as u64,
+        teacher_forced_error_pct: r.teacher_forced_error_pct,
+        free_run_error_pct: r.free_run_error_pct,
+        measured_um: r.measured[..show].to_vec(),
+        teacher_forced_um: r.teacher_forced[..show].to_vec(),
+        free_run_um: r.free_run[..show].to_vec(),
+    })
 }
 
 /// Fig. 9: the simulated optimum run on the surrogate.
@@ -427,15 +398,117 @@ fn histories(g: &Gathered) -> Vec<OptimizerHistory> {
     out
 }
 
-fn metrics_json(t: Option<&pb::Trial>) -> serde_json::Value {
+fn trial_result(t: Option<&pb::Trial>) -> TrialResult {
     let m = t.and_then(|t| t.metrics);
-    serde_json::json!({
-        "cost": t.and_then(|t| t.cost),
-        "plateau_end_error_um": m.as_ref().map(|m| m.plateau_end_error_um),
-        "mean_abs_error_um": m.as_ref().map(|m| m.mean_abs_error_um),
-        "events": m.as_ref().map(|m| m.events),
-        "iterations": m.as_ref().map(|m| m.iterations),
-    })
+    TrialResult {
+        cost: t.and_then(|t| t.cost),
+        plateau_end_error_um: m.as_ref().map(|m| m.plateau_end_error_um),
+        mean_abs_error_um: m.as_ref().map(|m| m.mean_abs_error_um),
+        events: m.as_ref().map(|m| m.events),
+        iterations: m.as_ref().map(|m| m.iterations),
+    }
+}
+
+/// The summary of one kind of optimiser: the best cost and the evaluations
+/// of every optimiser whose name starts with `prefix`.
+fn optimizer_summary(g: &Gathered, prefix: &str) -> OptimizerSummary {
+    let mut s = OptimizerSummary::default();
+    for o in g
+        .result
+        .optimizers
+        .iter()
+        .filter(|o| o.optimizer.starts_with(prefix))
+    {
+        s.evaluations += o.evaluations;
+        if let Some(c) = o.best_cost {
+            s.best_cost = Some(s.best_cost.map_or(c, |b| b.min(c)));
+        }
+    }
+    s
+}
+
+/// `result.json` from the campaign; `model_val` is Table 1 recomputed here
+/// (its errors win over the ones the coordinator recorded).
+fn result_json(
+    g: &Gathered,
+    model_val: Option<&ModelValidation>,
+    phase_seconds: &[(String, f64)],
+) -> ResultJson {
+    let rig = g.status.rig.clone().unwrap_or_default();
+    let fin = final_trial(&g.trials, &rig.final_params);
+    let fm = fin.and_then(|t| t.metrics);
+    let (confirm, stats): (Vec<_>, Vec<_>) =
+        confirm_candidates(g, &rig.final_params).into_iter().unzip();
+    let winner_stats = confirm
+        .iter()
+        .zip(&stats)
+        .find(|(c, _)| c.chosen)
+        .and_then(|(_, s)| *s);
+    let trial = |phase: &str| trial_result(g.trials.iter().find(|t| t.phase == phase && done(t)));
+    ResultJson {
+        campaign_id: g.status.campaign_id.clone(),
+        state: pb::CampaignState::try_from(g.status.state)
+            .map(|s| s.label())
+            .unwrap_or("unknown")
+            .to_string(),
+        message: g.status.message.clone(),
+        model: ModelResult {
+            id: rig.model_id.clone(),
+            dataset_id: rig.dataset_id.clone(),
+            samples: rig.samples_collected,
+            teacher_forced_error_pct: model_val
+                .map(|m| m.teacher_forced_error_pct)
+                .or(rig.teacher_forced_error_pct),
+            free_run_error_pct: model_val
+                .map(|m| m.free_run_error_pct)
+                .or(rig.free_run_error_pct),
+            learning_curve: rig
+                .learning_curve
+                .iter()
+                .map(|l| LearningPoint {
+                    samples: l.samples,
+                    free_run_error_pct: l.free_run_error_pct,
+                    free_run_error_se_pct: l.free_run_error_se_pct,
+                    gain_pct: l.gain_pct,
+                    gain_se_pct: l.gain_se_pct,
+                    kept_earlier: l.kept_earlier,
+                })
+                .collect(),
+        },
+        optimize: OptimizeResult {
+            random_walk: optimizer_summary(g, "chain-"),
+            ga: optimizer_summary(g, "population-"),
+            best_params: named(&simulated_optimum(g)),
+        },
+        rig: RigResult {
+            rig_id: rig.rig_id.clone(),
+            crystal: rig.crystal.clone(),
+            initial_cost: rig.initial_cost,
+            validated_cost: rig.validated_cost,
+            final_cost: rig.final_cost,
+            final_cost_sd: rig.final_cost_sd,
+            final_runs: rig.final_runs,
+            final_passes: winner_stats.map(|s| s.passes),
+            trials: g.trials.len() as u64,
+            pruned_trials: rig.pruned_trials,
+            final_params: named(&rig.final_params),
+            plateau_end_error_um: winner_stats
+                .map(|s| s.median_plateau_end_error_um)
+                .or(fm.as_ref().map(|m| m.plateau_end_error_um)),
+            events: winner_stats
+                .map(|s| s.median_events.round() as u64)
+                .or(fm.as_ref().map(|m| m.events)),
+            iterations: fm.as_ref().map(|m| m.iterations),
+            confirm,
+            time: rig_time(&rig),
+            initial: trial("initial"),
+            validated: trial("validate"),
+            final_trial: trial_result(fin),
+            check: trial("check"),
+        },
+        // a phase entered twice (adaptive collection) keeps its last time
+        seconds: phase_seconds.iter().cloned().collect(),
+    }
 }
 
 /// `result.json` and the report's data.
@@ -444,94 +517,16 @@ pub fn build(
     crystal: Option<&CrystalParams>,
     phase_seconds: &[(String, f64)],
     title: &str,
-) -> (serde_json::Value, ReportData) {
+) -> (ResultJson, ReportData) {
     let rig = g.status.rig.clone().unwrap_or_default();
     let optimum = simulated_optimum(g);
     let validated = g.trials.iter().find(|t| t.phase == "validate" && done(t));
     let initial = g.trials.iter().find(|t| t.phase == "initial" && done(t));
     let check = g.trials.iter().find(|t| t.phase == "check" && done(t));
     let fin = final_trial(&g.trials, &rig.final_params);
-    let confirm = confirm_json(g, &rig.final_params);
-    let chosen = confirm.iter().find(|c| c.chosen);
-    let winner_stats = chosen.and_then(|c| c.stats);
-    let (model_val, tf, fr) = match validation(g) {
-        Some((m, tf, fr)) => (Some(m), Some(tf), Some(fr)),
-        None => (None, rig.teacher_forced_error_pct, rig.free_run_error_pct),
-    };
-    let agg = |prefix: &str| {
-        let mut best: Option<f64> = None;
-        let mut evals = 0u64;
-        for o in g
-            .result
-            .optimizers
-            .iter()
-            .filter(|o| o.optimizer.starts_with(prefix))
-        {
-            evals += o.evaluations;
-            if let Some(c) = o.best_cost {
-                best = Some(best.map_or(c, |b: f64| b.min(c)));
-            }
-        }
-        serde_json::json!({ "best_cost": best, "evaluations": evals })
-    };
+    let model_val = validation(g);
+    let result = result_json(g, model_val.as_ref(), phase_seconds);
     let fm = fin.and_then(|t| t.metrics);
-    let seconds: serde_json::Map<String, serde_json::Value> = phase_seconds
-        .iter()
-        .map(|(p, s)| (p.clone(), serde_json::json!(s)))
-        .collect();
-    let result = serde_json::json!({
-        "campaign_id": g.status.campaign_id,
-        "state": pb::CampaignState::try_from(g.status.state).map(|s| s.label()).unwrap_or("unknown"),
-        "message": g.status.message,
-        "model": {
-            "id": rig.model_id,
-            "dataset_id": rig.dataset_id,
-            "samples": rig.samples_collected,
-            "teacher_forced_error_pct": tf,
-            "free_run_error_pct": fr,
-            // adaptive collection: the held-out error at each checkpoint
-            "learning_curve": rig.learning_curve.iter().map(|l| serde_json::json!({
-                "samples": l.samples,
-                "free_run_error_pct": l.free_run_error_pct,
-                "free_run_error_se_pct": l.free_run_error_se_pct,
-                "gain_pct": l.gain_pct,
-                "gain_se_pct": l.gain_se_pct,
-                "kept_earlier": l.kept_earlier,
-            })).collect::<Vec<_>>(),
-        },
-        "optimize": {
-            "random_walk": agg("chain-"),
-            "ga": agg("population-"),
-            "best_params": named(&optimum),
-        },
-        "rig": {
-            "rig_id": rig.rig_id,
-            "crystal": rig.crystal,
-            "initial_cost": rig.initial_cost,
-            "validated_cost": rig.validated_cost,
-            "final_cost": rig.final_cost,
-            "final_cost_sd": rig.final_cost_sd,
-            "final_runs": rig.final_runs,
-            "final_passes": winner_stats.map(|s| s.passes),
-            "trials": g.trials.len(),
-            "pruned_trials": rig.pruned_trials,
-            "final_params": named(&rig.final_params),
-            "plateau_end_error_um": winner_stats
-                .map(|s| s.median_plateau_end_error_um)
-                .or(fm.as_ref().map(|m| m.plateau_end_error_um)),
-            "events": winner_stats
-                .map(|s| s.median_events.round() as u64)
-                .or(fm.as_ref().map(|m| m.events)),
-            "iterations": fm.as_ref().map(|m| m.iterations),
-            "confirm": confirm,
-            "time": rig_time_json(&rig),
-            "initial": metrics_json(initial),
-            "validated": metrics_json(validated),
-            "final": metrics_json(fin),
-            "check": metrics_json(check),
-        },
-        "seconds": seconds,
-    });
 
     let mut rig_runs = Vec::new();
     if let Some(t) = initial {
@@ -569,7 +564,7 @@ pub fn build(
     let comparison = vec![
         Comparison {
             quantity: "model free-run error (Table 1)".into(),
-            this_run: format!("{} %", opt(fr, 2)),
+            this_run: format!("{} %", opt(result.model.free_run_error_pct, 2)),
             paper: "5.13 %".into(),
         },
         Comparison {
@@ -644,7 +639,7 @@ pub fn build(
             ),
             format!(
                 "state: {} {}",
-                result["state"].as_str().unwrap_or("unknown"),
+                result.state,
                 g.status.message
             ),
         ],
@@ -674,7 +669,7 @@ fn simulated_optimum(g: &Gathered) -> Vec<f64> {
 }
 
 /// Writes `DIR/result.json` and `DIR/report.html`.
-pub fn write(dir: &Path, result: &serde_json::Value, report: &ReportData) -> anyhow::Result<()> {
+pub fn write(dir: &Path, result: &ResultJson, report: &ReportData) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let json = dir.join("result.json");
     twintune_control::write_atomic(&json, serde_json::to_string_pretty(result)?.as_bytes())

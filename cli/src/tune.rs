@@ -279,42 +279,51 @@ fn device_paces_itself(url: &DeviceUrl) -> bool {
     probe().unwrap_or(false)
 }
 
-fn print_summary(r: &serde_json::Value) {
-    let f = |v: &serde_json::Value, d: usize| {
-        v.as_f64().map_or("-".to_string(), |x| format!("{x:.d$}"))
-    };
+/// A number as the summary shows it: `digits` decimals, "-" when absent.
+fn num(v: Option<f64>, digits: usize) -> String {
+    v.map_or("-".to_string(), |x| format!("{x:.digits$}"))
+}
+
+/// A count as the summary shows it: "null" when absent (as the summary has
+/// always printed the JSON value).
+fn count(v: Option<u64>) -> String {
+    v.map_or("null".to_string(), |n| n.to_string())
+}
+
+fn print_summary(r: &twintune_report::ResultJson) {
     println!();
     println!(
         "model       teacher-forced error {} %, free-run error {} % (paper: 5.13 %)",
-        f(&r["model"]["teacher_forced_error_pct"], 2),
-        f(&r["model"]["free_run_error_pct"], 2)
+        num(r.model.teacher_forced_error_pct, 2),
+        num(r.model.free_run_error_pct, 2)
     );
     println!(
         "optimize    random walk best J {} ({} evals), GA best J {} ({} evals)",
-        f(&r["optimize"]["random_walk"]["best_cost"], 1),
-        r["optimize"]["random_walk"]["evaluations"],
-        f(&r["optimize"]["ga"]["best_cost"], 1),
-        r["optimize"]["ga"]["evaluations"]
+        num(r.optimize.random_walk.best_cost, 1),
+        r.optimize.random_walk.evaluations,
+        num(r.optimize.ga.best_cost, 1),
+        r.optimize.ga.evaluations
     );
-    let rig = &r["rig"];
+    let rig = &r.rig;
     println!(
         "rig         J of P[0] {}, of the simulated optimum {} ({} trials, {} pruned)",
-        f(&rig["initial_cost"], 1),
-        f(&rig["validated_cost"], 1),
-        rig["trials"],
-        rig["pruned_trials"]
+        num(rig.initial_cost, 1),
+        num(rig.validated_cost, 1),
+        rig.trials,
+        rig.pruned_trials
     );
-    if let Some(cands) = rig["confirm"].as_array().filter(|c| !c.is_empty()) {
-        let each: Vec<String> = cands
+    if !rig.confirm.is_empty() {
+        let each: Vec<String> = rig
+            .confirm
             .iter()
             .map(|c| {
                 format!(
                     "{} {} +- {} ({}/{} pass)",
-                    c["source"].as_str().unwrap_or("?"),
-                    f(&c["mean"], 1),
-                    f(&c["sd"], 1),
-                    c["passes"],
-                    c["runs"]
+                    c.source,
+                    num(c.mean, 1),
+                    num(c.sd, 1),
+                    c.passes,
+                    c.runs
                 )
             })
             .collect();
@@ -322,18 +331,18 @@ fn print_summary(r: &serde_json::Value) {
     }
     println!(
         "final       J {} +- {} (mean +- sd of {} re-runs), plateau-end error {} um, {} events in {} iterations (medians)",
-        f(&rig["final_cost"], 1),
-        f(&rig["final_cost_sd"], 1),
-        rig["final_runs"],
-        f(&rig["plateau_end_error_um"], 2),
-        rig["events"],
-        rig["iterations"]
+        num(rig.final_cost, 1),
+        num(rig.final_cost_sd, 1),
+        rig.final_runs,
+        num(rig.plateau_end_error_um, 2),
+        count(rig.events),
+        count(rig.iterations)
     );
-    let t = &rig["time"];
+    let t = &rig.time;
     println!(
         "rig time    {} pulses + {} trial iterations = {} h at the paper's 3 s per iteration",
-        t["collection_pulses"],
-        t["trial_iterations"],
-        f(&t["hours_at_paper_pace"], 1)
+        t.collection_pulses,
+        t.trial_iterations,
+        num(Some(t.hours_at_paper_pace), 1)
     );
 }

@@ -5,13 +5,19 @@
 //!
 //! [`ReportData`] is the contract: `twintune tune` and `twintune campaign
 //! report` fill it from the same campaign state, [`render_html`] draws it.
+//! Beside it, [`ResultJson`] is `result.json`, the same campaign as numbers.
 //! This crate knows nothing of gRPC, Redis or the optimisers.
 
 use serde::{Deserialize, Serialize};
 
 mod render;
+mod result;
 
 pub use render::{ReportError, render_html, write_report};
+pub use result::{
+    ConfirmCandidate, LearningPoint, ModelResult, NamedParams, OptimizeResult, OptimizerSummary,
+    PAPER_ITERATION_S, ResultJson, RigResult, RigTime, TrialResult,
+};
 
 /// One (x, y) series of a figure.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

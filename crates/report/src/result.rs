@@ -1,0 +1,208 @@
+//! `result.json`: what one campaign produced, as numbers. `twintune tune`
+//! and `twintune campaign report` both build a [`ResultJson`] and write it;
+//! the summary line `tune` prints reads the same struct. README.md's section
+//! "result.json" documents every field.
+//!
+//! Fields are declared in alphabetical order, the order the file has always
+//! had (it was built as `serde_json::Value`, whose maps sort their keys), so a
+//! file written from this struct is byte for byte what the untyped one was.
+//! Every field a campaign may not have reached is `Option` and written as
+//! `null`, never left out. Each struct reads with `serde(default)`, so files
+//! from before a field existed still parse.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+/// The eight controller parameters by name (`kp_c`, `ki_c`, ...), in
+/// alphabetical order; `null` in the file unless all eight are known.
+pub type NamedParams = BTreeMap<String, f64>;
+
+/// The whole of `result.json`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ResultJson {
+    pub campaign_id: String,
+    /// The coordinator's last message about the campaign (why it failed, ...).
+    pub message: String,
+    pub model: ModelResult,
+    pub optimize: OptimizeResult,
+    pub rig: RigResult,
+    /// Wall seconds per phase (`collect`, `train`, ...); empty for
+    /// `campaign report`, which did not watch the phases.
+    pub seconds: BTreeMap<String, f64>,
+    /// "done", "failed", "cancelled", "running", ... or "unknown".
+    pub state: String,
+}
+
+/// The surrogate the campaign trained (or reused) and its Table 1 errors.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ModelResult {
+    pub dataset_id: String,
+    /// Table 1's prediction error (previous positions fed back from the
+    /// model), in % of the observed range, on the held-out tail.
+    pub free_run_error_pct: Option<f64>,
+    pub id: String,
+    /// Adaptive collection: the held-out error at each checkpoint.
+    pub learning_curve: Vec<LearningPoint>,
+    /// Pulses collected on the rig.
+    pub samples: u64,
+    /// Table 1's training error (measured previous positions fed in), in %.
+    pub teacher_forced_error_pct: Option<f64>,
+}
+
+/// One checkpoint of the adaptive collection.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LearningPoint {
+    pub free_run_error_pct: f64,
+    pub free_run_error_se_pct: f64,
+    /// Free-run error the added data took off (the checkpoint before minus
+    /// this one, same held-out blocks); absent at the first checkpoint.
+    pub gain_pct: Option<f64>,
+    pub gain_se_pct: Option<f64>,
+    /// This checkpoint's model did worse than the one before: that one is kept.
+    pub kept_earlier: bool,
+    pub samples: u64,
+}
+
+/// The simulation phase on the surrogate.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct OptimizeResult {
+    /// The simulated optimum: what validation ran on the rig.
+    pub best_params: Option<NamedParams>,
+    /// Every GA population together.
+    pub ga: OptimizerSummary,
+    /// Every random-walk chain together.
+    pub random_walk: OptimizerSummary,
+}
+
+/// The best surrogate cost of one kind of optimiser and its evaluations.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct OptimizerSummary {
+    pub best_cost: Option<f64>,
+    pub evaluations: u64,
+}
+
+/// The rig phases: validation, refinement, confirmation, the check.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RigResult {
+    /// The final parameters on the random-plateau reference.
+    pub check: TrialResult,
+    /// The confirm stage's candidates, in the order they were first run.
+    pub confirm: Vec<ConfirmCandidate>,
+    pub crystal: String,
+    /// Median events of the chosen candidate's re-runs (else the final trial's).
+    pub events: Option<u64>,
+    /// The median confirmation re-run of the final parameters (else the
+    /// cheapest validate or refine trial).
+    #[serde(rename = "final")]
+    pub final_trial: TrialResult,
+    /// The mean of the confirmation re-runs of `final_params`, not one trial.
+    pub final_cost: Option<f64>,
+    pub final_cost_sd: Option<f64>,
+    pub final_params: Option<NamedParams>,
+    /// Re-runs of the chosen candidate that passed the pass rule.
+    pub final_passes: Option<u64>,
+    pub final_runs: u64,
+    /// P[0] on the rig.
+    pub initial: TrialResult,
+    pub initial_cost: Option<f64>,
+    /// Iterations of the final trial.
+    pub iterations: Option<u64>,
+    /// Median plateau-end error of the chosen candidate's re-runs (else the
+    /// final trial's), um.
+    pub plateau_end_error_um: Option<f64>,
+    pub pruned_trials: u64,
+    pub rig_id: String,
+    pub time: RigTime,
+    /// Rig trials of every phase.
+    pub trials: u64,
+    /// The simulated optimum on the rig, before refinement.
+    pub validated: TrialResult,
+    pub validated_cost: Option<f64>,
+}
+
+/// One rig trial's cost and metrics; all `null` when it did not run or
+/// did not finish.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct TrialResult {
+    pub cost: Option<f64>,
+    pub events: Option<u64>,
+    pub iterations: Option<u64>,
+    pub mean_abs_error_um: Option<f64>,
+    pub plateau_end_error_um: Option<f64>,
+}
+
+/// One candidate of the confirm stage and its re-runs.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ConfirmCandidate {
+    /// The campaign kept this one (the best mean).
+    pub chosen: bool,
+    /// Per re-run, in order; null for one that failed or was aborted.
+    pub costs: Vec<Option<f64>>,
+    pub events: Vec<Option<u64>>,
+    pub mean: Option<f64>,
+    pub params: Option<NamedParams>,
+    /// Re-runs that ended every plateau within `loop.e_min_um` with at most
+    /// `rig.confirm.max_event_ratio` of the iterations firing.
+    pub passes: u64,
+    pub plateau_end_error_um: Vec<Option<f64>>,
+    /// Re-runs that finished.
+    pub runs: u64,
+    pub sd: Option<f64>,
+    /// "refined", "simulated optimum", "refined #2", ...
+    pub source: String,
+}
+
+/// What the campaign spent of the rig.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RigTime {
+    pub collection_pulses: u64,
+    /// `rig_iterations` at the paper's 3 s per iteration.
+    pub hours_at_paper_pace: f64,
+    /// The rig's wall milliseconds per iteration (0: its own virtual clock).
+    pub iteration_ms: u64,
+    pub pruned_trials: u64,
+    /// Collection pulses plus trial iterations.
+    pub rig_iterations: u64,
+    pub seconds_at_pace: f64,
+    /// Iterations of every trial, partial ones of pruned and aborted trials
+    /// included.
+    pub trial_iterations: u64,
+}
+
+/// The paper's rig: about 3 s per control iteration (pulse, then cooling).
+pub const PAPER_ITERATION_S: f64 = 3.0;
+
+impl RigTime {
+    /// The time of `collection_pulses` pulses and `trial_iterations`
+    /// iterations on a rig of `iteration_ms` per iteration.
+    pub fn new(
+        collection_pulses: u64,
+        trial_iterations: u64,
+        pruned_trials: u64,
+        iteration_ms: u64,
+    ) -> Self {
+        let iterations = collection_pulses + trial_iterations;
+        RigTime {
+            collection_pulses,
+            trial_iterations,
+            pruned_trials,
+            rig_iterations: iterations,
+            iteration_ms,
+            seconds_at_pace: iterations as f64 * iteration_ms as f64 / 1000.0,
+            hours_at_paper_pace: iterations as f64 * PAPER_ITERATION_S / 3600.0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,182 @@
+//! `result.json` reads what it writes, and reads the files written before
+//! it was a struct.
+
+use super::*;
+
+fn params(base: f64) -> NamedParams {
+    [
+        "eps_c", "eps_e", "ki_c", "ki_e", "kp_c", "kp_e", "sigma_c", "sigma_e",
+    ]
+    .iter()
+    .enumerate()
+    .map(|(i, n)| (n.to_string(), base + i as f64 * 0.25))
+    .collect()
+}
+
+/// Every field set, every list non-empty, every option both ways somewhere.
+fn filled() -> ResultJson {
+    let trial = |cost: f64| TrialResult {
+        cost: Some(cost),
+        events: Some(101),
+        iterations: Some(1000),
+        mean_abs_error_um: Some(1.25),
+        plateau_end_error_um: Some(0.45),
+    };
+    ResultJson {
+        campaign_id: "c-1".into(),
+        message: "rig campaign done".into(),
+        model: ModelResult {
+            dataset_id: "d-1".into(),
+            free_run_error_pct: Some(2.7),
+            id: "m-1".into(),
+            learning_curve: vec![
+                LearningPoint {
+                    free_run_error_pct: 3.5,
+                    free_run_error_se_pct: 0.2,
+                    gain_pct: None,
+                    gain_se_pct: None,
+                    kept_earlier: false,
+                    samples: 1000,
+                },
+                LearningPoint {
+                    free_run_error_pct: 2.7,
+                    free_run_error_se_pct: 0.1,
+                    gain_pct: Some(0.8),
+                    gain_se_pct: Some(0.22),
+                    kept_earlier: true,
+                    samples: 2000,
+                },
+            ],
+            samples: 2000,
+            teacher_forced_error_pct: Some(1.31),
+        },
+        optimize: OptimizeResult {
+            best_params: Some(params(0.5)),
+            ga: OptimizerSummary {
+                best_cost: Some(14238.9),
+                evaluations: 9804,
+            },
+            random_walk: OptimizerSummary {
+                best_cost: None,
+                evaluations: 0,
+            },
+        },
+        rig: RigResult {
+            check: TrialResult::default(),
+            confirm: vec![ConfirmCandidate {
+                chosen: true,
+                costs: vec![Some(19567.7), None],
+                events: vec![Some(101), None],
+                mean: Some(19567.7),
+                params: Some(params(1.0)),
+                passes: 1,
+                plateau_end_error_um: vec![Some(0.45), None],
+                runs: 1,
+                sd: None,
+                source: "simulated optimum".into(),
+            }],
+            crystal: "default".into(),
+            events: Some(101),
+            final_trial: trial(19567.7),
+            final_cost: Some(19567.7),
+            final_cost_sd: Some(401.7),
+            final_params: Some(params(1.0)),
+            final_passes: Some(1),
+            final_runs: 1,
+            initial: trial(230021.0),
+            initial_cost: Some(230021.0),
+            iterations: Some(1000),
+            plateau_end_error_um: Some(0.45),
+            pruned_trials: 4,
+            rig_id: "local".into(),
+            time: RigTime::new(4000, 16692, 4, 3000),
+            trials: 29,
+            validated: trial(21245.5),
+            validated_cost: Some(21245.5),
+        },
+        seconds: [("collect".to_string(), 1.5), ("train".to_string(), 20.25)].into(),
+        state: "done".into(),
+    }
+}
+
+#[test]
+fn a_result_round_trips() {
+    for r in [filled(), ResultJson::default()] {
+        let text = serde_json::to_string_pretty(&r).unwrap();
+        let back: ResultJson = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, r, "{text}");
+    }
+}
+
+#[test]
+fn fields_are_written_in_the_order_result_json_has_always_had() {
+    // The untyped result.json was a serde_json::Value: keys sorted at every
+    // level. The struct must write the same bytes.
+    for r in [filled(), ResultJson::default()] {
+        let typed = serde_json::to_string_pretty(&r).unwrap();
+        let sorted = serde_json::to_string_pretty(&serde_json::to_value(&r).unwrap()).unwrap();
+        assert_eq!(typed, sorted);
+    }
+}
+
+#[test]
+fn what_a_campaign_did_not_reach_is_null_never_left_out() {
+    let v = serde_json::to_value(ResultJson::default()).unwrap();
+    for (path, want) in [
+        ("/model/free_run_error_pct", serde_json::Value::Null),
+        ("/optimize/best_params", serde_json::Value::Null),
+        ("/optimize/ga/best_cost", serde_json::Value::Null),
+        ("/rig/final_params", serde_json::Value::Null),
+        ("/rig/final_passes", serde_json::Value::Null),
+        ("/rig/final/cost", serde_json::Value::Null),
+        ("/rig/check/events", serde_json::Value::Null),
+        ("/rig/trials", serde_json::json!(0)),
+        ("/rig/confirm", serde_json::json!([])),
+        ("/seconds", serde_json::json!({})),
+    ] {
+        assert_eq!(v.pointer(path), Some(&want), "{path}");
+    }
+}
+
+#[test]
+fn a_result_json_of_the_current_format_parses_and_is_written_back_unchanged() {
+    let text = include_str!("fixture.json");
+    let r: ResultJson = serde_json::from_str(text).unwrap();
+    assert_eq!(r.state, "done");
+    assert_eq!(r.model.learning_curve.len(), 1);
+    assert!(r.model.free_run_error_pct.is_some_and(f64::is_finite));
+    assert_eq!(r.rig.confirm.len(), 2);
+    assert_eq!(r.rig.confirm.iter().filter(|c| c.chosen).count(), 1);
+    assert_eq!(r.rig.final_params.as_ref().map(|p| p.len()), Some(8));
+    assert_eq!(r.rig.final_cost, r.rig.confirm.iter().find(|c| c.chosen).unwrap().mean);
+    assert_eq!(
+        r.rig.time.rig_iterations,
+        r.rig.time.collection_pulses + r.rig.time.trial_iterations
+    );
+    assert_eq!(serde_json::to_string_pretty(&r).unwrap(), text.trim_end());
+}
+
+#[test]
+fn a_result_json_from_before_a_field_existed_parses() {
+    // an older file: no learning curve, confirm stage or rig time yet
+    let r: ResultJson = serde_json::from_str(
+        r#"{"campaign_id": "c-0", "state": "done", "message": "",
+            "model": {"id": "m", "samples": 13000, "free_run_error_pct": 5.1},
+            "rig": {"final_cost": 20000.0, "trials": 22, "final": {"cost": 20000.0}}}"#,
+    )
+    .unwrap();
+    assert_eq!(r.model.free_run_error_pct, Some(5.1));
+    assert!(r.model.learning_curve.is_empty());
+    assert_eq!(r.rig.final_cost, Some(20000.0));
+    assert_eq!(r.rig.final_trial.cost, Some(20000.0));
+    assert_eq!(r.rig.time, RigTime::default());
+    assert!(r.seconds.is_empty());
+}
+
+#[test]
+fn rig_time_counts_pulses_and_iterations_at_both_paces() {
+    let t = RigTime::new(4000, 16692, 4, 3000);
+    assert_eq!(t.rig_iterations, 20692);
+    assert_eq!(t.seconds_at_pace, 20692.0 * 3.0);
+    assert!((t.hours_at_paper_pace - 17.2).abs() < 0.05);
+}
