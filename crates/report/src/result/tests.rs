@@ -143,7 +143,7 @@ fn a_result_json_of_the_current_format_parses_and_is_written_back_unchanged() {
     let text = include_str!("fixture.json");
     let r: ResultJson = serde_json::from_str(text).unwrap();
     assert_eq!(r.state, "done");
-    assert_eq!(r.model.learning_curve.len(), 1);
+    assert_eq!(r.model.learning_curve.len(), 2);
     assert!(r.model.free_run_error_pct.is_some_and(f64::is_finite));
     assert_eq!(r.rig.confirm.len(), 2);
     assert_eq!(r.rig.confirm.iter().filter(|c| c.chosen).count(), 1);
