@@ -748,6 +748,29 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_refused_call_is_an_input_error_only_when_the_caller_was_wrong() {
+        let is_input = |e: &anyhow::Error| e.chain().any(|c| c.is::<crate::exit::InputError>());
+        let bad = refused(
+            tonic::Status::invalid_argument("bounds.kp_c: min > max"),
+            "campaign c.toml",
+        );
+        assert!(is_input(&bad));
+        assert_eq!(
+            format!("{bad:#}"),
+            "campaign c.toml: bounds.kp_c: min > max"
+        );
+        let unknown = refused(tonic::Status::not_found("no campaign x"), "campaign x");
+        assert!(!is_input(&unknown));
+        assert_eq!(format!("{unknown:#}"), "campaign x: no campaign x");
+        let down = refused(
+            tonic::Status::unavailable("connection refused"),
+            "campaign list",
+        );
+        assert!(!is_input(&down));
+        assert!(format!("{down:#}").contains("(Unavailable)"), "{down:#}");
+    }
+
+    #[test]
     fn rig_phases_say_how_long_they_take_at_the_rigs_and_the_papers_pace() {
         let r = pb::RigProgress {
             rig_id: "rig-a".into(),

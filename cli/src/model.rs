@@ -142,8 +142,8 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<i32> {
 pub async fn upload(args: UploadArgs) -> anyhow::Result<i32> {
     let bytes = std::fs::read(&args.file)
         .with_context(|| format!("reading model file {}", args.file.display()))?;
-    let model = ModelFile::from_bytes(&bytes, &args.file.display().to_string())
-        .map_err(input_error)?;
+    let model =
+        ModelFile::from_bytes(&bytes, &args.file.display().to_string()).map_err(input_error)?;
     let mut c = ModelServiceClient::new(args.addr.channel().await?)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
         .max_decoding_message_size(MAX_MESSAGE_BYTES);

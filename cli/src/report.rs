@@ -637,11 +637,7 @@ pub fn build(
                 },
                 rig.samples_collected
             ),
-            format!(
-                "state: {} {}",
-                result.state,
-                g.status.message
-            ),
+            format!("state: {} {}", result.state, g.status.message),
         ],
         crystal_curves: crystal.map(crystal_curves).unwrap_or_default(),
         model: model_val,

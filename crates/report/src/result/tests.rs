@@ -148,7 +148,10 @@ fn a_result_json_of_the_current_format_parses_with_every_field() {
     assert_eq!(r.rig.confirm.len(), 2);
     assert_eq!(r.rig.confirm.iter().filter(|c| c.chosen).count(), 1);
     assert_eq!(r.rig.final_params.as_ref().map(|p| p.len()), Some(8));
-    assert_eq!(r.rig.final_cost, r.rig.confirm.iter().find(|c| c.chosen).unwrap().mean);
+    assert_eq!(
+        r.rig.final_cost,
+        r.rig.confirm.iter().find(|c| c.chosen).unwrap().mean
+    );
     assert_eq!(
         r.rig.time.rig_iterations,
         r.rig.time.collection_pulses + r.rig.time.trial_iterations
