@@ -289,7 +289,7 @@ fn collect(args: CollectArgs) -> anyhow::Result<i32> {
             let PlantSource::Device { url, .. } = source else {
                 unreachable!("resolve of --device")
             };
-            let mut plant = twintune_rig_agent::driver::RigPlant::open(
+            let mut plant = twintune_rig_client::RigPlant::open(
                 &url,
                 &rig_config(args.seed, args.samples as u64),
             )

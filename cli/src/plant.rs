@@ -7,8 +7,7 @@ use std::time::Duration;
 use anyhow::Context;
 use twintune_control::BatchPlant;
 use twintune_crystal::{CrystalBatch, CrystalParams};
-use twintune_rig_agent::device::DeviceUrl;
-use twintune_rig_agent::driver::{RigConfig, RigPlant, SafetyLimits};
+use twintune_rig_client::{DeviceUrl, RigConfig, RigPlant, SafetyLimits};
 
 use crate::exit::InputContext;
 

@@ -7,8 +7,10 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use clap::{Args, Subcommand};
 use serde::Serialize;
 use twintune_proto::pb::rig_service_client::RigServiceClient;
+use twintune_proto::rig::Label;
 use twintune_proto::{MAX_MESSAGE_BYTES, pb};
-use twintune_rig_agent::{AgentConfig, DeviceUrl, SafetyLimits};
+use twintune_rig_agent::AgentConfig;
+use twintune_rig_client::{DeviceUrl, SafetyLimits};
 
 use crate::cluster::{CoordinatorAddr, DEFAULT_COORDINATOR};
 use crate::exit::{InputContext, input_error};
@@ -35,10 +37,15 @@ pub struct RigAgentArgs {
     /// Shortest time between two pulses; the device's own may be longer.
     #[arg(long, value_name = "MS", default_value_t = 500)]
     pub min_interval_ms: u64,
-    /// Cooling after each control iteration (the paper: 2.5 s).
-    #[arg(long, value_name = "MS", default_value_t = 2500)]
-    pub sleep_ms: u64,
-    /// Divides --min-interval-ms and --sleep-ms, for a simulated or fast device.
+    /// Cooling: the pause after each control iteration (the paper: 2.5 s).
+    #[arg(
+        long,
+        visible_alias = "sleep-ms",
+        value_name = "MS",
+        default_value_t = 2500
+    )]
+    pub cooling_ms: u64,
+    /// Divides --min-interval-ms and --cooling-ms, for a simulated or fast device.
     #[arg(long, value_name = "X", default_value_t = 1.0)]
     pub time_scale: f64,
     /// Most pulses in one job (a collection or a trial).
@@ -57,20 +64,17 @@ pub struct RigAgentArgs {
 
 impl RigAgentArgs {
     fn config(&self) -> anyhow::Result<AgentConfig> {
-        if !twintune_proto::rig::valid_label(&self.rig_id) {
-            return Err(input_error(format!(
-                "--rig-id {:?} is not a label (1-64 of letters, digits, '-', '_', '.')",
-                self.rig_id
-            )));
-        }
+        let rig_id: Label = self
+            .rig_id
+            .parse()
+            .map_err(|e| input_error(format!("--rig-id {e}")))?;
         let device: DeviceUrl = self.device.parse().input("--device")?;
-        if let Some(c) = &self.crystal
-            && !twintune_proto::rig::valid_label(c)
-        {
-            return Err(input_error(format!(
-                "--crystal {c:?} is not a label (1-64 of letters, digits, '-', '_', '.')"
-            )));
-        }
+        let crystal: Option<Label> = self
+            .crystal
+            .as_deref()
+            .map(str::parse)
+            .transpose()
+            .map_err(|e| input_error(format!("--crystal {e}")))?;
         if !(self.vmax.is_finite() && self.vmax > 0.0) {
             return Err(input_error(format!(
                 "--vmax must be finite and > 0, got {}",
@@ -90,14 +94,14 @@ impl RigAgentArgs {
             return Err(input_error("--device-timeout-ms must be at least 1"));
         }
         let scaled = |ms: u64| Duration::from_secs_f64(ms as f64 / 1000.0 / self.time_scale);
-        let mut config = AgentConfig::new(&self.coordinator, &self.rig_id, device);
-        config.crystal = self.crystal.clone();
+        let mut config = AgentConfig::new(&self.coordinator, rig_id, device);
+        config.crystal = crystal.map(String::from);
         config.limits = SafetyLimits {
             vmax_volts: self.vmax,
             min_interval: scaled(self.min_interval_ms),
             max_pulses_per_trial: self.max_pulses,
         };
-        config.sleep = scaled(self.sleep_ms);
+        config.cooling = scaled(self.cooling_ms);
         config.device_timeout = Duration::from_millis(self.device_timeout_ms);
         config.sim_seed = self.seed;
         config.reset_estop = self.reset_estop;
@@ -296,12 +300,24 @@ mod tests {
         let c = config(&[]).unwrap();
         assert_eq!(c.limits.vmax_volts, 400.0);
         assert_eq!(c.limits.min_interval, Duration::from_millis(500));
-        assert_eq!(c.sleep, Duration::from_millis(2500));
+        assert_eq!(c.cooling, Duration::from_millis(2500));
         assert_eq!(c.limits.max_pulses_per_trial, 20_000);
         let c = config(&["--time-scale", "10", "--vmax", "150"]).unwrap();
         assert_eq!(c.limits.min_interval, Duration::from_millis(50));
-        assert_eq!(c.sleep, Duration::from_millis(250));
+        assert_eq!(c.cooling, Duration::from_millis(250));
         assert_eq!(c.limits.vmax_volts, 150.0);
+    }
+
+    #[test]
+    fn cooling_ms_keeps_its_old_name_sleep_ms() {
+        assert_eq!(
+            config(&["--cooling-ms", "100"]).unwrap().cooling,
+            Duration::from_millis(100)
+        );
+        assert_eq!(
+            config(&["--sleep-ms", "100"]).unwrap().cooling,
+            Duration::from_millis(100)
+        );
     }
 
     #[test]

@@ -13,7 +13,8 @@ use twintune_crystal::CrystalParams;
 use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 use twintune_proto::pb::rig_service_client::RigServiceClient;
 use twintune_proto::{CampaignSpec, MAX_MESSAGE_BYTES, pb};
-use twintune_rig_agent::{AgentConfig, DeviceUrl};
+use twintune_rig_agent::AgentConfig;
+use twintune_rig_client::DeviceUrl;
 use twintune_security::{ClientSecurity, Role, Secret, Tokens};
 
 use crate::exit::input_error;
@@ -194,7 +195,7 @@ async fn run(
         }
     };
     agent_cfg.limits.min_interval = agent_cfg.limits.min_interval.mul_f64(pacing);
-    agent_cfg.sleep = agent_cfg.sleep.mul_f64(pacing);
+    agent_cfg.cooling = agent_cfg.cooling.mul_f64(pacing);
     let mut agent = tokio::spawn({
         let stop = stop.clone();
         twintune_rig_agent::run(agent_cfg, stop.cancelled_owned())
@@ -268,9 +269,9 @@ fn device_paces_itself(url: &DeviceUrl) -> bool {
     let DeviceUrl::Tcp { host, port } = url else {
         return false;
     };
-    let probe = || -> Result<bool, twintune_rig_agent::DriverError> {
+    let probe = || -> Result<bool, twintune_rig_client::DriverError> {
         let mut d =
-            twintune_rig_agent::LineDriver::connect_tcp(host, *port, Duration::from_secs(5))?;
+            twintune_rig_client::LineDriver::connect_tcp(host, *port, Duration::from_secs(5))?;
         d.hello()?;
         let limits = d.limits()?;
         let _ = d.bye();

@@ -57,6 +57,20 @@ impl From<ServiceError> for tonic::Status {
     }
 }
 
+/// Whether a client's error is the coordinator refusing its token
+/// (UNAUTHENTICATED or PERMISSION_DENIED anywhere in the chain): retrying
+/// will not make it right. An `anyhow::Error` goes in as `e.as_ref()`.
+pub fn refused(e: &(dyn std::error::Error + 'static)) -> bool {
+    std::iter::successors(Some(e), |e| e.source()).any(|e| {
+        e.downcast_ref::<tonic::Status>().is_some_and(|s| {
+            matches!(
+                s.code(),
+                tonic::Code::Unauthenticated | tonic::Code::PermissionDenied
+            )
+        })
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -67,6 +81,19 @@ mod tests {
             ServiceError::invalid("bounds.kp_c", "min 3 must be below max 1").into();
         assert_eq!(s.code(), tonic::Code::InvalidArgument);
         assert!(s.message().contains("bounds.kp_c"), "{}", s.message());
+    }
+
+    #[test]
+    fn refused_finds_an_auth_status_anywhere_in_the_chain() {
+        #[derive(Debug, thiserror::Error)]
+        #[error("session")]
+        struct Wrapped(#[source] tonic::Status);
+        let denied = || tonic::Status::permission_denied("wrong role");
+        assert!(refused(&tonic::Status::unauthenticated("no token")));
+        assert!(refused(&denied()));
+        assert!(refused(&Wrapped(denied())));
+        assert!(!refused(&tonic::Status::unavailable("down")));
+        assert!(!refused(&Wrapped(tonic::Status::internal("x"))));
     }
 
     #[test]

@@ -7,11 +7,13 @@
 pub mod campaign;
 mod convert;
 mod error;
+#[cfg(feature = "test-support")]
+pub mod fake_rig;
 pub mod rig;
 
 pub use campaign::{CampaignSpec, ParamBounds, PlantSpec, SpecError};
 pub use convert::{metrics_from_pb, metrics_to_pb};
-pub use error::ServiceError;
+pub use error::{ServiceError, refused};
 pub use rig::{
     AbortPolicy, CollectPlan, ConfirmPlan, REFINE_METHODS, RefinePlan, RigPlan, TrainPlan,
 };

@@ -5,6 +5,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::SpecError;
+/// Rig ids and crystal labels: checked once, on parse.
+pub use twintune_control::{Label, LabelError};
 
 /// What happens to a trial interrupted by a rig loss.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -184,13 +186,9 @@ impl Default for RigPlan {
     }
 }
 
-/// Rig ids, crystal labels and the like: short, printable, no separators that
-/// would break a store key or a log line.
+/// Whether `s` is a [`Label`]; kept for callers not yet on [`Label::is_valid`].
 pub fn valid_label(s: &str) -> bool {
-    !s.is_empty()
-        && s.len() <= 64
-        && s.chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+    Label::is_valid(s)
 }
 
 impl CollectPlan {
@@ -202,7 +200,7 @@ impl CollectPlan {
 
 impl RigPlan {
     pub fn validate(&self) -> Result<(), SpecError> {
-        if !valid_label(&self.id) {
+        if !Label::is_valid(&self.id) {
             return Err(SpecError::new(
                 "rig.id",
                 format!(

@@ -23,7 +23,7 @@
 //!   device itself refused a pulse with `ERR ESTOP` (an e-stop the agent did
 //!   not set), the agent never clears it: every later job is refused until
 //!   the agent is restarted with `--reset-estop`.
-//! - Pulse budget: one job is one trial of [`Safety`](crate::Safety); a
+//! - Pulse budget: one job is one trial of [`Safety`](twintune_rig_client::Safety); a
 //!   collection needs `samples <= max_pulses_per_trial` and a closed-loop
 //!   trial `iterations <= max_pulses_per_trial`, so the budget never ends a
 //!   job half-way.
@@ -45,9 +45,7 @@ use twintune_control::{
 };
 use twintune_line_protocol::ErrorCode;
 use twintune_proto::{metrics_to_pb, pb};
-
-use crate::device::DeviceUrl;
-use crate::driver::{DeviceInfo, OpenError, RigConfig, RigPlant, SafetyLimits};
+use twintune_rig_client::{DeviceInfo, DeviceUrl, OpenError, RigConfig, RigPlant, SafetyLimits};
 
 /// Stops one job. Set once and never cleared, so an abort that arrives late
 /// can never stop the job after it.
@@ -474,7 +472,7 @@ impl DeviceHandle {
                 if opened_tx.send(Ok((opened, pacer.iteration()))).is_err() {
                     return;
                 }
-                let mut worker = Worker {
+                let mut device = DeviceThread {
                     url,
                     config,
                     plant: Some(plant),
@@ -483,7 +481,7 @@ impl DeviceHandle {
                     foreign_estop: None,
                     snapshot: shared,
                 };
-                worker.poll();
+                device.poll();
                 while let Ok(cmd) = cmd_rx.recv() {
                     match cmd {
                         Cmd::Run {
@@ -492,14 +490,14 @@ impl DeviceHandle {
                             abort,
                             events,
                         } => {
-                            let result = worker.execute(&job_id, job, &abort, &events);
+                            let result = device.execute(&job_id, job, &abort, &events);
                             let aborted = abort.is_set() && !result.error.is_empty();
                             let _ = events.send(JobEvent::Done { result, aborted });
                         }
-                        Cmd::Poll => worker.poll(),
+                        Cmd::Poll => device.poll(),
                     }
                 }
-                worker.close();
+                device.close();
             })
             .expect("spawning the rig device thread");
         match opened_rx.await {
@@ -595,8 +593,9 @@ fn open_plant(url: &DeviceUrl, config: &RigConfig, reset: bool) -> Result<RigPla
     Ok(plant)
 }
 
-/// The device thread's state.
-struct Worker {
+/// The device thread's state: the plant it owns and what it knows of the
+/// rig's e-stop between jobs.
+struct DeviceThread {
     url: DeviceUrl,
     config: RigConfig,
     /// `None` after a device error, until reopened before the next job.
@@ -608,7 +607,7 @@ struct Worker {
     snapshot: Arc<Mutex<Snapshot>>,
 }
 
-impl Worker {
+impl DeviceThread {
     fn set_estopped(&self, estopped: bool) {
         self.snapshot
             .lock()

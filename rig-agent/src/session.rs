@@ -30,10 +30,10 @@ use anyhow::Context;
 use tokio::sync::{mpsc, watch};
 use tracing::{info, warn};
 use twintune_proto::pb::rig_service_client::RigServiceClient;
+use twintune_proto::rig::Label;
 use twintune_proto::{MAX_MESSAGE_BYTES, pb};
+use twintune_rig_client::{DeviceUrl, RigConfig, SafetyLimits};
 
-use crate::device::DeviceUrl;
-use crate::driver::{RigConfig, SafetyLimits};
 use crate::jobs::{Abort, DeviceHandle, Job, JobEvent};
 
 /// Samples per `CollectProgress`, at most.
@@ -67,8 +67,8 @@ pub struct AgentConfig {
     pub crystal: Option<String>,
     /// The agent's own limits; the device's may be tighter.
     pub limits: SafetyLimits,
-    /// Cooling after each control iteration.
-    pub sleep: Duration,
+    /// Cooling: the pause after each control iteration.
+    pub cooling: Duration,
     /// Connect, read and write timeout of a wire device.
     pub device_timeout: Duration,
     /// Run noise seed of a `sim:` crystal.
@@ -98,7 +98,7 @@ impl AgentConfig {
                 min_interval: Duration::from_millis(500),
                 max_pulses_per_trial: 20_000,
             },
-            sleep: Duration::from_millis(2500),
+            cooling: Duration::from_millis(2500),
             device_timeout: Duration::from_secs(10),
             sim_seed: 0,
             reset_estop: false,
@@ -110,12 +110,10 @@ impl AgentConfig {
 /// Serves the coordinator until `shutdown` completes, reconnecting when the
 /// connection drops. Fails only when the configuration or the device is bad.
 pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> anyhow::Result<()> {
-    if !twintune_proto::rig::valid_label(&config.rig_id) {
-        anyhow::bail!(
-            "rig id {:?} is not a label (1-64 of letters, digits, '-', '_', '.')",
-            config.rig_id
-        );
-    }
+    let rig_id: Label = config
+        .rig_id
+        .parse()
+        .map_err(|e| anyhow::anyhow!("rig id {e}"))?;
     let endpoint = config
         .security
         .endpoint(&config.coordinator)?
@@ -127,7 +125,7 @@ pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> any
         .keep_alive_while_idle(true);
     let rig_config = RigConfig {
         limits: config.limits,
-        cooling: config.sleep,
+        cooling: config.cooling,
         timeout: config.device_timeout,
         sim_seed: config.sim_seed,
     };
@@ -135,21 +133,23 @@ pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> any
         .await
         .with_context(|| format!("opening device {}", config.device))?;
     let opened = device.opened().clone();
-    let crystal = config
+    let crystal: Label = match config
         .crystal
         .clone()
-        .unwrap_or_else(|| opened.default_crystal.clone());
-    if !twintune_proto::rig::valid_label(&crystal) {
-        device.close().await;
-        anyhow::bail!(
-            "crystal label {crystal:?} is not a label (1-64 of letters, digits, '-', '_', '.'); name it with --crystal"
-        );
-    }
+        .unwrap_or_else(|| opened.default_crystal.clone())
+        .try_into()
+    {
+        Ok(c) => c,
+        Err(e) => {
+            device.close().await;
+            anyhow::bail!("crystal label {e}; name it with --crystal");
+        }
+    };
     let hello = pb::RigHello {
-        rig_id: config.rig_id.clone(),
+        rig_id: rig_id.into(),
         device_id: opened.info.device_id.clone(),
         firmware: opened.info.firmware.clone(),
-        crystal,
+        crystal: crystal.into(),
         limits: Some(pb::RigLimits {
             vmax_volts: opened.limits.vmax_volts,
             min_interval_ms: millis(opened.limits.min_interval),
@@ -183,19 +183,6 @@ pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> any
             "the coordinator {} refused this rig agent",
             config.coordinator
         )
-    })
-}
-
-/// UNAUTHENTICATED or PERMISSION_DENIED: the token is wrong for this role,
-/// and retrying will not make it right.
-fn refused(e: &anyhow::Error) -> bool {
-    e.chain().any(|c| {
-        c.downcast_ref::<tonic::Status>().is_some_and(|s| {
-            matches!(
-                s.code(),
-                tonic::Code::Unauthenticated | tonic::Code::PermissionDenied
-            )
-        })
     })
 }
 
@@ -347,7 +334,7 @@ impl Agent {
                 Ok(SessionEnd::Closed) => {
                     info!(coordinator = %endpoint.uri(), "coordinator closed the session");
                 }
-                Err(e) if refused(&e) => {
+                Err(e) if twintune_proto::refused(e.as_ref()) => {
                     refusal = Some(e);
                     break;
                 }
@@ -654,64 +641,7 @@ mod tests {
     use std::net::SocketAddr;
     use std::sync::{Arc, Mutex};
     use tokio::sync::oneshot;
-    use twintune_proto::pb::rig_service_server::{RigService, RigServiceServer};
-
-    const WAIT: Duration = Duration::from_secs(20);
-
-    /// One agent session as the fake coordinator sees it.
-    struct Peer {
-        to_agent: mpsc::Sender<Result<pb::RigCommand, tonic::Status>>,
-        from_agent: mpsc::UnboundedReceiver<pb::RigMessage>,
-    }
-
-    struct Fake {
-        sessions: mpsc::UnboundedSender<Peer>,
-    }
-
-    #[tonic::async_trait]
-    impl RigService for Fake {
-        type SessionStream =
-            tokio_stream::wrappers::ReceiverStream<Result<pb::RigCommand, tonic::Status>>;
-
-        async fn session(
-            &self,
-            req: tonic::Request<tonic::Streaming<pb::RigMessage>>,
-        ) -> Result<tonic::Response<Self::SessionStream>, tonic::Status> {
-            let mut inbound = req.into_inner();
-            let (to_agent, mut commands) = mpsc::channel(64);
-            let (response, rx) = mpsc::channel(64);
-            let (tx, from_agent) = mpsc::unbounded_channel();
-            // Like a real coordinator, ends its half when the agent ends its own.
-            tokio::spawn(async move {
-                loop {
-                    tokio::select! {
-                        m = inbound.message() => match m {
-                            Ok(Some(m)) => { let _ = tx.send(m); }
-                            _ => break,
-                        },
-                        c = commands.recv() => match c {
-                            Some(c) => if response.send(c).await.is_err() { break },
-                            None => break,
-                        },
-                    }
-                }
-            });
-            let _ = self.sessions.send(Peer {
-                to_agent,
-                from_agent,
-            });
-            Ok(tonic::Response::new(
-                tokio_stream::wrappers::ReceiverStream::new(rx),
-            ))
-        }
-
-        async fn list(
-            &self,
-            _: tonic::Request<pb::ListRigsRequest>,
-        ) -> Result<tonic::Response<pb::ListRigsResponse>, tonic::Status> {
-            Err(tonic::Status::unimplemented("fake coordinator"))
-        }
-    }
+    use twintune_proto::fake_rig::{self, Peer, WAIT};
 
     /// A TCP forwarder whose connections the test can cut, like a network
     /// failure between agent and coordinator.
@@ -756,20 +686,11 @@ mod tests {
 
     impl Coordinator {
         async fn start() -> Coordinator {
-            let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-            let upstream = listener.local_addr().unwrap();
-            let (tx, sessions) = mpsc::unbounded_channel();
             let (stop, rx) = oneshot::channel::<()>();
-            tokio::spawn(
-                tonic::transport::Server::builder()
-                    .add_service(RigServiceServer::new(Fake { sessions: tx }))
-                    .serve_with_incoming_shutdown(
-                        tokio_stream::wrappers::TcpListenerStream::new(listener),
-                        async {
-                            let _ = rx.await;
-                        },
-                    ),
-            );
+            let (upstream, sessions) = fake_rig::start(async {
+                let _ = rx.await;
+            })
+            .await;
             let proxy = Proxy::start(upstream).await;
             Coordinator {
                 url: format!("http://{}", proxy.addr),
@@ -787,95 +708,18 @@ mod tests {
         }
     }
 
-    impl Peer {
-        async fn recv(&mut self) -> Msg {
-            tokio::time::timeout(WAIT, self.from_agent.recv())
-                .await
-                .expect("a message from the agent")
-                .expect("the agent's stream is open")
-                .msg
-                .expect("a message with content")
-        }
-
-        /// Expects the hello, answers the welcome.
-        async fn welcome(&mut self, heartbeat_ms: u64) -> pb::RigHello {
-            let Msg::Hello(hello) = self.recv().await else {
-                panic!("hello comes first")
-            };
-            self.send(pb::rig_command::Msg::Welcome(pb::RigWelcome {
-                coordinator_id: "fake".into(),
-                heartbeat_ms,
-            }))
-            .await;
-            hello
-        }
-
-        async fn send(&self, msg: pb::rig_command::Msg) {
-            self.to_agent
-                .send(Ok(pb::RigCommand { msg: Some(msg) }))
-                .await
-                .unwrap();
-        }
-
-        async fn job(&self, job_id: &str, job: pb::rig_job::Job) {
-            self.send(pb::rig_command::Msg::Job(pb::RigJob {
-                job_id: job_id.into(),
-                campaign_id: "camp".into(),
-                job: Some(job),
-            }))
-            .await;
-        }
-
-        /// Progress chunks until the result of `job_id`.
-        async fn until_result(
-            &mut self,
-            job_id: &str,
-        ) -> (Vec<Vec<pb::Sample>>, Vec<Vec<pb::TraceRow>>, pb::JobResult) {
-            let (mut samples, mut rows) = (Vec::new(), Vec::new());
-            loop {
-                match self.recv().await {
-                    Msg::CollectProgress(p) => {
-                        assert_eq!(p.job_id, job_id);
-                        samples.push(p.samples);
-                    }
-                    Msg::TrialProgress(p) => {
-                        assert_eq!(p.job_id, job_id);
-                        rows.push(p.rows);
-                    }
-                    Msg::Result(r) if r.job_id == job_id => return (samples, rows, r),
-                    Msg::Result(r) => panic!("result of another job: {r:?}"),
-                    Msg::Telemetry(_) => {}
-                    Msg::Hello(h) => panic!("hello again: {h:?}"),
-                }
-            }
-        }
-
-        async fn telemetry_where(
-            &mut self,
-            pred: impl Fn(&pb::RigTelemetry) -> bool,
-        ) -> pb::RigTelemetry {
-            loop {
-                if let Msg::Telemetry(t) = self.recv().await
-                    && pred(&t)
-                {
-                    return t;
-                }
-            }
-        }
-    }
-
     fn agent(
         url: &str,
         sim: &Sim,
         vmax: f64,
-        sleep: Duration,
+        cooling: Duration,
     ) -> (
         tokio::task::JoinHandle<anyhow::Result<()>>,
         oneshot::Sender<()>,
     ) {
         let mut config = AgentConfig::new(url, "rig-a", sim.url());
         config.limits = limits(vmax);
-        config.sleep = sleep;
+        config.cooling = cooling;
         let (stop, rx) = oneshot::channel::<()>();
         let task = tokio::spawn(run(config, async {
             let _ = rx.await;

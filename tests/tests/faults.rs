@@ -383,73 +383,14 @@ fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_
     let _ = rid;
 }
 
-/// A stand-in coordinator for the flood: whatever jobs the test pushes go
-/// to the first agent that connects; everything the agent sends comes back.
-mod fake {
-    use tokio::sync::mpsc;
-    use tokio_stream::StreamExt;
-    use twintune_proto::pb;
-    use twintune_proto::pb::rig_service_server::{RigService, RigServiceServer};
-
-    pub struct Peer {
-        pub to_agent: mpsc::Sender<Result<pb::RigCommand, tonic::Status>>,
-        pub from_agent: mpsc::UnboundedReceiver<pb::RigMessage>,
-    }
-
-    struct Svc(mpsc::UnboundedSender<Peer>);
-
-    #[tonic::async_trait]
-    impl RigService for Svc {
-        type SessionStream =
-            tokio_stream::wrappers::ReceiverStream<Result<pb::RigCommand, tonic::Status>>;
-        async fn session(
-            &self,
-            req: tonic::Request<tonic::Streaming<pb::RigMessage>>,
-        ) -> Result<tonic::Response<Self::SessionStream>, tonic::Status> {
-            let mut inbound = req.into_inner();
-            let (to_agent, rx) = mpsc::channel(256);
-            let (tx, from_agent) = mpsc::unbounded_channel();
-            tokio::spawn(async move {
-                while let Some(Ok(m)) = inbound.next().await {
-                    if tx.send(m).is_err() {
-                        break;
-                    }
-                }
-            });
-            let _ = self.0.send(Peer {
-                to_agent,
-                from_agent,
-            });
-            Ok(tonic::Response::new(
-                tokio_stream::wrappers::ReceiverStream::new(rx),
-            ))
-        }
-        async fn list(
-            &self,
-            _: tonic::Request<pb::ListRigsRequest>,
-        ) -> Result<tonic::Response<pb::ListRigsResponse>, tonic::Status> {
-            Ok(tonic::Response::new(pb::ListRigsResponse::default()))
-        }
-    }
-
-    pub async fn serve() -> (u16, mpsc::UnboundedReceiver<Peer>) {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let port = listener.local_addr().unwrap().port();
-        let (tx, rx) = mpsc::unbounded_channel();
-        tokio::spawn(
-            tonic::transport::Server::builder()
-                .add_service(RigServiceServer::new(Svc(tx)))
-                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
-        );
-        (port, rx)
-    }
-}
-
 #[test]
 fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
     use twintune_proto::pb;
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let (coord_port, mut peers) = rt.block_on(fake::serve());
+    // A stand-in coordinator: the test pushes the jobs to the agent that
+    // connects and reads everything it sends back.
+    let (coord, mut peers) = rt.block_on(twintune_proto::fake_rig::start(std::future::pending()));
+    let coord_port = coord.port();
     let dir = tempfile::tempdir().unwrap();
     let device = free_port();
     let log = dir.path().join("pulses.log");

@@ -137,7 +137,7 @@ pub async fn run(
         match r {
             Ok(()) => tracing::info!("coordinator closed the session, reconnecting"),
             // A refused token does not get better by retrying.
-            Err(e) if refused(&e) => {
+            Err(e) if twintune_proto::refused(e.as_ref()) => {
                 return Err(e.context(format!(
                     "the coordinator {} refused this worker",
                     config.coordinator
@@ -151,16 +151,6 @@ pub async fn run(
         }
         backoff = (backoff * 2).min(Duration::from_secs(2));
     }
-}
-
-/// UNAUTHENTICATED or PERMISSION_DENIED: the token is wrong for this role.
-fn refused(e: &anyhow::Error) -> bool {
-    e.downcast_ref::<tonic::Status>().is_some_and(|s| {
-        matches!(
-            s.code(),
-            tonic::Code::Unauthenticated | tonic::Code::PermissionDenied
-        )
-    })
 }
 
 /// Longest a stopping worker waits for its running batches.

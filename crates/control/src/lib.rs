@@ -6,6 +6,7 @@
 pub mod closed_loop;
 pub mod controller;
 pub mod dataset;
+pub mod label;
 pub mod params;
 pub mod plant;
 pub mod reference;
@@ -17,6 +18,7 @@ pub use closed_loop::{
 };
 pub use controller::{BatchController, ControlLaw, DeadbandIntegral, IntegralRestart, SettleBand};
 pub use dataset::{Dataset, DatasetError, Sample};
+pub use label::{LABEL_MAX, Label, LabelError};
 pub use params::{ControllerParams, DEFAULT_LAMBDA, PARAM_NAMES, ParamsError};
 pub use plant::{BatchPlant, PlantError};
 pub use reference::{Reference, ReferenceError, ReferenceSpec};
