@@ -187,21 +187,23 @@ mod tests {
         ));
     }
 
-    #[test]
-    fn safety_enforces_min_interval_on_the_wall_clock() {
+    /// 400 V agent limits on a 400 V device with no interval of its own.
+    fn safety(min_interval: Duration, max_pulses_per_trial: u64) -> Safety {
         let agent = SafetyLimits {
             vmax_volts: 400.0,
-            min_interval: Duration::from_millis(500),
-            max_pulses_per_trial: 9,
+            min_interval,
+            max_pulses_per_trial,
         };
-        let mut s = Safety::new(
-            agent,
-            DeviceLimits {
-                vmax_volts: 400.0,
-                min_interval: Duration::ZERO,
-            },
-        )
-        .unwrap();
+        let device = DeviceLimits {
+            vmax_volts: 400.0,
+            min_interval: Duration::ZERO,
+        };
+        Safety::new(agent, device).unwrap()
+    }
+
+    #[test]
+    fn safety_enforces_min_interval_on_the_wall_clock() {
+        let mut s = safety(Duration::from_millis(500), 9);
         let t0 = Instant::now();
         assert_eq!(s.check(100.0, t0), Ok(()));
         s.record_fire(t0);
@@ -212,19 +214,7 @@ mod tests {
 
     #[test]
     fn safety_enforces_the_pulse_budget_per_trial_and_the_estop() {
-        let agent = SafetyLimits {
-            vmax_volts: 400.0,
-            min_interval: Duration::ZERO,
-            max_pulses_per_trial: 2,
-        };
-        let mut s = Safety::new(
-            agent,
-            DeviceLimits {
-                vmax_volts: 400.0,
-                min_interval: Duration::ZERO,
-            },
-        )
-        .unwrap();
+        let mut s = safety(Duration::ZERO, 2);
         let now = Instant::now();
         s.record_fire(now);
         s.record_fire(now);
