@@ -6,9 +6,11 @@
 
 mod convert;
 mod error;
+#[cfg(feature = "test-support")]
+pub mod fake_rig;
 
 pub use convert::{metrics_from_pb, metrics_to_pb};
-pub use error::ServiceError;
+pub use error::{ServiceError, refused};
 // Decoding fails with the domain's error, naming the field at fault.
 use twintune_campaign::SpecError;
 

@@ -42,7 +42,7 @@ impl<S: Store + Clone> Coordinator<S> {
                 return None;
             }
         };
-        if !twintune_campaign::rig::valid_label(&hello.rig_id) {
+        if !twintune_control::Label::is_valid(&hello.rig_id) {
             let _ = out
                 .send(Err(Status::invalid_argument(format!(
                     "rig_id {:?} is not a valid rig id",

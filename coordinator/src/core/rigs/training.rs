@@ -76,7 +76,7 @@ impl Core {
         if !r.error.is_empty() {
             return Some((cid, fail(c, format!("training failed: {}", r.error))));
         }
-        if r.model.is_empty() || !twintune_campaign::rig::valid_label(&r.model_id) {
+        if r.model.is_empty() || !twintune_control::Label::is_valid(&r.model_id) {
             let msg = format!("training returned no usable model (id {:?})", r.model_id);
             return Some((cid, fail(c, msg)));
         }
