@@ -1,0 +1,65 @@
+//! Unit tests of `cluster.rs`, beside it so the module reads as the code.
+
+use super::*;
+
+#[test]
+fn a_refused_call_is_an_input_error_only_when_the_caller_was_wrong() {
+    let is_input = |e: &anyhow::Error| e.chain().any(|c| c.is::<crate::exit::InputError>());
+    let bad = refused(
+        tonic::Status::invalid_argument("bounds.kp_c: min > max"),
+        "campaign c.toml",
+    );
+    assert!(is_input(&bad));
+    assert_eq!(
+        format!("{bad:#}"),
+        "campaign c.toml: bounds.kp_c: min > max"
+    );
+    let unknown = refused(tonic::Status::not_found("no campaign x"), "campaign x");
+    assert!(!is_input(&unknown));
+    assert_eq!(format!("{unknown:#}"), "campaign x: no campaign x");
+    let down = refused(
+        tonic::Status::unavailable("connection refused"),
+        "campaign list",
+    );
+    assert!(!is_input(&down));
+    assert!(format!("{down:#}").contains("(Unavailable)"), "{down:#}");
+}
+
+#[test]
+fn rig_phases_say_how_long_they_take_at_the_rigs_and_the_papers_pace() {
+    let r = pb::RigProgress {
+        rig_id: "rig-a".into(),
+        samples_wanted: 13_000,
+        samples_collected: 1000,
+        trials_planned: 29,
+        trials_done: 9,
+        iteration_ms: 3000,
+        ..Default::default()
+    };
+    let line = rig_time_estimate("collect", &r, 1000).unwrap();
+    // 12,000 pulses at 3 s: 10 h both ways
+    assert!(line.contains("12000 pulses"), "{line}");
+    assert!(
+        line.contains("10.0 h at this rig's pace (3000 ms"),
+        "{line}"
+    );
+    assert!(line.contains("10.0 h at the paper's 3 s"), "{line}");
+    let line = rig_time_estimate("refine", &r, 1000).unwrap();
+    assert!(
+        line.contains("up to 20 trials of 1000 iterations"),
+        "{line}"
+    );
+    assert!(line.contains("16.7 h"), "{line}");
+    let virtual_clock = pb::RigProgress {
+        iteration_ms: 0,
+        ..r.clone()
+    };
+    let line = rig_time_estimate("confirm", &virtual_clock, 1000).unwrap();
+    assert!(line.contains("its own clock"), "{line}");
+    assert_eq!(rig_time_estimate("optimize", &r, 1000), None);
+    let finished = pb::RigProgress {
+        trials_done: 29,
+        ..r
+    };
+    assert_eq!(rig_time_estimate("check", &finished, 1000), None);
+}
