@@ -331,24 +331,15 @@ fn plausible_cost(r: &pb::CandidateResult, w: &twintune_control::CostWeights) ->
 pub(crate) mod tests {
     use super::*;
     use std::time::Duration;
-    use twintune_control::{ControllerParams, LoopConfig, ReferenceSpec};
     use twintune_optim::{GaConfig, RandomWalkConfig};
     use twintune_campaign::CampaignSpec;
-    use twintune_campaign::{ParamBounds, PlantSpec};
+    use twintune_campaign::PlantSpec;
     use twintune_store::CampaignRecord;
 
+    /// The shared example with `chains` random walks of `budget` each.
     pub(crate) fn spec(chains: u32, budget: u64) -> CampaignSpec {
         CampaignSpec {
-            name: "t".into(),
-            reference: ReferenceSpec::PulseTrain {
-                low_um: 40.0,
-                high_um: 100.0,
-                period: 20,
-            },
             iterations: 40,
-            loop_config: LoopConfig::default(),
-            start: ControllerParams::PAPER_SIMULATED,
-            bounds: ParamBounds::default(),
             chains,
             populations: 0,
             random_walk: RandomWalkConfig {
@@ -359,7 +350,7 @@ pub(crate) mod tests {
             ga: GaConfig::default(),
             plant: PlantSpec::Crystal { toml: "x".into() },
             seed: 3,
-            rig: None,
+            ..CampaignSpec::example()
         }
     }
 

@@ -81,6 +81,7 @@ impl<S: Store + Clone> Coordinator<S> {
             tracing::warn!(rig = %rig, error = %e, "recording the rig failed");
         }
         tracing::info!(rig = %rig, device = %info.device_id, crystal = %info.crystal, vmax = info.vmax_volts, "rig connected");
+        self.core().rig_connected(info, conn);
         let welcome = pb::RigCommand {
             msg: Some(pb::rig_command::Msg::Welcome(pb::RigWelcome {
                 coordinator_id: String::new(),
