@@ -34,7 +34,8 @@ fn closed_loop(c: &mut Criterion) {
                     CrystalBatch::new(&params, seed, cands.len())
                 },
                 |mut plant| {
-                    let m = run_closed_loop(&mut plant, cands, &reference, &cfg).expect("closed loop");
+                    let m =
+                        run_closed_loop(&mut plant, cands, &reference, &cfg).expect("closed loop");
                     black_box(m[0].cost)
                 },
                 criterion::BatchSize::LargeInput,

@@ -9,8 +9,8 @@ use clap::{Args, Subcommand};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use twintune_campaign::CampaignSpec;
-use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 use twintune_proto::pb;
+use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 
 use crate::exit::input_error;
 

@@ -6,8 +6,8 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use clap::{Args, Subcommand};
 use serde::Serialize;
-use twintune_proto::pb::rig_service_client::RigServiceClient;
 use twintune_control::Label;
+use twintune_proto::pb::rig_service_client::RigServiceClient;
 use twintune_proto::{MAX_MESSAGE_BYTES, pb};
 use twintune_rig_agent::AgentConfig;
 use twintune_rig_client::{DeviceUrl, SafetyLimits};

@@ -29,8 +29,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use tokio::sync::{mpsc, watch};
 use tracing::{info, warn};
-use twintune_proto::pb::rig_service_client::RigServiceClient;
 use twintune_control::Label;
+use twintune_proto::pb::rig_service_client::RigServiceClient;
 use twintune_proto::{MAX_MESSAGE_BYTES, pb};
 use twintune_rig_client::{DeviceUrl, RigConfig, SafetyLimits};
 

@@ -331,9 +331,9 @@ fn plausible_cost(r: &pb::CandidateResult, w: &twintune_control::CostWeights) ->
 pub(crate) mod tests {
     use super::*;
     use std::time::Duration;
-    use twintune_optim::{GaConfig, RandomWalkConfig};
     use twintune_campaign::CampaignSpec;
     use twintune_campaign::PlantSpec;
+    use twintune_optim::{GaConfig, RandomWalkConfig};
     use twintune_store::CampaignRecord;
 
     /// The shared example with `chains` random walks of `budget` each.

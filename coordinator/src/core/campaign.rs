@@ -3,8 +3,8 @@
 //! commits that write it back.
 
 use std::collections::HashSet;
-use twintune_optim::{CandidateId, Optimizer};
 use twintune_campaign::{CampaignSpec, PlantSpec};
+use twintune_optim::{CandidateId, Optimizer};
 use twintune_proto::pb;
 use twintune_store::{CampaignCommit, CampaignRecord, CampaignState, Commit, TrialRecord};
 

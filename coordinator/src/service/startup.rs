@@ -9,8 +9,8 @@ use std::time::Duration;
 use tokio::sync::{Notify, broadcast, mpsc};
 use tokio_util::sync::CancellationToken;
 use tracing::Instrument;
-use twintune_optim::Optimizer;
 use twintune_campaign::CampaignSpec;
+use twintune_optim::Optimizer;
 use twintune_store::{ArtifactKind, CampaignState, Commit, Store};
 
 use super::{Coordinator, Limits};

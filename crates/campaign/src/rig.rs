@@ -186,7 +186,6 @@ impl Default for RigPlan {
     }
 }
 
-
 impl CollectPlan {
     /// Pulses per chunk; 0 for one collection of everything.
     pub fn chunk(&self) -> u64 {

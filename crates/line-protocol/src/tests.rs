@@ -152,8 +152,8 @@ fn commands_are_case_sensitive() {
 #[test]
 fn non_finite_and_non_decimal_numbers_are_rejected() {
     for token in [
-        "NaN", "nan", "inf", "-inf", "infinity", "1E3", "1e+3", "1e", "e3", "1e3.5", "+5",
-        ".5", "5.", "1,5", "0x10", "", "--1", "1.2.3", "1e999", "-1e400",
+        "NaN", "nan", "inf", "-inf", "infinity", "1E3", "1e+3", "1e", "e3", "1e3.5", "+5", ".5",
+        "5.", "1,5", "0x10", "", "--1", "1.2.3", "1e999", "-1e400",
     ] {
         let line = format!("FIRE {token}");
         let err = Request::parse(&line).unwrap_err();

@@ -52,7 +52,11 @@ fn ask_tell(c: &mut Criterion) {
     g.throughput(Throughput::Elements(EVALS));
     for k in [1u32, 8] {
         g.bench_with_input(BenchmarkId::new("random walk, k", k), &k, |b, &k| {
-            b.iter_batched(|| random_walk(k), |mut o| drive(&mut o), criterion::BatchSize::LargeInput)
+            b.iter_batched(
+                || random_walk(k),
+                |mut o| drive(&mut o),
+                criterion::BatchSize::LargeInput,
+            )
         });
     }
     for pop in [100u32, 1000] {
@@ -85,9 +89,10 @@ fn state_json(c: &mut Criterion) {
         }]);
     }
     let bytes = o.to_json().len();
-    c.bench_function(&format!("random walk state json round trip ({bytes} bytes)"), |b| {
-        b.iter(|| Optimizer::from_json(black_box(&o.to_json())).unwrap())
-    });
+    c.bench_function(
+        &format!("random walk state json round trip ({bytes} bytes)"),
+        |b| b.iter(|| Optimizer::from_json(black_box(&o.to_json())).unwrap()),
+    );
 }
 
 criterion_group!(benches, ask_tell, state_json);

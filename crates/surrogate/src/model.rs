@@ -21,7 +21,12 @@ fn uniform(rng: &mut impl Rng, fan_in: usize, n: usize) -> Vec<f32> {
 }
 
 fn initial_weights(shape: NetShape, rng: &mut impl Rng) -> NetWeights {
-    let (f, g, d, h) = (shape.features(), 4 * shape.hidden, shape.dense, shape.hidden);
+    let (f, g, d, h) = (
+        shape.features(),
+        4 * shape.hidden,
+        shape.dense,
+        shape.hidden,
+    );
     let mut branch_w = Vec::with_capacity(N_INPUTS * d);
     let mut branch_b = Vec::with_capacity(N_INPUTS * d);
     for _ in 0..N_INPUTS {

@@ -54,7 +54,9 @@ fn concurrent_trainings_are_each_reproducible_for_their_seed() {
     // their draws and make them differ.
     let alone = trained().weights().clone();
     let together: Vec<NetWeights> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..4).map(|_| s.spawn(|| trained().weights().clone())).collect();
+        let handles: Vec<_> = (0..4)
+            .map(|_| s.spawn(|| trained().weights().clone()))
+            .collect();
         handles.into_iter().map(|h| h.join().unwrap()).collect()
     });
     for w in &together {

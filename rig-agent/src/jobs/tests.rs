@@ -293,8 +293,7 @@ async fn trial_streams_every_row_and_its_cost() {
     let device = DeviceHandle::open(sim.url(), config(400.0, Duration::ZERO), false)
         .await
         .unwrap();
-    let job =
-        Job::from_pb(Some(trial_pb(paper(), 120, 400.0)), &device.opened().limits).unwrap();
+    let job = Job::from_pb(Some(trial_pb(paper(), 120, 400.0)), &device.opened().limits).unwrap();
     let (samples, rows, result) = run_job(&device, "t1", job).await;
     assert_eq!(result.error, "");
     assert!(samples.is_empty());
@@ -315,8 +314,7 @@ async fn a_trial_past_its_prune_limit_stops_and_fires_nothing_more() {
     let device = DeviceHandle::open(sim.url(), config(400.0, Duration::ZERO), false)
         .await
         .unwrap();
-    let full =
-        Job::from_pb(Some(trial_pb(paper(), 120, 400.0)), &device.opened().limits).unwrap();
+    let full = Job::from_pb(Some(trial_pb(paper(), 120, 400.0)), &device.opened().limits).unwrap();
     let (_, _, whole) = run_job(&device, "t0", full).await;
     assert!(!whole.pruned, "no limit, no pruning");
     let before = sim.pulses().len();
@@ -350,8 +348,7 @@ async fn a_trial_past_its_prune_limit_stops_and_fires_nothing_more() {
         panic!()
     };
     t.prune_above = Some(f64::NAN);
-    let err =
-        Job::from_pb(Some(pb::rig_job::Job::Trial(t)), &device.opened().limits).unwrap_err();
+    let err = Job::from_pb(Some(pb::rig_job::Job::Trial(t)), &device.opened().limits).unwrap_err();
     assert!(err.contains("prune_above"), "{err}");
     device.close().await;
 }
@@ -485,8 +482,7 @@ async fn a_device_estop_the_agent_did_not_set_is_never_cleared() {
     assert!(result.error.contains("ERR ESTOP"), "{}", result.error);
     let (_, _, result) = run_job(&device, "c2", collect).await;
     assert!(
-        result.error.starts_with("rig is e-stopped (")
-            && result.error.contains("--reset-estop"),
+        result.error.starts_with("rig is e-stopped (") && result.error.contains("--reset-estop"),
         "{}",
         result.error
     );

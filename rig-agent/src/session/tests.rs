@@ -176,7 +176,7 @@ async fn agent_registers_then_streams_a_collection_and_a_trial_in_chunks() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn refused_and_busy_jobs_send_nothing_and_shutdown_aborts_the_running_trial_without_a_result()
- {
+{
     let sim = Sim::start().await;
     let mut coord = Coordinator::start().await;
     let (task, stopper) = agent(&coord.url, &sim, 300.0, Duration::from_millis(2));

@@ -3,9 +3,9 @@
 
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
+use twintune_campaign::AbortPolicy;
 use twintune_control::{Rerun, RunMetrics};
 use twintune_optim::{Evaluation, Optimizer};
-use twintune_campaign::AbortPolicy;
 use twintune_proto::pb;
 use twintune_store::{
     ArtifactInfo, ArtifactKind, CampaignState, Commit, CrystalModel, RigInfo, TraceRow,
@@ -178,7 +178,10 @@ fn next_trial(
             return Some(trial(TrialKind::Initial, spec.start.to_array().to_vec()));
         }
         if !run.progress.validate_done {
-            return Some(trial(TrialKind::Validate, run.progress.validated_params.clone()));
+            return Some(trial(
+                TrialKind::Validate,
+                run.progress.validated_params.clone(),
+            ));
         }
         start_refine(run, spec, seed);
     }

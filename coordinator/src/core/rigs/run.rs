@@ -2,8 +2,8 @@
 //! stored progress, the trial in flight.
 
 use serde::{Deserialize, Serialize};
-use twintune_optim::Optimizer;
 use twintune_campaign::RigPlan;
+use twintune_optim::Optimizer;
 use twintune_proto::pb;
 use twintune_store::{CollectedSample, TraceRow};
 

@@ -196,8 +196,8 @@ fn sensor_noise_and_resolution_readings_are_quantised_and_vary() {
         "readings do not vary: {distinct} distinct values"
     );
     let mean = readings.iter().sum::<f64>() / readings.len() as f64;
-    let sd = (readings.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / readings.len() as f64)
-        .sqrt();
+    let sd =
+        (readings.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / readings.len() as f64).sqrt();
     assert!((mean - c.true_position_um()).abs() < 0.05, "mean {mean}");
     let want = c.params().sensor.noise_sd_um;
     assert!(
@@ -440,8 +440,7 @@ fn paper_reference_40_and_100_um_reachable_open_loop() {
     for p in [
         CrystalParams::default_crystal(),
         CrystalParams::load(
-            &std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-                .join("../../examples/crystal-b.toml"),
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/crystal-b.toml"),
         )
         .unwrap(),
     ] {
