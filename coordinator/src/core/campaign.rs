@@ -76,10 +76,6 @@ impl Campaign {
         Ok(c)
     }
 
-    pub fn id(&self) -> &str {
-        &self.record.id
-    }
-
     pub fn state(&self) -> CampaignState {
         self.record.state
     }
