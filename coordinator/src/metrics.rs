@@ -24,6 +24,8 @@ pub struct Metrics {
     pub rig_jobs: AtomicU64,
     pub rig_trials_aborted: AtomicU64,
     pub training_jobs: AtomicU64,
+    /// Rig jobs made and held back until their record is in the store.
+    pub rig_jobs_awaiting_store: AtomicU64,
     /// Per campaign: the phase it is in and since when.
     phases: Mutex<BTreeMap<String, (String, Instant)>>,
     /// Seconds spent in each finished phase, summed over campaigns, and counts.
@@ -53,8 +55,14 @@ impl Metrics {
         }
     }
 
-    /// The exposition text; `rigs` is (state, count), `campaigns` (state, count).
-    pub fn render(&self, rigs: &[(String, u64)], campaigns: &[(String, u64)]) -> String {
+    /// The exposition text; `rigs` is (state, count), `campaigns` (state,
+    /// count), `unpersisted` the commits queued for the store.
+    pub fn render(
+        &self,
+        rigs: &[(String, u64)],
+        campaigns: &[(String, u64)],
+        unpersisted: u64,
+    ) -> String {
         let mut out = String::new();
         let counter = |out: &mut String, name: &str, help: &str, v: &AtomicU64| {
             let _ = writeln!(
@@ -139,6 +147,15 @@ impl Metrics {
             out,
             "# HELP twintune_workers Worker sessions open now.\n# TYPE twintune_workers gauge\ntwintune_workers {}",
             self.workers_connected.load(Ordering::Relaxed)
+        );
+        let _ = writeln!(
+            out,
+            "# HELP twintune_unpersisted_commits State changes queued for the store and not yet in it.\n# TYPE twintune_unpersisted_commits gauge\ntwintune_unpersisted_commits {unpersisted}"
+        );
+        let _ = writeln!(
+            out,
+            "# HELP twintune_rig_jobs_awaiting_store Rig jobs held back until their record is in the store.\n# TYPE twintune_rig_jobs_awaiting_store gauge\ntwintune_rig_jobs_awaiting_store {}",
+            self.rig_jobs_awaiting_store.load(Ordering::Relaxed)
         );
         let _ = writeln!(
             out,
@@ -278,7 +295,7 @@ mod tests {
         m.phase("c", "collect", false);
         m.phase("c", "train", false);
         m.phase("c", "done", true);
-        let text = m.render(&[("idle".into(), 2)], &[("running".into(), 1)]);
+        let text = m.render(&[("idle".into(), 2)], &[("running".into(), 1)], 3);
         assert!(text.contains("twintune_evaluations_total 7"));
         assert!(text.contains("twintune_rigs{state=\"idle\"} 2"));
         assert!(text.contains("twintune_phase_seconds_count{phase=\"collect\"} 1"));

@@ -230,6 +230,12 @@ impl Coordinator {
         Self::start_with_env(redis, port, extra, &[])
     }
 
+    /// As [`Coordinator::start`], with the store at `redis_url` (a proxy in
+    /// front of a [`Redis`], say).
+    pub fn start_on(redis_url: &str, port: u16, extra: &[&str]) -> Coordinator {
+        Self::spawn(redis_url, port, extra, &[])
+    }
+
     /// As [`Coordinator::start`], with `env` added to the process's environment.
     pub fn start_with_env(
         redis: &Redis,
@@ -237,6 +243,10 @@ impl Coordinator {
         extra: &[&str],
         env: &[(&str, &str)],
     ) -> Coordinator {
+        Self::spawn(&redis.url(), port, extra, env)
+    }
+
+    fn spawn(redis_url: &str, port: u16, extra: &[&str], env: &[(&str, &str)]) -> Coordinator {
         let proc = Proc::spawn(
             "coordinator",
             Command::new(twintune_bin())
@@ -245,7 +255,7 @@ impl Coordinator {
                     "--listen",
                     &format!("127.0.0.1:{port}"),
                     "--redis",
-                    &redis.url(),
+                    redis_url,
                 ])
                 .args(extra)
                 .envs(env.iter().copied()),
@@ -318,6 +328,27 @@ patience = {budget}
     let p = dir.join("campaign.toml");
     std::fs::write(&p, text).expect("writing campaign file");
     p
+}
+
+/// `GET /metrics` on a coordinator's metrics port: the whole response.
+pub fn scrape_metrics(port: u16) -> String {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).expect("metrics port");
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: t\r\n\r\n")
+        .unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    assert!(out.starts_with("HTTP/1.1 200"), "{out}");
+    out
+}
+
+/// The value of the unlabelled sample `name` in a metrics exposition.
+pub fn metric_sample(text: &str, name: &str) -> f64 {
+    text.lines()
+        .find(|l| l.starts_with(name) && l[name.len()..].starts_with(' '))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no sample {name} in:\n{text}"))
 }
 
 /// A TCP proxy on a free port in front of `upstream`, for cutting a link

@@ -471,6 +471,65 @@ fn a_rig_agent_cut_off_mid_trial_fires_no_pulse_once_it_notices_and_nothing_is_r
     assert_only_the_initial_trial_aborted(&url, &id);
 }
 
+/// Fault: the store goes silent (a black-holed link to redis-server) as the
+/// collection ends, so training and optimisation run on and the first trial
+/// is made with none of it stored; then the coordinator is SIGKILLed. What must
+/// hold: the trial job is held back until its record is in the store (the
+/// metrics say one job waits), the device fires nothing while it waits, and
+/// after the restart every trial runs once, none aborted or repeated.
+#[test]
+fn a_trial_waits_for_its_record_in_the_store_so_a_stall_and_a_kill_repeat_nothing() {
+    let redis = Redis::start();
+    let link = Proxy::start(redis.port);
+    let store = format!("redis://127.0.0.1:{}/", link.port);
+    let (port, mport) = (free_port(), free_port());
+    let metrics = format!("127.0.0.1:{mport}");
+    let args = ["--batch-size", "8", "--metrics", &metrics];
+    let mut coord = Coordinator::start_on(&store, port, &args);
+    let url = coord.url();
+    let _w = worker(&url, "w1");
+    let dir = tempfile::tempdir().unwrap();
+    let dev = free_port();
+    let log = dir.path().join("pulses.log");
+    let _sim = rig_sim("examples/crystal.toml", dev, &log);
+    let _agent = rig_agent(&url, "rig-c", dev, &["--cooling-ms", "0"]);
+    let samples = 300u64;
+    let id = submit(&url, &rig_campaign(dir.path(), "rig-c", samples, 100, 1));
+    wait_until("the collection to end", Duration::from_secs(120), || {
+        pulses(&log).len() as u64 >= samples
+    });
+    link.blackhole();
+    let fired_before = pulses(&log).len();
+    wait_until(
+        "a rig job held back for the store",
+        Duration::from_secs(120),
+        || metric_sample(&scrape_metrics(mport), "twintune_rig_jobs_awaiting_store") == 1.0,
+    );
+    let s = status(&url, &id).unwrap();
+    assert_eq!(s["phase"], "validate", "{s}");
+    // What the old coordinator did here: send the trial at once; 100
+    // iterations with no pacing fire within milliseconds. Give it ample time.
+    let held_since = unix_ms();
+    wait_until("two seconds of a held job", Duration::from_secs(5), || {
+        unix_ms() > held_since + 2_000
+    });
+    assert_eq!(
+        pulses(&log).len(),
+        fired_before,
+        "the device fired while the trial's record was not in the store"
+    );
+    coord.proc.kill();
+    link.heal();
+    coord = Coordinator::start_on(&store, port, &args);
+    wait_state(&coord.url(), &id, "done", Duration::from_secs(300));
+    let phases = trial_phases(&url, &id);
+    assert_rig_phases(&phases, "done", 1);
+    assert!(
+        phases.iter().all(|(_, state)| state != "aborted"),
+        "a trial was aborted: {phases:?}"
+    );
+}
+
 #[test]
 fn a_rig_below_the_campaigns_voltage_never_sees_a_pulse_above_its_limit() {
     let redis = Redis::start();

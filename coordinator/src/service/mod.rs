@@ -18,7 +18,7 @@ use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use tokio::sync::{Notify, broadcast, mpsc};
+use tokio::sync::{Notify, broadcast, mpsc, oneshot};
 use tokio_stream::Stream;
 use tokio_util::sync::CancellationToken;
 use tonic::Status;
@@ -36,7 +36,9 @@ type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'stati
 pub struct Coordinator<S: Store> {
     core: Mutex<Core>,
     store: S,
-    commits: mpsc::UnboundedSender<Commit>,
+    /// To the committer, in order; a sender, where given, is told once the
+    /// commit (and so every one before it) is in the store.
+    commits: mpsc::UnboundedSender<(Commit, Option<oneshot::Sender<()>>)>,
     /// Commits queued and not yet persisted, for the drain.
     unpersisted: Arc<AtomicU64>,
     work: Notify,
@@ -89,7 +91,8 @@ impl<S: Store + Clone> Coordinator<S> {
                 campaigns.into_iter().collect::<Vec<_>>(),
             )
         };
-        self.metrics.render(&rigs, &campaigns)
+        self.metrics
+            .render(&rigs, &campaigns, self.unpersisted.load(Ordering::SeqCst))
     }
 
     fn queue_commit(&self, commit: Commit) {
@@ -97,7 +100,21 @@ impl<S: Store + Clone> Coordinator<S> {
             return;
         }
         self.unpersisted.fetch_add(1, Ordering::SeqCst);
-        let _ = self.commits.send(commit);
+        let _ = self.commits.send((commit, None));
+    }
+
+    /// Queues `commit` like [`Self::queue_commit`]; the receiver hears once
+    /// it is in the store (an empty commit: at once). Dropped unheard when
+    /// the committer is gone: the commit may never land.
+    fn queue_commit_acked(&self, commit: Commit) -> oneshot::Receiver<()> {
+        let (tx, rx) = oneshot::channel();
+        if commit.is_empty() {
+            let _ = tx.send(());
+            return rx;
+        }
+        self.unpersisted.fetch_add(1, Ordering::SeqCst);
+        let _ = self.commits.send((commit, Some(tx)));
+        rx
     }
 
     /// Persists a phase change and tells watchers.
@@ -107,6 +124,22 @@ impl<S: Store + Clone> Coordinator<S> {
             self.queue_commit(commit);
             core.status(cid)
         };
+        self.after_change(status);
+    }
+
+    /// [`Self::changed`] for a change whose effect must wait for the store
+    /// (a job for hardware): the receiver hears once it has landed.
+    fn changed_acked(&self, cid: &str, commit: Commit) -> oneshot::Receiver<()> {
+        let (status, ack) = {
+            let core = self.core();
+            let ack = self.queue_commit_acked(commit);
+            (core.status(cid), ack)
+        };
+        self.after_change(status);
+        ack
+    }
+
+    fn after_change(&self, status: Option<pb::CampaignStatus>) {
         if let Some(s) = status {
             self.publish(s);
         }

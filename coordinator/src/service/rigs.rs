@@ -4,6 +4,7 @@
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
+use tokio::sync::oneshot;
 use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status};
 use twintune_proto::pb::rig_service_server::RigService;
@@ -16,6 +17,9 @@ use crate::core::{ConnId, now_ms};
 
 /// How often rig agents send telemetry; three missed beats end the session.
 const RIG_HEARTBEAT: Duration = Duration::from_millis(1000);
+
+/// A job's record not in the store after this long is logged (once).
+const STORE_WAIT_WARN: Duration = Duration::from_secs(2);
 
 impl<S: Store + Clone> Coordinator<S> {
     /// The session's first message, which must be a valid RigHello; the rig
@@ -121,6 +125,21 @@ struct RigSession<S: Store> {
     conn: ConnId,
     rig: String,
     last_heard: Instant,
+    /// A job made and not yet sent: its record is on its way to the store.
+    unacked: Option<(pb::RigJob, oneshot::Receiver<()>)>,
+    waiting_since: Instant,
+    warned: bool,
+}
+
+impl<S: Store + Clone> RigSession<S> {
+    async fn send_job(&self, job: pb::RigJob, out: &Outbox<pb::RigCommand>) {
+        tracing::info!(rig = %self.rig, job = %job.job_id, campaign = %job.campaign_id, "rig job sent");
+        self.coord.metrics.rig_jobs.fetch_add(1, Ordering::Relaxed);
+        let msg = pb::RigCommand {
+            msg: Some(pb::rig_command::Msg::Job(job)),
+        };
+        let _ = out.send(Ok(msg)).await;
+    }
 }
 
 impl<S: Store + Clone> Session for RigSession<S> {
@@ -132,7 +151,33 @@ impl<S: Store + Clone> Session for RigSession<S> {
     }
 
     /// Hands out the next job (or applies phase changes that need none).
+    /// A job goes out only once the commit that records it is in the store:
+    /// a coordinator that dies before then restarts without the job and
+    /// makes it again, one that dies after finds it recorded as running and
+    /// aborts it; either way the hardware never runs it twice. Until then
+    /// the session keeps reading the agent (heartbeats) and starts nothing.
     async fn dispatch(&mut self, out: &Outbox<Self::Out>) {
+        if let Some((job, mut ack)) = self.unacked.take() {
+            let held = &self.coord.metrics.rig_jobs_awaiting_store;
+            match ack.try_recv() {
+                Ok(()) => {
+                    held.fetch_sub(1, Ordering::Relaxed);
+                    self.send_job(job, out).await
+                }
+                Err(oneshot::error::TryRecvError::Empty) => {
+                    if self.waiting_since.elapsed() > STORE_WAIT_WARN && !self.warned {
+                        self.warned = true;
+                        tracing::warn!(rig = %self.rig, job = %job.job_id, waited_ms = self.waiting_since.elapsed().as_millis() as u64, "the state store has not confirmed the job's record; the rig waits");
+                    }
+                    self.unacked = Some((job, ack));
+                }
+                Err(oneshot::error::TryRecvError::Closed) => {
+                    held.fetch_sub(1, Ordering::Relaxed);
+                    tracing::error!(rig = %self.rig, job = %job.job_id, "the committer is gone; the job is not sent");
+                }
+            }
+            return;
+        }
         let (me, rig) = (&self.coord, &self.rig);
         loop {
             let next = me.core().rig_job(rig, self.conn);
@@ -146,16 +191,21 @@ impl<S: Store + Clone> Session for RigSession<S> {
             } else {
                 job.campaign_id.clone()
             };
-            me.changed(&cid, commit);
             if job.job.is_none() {
+                me.changed(&cid, commit);
                 continue;
             }
-            tracing::info!(rig = %rig, job = %job.job_id, campaign = %job.campaign_id, "rig job sent");
-            me.metrics.rig_jobs.fetch_add(1, Ordering::Relaxed);
-            let msg = pb::RigCommand {
-                msg: Some(pb::rig_command::Msg::Job(job)),
-            };
-            let _ = out.send(Ok(msg)).await;
+            let mut ack = me.changed_acked(&cid, commit);
+            if ack.try_recv().is_ok() {
+                self.send_job(job, out).await;
+            } else {
+                me.metrics
+                    .rig_jobs_awaiting_store
+                    .fetch_add(1, Ordering::Relaxed);
+                self.waiting_since = Instant::now();
+                self.warned = false;
+                self.unacked = Some((job, ack));
+            }
             break;
         }
     }
@@ -206,6 +256,12 @@ impl<S: Store + Clone> Session for RigSession<S> {
     }
 
     fn end(self) {
+        if self.unacked.is_some() {
+            self.coord
+                .metrics
+                .rig_jobs_awaiting_store
+                .fetch_sub(1, Ordering::Relaxed);
+        }
         self.coord.rig_gone(&self.rig, self.conn);
     }
 }
@@ -230,6 +286,9 @@ impl<S: Store + Clone> RigService for Handle<S> {
                     conn,
                     rig,
                     last_heard: Instant::now(),
+                    unacked: None,
+                    waiting_since: Instant::now(),
+                    warned: false,
                 };
                 session::run(s, &coord.stop, &coord.work, inbound, out).await;
             })

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
-use tokio::sync::{Notify, broadcast, mpsc};
+use tokio::sync::{Notify, broadcast, mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 use tracing::Instrument;
 use twintune_campaign::CampaignSpec;
@@ -83,7 +83,7 @@ impl<S: Store + Clone> Coordinator<S> {
         for commit in &recovered {
             store.commit(commit).await?;
         }
-        let (tx, mut rx) = mpsc::unbounded_channel::<Commit>();
+        let (tx, mut rx) = mpsc::unbounded_channel::<(Commit, Option<oneshot::Sender<()>>)>();
         let unpersisted = Arc::new(AtomicU64::new(0));
         let (progress, _) = broadcast::channel(1024);
         let me = Arc::new(Coordinator {
@@ -103,7 +103,7 @@ impl<S: Store + Clone> Coordinator<S> {
         // channel) alive.
         let coord = Arc::downgrade(&me);
         tokio::spawn(async move {
-            while let Some(commit) = rx.recv().await {
+            while let Some((commit, ack)) = rx.recv().await {
                 let span = Self::state_write_span(&coord, &commit);
                 async {
                     let mut backoff = Duration::from_millis(20);
@@ -118,6 +118,13 @@ impl<S: Store + Clone> Coordinator<S> {
                 .instrument(span)
                 .await;
                 unpersisted.fetch_sub(1, Ordering::SeqCst);
+                if let Some(ack) = ack {
+                    let _ = ack.send(());
+                    // the session waiting on it sends its job on its next wake
+                    if let Some(me) = coord.upgrade() {
+                        me.work.notify_waiters();
+                    }
+                }
             }
         });
         Ok(me)
