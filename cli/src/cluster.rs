@@ -236,6 +236,7 @@ fn rig_json(r: &pb::RigProgress) -> serde_json::Value {
         "final_params": crate::report::named(&r.final_params),
         "check_cost": r.check_cost,
         "time": crate::report::rig_time(r),
+        "sim_to_real": crate::report::sim_to_real_rounds(r),
     })
 }
 

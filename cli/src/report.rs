@@ -428,6 +428,21 @@ fn optimizer_summary(g: &Gathered, prefix: &str) -> OptimizerSummary {
     s
 }
 
+/// The sim-to-real rounds of `rig`, as result.json and `--json` give them.
+pub fn sim_to_real_rounds(rig: &pb::RigProgress) -> Vec<twintune_report::SimToRealRound> {
+    rig.sim_to_real
+        .iter()
+        .map(|r| twintune_report::SimToRealRound {
+            round: r.round,
+            model_id: r.model_id.clone(),
+            samples: r.samples,
+            free_run_error_pct: r.free_run_error_pct,
+            predicted_cost: r.predicted_cost,
+            candidates: r.candidates,
+        })
+        .collect()
+}
+
 /// `result.json` from the campaign; `model_val` is Table 1 recomputed here
 /// (its errors win over the ones the coordinator recorded).
 fn result_json(
@@ -502,6 +517,7 @@ fn result_json(
             iterations: fm.as_ref().map(|m| m.iterations),
             confirm,
             time: rig_time(&rig),
+            sim_to_real: sim_to_real_rounds(&rig),
             initial: trial("initial"),
             validated: trial("validate"),
             final_trial: trial_result(fin),

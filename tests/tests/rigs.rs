@@ -530,6 +530,50 @@ fn a_trial_waits_for_its_record_in_the_store_so_a_stall_and_a_kill_repeat_nothin
     );
 }
 
+/// `rig.refine.method = "sim_to_real"` across processes: each round a
+/// worker trains the surrogate again on the collection and the trials'
+/// traces, searches it, and the rig runs what it found.
+#[test]
+fn a_sim_to_real_campaign_trains_on_its_trials_traces_round_by_round() {
+    let redis = Redis::start();
+    let coord = Coordinator::start(&redis, free_port(), &["--batch-size", "8"]);
+    let url = coord.url();
+    let _w = worker(&url, "w1");
+    let dir = tempfile::tempdir().unwrap();
+    let dev = free_port();
+    let log = dir.path().join("pulses.log");
+    let _sim = rig_sim("examples/crystal.toml", dev, &log);
+    let _agent = rig_agent(&url, "rig-s", dev, &["--cooling-ms", "0"]);
+    let extra = "method = \"sim_to_real\"\nrounds = 2\nsearch_evaluations = 8\n[rig.confirm]\nrepeats = 1\n";
+    let file = rig_campaign_with(dir.path(), "rig-s", 300, 100, 2, extra);
+    let id = submit(&url, &file);
+    wait_state(&url, &id, "done", Duration::from_secs(300));
+    assert_rig_phases(&trial_phases(&url, &id), "done", 2);
+    let r = result(&url, &id);
+    let rounds = r["rig"]["sim_to_real"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no rounds reported: {r}"));
+    assert_eq!(rounds.len(), 2, "{rounds:?}");
+    let samples: Vec<u64> = rounds
+        .iter()
+        .map(|x| x["samples"].as_u64().unwrap())
+        .collect();
+    // the collection, then P[0]'s and the validation's traces (99 pairs
+    // each); then the first round's trial
+    assert!(samples[0] > 300 && samples[1] > samples[0], "{samples:?}");
+    for x in rounds {
+        assert_eq!(x["candidates"], 1, "{x}");
+        assert!(
+            x["predicted_cost"].as_f64().is_some_and(f64::is_finite),
+            "{x}"
+        );
+    }
+    assert_eq!(
+        r["rig"]["samples_collected"], 300,
+        "the model of Table 1 stays the collection's"
+    );
+}
+
 #[test]
 fn a_rig_below_the_campaigns_voltage_never_sees_a_pulse_above_its_limit() {
     let redis = Redis::start();

@@ -7,6 +7,7 @@
 //! hands its leased batches to another worker.
 
 mod eval;
+mod search;
 mod train;
 
 pub use eval::{PlantSource, evaluate_batch};

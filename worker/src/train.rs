@@ -109,6 +109,12 @@ fn train_job(job: &pb::TrainJob) -> Result<pb::TrainResult, String> {
     let origin = format!("dataset of campaign {}", job.campaign_id);
     let data =
         Dataset::from_reader(job.dataset_csv.as_slice(), &origin).map_err(|e| e.to_string())?;
+    if let Some(search) = &job.search {
+        if search.chains == 0 || search.budget == 0 {
+            return Err("search needs at least one chain and one evaluation".into());
+        }
+        return correct_and_search(job, &data, search, &origin);
+    }
     if !(job.holdout_fraction > 0.0 && job.holdout_fraction < 0.5) {
         return Err(format!(
             "holdout_fraction must be in (0, 0.5), got {}",
@@ -168,6 +174,71 @@ fn train_job(job: &pb::TrainJob) -> Result<pb::TrainResult, String> {
         gain_pct: gain,
         gain_se_pct: gain_se,
         kept_earlier,
+        candidates: Vec::new(),
+    })
+}
+
+/// A sim-to-real round: the model trained on all of `data` (random pulses
+/// then the rig trials' closed-loop traces; the trainer's own trailing
+/// validation split, the newest closed-loop data, stops it), its errors on
+/// that split, and the search on it near the rig's incumbent.
+fn correct_and_search(
+    job: &pb::TrainJob,
+    data: &Dataset,
+    search: &pb::RefineSearch,
+    origin: &str,
+) -> Result<pb::TrainResult, String> {
+    let preset: Preset = job
+        .preset
+        .parse()
+        .map_err(|e: twintune_surrogate::SurrogateError| e.to_string())?;
+    let mut cfg = TrainConfig {
+        preset,
+        seed: job.seed,
+        ..TrainConfig::default()
+    };
+    if job.epochs > 0 {
+        cfg.epochs = job.epochs as usize;
+    }
+    let valid = ((data.len() as f64) * cfg.validation_fraction) as usize;
+    let fit = (data.len() - valid).saturating_sub(2) / cfg.seq_len.max(1);
+    if fit == 0 || valid < 2 {
+        return Err(format!(
+            "{origin}: {} samples are too few for a sim-to-real round",
+            data.len()
+        ));
+    }
+    cfg.batch_size = cfg.batch_size.min(fit);
+    let model = {
+        let span = tracing::info_span!("train", campaign = %job.campaign_id, job = %job.job_id, samples = data.len(), preset = %preset, sim_to_real = true);
+        let _g = span.enter();
+        train(data, &cfg, |_| {}).map_err(|e| format!("training on {origin}: {e}"))?
+    };
+    let tail = Dataset {
+        samples: data.samples[data.len() - valid..].to_vec(),
+    };
+    let report = evaluate(&model, &tail).map_err(|e| format!("evaluating on {origin}: {e}"))?;
+    let se = block_errors(&model, &tail).map_or(0.0, |b| mean_se(&b).1);
+    let candidates = {
+        let span = tracing::info_span!("search", campaign = %job.campaign_id, job = %job.job_id, chains = search.chains, budget = search.budget);
+        let _g = span.enter();
+        crate::search::search(&model, search)?
+    };
+    tracing::info!(
+        model = %model.id(),
+        free_run_closed_loop = report.free_run_error_pct,
+        best = candidates.first().map(|c| c.cost),
+        "sim-to-real round: trained and searched"
+    );
+    Ok(pb::TrainResult {
+        job_id: job.job_id.clone(),
+        model_id: model.id().to_string(),
+        model: model.to_bytes(),
+        teacher_forced_error_pct: report.teacher_forced_error_pct,
+        free_run_error_pct: report.free_run_error_pct,
+        free_run_error_se_pct: se,
+        candidates,
+        ..Default::default()
     })
 }
 
@@ -186,6 +257,7 @@ mod tests {
             seed: 0,
             holdout_fraction: 0.2,
             compare_samples: 0,
+            search: None,
         };
         let r = run_train_job(&job);
         assert!(r.model.is_empty());
@@ -209,6 +281,7 @@ mod tests {
             seed: 0,
             holdout_fraction: 0.2,
             compare_samples: 200,
+            search: None,
         };
         let r = run_train_job(&job);
         assert!(r.error.is_empty(), "{}", r.error);
@@ -221,5 +294,77 @@ mod tests {
         let model = twintune_surrogate::ModelFile::from_bytes(&r.model, "result").unwrap();
         assert_eq!(model.id(), r.model_id);
         assert!(r.free_run_error_pct.is_finite() && r.free_run_error_pct > 0.0);
+    }
+
+    fn search_job(chains: u32) -> pb::TrainJob {
+        let center = twintune_control::ControllerParams::PAPER_SIMULATED
+            .to_array()
+            .to_vec();
+        let (lower, upper): (Vec<f64>, Vec<f64>) = center
+            .iter()
+            .map(|x| ((x * 0.8).max(0.0), x * 1.2 + 0.01))
+            .unzip();
+        let reference = twintune_control::ReferenceSpec::PulseTrain {
+            low_um: 40.0,
+            high_um: 100.0,
+            period: 50,
+        };
+        pb::TrainJob {
+            job_id: "j".into(),
+            campaign_id: "c".into(),
+            dataset_csv: twintune_surrogate::toy::dataset(400, 1).to_csv_bytes(),
+            preset: "compact".into(),
+            epochs: 2,
+            seed: 0,
+            holdout_fraction: 0.15,
+            compare_samples: 0,
+            search: Some(pb::RefineSearch {
+                center,
+                lower,
+                upper,
+                reference: Some((&reference).try_into().unwrap()),
+                iterations: 100,
+                r#loop: Some((&twintune_control::LoopConfig::default()).into()),
+                seed: 7,
+                chains,
+                budget: 6,
+                step_scale: 0.2,
+            }),
+        }
+    }
+
+    #[test]
+    fn a_sim_to_real_round_trains_then_gives_each_chains_best_in_the_box() {
+        let job = search_job(3);
+        let r = run_train_job(&job);
+        assert!(r.error.is_empty(), "{}", r.error);
+        assert!(!r.model.is_empty() && r.free_run_error_pct.is_finite());
+        assert_eq!(r.candidates.len(), 3, "one best per chain");
+        let s = job.search.as_ref().unwrap();
+        for c in &r.candidates {
+            assert!(c.cost.is_finite());
+            for (i, x) in c.params.iter().enumerate() {
+                assert!(
+                    (s.lower[i]..=s.upper[i]).contains(x),
+                    "parameter {i} = {x} outside the box"
+                );
+            }
+        }
+        assert!(
+            r.candidates.windows(2).all(|w| w[0].cost <= w[1].cost),
+            "cheapest first"
+        );
+        // The worker holds nothing: the same job gives the same answer
+        // (the model's id differs: its file records the training's time).
+        let again = run_train_job(&job);
+        assert_eq!(again.free_run_error_pct, r.free_run_error_pct);
+        assert_eq!(again.candidates, r.candidates);
+    }
+
+    #[test]
+    fn a_search_with_no_chain_is_an_error() {
+        let r = run_train_job(&search_job(0));
+        assert!(r.model.is_empty());
+        assert!(r.error.contains("chain"), "{}", r.error);
     }
 }

@@ -49,9 +49,9 @@ impl<S: Store + Clone> Coordinator<S> {
                 recovered.push(commit);
             }
             if let Some(run) = c.rig_mut()
-                && run.phase() == Phase::Train
+                && (run.phase() == Phase::Train || run.needs_dataset())
             {
-                let id = run.dataset_id().to_string();
+                let id = run.training_dataset_id().to_string();
                 let (_, data) = store
                     .artifact(ArtifactKind::Dataset, &id)
                     .await?

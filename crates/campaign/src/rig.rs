@@ -74,7 +74,7 @@ impl Default for TrainPlan {
 }
 
 /// The refinement methods `rig.refine.method` names.
-pub const REFINE_METHODS: [&str; 2] = ["bo", "random_walk"];
+pub const REFINE_METHODS: [&str; 3] = ["bo", "random_walk", "sim_to_real"];
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -83,9 +83,18 @@ pub struct RefinePlan {
     /// not counted.
     pub trials: u64,
     /// "bo" (a noise-aware Gaussian-process optimiser in a trust region
-    /// around the simulated optimum, `twintune_optim::Bo`) or "random_walk"
-    /// (the paper's walk continued on the rig, kept as the baseline).
+    /// around the simulated optimum, `twintune_optim::Bo`), "random_walk"
+    /// (the paper's walk continued on the rig, kept as the baseline) or
+    /// "sim_to_real" (rounds of: train the surrogate again on the collection
+    /// and every trial's closed-loop trace so far, search it in the trust
+    /// region around the rig's incumbent, trial its best few on the rig).
     pub method: String,
+    /// sim_to_real: the rounds the trials are split into (each round
+    /// trains once and trials `trials / rounds` candidates, rounded up).
+    pub rounds: u64,
+    /// sim_to_real: simulated evaluations of each round's search on the
+    /// corrected model (split over two chains per candidate of the round).
+    pub search_evaluations: u64,
     /// Random walk: proposal half-width as a fraction of each bound's
     /// width. Smaller than in simulation: the walk starts at the simulated
     /// optimum.
@@ -106,11 +115,20 @@ pub struct RefinePlan {
     pub iterations: Option<u64>,
 }
 
+impl RefinePlan {
+    /// sim_to_real: the candidates each round trials.
+    pub fn per_round(&self) -> u64 {
+        self.trials.div_ceil(self.rounds.max(1)).max(1)
+    }
+}
+
 impl Default for RefinePlan {
     fn default() -> Self {
         RefinePlan {
             trials: 20,
             method: "bo".into(),
+            rounds: 4,
+            search_evaluations: 3000,
             step_scale: 0.02,
             width: 0.1,
             prune: true,
@@ -291,6 +309,28 @@ impl RigPlan {
                 ),
             ));
         }
+        if self.refine.method == "sim_to_real" {
+            if !(1..=self.refine.trials.max(1)).contains(&self.refine.rounds) {
+                return Err(SpecError::new(
+                    "rig.refine.rounds",
+                    format!(
+                        "must be in 1..={} (rig.refine.trials), got {}",
+                        self.refine.trials.max(1),
+                        self.refine.rounds
+                    ),
+                ));
+            }
+            let chains = 2 * self.refine.per_round();
+            if !(chains..=10_000_000).contains(&self.refine.search_evaluations) {
+                return Err(SpecError::new(
+                    "rig.refine.search_evaluations",
+                    format!(
+                        "must be in {chains}..=10000000 (two chains per candidate of a round), got {}",
+                        self.refine.search_evaluations
+                    ),
+                ));
+            }
+        }
         if !(self.refine.width.is_finite() && self.refine.width > 0.0 && self.refine.width <= 1.0) {
             return Err(SpecError::new(
                 "rig.refine.width",
@@ -381,6 +421,20 @@ mod tests {
         let mut p = ok.clone();
         p.refine.method = "hill_climb".into();
         assert_eq!(p.validate().unwrap_err().field, "rig.refine.method");
+        let mut p = ok.clone();
+        p.refine.method = "sim_to_real".into();
+        p.validate().unwrap();
+        assert_eq!(p.refine.per_round(), 5, "20 trials in 4 rounds");
+        p.refine.rounds = 0;
+        assert_eq!(p.validate().unwrap_err().field, "rig.refine.rounds");
+        p.refine.rounds = p.refine.trials + 1;
+        assert_eq!(p.validate().unwrap_err().field, "rig.refine.rounds");
+        p.refine.rounds = 4;
+        p.refine.search_evaluations = 9;
+        assert_eq!(
+            p.validate().unwrap_err().field,
+            "rig.refine.search_evaluations"
+        );
         let mut p = ok.clone();
         p.refine.prune_margin = -0.1;
         assert_eq!(p.validate().unwrap_err().field, "rig.refine.prune_margin");

@@ -16,7 +16,7 @@ mod result;
 pub use render::{ReportError, render_html, write_report};
 pub use result::{
     ConfirmCandidate, LearningPoint, ModelResult, NamedParams, OptimizeResult, OptimizerSummary,
-    PAPER_ITERATION_S, ResultJson, RigResult, RigTime, TrialResult,
+    PAPER_ITERATION_S, ResultJson, RigResult, RigTime, SimToRealRound, TrialResult,
 };
 
 /// One (x, y) series of a figure.

@@ -119,6 +119,9 @@ pub struct RigResult {
     pub plateau_end_error_um: Option<f64>,
     pub pruned_trials: u64,
     pub rig_id: String,
+    /// `rig.refine.method = "sim_to_real"`: each round's corrected model;
+    /// empty for the other methods.
+    pub sim_to_real: Vec<SimToRealRound>,
     pub time: RigTime,
     /// Rig trials of every phase.
     pub trials: u64,
@@ -159,6 +162,23 @@ pub struct ConfirmCandidate {
     pub sd: Option<f64>,
     /// "refined", "simulated optimum", "refined #2", ...
     pub source: String,
+}
+
+/// One sim-to-real round: the surrogate trained again on the collection
+/// and the rig trials' closed-loop traces so far, then searched.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SimToRealRound {
+    /// Candidates it sent to the rig.
+    pub candidates: u64,
+    /// Free-run error on the newest closed-loop data, %.
+    pub free_run_error_pct: f64,
+    pub model_id: String,
+    /// The search's best J as the corrected model predicts it.
+    pub predicted_cost: Option<f64>,
+    pub round: u64,
+    /// Dataset rows it was trained on.
+    pub samples: u64,
 }
 
 /// What the campaign spent of the rig.

@@ -11,7 +11,8 @@
 //! cannot win) -> `confirm` (the leading candidates re-run, interleaved; the
 //! best mean wins) -> `check` (the winner on random plateaus) -> `done`.
 //! The transitions are in [`phases`]; the refiner and the confirm
-//! stage's bookkeeping in [`refine`], the adaptive collection's rule in
+//! stage's bookkeeping in [`refine`], the sim-to-real rounds (`refine`
+//! as train -> search -> trials, repeated) in [`sim_to_real`], the adaptive collection's rule in
 //! [`collect`], the training job in [`training`].
 
 pub(crate) mod collect;
@@ -19,6 +20,7 @@ pub(crate) mod entry;
 pub(crate) mod phases;
 pub(crate) mod refine;
 pub(crate) mod run;
+pub(crate) mod sim_to_real;
 #[cfg(test)]
 mod tests;
 mod training;

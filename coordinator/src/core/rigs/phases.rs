@@ -5,7 +5,7 @@ use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use twintune_campaign::AbortPolicy;
 use twintune_control::{Rerun, RunMetrics};
-use twintune_optim::{Evaluation, Optimizer};
+use twintune_optim::Evaluation;
 use twintune_proto::pb;
 use twintune_store::{
     ArtifactInfo, ArtifactKind, CampaignState, Commit, CrystalModel, RigInfo, TraceRow,
@@ -15,6 +15,7 @@ use twintune_store::{
 use super::dataset_csv;
 use super::refine::{ConfirmProgress, pruned_estimate, start_refiner};
 use super::run::{InFlight, JobState, PendingTrial, Phase, RigRun, TrialKind};
+use super::sim_to_real::{SimToReal, begin_round};
 use crate::core::campaign::{Campaign, commit_progress};
 use crate::core::now_ms;
 
@@ -86,6 +87,10 @@ pub(super) fn next_rig_job(
             }
             let run = c.rig.as_mut().expect("checked");
             let Some(trial) = next_trial(run, &c.spec, c.spec.seed) else {
+                if run.progress.phase == Phase::Train {
+                    // A sim-to-real round: a worker trains and searches first.
+                    return Some(Next::Changed(begin_round(c)));
+                }
                 // Nothing left to try: the campaign is done.
                 run.progress.phase = Phase::Done;
                 c.record.state = CampaignState::Done;
@@ -189,12 +194,29 @@ fn next_trial(
         // The refiner's costs are in whole-run units; a shorter trial's J
         // is compared after scaling by its share of the run.
         let (whole, short) = (spec.iterations as f64, spec.refine_iterations() as f64);
-        let limit = match run.refine.as_ref().and_then(|r| r.best()) {
+        let limit = match run.refine_best() {
             Some((_, best)) if run.plan.refine.prune => {
                 Some(best * (1.0 + run.plan.refine.prune_margin) * short / whole)
             }
             _ => None,
         };
+        let trials = run.plan.refine.trials;
+        if let Some(s) = run.progress.sim_to_real.as_mut()
+            && s.trials < trials
+        {
+            if s.queue.is_empty() {
+                // The round is over: the next one trains on its traces.
+                run.progress.phase = Phase::Train;
+                return None;
+            }
+            s.trials += 1;
+            let params = s.queue.remove(0);
+            return Some(PendingTrial {
+                prune_above: limit.filter(|l| l.is_finite()),
+                iterations: (short < whole).then_some(short as u64),
+                ..trial(TrialKind::Refine, params)
+            });
+        }
         if let Some(r) = run.refine.as_mut()
             && !r.is_done()
             && let Some(cand) = r.ask().into_iter().next()
@@ -242,12 +264,8 @@ fn next_trial(
 /// The confirm stage's candidates, once refinement is over.
 fn start_confirm(run: &mut RigRun) {
     run.progress.phase = Phase::Confirm;
-    let refined = run.refine.as_ref().and_then(|r| r.best()).map(|b| b.0);
-    let ranking = run
-        .refine
-        .as_ref()
-        .map(Optimizer::ranking)
-        .unwrap_or_default();
+    let refined = run.refine_best().map(|b| b.0);
+    let ranking = run.refine_ranking();
     let simulated = if run.progress.validated_cost.is_some() {
         run.progress.validated_params.clone()
     } else {
@@ -306,9 +324,25 @@ fn start_refine(run: &mut RigRun, spec: &twintune_campaign::CampaignSpec, seed: 
         // from an unmeasured point would re-run it, so refinement is skipped.
         tracing::warn!(rig = %run.plan.id, "no validated cost, refinement skipped");
         run.refine = None;
+        run.progress.sim_to_real = None;
         return;
     };
     if run.plan.refine.trials == 0 {
+        run.refine = None;
+        run.progress.sim_to_real = None;
+        return;
+    }
+    if run.plan.refine.method == "sim_to_real" {
+        // (the traces of P[0] and the validation are pending already)
+        let pending = run
+            .progress
+            .sim_to_real
+            .take()
+            .map(|s| s.pending)
+            .unwrap_or_default();
+        let mut s = SimToReal::new(&run.progress.validated_params, cost);
+        s.pending = pending;
+        run.progress.sim_to_real = Some(s);
         run.refine = None;
         return;
     }
@@ -387,6 +421,19 @@ pub(super) fn finish_trial(
         .map_or(0, |m| m.iterations)
         .max(rows.len() as u64);
     run.progress.trial_iterations += ran;
+    if run.plan.refine.method == "sim_to_real"
+        && matches!(
+            trial.phase,
+            TrialKind::Initial | TrialKind::Validate | TrialKind::Refine
+        )
+    {
+        // Every run on the rig before confirmation is data for the next
+        // round's model, aborted and pruned ones too.
+        run.progress
+            .sim_to_real
+            .get_or_insert_with(Default::default)
+            .add_trace(&rows);
+    }
     let aborted = state == TrialState::Aborted;
     let rerun = aborted && run.plan.abort_policy == AbortPolicy::Rerun;
     if rerun {
@@ -428,6 +475,11 @@ pub(super) fn finish_trial(
                 };
                 if let (Some(r), Some(id)) = (run.refine.as_mut(), trial.candidate) {
                     r.tell(&[Evaluation { id, cost: told }]);
+                }
+                if let Some(s) = run.progress.sim_to_real.as_mut()
+                    && told.is_finite()
+                {
+                    s.tried.push((trial.params.clone(), told));
                 }
             }
         }

@@ -121,6 +121,8 @@ pub struct RigProgress {
     pub validated_params: Vec<f64>,
     /// The refinement optimiser's state (`Optimizer` JSON).
     pub refine: Option<String>,
+    /// `rig.refine.method = "sim_to_real"`: its rounds.
+    pub sim_to_real: Option<super::sim_to_real::SimToReal>,
     pub running: Option<PendingTrial>,
     /// A trial to run again (abort policy `rerun`).
     pub rerun: Option<PendingTrial>,
@@ -222,6 +224,13 @@ impl RigRun {
             trial_iterations: p.trial_iterations,
             pruned_trials: p.pruned_params.len() as u64,
             iteration_ms: p.iteration_ms,
+            sim_to_real: p.sim_to_real.as_ref().map_or_else(Vec::new, |s| {
+                s.models
+                    .iter()
+                    .enumerate()
+                    .map(|(i, m)| m.to_pb(i as u64 + 1))
+                    .collect()
+            }),
         }
     }
 
@@ -232,6 +241,15 @@ impl RigRun {
     /// The collected dataset's artifact id ("" before the collection ends).
     pub fn dataset_id(&self) -> &str {
         &self.progress.dataset_id
+    }
+
+    /// The dataset a training job of this phase is given: the collection's,
+    /// or the last sim-to-real round's.
+    pub fn training_dataset_id(&self) -> &str {
+        match &self.progress.sim_to_real {
+            Some(s) if !s.dataset_id.is_empty() => &s.dataset_id,
+            _ => &self.progress.dataset_id,
+        }
     }
 
     /// The sample count the collection runs to now: its current checkpoint.
@@ -258,7 +276,7 @@ impl RigRun {
         if let (Some(confirm), Some((w, stats))) = (&self.progress.confirm, self.confirm_winner()) {
             return (Some(stats.mean_cost), confirm.candidates[w].params.clone());
         }
-        if let Some((p, c)) = self.refine.as_ref().and_then(|r| r.best()) {
+        if let Some((p, c)) = self.refine_best() {
             return (Some(c), p);
         }
         match self.progress.validated_cost {
@@ -278,6 +296,36 @@ impl RigRun {
         let wanted = self.plan.collect.samples as usize;
         self.samples = stored.iter().take(wanted).copied().collect();
         self.progress.samples_collected = self.samples.len() as u64;
+    }
+
+    /// The refinement's incumbent, whichever method runs it.
+    pub(crate) fn refine_best(&self) -> Option<(Vec<f64>, f64)> {
+        match &self.progress.sim_to_real {
+            Some(s) => s.best(),
+            None => self.refine.as_ref().and_then(|r| r.best()),
+        }
+    }
+
+    /// The refinement's measured points, best first.
+    pub(crate) fn refine_ranking(&self) -> Vec<Vec<f64>> {
+        match &self.progress.sim_to_real {
+            Some(s) => s.ranking(),
+            None => self
+                .refine
+                .as_ref()
+                .map(Optimizer::ranking)
+                .unwrap_or_default(),
+        }
+    }
+
+    /// Whether the refinement keeps the campaign's dataset in memory (its
+    /// rounds extend it), so a restart must load it.
+    pub fn needs_dataset(&self) -> bool {
+        self.plan.refine.method == "sim_to_real"
+            && matches!(
+                self.progress.phase,
+                Phase::Train | Phase::Optimize | Phase::Validate | Phase::Refine
+            )
     }
 
     pub(crate) fn save_refine(&mut self) {

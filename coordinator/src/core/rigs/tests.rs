@@ -808,3 +808,180 @@ fn a_rig_below_the_loops_vmax_fails_the_campaign_with_a_clear_message() {
         c.record.message
     );
 }
+
+fn sim_to_real_spec() -> CampaignSpec {
+    let mut s = spec(AbortPolicy::Skip);
+    s.iterations = 100; // five periods of 20: refinement trials run 40
+    let refine = &mut s.rig.as_mut().unwrap().refine;
+    refine.method = "sim_to_real".into();
+    refine.trials = 4;
+    refine.rounds = 2;
+    refine.search_evaluations = 8;
+    s.validate().unwrap();
+    s
+}
+
+fn found(params: Vec<f64>, cost: f64) -> pb::SearchCandidate {
+    pb::SearchCandidate { params, cost }
+}
+
+/// Lines of a dataset CSV, its header included.
+fn lines(csv: &[u8]) -> usize {
+    csv.iter().filter(|b| **b == b'\n').count()
+}
+
+#[test]
+fn sim_to_real_rounds_train_on_the_trials_traces_and_trial_what_the_search_found() {
+    let mut core = core_with(sim_to_real_spec());
+    collect_and_train(&mut core);
+    optimize(&mut core);
+    // P[0] and the validation, each streaming 4 rows: 3 pulse/after pairs.
+    let j = next_trial_job(&mut core).unwrap();
+    trial_result(&mut core, &j, 500.0);
+    let j = next_trial_job(&mut core).unwrap();
+    let validated = trial_of(&j).unwrap().params.clone();
+    trial_result(&mut core, &j, 400.0);
+    let mut datasets = Vec::new();
+    let mut sent = Vec::new();
+    for round in 1..=2u64 {
+        // The round begins: the dataset grows by the traces, is stored,
+        // and a worker gets it with a search around the incumbent.
+        let (j, commit) = core.rig_job("rig-a", 9).unwrap();
+        assert!(j.job.is_none(), "a round starts with no rig job");
+        let (info, data) = &commit.artifacts[0];
+        assert_eq!(info.kind, ArtifactKind::Dataset);
+        datasets.push(lines(data));
+        assert_eq!(core.campaigns["c"].phase(), Phase::Train);
+        let t = core.train_job(1).expect("the round's training job");
+        assert_eq!(t.compare_samples, 0);
+        let s = t.search.clone().expect("a round's job searches");
+        assert_eq!((s.chains, s.budget), (4, 2), "two chains per candidate");
+        let run = core.campaigns["c"].rig.as_ref().unwrap();
+        let (incumbent, _) = run.refine_best().unwrap();
+        assert_eq!(s.center, incumbent);
+        for i in 0..8 {
+            assert!(s.lower[i] <= s.center[i] && s.center[i] <= s.upper[i]);
+        }
+        // The search comes back with the incumbent itself (already
+        // measured, skipped) and three new points; two are trialled.
+        let new = |k: f64| {
+            let mut p = s.center.clone();
+            p[0] = (p[0] + 0.01 * k).min(s.upper[0]);
+            p[1] = s.lower[1] + 0.1 * k;
+            p
+        };
+        let (_, commit) = core
+            .train_result(&pb::TrainResult {
+                job_id: t.job_id,
+                model: vec![round as u8],
+                model_id: format!("corrected{round}"),
+                free_run_error_pct: 2.0,
+                candidates: vec![
+                    found(s.center.clone(), 300.0),
+                    found(new(1.0), 310.0),
+                    found(new(2.0), 320.0),
+                    found(new(3.0), 330.0),
+                ],
+                ..Default::default()
+            })
+            .unwrap();
+        assert!(
+            commit.crystal_models.is_empty(),
+            "the crystal's model stays the collection's"
+        );
+        assert_eq!(commit.artifacts[0].0.kind, ArtifactKind::Model);
+        assert_eq!(core.campaigns["c"].phase(), Phase::Refine);
+        for k in 1..=2 {
+            let j = next_trial_job(&mut core).unwrap();
+            let trial = trial_of(&j).unwrap();
+            assert_eq!(trial.params, new(k as f64), "the search's order");
+            assert_eq!(trial.iterations, 40, "refinement trials are short");
+            sent.push(trial.params.clone());
+            trial_result(&mut core, &j, 100.0 * round as f64 + k as f64);
+        }
+    }
+    // The collection (121 lines), then 2 x 3 pairs; then 2 x 3 more.
+    assert_eq!(datasets, vec![127, 133]);
+    // Four refinement trials, then the confirm stage: the best measured
+    // (round 1's first) and the simulated optimum.
+    let run = core.campaigns["c"].rig.as_ref().unwrap();
+    assert_eq!(run.progress.sim_to_real.as_ref().unwrap().trials, 4);
+    let j = next_trial_job(&mut core).unwrap();
+    let running = core.campaigns["c"]
+        .rig
+        .as_ref()
+        .unwrap()
+        .progress
+        .running
+        .clone();
+    assert_eq!(running.unwrap().phase, TrialKind::Confirm);
+    let confirm = core.campaigns["c"]
+        .rig
+        .as_ref()
+        .unwrap()
+        .progress
+        .confirm
+        .clone()
+        .unwrap();
+    let sources: Vec<&[f64]> = confirm
+        .candidates
+        .iter()
+        .map(|c| c.params.as_slice())
+        .collect();
+    assert_eq!(sources, vec![sent[0].as_slice(), validated.as_slice()]);
+    assert!(trial_of(&j).unwrap().prune_above.is_none());
+}
+
+#[test]
+fn a_restart_mid_round_keeps_the_rounds_queue_and_needs_the_dataset_again() {
+    let mut core = core_with(sim_to_real_spec());
+    collect_and_train(&mut core);
+    optimize(&mut core);
+    for cost in [500.0, 400.0] {
+        let j = next_trial_job(&mut core).unwrap();
+        trial_result(&mut core, &j, cost);
+    }
+    core.rig_job("rig-a", 9).unwrap();
+    let t = core.train_job(1).unwrap();
+    let s = t.search.unwrap();
+    let mut a = s.center.clone();
+    a[1] = s.lower[1];
+    let mut b = s.center.clone();
+    b[1] = s.upper[1];
+    core.train_result(&pb::TrainResult {
+        job_id: t.job_id,
+        model: vec![1],
+        model_id: "corrected1".into(),
+        candidates: vec![found(a.clone(), 1.0), found(b.clone(), 2.0)],
+        ..Default::default()
+    })
+    .unwrap();
+    let j = next_trial_job(&mut core).unwrap();
+    assert_eq!(trial_of(&j).unwrap().params, a);
+    trial_result(&mut core, &j, 350.0);
+    // A new coordinator from the stored record.
+    let old = &core.campaigns["c"];
+    let (record, spec) = (old.record.clone(), old.spec.clone());
+    let mut c = Campaign::new(
+        record,
+        spec,
+        old.optimizers.clone(),
+        old.applied,
+        old.failed,
+    )
+    .unwrap();
+    assert!(recover(&mut c).is_none(), "no trial was running");
+    let run = c.rig_mut().unwrap();
+    assert!(run.needs_dataset(), "a round to come extends the dataset");
+    run.set_dataset(b"voltage_v,position_um,t_ms\n1,2,3\n".to_vec());
+    let mut core = Core::new(64, Duration::from_secs(5));
+    core.insert(c);
+    core.rig_connected(rig_info(), 9);
+    let j = next_trial_job(&mut core).unwrap();
+    assert_eq!(trial_of(&j).unwrap().params, b, "the queue survived");
+    trial_result(&mut core, &j, 360.0);
+    let (j, commit) = core.rig_job("rig-a", 9).unwrap();
+    assert!(j.job.is_none());
+    // the stored dataset, then the traces of the two trials of round 1
+    assert_eq!(lines(&commit.artifacts[0].1), 2 + 6);
+}

@@ -8,7 +8,8 @@ use twintune_store::{ArtifactInfo, ArtifactKind, CampaignState, Commit, CrystalM
 use super::collect::{LearningPoint, next_target};
 use super::phases::fail;
 use super::run::Phase;
-use crate::core::campaign::commit_progress;
+use super::sim_to_real::{RoundModel, search_for};
+use crate::core::campaign::{Campaign, commit_progress};
 use crate::core::{ConnId, Core, now_ms};
 
 impl Core {
@@ -31,6 +32,7 @@ impl Core {
             let job_id = format!("{epoch}-t{}", self.next_batch);
             self.next_batch += 1;
             run.train = Some((job_id.clone(), conn));
+            let search = search_for(run, &c.spec);
             let plan = &run.plan.train;
             return Some(pb::TrainJob {
                 job_id,
@@ -41,7 +43,11 @@ impl Core {
                 seed: plan.seed,
                 holdout_fraction: plan.holdout_fraction,
                 // what the last chunk bought, against the checkpoint before
-                compare_samples: run.progress.learning_curve.last().map_or(0, |l| l.samples),
+                compare_samples: match search {
+                    Some(_) => 0,
+                    None => run.progress.learning_curve.last().map_or(0, |l| l.samples),
+                },
+                search,
             });
         }
         None
@@ -81,6 +87,9 @@ impl Core {
             return Some((cid, fail(c, msg)));
         }
         let run = c.rig.as_mut().expect("checked");
+        if run.progress.sim_to_real.is_some() {
+            return Some((cid, round_result(c, r)));
+        }
         run.progress.learning_curve.push(LearningPoint {
             samples: run.progress.samples_collected,
             free_run_error_pct: r.free_run_error_pct,
@@ -117,7 +126,10 @@ impl Core {
         run.progress.teacher_forced_error_pct = Some(r.teacher_forced_error_pct);
         run.progress.free_run_error_pct = Some(r.free_run_error_pct);
         run.progress.phase = Phase::Optimize;
-        run.dataset_csv = None;
+        if run.plan.refine.method != "sim_to_real" {
+            // (sim_to_real's rounds extend it)
+            run.dataset_csv = None;
+        }
         let crystal = run.progress.crystal.clone();
         let labels = BTreeMap::from([
             ("crystal".to_string(), crystal.clone()),
@@ -156,4 +168,65 @@ impl Core {
         commit.crystal_models.push(model);
         Some((cid, commit))
     }
+}
+
+/// A sim-to-real round's model and search: its candidates are queued for
+/// the rig and refinement goes on; the model is stored for the record (the
+/// crystal's model stays the one of the collection: these traces are of
+/// this campaign's controllers).
+fn round_result(c: &mut Campaign, r: &pb::TrainResult) -> Commit {
+    let cid = c.record.id.clone();
+    let run = c.rig.as_mut().expect("rig campaign");
+    let per_round = run.plan.refine.per_round();
+    let left = run
+        .plan
+        .refine
+        .trials
+        .saturating_sub(run.progress.sim_to_real.as_ref().map_or(0, |s| s.trials));
+    let crystal = run.progress.crystal.clone();
+    let rig_id = run.plan.id.clone();
+    let s = run.progress.sim_to_real.as_mut().expect("checked");
+    let dataset = s.dataset_id.clone();
+    s.queue_found(&r.candidates, per_round.min(left));
+    s.models.push(RoundModel {
+        model_id: r.model_id.clone(),
+        samples: s.dataset_samples,
+        free_run_error_pct: r.free_run_error_pct,
+        predicted_cost: r.candidates.first().map(|c| c.cost),
+        candidates: s.queue.len() as u64,
+    });
+    if s.queue.is_empty() {
+        // Nothing new to try (every chain came back to a measured point):
+        // refinement ends here, with the trials it had.
+        tracing::info!(campaign = %cid, round = s.round, "sim-to-real round found nothing new; refinement ends");
+        s.trials = run.plan.refine.trials;
+    }
+    tracing::info!(
+        campaign = %cid,
+        round = s.round,
+        queued = s.queue.len(),
+        predicted = r.candidates.first().map(|c| c.cost),
+        free_run_error_pct = r.free_run_error_pct,
+        "sim-to-real round: candidates for the rig"
+    );
+    run.progress.phase = Phase::Refine;
+    let now = now_ms();
+    let mut commit = commit_progress(c, vec![]);
+    commit.artifacts.push((
+        ArtifactInfo {
+            kind: ArtifactKind::Model,
+            id: r.model_id.clone(),
+            size: r.model.len() as u64,
+            name: format!("{crystal} (rig {rig_id}), corrected by campaign {cid}'s trials"),
+            created_unix_ms: now,
+            labels: BTreeMap::from([
+                ("crystal".to_string(), crystal),
+                ("rig".to_string(), rig_id),
+                ("campaign".to_string(), cid),
+                ("dataset".to_string(), dataset),
+            ]),
+        },
+        r.model.clone(),
+    ));
+    commit
 }

@@ -89,6 +89,7 @@ fn filled() -> ResultJson {
             plateau_end_error_um: Some(0.45),
             pruned_trials: 4,
             rig_id: "local".into(),
+            sim_to_real: vec![],
             time: RigTime::new(4000, 16692, 4, 3000),
             trials: 29,
             validated: trial(21245.5),

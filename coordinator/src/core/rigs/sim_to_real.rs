@@ -1,0 +1,268 @@
+//! `rig.refine.method = "sim_to_real"`: the loop the paper closed by hand.
+//! A rig trial's trace is closed-loop data exactly where the controller
+//! lives, which the random pulses of the collection are not (the model
+//! trained on them misjudges a controller's rig cost by 1.2x to 2x). So
+//! refinement runs in rounds: the surrogate is trained again on the
+//! collection followed by every trial's trace so far, a worker searches
+//! that corrected model in the trust region around the rig's incumbent,
+//! and the round's best few candidates are trialled on the rig; their
+//! traces correct the next round's model where the search went (a model
+//! is trusted only where it has seen the controller run).
+//!
+//! Pure state, stored in the campaign's rig progress; the worker does the
+//! training and the search (one `TrainJob` with a `RefineSearch`).
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
+use twintune_campaign::CampaignSpec;
+use twintune_proto::pb;
+use twintune_store::{ArtifactInfo, ArtifactKind, Commit, TraceRow};
+
+use super::run::{Phase, RigRun};
+use crate::core::campaign::{Campaign, commit_progress};
+use crate::core::now_ms;
+
+/// One round's model, for the report.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RoundModel {
+    pub model_id: String,
+    pub samples: u64,
+    /// Free-run error on the newest closed-loop data (the trainer's
+    /// validation split).
+    pub free_run_error_pct: f64,
+    /// The search's best, as the corrected model predicts it.
+    pub predicted_cost: Option<f64>,
+    /// Candidates it sent to the rig.
+    pub candidates: u64,
+}
+
+impl RoundModel {
+    pub fn to_pb(&self, round: u64) -> pb::SimToRealRound {
+        pb::SimToRealRound {
+            round,
+            model_id: self.model_id.clone(),
+            samples: self.samples,
+            free_run_error_pct: self.free_run_error_pct,
+            predicted_cost: self.predicted_cost,
+            candidates: self.candidates,
+        }
+    }
+}
+
+/// The stored state of the rounds.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SimToReal {
+    /// Rounds started so far.
+    pub round: u64,
+    /// This round's candidates not yet trialled, in the order given.
+    pub queue: Vec<Vec<f64>>,
+    /// Every point measured on the rig from the validation on, with its
+    /// cost in whole-run units (a pruned trial's is its estimate).
+    pub tried: Vec<(Vec<f64>, f64)>,
+    /// Refinement trials started.
+    pub trials: u64,
+    /// (volts, um after the pulse) of trials not yet in a dataset.
+    pub pending: Vec<(f64, f64)>,
+    /// The last round's dataset (the collection's stays the campaign's
+    /// `dataset_id`, which Table 1 is of) and its rows.
+    pub dataset_id: String,
+    pub dataset_samples: u64,
+    pub models: Vec<RoundModel>,
+}
+
+impl SimToReal {
+    /// From the validated simulated optimum and its rig cost.
+    pub fn new(validated: &[f64], cost: f64) -> SimToReal {
+        SimToReal {
+            tried: vec![(validated.to_vec(), cost)],
+            ..SimToReal::default()
+        }
+    }
+
+    /// The cheapest point measured so far.
+    pub fn best(&self) -> Option<(Vec<f64>, f64)> {
+        self.tried
+            .iter()
+            .filter(|t| t.1.is_finite())
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .cloned()
+    }
+
+    /// Measured points, cheapest first.
+    pub fn ranking(&self) -> Vec<Vec<f64>> {
+        let mut t: Vec<&(Vec<f64>, f64)> = self.tried.iter().filter(|t| t.1.is_finite()).collect();
+        t.sort_by(|a, b| a.1.total_cmp(&b.1));
+        t.into_iter().map(|t| t.0.clone()).collect()
+    }
+
+    /// A finished trial's trace: as dataset rows, each pulse beside the
+    /// position measured after it (the trace holds the position measured
+    /// before each iteration's pulse; the last one has no after).
+    pub fn add_trace(&mut self, rows: &[TraceRow]) {
+        self.pending.extend(
+            rows.windows(2)
+                .map(|w| (if w[0].event { w[0].u_volts } else { 0.0 }, w[1].y_um)),
+        );
+    }
+
+    /// The round's candidates from the search's (cheapest first): those
+    /// not measured or queued already, at most `n`.
+    pub fn queue_found(&mut self, found: &[pb::SearchCandidate], n: u64) {
+        for c in found {
+            if self.queue.len() as u64 >= n {
+                break;
+            }
+            let seen = self.tried.iter().any(|t| t.0 == c.params) || self.queue.contains(&c.params);
+            if !seen && c.cost.is_finite() {
+                self.queue.push(c.params.clone());
+            }
+        }
+    }
+}
+
+/// `prev` (a dataset CSV) followed by `rows`, timestamps going on from its
+/// last one.
+pub fn extend_dataset(prev: &[u8], rows: &[(f64, f64)]) -> Vec<u8> {
+    let mut out = prev.to_vec();
+    if !out.ends_with(b"\n") {
+        out.push(b'\n');
+    }
+    let text = String::from_utf8_lossy(prev);
+    let last_t: u64 = text
+        .lines()
+        .last()
+        .and_then(|l| l.rsplit(',').next())
+        .and_then(|t| t.trim().parse().ok())
+        .unwrap_or(0);
+    for (i, (v, y)) in rows.iter().enumerate() {
+        out.extend_from_slice(format!("{v},{y},{}\n", last_t + 1 + i as u64).as_bytes());
+    }
+    out
+}
+
+/// Starts the next round: the dataset grows by the pending traces, is
+/// stored, and the campaign waits for a worker to train and search.
+pub fn begin_round(c: &mut Campaign) -> Commit {
+    let cid = c.record.id.clone();
+    let run = c.rig.as_mut().expect("rig campaign");
+    let s = run.progress.sim_to_real.as_mut().expect("sim_to_real");
+    let prev = run.dataset_csv.clone().unwrap_or_default();
+    let csv = extend_dataset(&prev, &s.pending);
+    s.pending.clear();
+    s.round += 1;
+    let id = hex::encode(Sha256::digest(&csv));
+    let info = ArtifactInfo {
+        kind: ArtifactKind::Dataset,
+        id: id.clone(),
+        size: csv.len() as u64,
+        name: format!(
+            "sim-to-real round {} of campaign {cid}: the collection and the rig trials' traces",
+            s.round
+        ),
+        created_unix_ms: now_ms(),
+        labels: BTreeMap::from([
+            ("rig".to_string(), run.plan.id.clone()),
+            ("crystal".to_string(), run.progress.crystal.clone()),
+            ("campaign".to_string(), cid),
+        ]),
+    };
+    tracing::info!(rig = %run.plan.id, round = s.round, dataset = %s.dataset_id, samples = s.dataset_samples, "sim-to-real round: training on the rig's traces");
+    s.dataset_id = id;
+    s.dataset_samples = (csv.iter().filter(|b| **b == b'\n').count() as u64).saturating_sub(1);
+    run.progress.phase = Phase::Train;
+    run.dataset_csv = Some(std::sync::Arc::new(csv.clone()));
+    let mut commit = commit_progress(c, vec![]);
+    commit.artifacts.push((info, csv));
+    commit
+}
+
+/// The search a round's training job carries: around the incumbent, in a
+/// box of +-`width` of Lambda, the campaign's whole reference.
+pub fn search_for(run: &RigRun, spec: &CampaignSpec) -> Option<pb::RefineSearch> {
+    let s = run.progress.sim_to_real.as_ref()?;
+    let (center, _) = s.best()?;
+    let bounds = spec.bounds.to_bounds().ok()?;
+    let plan = &run.plan.refine;
+    let (mut lower, mut upper) = (Vec::new(), Vec::new());
+    for (i, x) in center.iter().enumerate() {
+        let w = plan.width * bounds.width(i);
+        lower.push(bounds.clip(i, x - w));
+        upper.push(bounds.clip(i, x + w));
+    }
+    let chains = (2 * plan.per_round()) as u32;
+    Some(pb::RefineSearch {
+        center,
+        lower,
+        upper,
+        reference: Some(
+            (&spec.reference)
+                .try_into()
+                .expect("validated spec has a wire reference"),
+        ),
+        iterations: spec.iterations as u64,
+        r#loop: Some((&spec.loop_config).into()),
+        seed: spec.seed ^ (0x5172_0000 + s.round),
+        chains,
+        budget: (plan.search_evaluations / chains as u64).max(1),
+        // the refinement's step, relative to the box instead of Lambda
+        step_scale: (plan.step_scale / (2.0 * plan.width)).min(1.0),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(y: f64, u: f64, event: bool) -> TraceRow {
+        TraceRow {
+            r_um: 0.0,
+            y_um: y,
+            u_volts: u,
+            event,
+        }
+    }
+
+    #[test]
+    fn a_trace_pairs_each_pulse_with_the_position_after_it() {
+        let mut s = SimToReal::new(&[1.0], 10.0);
+        s.add_trace(&[
+            row(1.0, 50.0, true),
+            row(2.0, 9.0, false),
+            row(3.0, -20.0, true),
+        ]);
+        assert_eq!(s.pending, vec![(50.0, 2.0), (0.0, 3.0)]);
+    }
+
+    #[test]
+    fn the_dataset_grows_with_timestamps_going_on() {
+        let prev = b"voltage_v,position_um,t_ms\n1,2,7\n3,4,9\n";
+        let out = extend_dataset(prev, &[(5.0, 6.0), (0.0, 6.5)]);
+        assert_eq!(
+            String::from_utf8(out).unwrap(),
+            "voltage_v,position_um,t_ms\n1,2,7\n3,4,9\n5,6,10\n0,6.5,11\n"
+        );
+    }
+
+    #[test]
+    fn the_incumbent_is_the_cheapest_measured_and_found_points_are_new_ones() {
+        let mut s = SimToReal::new(&[1.0, 1.0], 10.0);
+        s.tried.push((vec![2.0, 2.0], 8.0));
+        s.tried.push((vec![3.0, 3.0], f64::NAN));
+        assert_eq!(s.best(), Some((vec![2.0, 2.0], 8.0)));
+        assert_eq!(s.ranking(), vec![vec![2.0, 2.0], vec![1.0, 1.0]]);
+        let found = |p: Vec<f64>, cost: f64| pb::SearchCandidate { params: p, cost };
+        s.queue_found(
+            &[
+                found(vec![2.0, 2.0], 1.0),
+                found(vec![4.0, 4.0], 2.0),
+                found(vec![5.0, 5.0], f64::INFINITY),
+                found(vec![6.0, 6.0], 3.0),
+                found(vec![7.0, 7.0], 4.0),
+            ],
+            2,
+        );
+        assert_eq!(s.queue, vec![vec![4.0, 4.0], vec![6.0, 6.0]]);
+    }
+}

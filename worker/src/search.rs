@@ -1,0 +1,80 @@
+//! The search half of a sim-to-real round: random-walk chains on the model
+//! just trained (on the rig's closed-loop traces too), in a box around the
+//! rig's incumbent. Every chain's step is evaluated in one batched closed
+//! loop, so a round costs `budget` batches of `chains` runs.
+
+use twintune_control::{
+    ControllerParams, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec, run_closed_loop,
+};
+use twintune_optim::{Bounds, Evaluation, RandomWalk, RandomWalkConfig, Shrink};
+use twintune_proto::pb;
+use twintune_surrogate::{ModelFile, SurrogatePlant};
+
+/// Each chain's best on `model`, cheapest first.
+pub fn search(model: &ModelFile, s: &pb::RefineSearch) -> Result<Vec<pb::SearchCandidate>, String> {
+    let bounds = Bounds::new(s.lower.clone(), s.upper.clone(), &PARAM_NAMES)
+        .map_err(|e| format!("search box: {e}"))?;
+    if s.chains == 0 || s.budget == 0 {
+        return Err("search needs at least one chain and one evaluation".into());
+    }
+    let spec: ReferenceSpec = s
+        .reference
+        .clone()
+        .ok_or("search has no reference")?
+        .try_into()
+        .map_err(|e: twintune_campaign::SpecError| e.to_string())?;
+    let reference = Reference::build(&spec, s.iterations as usize).map_err(|e| e.to_string())?;
+    let cfg: LoopConfig = s.r#loop.ok_or("search has no loop config")?.into();
+    let center: Vec<f64> = s
+        .center
+        .iter()
+        .enumerate()
+        .map(|(i, x)| bounds.clip(i, *x))
+        .collect();
+    let rw = RandomWalkConfig {
+        budget: s.budget,
+        step_scale: s.step_scale,
+        patience: None,
+        shrink: Some(Shrink {
+            after: (s.budget / 10).max(5),
+            factor: 0.5,
+            min_scale: (s.step_scale / 16.0).max(1e-6),
+        }),
+        proposals_per_step: 1,
+    };
+    let mut chains = RandomWalk::chains(&rw, &bounds, Some(center), s.seed, s.chains)
+        .map_err(|e| format!("search chains: {e}"))?;
+    loop {
+        let asks: Vec<(usize, twintune_optim::Candidate)> = chains
+            .iter_mut()
+            .enumerate()
+            .filter(|(_, c)| !c.is_done())
+            .flat_map(|(i, c)| c.ask().into_iter().map(move |a| (i, a)))
+            .collect();
+        if asks.is_empty() {
+            break;
+        }
+        let params = asks
+            .iter()
+            .map(|(_, a)| ControllerParams::from_slice(&a.params).map_err(|e| e.to_string()))
+            .collect::<Result<Vec<_>, _>>()?;
+        // a fresh plant per step: every run starts from the model's start state
+        let mut plant = SurrogatePlant::new(model, params.len()).map_err(|e| e.to_string())?;
+        let metrics =
+            run_closed_loop(&mut plant, &params, &reference, &cfg).map_err(|e| e.to_string())?;
+        for ((i, a), m) in asks.iter().zip(metrics) {
+            chains[*i].tell(&[Evaluation {
+                id: a.id,
+                cost: m.cost,
+            }]);
+        }
+    }
+    let mut out: Vec<pb::SearchCandidate> = chains
+        .iter()
+        .filter_map(|c| c.best())
+        .filter(|(_, cost)| cost.is_finite())
+        .map(|(params, cost)| pb::SearchCandidate { params, cost })
+        .collect();
+    out.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+    Ok(out)
+}
