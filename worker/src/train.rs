@@ -46,6 +46,23 @@ fn mean_se(v: &[f64]) -> (f64, f64) {
     (mean, (var / n).sqrt())
 }
 
+/// The trainer's configuration a job asks for.
+fn train_config(job: &pb::TrainJob) -> Result<TrainConfig, String> {
+    let preset: Preset = job
+        .preset
+        .parse()
+        .map_err(|e: twintune_surrogate::SurrogateError| e.to_string())?;
+    let mut cfg = TrainConfig {
+        preset,
+        seed: job.seed,
+        ..TrainConfig::default()
+    };
+    if job.epochs > 0 {
+        cfg.epochs = job.epochs as usize;
+    }
+    Ok(cfg)
+}
+
 /// The model trained on the first `n` samples of `data` (its own trailing
 /// holdout left out) and that holdout.
 fn fit(
@@ -54,10 +71,6 @@ fn fit(
     n: usize,
     origin: &str,
 ) -> Result<(twintune_surrogate::ModelFile, Dataset), String> {
-    let preset: Preset = job
-        .preset
-        .parse()
-        .map_err(|e: twintune_surrogate::SurrogateError| e.to_string())?;
     let holdout = ((n as f64) * job.holdout_fraction).round() as usize;
     if holdout < 2 || n - holdout < 2 {
         return Err(format!(
@@ -71,14 +84,7 @@ fn fit(
     let test_data = Dataset {
         samples: test_part.to_vec(),
     };
-    let mut cfg = TrainConfig {
-        preset,
-        seed: job.seed,
-        ..TrainConfig::default()
-    };
-    if job.epochs > 0 {
-        cfg.epochs = job.epochs as usize;
-    }
+    let mut cfg = train_config(job)?;
     // A short collection (a test rig, a quick campaign) still trains: fewer
     // parallel streams rather than a refusal, as long as one chunk fits.
     let steps = ((train_data.len() as f64) * (1.0 - cfg.validation_fraction)) as usize;
@@ -91,7 +97,7 @@ fn fit(
         ));
     }
     cfg.batch_size = cfg.batch_size.min(fit);
-    let span = tracing::info_span!("train", campaign = %job.campaign_id, job = %job.job_id, samples = train_data.len(), preset = %preset);
+    let span = tracing::info_span!("train", campaign = %job.campaign_id, job = %job.job_id, samples = train_data.len(), preset = %cfg.preset);
     let _g = span.enter();
     let model = train(&train_data, &cfg, |e| {
         tracing::info!(
@@ -188,18 +194,7 @@ fn correct_and_search(
     search: &pb::RefineSearch,
     origin: &str,
 ) -> Result<pb::TrainResult, String> {
-    let preset: Preset = job
-        .preset
-        .parse()
-        .map_err(|e: twintune_surrogate::SurrogateError| e.to_string())?;
-    let mut cfg = TrainConfig {
-        preset,
-        seed: job.seed,
-        ..TrainConfig::default()
-    };
-    if job.epochs > 0 {
-        cfg.epochs = job.epochs as usize;
-    }
+    let mut cfg = train_config(job)?;
     let valid = ((data.len() as f64) * cfg.validation_fraction) as usize;
     let fit = (data.len() - valid).saturating_sub(2) / cfg.seq_len.max(1);
     if fit == 0 || valid < 2 {
@@ -210,7 +205,7 @@ fn correct_and_search(
     }
     cfg.batch_size = cfg.batch_size.min(fit);
     let model = {
-        let span = tracing::info_span!("train", campaign = %job.campaign_id, job = %job.job_id, samples = data.len(), preset = %preset, sim_to_real = true);
+        let span = tracing::info_span!("train", campaign = %job.campaign_id, job = %job.job_id, samples = data.len(), preset = %cfg.preset, sim_to_real = true);
         let _g = span.enter();
         train(data, &cfg, |_| {}).map_err(|e| format!("training on {origin}: {e}"))?
     };
