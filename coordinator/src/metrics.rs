@@ -26,6 +26,8 @@ pub struct Metrics {
     pub training_jobs: AtomicU64,
     /// Rig jobs made and held back until their record is in the store.
     pub rig_jobs_awaiting_store: AtomicU64,
+    /// Collections stopped because the store was away.
+    pub collections_stopped_for_store: AtomicU64,
     /// Per campaign: the phase it is in and since when.
     phases: Mutex<BTreeMap<String, (String, Instant)>>,
     /// Seconds spent in each finished phase, summed over campaigns, and counts.
@@ -56,12 +58,14 @@ impl Metrics {
     }
 
     /// The exposition text; `rigs` is (state, count), `campaigns` (state,
-    /// count), `unpersisted` the commits queued for the store.
+    /// count), `unpersisted` the commits queued for the store, `store_down`
+    /// how long commits have been failing.
     pub fn render(
         &self,
         rigs: &[(String, u64)],
         campaigns: &[(String, u64)],
         unpersisted: u64,
+        store_down: std::time::Duration,
     ) -> String {
         let mut out = String::new();
         let counter = |out: &mut String, name: &str, help: &str, v: &AtomicU64| {
@@ -151,6 +155,17 @@ impl Metrics {
         let _ = writeln!(
             out,
             "# HELP twintune_unpersisted_commits State changes queued for the store and not yet in it.\n# TYPE twintune_unpersisted_commits gauge\ntwintune_unpersisted_commits {unpersisted}"
+        );
+        counter(
+            &mut out,
+            "twintune_collections_stopped_for_store_total",
+            "Rig collections stopped because the state store was away.",
+            &self.collections_stopped_for_store,
+        );
+        let _ = writeln!(
+            out,
+            "# HELP twintune_store_failing_seconds How long commits to the state store have been failing (0: they land).\n# TYPE twintune_store_failing_seconds gauge\ntwintune_store_failing_seconds {}",
+            store_down.as_secs_f64()
         );
         let _ = writeln!(
             out,
@@ -295,9 +310,16 @@ mod tests {
         m.phase("c", "collect", false);
         m.phase("c", "train", false);
         m.phase("c", "done", true);
-        let text = m.render(&[("idle".into(), 2)], &[("running".into(), 1)], 3);
+        let text = m.render(
+            &[("idle".into(), 2)],
+            &[("running".into(), 1)],
+            3,
+            std::time::Duration::from_millis(1500),
+        );
         assert!(text.contains("twintune_evaluations_total 7"));
         assert!(text.contains("twintune_rigs{state=\"idle\"} 2"));
+        assert!(text.contains("twintune_unpersisted_commits 3"));
+        assert!(text.contains("twintune_store_failing_seconds 1.5"));
         assert!(text.contains("twintune_phase_seconds_count{phase=\"collect\"} 1"));
         assert!(text.contains("twintune_phase_seconds_count{phase=\"train\"} 1"));
         // Every sample line is `name{labels} value` with a numeric value.

@@ -574,6 +574,82 @@ fn a_sim_to_real_campaign_trains_on_its_trials_traces_round_by_round() {
     );
 }
 
+/// Fault: redis-server stopped (SIGKILL; its append-only file keeps what it
+/// acknowledged) for 10 s in the middle of a collection. What must hold:
+/// once commits have failed for 1 s (`STORE_DOWN_STOPS_COLLECTION`, seen on
+/// the rig session's next 200 ms poll) the collection stops, so no pulse is
+/// fired later than 3 s into the outage until the store is back; then it
+/// resumes from the samples it had and completes, nothing collected lost
+/// (only the pulses in flight when it stopped are fired again).
+#[test]
+fn a_store_outage_stops_the_collection_until_the_store_is_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut redis = Redis::start_aof(dir.path());
+    let mport = free_port();
+    let metrics = format!("127.0.0.1:{mport}");
+    let coord = Coordinator::start(
+        &redis,
+        free_port(),
+        &["--batch-size", "8", "--metrics", &metrics],
+    );
+    let url = coord.url();
+    let _w = worker(&url, "w1");
+    let dev = free_port();
+    let log = dir.path().join("pulses.log");
+    let _sim = rig_sim("examples/crystal.toml", dev, &log);
+    // 5 ms after each pulse: the 2000 pulses would take 10 s and more.
+    let _agent = rig_agent(&url, "rig-o", dev, &["--cooling-ms", "5"]);
+    let samples = 2000u64;
+    let id = submit(&url, &rig_campaign(dir.path(), "rig-o", samples, 100, 1));
+    wait_until("200 collection pulses", Duration::from_secs(120), || {
+        pulses(&log).len() >= 200
+    });
+    redis.kill();
+    let stopped = unix_ms();
+    wait_until(
+        "the collection to be stopped",
+        Duration::from_secs(10),
+        || {
+            metric_sample(
+                &scrape_metrics(mport),
+                "twintune_collections_stopped_for_store_total",
+            ) >= 1.0
+        },
+    );
+    let bound = stopped + 3_000;
+    wait_until("ten seconds of outage", Duration::from_secs(15), || {
+        unix_ms() > stopped + 10_000
+    });
+    let fired = pulses(&log);
+    let late = fired.iter().filter(|(t, _)| *t > bound).count();
+    let last = fired.last().map_or(0, |p| p.0);
+    assert_eq!(
+        late,
+        0,
+        "{late} pulses more than 3 s into the outage, the last {} ms after it began",
+        last.saturating_sub(stopped)
+    );
+    eprintln!(
+        "{} pulses before the outage stopped the collection, the last {} ms into it",
+        fired.len(),
+        last.saturating_sub(stopped)
+    );
+    redis.restart();
+    let s = wait_state(&url, &id, "done", Duration::from_secs(300));
+    assert_eq!(s["rig"]["samples_collected"], samples, "{s}");
+    let events: u64 = result(&url, &id)["rig"]["trial_log"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["events"].as_u64().unwrap_or(0))
+        .sum();
+    let again = pulses(&log).len() as u64 - events - samples;
+    assert!(
+        again < 150,
+        "{again} collection pulses beyond the {samples} samples: more than those in flight"
+    );
+}
+
 #[test]
 fn a_rig_below_the_campaigns_voltage_never_sees_a_pulse_above_its_limit() {
     let redis = Redis::start();

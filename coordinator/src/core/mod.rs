@@ -133,6 +133,16 @@ impl Core {
         self.busy_for(self.rigs.get(rig)?).map(Campaign::status)
     }
 
+    /// Whether rig `rig` is firing a collection job now.
+    pub fn rig_collecting(&self, rig: &str) -> bool {
+        self.rigs
+            .get(rig)
+            .and_then(|e| self.busy_for(e))
+            .and_then(|c| c.rig.as_ref())
+            .and_then(|r| r.job.as_ref())
+            .is_some_and(|j| matches!(j.state, rigs::run::JobState::Collect))
+    }
+
     /// The current model of a crystal, as stored.
     pub fn add_crystal_model(&mut self, m: CrystalModel) {
         self.crystal_models.insert(m.crystal.clone(), m);

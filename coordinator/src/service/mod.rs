@@ -41,6 +41,9 @@ pub struct Coordinator<S: Store> {
     commits: mpsc::UnboundedSender<(Commit, Option<oneshot::Sender<()>>)>,
     /// Commits queued and not yet persisted, for the drain.
     unpersisted: Arc<AtomicU64>,
+    /// Unix ms of the first failed commit since the last one that landed;
+    /// 0 while the store takes commits.
+    store_failing_since_ms: Arc<AtomicU64>,
     work: Notify,
     progress: broadcast::Sender<pb::CampaignStatus>,
     next_conn: AtomicU64,
@@ -91,8 +94,20 @@ impl<S: Store + Clone> Coordinator<S> {
                 campaigns.into_iter().collect::<Vec<_>>(),
             )
         };
-        self.metrics
-            .render(&rigs, &campaigns, self.unpersisted.load(Ordering::SeqCst))
+        self.metrics.render(
+            &rigs,
+            &campaigns,
+            self.unpersisted.load(Ordering::SeqCst),
+            self.store_failing_for(),
+        )
+    }
+
+    /// How long commits have been failing (zero while they land).
+    fn store_failing_for(&self) -> Duration {
+        match self.store_failing_since_ms.load(Ordering::SeqCst) {
+            0 => Duration::ZERO,
+            since => Duration::from_millis(crate::core::now_ms().saturating_sub(since)),
+        }
     }
 
     fn queue_commit(&self, commit: Commit) {

@@ -21,6 +21,10 @@ const RIG_HEARTBEAT: Duration = Duration::from_millis(1000);
 /// A job's record not in the store after this long is logged (once).
 const STORE_WAIT_WARN: Duration = Duration::from_secs(2);
 
+/// Commits failing this long stop a running collection (noticed on the
+/// session's next poll, 200 ms).
+pub const STORE_DOWN_STOPS_COLLECTION: Duration = Duration::from_secs(1);
+
 impl<S: Store + Clone> Coordinator<S> {
     /// The session's first message, which must be a valid RigHello; the rig
     /// is recorded and welcomed. `None`: refused (the agent was told why) or
@@ -213,6 +217,25 @@ impl<S: Store + Clone> Session for RigSession<S> {
     fn tick(&mut self) -> Flow {
         if self.last_heard.elapsed() > RIG_HEARTBEAT * 3 {
             tracing::warn!(rig = %self.rig, "rig agent missed its heartbeats, ending its session");
+            return Flow::End;
+        }
+        // The store is away: the pulses of a running collection could only
+        // pile up in memory (lost with this process), so the collection
+        // stops. Ending the session stops it at once (the agent aborts its
+        // job and sends ESTOP); the samples so far are kept, and the rest is
+        // collected once the store has the job's record again (the next job
+        // waits for that like any other). A running trial goes on: its
+        // record is stored, and stopping it would waste its rig time.
+        let down = self.coord.store_failing_for();
+        if down >= STORE_DOWN_STOPS_COLLECTION
+            && self.unacked.is_none()
+            && self.coord.core().rig_collecting(&self.rig)
+        {
+            tracing::warn!(rig = %self.rig, down_ms = down.as_millis() as u64, "the state store is away: stopping the collection until it is back");
+            self.coord
+                .metrics
+                .collections_stopped_for_store
+                .fetch_add(1, Ordering::Relaxed);
             return Flow::End;
         }
         Flow::Continue

@@ -85,12 +85,14 @@ impl<S: Store + Clone> Coordinator<S> {
         }
         let (tx, mut rx) = mpsc::unbounded_channel::<(Commit, Option<oneshot::Sender<()>>)>();
         let unpersisted = Arc::new(AtomicU64::new(0));
+        let failing_since = Arc::new(AtomicU64::new(0));
         let (progress, _) = broadcast::channel(1024);
         let me = Arc::new(Coordinator {
             core: Mutex::new(core),
             store: store.clone(),
             commits: tx,
             unpersisted: unpersisted.clone(),
+            store_failing_since_ms: failing_since.clone(),
             work: Notify::new(),
             progress,
             next_conn: AtomicU64::new(1),
@@ -110,6 +112,12 @@ impl<S: Store + Clone> Coordinator<S> {
                     // Retried until it lands: commits are absolute and idempotent,
                     // and dropping one would lose applied results.
                     while let Err(e) = store.commit(&commit).await {
+                        let _ = failing_since.compare_exchange(
+                            0,
+                            crate::core::now_ms().max(1),
+                            Ordering::SeqCst,
+                            Ordering::SeqCst,
+                        );
                         tracing::warn!(error = %e, "persisting commit failed, retrying");
                         tokio::time::sleep(backoff).await;
                         backoff = (backoff * 2).min(Duration::from_secs(2));
@@ -117,6 +125,9 @@ impl<S: Store + Clone> Coordinator<S> {
                 }
                 .instrument(span)
                 .await;
+                if failing_since.swap(0, Ordering::SeqCst) != 0 {
+                    tracing::info!("the state store takes commits again");
+                }
                 unpersisted.fetch_sub(1, Ordering::SeqCst);
                 if let Some(ack) = ack {
                     let _ = ack.send(());
