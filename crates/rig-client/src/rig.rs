@@ -94,9 +94,15 @@ impl RigPlant {
         }
     }
 
-    /// `POS?` and `TEMP?` on a wire device, for telemetry between jobs.
+    /// `POS?` and `TEMP?` on a wire device, for telemetry between jobs;
+    /// `None` for a device on its own clock (one that reports no minimum
+    /// interval, a simulator): there every `POS?` is a control iteration of
+    /// the crystal's time, so reading it between jobs would move the crystal
+    /// on by as many iterations as the wall clock happened to allow, and no
+    /// run would repeat. Such a device is read within jobs only.
     pub fn read_telemetry(&mut self) -> Result<Option<(Reading, f64)>, DriverError> {
         match self {
+            RigPlant::Wire(p) if p.device_limits().min_interval.is_zero() => Ok(None),
             RigPlant::Wire(p) => {
                 let reading = p.driver().position()?;
                 let celsius = p.driver().temperature()?;
@@ -243,6 +249,38 @@ mod tests {
             "rig-sim over TCP diverged from the in-process crystal"
         );
         assert_eq!(sim_in_process, in_process);
+    }
+
+    #[test]
+    fn a_device_on_its_own_clock_is_not_read_between_jobs() {
+        let params = CrystalParams::default_crystal();
+        let config = RigConfig {
+            limits: SafetyLimits {
+                vmax_volts: 400.0,
+                min_interval: Duration::ZERO,
+                max_pulses_per_trial: 10,
+            },
+            cooling: Duration::ZERO,
+            timeout: Duration::from_secs(5),
+            sim_seed: 0,
+        };
+        let open = |mode| {
+            let sim = start_rig_sim(&params, 1, mode);
+            let url = DeviceUrl::Tcp {
+                host: "127.0.0.1".into(),
+                port: sim.port,
+            };
+            (RigPlant::open(&url, &config).unwrap(), sim)
+        };
+        // virtual clock: a POS? would be a control iteration of its time
+        let (mut plant, _sim) = open(twintune_rig_sim::ClockMode::default());
+        assert!(plant.read_telemetry().unwrap().is_none());
+        // on the wall clock reading is only looking
+        let (mut plant, _sim) = open(twintune_rig_sim::ClockMode::Realtime {
+            settle: Duration::from_millis(1),
+        });
+        let (reading, celsius) = plant.read_telemetry().unwrap().expect("a reading");
+        assert!(reading.position_um.is_finite() && celsius.is_finite());
     }
 
     #[test]
