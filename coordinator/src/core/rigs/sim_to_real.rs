@@ -126,7 +126,11 @@ impl SimToReal {
 /// last one.
 pub fn extend_dataset(prev: &[u8], rows: &[(f64, f64)]) -> Vec<u8> {
     let mut out = prev.to_vec();
-    if !out.ends_with(b"\n") {
+    if out.is_empty() {
+        // no collection in memory (a stored model of the crystal was
+        // reused): the traces alone
+        out.extend_from_slice(b"voltage_v,position_um,t_ms\n");
+    } else if !out.ends_with(b"\n") {
         out.push(b'\n');
     }
     let text = String::from_utf8_lossy(prev);
@@ -149,6 +153,9 @@ pub fn begin_round(c: &mut Campaign) -> Commit {
     let run = c.rig.as_mut().expect("rig campaign");
     let s = run.progress.sim_to_real.as_mut().expect("sim_to_real");
     let prev = run.dataset_csv.clone().unwrap_or_default();
+    if prev.is_empty() {
+        tracing::warn!(rig = %run.plan.id, "sim-to-real round without the collection's data in memory (the crystal's stored model was reused): training on the trials' traces alone");
+    }
     let csv = extend_dataset(&prev, &s.pending);
     s.pending.clear();
     s.round += 1;
@@ -242,6 +249,11 @@ mod tests {
         assert_eq!(
             String::from_utf8(out).unwrap(),
             "voltage_v,position_um,t_ms\n1,2,7\n3,4,9\n5,6,10\n0,6.5,11\n"
+        );
+        assert_eq!(
+            String::from_utf8(extend_dataset(b"", &[(5.0, 6.0)])).unwrap(),
+            "voltage_v,position_um,t_ms\n5,6,1\n",
+            "without a collection, the traces under the header"
         );
     }
 
