@@ -46,8 +46,10 @@ fn mean_se(v: &[f64]) -> (f64, f64) {
     (mean, (var / n).sqrt())
 }
 
-/// The trainer's configuration a job asks for.
-fn train_config(job: &pb::TrainJob) -> Result<TrainConfig, String> {
+/// The trainer's configuration a job asks for, to train on `samples`
+/// samples. A short series (a test rig, a quick campaign) still trains:
+/// fewer parallel streams rather than a refusal, as long as one chunk fits.
+fn train_config(job: &pb::TrainJob, samples: usize, origin: &str) -> Result<TrainConfig, String> {
     let preset: Preset = job
         .preset
         .parse()
@@ -60,6 +62,15 @@ fn train_config(job: &pb::TrainJob) -> Result<TrainConfig, String> {
     if job.epochs > 0 {
         cfg.epochs = job.epochs as usize;
     }
+    let steps = ((samples as f64) * (1.0 - cfg.validation_fraction)) as usize;
+    let fit = steps.saturating_sub(2) / cfg.seq_len.max(1);
+    if fit == 0 {
+        return Err(format!(
+            "{origin}: {samples} training samples are fewer than one sequence of {}",
+            cfg.seq_len
+        ));
+    }
+    cfg.batch_size = cfg.batch_size.min(fit);
     Ok(cfg)
 }
 
@@ -84,19 +95,7 @@ fn fit(
     let test_data = Dataset {
         samples: test_part.to_vec(),
     };
-    let mut cfg = train_config(job)?;
-    // A short collection (a test rig, a quick campaign) still trains: fewer
-    // parallel streams rather than a refusal, as long as one chunk fits.
-    let steps = ((train_data.len() as f64) * (1.0 - cfg.validation_fraction)) as usize;
-    let fit = steps.saturating_sub(2) / cfg.seq_len.max(1);
-    if fit == 0 {
-        return Err(format!(
-            "{origin}: {} training samples are fewer than one sequence of {}",
-            train_data.len(),
-            cfg.seq_len
-        ));
-    }
-    cfg.batch_size = cfg.batch_size.min(fit);
+    let cfg = train_config(job, train_data.len(), origin)?;
     let span = tracing::info_span!("train", campaign = %job.campaign_id, job = %job.job_id, samples = train_data.len(), preset = %cfg.preset);
     let _g = span.enter();
     let model = train(&train_data, &cfg, |e| {
@@ -194,16 +193,14 @@ fn correct_and_search(
     search: &pb::RefineSearch,
     origin: &str,
 ) -> Result<pb::TrainResult, String> {
-    let mut cfg = train_config(job)?;
+    let cfg = train_config(job, data.len(), origin)?;
     let valid = ((data.len() as f64) * cfg.validation_fraction) as usize;
-    let fit = (data.len() - valid).saturating_sub(2) / cfg.seq_len.max(1);
-    if fit == 0 || valid < 2 {
+    if valid < 2 {
         return Err(format!(
             "{origin}: {} samples are too few for a sim-to-real round",
             data.len()
         ));
     }
-    cfg.batch_size = cfg.batch_size.min(fit);
     let model = {
         let span = tracing::info_span!("train", campaign = %job.campaign_id, job = %job.job_id, samples = data.len(), preset = %cfg.preset, sim_to_real = true);
         let _g = span.enter();

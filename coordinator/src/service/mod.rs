@@ -111,11 +111,7 @@ impl<S: Store + Clone> Coordinator<S> {
     }
 
     fn queue_commit(&self, commit: Commit) {
-        if commit.is_empty() {
-            return;
-        }
-        self.unpersisted.fetch_add(1, Ordering::SeqCst);
-        let _ = self.commits.send((commit, None));
+        self.enqueue(commit, None);
     }
 
     /// Queues `commit` like [`Self::queue_commit`]; the receiver hears once
@@ -123,13 +119,19 @@ impl<S: Store + Clone> Coordinator<S> {
     /// the committer is gone: the commit may never land.
     fn queue_commit_acked(&self, commit: Commit) -> oneshot::Receiver<()> {
         let (tx, rx) = oneshot::channel();
+        self.enqueue(commit, Some(tx));
+        rx
+    }
+
+    fn enqueue(&self, commit: Commit, ack: Option<oneshot::Sender<()>>) {
         if commit.is_empty() {
-            let _ = tx.send(());
-            return rx;
+            if let Some(ack) = ack {
+                let _ = ack.send(());
+            }
+            return;
         }
         self.unpersisted.fetch_add(1, Ordering::SeqCst);
-        let _ = self.commits.send((commit, Some(tx)));
-        rx
+        let _ = self.commits.send((commit, ack));
     }
 
     /// Persists a phase change and tells watchers.

@@ -116,6 +116,11 @@ pub struct RefinePlan {
 }
 
 impl RefinePlan {
+    /// Whether refinement runs sim-to-real rounds.
+    pub fn sim_to_real(&self) -> bool {
+        self.method == "sim_to_real"
+    }
+
     /// sim_to_real: the candidates each round trials.
     pub fn per_round(&self) -> u64 {
         self.trials.div_ceil(self.rounds.max(1)).max(1)
@@ -309,7 +314,7 @@ impl RigPlan {
                 ),
             ));
         }
-        if self.refine.method == "sim_to_real" {
+        if self.refine.sim_to_real() {
             if !(1..=self.refine.trials.max(1)).contains(&self.refine.rounds) {
                 return Err(SpecError::new(
                     "rig.refine.rounds",

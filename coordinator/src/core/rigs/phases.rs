@@ -15,7 +15,7 @@ use twintune_store::{
 use super::dataset_csv;
 use super::refine::{ConfirmProgress, pruned_estimate, start_refiner};
 use super::run::{InFlight, JobState, PendingTrial, Phase, RigRun, TrialKind};
-use super::sim_to_real::{SimToReal, begin_round};
+use super::sim_to_real::begin_round;
 use crate::core::campaign::{Campaign, commit_progress};
 use crate::core::now_ms;
 
@@ -332,17 +332,14 @@ fn start_refine(run: &mut RigRun, spec: &twintune_campaign::CampaignSpec, seed: 
         run.progress.sim_to_real = None;
         return;
     }
-    if run.plan.refine.method == "sim_to_real" {
-        // (the traces of P[0] and the validation are pending already)
-        let pending = run
+    if run.plan.refine.sim_to_real() {
+        // the rounds start from the validated optimum; the traces of P[0]
+        // and the validation are pending already
+        let s = run
             .progress
             .sim_to_real
-            .take()
-            .map(|s| s.pending)
-            .unwrap_or_default();
-        let mut s = SimToReal::new(&run.progress.validated_params, cost);
-        s.pending = pending;
-        run.progress.sim_to_real = Some(s);
+            .get_or_insert_with(Default::default);
+        s.tried = vec![(run.progress.validated_params.clone(), cost)];
         run.refine = None;
         return;
     }
@@ -421,7 +418,7 @@ pub(super) fn finish_trial(
         .map_or(0, |m| m.iterations)
         .max(rows.len() as u64);
     run.progress.trial_iterations += ran;
-    if run.plan.refine.method == "sim_to_real"
+    if run.plan.refine.sim_to_real()
         && matches!(
             trial.phase,
             TrialKind::Initial | TrialKind::Validate | TrialKind::Refine

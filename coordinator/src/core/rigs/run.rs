@@ -321,7 +321,7 @@ impl RigRun {
     /// Whether the refinement keeps the campaign's dataset in memory (its
     /// rounds extend it), so a restart must load it.
     pub fn needs_dataset(&self) -> bool {
-        self.plan.refine.method == "sim_to_real"
+        self.plan.refine.sim_to_real()
             && matches!(
                 self.progress.phase,
                 Phase::Train | Phase::Optimize | Phase::Validate | Phase::Refine

@@ -73,14 +73,6 @@ pub struct SimToReal {
 }
 
 impl SimToReal {
-    /// From the validated simulated optimum and its rig cost.
-    pub fn new(validated: &[f64], cost: f64) -> SimToReal {
-        SimToReal {
-            tried: vec![(validated.to_vec(), cost)],
-            ..SimToReal::default()
-        }
-    }
-
     /// The cheapest point measured so far.
     pub fn best(&self) -> Option<(Vec<f64>, f64)> {
         self.tried
@@ -186,8 +178,13 @@ pub fn begin_round(c: &mut Campaign) -> Commit {
 }
 
 /// The search a round's training job carries: around the incumbent, in a
-/// box of +-`width` of Lambda, the campaign's whole reference.
-pub fn search_for(run: &RigRun, spec: &CampaignSpec) -> Option<pb::RefineSearch> {
+/// box of +-`width` of Lambda, on what the campaign's simulated candidates
+/// run (`context`: its whole reference, iterations and loop).
+pub fn search_for(
+    run: &RigRun,
+    spec: &CampaignSpec,
+    context: &pb::EvalContext,
+) -> Option<pb::RefineSearch> {
     let s = run.progress.sim_to_real.as_ref()?;
     let (center, _) = s.best()?;
     let bounds = spec.bounds.to_bounds().ok()?;
@@ -203,13 +200,9 @@ pub fn search_for(run: &RigRun, spec: &CampaignSpec) -> Option<pb::RefineSearch>
         center,
         lower,
         upper,
-        reference: Some(
-            (&spec.reference)
-                .try_into()
-                .expect("validated spec has a wire reference"),
-        ),
-        iterations: spec.iterations as u64,
-        r#loop: Some((&spec.loop_config).into()),
+        reference: context.reference.clone(),
+        iterations: context.iterations,
+        r#loop: context.r#loop,
         seed: spec.seed ^ (0x5172_0000 + s.round),
         chains,
         budget: (plan.search_evaluations / chains as u64).max(1),
@@ -222,6 +215,14 @@ pub fn search_for(run: &RigRun, spec: &CampaignSpec) -> Option<pb::RefineSearch>
 mod tests {
     use super::*;
 
+    /// Started from `validated` at rig cost `cost`.
+    fn started(validated: &[f64], cost: f64) -> SimToReal {
+        SimToReal {
+            tried: vec![(validated.to_vec(), cost)],
+            ..SimToReal::default()
+        }
+    }
+
     fn row(y: f64, u: f64, event: bool) -> TraceRow {
         TraceRow {
             r_um: 0.0,
@@ -233,7 +234,7 @@ mod tests {
 
     #[test]
     fn a_trace_pairs_each_pulse_with_the_position_after_it() {
-        let mut s = SimToReal::new(&[1.0], 10.0);
+        let mut s = started(&[1.0], 10.0);
         s.add_trace(&[
             row(1.0, 50.0, true),
             row(2.0, 9.0, false),
@@ -259,7 +260,7 @@ mod tests {
 
     #[test]
     fn the_incumbent_is_the_cheapest_measured_and_found_points_are_new_ones() {
-        let mut s = SimToReal::new(&[1.0, 1.0], 10.0);
+        let mut s = started(&[1.0, 1.0], 10.0);
         s.tried.push((vec![2.0, 2.0], 8.0));
         s.tried.push((vec![3.0, 3.0], f64::NAN));
         assert_eq!(s.best(), Some((vec![2.0, 2.0], 8.0)));

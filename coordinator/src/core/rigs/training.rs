@@ -32,7 +32,7 @@ impl Core {
             let job_id = format!("{epoch}-t{}", self.next_batch);
             self.next_batch += 1;
             run.train = Some((job_id.clone(), conn));
-            let search = search_for(run, &c.spec);
+            let search = search_for(run, &c.spec, &c.context);
             let plan = &run.plan.train;
             return Some(pb::TrainJob {
                 job_id,
@@ -126,7 +126,7 @@ impl Core {
         run.progress.teacher_forced_error_pct = Some(r.teacher_forced_error_pct);
         run.progress.free_run_error_pct = Some(r.free_run_error_pct);
         run.progress.phase = Phase::Optimize;
-        if run.plan.refine.method != "sim_to_real" {
+        if !run.plan.refine.sim_to_real() {
             // (sim_to_real's rounds extend it)
             run.dataset_csv = None;
         }
