@@ -65,11 +65,37 @@ impl ClientAuthArgs {
         ClientSecurity::new(token, tls).input("client token")
     }
 
+    /// Connects to `url`; a comma-separated list (an active coordinator
+    /// and its standbys) gives the first that serves (grpc.health.v1
+    /// SERVING), so the CLI follows a takeover.
     pub async fn connect(&self, url: &str) -> anyhow::Result<AuthChannel> {
         let sec = self.security()?;
-        sec.connect(url)
-            .await
-            .with_context(|| "reaching the coordinator".to_string())
+        let coordinators = twintune_security::Coordinators::parse(url).input("--coordinator")?;
+        if let [one] = coordinators.urls() {
+            return sec
+                .connect(one)
+                .await
+                .with_context(|| "reaching the coordinator".to_string());
+        }
+        let mut tried = Vec::new();
+        for u in coordinators.urls() {
+            let ch = match sec.connect(u).await {
+                Ok(ch) => ch,
+                Err(e) => {
+                    tried.push(format!("{u}: {e}"));
+                    continue;
+                }
+            };
+            let mut health = tonic_health::pb::health_client::HealthClient::new(ch.clone());
+            match health.check(tonic_health::pb::HealthCheckRequest::default()).await {
+                Ok(r) if r.get_ref().status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32 => {
+                    return Ok(ch);
+                }
+                Ok(_) => tried.push(format!("{u}: not serving (a standby?)")),
+                Err(s) => tried.push(format!("{u}: health check: {}", s.message())),
+            }
+        }
+        anyhow::bail!("no coordinator serves: {}", tried.join("; "))
     }
 }
 

@@ -48,6 +48,13 @@ pub struct CoordinatorArgs {
     /// Milliseconds a worker has to answer a batch before it is handed out again.
     #[arg(long, default_value_t = 30_000)]
     pub lease_ms: u64,
+    /// Milliseconds the coordinator lease lasts unrenewed: a standby on the
+    /// same Redis takes over about this long after the active one dies.
+    #[arg(long, default_value_t = 5_000)]
+    pub leader_lease_ms: u64,
+    /// Milliseconds between lease renewals (and a standby's tries).
+    #[arg(long, default_value_t = 1_000)]
+    pub leader_renew_ms: u64,
     /// Serve Prometheus metrics on http://ADDR/metrics (default: off).
     #[arg(long, value_name = "ADDR")]
     pub metrics: Option<std::net::SocketAddr>,
@@ -161,6 +168,11 @@ pub async fn coordinator(args: CoordinatorArgs) -> anyhow::Result<i32> {
         max_populations: args.max_populations,
         max_evaluations: args.max_evaluations,
     };
+    cfg.leadership = twintune_coordinator::Leadership {
+        lease: Duration::from_millis(args.leader_lease_ms),
+        renew: Duration::from_millis(args.leader_renew_ms),
+    };
+    cfg.leadership.validate().map_err(input_error)?;
     cfg.security = args.auth.security()?;
     cfg.allow_unauthenticated = args.auth.allow_unauthenticated;
     twintune_coordinator::run(cfg, shutdown_signal()).await?;

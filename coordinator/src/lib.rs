@@ -14,7 +14,7 @@ use std::future::Future;
 use std::net::SocketAddr;
 use std::time::Duration;
 
-pub use service::{Coordinator, Limits, ServeOptions, serve};
+pub use service::{Coordinator, Leadership, Limits, ServeOptions, serve};
 use twintune_store::{DEFAULT_PREFIX, RedisStore};
 
 #[derive(Clone, Debug)]
@@ -33,6 +33,7 @@ pub struct CoordinatorConfig {
     pub security: twintune_security::ServerSecurity,
     /// Serve a non-loopback address without tokens (a trusted network only).
     pub allow_unauthenticated: bool,
+    pub leadership: Leadership,
 }
 
 impl CoordinatorConfig {
@@ -47,6 +48,7 @@ impl CoordinatorConfig {
             limits: Limits::default(),
             security: Default::default(),
             allow_unauthenticated: false,
+            leadership: Leadership::default(),
         }
     }
 }
@@ -100,6 +102,7 @@ pub async fn run(
         limits: config.limits,
         metrics,
         security: config.security,
+        leadership: config.leadership,
     };
     serve(listener, store, opts, shutdown).await
 }

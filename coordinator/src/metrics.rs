@@ -28,13 +28,38 @@ pub struct Metrics {
     pub rig_jobs_awaiting_store: AtomicU64,
     /// Collections stopped because the store was away.
     pub collections_stopped_for_store: AtomicU64,
+    /// Commits the store refused for good (nothing of them landed).
+    pub store_refused_commits: AtomicU64,
+    /// 1 once this coordinator stopped serving (a halt or a step-down).
+    pub halted: AtomicU64,
+    /// The lease epoch this coordinator serves under.
+    pub leader_epoch: AtomicU64,
     /// Per campaign: the phase it is in and since when.
     phases: Mutex<BTreeMap<String, (String, Instant)>>,
     /// Seconds spent in each finished phase, summed over campaigns, and counts.
     phase_seconds: Mutex<BTreeMap<String, (f64, u64)>>,
 }
 
+const LEADER_HELP: &str = "# HELP twintune_leader 1 while this coordinator holds the lease and serves, 0 for a standby.\n# TYPE twintune_leader gauge\n";
+
+/// What a standby exposes: that it is one.
+pub fn standby_text() -> String {
+    format!("{LEADER_HELP}twintune_leader 0\n")
+}
+
 impl Metrics {
+    pub fn commit_refused(&self) {
+        self.store_refused_commits.fetch_add(1, Ordering::Relaxed);
+    }
+
+    pub fn leader(&self, epoch: u64) {
+        self.leader_epoch.store(epoch, Ordering::Relaxed);
+    }
+
+    pub fn halted(&self) {
+        self.halted.store(1, Ordering::Relaxed);
+    }
+
     /// Notes campaign `id`'s phase; a change closes the previous phase's time.
     pub fn phase(&self, id: &str, phase: &str, terminal: bool) {
         let mut phases = self.phases.lock().unwrap_or_else(|p| p.into_inner());
@@ -161,6 +186,22 @@ impl Metrics {
             "twintune_collections_stopped_for_store_total",
             "Rig collections stopped because the state store was away.",
             &self.collections_stopped_for_store,
+        );
+        counter(
+            &mut out,
+            "twintune_store_refused_commits_total",
+            "Commits the state store refused for good (fenced, lost state, or a permission).",
+            &self.store_refused_commits,
+        );
+        let _ = writeln!(
+            out,
+            "{LEADER_HELP}twintune_leader 1\n# HELP twintune_leader_epoch The coordinator lease epoch it serves under.\n# TYPE twintune_leader_epoch gauge\ntwintune_leader_epoch {}",
+            self.leader_epoch.load(Ordering::Relaxed)
+        );
+        let _ = writeln!(
+            out,
+            "# HELP twintune_halted 1 once this coordinator stopped serving (the store refused it, lost state, or another coordinator took the lease).\n# TYPE twintune_halted gauge\ntwintune_halted {}",
+            self.halted.load(Ordering::Relaxed)
         );
         let _ = writeln!(
             out,

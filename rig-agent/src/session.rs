@@ -16,7 +16,9 @@
 //!   running job is aborted at once (no further pulse, `ESTOP` to the
 //!   device); its remaining progress and result are dropped, since the
 //!   coordinator has already written the job off. Then the agent reconnects
-//!   with backoff (200 ms doubling to 5 s) and registers again.
+//!   with jittered backoff (200 ms doubling to 5 s), trying the next
+//!   coordinator address after a failed one (a standby answers UNAVAILABLE),
+//!   and registers again.
 //! - Shutdown: the running job is aborted likewise; if the session is up,
 //!   the progress it made is still sent, its result is not (the coordinator
 //!   records the job as aborted when the session ends, as for a lost rig).
@@ -42,7 +44,7 @@ pub const COLLECT_CHUNK: usize = 50;
 pub const TRIAL_CHUNK: usize = 20;
 /// Longest a sample or row waits before it is sent.
 pub const CHUNK_AGE: Duration = Duration::from_secs(1);
-/// First reconnect delay; doubles up to [`BACKOFF_MAX`].
+/// First reconnect delay; doubles (plus jitter) up to [`BACKOFF_MAX`].
 pub const BACKOFF_START: Duration = Duration::from_millis(200);
 pub const BACKOFF_MAX: Duration = Duration::from_secs(5);
 /// Heartbeat when the coordinator's welcome gives none.
@@ -114,15 +116,24 @@ pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> any
         .rig_id
         .parse()
         .map_err(|e| anyhow::anyhow!("rig id {e}"))?;
-    let endpoint = config
-        .security
-        .endpoint(&config.coordinator)?
-        // A coordinator that vanished without closing the connection (a
-        // silent partition) is noticed within KEEPALIVE_DETECT: at the rig's
-        // 3 s control iteration, at most two more pulses.
-        .http2_keep_alive_interval(KEEPALIVE_INTERVAL)
-        .keep_alive_timeout(KEEPALIVE_TIMEOUT)
-        .keep_alive_while_idle(true);
+    // The active coordinator and its standbys, tried in turn; every
+    // address checked before the device is opened.
+    let coordinators = twintune_security::Coordinators::parse(&config.coordinator)?;
+    let endpoints = coordinators
+        .urls()
+        .iter()
+        .map(|url| {
+            Ok(config
+                .security
+                .endpoint(url)?
+                // A coordinator that vanished without closing the connection (a
+                // silent partition) is noticed within KEEPALIVE_DETECT: at the rig's
+                // 3 s control iteration, at most two more pulses.
+                .http2_keep_alive_interval(KEEPALIVE_INTERVAL)
+                .keep_alive_timeout(KEEPALIVE_TIMEOUT)
+                .keep_alive_while_idle(true))
+        })
+        .collect::<Result<Vec<_>, twintune_security::SecurityError>>()?;
     let rig_config = RigConfig {
         limits: config.limits,
         cooling: config.cooling,
@@ -166,7 +177,7 @@ pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> any
     };
     let (stop_tx, stop_rx) = watch::channel(false);
     let served = {
-        let main = agent.serve(endpoint, stop_rx);
+        let main = agent.serve(coordinators, endpoints, stop_rx);
         tokio::pin!(main, shutdown);
         tokio::select! {
             _ = &mut shutdown => {
@@ -323,13 +334,28 @@ impl Agent {
     /// the agent's token.
     async fn serve(
         &mut self,
-        endpoint: tonic::transport::Endpoint,
+        mut coordinators: twintune_security::Coordinators,
+        endpoints: Vec<tonic::transport::Endpoint>,
         mut stop: watch::Receiver<bool>,
     ) -> anyhow::Result<()> {
-        let mut backoff = BACKOFF_START;
+        let mut backoff = twintune_security::Backoff::new(BACKOFF_START, BACKOFF_MAX);
         let mut refusal = None;
         loop {
-            match self.session(&endpoint, &mut stop, &mut backoff).await {
+            let url = coordinators.next_url().to_string();
+            let endpoint = &endpoints[coordinators
+                .urls()
+                .iter()
+                .position(|u| *u == url)
+                .unwrap_or(0)];
+            let mut welcomed = false;
+            let ended = self.session(endpoint, &mut stop, &mut welcomed).await;
+            if welcomed {
+                // It served this agent: after a drop, try it again first.
+                backoff.reset();
+                coordinators.stay();
+            }
+            let retry = backoff.next_delay();
+            match ended {
                 Ok(SessionEnd::Stopped) => break,
                 Ok(SessionEnd::Closed) => {
                     info!(coordinator = %endpoint.uri(), "coordinator closed the session");
@@ -339,7 +365,8 @@ impl Agent {
                     break;
                 }
                 Err(e) => {
-                    warn!(coordinator = %endpoint.uri(), error = %format!("{e:#}"), retry_ms = millis(backoff), "coordinator session failed");
+                    // A standby answers UNAVAILABLE: on to the next address.
+                    warn!(coordinator = %endpoint.uri(), error = %format!("{e:#}"), retry_ms = millis(retry), "coordinator session failed");
                 }
             }
             self.abort_running("connection to the coordinator lost", false);
@@ -351,9 +378,8 @@ impl Agent {
             }
             tokio::select! {
                 _ = stop.changed() => break,
-                _ = tokio::time::sleep(backoff) => {}
+                _ = tokio::time::sleep(retry) => {}
             }
-            backoff = (backoff * 2).min(BACKOFF_MAX);
         }
         // Shutdown with no session: stop the job and wait for its end.
         self.abort_running("agent shutting down", false);
@@ -410,7 +436,7 @@ impl Agent {
         &mut self,
         endpoint: &tonic::transport::Endpoint,
         stop: &mut watch::Receiver<bool>,
-        backoff: &mut Duration,
+        welcomed: &mut bool,
     ) -> anyhow::Result<SessionEnd> {
         let channel = tokio::select! {
             c = endpoint.connect() => c.with_context(|| format!("connecting to {}", endpoint.uri()))?,
@@ -444,7 +470,7 @@ impl Agent {
             Some(other) => anyhow::bail!("expected a welcome first, got {other:?}"),
             None => return Ok(SessionEnd::Closed),
         };
-        *backoff = BACKOFF_START;
+        *welcomed = true;
         let heartbeat = match welcome.heartbeat_ms {
             0 => DEFAULT_HEARTBEAT,
             ms => Duration::from_millis(ms.max(10)),

@@ -104,12 +104,27 @@ pub async fn run(
     config: WorkerConfig,
     shutdown: impl Future<Output = ()> + Send,
 ) -> anyhow::Result<()> {
-    let endpoint = config.security.endpoint(&config.coordinator)?;
+    // Every address checked up front: a typo fails now, not at failover.
+    let mut coordinators = twintune_security::Coordinators::parse(&config.coordinator)?;
+    for url in coordinators.urls() {
+        config.security.endpoint(url)?;
+    }
     let models: Arc<Mutex<HashMap<String, Arc<ModelFile>>>> = Arc::default();
-    let mut backoff = Duration::from_millis(50);
+    let mut backoff =
+        twintune_security::Backoff::new(Duration::from_millis(50), Duration::from_secs(2));
     tokio::pin!(shutdown);
     let stop = tokio_util::sync::CancellationToken::new();
     loop {
+        let url = coordinators.next_url().to_string();
+        // A coordinator frozen or cut off without closing the connection
+        // is noticed by HTTP/2 pings, so the worker moves on to the one
+        // that took over instead of waiting on a silent stream.
+        let endpoint = config
+            .security
+            .endpoint(&url)?
+            .http2_keep_alive_interval(KEEPALIVE_INTERVAL)
+            .keep_alive_timeout(KEEPALIVE_TIMEOUT)
+            .keep_alive_while_idle(true);
         let mut connected = false;
         let mut attempt = Box::pin(async {
             let channel = config.security.wrap(endpoint.connect().await?);
@@ -132,27 +147,32 @@ pub async fn run(
             }
         };
         drop(attempt);
-        if connected {
-            backoff = Duration::from_millis(50);
+        let served = connected && r.is_ok();
+        if served {
+            // It served until now (it may come back): try it again first.
+            backoff.reset();
+            coordinators.stay();
         }
         match r {
-            Ok(()) => tracing::info!("coordinator closed the session, reconnecting"),
+            Ok(()) => tracing::info!(coordinator = %url, "coordinator closed the session, reconnecting"),
             // A refused token does not get better by retrying.
             Err(e) if twintune_proto::refused(e.as_ref()) => {
-                return Err(e.context(format!(
-                    "the coordinator {} refused this worker",
-                    config.coordinator
-                )));
+                return Err(e.context(format!("the coordinator {url} refused this worker")));
             }
-            Err(e) => tracing::warn!(error = %e, "coordinator session failed, reconnecting"),
+            // A standby answers UNAVAILABLE: on to the next address.
+            Err(e) => tracing::warn!(coordinator = %url, error = %e, "coordinator session failed, trying the next address"),
         }
         tokio::select! {
             _ = &mut shutdown => return Ok(()),
-            _ = tokio::time::sleep(backoff) => {}
+            _ = tokio::time::sleep(backoff.next_delay()) => {}
         }
-        backoff = (backoff * 2).min(Duration::from_secs(2));
     }
 }
+
+/// HTTP/2 ping period on the coordinator connection.
+pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(2);
+/// How long a ping may go unanswered before the connection counts as lost.
+pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(3);
 
 /// Longest a stopping worker waits for its running batches.
 pub const DRAIN_TIMEOUT: Duration = Duration::from_secs(30);

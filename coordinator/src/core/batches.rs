@@ -285,6 +285,21 @@ impl Core {
         out
     }
 
+    /// Marks a running campaign failed with `message` (the store refused
+    /// its progress); like a cancel, leased candidates coming back are
+    /// ignored. The record is not returned for the store: it is the store
+    /// that refused.
+    pub fn fail(&mut self, id: &str, message: String) {
+        let Some(c) = self.campaigns.get_mut(id) else { return };
+        if c.record.state.is_terminal() {
+            return;
+        }
+        tracing::warn!(campaign = %id, %message, "campaign failed");
+        c.record.state = CampaignState::Failed;
+        c.record.message = message;
+        c.record.updated_unix_ms = now_ms();
+    }
+
     /// Marks a campaign cancelled; its leased candidates are ignored when they
     /// come back.
     pub fn cancel(&mut self, id: &str) -> Option<Commit> {

@@ -1,8 +1,10 @@
-//! [`serve`]: the coordinator started from the store, every service (plus
-//! health, and reflection when enabled) on one listener, and the drain on
-//! shutdown.
+//! [`serve`]: every service (plus health, and reflection when enabled) on
+//! one listener; the coordinator lease taken (a standby until then), the
+//! coordinator started from the store and the lease renewed; the drain on
+//! shutdown, and the step-down when another coordinator took the lease.
 
 use std::future::Future;
+use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 use tokio_util::sync::CancellationToken;
 use tonic::server::NamedService;
@@ -27,6 +29,46 @@ pub struct ServeOptions {
     /// Where to serve Prometheus text on `GET /metrics`.
     pub metrics: Option<tokio::net::TcpListener>,
     pub security: twintune_security::ServerSecurity,
+    pub leadership: Leadership,
+}
+
+/// The coordinator lease: how long it lasts without renewal (a standby
+/// takes over within about that long after the active one dies) and how
+/// often it is renewed (and a standby tries to take it).
+#[derive(Clone, Copy, Debug)]
+pub struct Leadership {
+    pub lease: Duration,
+    pub renew: Duration,
+}
+
+impl Default for Leadership {
+    fn default() -> Self {
+        Leadership {
+            lease: Duration::from_secs(5),
+            renew: Duration::from_secs(1),
+        }
+    }
+}
+
+impl Leadership {
+    /// A lease the holder can keep: at least a second, and longer than the
+    /// renew interval (else it lapses between renewals).
+    pub fn validate(&self) -> Result<(), String> {
+        if self.lease < Duration::from_secs(1) {
+            return Err(format!(
+                "--leader-lease-ms: {} ms is below the 1000 ms minimum",
+                self.lease.as_millis()
+            ));
+        }
+        if self.renew.is_zero() || self.renew >= self.lease {
+            return Err(format!(
+                "--leader-renew-ms: {} ms must be above 0 and below the lease ({} ms)",
+                self.renew.as_millis(),
+                self.lease.as_millis()
+            ));
+        }
+        Ok(())
+    }
 }
 
 impl ServeOptions {
@@ -37,6 +79,7 @@ impl ServeOptions {
             limits: Limits::default(),
             metrics: None,
             security: Default::default(),
+            leadership: Leadership::default(),
         }
     }
 }
@@ -59,9 +102,21 @@ async fn set_health<S: Store + Clone>(health: &HealthReporter, status: ServingSt
     }
 }
 
+/// This coordinator's name in the lease: host, process and a random part.
+fn owner_id() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_string())
+        .unwrap_or_else(|_| "host".into());
+    let tag = uuid::Uuid::new_v4().simple().to_string();
+    format!("{host}-{}-{}", std::process::id(), &tag[..8])
+}
+
 /// Serves every service (plus health, and reflection when enabled) on
 /// `listener` until `shutdown`, then drains and returns. Every call passes
-/// the token check first (none when no tokens are configured).
+/// the token check first (none when no tokens are configured). Until this
+/// process holds the coordinator lease it is a standby: health NOT_SERVING,
+/// every call UNAVAILABLE. An error: it stepped down (another coordinator
+/// took the lease) or the drain could not persist everything.
 pub async fn serve<S: Store + Clone>(
     listener: tokio::net::TcpListener,
     store: S,
@@ -74,20 +129,25 @@ pub async fn serve<S: Store + Clone>(
         limits,
         metrics,
         security,
+        leadership,
     } = opts;
-    let coord = Coordinator::start(store, batch_size, lease, limits).await?;
-    tokio::spawn(coord.clone().reaper());
+    leadership.validate().map_err(|e| anyhow::anyhow!(e))?;
+    let slot: Arc<OnceLock<Arc<Coordinator<S>>>> = Arc::default();
+    let server_stop = CancellationToken::new();
     if let Some(l) = metrics {
-        let c = coord.clone();
+        let slot = slot.clone();
         tokio::spawn(crate::metrics::serve_metrics(
             l,
             security.metrics_tls.clone(),
-            move || c.metrics_text(),
-            coord.stop.clone(),
+            move || match slot.get() {
+                Some(c) => c.metrics_text(),
+                None => crate::metrics::standby_text(),
+            },
+            server_stop.clone(),
         ));
     }
     let (health, health_service) = tonic_health::server::health_reporter();
-    set_health::<S>(&health, ServingStatus::Serving).await;
+    set_health::<S>(&health, ServingStatus::NotServing).await;
     let reflection = if security.reflection {
         Some(
             tonic_reflection::server::Builder::configure()
@@ -97,29 +157,14 @@ pub async fn serve<S: Store + Clone>(
     } else {
         None
     };
-    let h = Handle(coord.clone());
-    let server_stop = CancellationToken::new();
-    let drain = {
-        let coord = coord.clone();
-        let server_stop = server_stop.clone();
-        async move {
-            shutdown.await;
-            tracing::info!("draining: no new leases, waiting for in-flight batches");
-            set_health::<S>(&health, ServingStatus::NotServing).await;
-            coord.drain().await;
-            // Ends worker sessions and watches so the server can stop.
-            coord.stop.cancel();
-            server_stop.cancel();
-        }
-    };
-    tokio::spawn(drain);
+    let h = Handle(slot.clone());
     let mut server = tonic::transport::Server::builder();
     if let Some(tls) = security.tls {
         server = server
             .tls_config(tls)
             .map_err(|e| anyhow::anyhow!("tls: {}", twintune_security::error_chain(&e)))?;
     }
-    server
+    let server = server
         .layer(twintune_security::AuthLayer::new(security.tokens))
         .add_service(health_service)
         .add_optional_service(reflection)
@@ -148,9 +193,70 @@ pub async fn serve<S: Store + Clone>(
             // delayed ack (10-40 ms per batch, measured); tonic sets no socket
             // options on a listener it did not bind, so ask for it here.
             tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
-            server_stop.cancelled_owned(),
-        )
-        .await?;
-    tracing::info!("coordinator stopped");
-    Ok(())
+            server_stop.clone().cancelled_owned(),
+        );
+    let server = tokio::spawn(server);
+    let stop_server = async |server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>| -> anyhow::Result<()> {
+        server_stop.cancel();
+        server.await??;
+        tracing::info!("coordinator stopped");
+        Ok(())
+    };
+
+    tokio::pin!(shutdown);
+    let owner = owner_id();
+    let mut standby_logged = false;
+    let held = loop {
+        tokio::select! {
+            _ = &mut shutdown => return stop_server(server).await,
+            r = store.acquire_leadership(&owner, leadership.lease) => match r {
+                Ok(Some(l)) => break l,
+                Ok(None) if !standby_logged => {
+                    tracing::info!(%owner, "standby: another coordinator holds the lease; taking over when it lapses");
+                    standby_logged = true;
+                }
+                Ok(None) => {}
+                Err(e) => tracing::warn!(error = %e, "taking the coordinator lease failed, retrying"),
+            },
+        }
+        tokio::select! {
+            _ = &mut shutdown => return stop_server(server).await,
+            _ = tokio::time::sleep(leadership.renew) => {}
+        }
+    };
+    tracing::info!(%owner, epoch = held.epoch, generation = %held.generation, "holding the coordinator lease");
+    let coord = Coordinator::start(store.clone(), batch_size, lease, limits).await?;
+    coord.metrics.leader(held.epoch);
+    let _ = slot.set(coord.clone());
+    tokio::spawn(coord.clone().reaper());
+    tokio::spawn(coord.clone().keep_lease(leadership));
+    {
+        let coord = coord.clone();
+        let health = health.clone();
+        tokio::spawn(async move {
+            coord.unhealthy.cancelled().await;
+            set_health::<S>(&health, ServingStatus::NotServing).await;
+        });
+    }
+    set_health::<S>(&health, ServingStatus::Serving).await;
+
+    let stepped_down = tokio::select! {
+        _ = &mut shutdown => false,
+        _ = coord.step_down.cancelled() => true,
+    };
+    set_health::<S>(&health, ServingStatus::NotServing).await;
+    let drained = if stepped_down {
+        // The lease is another's: nothing more may be written or sent.
+        Ok(())
+    } else {
+        tracing::info!("draining: no new leases, waiting for in-flight batches");
+        coord.drain().await
+    };
+    // Ends worker sessions and watches so the server can stop.
+    coord.stop.cancel();
+    stop_server(server).await?;
+    if stepped_down {
+        anyhow::bail!("{}", coord.halted().unwrap_or("stepped down"));
+    }
+    drained.map_err(|e| anyhow::anyhow!("drain: {e}"))
 }

@@ -257,7 +257,7 @@ impl<S: Store + Clone> CampaignService for Handle<S> {
             .into_inner()
             .spec
             .ok_or_else(|| ServiceError::invalid("spec", "missing"))?;
-        let campaign_id = self.0.submit(spec).with_context(caller).await?;
+        let campaign_id = self.c()?.submit(spec).with_context(caller).await?;
         Ok(Response::new(pb::SubmitCampaignResponse { campaign_id }))
     }
 
@@ -267,7 +267,7 @@ impl<S: Store + Clone> CampaignService for Handle<S> {
     ) -> Result<Response<pb::CampaignStatus>, Status> {
         let id = req.into_inner().campaign_id;
         id_field(&id)?;
-        Ok(Response::new(self.0.status(&id).await?))
+        Ok(Response::new(self.c()?.status(&id).await?))
     }
 
     async fn list(
@@ -275,7 +275,7 @@ impl<S: Store + Clone> CampaignService for Handle<S> {
         _: Request<pb::ListCampaignsRequest>,
     ) -> Result<Response<pb::ListCampaignsResponse>, Status> {
         Ok(Response::new(pb::ListCampaignsResponse {
-            campaigns: self.0.list().await?,
+            campaigns: self.c()?.list().await?,
         }))
     }
 
@@ -287,9 +287,9 @@ impl<S: Store + Clone> CampaignService for Handle<S> {
     ) -> Result<Response<Self::WatchStream>, Status> {
         let id = req.into_inner().campaign_id;
         id_field(&id)?;
-        let mut rx = self.0.progress.subscribe();
-        let first = self.0.status(&id).await?;
-        let me = self.0.clone();
+        let mut rx = self.c()?.progress.subscribe();
+        let first = self.c()?.status(&id).await?;
+        let me = self.c()?.clone();
         let stream = async_stream_like(first, move |tx| async move {
             loop {
                 tokio::select! {
@@ -323,7 +323,7 @@ impl<S: Store + Clone> CampaignService for Handle<S> {
     ) -> Result<Response<pb::CampaignStatus>, Status> {
         let id = req.into_inner().campaign_id;
         id_field(&id)?;
-        Ok(Response::new(self.0.cancel(&id)?))
+        Ok(Response::new(self.c()?.cancel(&id)?))
     }
 
     async fn result(
@@ -332,7 +332,7 @@ impl<S: Store + Clone> CampaignService for Handle<S> {
     ) -> Result<Response<pb::CampaignResult>, Status> {
         let id = req.into_inner().campaign_id;
         id_field(&id)?;
-        Ok(Response::new(self.0.result(&id).await?))
+        Ok(Response::new(self.c()?.result(&id).await?))
     }
 
     async fn history(
@@ -350,7 +350,7 @@ impl<S: Store + Clone> CampaignService for Handle<S> {
             }
             n => n as usize,
         };
-        let store = &self.0.store;
+        let store = &self.c()?.store;
         if store
             .campaign(&r.campaign_id)
             .await
@@ -391,7 +391,7 @@ impl<S: Store + Clone> CampaignService for Handle<S> {
         let r = req.into_inner();
         id_field(&r.campaign_id)?;
         Ok(Response::new(pb::CampaignTrials {
-            trials: self.0.trials(&r.campaign_id, r.with_trace).await?,
+            trials: self.c()?.trials(&r.campaign_id, r.with_trace).await?,
         }))
     }
 }

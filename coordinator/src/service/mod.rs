@@ -16,7 +16,8 @@ mod workers;
 use crate::core::Core;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 use tokio::sync::{Notify, broadcast, mpsc, oneshot};
 use tokio_stream::Stream;
@@ -25,7 +26,7 @@ use tonic::Status;
 use twintune_proto::{ServiceError, pb};
 use twintune_store::{Commit, Store};
 
-pub use bootstrap::{ServeOptions, serve};
+pub use bootstrap::{Leadership, ServeOptions, serve};
 pub use limits::Limits;
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
@@ -41,6 +42,10 @@ pub struct Coordinator<S: Store> {
     commits: mpsc::UnboundedSender<(Commit, Option<oneshot::Sender<()>>)>,
     /// Commits queued and not yet persisted, for the drain.
     unpersisted: Arc<AtomicU64>,
+    /// Per campaign, commits queued and not yet persisted; and campaigns
+    /// with a commit that never will be (dropped after a halt): what a
+    /// drain that cannot finish names.
+    pending: Mutex<Pending>,
     /// Unix ms of the first failed commit since the last one that landed;
     /// 0 while the store takes commits.
     store_failing_since_ms: Arc<AtomicU64>,
@@ -50,8 +55,26 @@ pub struct Coordinator<S: Store> {
     lease: Duration,
     limits: Limits,
     stop: CancellationToken,
+    /// Why this coordinator stopped serving (the store refused it for
+    /// good, or lost its writes); set once.
+    halted: OnceLock<String>,
+    /// Cancelled on a halt or a commit refused for good: health turns
+    /// NOT_SERVING.
+    unhealthy: CancellationToken,
+    /// Cancelled when another coordinator took the lease: this one exits.
+    step_down: CancellationToken,
     pub metrics: crate::metrics::Metrics,
 }
+
+/// What the committer has not persisted, by campaign.
+#[derive(Default)]
+struct Pending {
+    queued: BTreeMap<String, u64>,
+    dropped: std::collections::BTreeSet<String>,
+}
+
+/// Longest a drain waits for the store to take the last commits.
+pub const STORE_DRAIN_DEADLINE: Duration = Duration::from_secs(10);
 
 /// Commits queued for the store beyond which no new batch is leased.
 pub const MAX_UNPERSISTED_COMMITS: u64 = 1024;
@@ -131,7 +154,88 @@ impl<S: Store + Clone> Coordinator<S> {
             return;
         }
         self.unpersisted.fetch_add(1, Ordering::SeqCst);
+        {
+            let mut p = self.pending.lock().unwrap_or_else(|p| p.into_inner());
+            for c in &commit.campaigns {
+                *p.queued.entry(c.id.clone()).or_default() += 1;
+            }
+        }
         let _ = self.commits.send((commit, ack));
+    }
+
+    /// The committer is done with `commit`: persisted, or dropped.
+    fn settled(&self, commit: &Commit, persisted: bool) {
+        let mut p = self.pending.lock().unwrap_or_else(|p| p.into_inner());
+        for c in &commit.campaigns {
+            if let Some(n) = p.queued.get_mut(&c.id) {
+                *n -= 1;
+                if *n == 0 {
+                    p.queued.remove(&c.id);
+                }
+            }
+            if !persisted {
+                p.dropped.insert(c.id.clone());
+            }
+        }
+        drop(p);
+        self.unpersisted.fetch_sub(1, Ordering::SeqCst);
+    }
+
+    /// Why this coordinator no longer serves, once it has stopped.
+    pub fn halted(&self) -> Option<&str> {
+        self.halted.get().map(String::as_str)
+    }
+
+    /// Stops serving for good: every call UNAVAILABLE with `reason`, health
+    /// NOT_SERVING, worker and rig sessions closed (an agent ESTOPs a
+    /// running job when its session ends), no further write to the store.
+    fn halt_with(&self, reason: String) {
+        if self.halted.set(reason.clone()).is_ok() {
+            tracing::error!(%reason, "coordinator stopped serving");
+            self.metrics.halted();
+            self.unhealthy.cancel();
+            self.stop.cancel();
+            self.work.notify_waiters();
+        }
+    }
+
+    /// The store no longer holds what this coordinator wrote.
+    fn store_lost(&self, why: &str) {
+        self.halt_with(format!(
+            "the state store lost writes this coordinator made ({why}); not writing on top of it: check the store, then restart the coordinator"
+        ));
+    }
+
+    /// Renews the coordinator lease until stopped; steps down when another
+    /// coordinator holds it, halts when the store lost its state. While the
+    /// store is away the lease is not renewed but this coordinator goes on:
+    /// its writes are fenced, so a standby that took over meanwhile makes
+    /// them fail and this one step down.
+    async fn keep_lease(self: Arc<Self>, l: bootstrap::Leadership) {
+        loop {
+            tokio::select! {
+                _ = self.stop.cancelled() => return,
+                _ = tokio::time::sleep(l.renew) => {}
+            }
+            match self.store.renew_leadership(l.lease).await {
+                Ok(true) => {}
+                Ok(false) => {
+                    self.step_down("another coordinator took the lease".into());
+                    return;
+                }
+                Err(twintune_store::StoreError::Lost(why)) => {
+                    self.store_lost(&why);
+                    return;
+                }
+                Err(e) => tracing::warn!(error = %e, "renewing the coordinator lease failed"),
+            }
+        }
+    }
+
+    /// Another coordinator holds the lease: stop, and let `serve` exit.
+    fn step_down(&self, reason: String) {
+        self.halt_with(format!("stepped down: {reason}"));
+        self.step_down.cancel();
     }
 
     /// Persists a phase change and tells watchers.
@@ -164,24 +268,58 @@ impl<S: Store + Clone> Coordinator<S> {
     }
 
     /// Stops leasing, waits for the leased batches to come back (at most one
-    /// lease period) and for every commit to be persisted.
-    pub async fn drain(&self) {
+    /// lease period) and for every commit to be persisted (at most
+    /// [`STORE_DRAIN_DEADLINE`]). An error names the campaigns whose
+    /// progress is not in the store.
+    pub async fn drain(&self) -> Result<(), String> {
         self.core().start_draining();
         let deadline = Instant::now() + self.lease;
-        while self.core().leased() > 0 && Instant::now() < deadline {
+        while self.core().leased() > 0 && Instant::now() < deadline && self.halted().is_none() {
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
-        while self.unpersisted.load(Ordering::SeqCst) > 0 {
+        let deadline = Instant::now() + STORE_DRAIN_DEADLINE;
+        while self.unpersisted.load(Ordering::SeqCst) > 0 && Instant::now() < deadline {
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
+        let p = self.pending.lock().unwrap_or_else(|p| p.into_inner());
+        let mut lost: std::collections::BTreeSet<&str> = p.dropped.iter().map(String::as_str).collect();
+        lost.extend(p.queued.keys().map(String::as_str));
+        if lost.is_empty() {
+            return Ok(());
+        }
+        let n = self.unpersisted.load(Ordering::SeqCst);
+        let why = match self.halted() {
+            Some(h) => h.to_string(),
+            None => format!("the state store took no commit for {} s", STORE_DRAIN_DEADLINE.as_secs()),
+        };
+        Err(format!(
+            "not persisted: the latest progress of campaign(s) {} ({n} commit(s) still queued); {why}",
+            lost.into_iter().collect::<Vec<_>>().join(", ")
+        ))
     }
 }
 
-/// The gRPC face; a cheap handle over the shared coordinator.
-pub struct Handle<S: Store>(Arc<Coordinator<S>>);
+/// The gRPC face: a cheap handle over the coordinator once this process
+/// holds the lease. Until then (a standby) and after a halt, every call is
+/// UNAVAILABLE, so clients move on to the coordinator that serves.
+pub struct Handle<S: Store>(Arc<OnceLock<Arc<Coordinator<S>>>>);
 
 impl<S: Store> Clone for Handle<S> {
     fn clone(&self) -> Self {
         Handle(self.0.clone())
+    }
+}
+
+impl<S: Store + Clone> Handle<S> {
+    fn c(&self) -> Result<&Arc<Coordinator<S>>, Status> {
+        let Some(c) = self.0.get() else {
+            return Err(Status::unavailable(
+                "standby: another coordinator holds the lease",
+            ));
+        };
+        match c.halted() {
+            Some(why) => Err(Status::unavailable(format!("coordinator stopped serving: {why}"))),
+            None => Ok(c),
+        }
     }
 }

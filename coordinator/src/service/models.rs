@@ -43,7 +43,7 @@ impl<S: Store + Clone> ModelService for Handle<S> {
             created_unix_ms: now_ms(),
             labels: r.labels.into_iter().collect(),
         };
-        self.0
+        self.c()?
             .store
             .put_artifact(&info, &r.data)
             .await
@@ -58,7 +58,7 @@ impl<S: Store + Clone> ModelService for Handle<S> {
         let r = req.into_inner();
         let kind = kind_of(r.kind)?;
         let (info, data) = self
-            .0
+            .c()?
             .store
             .artifact(kind, &r.id)
             .await
@@ -79,7 +79,7 @@ impl<S: Store + Clone> ModelService for Handle<S> {
     ) -> Result<Response<pb::ListArtifactsResponse>, Status> {
         let kind = kind_of(req.into_inner().kind)?;
         let all = self
-            .0
+            .c()?
             .store
             .artifacts(kind)
             .await

@@ -297,8 +297,8 @@ impl<S: Store + Clone> RigService for Handle<S> {
         &self,
         req: Request<tonic::Streaming<pb::RigMessage>>,
     ) -> Result<Response<Self::SessionStream>, Status> {
-        let coord = self.0.clone();
-        self.0
+        let coord = self.c()?.clone();
+        self.c()?
             .open_session(req.into_inner(), move |mut inbound, out| async move {
                 let conn = coord.next_conn.fetch_add(1, Ordering::Relaxed);
                 let Some(rig) = coord.rig_hello(conn, &mut inbound, &out).await else {
@@ -322,7 +322,7 @@ impl<S: Store + Clone> RigService for Handle<S> {
         _: Request<pb::ListRigsRequest>,
     ) -> Result<Response<pb::ListRigsResponse>, Status> {
         Ok(Response::new(pb::ListRigsResponse {
-            rigs: self.0.rigs().await?,
+            rigs: self.c()?.rigs().await?,
         }))
     }
 }

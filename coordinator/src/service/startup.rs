@@ -91,7 +91,8 @@ impl<S: Store + Clone> Coordinator<S> {
             core: Mutex::new(core),
             store: store.clone(),
             commits: tx,
-            unpersisted: unpersisted.clone(),
+            unpersisted,
+            pending: Default::default(),
             store_failing_since_ms: failing_since.clone(),
             work: Notify::new(),
             progress,
@@ -99,6 +100,9 @@ impl<S: Store + Clone> Coordinator<S> {
             lease,
             limits,
             stop: CancellationToken::new(),
+            halted: Default::default(),
+            unhealthy: CancellationToken::new(),
+            step_down: CancellationToken::new(),
             metrics: crate::metrics::Metrics::default(),
         });
         // Weak: the committer must not keep the coordinator (and so its own
@@ -106,39 +110,98 @@ impl<S: Store + Clone> Coordinator<S> {
         let coord = Arc::downgrade(&me);
         tokio::spawn(async move {
             while let Some((commit, ack)) = rx.recv().await {
+                let Some(me) = coord.upgrade() else { break };
+                // A halted coordinator writes nothing more: what it would
+                // write rests on state the store no longer agrees with.
+                if me.halted().is_some() {
+                    me.settled(&commit, false);
+                    continue;
+                }
                 let span = Self::state_write_span(&coord, &commit);
-                async {
-                    let mut backoff = Duration::from_millis(20);
-                    // Retried until it lands: commits are absolute and idempotent,
-                    // and dropping one would lose applied results.
-                    while let Err(e) = store.commit(&commit).await {
-                        let _ = failing_since.compare_exchange(
-                            0,
-                            crate::core::now_ms().max(1),
-                            Ordering::SeqCst,
-                            Ordering::SeqCst,
-                        );
-                        tracing::warn!(error = %e, "persisting commit failed, retrying");
-                        tokio::time::sleep(backoff).await;
-                        backoff = (backoff * 2).min(Duration::from_secs(2));
+                let landed = async {
+                    // Retried until it lands or is refused for good: commits
+                    // are absolute and idempotent, and dropping one would
+                    // lose applied results.
+                    let mut backoff = twintune_security::Backoff::new(
+                        Duration::from_millis(20),
+                        Duration::from_secs(2),
+                    );
+                    loop {
+                        match store.commit(&commit).await {
+                            Ok(()) => return Ok(()),
+                            Err(e) if e.is_permanent() => return Err(e),
+                            Err(e) => {
+                                let _ = failing_since.compare_exchange(
+                                    0,
+                                    crate::core::now_ms().max(1),
+                                    Ordering::SeqCst,
+                                    Ordering::SeqCst,
+                                );
+                                tracing::warn!(error = %e, "persisting commit failed, retrying");
+                                tokio::time::sleep(backoff.next_delay()).await;
+                            }
+                        }
                     }
                 }
                 .instrument(span)
                 .await;
-                if failing_since.swap(0, Ordering::SeqCst) != 0 {
-                    tracing::info!("the state store takes commits again");
-                }
-                unpersisted.fetch_sub(1, Ordering::SeqCst);
-                if let Some(ack) = ack {
-                    let _ = ack.send(());
-                    // the session waiting on it sends its job on its next wake
-                    if let Some(me) = coord.upgrade() {
-                        me.work.notify_waiters();
+                match landed {
+                    Ok(()) => {
+                        if failing_since.swap(0, Ordering::SeqCst) != 0 {
+                            tracing::info!("the state store takes commits again");
+                        }
+                        me.settled(&commit, true);
+                        if let Some(ack) = ack {
+                            let _ = ack.send(());
+                            // the session waiting on it sends its job on its next wake
+                            me.work.notify_waiters();
+                        }
+                    }
+                    Err(e) => {
+                        me.settled(&commit, false);
+                        me.refused(&commit, e);
                     }
                 }
             }
         });
         Ok(me)
+    }
+
+    /// The store refused `commit` for good: nothing of it will land. Fenced
+    /// or lost state: this coordinator stops serving rather than carry on
+    /// over a hole. Any other refusal (a permission the store's ACL lacks)
+    /// fails the campaigns it was for, with the store's reason, and turns
+    /// health NOT_SERVING; the queue goes on with the next commit, and the
+    /// failed campaigns stay readable.
+    fn refused(&self, commit: &Commit, e: twintune_store::StoreError) {
+        use twintune_store::StoreError;
+        self.metrics.commit_refused();
+        match e {
+            StoreError::Fenced(why) => {
+                self.step_down(format!("the state store refused a commit: {why}"))
+            }
+            StoreError::Lost(why) => self.store_lost(&why),
+            e => {
+                let reason = format!("the state store refused a commit for good: {e}");
+                let statuses: Vec<_> = {
+                    let mut core = self.core();
+                    commit
+                        .campaigns
+                        .iter()
+                        .filter_map(|c| {
+                            core.fail(&c.id, reason.clone());
+                            core.status(&c.id)
+                        })
+                        .collect()
+                };
+                tracing::error!(%reason, "a commit was refused for good; its campaigns failed");
+                self.unhealthy.cancel();
+                for s in statuses {
+                    self.publish(s);
+                }
+                self.work.notify_waiters();
+            }
+        }
     }
 
     /// The span of persisting `commit`, in the trace of its first campaign.

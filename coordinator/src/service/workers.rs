@@ -246,8 +246,8 @@ impl<S: Store + Clone> WorkerService for Handle<S> {
         &self,
         req: Request<tonic::Streaming<pb::WorkerMessage>>,
     ) -> Result<Response<Self::SessionStream>, Status> {
-        let coord = self.0.clone();
-        self.0
+        let coord = self.c()?.clone();
+        self.c()?
             .open_session(req.into_inner(), move |inbound, out| async move {
                 let conn = coord.next_conn.fetch_add(1, Ordering::Relaxed);
                 let s = WorkerSession {

@@ -9,15 +9,20 @@
 //! - [`ClientSecurity`]: what every client (CLI, worker, rig agent) uses to
 //!   connect: TLS for `https://`, the token on every call.
 //!
+//! - [`reach`]: the coordinators a client may use (active and standby) and
+//!   the jittered backoff between tries.
+//!
 //! Knows gRPC transport, nothing of campaigns or Redis.
 
 pub mod client;
 pub mod policy;
+pub mod reach;
 pub mod tls;
 pub mod tokens;
 
 pub use client::{AuthChannel, BearerToken, ClientSecurity, error_chain};
 pub use policy::{Access, AuthLayer, Caller, access, authorize};
+pub use reach::{Backoff, Coordinators};
 pub use tokens::{Role, Secret, Tokens, client_token};
 
 /// The coordinator's listener settings.

@@ -32,6 +32,42 @@ pub enum StoreError {
     CampaignNotFound(String),
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
+    /// Another coordinator took the lease: this one's writes are refused.
+    #[error("fenced: another coordinator holds the lease ({0})")]
+    Fenced(String),
+    /// The store no longer holds what this coordinator wrote: restarted
+    /// empty, or restored from an older snapshot.
+    #[error("the state store lost writes: {0}")]
+    Lost(String),
+}
+
+impl StoreError {
+    /// Whether retrying cannot help: the store refuses this client for good
+    /// (an ACL without the command, a key of the wrong type), or it is
+    /// fenced out, or the store lost state. Anything else (connection lost,
+    /// timeouts, a loading or busy server) may pass on a retry.
+    pub fn is_permanent(&self) -> bool {
+        match self {
+            StoreError::Fenced(_) | StoreError::Lost(_) => true,
+            StoreError::Redis(e) => matches!(
+                e.code(),
+                Some("NOPERM" | "WRONGTYPE" | "NOAUTH" | "WRONGPASS")
+            ),
+            _ => false,
+        }
+    }
+}
+
+/// This coordinator's hold on the store: the epoch it took the lease at and
+/// the store generation it found (or started). Writes carry both, so a
+/// coordinator whose lease another one took, or a store that came back
+/// without this coordinator's writes, refuses them.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Leadership {
+    pub epoch: u64,
+    pub generation: String,
+    /// The store's write count when the lease was taken.
+    pub writes: u64,
 }
 
 pub type StoreResult<T> = Result<T, StoreError>;
@@ -124,6 +160,20 @@ pub trait Store: Send + Sync + 'static {
     ) -> impl Future<Output = StoreResult<()>> + Send;
 
     fn crystal_models(&self) -> impl Future<Output = StoreResult<Vec<CrystalModel>>> + Send;
+
+    /// Takes the coordinator lease for `ttl` if nobody holds it (`None`
+    /// when another owner does). From then on this handle's writes (and its
+    /// clones') are fenced: refused once another coordinator takes over or
+    /// the store loses what was written.
+    fn acquire_leadership(
+        &self,
+        owner: &str,
+        ttl: Duration,
+    ) -> impl Future<Output = StoreResult<Option<Leadership>>> + Send;
+
+    /// Extends the lease taken by [`Store::acquire_leadership`]; `false`
+    /// when another coordinator holds it now.
+    fn renew_leadership(&self, ttl: Duration) -> impl Future<Output = StoreResult<bool>> + Send;
 }
 
 /// Chunks in any order (replays included) to the samples they hold from

@@ -188,6 +188,19 @@ impl Store for MemoryStore {
         Ok(self.lock().crystal_models.values().cloned().collect())
     }
 
+    /// One process, one coordinator: the lease is always this one's.
+    async fn acquire_leadership(&self, _owner: &str, _ttl: Duration) -> StoreResult<Option<Leadership>> {
+        Ok(Some(Leadership {
+            epoch: 1,
+            generation: "memory".into(),
+            writes: 0,
+        }))
+    }
+
+    async fn renew_leadership(&self, _ttl: Duration) -> StoreResult<bool> {
+        Ok(true)
+    }
+
     async fn history(&self, id: &str, start: u64, count: usize) -> StoreResult<Vec<HistoryEntry>> {
         let g = self.lock();
         Ok(g.campaigns

@@ -14,6 +14,16 @@
 //! | `campaign:{id}:trials` | HASH | trial index -> [`TrialRecord`] JSON (with its trace) |
 //! | `rigs` | HASH | rig id -> [`RigInfo`] JSON, last registration |
 //! | `crystal-models` | HASH | crystal label -> [`CrystalModel`] JSON |
+//! | `leader` | STRING | `{owner} {epoch}` of the coordinator holding the lease (PX) |
+//! | `epoch` | STRING | counter: one more each time a coordinator takes the lease |
+//! | `generation` | STRING | id written by the first coordinator on this store |
+//! | `writes` | STRING | counter: one more per fenced write (commit, campaign creation) |
+//!
+//! Fencing: once a handle holds the lease ([`Store::acquire_leadership`]),
+//! every commit and campaign creation runs as one script that first checks
+//! the generation (gone: the store restarted empty), the write counter (below
+//! what this coordinator saw: an older snapshot) and the epoch (moved on:
+//! another coordinator took over), and refuses the write otherwise.
 
 use crate::*;
 use redis::AsyncCommands;
@@ -22,17 +32,107 @@ use redis::aio::ConnectionManager;
 pub const DEFAULT_PREFIX: &str = "twintune:";
 
 /// Creates a campaign only if its record key is absent, all in one script so
-/// a crash never leaves a campaign without its optimisers.
-const CREATE_SCRIPT: &str = r#"
-if redis.call('EXISTS', KEYS[1]) == 1 then return 0 end
-redis.call('SET', KEYS[1], ARGV[1])
-redis.call('ZADD', KEYS[2], ARGV[2], ARGV[3])
-redis.call('HSET', KEYS[4], 'applied', 0, 'failed', 0)
-for i = 4, #ARGV do
-  redis.call('HSET', KEYS[3], tostring(i - 4), ARGV[i])
+/// a crash never leaves a campaign without its optimisers. After the fence:
+/// KEYS[4..7] record, index, optimizers, counts; ARGV[4..] record, created
+/// ms, id, then the optimiser states. -1 for a record that exists.
+const CREATE_BODY: &str = r#"
+local err = fence()
+if err then return err end
+if redis.call('EXISTS', KEYS[4]) == 1 then return -1 end
+redis.call('SET', KEYS[4], ARGV[4])
+redis.call('ZADD', KEYS[5], ARGV[5], ARGV[6])
+redis.call('HSET', KEYS[7], 'applied', 0, 'failed', 0)
+for i = 7, #ARGV do
+  redis.call('HSET', KEYS[6], tostring(i - 7), ARGV[i])
 end
-return 1
+if ARGV[1] == '' then return 0 end
+return redis.call('INCR', KEYS[3])
 "#;
+
+/// The checks every fenced write runs first. KEYS[1..3]: epoch, generation,
+/// writes; ARGV[1..3]: this coordinator's epoch ('' when it holds no lease:
+/// unfenced), generation, and the write count it last saw.
+const FENCE: &str = r#"
+local function fence()
+  if ARGV[1] == '' then return nil end
+  local g = redis.call('GET', KEYS[2])
+  if g ~= ARGV[2] then
+    return redis.error_reply('STORELOST the store generation is ' .. (g or 'missing') .. ', this coordinator wrote to ' .. ARGV[2] .. ' (redis restarted empty?)')
+  end
+  local w = tonumber(redis.call('GET', KEYS[3]) or '0')
+  if w < tonumber(ARGV[3]) then
+    return redis.error_reply('STORELOST the store holds ' .. w .. ' writes, this coordinator has seen ' .. ARGV[3] .. ' (restored from an older snapshot?)')
+  end
+  local e = redis.call('GET', KEYS[1])
+  if e ~= ARGV[1] then
+    return redis.error_reply('FENCED the lease is at epoch ' .. (e or 'missing') .. ', this coordinator holds epoch ' .. ARGV[1])
+  end
+  return nil
+end
+"#;
+
+/// A commit: the fence, then commands from ARGV[4..] as `n arg1 .. argn`
+/// groups. A replayed XADD ("equal or smaller") is harmless and skipped;
+/// any other error stops the script and is returned.
+const COMMIT_BODY: &str = r#"
+local err = fence()
+if err then return err end
+local i = 4
+while i <= #ARGV do
+  local n = tonumber(ARGV[i])
+  local r = redis.pcall(unpack(ARGV, i + 1, i + n))
+  if type(r) == 'table' and r.err and not string.find(r.err, 'equal or smaller', 1, true) then
+    return r
+  end
+  i = i + n + 1
+end
+if ARGV[1] == '' then return 0 end
+return redis.call('INCR', KEYS[3])
+"#;
+
+/// Takes the lease if free. KEYS: leader, epoch, generation, writes; ARGV:
+/// owner, ttl ms, a new generation id for a store that has none.
+const ACQUIRE_SCRIPT: &str = r#"
+if redis.call('EXISTS', KEYS[1]) == 1 then return false end
+local e = redis.call('INCR', KEYS[2])
+redis.call('SET', KEYS[1], ARGV[1] .. ' ' .. e, 'PX', ARGV[2])
+local g = redis.call('GET', KEYS[3])
+if not g then
+  g = ARGV[3]
+  redis.call('SET', KEYS[3], g)
+end
+local w = tonumber(redis.call('GET', KEYS[4]) or '0')
+return {e, g, w}
+"#;
+
+/// Extends the lease. KEYS: leader, epoch, generation; ARGV: owner, epoch,
+/// ttl ms, generation. 1: held; 0: another coordinator holds it; -1: the
+/// store lost its generation. A lease that lapsed with nobody taking it is
+/// taken again (a pause shorter than a standby's reaction).
+const RENEW_SCRIPT: &str = r#"
+if redis.call('GET', KEYS[3]) ~= ARGV[4] then return -1 end
+local want = ARGV[1] .. ' ' .. ARGV[2]
+local cur = redis.call('GET', KEYS[1])
+if cur == want then
+  redis.call('PEXPIRE', KEYS[1], ARGV[3])
+  return 1
+end
+if not cur and redis.call('GET', KEYS[2]) == ARGV[2] then
+  redis.call('SET', KEYS[1], want, 'PX', ARGV[3])
+  return 1
+end
+return 0
+"#;
+
+/// Who this handle writes as, once it holds the lease.
+#[derive(Debug)]
+struct Fence {
+    owner: String,
+    epoch: u64,
+    generation: String,
+    /// The highest write count the store has reported to us.
+    writes: u64,
+}
 
 /// A [`Store`] on one Redis server. Cloning is cheap: the ConnectionManager is
 /// a multiplexed connection that reconnects on its own after a failure.
@@ -41,6 +141,11 @@ pub struct RedisStore {
     conn: ConnectionManager,
     prefix: String,
     create: redis::Script,
+    commit: redis::Script,
+    acquire: redis::Script,
+    renew: redis::Script,
+    /// Shared by clones: the whole coordinator writes as one lease holder.
+    fence: std::sync::Arc<std::sync::Mutex<Option<Fence>>>,
 }
 
 impl RedisStore {
@@ -52,8 +157,36 @@ impl RedisStore {
         Ok(RedisStore {
             conn,
             prefix: prefix.to_string(),
-            create: redis::Script::new(CREATE_SCRIPT),
+            create: redis::Script::new(&format!("{FENCE}{CREATE_BODY}")),
+            commit: redis::Script::new(&format!("{FENCE}{COMMIT_BODY}")),
+            acquire: redis::Script::new(ACQUIRE_SCRIPT),
+            renew: redis::Script::new(RENEW_SCRIPT),
+            fence: Default::default(),
         })
+    }
+
+    fn fence(&self) -> std::sync::MutexGuard<'_, Option<Fence>> {
+        self.fence.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// A fenced script call: the fence's keys and arguments first.
+    fn fenced<'a>(&self, script: &'a redis::Script) -> redis::ScriptInvocation<'a> {
+        let mut inv = script.prepare_invoke();
+        inv.key(self.key("epoch"))
+            .key(self.key("generation"))
+            .key(self.key("writes"));
+        match &*self.fence() {
+            Some(f) => inv.arg(f.epoch).arg(&f.generation).arg(f.writes),
+            None => inv.arg("").arg("").arg(0),
+        };
+        inv
+    }
+
+    /// Notes the write count a fenced write returned.
+    fn saw_writes(&self, writes: u64) {
+        if let Some(f) = self.fence().as_mut() {
+            f.writes = f.writes.max(writes);
+        }
     }
 
     fn key(&self, rest: &str) -> String {
@@ -62,22 +195,33 @@ impl RedisStore {
 
     /// Queues the writes of one artifact. HSETNX keeps the first copy: ids
     /// are content hashes, so a second write of the same id is the same bytes.
-    fn queue_artifact(&self, pipe: &mut redis::Pipeline, info: &ArtifactInfo, data: &[u8]) {
+    fn queue_artifact(&self, cmds: &mut Cmds, info: &ArtifactInfo, data: &[u8]) {
         let kind = info.kind.as_str();
         let key = self.key(&format!("artifact:{kind}:{}", info.id));
-        pipe.cmd("HSETNX")
-            .arg(&key)
-            .arg("info")
-            .arg(encode(info))
-            .cmd("HSETNX")
-            .arg(&key)
-            .arg("data")
-            .arg(data)
-            .zadd(
-                self.key(&format!("artifacts:{kind}")),
-                &info.id,
-                info.created_unix_ms,
-            );
+        cmds.push(Cmd::new("HSETNX").arg(&key).arg("info").arg(encode(info)));
+        cmds.push(Cmd::new("HSETNX").arg(&key).arg("data").arg(data));
+        cmds.push(
+            Cmd::new("ZADD")
+                .arg(self.key(&format!("artifacts:{kind}")))
+                .arg(info.created_unix_ms)
+                .arg(&info.id),
+        );
+    }
+
+    /// Runs `cmds` as one fenced script: all of them after the fence's
+    /// checks, or none.
+    async fn run_fenced(&self, cmds: Cmds) -> StoreResult<()> {
+        if cmds.is_empty() {
+            return Ok(());
+        }
+        let mut inv = self.fenced(&self.commit);
+        for a in &cmds.0 {
+            inv.arg(a.as_slice());
+        }
+        let mut conn = self.conn.clone();
+        let writes: u64 = inv.invoke_async(&mut conn).await.map_err(fence_error)?;
+        self.saw_writes(writes);
+        Ok(())
     }
 
     fn campaign_key(&self, id: &str, part: &str) -> String {
@@ -86,6 +230,58 @@ impl RedisStore {
         } else {
             self.key(&format!("campaign:{id}:{part}"))
         }
+    }
+}
+
+/// One Redis command for the commit script.
+struct Cmd(Vec<Vec<u8>>);
+
+impl Cmd {
+    fn new(name: &str) -> Cmd {
+        Cmd(vec![name.as_bytes().to_vec()])
+    }
+
+    fn arg(mut self, a: impl redis::ToRedisArgs) -> Cmd {
+        a.write_redis_args(&mut self.0);
+        self
+    }
+}
+
+/// Commands as the commit script reads them: each its argument count, then
+/// its arguments.
+#[derive(Default)]
+struct Cmds(Vec<Vec<u8>>);
+
+impl Cmds {
+    fn push(&mut self, c: Cmd) {
+        self.0.push(c.0.len().to_string().into_bytes());
+        self.0.extend(c.0);
+    }
+
+    fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    /// HSET of `items` into `key`, in commands small enough for Lua's
+    /// `unpack` (a few thousand values at most).
+    fn hset<V: redis::ToRedisArgs>(&mut self, key: &str, items: &[(String, V)]) {
+        for chunk in items.chunks(500) {
+            let mut c = Cmd::new("HSET").arg(key);
+            for (f, v) in chunk {
+                c = c.arg(f).arg(v);
+            }
+            self.push(c);
+        }
+    }
+}
+
+/// The fence's refusals as their own errors; anything else as it came.
+fn fence_error(e: redis::RedisError) -> StoreError {
+    let detail = || e.detail().unwrap_or("").to_string();
+    match e.code() {
+        Some("FENCED") => StoreError::Fenced(detail()),
+        Some("STORELOST") => StoreError::Lost(detail()),
+        _ => StoreError::Redis(e),
     }
 }
 
@@ -129,7 +325,7 @@ impl Store for RedisStore {
         optimizers: &[String],
     ) -> StoreResult<()> {
         let mut conn = self.conn.clone();
-        let mut inv = self.create.prepare_invoke();
+        let mut inv = self.fenced(&self.create);
         inv.key(self.campaign_key(&record.id, ""))
             .key(self.key("campaigns"))
             .key(self.campaign_key(&record.id, "optimizers"))
@@ -140,10 +336,11 @@ impl Store for RedisStore {
         for o in optimizers {
             inv.arg(o);
         }
-        let created: i64 = inv.invoke_async(&mut conn).await?;
-        if created == 0 {
+        let writes: i64 = inv.invoke_async(&mut conn).await.map_err(fence_error)?;
+        if writes < 0 {
             return Err(StoreError::CampaignExists(record.id.clone()));
         }
+        self.saw_writes(writes as u64);
         Ok(())
     }
 
@@ -207,85 +404,77 @@ impl Store for RedisStore {
     }
 
     async fn commit(&self, commit: &Commit) -> StoreResult<()> {
-        let mut pipe = redis::pipe();
-        // MULTI/EXEC: all of it or none of it. Errors are collected rather than
-        // aborting so that a replayed commit (its reply lost to a dropped
-        // connection) is harmless: the history XADDs with explicit ids then fail
-        // with "equal or smaller" and everything else is absolute.
-        pipe.atomic().ignore_errors();
+        // One script: all of it or none of it (the fence first). A replayed
+        // commit (its reply lost to a dropped connection) is harmless: the
+        // history XADDs with explicit ids then fail with "equal or smaller",
+        // which the script skips, and everything else is absolute.
+        let mut cmds = Cmds::default();
         for (info, data) in &commit.artifacts {
-            self.queue_artifact(&mut pipe, info, data);
+            self.queue_artifact(&mut cmds, info, data);
         }
         for m in &commit.crystal_models {
-            pipe.hset(self.key("crystal-models"), &m.crystal, encode(m));
+            cmds.push(
+                Cmd::new("HSET")
+                    .arg(self.key("crystal-models"))
+                    .arg(&m.crystal)
+                    .arg(encode(m)),
+            );
         }
         for c in &commit.campaigns {
             if let Some(r) = &c.record {
-                pipe.set(self.campaign_key(&c.id, ""), encode(r));
+                cmds.push(
+                    Cmd::new("SET")
+                        .arg(self.campaign_key(&c.id, ""))
+                        .arg(encode(r)),
+                );
             }
-            if !c.optimizers.is_empty() {
-                let items: Vec<(String, &str)> = c
-                    .optimizers
-                    .iter()
-                    .map(|(i, s)| (i.to_string(), s.as_str()))
-                    .collect();
-                pipe.hset_multiple(self.campaign_key(&c.id, "optimizers"), &items);
-            }
-            pipe.hset_multiple(
-                self.campaign_key(&c.id, "counts"),
-                &[("applied", c.applied), ("failed", c.failed)],
+            let states: Vec<(String, &str)> = c
+                .optimizers
+                .iter()
+                .map(|(i, s)| (i.to_string(), s.as_str()))
+                .collect();
+            cmds.hset(&self.campaign_key(&c.id, "optimizers"), &states);
+            cmds.hset(
+                &self.campaign_key(&c.id, "counts"),
+                &[("applied".to_string(), c.applied), ("failed".to_string(), c.failed)],
             );
             let hkey = self.campaign_key(&c.id, "history");
             for e in &c.history {
-                pipe.cmd("XADD")
-                    .arg(&hkey)
-                    .arg(stream_id(e.evaluation))
-                    .arg("evaluation")
-                    .arg(e.evaluation)
-                    .arg("optimizer")
-                    .arg(&e.optimizer)
-                    .arg("cost")
-                    .arg(e.cost.to_string())
-                    .arg("best_cost")
-                    .arg(e.best_cost.to_string())
-                    .arg("params")
-                    .arg(encode(&e.params))
-                    .arg("failed")
-                    .arg(if e.failed { "1" } else { "0" });
+                cmds.push(
+                    Cmd::new("XADD")
+                        .arg(&hkey)
+                        .arg(stream_id(e.evaluation))
+                        .arg("evaluation")
+                        .arg(e.evaluation)
+                        .arg("optimizer")
+                        .arg(&e.optimizer)
+                        .arg("cost")
+                        .arg(e.cost.to_string())
+                        .arg("best_cost")
+                        .arg(e.best_cost.to_string())
+                        .arg("params")
+                        .arg(encode(&e.params))
+                        .arg("failed")
+                        .arg(if e.failed { "1" } else { "0" }),
+                );
             }
-            if !c.trials.is_empty() {
-                let items: Vec<(String, String)> = c
-                    .trials
-                    .iter()
-                    .map(|t| (t.index.to_string(), encode(t)))
-                    .collect();
-                pipe.hset_multiple(self.campaign_key(&c.id, "trials"), &items);
-            }
-            if !c.samples.is_empty() {
-                let items: Vec<(String, String)> = c
-                    .samples
-                    .iter()
-                    .map(|chunk| (chunk.start.to_string(), encode(&chunk.samples)))
-                    .collect();
-                pipe.hset_multiple(self.campaign_key(&c.id, "samples"), &items);
-            }
+            let trials: Vec<(String, String)> = c
+                .trials
+                .iter()
+                .map(|t| (t.index.to_string(), encode(t)))
+                .collect();
+            cmds.hset(&self.campaign_key(&c.id, "trials"), &trials);
+            let samples: Vec<(String, String)> = c
+                .samples
+                .iter()
+                .map(|chunk| (chunk.start.to_string(), encode(&chunk.samples)))
+                .collect();
+            cmds.hset(&self.campaign_key(&c.id, "samples"), &samples);
             if c.drop_samples {
-                pipe.del(self.campaign_key(&c.id, "samples"));
+                cmds.push(Cmd::new("DEL").arg(self.campaign_key(&c.id, "samples")));
             }
         }
-        if pipe.is_empty() {
-            return Ok(());
-        }
-        let mut conn = self.conn.clone();
-        let replies: Vec<redis::RedisResult<redis::Value>> = pipe.query_async(&mut conn).await?;
-        for r in replies {
-            if let Err(e) = r {
-                if !e.to_string().contains("equal or smaller") {
-                    return Err(e.into());
-                }
-            }
-        }
-        Ok(())
+        self.run_fenced(cmds).await
     }
 
     async fn history(&self, id: &str, start: u64, count: usize) -> StoreResult<Vec<HistoryEntry>> {
@@ -307,12 +496,9 @@ impl Store for RedisStore {
     }
 
     async fn put_artifact(&self, info: &ArtifactInfo, data: &[u8]) -> StoreResult<()> {
-        let mut conn = self.conn.clone();
-        let mut pipe = redis::pipe();
-        pipe.atomic();
-        self.queue_artifact(&mut pipe, info, data);
-        let _: Vec<redis::Value> = pipe.query_async(&mut conn).await?;
-        Ok(())
+        let mut cmds = Cmds::default();
+        self.queue_artifact(&mut cmds, info, data);
+        self.run_fenced(cmds).await
     }
 
     async fn artifact(
@@ -468,7 +654,64 @@ impl Store for RedisStore {
         out.sort_by(|a, b| a.crystal.cmp(&b.crystal));
         Ok(out)
     }
+
+    async fn acquire_leadership(&self, owner: &str, ttl: Duration) -> StoreResult<Option<Leadership>> {
+        let mut conn = self.conn.clone();
+        let fresh = uuid::Uuid::new_v4().simple().to_string();
+        let got: Option<(u64, String, u64)> = self
+            .acquire
+            .key(self.key("leader"))
+            .key(self.key("epoch"))
+            .key(self.key("generation"))
+            .key(self.key("writes"))
+            .arg(owner)
+            .arg(ttl.as_millis().max(1) as u64)
+            .arg(fresh)
+            .invoke_async(&mut conn)
+            .await?;
+        let Some((epoch, generation, writes)) = got else {
+            return Ok(None);
+        };
+        *self.fence() = Some(Fence {
+            owner: owner.to_string(),
+            epoch,
+            generation: generation.clone(),
+            writes,
+        });
+        Ok(Some(Leadership {
+            epoch,
+            generation,
+            writes,
+        }))
+    }
+
+    async fn renew_leadership(&self, ttl: Duration) -> StoreResult<bool> {
+        let (owner, epoch, generation) = match &*self.fence() {
+            Some(f) => (f.owner.clone(), f.epoch, f.generation.clone()),
+            None => return Ok(false),
+        };
+        let mut conn = self.conn.clone();
+        let held: i64 = self
+            .renew
+            .key(self.key("leader"))
+            .key(self.key("epoch"))
+            .key(self.key("generation"))
+            .arg(owner)
+            .arg(epoch)
+            .arg(ttl.as_millis().max(1) as u64)
+            .arg(&generation)
+            .invoke_async(&mut conn)
+            .await?;
+        match held {
+            1 => Ok(true),
+            0 => Ok(false),
+            _ => Err(StoreError::Lost(format!(
+                "the store generation is no longer {generation} (redis restarted empty?)"
+            ))),
+        }
+    }
 }
+
 
 #[cfg(test)]
 mod tests {
@@ -682,12 +925,18 @@ mod tests {
             }
         }
         let mut stores = Vec::new();
-        for n in 1..=6 {
+        for n in 1..=7 {
             stores.push(
                 RedisStore::connect(&url, &format!("lim{n}:"))
                     .await
                     .unwrap(),
             );
+        }
+        // Fenced, as the coordinator writes: the lease scripts and the
+        // write counter are within the rules too.
+        for st in &stores[..2] {
+            assert!(st.acquire_leadership("c", Duration::from_secs(30)).await.unwrap().is_some());
+            assert!(st.renew_leadership(Duration::from_secs(30)).await.unwrap());
         }
         contract::commit_applies_states_count_and_history_together(&stores[0]).await;
         contract::create_twice_is_refused_and_list_is_ordered(&stores[1]).await;
@@ -699,6 +948,103 @@ mod tests {
         let mut conn = st.conn.clone();
         let r: redis::RedisResult<()> = conn.set("other:key", "x").await;
         assert!(r.is_err_and(|e| e.to_string().to_lowercase().contains("noperm")));
+    }
+
+    fn commit_of(id: &str, applied: u64) -> Commit {
+        let mut commit = Commit::default();
+        commit.campaigns.push(crate::CampaignCommit {
+            id: id.into(),
+            applied,
+            ..Default::default()
+        });
+        commit
+    }
+
+    async fn applied(st: &RedisStore, id: &str) -> Option<String> {
+        let mut conn = st.conn.clone();
+        conn.hget(st.campaign_key(id, "counts"), "applied").await.unwrap()
+    }
+
+    /// Waits until nobody holds the lease (it expired): the passing of time
+    /// is the property here, so poll the key rather than sleep a guess.
+    async fn until_lease_lapses(st: &RedisStore) {
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        loop {
+            let mut conn = st.conn.clone();
+            let held: bool = conn.exists(st.key("leader")).await.unwrap();
+            if !held {
+                return;
+            }
+            assert!(std::time::Instant::now() < deadline, "the lease never lapsed");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// One lease holder at a time; once another coordinator took the lease,
+    /// the old one's commits, campaign creations and renewals are refused
+    /// and nothing of them lands.
+    #[tokio::test]
+    async fn a_coordinator_whose_lease_was_taken_can_write_nothing() {
+        let s = server().await;
+        let old = store(&s).await;
+        let new = store(&s).await;
+        let short = Duration::from_millis(200);
+        let first = old.acquire_leadership("old", short).await.unwrap().unwrap();
+        assert!(new.acquire_leadership("new", short).await.unwrap().is_none(), "two holders");
+        old.commit(&commit_of("c", 1)).await.unwrap();
+        until_lease_lapses(&old).await;
+        let second = new.acquire_leadership("new", Duration::from_secs(30)).await.unwrap().unwrap();
+        assert_eq!(second.epoch, first.epoch + 1);
+        assert_eq!(second.generation, first.generation, "same store, same generation");
+        let e = old.commit(&commit_of("c", 99)).await.unwrap_err();
+        assert!(matches!(e, StoreError::Fenced(_)) && e.is_permanent(), "{e}");
+        assert!(e.to_string().contains("epoch"), "{e}");
+        let rec = contract::record("late", 1);
+        assert!(matches!(old.create_campaign(&rec, &["{}".into()]).await, Err(StoreError::Fenced(_))));
+        assert!(!old.renew_leadership(short).await.unwrap(), "renewed a lease it lost");
+        assert_eq!(applied(&new, "c").await.as_deref(), Some("1"), "the late commit landed");
+        assert!(new.campaign("late").await.unwrap().is_none());
+        new.commit(&commit_of("c", 2)).await.unwrap();
+        assert_eq!(applied(&new, "c").await.as_deref(), Some("2"));
+    }
+
+    /// A holder paused past its lease, with nobody taking over, takes it
+    /// back on renewal; while it holds it, nobody else can.
+    #[tokio::test]
+    async fn a_lapsed_lease_nobody_took_is_renewed_by_its_holder() {
+        let s = server().await;
+        let a = store(&s).await;
+        let b = store(&s).await;
+        let short = Duration::from_millis(100);
+        a.acquire_leadership("a", short).await.unwrap().unwrap();
+        until_lease_lapses(&a).await;
+        assert!(a.renew_leadership(Duration::from_secs(30)).await.unwrap());
+        assert!(b.acquire_leadership("b", short).await.unwrap().is_none());
+        a.commit(&commit_of("c", 3)).await.unwrap();
+    }
+
+    /// A store that restarted empty (generation gone) or came back from an
+    /// older snapshot (fewer writes than this coordinator saw) refuses the
+    /// fenced writes, saying which.
+    #[tokio::test]
+    async fn a_store_that_lost_writes_refuses_fenced_writes_and_says_what_it_found() {
+        let s = server().await;
+        let st = store(&s).await;
+        st.acquire_leadership("a", Duration::from_secs(30)).await.unwrap().unwrap();
+        st.commit(&commit_of("c", 1)).await.unwrap();
+        st.commit(&commit_of("c", 2)).await.unwrap();
+        let mut conn = st.conn.clone();
+        // An older snapshot: the counter as it was after the first commit.
+        let () = conn.set(st.key("writes"), 1).await.unwrap();
+        let e = st.commit(&commit_of("c", 3)).await.unwrap_err();
+        assert!(matches!(e, StoreError::Lost(_)) && e.is_permanent(), "{e}");
+        assert!(e.to_string().contains("older snapshot"), "{e}");
+        assert_eq!(applied(&st, "c").await.as_deref(), Some("2"));
+        let () = redis::cmd("FLUSHALL").query_async(&mut conn).await.unwrap();
+        let e = st.commit(&commit_of("c", 3)).await.unwrap_err();
+        assert!(e.to_string().contains("restarted empty"), "{e}");
+        assert!(matches!(st.renew_leadership(Duration::from_secs(30)).await, Err(StoreError::Lost(_))));
+        assert!(applied(&st, "c").await.is_none(), "wrote on top of the hole");
     }
 
     /// A permission error inside the MULTI must fail the commit, never be
@@ -720,7 +1066,9 @@ mod tests {
             applied: 3,
             ..Default::default()
         });
-        let e = st.commit(&commit).await.unwrap_err().to_string();
+        let e = st.commit(&commit).await.unwrap_err();
+        assert!(e.is_permanent(), "a refusal for good must not be retried for ever: {e}");
+        let e = e.to_string();
         assert!(e.to_lowercase().contains("noperm"), "{e}");
     }
 }

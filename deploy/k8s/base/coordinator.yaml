@@ -1,5 +1,10 @@
 # The coordinator: campaigns, optimiser state and leases, all persisted in
-# Redis, so the pod itself holds nothing that a restart loses.
+# Redis, so the pod itself holds nothing that a restart loses. Two replicas:
+# one holds the coordinator lease in Redis and serves (ready), the other is
+# a standby (health NOT_SERVING, so not ready and out of the Service) that
+# takes over within about 6 s of the active one's death (--leader-lease-ms
+# 5000, renewed every second); a coordinator whose lease was taken is
+# fenced out of Redis and exits, and comes back as the standby.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -9,11 +14,13 @@ metadata:
     app.kubernetes.io/component: coordinator
     app.kubernetes.io/part-of: twintune
 spec:
-  replicas: 1
-  # Two coordinators on one Redis would both resume the same campaigns: the
-  # old pod is gone (drained) before the new one starts.
+  replicas: 2
+  # Safe to overlap: a new pod waits as the standby until the lease is free.
   strategy:
-    type: Recreate
+    type: RollingUpdate
+    rollingUpdate:
+      maxUnavailable: 0
+      maxSurge: 1
   selector:
     matchLabels:
       app.kubernetes.io/name: twintune
@@ -36,6 +43,17 @@ spec:
       # On SIGTERM the coordinator drains: health NOT_SERVING, no new leases,
       # in-flight results applied and persisted.
       terminationGracePeriodSeconds: 60
+      # The standby on another node where there is one.
+      affinity:
+        podAntiAffinity:
+          preferredDuringSchedulingIgnoredDuringExecution:
+            - weight: 100
+              podAffinityTerm:
+                topologyKey: kubernetes.io/hostname
+                labelSelector:
+                  matchLabels:
+                    app.kubernetes.io/name: twintune
+                    app.kubernetes.io/component: coordinator
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
@@ -85,19 +103,21 @@ spec:
               containerPort: 50051
             - name: metrics
               containerPort: 9090
-          # The coordinator serves grpc.health.v1 on its gRPC port.
+          # Ready = SERVING on grpc.health.v1: only the lease holder. Alive
+          # = listening: a standby is NOT_SERVING and must not be restarted
+          # for it.
           startupProbe:
-            grpc:
+            tcpSocket:
               port: 50051
             periodSeconds: 2
             failureThreshold: 60
           readinessProbe:
             grpc:
               port: 50051
-            periodSeconds: 5
+            periodSeconds: 2
             failureThreshold: 2
           livenessProbe:
-            grpc:
+            tcpSocket:
               port: 50051
             periodSeconds: 10
             failureThreshold: 6

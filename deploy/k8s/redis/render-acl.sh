@@ -18,11 +18,12 @@ umask 077
 # (twintune:), and only the commands the Redis store sends: strings, hashes
 # (DEL only for a finished collection's samples),
 # the campaign index (sorted set), history (stream), MULTI/EXEC pipelines and
-# the campaign-creation script.
+# the fenced write script, the lease scripts (INCR, PEXPIRE) and the
+# campaign-creation script.
 # admin: operators (redis-cli, backups).
 cat > "$out.tmp" <<ACL
 user default off resetpass resetkeys resetchannels -@all
-user twintune on #$(printf '%s' "$REDIS_TWINTUNE_PASSWORD" | sha256sum | cut -d' ' -f1) resetkeys ~twintune:* resetchannels -@all +ping +hello +select +client|setinfo +client|setname +get +set +mget +exists +hget +hset +hsetnx +hmset +hgetall +del +zadd +zrange +xadd +xrange +xlen +scan +multi +exec +discard +eval +evalsha +script|load +script|exists
+user twintune on #$(printf '%s' "$REDIS_TWINTUNE_PASSWORD" | sha256sum | cut -d' ' -f1) resetkeys ~twintune:* resetchannels -@all +ping +hello +select +client|setinfo +client|setname +get +set +incr +pexpire +mget +exists +hget +hset +hsetnx +hmset +hgetall +del +zadd +zrange +xadd +xrange +xlen +scan +multi +exec +discard +eval +evalsha +script|load +script|exists
 user admin on #$(printf '%s' "$REDIS_ADMIN_PASSWORD" | sha256sum | cut -d' ' -f1) ~* &* +@all
 ACL
 mv "$out.tmp" "$out"
