@@ -435,6 +435,71 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn a_late_result_for_an_expired_batch_is_applied_at_most_once_in_either_order() {
+        // The late (first) worker answers before the batch's new holder.
+        let mut core = Core::new(64, Duration::from_millis(10));
+        core.insert(campaign("a", 2, 5));
+        let t0 = Instant::now();
+        let late = core.lease(1, t0).unwrap();
+        let t1 = t0 + Duration::from_millis(20);
+        assert_eq!(core.expire(t1), vec![late.batch_id.clone()]);
+        let again = core.lease(2, t1).unwrap();
+        assert_eq!(again.batch_id, late.batch_id, "re-leased as the same batch");
+        let first = core.complete(&late.batch_id, &answer(&late));
+        assert_eq!(first.applied, 2);
+        let second = core.complete(&again.batch_id, &answer(&again));
+        assert_eq!((second.applied, second.ignored), (0, 2));
+        assert!(second.commit.campaigns.is_empty(), "nothing to persist");
+        assert_eq!(core.campaigns["a"].applied, 2);
+
+        // Expired and answered late before anyone leased it again: applied
+        // once, and the requeued id is not handed out a second time.
+        let mut core = Core::new(64, Duration::from_millis(10));
+        core.insert(campaign("a", 2, 5));
+        let late = core.lease(1, t0).unwrap();
+        core.expire(t1);
+        assert_eq!(core.complete(&late.batch_id, &answer(&late)).applied, 2);
+        let next = core.lease(2, t1).unwrap();
+        assert_ne!(next.batch_id, late.batch_id, "the answered batch is gone");
+        let asked: Vec<u64> = next.tasks.iter().map(|t| t.task).collect();
+        assert_eq!(asked, vec![0, 1], "the chains' next candidates, once each");
+        assert_eq!(core.complete(&late.batch_id, &answer(&late)).applied, 0);
+        assert_eq!(core.campaigns["a"].applied, 2);
+    }
+
+    #[test]
+    fn out_of_range_task_indices_are_refused_and_their_candidates_asked_again() {
+        let mut core = Core::new(64, Duration::from_secs(5));
+        core.insert(campaign("a", 2, 5));
+        let b = core.lease(1, Instant::now()).unwrap();
+        assert_eq!(b.tasks.len(), 2);
+        let bogus = |task: u64| pb::CandidateResult {
+            task,
+            cost: 1.0,
+            metrics: None,
+            error: String::new(),
+        };
+        // Past the end, far past it, and u64::MAX (beyond usize on 32 bits).
+        let r = vec![bogus(2), bogus(1 << 40), bogus(u64::MAX)];
+        let a = core.complete(&b.batch_id, &r);
+        assert_eq!((a.applied, a.ignored), (0, 3));
+        assert!(a.commit.campaigns.is_empty(), "nothing to persist");
+        assert_eq!(core.campaigns["a"].applied, 0);
+        assert!(core.campaigns["a"].inflight.is_empty());
+        // Nothing was told to the optimisers: the same candidates go out again.
+        let again = core.lease(2, Instant::now()).unwrap();
+        let params = |b: &pb::Batch| b.tasks.iter().map(|t| t.params.clone()).collect::<Vec<_>>();
+        assert_eq!(params(&again), params(&b));
+        // In range beside out of range: only the valid one counts.
+        let mut r = answer(&again);
+        r.truncate(1);
+        r.push(bogus(7));
+        let a = core.complete(&again.batch_id, &r);
+        assert_eq!((a.applied, a.ignored), (1, 1));
+        assert_eq!(core.campaigns["a"].applied, 1);
+    }
+
+    #[test]
     fn released_worker_batches_go_to_the_next_worker() {
         let mut core = Core::new(64, Duration::from_secs(5));
         core.insert(campaign("a", 2, 5));

@@ -985,3 +985,76 @@ fn a_restart_mid_round_keeps_the_rounds_queue_and_needs_the_dataset_again() {
     // the stored dataset, then the traces of the two trials of round 1
     assert_eq!(lines(&commit.artifacts[0].1), 2 + 6);
 }
+
+/// A coordinator that starts from a stored record whose trial was left
+/// running (it died mid-trial): [`recover`] stores that trial as aborted,
+/// clears it from the record, and the campaign goes on without sending it
+/// again under `skip`, or sends its parameters again as a new trial under
+/// `rerun`.
+#[test]
+fn recover_stores_a_trial_left_running_as_aborted_and_never_resends_it_under_skip() {
+    for policy in [AbortPolicy::Skip, AbortPolicy::Rerun] {
+        let mut core = core_with(spec(policy));
+        collect_and_train(&mut core);
+        optimize(&mut core);
+        let j = next_trial_job(&mut core).unwrap();
+        let sent = trial_of(&j).unwrap().params.clone();
+        // What the store holds: the record the dispatching commit wrote.
+        let old = &core.campaigns["c"];
+        let stored = old.record.clone();
+        let running: serde_json::Value = stored.rig.clone().unwrap()["running"].clone();
+        assert!(!running.is_null(), "the record has the trial as running");
+        let mut c = Campaign::new(
+            stored,
+            old.spec.clone(),
+            old.optimizers.clone(),
+            old.applied,
+            old.failed,
+        )
+        .unwrap();
+        let commit = recover(&mut c).expect("the running trial is aborted");
+        let cc = &commit.campaigns[0];
+        assert_eq!(cc.trials.len(), 1, "{policy:?}");
+        let t = &cc.trials[0];
+        assert_eq!(t.state, TrialState::Aborted);
+        assert_eq!(t.phase, "initial");
+        assert_eq!(t.params, sent);
+        assert!(t.message.contains("restarted"), "{}", t.message);
+        let rig = cc
+            .record
+            .as_ref()
+            .expect("the record is rewritten")
+            .rig
+            .clone();
+        assert!(
+            rig.unwrap()["running"].is_null(),
+            "{policy:?}: the stored record no longer has a trial running"
+        );
+        assert!(
+            recover(&mut c).is_none(),
+            "recovering twice aborts nothing more"
+        );
+
+        let mut core = Core::new(64, Duration::from_secs(5));
+        core.insert(c);
+        core.rig_connected(rig_info(), 9);
+        let next = next_trial_job(&mut core).unwrap();
+        assert_ne!(next.job_id, j.job_id, "a new job, never the old one resent");
+        let phase = core.campaigns["c"]
+            .rig
+            .as_ref()
+            .unwrap()
+            .progress
+            .running
+            .as_ref()
+            .unwrap()
+            .phase;
+        match policy {
+            AbortPolicy::Skip => assert_eq!(phase, TrialKind::Validate, "skip: not run again"),
+            AbortPolicy::Rerun => {
+                assert_eq!(phase, TrialKind::Initial, "rerun: run again");
+                assert_eq!(trial_of(&next).unwrap().params, sent);
+            }
+        }
+    }
+}
