@@ -195,6 +195,27 @@ pub async fn serve<S: Store + Clone>(
             tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
             server_stop.clone().cancelled_owned(),
         );
+    tokio::pin!(shutdown);
+    let owner = owner_id();
+    // The usual case, one coordinator: the lease is free, and the campaigns
+    // are loaded before the first call is answered (a client that connected
+    // early waits in the accept queue, as it would without a lease).
+    let first = match store.acquire_leadership(&owner, leadership.lease).await {
+        Ok(l) => l,
+        Err(e) => {
+            tracing::warn!(error = %e, "taking the coordinator lease failed, retrying");
+            None
+        }
+    };
+    let early = match &first {
+        Some(_) => {
+            let c = Coordinator::start(store.clone(), batch_size, lease, limits).await?;
+            let _ = slot.set(c.clone());
+            set_health::<S>(&health, ServingStatus::Serving).await;
+            Some(c)
+        }
+        None => None,
+    };
     let server = tokio::spawn(server);
     let stop_server = async |server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>| -> anyhow::Result<()> {
         server_stop.cancel();
@@ -203,29 +224,30 @@ pub async fn serve<S: Store + Clone>(
         Ok(())
     };
 
-    tokio::pin!(shutdown);
-    let owner = owner_id();
-    let mut standby_logged = false;
-    let held = loop {
-        tokio::select! {
-            _ = &mut shutdown => return stop_server(server).await,
-            r = store.acquire_leadership(&owner, leadership.lease) => match r {
-                Ok(Some(l)) => break l,
-                Ok(None) if !standby_logged => {
-                    tracing::info!(%owner, "standby: another coordinator holds the lease; taking over when it lapses");
-                    standby_logged = true;
+    let (held, coord) = match (first, early) {
+        (Some(held), Some(coord)) => (held, coord),
+        _ => {
+            tracing::info!(%owner, "standby: another coordinator holds the lease; taking over when it lapses");
+            let held = loop {
+                tokio::select! {
+                    _ = &mut shutdown => return stop_server(server).await,
+                    _ = tokio::time::sleep(leadership.renew) => {}
                 }
-                Ok(None) => {}
-                Err(e) => tracing::warn!(error = %e, "taking the coordinator lease failed, retrying"),
-            },
-        }
-        tokio::select! {
-            _ = &mut shutdown => return stop_server(server).await,
-            _ = tokio::time::sleep(leadership.renew) => {}
+                tokio::select! {
+                    _ = &mut shutdown => return stop_server(server).await,
+                    r = store.acquire_leadership(&owner, leadership.lease) => match r {
+                        Ok(Some(l)) => break l,
+                        Ok(None) => {}
+                        Err(e) => tracing::warn!(error = %e, "taking the coordinator lease failed, retrying"),
+                    },
+                }
+            };
+            let coord = Coordinator::start(store.clone(), batch_size, lease, limits).await?;
+            let _ = slot.set(coord.clone());
+            (held, coord)
         }
     };
     tracing::info!(%owner, epoch = held.epoch, generation = %held.generation, "holding the coordinator lease");
-    let coord = Coordinator::start(store.clone(), batch_size, lease, limits).await?;
     coord.metrics.leader(held.epoch);
     let _ = slot.set(coord.clone());
     tokio::spawn(coord.clone().reaper());
