@@ -87,8 +87,15 @@ impl ClientAuthArgs {
                 }
             };
             let mut health = tonic_health::pb::health_client::HealthClient::new(ch.clone());
-            match health.check(tonic_health::pb::HealthCheckRequest::default()).await {
-                Ok(r) if r.get_ref().status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32 => {
+            match health
+                .check(tonic_health::pb::HealthCheckRequest::default())
+                .await
+            {
+                Ok(r)
+                    if r.get_ref().status
+                        == tonic_health::pb::health_check_response::ServingStatus::Serving
+                            as i32 =>
+                {
                     return Ok(ch);
                 }
                 Ok(_) => tried.push(format!("{u}: not serving (a standby?)")),

@@ -13,7 +13,14 @@ use twintune_tests::*;
 const LEADER: [&str; 4] = ["--leader-lease-ms", "2000", "--leader-renew-ms", "400"];
 
 fn args<'a>(metrics: &'a str) -> Vec<&'a str> {
-    let mut a = vec!["--batch-size", "3", "--lease-ms", "2000", "--metrics", metrics];
+    let mut a = vec![
+        "--batch-size",
+        "3",
+        "--lease-ms",
+        "2000",
+        "--metrics",
+        metrics,
+    ];
     a.extend(LEADER);
     a
 }
@@ -107,14 +114,22 @@ fn a_standby_takes_over_within_seconds_of_the_actives_kill_and_ends_where_an_und
     let redis = Redis::start();
     let (ma, mb) = (free_port(), free_port());
     let mut a = Coordinator::start(&redis, free_port(), &args(&format!("127.0.0.1:{ma}")));
-    wait_until("the first coordinator to serve", Duration::from_secs(20), || {
-        health(&a.url()) == SERVING
-    });
+    wait_until(
+        "the first coordinator to serve",
+        Duration::from_secs(20),
+        || health(&a.url()) == SERVING,
+    );
     let b = Coordinator::start(&redis, free_port(), &args(&format!("127.0.0.1:{mb}")));
-    wait_until("the standby to answer health", Duration::from_secs(20), || {
-        health(&b.url()).is_some()
-    });
-    assert_eq!(health(&b.url()), NOT_SERVING, "a second coordinator must stand by");
+    wait_until(
+        "the standby to answer health",
+        Duration::from_secs(20),
+        || health(&b.url()).is_some(),
+    );
+    assert_eq!(
+        health(&b.url()),
+        NOT_SERVING,
+        "a second coordinator must stand by"
+    );
     assert_eq!(metric_sample(&scrape_metrics(mb), "twintune_leader"), 0.0);
     assert_eq!(metric_sample(&scrape_metrics(ma), "twintune_leader"), 1.0);
     let refused = cli(&b.url(), &["campaign", "list"]);
@@ -136,11 +151,21 @@ fn a_standby_takes_over_within_seconds_of_the_actives_kill_and_ends_where_an_und
         health(&b.url()) == SERVING
     });
     let takeover = killed.elapsed();
-    eprintln!("the standby served {:.1} s after the kill", takeover.as_secs_f64());
-    assert!(takeover < Duration::from_secs(10), "took over after {takeover:?}");
+    eprintln!(
+        "the standby served {:.1} s after the kill",
+        takeover.as_secs_f64()
+    );
+    assert!(
+        takeover < Duration::from_secs(10),
+        "took over after {takeover:?}"
+    );
     let done = wait_done(&b.url(), &id, Duration::from_secs(120));
     assert_applied_once(&redis, &id, done["evaluations"].as_u64().unwrap());
-    assert_eq!(outcome(&b.url(), &id), calm, "a takeover must end where the undisturbed run did");
+    assert_eq!(
+        outcome(&b.url(), &id),
+        calm,
+        "a takeover must end where the undisturbed run did"
+    );
 }
 
 #[test]
@@ -149,10 +174,16 @@ fn a_paused_active_is_fenced_when_it_wakes_and_steps_down() {
     let dir = tempfile::tempdir().unwrap();
     let ma = free_port();
     let mut a = Coordinator::start(&redis, free_port(), &args(&format!("127.0.0.1:{ma}")));
-    wait_until("the first coordinator to serve", Duration::from_secs(20), || {
-        health(&a.url()) == SERVING
-    });
-    let b = Coordinator::start(&redis, free_port(), &args(&format!("127.0.0.1:{}", free_port())));
+    wait_until(
+        "the first coordinator to serve",
+        Duration::from_secs(20),
+        || health(&a.url()) == SERVING,
+    );
+    let b = Coordinator::start(
+        &redis,
+        free_port(),
+        &args(&format!("127.0.0.1:{}", free_port())),
+    );
     let _w = worker(&pair(&a.url(), &b.url()), "w");
     let id = submit(&a.url(), &campaign(dir.path()));
     wait_until("some evaluations", Duration::from_secs(60), || {
@@ -165,20 +196,29 @@ fn a_paused_active_is_fenced_when_it_wakes_and_steps_down() {
         health(&b.url()) == SERVING
     });
     let at = wait_until_some(&b.url(), &id);
-    wait_until("the new active to make progress", Duration::from_secs(60), || {
-        evaluations(&b.url(), &id).is_some_and(|n| n >= at + 3)
-    });
+    wait_until(
+        "the new active to make progress",
+        Duration::from_secs(60),
+        || evaluations(&b.url(), &id).is_some_and(|n| n >= at + 3),
+    );
     let writes_before = redis.cli(&["GET", "twintune:writes"]);
     // Woken: it still believes it leads until its renewal or its next
     // commit is refused; then it steps down and exits non-zero.
     a.proc.signal("CONT");
     let mut code = None;
-    wait_until("the old active to step down", Duration::from_secs(20), || {
-        code = a.proc.exited();
-        code.is_some()
-    });
+    wait_until(
+        "the old active to step down",
+        Duration::from_secs(20),
+        || {
+            code = a.proc.exited();
+            code.is_some()
+        },
+    );
     assert_ne!(code.unwrap(), Some(0), "stepping down is an error exit");
-    assert_eq!(redis.cli(&["GET", "twintune:epoch"]), format!("{}", epoch_a as u64 + 1));
+    assert_eq!(
+        redis.cli(&["GET", "twintune:epoch"]),
+        format!("{}", epoch_a as u64 + 1)
+    );
     let done = wait_done(&b.url(), &id, Duration::from_secs(120));
     assert_eq!(done["state"], "done");
     assert_applied_once(&redis, &id, 180);
@@ -190,9 +230,11 @@ fn a_paused_active_is_fenced_when_it_wakes_and_steps_down() {
 /// it answers.
 fn wait_until_some(url: &str, id: &str) -> u64 {
     let mut n = 0;
-    wait_until("the coordinator to report the campaign", Duration::from_secs(20), || {
-        evaluations(url, id).map(|e| n = e).is_some()
-    });
+    wait_until(
+        "the coordinator to report the campaign",
+        Duration::from_secs(20),
+        || evaluations(url, id).map(|e| n = e).is_some(),
+    );
     n
 }
 
@@ -209,16 +251,24 @@ fn a_store_restarted_empty_stops_the_coordinator_and_it_says_what_it_found() {
     });
     // No persistence: it comes back with nothing.
     redis.restart();
-    wait_until("the coordinator to stop serving", Duration::from_secs(20), || {
-        health(&coord.url()) == NOT_SERVING
-    });
+    wait_until(
+        "the coordinator to stop serving",
+        Duration::from_secs(20),
+        || health(&coord.url()) == NOT_SERVING,
+    );
     let out = cli(&coord.url(), &["campaign", "status", &id]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("lost writes") && err.contains("restarted empty"), "{err}");
+    assert!(
+        err.contains("lost writes") && err.contains("restarted empty"),
+        "{err}"
+    );
     assert_eq!(metric_sample(&scrape_metrics(m), "twintune_halted"), 1.0);
     // Nothing written on top of the hole.
-    assert_eq!(redis.cli(&["KEYS", &format!("twintune:campaign:{id}*")]), "");
+    assert_eq!(
+        redis.cli(&["KEYS", &format!("twintune:campaign:{id}*")]),
+        ""
+    );
     // It exits non-zero on SIGTERM, naming the campaign it could not persist.
     assert_eq!(coord.proc.terminate(Duration::from_secs(20)), Some(1));
 }
@@ -266,18 +316,31 @@ fn a_store_restored_from_an_older_snapshot_stops_the_coordinator() {
     assert_eq!(redis_cli(&["SAVE"]), "OK");
     let saved: u64 = redis_cli(&["GET", "twintune:writes"]).parse().unwrap();
     wait_until("writes after the snapshot", Duration::from_secs(60), || {
-        redis_cli(&["GET", "twintune:writes"]).parse::<u64>().unwrap_or(0) >= saved + 3
+        redis_cli(&["GET", "twintune:writes"])
+            .parse::<u64>()
+            .unwrap_or(0)
+            >= saved + 3
     });
     redis.kill();
     redis = start();
-    assert_eq!(redis_cli(&["GET", "twintune:writes"]), saved.to_string(), "the snapshot loaded");
-    wait_until("the coordinator to stop serving", Duration::from_secs(20), || {
-        health(&coord.url()) == NOT_SERVING
-    });
+    assert_eq!(
+        redis_cli(&["GET", "twintune:writes"]),
+        saved.to_string(),
+        "the snapshot loaded"
+    );
+    wait_until(
+        "the coordinator to stop serving",
+        Duration::from_secs(20),
+        || health(&coord.url()) == NOT_SERVING,
+    );
     let out = cli(&coord.url(), &["campaign", "status", &id]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("older snapshot"), "{err}");
-    assert_eq!(redis_cli(&["GET", "twintune:writes"]), saved.to_string(), "wrote on the old snapshot");
+    assert_eq!(
+        redis_cli(&["GET", "twintune:writes"]),
+        saved.to_string(),
+        "wrote on the old snapshot"
+    );
     drop(redis);
 }
 
@@ -315,7 +378,10 @@ fn a_commit_the_store_refuses_for_good_fails_its_campaign_and_turns_health_not_s
     assert!(msg.contains("refused") && msg.contains("noperm"), "{last}");
     assert_eq!(health(&coord.url()), NOT_SERVING);
     let text = scrape_metrics(m);
-    assert!(metric_sample(&text, "twintune_store_refused_commits_total") >= 1.0, "{text}");
+    assert!(
+        metric_sample(&text, "twintune_store_refused_commits_total") >= 1.0,
+        "{text}"
+    );
     // The queue is not blocked behind the refused commit.
     wait_until("the queue to empty", Duration::from_secs(20), || {
         metric_sample(&scrape_metrics(m), "twintune_unpersisted_commits") == 0.0
@@ -334,7 +400,13 @@ impl Logged {
     fn start(redis_url: &str, extra: &[&str], log: std::path::PathBuf) -> Logged {
         let port = free_port();
         let child = Command::new(twintune_bin())
-            .args(["coordinator", "--listen", &format!("127.0.0.1:{port}"), "--redis", redis_url])
+            .args([
+                "coordinator",
+                "--listen",
+                &format!("127.0.0.1:{port}"),
+                "--redis",
+                redis_url,
+            ])
             .args(extra)
             .env("NO_COLOR", "1")
             .stdin(std::process::Stdio::null())
@@ -345,7 +417,11 @@ impl Logged {
         wait_until("the coordinator to listen", Duration::from_secs(20), || {
             std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
         });
-        Logged { child: Some(child), log, port }
+        Logged {
+            child: Some(child),
+            log,
+            port,
+        }
     }
 
     fn url(&self) -> String {
@@ -359,15 +435,21 @@ impl Logged {
     /// SIGTERM; the exit code, if it exits within `timeout`.
     fn terminate(&mut self, timeout: Duration) -> Option<Option<i32>> {
         let mut c = self.child.take()?;
-        let _ = Command::new("kill").args(["-TERM", &c.id().to_string()]).status();
+        let _ = Command::new("kill")
+            .args(["-TERM", &c.id().to_string()])
+            .status();
         let deadline = Instant::now() + timeout;
         let mut code = None;
-        wait_until("the coordinator to exit", timeout + Duration::from_secs(1), || {
-            if let Ok(Some(s)) = c.try_wait() {
-                code = Some(s.code());
-            }
-            code.is_some() || Instant::now() > deadline
-        });
+        wait_until(
+            "the coordinator to exit",
+            timeout + Duration::from_secs(1),
+            || {
+                if let Ok(Some(s)) = c.try_wait() {
+                    code = Some(s.code());
+                }
+                code.is_some() || Instant::now() > deadline
+            },
+        );
         if code.is_none() {
             let _ = c.kill();
             let _ = c.wait();
@@ -390,7 +472,11 @@ fn sigterm_with_the_store_away_exits_within_its_deadline_naming_what_was_not_per
     let mut redis = Redis::start();
     let m = free_port();
     let logs = tempfile::tempdir().unwrap();
-    let mut coord = Logged::start(&redis.url(), &args(&format!("127.0.0.1:{m}")), logs.path().join("c.log"));
+    let mut coord = Logged::start(
+        &redis.url(),
+        &args(&format!("127.0.0.1:{m}")),
+        logs.path().join("c.log"),
+    );
     let _w = worker(&coord.url(), "w");
     let dir = tempfile::tempdir().unwrap();
     let id = submit(&coord.url(), &campaign(dir.path()));
@@ -407,20 +493,40 @@ fn sigterm_with_the_store_away_exits_within_its_deadline_naming_what_was_not_per
     let took = t.elapsed();
     eprintln!("exited {code:?} {:.1} s after SIGTERM", took.as_secs_f64());
     assert!(code.is_some(), "no exit within 16 s of SIGTERM");
-    assert_eq!(code.unwrap(), Some(1), "a drain that could not persist must not exit 0");
+    assert_eq!(
+        code.unwrap(),
+        Some(1),
+        "a drain that could not persist must not exit 0"
+    );
     let log = coord.log();
-    assert!(log.contains("not persisted") && log.contains(&id), "the exit must name the campaign: {log}");
+    assert!(
+        log.contains("not persisted") && log.contains(&id),
+        "the exit must name the campaign: {log}"
+    );
 }
 
 #[test]
 fn a_lease_below_a_second_or_not_above_its_renewal_is_refused_at_start_naming_the_flag() {
     for (flags, named) in [
-        (["--leader-lease-ms", "500", "--leader-renew-ms", "100"], "--leader-lease-ms"),
-        (["--leader-lease-ms", "2000", "--leader-renew-ms", "2000"], "--leader-renew-ms"),
-        (["--leader-lease-ms", "2000", "--leader-renew-ms", "0"], "--leader-renew-ms"),
+        (
+            ["--leader-lease-ms", "500", "--leader-renew-ms", "100"],
+            "--leader-lease-ms",
+        ),
+        (
+            ["--leader-lease-ms", "2000", "--leader-renew-ms", "2000"],
+            "--leader-renew-ms",
+        ),
+        (
+            ["--leader-lease-ms", "2000", "--leader-renew-ms", "0"],
+            "--leader-renew-ms",
+        ),
     ] {
         let out = Command::new(twintune_bin())
-            .args(["coordinator", "--listen", &format!("127.0.0.1:{}", free_port())])
+            .args([
+                "coordinator",
+                "--listen",
+                &format!("127.0.0.1:{}", free_port()),
+            ])
             .args(["--redis", "redis://127.0.0.1:1/"])
             .args(flags)
             .output()

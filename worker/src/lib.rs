@@ -154,13 +154,17 @@ pub async fn run(
             coordinators.stay();
         }
         match r {
-            Ok(()) => tracing::info!(coordinator = %url, "coordinator closed the session, reconnecting"),
+            Ok(()) => {
+                tracing::info!(coordinator = %url, "coordinator closed the session, reconnecting")
+            }
             // A refused token does not get better by retrying.
             Err(e) if twintune_proto::refused(e.as_ref()) => {
                 return Err(e.context(format!("the coordinator {url} refused this worker")));
             }
             // A standby answers UNAVAILABLE: on to the next address.
-            Err(e) => tracing::warn!(coordinator = %url, error = %e, "coordinator session failed, trying the next address"),
+            Err(e) => {
+                tracing::warn!(coordinator = %url, error = %e, "coordinator session failed, trying the next address")
+            }
         }
         tokio::select! {
             _ = &mut shutdown => return Ok(()),

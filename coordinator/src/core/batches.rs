@@ -290,7 +290,9 @@ impl Core {
     /// ignored. The record is not returned for the store: it is the store
     /// that refused.
     pub fn fail(&mut self, id: &str, message: String) {
-        let Some(c) = self.campaigns.get_mut(id) else { return };
+        let Some(c) = self.campaigns.get_mut(id) else {
+            return;
+        };
         if c.record.state.is_terminal() {
             return;
         }

@@ -217,7 +217,10 @@ pub async fn serve<S: Store + Clone>(
         None => None,
     };
     let server = tokio::spawn(server);
-    let stop_server = async |server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>| -> anyhow::Result<()> {
+    let stop_server = async |server: tokio::task::JoinHandle<
+        Result<(), tonic::transport::Error>,
+    >|
+           -> anyhow::Result<()> {
         server_stop.cancel();
         server.await??;
         tracing::info!("coordinator stopped");

@@ -14,9 +14,9 @@ mod startup;
 mod workers;
 
 use crate::core::Core;
+use std::collections::BTreeMap;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 use tokio::sync::{Notify, broadcast, mpsc, oneshot};
@@ -282,7 +282,8 @@ impl<S: Store + Clone> Coordinator<S> {
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
         let p = self.pending.lock().unwrap_or_else(|p| p.into_inner());
-        let mut lost: std::collections::BTreeSet<&str> = p.dropped.iter().map(String::as_str).collect();
+        let mut lost: std::collections::BTreeSet<&str> =
+            p.dropped.iter().map(String::as_str).collect();
         lost.extend(p.queued.keys().map(String::as_str));
         if lost.is_empty() {
             return Ok(());
@@ -290,7 +291,10 @@ impl<S: Store + Clone> Coordinator<S> {
         let n = self.unpersisted.load(Ordering::SeqCst);
         let why = match self.halted() {
             Some(h) => h.to_string(),
-            None => format!("the state store took no commit for {} s", STORE_DRAIN_DEADLINE.as_secs()),
+            None => format!(
+                "the state store took no commit for {} s",
+                STORE_DRAIN_DEADLINE.as_secs()
+            ),
         };
         Err(format!(
             "not persisted: the latest progress of campaign(s) {} ({n} commit(s) still queued); {why}",
@@ -318,7 +322,9 @@ impl<S: Store + Clone> Handle<S> {
             ));
         };
         match c.halted() {
-            Some(why) => Err(Status::unavailable(format!("coordinator stopped serving: {why}"))),
+            Some(why) => Err(Status::unavailable(format!(
+                "coordinator stopped serving: {why}"
+            ))),
             None => Ok(c),
         }
     }

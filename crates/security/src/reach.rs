@@ -105,7 +105,10 @@ mod tests {
         for (i, d) in first.iter().enumerate() {
             let base = (min * 2u32.pow(i as u32)).min(max);
             // jitter adds up to the base delay itself
-            assert!(*d >= base && *d <= base * 2, "try {i}: {d:?} outside [{base:?}, 2x]");
+            assert!(
+                *d >= base && *d <= base * 2,
+                "try {i}: {d:?} outside [{base:?}, 2x]"
+            );
         }
         b.reset();
         let d = b.next_delay();

@@ -189,7 +189,11 @@ impl Store for MemoryStore {
     }
 
     /// One process, one coordinator: the lease is always this one's.
-    async fn acquire_leadership(&self, _owner: &str, _ttl: Duration) -> StoreResult<Option<Leadership>> {
+    async fn acquire_leadership(
+        &self,
+        _owner: &str,
+        _ttl: Duration,
+    ) -> StoreResult<Option<Leadership>> {
         Ok(Some(Leadership {
             epoch: 1,
             generation: "memory".into(),

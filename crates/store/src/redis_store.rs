@@ -436,7 +436,10 @@ impl Store for RedisStore {
             cmds.hset(&self.campaign_key(&c.id, "optimizers"), &states);
             cmds.hset(
                 &self.campaign_key(&c.id, "counts"),
-                &[("applied".to_string(), c.applied), ("failed".to_string(), c.failed)],
+                &[
+                    ("applied".to_string(), c.applied),
+                    ("failed".to_string(), c.failed),
+                ],
             );
             let hkey = self.campaign_key(&c.id, "history");
             for e in &c.history {
@@ -655,7 +658,11 @@ impl Store for RedisStore {
         Ok(out)
     }
 
-    async fn acquire_leadership(&self, owner: &str, ttl: Duration) -> StoreResult<Option<Leadership>> {
+    async fn acquire_leadership(
+        &self,
+        owner: &str,
+        ttl: Duration,
+    ) -> StoreResult<Option<Leadership>> {
         let mut conn = self.conn.clone();
         let fresh = uuid::Uuid::new_v4().simple().to_string();
         let got: Option<(u64, String, u64)> = self
@@ -711,7 +718,6 @@ impl Store for RedisStore {
         }
     }
 }
-
 
 #[cfg(test)]
 mod tests {
@@ -935,7 +941,12 @@ mod tests {
         // Fenced, as the coordinator writes: the lease scripts and the
         // write counter are within the rules too.
         for st in &stores[..2] {
-            assert!(st.acquire_leadership("c", Duration::from_secs(30)).await.unwrap().is_some());
+            assert!(
+                st.acquire_leadership("c", Duration::from_secs(30))
+                    .await
+                    .unwrap()
+                    .is_some()
+            );
             assert!(st.renew_leadership(Duration::from_secs(30)).await.unwrap());
         }
         contract::commit_applies_states_count_and_history_together(&stores[0]).await;
@@ -962,7 +973,9 @@ mod tests {
 
     async fn applied(st: &RedisStore, id: &str) -> Option<String> {
         let mut conn = st.conn.clone();
-        conn.hget(st.campaign_key(id, "counts"), "applied").await.unwrap()
+        conn.hget(st.campaign_key(id, "counts"), "applied")
+            .await
+            .unwrap()
     }
 
     /// Waits until nobody holds the lease (it expired): the passing of time
@@ -975,7 +988,10 @@ mod tests {
             if !held {
                 return;
             }
-            assert!(std::time::Instant::now() < deadline, "the lease never lapsed");
+            assert!(
+                std::time::Instant::now() < deadline,
+                "the lease never lapsed"
+            );
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     }
@@ -990,19 +1006,45 @@ mod tests {
         let new = store(&s).await;
         let short = Duration::from_millis(200);
         let first = old.acquire_leadership("old", short).await.unwrap().unwrap();
-        assert!(new.acquire_leadership("new", short).await.unwrap().is_none(), "two holders");
+        assert!(
+            new.acquire_leadership("new", short)
+                .await
+                .unwrap()
+                .is_none(),
+            "two holders"
+        );
         old.commit(&commit_of("c", 1)).await.unwrap();
         until_lease_lapses(&old).await;
-        let second = new.acquire_leadership("new", Duration::from_secs(30)).await.unwrap().unwrap();
+        let second = new
+            .acquire_leadership("new", Duration::from_secs(30))
+            .await
+            .unwrap()
+            .unwrap();
         assert_eq!(second.epoch, first.epoch + 1);
-        assert_eq!(second.generation, first.generation, "same store, same generation");
+        assert_eq!(
+            second.generation, first.generation,
+            "same store, same generation"
+        );
         let e = old.commit(&commit_of("c", 99)).await.unwrap_err();
-        assert!(matches!(e, StoreError::Fenced(_)) && e.is_permanent(), "{e}");
+        assert!(
+            matches!(e, StoreError::Fenced(_)) && e.is_permanent(),
+            "{e}"
+        );
         assert!(e.to_string().contains("epoch"), "{e}");
         let rec = contract::record("late", 1);
-        assert!(matches!(old.create_campaign(&rec, &["{}".into()]).await, Err(StoreError::Fenced(_))));
-        assert!(!old.renew_leadership(short).await.unwrap(), "renewed a lease it lost");
-        assert_eq!(applied(&new, "c").await.as_deref(), Some("1"), "the late commit landed");
+        assert!(matches!(
+            old.create_campaign(&rec, &["{}".into()]).await,
+            Err(StoreError::Fenced(_))
+        ));
+        assert!(
+            !old.renew_leadership(short).await.unwrap(),
+            "renewed a lease it lost"
+        );
+        assert_eq!(
+            applied(&new, "c").await.as_deref(),
+            Some("1"),
+            "the late commit landed"
+        );
         assert!(new.campaign("late").await.unwrap().is_none());
         new.commit(&commit_of("c", 2)).await.unwrap();
         assert_eq!(applied(&new, "c").await.as_deref(), Some("2"));
@@ -1030,7 +1072,10 @@ mod tests {
     async fn a_store_that_lost_writes_refuses_fenced_writes_and_says_what_it_found() {
         let s = server().await;
         let st = store(&s).await;
-        st.acquire_leadership("a", Duration::from_secs(30)).await.unwrap().unwrap();
+        st.acquire_leadership("a", Duration::from_secs(30))
+            .await
+            .unwrap()
+            .unwrap();
         st.commit(&commit_of("c", 1)).await.unwrap();
         st.commit(&commit_of("c", 2)).await.unwrap();
         let mut conn = st.conn.clone();
@@ -1043,8 +1088,14 @@ mod tests {
         let () = redis::cmd("FLUSHALL").query_async(&mut conn).await.unwrap();
         let e = st.commit(&commit_of("c", 3)).await.unwrap_err();
         assert!(e.to_string().contains("restarted empty"), "{e}");
-        assert!(matches!(st.renew_leadership(Duration::from_secs(30)).await, Err(StoreError::Lost(_))));
-        assert!(applied(&st, "c").await.is_none(), "wrote on top of the hole");
+        assert!(matches!(
+            st.renew_leadership(Duration::from_secs(30)).await,
+            Err(StoreError::Lost(_))
+        ));
+        assert!(
+            applied(&st, "c").await.is_none(),
+            "wrote on top of the hole"
+        );
     }
 
     /// A permission error inside the MULTI must fail the commit, never be
@@ -1067,7 +1118,10 @@ mod tests {
             ..Default::default()
         });
         let e = st.commit(&commit).await.unwrap_err();
-        assert!(e.is_permanent(), "a refusal for good must not be retried for ever: {e}");
+        assert!(
+            e.is_permanent(),
+            "a refusal for good must not be retried for ever: {e}"
+        );
         let e = e.to_string();
         assert!(e.to_lowercase().contains("noperm"), "{e}");
     }
