@@ -303,6 +303,20 @@ pub fn status(coordinator_url: &str, id: &str) -> Option<serde_json::Value> {
     serde_json::from_slice(&out.stdout).ok()
 }
 
+/// Waits until campaign `id` is done; its last status.
+pub fn wait_done(url: &str, id: &str, timeout: Duration) -> serde_json::Value {
+    let mut last = serde_json::Value::Null;
+    wait_until("the campaign to finish", timeout, || {
+        if let Some(s) = status(url, id) {
+            let done = s["state"] == "done";
+            last = s;
+            return done;
+        }
+        false
+    });
+    last
+}
+
 /// Writes a small campaign (crystal plant, short reference, small budget)
 /// into `dir` and returns its path.
 pub fn small_campaign(dir: &std::path::Path, chains: u32, budget: u64) -> PathBuf {

@@ -10,19 +10,6 @@ fn field(v: &serde_json::Value, name: &str) -> u64 {
         .unwrap_or_else(|| panic!("status lacks {name}: {v}"))
 }
 
-fn wait_done(url: &str, id: &str, timeout: Duration) -> serde_json::Value {
-    let mut last = serde_json::Value::Null;
-    wait_until("the campaign to finish", timeout, || {
-        if let Some(s) = status(url, id) {
-            let done = s["state"] == "done";
-            last = s;
-            return done;
-        }
-        false
-    });
-    last
-}
-
 fn history_len(redis: &Redis, id: &str) -> u64 {
     redis
         .cli(&["XLEN", &format!("twintune:campaign:{id}:history")])
