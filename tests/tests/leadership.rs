@@ -54,19 +54,6 @@ fn evaluations(url: &str, id: &str) -> Option<u64> {
     status(url, id).and_then(|s| s["evaluations"].as_u64())
 }
 
-fn wait_done(url: &str, id: &str, timeout: Duration) -> serde_json::Value {
-    let mut last = serde_json::Value::Null;
-    wait_until("the campaign to finish", timeout, || {
-        if let Some(s) = status(url, id) {
-            let done = s["state"] == "done";
-            last = s;
-            return done;
-        }
-        false
-    });
-    last
-}
-
 /// Every evaluation of the campaign in the history exactly once, and as
 /// many as it counts.
 fn assert_applied_once(redis: &Redis, id: &str, n: u64) {
@@ -314,6 +301,8 @@ fn a_store_restored_from_an_older_snapshot_stops_the_coordinator() {
         evaluations(&coord.url(), &id).is_some_and(|n| n >= 3)
     });
     assert_eq!(redis_cli(&["SAVE"]), "OK");
+    // Read after the SAVE: the snapshot holds at most this many (a write
+    // may land between the two commands).
     let saved: u64 = redis_cli(&["GET", "twintune:writes"]).parse().unwrap();
     wait_until("writes after the snapshot", Duration::from_secs(60), || {
         redis_cli(&["GET", "twintune:writes"])
@@ -323,10 +312,10 @@ fn a_store_restored_from_an_older_snapshot_stops_the_coordinator() {
     });
     redis.kill();
     redis = start();
-    assert_eq!(
-        redis_cli(&["GET", "twintune:writes"]),
-        saved.to_string(),
-        "the snapshot loaded"
+    let loaded: u64 = redis_cli(&["GET", "twintune:writes"]).parse().unwrap();
+    assert!(
+        loaded <= saved,
+        "the snapshot loaded: {loaded} writes, {saved} at the SAVE"
     );
     wait_until(
         "the coordinator to stop serving",
@@ -338,7 +327,7 @@ fn a_store_restored_from_an_older_snapshot_stops_the_coordinator() {
     assert!(err.contains("older snapshot"), "{err}");
     assert_eq!(
         redis_cli(&["GET", "twintune:writes"]),
-        saved.to_string(),
+        loaded.to_string(),
         "wrote on the old snapshot"
     );
     drop(redis);
