@@ -254,10 +254,7 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
         .context("simulating a batch of candidates")?;
         for (k, ((i, cand), cost)) in flat.iter().zip(&costs).enumerate() {
             let _ = k;
-            opts[*i].tell(&[Evaluation {
-                id: cand.id,
-                cost: *cost,
-            }]);
+            opts[*i].tell(&[Evaluation::new(cand.id, *cost)]);
             evaluation += 1;
             if cost.is_finite() && *cost < best_overall {
                 best_overall = *cost;

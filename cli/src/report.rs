@@ -352,7 +352,9 @@ fn histories(g: &Gathered) -> Vec<OptimizerHistory> {
                 ..Default::default()
             }
         });
-        let improved = h.best_cost.last().is_none_or(|b| e.best_cost < *b);
+        // under constraints a feasible best can cost more than the
+        // infeasible one it replaces: any change is a new incumbent
+        let improved = h.best_cost.last().is_none_or(|b| e.best_cost != *b);
         let params = if improved || h.best_params.is_empty() {
             e.params.clone()
         } else {
@@ -408,6 +410,32 @@ fn trial_result(t: Option<&pb::Trial>) -> TrialResult {
         events: m.as_ref().map(|m| m.events),
         iterations: m.as_ref().map(|m| m.iterations),
     }
+}
+
+/// Every chain's and population's best with the outcome its history
+/// entry recorded.
+fn tradeoff_points(g: &Gathered) -> Vec<twintune_report::TradeoffPoint> {
+    g.result
+        .optimizers
+        .iter()
+        .filter_map(|o| {
+            let cost = o.best_cost?;
+            let e = g
+                .history
+                .iter()
+                .rev()
+                .find(|e| e.optimizer == o.optimizer && e.params == o.best_params)
+                // JSON has no NaN: an entry without its outcome is left out
+                .filter(|e| e.event_ratio.is_finite() && e.plateau_end_error_um.is_finite())?;
+            Some(twintune_report::TradeoffPoint {
+                name: o.optimizer.clone(),
+                cost,
+                event_ratio: e.event_ratio,
+                plateau_end_error_um: e.plateau_end_error_um,
+                feasible: o.best_violation.unwrap_or(e.violation) <= 0.0,
+            })
+        })
+        .collect()
 }
 
 /// The summary of one kind of optimiser: the best cost and the evaluations
@@ -495,6 +523,20 @@ fn result_json(
             random_walk: optimizer_summary(g, "chain-"),
             ga: optimizer_summary(g, "population-"),
             best_params: named(&simulated_optimum(g)),
+            scenarios: g.spec.robust.scenarios,
+            aggregate: g.spec.robust.aggregate.name().to_string(),
+            max_event_ratio: g.spec.constraints.max_event_ratio,
+            max_plateau_end_error_um: g
+                .spec
+                .constraints
+                .plateau_limit(g.spec.loop_config.law.e_min_um),
+            feasible: g
+                .result
+                .overall
+                .as_ref()
+                .and_then(|o| o.best_violation)
+                .map(|v| v <= 0.0),
+            optimizers: tradeoff_points(g),
         },
         rig: RigResult {
             rig_id: rig.rig_id.clone(),
@@ -660,6 +702,8 @@ pub fn build(
         model: model_val,
         param_names: PARAM_NAMES.iter().map(|s| s.to_string()).collect(),
         optimizers: histories(g),
+        tradeoff: tradeoff_points(g),
+        max_event_ratio: Some(g.spec.constraints.max_event_ratio),
         surrogate_run: surrogate_run(g, &optimum),
         rig_runs,
         random_reference_run: check.map(|t| trial_run(t, "final parameters, random plateaus")),

@@ -8,7 +8,9 @@ use twintune_campaign::{
 };
 use twintune_control::closed_loop::CostWeights;
 use twintune_control::controller::{ControlLaw, DeadbandIntegral, IntegralRestart, SettleBand};
-use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, ReferenceSpec, RunMetrics};
+use twintune_control::{
+    ControllerParams, LoopConfig, PARAM_NAMES, ReferenceSpec, RobustConfig, RunMetrics,
+};
 
 fn usize_field(field: &str, v: u64) -> Result<usize, SpecError> {
     usize::try_from(v).map_err(|_| SpecError::new(field, format!("{v} is too large")))
@@ -39,12 +41,14 @@ impl TryFrom<&ReferenceSpec> for pb::ReferenceSpec {
                 min_hold,
                 max_hold,
                 seed,
+                small_step_share,
             } => Kind::RandomPlateaus(pb::RandomPlateaus {
                 low_um: *low_um,
                 high_um: *high_um,
                 min_hold: *min_hold as u64,
                 max_hold: *max_hold as u64,
                 seed: *seed,
+                small_step_share: *small_step_share,
             }),
             ReferenceSpec::Csv { .. } => {
                 return Err(SpecError::new(
@@ -79,6 +83,7 @@ impl TryFrom<pb::ReferenceSpec> for ReferenceSpec {
                 min_hold: usize_field("reference.min_hold", p.min_hold)?,
                 max_hold: usize_field("reference.max_hold", p.max_hold)?,
                 seed: p.seed,
+                small_step_share: p.small_step_share,
             },
         })
     }
@@ -191,8 +196,22 @@ impl TryFrom<&CampaignSpec> for pb::CampaignSpec {
                 Some(r) => serde_json::to_string(r).expect("rig plan serialises"),
                 None => String::new(),
             },
+            robust_json: serde_json::to_string(&s.robust).expect("config serialises"),
+            constraints_json: serde_json::to_string(&s.constraints).expect("config serialises"),
         })
     }
+}
+
+/// A JSON-carried section; empty (a client that predates it) is its
+/// default. A macro: this crate names serde only through serde_json.
+macro_rules! json_or_default {
+    ($field:expr, $json:expr) => {
+        if $json.is_empty() {
+            Ok(Default::default())
+        } else {
+            serde_json::from_str($json).map_err(|e| SpecError::new($field, e.to_string()))
+        }
+    };
 }
 
 impl TryFrom<pb::CampaignSpec> for CampaignSpec {
@@ -250,6 +269,8 @@ impl TryFrom<pb::CampaignSpec> for CampaignSpec {
                 .ok_or_else(|| SpecError::new("model", "missing plant"))?
                 .try_into()?,
             seed: s.seed,
+            robust: json_or_default!("robust", &s.robust_json)?,
+            constraints: json_or_default!("constraints", &s.constraints_json)?,
             rig: if s.rig_json.is_empty() {
                 None
             } else {
@@ -337,6 +358,24 @@ impl From<&ArtifactInfo> for pb::ArtifactInfo {
             labels: a.labels.clone().into_iter().collect(),
         }
     }
+}
+
+/// The scenarios of an evaluation context. Empty JSON comes from a
+/// coordinator that predates them: the campaign's run alone, as then.
+pub fn context_robust(ctx: &pb::EvalContext) -> Result<RobustConfig, String> {
+    let r: RobustConfig = if ctx.robust_json.is_empty() {
+        RobustConfig::single()
+    } else {
+        serde_json::from_str(&ctx.robust_json).map_err(|e| format!("context robust_json: {e}"))?
+    };
+    r.validate()
+        .map_err(|(field, m)| format!("context {field}: {m}"))?;
+    Ok(r)
+}
+
+/// The wire form of a context's scenarios (see [`context_robust`]).
+pub fn robust_json(r: &RobustConfig) -> String {
+    serde_json::to_string(r).expect("config serialises")
 }
 
 pub fn metrics_to_pb(m: &RunMetrics) -> pb::CandidateMetrics {

@@ -505,6 +505,7 @@ fn in_process(spec: &CampaignSpec, plant: &RealPlant, batch: usize) -> (u64, Ela
         iterations: spec.iterations as u64,
         r#loop: Some((&spec.loop_config).into()),
         seed: spec.seed,
+        robust_json: twintune_proto::robust_json(&spec.robust),
     };
     let start = Stopwatch::start();
     let mut told = 0u64;
@@ -553,10 +554,9 @@ fn in_process(spec: &CampaignSpec, plant: &RealPlant, batch: usize) -> (u64, Ela
                 iterations += m.iterations;
             }
             let (oi, c) = &tasks[r.task as usize];
-            per.entry(*oi).or_default().push(Evaluation {
-                id: c.id,
-                cost: r.cost,
-            });
+            per.entry(*oi)
+                .or_default()
+                .push(Evaluation::new(c.id, r.cost));
         }
         for (oi, evals) in per {
             told += opts[oi].tell(&evals).applied as u64;

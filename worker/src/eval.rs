@@ -3,7 +3,8 @@
 
 use std::sync::Arc;
 use twintune_control::{
-    BatchPlant, ControllerParams, LoopConfig, Reference, ReferenceSpec, run_closed_loop,
+    BatchPlant, ControllerParams, LoopConfig, PlantError, Reference, ReferenceSpec, run_scenarios,
+    scenarios,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
 use twintune_proto::{metrics_to_pb, pb};
@@ -74,6 +75,7 @@ fn run_group(
         .map_err(|e: twintune_campaign::SpecError| e.to_string())?;
     let reference = Reference::build(&spec, ctx.iterations as usize).map_err(|e| e.to_string())?;
     let cfg: LoopConfig = ctx.r#loop.ok_or("context has no loop config")?.into();
+    let robust = twintune_proto::context_robust(ctx)?;
     // Invalid parameter vectors fail alone; the rest run together.
     let mut out = Vec::new();
     let mut good: Vec<(u64, ControllerParams)> = Vec::new();
@@ -87,14 +89,17 @@ fn run_group(
         return Ok(out);
     }
     let params: Vec<ControllerParams> = good.iter().map(|g| g.1).collect();
-    let mut plant: Box<dyn BatchPlant> = match source {
-        PlantSource::Crystal(c) => Box::new(CrystalBatch::new(c, ctx.seed, params.len())),
-        PlantSource::Model(m) => {
-            Box::new(SurrogatePlant::new(m, params.len()).map_err(|e| e.to_string())?)
-        }
+    let mut plant = |seed: u64, n: usize| -> Result<Box<dyn BatchPlant>, PlantError> {
+        Ok(match source {
+            PlantSource::Crystal(c) => Box::new(CrystalBatch::new(c, seed, n)),
+            PlantSource::Model(m) => {
+                Box::new(SurrogatePlant::new(m, n).map_err(|e| PlantError::Model(e.to_string()))?)
+            }
+        })
     };
+    let runs = scenarios(&reference, ctx.seed, &robust, cfg.law.vmax_volts);
     let metrics =
-        run_closed_loop(plant.as_mut(), &params, &reference, &cfg).map_err(|e| e.to_string())?;
+        run_scenarios(&mut plant, &params, &runs, &robust, &cfg).map_err(|e| e.to_string())?;
     for ((task, _), m) in good.iter().zip(metrics) {
         out.push(pb::CandidateResult {
             task: *task,
@@ -134,6 +139,7 @@ mod tests {
                 iterations: 40,
                 r#loop: Some((&LoopConfig::default()).into()),
                 seed: 1,
+                robust_json: String::new(),
             }],
             tasks: params
                 .into_iter()
@@ -192,5 +198,105 @@ mod tests {
         let r = evaluate_batch(&b, &[Err("model m: download: not found".into())]);
         assert_eq!(r.len(), 2);
         assert!(r.iter().all(|x| x.error.contains("not found")));
+    }
+
+    use twintune_control::RobustConfig;
+
+    fn robust(s: u32) -> RobustConfig {
+        RobustConfig {
+            scenarios: s,
+            preamble: 5,
+            ..RobustConfig::default()
+        }
+    }
+
+    #[test]
+    fn an_empty_robust_section_scores_the_campaign_run_alone() {
+        let p = ControllerParams::PAPER_SIMULATED;
+        let b = batch(vec![p.to_array().to_vec()]);
+        let r = evaluate_batch(&b, &sources(&b));
+        let crystal = match sources(&b).remove(0).unwrap() {
+            PlantSource::Crystal(c) => c,
+            _ => unreachable!(),
+        };
+        let reference = Reference::build(
+            &ReferenceSpec::PulseTrain {
+                low_um: 40.0,
+                high_um: 100.0,
+                period: 20,
+            },
+            40,
+        )
+        .unwrap();
+        let mut plant = CrystalBatch::new(&crystal, 1, 1);
+        let want =
+            twintune_control::run_closed_loop(&mut plant, &[p], &reference, &LoopConfig::default())
+                .unwrap();
+        assert_eq!(r[0].cost, want[0].cost);
+    }
+
+    #[test]
+    fn a_robust_context_aggregates_its_scenarios() {
+        let p = ControllerParams::PAPER_SIMULATED;
+        let other =
+            ControllerParams::from_slice(&[40.0, 40.0, 4.0, 4.0, 40.0, 40.0, 1.0, 1.0]).unwrap();
+        let mut b = batch(vec![p.to_array().to_vec(), other.to_array().to_vec()]);
+        let cfg = RobustConfig {
+            aggregate: twintune_control::Aggregate::Worst,
+            ..robust(3)
+        };
+        b.contexts[0].robust_json = twintune_proto::robust_json(&cfg);
+        let r = evaluate_batch(&b, &sources(&b));
+        let crystal = match sources(&b).remove(0).unwrap() {
+            PlantSource::Crystal(c) => c,
+            _ => unreachable!(),
+        };
+        let reference = Reference::build(
+            &ReferenceSpec::PulseTrain {
+                low_um: 40.0,
+                high_um: 100.0,
+                period: 20,
+            },
+            40,
+        )
+        .unwrap();
+        // by hand: each scenario alone, one candidate at a time
+        let runs = scenarios(&reference, 1, &cfg, LoopConfig::default().law.vmax_volts);
+        assert_eq!(runs.len(), 3);
+        for (lane, params) in [p, other].into_iter().enumerate() {
+            let costs: Vec<f64> = runs
+                .iter()
+                .map(|sc| {
+                    let mut plant = CrystalBatch::new(&crystal, sc.plant_seed, 1);
+                    let mut y = [0.0];
+                    for &v in &sc.preamble_volts {
+                        plant.step(&[Some(v)], &mut y).unwrap();
+                    }
+                    twintune_control::run_closed_loop(
+                        &mut plant,
+                        &[params],
+                        &sc.reference,
+                        &LoopConfig::default(),
+                    )
+                    .unwrap()[0]
+                        .cost
+                })
+                .collect();
+            let worst = costs.iter().cloned().fold(f64::MIN, f64::max);
+            let got = r.iter().find(|x| x.task == lane as u64).unwrap();
+            assert_eq!(got.cost, worst, "lane {lane}: {costs:?}");
+            assert_eq!(got.metrics.unwrap().iterations, 120);
+            // the scenarios differ, or robust scoring would be a no-op
+            assert!(costs.iter().any(|c| *c != costs[0]), "{costs:?}");
+        }
+    }
+
+    #[test]
+    fn a_bad_robust_section_fails_its_tasks_naming_the_field() {
+        let p = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
+        let mut b = batch(vec![p]);
+        b.contexts[0].robust_json = twintune_proto::robust_json(&robust(0));
+        let r = evaluate_batch(&b, &sources(&b));
+        assert!(r[0].error.contains("robust.scenarios"), "{}", r[0].error);
     }
 }

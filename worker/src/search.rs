@@ -63,10 +63,7 @@ pub fn search(model: &ModelFile, s: &pb::RefineSearch) -> Result<Vec<pb::SearchC
         let metrics =
             run_closed_loop(&mut plant, &params, &reference, &cfg).map_err(|e| e.to_string())?;
         for ((i, a), m) in asks.iter().zip(metrics) {
-            chains[*i].tell(&[Evaluation {
-                id: a.id,
-                cost: m.cost,
-            }]);
+            chains[*i].tell(&[Evaluation::new(a.id, m.cost)]);
         }
     }
     let mut out: Vec<pb::SearchCandidate> = chains

@@ -3,7 +3,8 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::time::Instant;
-use twintune_optim::{CandidateId, Evaluation};
+use twintune_control::Aggregate;
+use twintune_optim::{CandidateId, Evaluation, Score};
 use twintune_proto::pb;
 use twintune_store::{CampaignCommit, CampaignState, Commit, HistoryEntry};
 
@@ -177,7 +178,7 @@ impl Core {
             }
         }
         // (campaign, optimizer) -> evaluations, in task order.
-        let mut groups: BTreeMap<(String, usize), Vec<(&Task, f64)>> = BTreeMap::new();
+        let mut groups: BTreeMap<(String, usize), Vec<(&Task, Outcome)>> = BTreeMap::new();
         let mut seen: HashSet<u64> = HashSet::new();
         for r in results {
             let Some(t) = entry.tasks.get(r.task as usize) else {
@@ -188,18 +189,19 @@ impl Core {
                 out.ignored += 1;
                 continue;
             }
-            let weights = self
-                .campaigns
-                .get(&t.campaign)
-                .map(|c| c.spec.loop_config.weights);
-            let cost = match weights {
-                Some(w) if r.error.is_empty() && plausible_cost(r, &w) => r.cost,
-                _ => f64::NAN,
+            let score = match self.campaigns.get(&t.campaign) {
+                Some(c) if r.error.is_empty() && plausible_cost(r, &c.spec) => outcome(r, &c.spec),
+                _ => Outcome {
+                    cost: f64::NAN,
+                    violation: 0.0,
+                    event_ratio: f64::NAN,
+                    plateau_end_error_um: f64::NAN,
+                },
             };
             groups
                 .entry((t.campaign.clone(), t.optimizer))
                 .or_default()
-                .push((t, cost));
+                .push((t, score));
         }
         let mut commits: BTreeMap<String, CampaignCommit> = BTreeMap::new();
         for ((cid, oi), evals) in groups {
@@ -214,24 +216,32 @@ impl Core {
             let name = c.spec.optimizer_name(oi);
             let o = &mut c.optimizers[oi];
             let pending: HashSet<CandidateId> = o.ask().into_iter().map(|p| p.id).collect();
-            let mut best = o.best().map_or(f64::INFINITY, |b| b.1);
+            // the optimiser's best as it ranks them (feasible first)
+            let mut best = o.best_score().map_or(
+                Score {
+                    cost: f64::INFINITY,
+                    violation: f64::INFINITY,
+                },
+                |b| b.1,
+            );
             let mut history = Vec::new();
             let mut wire = Vec::new();
-            for (t, cost) in &evals {
+            for (t, r) in &evals {
                 if !pending.contains(&t.candidate.id)
                     || wire.iter().any(|e: &Evaluation| e.id == t.candidate.id)
                 {
                     out.ignored += 1;
                     continue;
                 }
-                if cost.is_finite() && *cost < best {
-                    best = *cost;
+                let score = Score {
+                    cost: r.cost,
+                    violation: r.violation,
+                };
+                if r.cost.is_finite() && r.violation.is_finite() && score.better_than(&best) {
+                    best = score;
                 }
-                wire.push(Evaluation {
-                    id: t.candidate.id,
-                    cost: *cost,
-                });
-                history.push((name.clone(), *cost, best, t.candidate.params.clone()));
+                wire.push(Evaluation::constrained(t.candidate.id, r.cost, r.violation));
+                history.push((name.clone(), *r, best.cost, t.candidate.params.clone()));
             }
             let outcome = o.tell(&wire);
             out.applied += outcome.applied;
@@ -251,17 +261,23 @@ impl Core {
                     drop_samples: false,
                 });
             cc.optimizers.push((oi, state));
-            for (optimizer, cost, best_cost, params) in history {
+            for (optimizer, r, best_cost, params) in history {
+                // a NaN violation fails the evaluation in the optimiser too
+                let failed = !(r.cost.is_finite() && r.violation.is_finite());
+                let cost = if failed { f64::NAN } else { r.cost };
                 cc.history.push(HistoryEntry {
                     evaluation: c.applied,
                     optimizer,
                     cost,
                     best_cost,
                     params,
-                    failed: !cost.is_finite(),
+                    failed,
+                    violation: if failed { 0.0 } else { r.violation },
+                    event_ratio: r.event_ratio,
+                    plateau_end_error_um: r.plateau_end_error_um,
                 });
                 c.applied += 1;
-                if !cost.is_finite() {
+                if failed {
                     c.failed += 1;
                 }
             }
@@ -333,15 +349,68 @@ impl Core {
 /// of them (J = Ke sum|e| + Ku sum|u| + Kn events); anything else counts as
 /// a failed evaluation, so a broken or hostile worker cannot make a bogus
 /// point the best one (and the one the rig trials start from).
-fn plausible_cost(r: &pb::CandidateResult, w: &twintune_control::CostWeights) -> bool {
+/// Whether a worker's cost agrees with its own metrics. Over S scenarios
+/// the metrics pool every run, so their J is the sum of the S costs: the
+/// mean aggregate is that over S, and the worst or a CVaR lies between the
+/// mean and the sum.
+fn plausible_cost(r: &pb::CandidateResult, spec: &twintune_campaign::CampaignSpec) -> bool {
     if !(r.cost.is_finite() && r.cost >= 0.0) {
         return false;
     }
     let Some(m) = &r.metrics else { return true };
-    let j = w.ke * m.mean_abs_error_um * m.iterations as f64
+    let w = spec.loop_config.weights;
+    let sum = w.ke * m.mean_abs_error_um * m.iterations as f64
         + w.ku * m.sum_abs_u
         + w.kn * m.events as f64;
-    j.is_finite() && (j - r.cost).abs() <= 1e-6 * j.abs().max(r.cost.abs()) + 1e-6
+    if !sum.is_finite() {
+        return false;
+    }
+    let s = spec.robust.scenarios.max(1) as f64;
+    let tol = |x: f64| 1e-6 * x.abs().max(r.cost.abs()) + 1e-6;
+    let mean = sum / s;
+    match spec.robust.aggregate {
+        _ if s == 1.0 => (sum - r.cost).abs() <= tol(sum),
+        Aggregate::Mean => (mean - r.cost).abs() <= tol(mean),
+        Aggregate::Worst | Aggregate::Cvar => {
+            r.cost >= mean - tol(mean) && r.cost <= sum + tol(sum)
+        }
+    }
+}
+
+/// One result as the campaign judges it.
+#[derive(Clone, Copy)]
+struct Outcome {
+    cost: f64,
+    /// How far it breaks the campaign's `[constraints]` (0: feasible).
+    violation: f64,
+    event_ratio: f64,
+    plateau_end_error_um: f64,
+}
+
+fn outcome(r: &pb::CandidateResult, spec: &twintune_campaign::CampaignSpec) -> Outcome {
+    let Some(m) = &r.metrics else {
+        // nothing to judge the constraints by (a worker that sends only
+        // costs): ranked by cost alone
+        return Outcome {
+            cost: r.cost,
+            violation: 0.0,
+            event_ratio: f64::NAN,
+            plateau_end_error_um: f64::NAN,
+        };
+    };
+    let m = twintune_proto::metrics_from_pb(r.cost, m);
+    Outcome {
+        cost: r.cost,
+        violation: spec
+            .constraints
+            .violation(&m, spec.loop_config.law.e_min_um),
+        event_ratio: if m.iterations > 0 {
+            m.events as f64 / m.iterations as f64
+        } else {
+            f64::NAN
+        },
+        plateau_end_error_um: m.plateau_end_error_um,
+    }
 }
 
 #[cfg(test)]
@@ -563,6 +632,90 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn over_scenarios_a_cost_must_agree_with_its_aggregate() {
+        // metrics pooled over 4 scenarios: their J is 4070, the sum
+        let m = pb::CandidateMetrics {
+            events: 10,
+            iterations: 100,
+            mean_abs_error_um: 2.0,
+            plateau_end_error_um: 0.1,
+            sum_abs_u: 500.0,
+        };
+        let ok = |aggregate, cost: f64| {
+            let mut s = spec(1, 5);
+            s.robust = twintune_control::RobustConfig {
+                scenarios: 4,
+                aggregate,
+                ..Default::default()
+            };
+            plausible_cost(
+                &pb::CandidateResult {
+                    task: 0,
+                    cost,
+                    metrics: Some(m),
+                    error: String::new(),
+                },
+                &s,
+            )
+        };
+        assert!(ok(Aggregate::Mean, 4070.0 / 4.0));
+        assert!(!ok(Aggregate::Mean, 4070.0));
+        // the worst of four lies between their mean and their sum
+        assert!(ok(Aggregate::Worst, 2000.0));
+        assert!(!ok(Aggregate::Worst, 1000.0));
+        assert!(!ok(Aggregate::Cvar, 5000.0));
+    }
+
+    #[test]
+    fn a_result_that_breaks_the_constraints_is_never_best_over_a_feasible_one() {
+        let mut core = Core::new(64, Duration::from_secs(5));
+        let mut c = campaign("a", 1, 5);
+        c.spec.constraints = twintune_control::Constraints::default();
+        core.insert(c);
+        let b = core.lease(1, Instant::now()).unwrap();
+        assert_eq!(b.tasks.len(), 1);
+        // P[0] fires on half the iterations: infeasible, though cheap
+        let r = vec![pb::CandidateResult {
+            task: b.tasks[0].task,
+            cost: 20.0 * 0.1 * 100.0 + 0.1 * 500.0 + 2.0 * 50.0,
+            metrics: Some(pb::CandidateMetrics {
+                events: 50,
+                iterations: 100,
+                mean_abs_error_um: 0.1,
+                plateau_end_error_um: 0.1,
+                sum_abs_u: 500.0,
+            }),
+            error: String::new(),
+        }];
+        let a = core.complete(&b.batch_id, &r);
+        let h = &a.commit.campaigns[0].history[0];
+        // 50 % events against a 10 % limit: four limits over
+        assert!((h.violation - 4.0).abs() < 1e-9, "{h:?}");
+        assert_eq!(h.event_ratio, 0.5);
+        assert!(!h.failed);
+        // the next one costs ten times more but meets the constraints
+        let b = core.lease(1, Instant::now()).unwrap();
+        let r = vec![pb::CandidateResult {
+            task: b.tasks[0].task,
+            cost: 20.0 * 1.0 * 100.0 + 0.1 * 5000.0 + 2.0 * 5.0,
+            metrics: Some(pb::CandidateMetrics {
+                events: 5,
+                iterations: 100,
+                mean_abs_error_um: 1.0,
+                plateau_end_error_um: 0.3,
+                sum_abs_u: 5000.0,
+            }),
+            error: String::new(),
+        }];
+        let a = core.complete(&b.batch_id, &r);
+        let h = &a.commit.campaigns[0].history[0];
+        assert_eq!(h.violation, 0.0);
+        assert_eq!(h.best_cost, h.cost, "the feasible one is the new best");
+        let best = core.campaigns["a"].overall_best().unwrap();
+        assert!(best.1.feasible() && best.1.cost == h.cost, "{best:?}");
+    }
+
+    #[test]
     fn failed_evaluations_are_counted() {
         let mut core = Core::new(64, Duration::from_secs(5));
         core.insert(campaign("a", 1, 5));
@@ -577,7 +730,7 @@ pub(crate) mod tests {
 
     #[test]
     fn a_negative_or_inconsistent_cost_is_a_failed_evaluation_never_the_best() {
-        let w = twintune_control::CostWeights::default();
+        let one = spec(1, 5);
         let ok = |cost: f64, metrics: Option<pb::CandidateMetrics>| {
             plausible_cost(
                 &pb::CandidateResult {
@@ -586,7 +739,7 @@ pub(crate) mod tests {
                     metrics,
                     error: String::new(),
                 },
-                &w,
+                &one,
             )
         };
         let m = pb::CandidateMetrics {

@@ -4,7 +4,7 @@
 
 use std::collections::HashSet;
 use twintune_campaign::{CampaignSpec, PlantSpec};
-use twintune_optim::{CandidateId, Optimizer};
+use twintune_optim::{CandidateId, Optimizer, Score};
 use twintune_proto::pb;
 use twintune_store::{CampaignCommit, CampaignRecord, CampaignState, Commit, TrialRecord};
 
@@ -54,6 +54,7 @@ impl Campaign {
             iterations: spec.iterations as u64,
             r#loop: Some((&spec.loop_config).into()),
             seed: spec.seed,
+            robust_json: twintune_proto::robust_json(&spec.robust),
         };
         let mut c = Campaign {
             record,
@@ -109,10 +110,19 @@ impl Campaign {
     }
 
     pub fn best(&self) -> Option<f64> {
-        self.optimizers
-            .iter()
-            .filter_map(|o| o.best().map(|b| b.1))
-            .min_by(|a, b| a.total_cmp(b))
+        self.overall_best().map(|b| b.1.cost)
+    }
+
+    /// The best of all optimisers as they rank (feasible first, then cost;
+    /// the lowest optimiser index on ties).
+    pub fn overall_best(&self) -> Option<(Vec<f64>, Score)> {
+        let mut best: Option<(Vec<f64>, Score)> = None;
+        for b in self.optimizers.iter().filter_map(|o| o.best_score()) {
+            if best.as_ref().is_none_or(|o| b.1.better_than(&o.1)) {
+                best = Some(b);
+            }
+        }
+        best
     }
 
     pub fn status(&self) -> pb::CampaignStatus {
@@ -134,24 +144,21 @@ impl Campaign {
 
     pub fn result(&self) -> pb::CampaignResult {
         let mut optimizers: Vec<pb::OptimizerBest> = Vec::new();
-        let mut overall = pb::OptimizerBest {
+        let best = self.overall_best();
+        let overall = pb::OptimizerBest {
             optimizer: "overall".into(),
             evaluations: self.applied,
-            best_cost: None,
-            best_params: vec![],
+            best_cost: best.as_ref().map(|b| b.1.cost),
+            best_violation: best.as_ref().map(|b| b.1.violation),
+            best_params: best.map(|b| b.0).unwrap_or_default(),
         };
         for (i, o) in self.optimizers.iter().enumerate() {
-            let best = o.best();
-            if let Some((p, c)) = &best {
-                if overall.best_cost.is_none_or(|b| *c < b) {
-                    overall.best_cost = Some(*c);
-                    overall.best_params = p.clone();
-                }
-            }
+            let best = o.best_score();
             optimizers.push(pb::OptimizerBest {
                 optimizer: self.spec.optimizer_name(i),
                 evaluations: o.evaluations(),
-                best_cost: best.as_ref().map(|b| b.1),
+                best_cost: best.as_ref().map(|b| b.1.cost),
+                best_violation: best.as_ref().map(|b| b.1.violation),
                 best_params: best.map(|b| b.0).unwrap_or_default(),
             });
         }

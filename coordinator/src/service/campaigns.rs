@@ -379,6 +379,9 @@ impl<S: Store + Clone> CampaignService for Handle<S> {
                 best_cost: e.best_cost,
                 params: e.params,
                 failed: e.failed,
+                violation: e.violation,
+                event_ratio: e.event_ratio,
+                plateau_end_error_um: e.plateau_end_error_um,
             })
             .collect();
         Ok(Response::new(pb::CampaignHistory { entries, total }))

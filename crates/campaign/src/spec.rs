@@ -8,7 +8,9 @@ use crate::bounds::ParamBounds;
 use crate::rig::RigPlan;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec};
+use twintune_control::{
+    Constraints, ControllerParams, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec, RobustConfig,
+};
 use twintune_optim::{Ga, GaConfig, OptimError, Optimizer, RandomWalk, RandomWalkConfig};
 
 /// The plant candidates are evaluated on.
@@ -43,6 +45,12 @@ pub struct CampaignSpec {
     pub plant: PlantSpec,
     /// Seeds the optimisers and the simulated plant.
     pub seed: u64,
+    /// The scenarios every candidate is scored over.
+    #[serde(default)]
+    pub robust: RobustConfig,
+    /// Outcomes the optimisers treat as constraints.
+    #[serde(default)]
+    pub constraints: Constraints,
     /// The hardware phases; `None` for a simulation-only campaign.
     #[serde(default)]
     pub rig: Option<RigPlan>,
@@ -74,6 +82,10 @@ struct CampaignFile {
     ga: GaConfig,
     #[serde(default)]
     seed: u64,
+    #[serde(default)]
+    robust: RobustConfig,
+    #[serde(default)]
+    constraints: Constraints,
     model: Option<String>,
     crystal: Option<PathBuf>,
     rig: Option<RigPlan>,
@@ -170,6 +182,8 @@ impl CampaignSpec {
             ga: f.ga,
             plant,
             seed: f.seed,
+            robust: f.robust,
+            constraints: f.constraints,
             rig: f.rig,
         })
     }
@@ -200,6 +214,12 @@ impl CampaignSpec {
         self.loop_config
             .validate()
             .map_err(|e| SpecError::new(format!("loop.{}", e.field), e.message))?;
+        self.robust
+            .validate()
+            .map_err(|(field, m)| SpecError::new(field, m))?;
+        self.constraints
+            .validate()
+            .map_err(|(field, m)| SpecError::new(field, m))?;
         for (name, [lo, hi]) in PARAM_NAMES.iter().zip(self.bounds.to_array()) {
             if !(lo.is_finite() && hi.is_finite()) {
                 return Err(SpecError::new(
@@ -411,6 +431,10 @@ impl CampaignSpec {
                 toml: "x = 1".into(),
             },
             seed: 7,
+            // one scenario and no constraints: tests compare against the
+            // campaign's plain run
+            robust: RobustConfig::single(),
+            constraints: Constraints::none(),
             rig: None,
         }
     }

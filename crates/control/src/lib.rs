@@ -11,6 +11,7 @@ pub mod params;
 pub mod plant;
 pub mod reference;
 pub mod rerun;
+pub mod robust;
 
 pub use closed_loop::{
     CostWeights, LoopConfig, LoopConfigError, RunMetrics, TraceRow, run_closed_loop,
@@ -23,6 +24,7 @@ pub use params::{ControllerParams, DEFAULT_LAMBDA, PARAM_NAMES, ParamsError};
 pub use plant::{BatchPlant, PlantError};
 pub use reference::{Reference, ReferenceError, ReferenceSpec};
 pub use rerun::{Rerun, RerunStats, rerun_stats};
+pub use robust::{Aggregate, Constraints, RobustConfig, Scenario, run_scenarios, scenarios};
 
 /// Writes `bytes` to `path` through a sibling temporary file and a rename, so
 /// readers never see a half-written file.

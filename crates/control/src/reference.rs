@@ -21,13 +21,18 @@ pub enum ReferenceSpec {
     /// Each level held `hold` iterations in turn, the last one to the end.
     Steps { levels_um: Vec<f64>, hold: usize },
     /// Plateaus at uniform random levels in [low, high], each held a uniform
-    /// random number of iterations in [min_hold, max_hold].
+    /// random number of iterations in [min_hold, max_hold]. With
+    /// `small_step_share` > 0 that share of the level changes are small
+    /// steps of 0.5-5 um from the previous level (reflected into the range),
+    /// where a controller's integral has to do the work.
     RandomPlateaus {
         low_um: f64,
         high_um: f64,
         min_hold: usize,
         max_hold: usize,
         seed: u64,
+        #[serde(default)]
+        small_step_share: f64,
     },
     /// One column `reference_um`, one row per iteration.
     Csv { path: PathBuf },
@@ -134,6 +139,7 @@ impl FromStr for ReferenceSpec {
                     min_hold: count(v[2], "min_hold")?,
                     max_hold: count(v[3], "max_hold")?,
                     seed,
+                    small_step_share: 0.0,
                 }
             }
             "csv" => ReferenceSpec::Csv {
@@ -183,10 +189,14 @@ impl ReferenceSpec {
                 high_um,
                 min_hold,
                 max_hold,
+                small_step_share,
                 ..
             } => {
                 if !finite(*low_um) || !finite(*high_um) || low_um > high_um {
                     return bad("random_plateaus needs finite low_um <= high_um");
+                }
+                if !(0.0..=1.0).contains(small_step_share) {
+                    return bad("random_plateaus small_step_share must be in [0, 1]");
                 }
                 if *min_hold == 0 || min_hold > max_hold {
                     return bad("random_plateaus needs 1 <= min_hold <= max_hold");
@@ -196,6 +206,19 @@ impl ReferenceSpec {
         }
         Ok(())
     }
+}
+
+/// `x` folded back into [lo, hi] (once, then clamped: steps are far smaller
+/// than any range they are drawn in).
+fn reflect(x: f64, lo: f64, hi: f64) -> f64 {
+    let y = if x < lo {
+        2.0 * lo - x
+    } else if x > hi {
+        2.0 * hi - x
+    } else {
+        x
+    };
+    y.clamp(lo, hi)
 }
 
 /// A reference sampled at every control iteration.
@@ -249,11 +272,24 @@ impl Reference {
                 min_hold,
                 max_hold,
                 seed,
+                small_step_share,
             } => {
                 let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(*seed);
-                let mut v = Vec::with_capacity(iterations);
+                let mut v: Vec<f64> = Vec::with_capacity(iterations);
                 while v.len() < iterations {
-                    let level = rng.random_range(*low_um..=*high_um);
+                    // The coin is drawn only when small steps are asked for,
+                    // so references without them keep their stream.
+                    let small = *small_step_share > 0.0
+                        && !v.is_empty()
+                        && rng.random::<f64>() < *small_step_share;
+                    let level = if small {
+                        let prev = *v.last().expect("not empty");
+                        let step = rng.random_range(0.5..=5.0);
+                        let up = rng.random::<bool>();
+                        reflect(prev + if up { step } else { -step }, *low_um, *high_um)
+                    } else {
+                        rng.random_range(*low_um..=*high_um)
+                    };
                     let hold = rng.random_range(*min_hold..=*max_hold);
                     v.extend(std::iter::repeat_n(level, hold.min(iterations - v.len())));
                 }

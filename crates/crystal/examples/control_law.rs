@@ -53,10 +53,7 @@ fn drive(opt: &mut Optimizer, cp: &CrystalParams, seed: u64, r: &Reference, cfg:
         let evals: Vec<Evaluation> = cands
             .iter()
             .zip(&metrics)
-            .map(|(c, m)| Evaluation {
-                id: c.id,
-                cost: m.cost,
-            })
+            .map(|(c, m)| Evaluation::new(c.id, m.cost))
             .collect();
         opt.tell(&evals);
     }

@@ -28,10 +28,7 @@ fn drive(o: &mut Optimizer) -> u64 {
     while !o.is_done() {
         let cands = o.ask();
         evals.clear();
-        evals.extend(cands.iter().map(|c| Evaluation {
-            id: c.id,
-            cost: cost(&c.params),
-        }));
+        evals.extend(cands.iter().map(|c| Evaluation::new(c.id, cost(&c.params))));
         black_box(o.tell(&evals));
     }
     o.evaluations()
@@ -83,10 +80,7 @@ fn state_json(c: &mut Criterion) {
     let mut o = random_walk(1);
     for _ in 0..100 {
         let cand = o.ask();
-        o.tell(&[Evaluation {
-            id: cand[0].id,
-            cost: cost(&cand[0].params),
-        }]);
+        o.tell(&[Evaluation::new(cand[0].id, cost(&cand[0].params))]);
     }
     let bytes = o.to_json().len();
     c.bench_function(

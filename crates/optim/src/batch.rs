@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::{Candidate, CandidateId, Evaluation};
+use crate::{Candidate, CandidateId, Evaluation, Score};
 
 /// What has come back for one candidate. A failed evaluation is its own
 /// variant rather than a NaN cost because JSON has no NaN: a stored NaN would
@@ -19,6 +19,13 @@ pub(crate) enum Told {
 pub(crate) struct Slot {
     pub params: Vec<f64>,
     pub told: Told,
+    /// The told constraint violation (0: feasible, or unconstrained).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub violation: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// Counts of one `tell` call over a batch.
@@ -47,6 +54,7 @@ impl Batch {
                 .map(|params| Slot {
                     params,
                     told: Told::Pending,
+                    violation: 0.0,
                 })
                 .collect(),
         }
@@ -81,8 +89,9 @@ impl Batch {
             };
             match slot {
                 Some(slot) if slot.told == Told::Pending => {
-                    if e.cost.is_finite() {
+                    if e.cost.is_finite() && e.violation.is_finite() && e.violation >= 0.0 {
                         slot.told = Told::Cost(e.cost);
+                        slot.violation = e.violation;
                     } else {
                         slot.told = Told::Failed;
                         out.failed += 1;
@@ -100,14 +109,19 @@ impl Batch {
         self.open == 0
     }
 
-    /// Index and cost of the lowest finite cost, the lowest index on ties.
-    pub fn best(&self) -> Option<(usize, f64)> {
-        let mut best: Option<(usize, f64)> = None;
+    /// Index and score of the best told slot ([`Score::order`]), the
+    /// lowest index on ties.
+    pub fn best(&self) -> Option<(usize, Score)> {
+        let mut best: Option<(usize, Score)> = None;
         for (i, s) in self.slots.iter().enumerate() {
-            if let Told::Cost(c) = s.told
-                && best.is_none_or(|(_, b)| c < b)
-            {
-                best = Some((i, c));
+            if let Told::Cost(cost) = s.told {
+                let score = Score {
+                    cost,
+                    violation: s.violation,
+                };
+                if best.is_none_or(|(_, b)| score.better_than(&b)) {
+                    best = Some((i, score));
+                }
             }
         }
         best
@@ -119,10 +133,7 @@ mod tests {
     use super::*;
 
     fn ev(step: u64, index: u32, cost: f64) -> Evaluation {
-        Evaluation {
-            id: CandidateId { step, index },
-            cost,
-        }
+        Evaluation::new(CandidateId { step, index }, cost)
     }
 
     #[test]
@@ -146,13 +157,42 @@ mod tests {
         ]);
         assert_eq!((out.applied, out.failed), (3, 2));
         assert!(b.is_complete());
-        assert_eq!(b.best(), Some((2, 9.0)));
+        assert_eq!(b.best().map(|(i, s)| (i, s.cost)), Some((2, 9.0)));
     }
 
     #[test]
     fn best_takes_lowest_index_on_ties() {
         let mut b = Batch::new(0, vec![vec![0.0], vec![1.0], vec![2.0]]);
         b.apply(&[ev(0, 2, 1.0), ev(0, 1, 1.0), ev(0, 0, 3.0)]);
-        assert_eq!(b.best(), Some((1, 1.0)));
+        assert_eq!(b.best().map(|(i, s)| (i, s.cost)), Some((1, 1.0)));
+    }
+
+    #[test]
+    fn best_is_feasible_first_then_least_violating() {
+        let id = |index| CandidateId { step: 0, index };
+        let mut b = Batch::new(0, vec![vec![0.0]; 4]);
+        b.apply(&[
+            Evaluation::constrained(id(0), 1.0, 0.5),
+            Evaluation::constrained(id(1), 5.0, 0.0),
+            Evaluation::constrained(id(2), 3.0, 0.0),
+            Evaluation::constrained(id(3), 0.5, 0.2),
+        ]);
+        // the cheapest feasible, though two infeasible ones cost less
+        assert_eq!(b.best().map(|(i, _)| i), Some(2));
+        let mut b = Batch::new(0, vec![vec![0.0]; 2]);
+        b.apply(&[
+            Evaluation::constrained(id(0), 1.0, 0.5),
+            Evaluation::constrained(id(1), 9.0, 0.2),
+        ]);
+        // none feasible: the one nearest to it
+        assert_eq!(b.best().map(|(i, _)| i), Some(1));
+        // a NaN or negative violation is a failed evaluation
+        let mut b = Batch::new(0, vec![vec![0.0]; 2]);
+        let out = b.apply(&[
+            Evaluation::constrained(id(0), 1.0, f64::NAN),
+            Evaluation::constrained(id(1), 1.0, -1.0),
+        ]);
+        assert_eq!(out.failed, 2);
+        assert_eq!(b.best(), None);
     }
 }

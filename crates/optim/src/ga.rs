@@ -18,7 +18,7 @@ use crate::batch::{Batch, Told};
 use crate::error::config_err;
 use crate::rng::{Stream, standard_normal, stream_rng};
 use crate::rw::Scored;
-use crate::{Bounds, Candidate, Evaluation, OptimError, StopReason, TellOutcome};
+use crate::{Bounds, Candidate, Evaluation, OptimError, Score, StopReason, TellOutcome};
 
 /// Settings of one GA population.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -144,12 +144,28 @@ impl GaConfig {
 struct Member {
     params: Vec<f64>,
     cost: Option<f64>,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    violation: f64,
 }
 
-/// Lower is better; a failure is worse than any cost.
-#[inline]
-fn rank(c: Option<f64>) -> f64 {
-    c.unwrap_or(f64::INFINITY)
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
+impl Member {
+    /// Feasibility first, then cost; a failure is worse than any result.
+    fn rank(&self) -> Score {
+        match self.cost {
+            Some(cost) => Score {
+                cost,
+                violation: self.violation,
+            },
+            None => Score {
+                cost: f64::INFINITY,
+                violation: f64::INFINITY,
+            },
+        }
+    }
 }
 
 /// One GA population as an ask/tell state machine; a generation is one step.
@@ -248,10 +264,16 @@ impl Ga {
 
     fn advance(&mut self) -> bool {
         let improved = match self.batch.best() {
-            Some((i, cost)) if self.best.as_ref().is_none_or(|b| cost < b.cost) => {
+            Some((i, score))
+                if self
+                    .best
+                    .as_ref()
+                    .is_none_or(|b| score.better_than(&b.score())) =>
+            {
                 self.best = Some(Scored {
                     params: self.batch.slots[i].params.clone(),
-                    cost,
+                    cost: score.cost,
+                    violation: score.violation,
                 });
                 true
             }
@@ -265,11 +287,12 @@ impl Ga {
                     Told::Cost(c) => Some(c),
                     _ => None,
                 },
+                violation: s.violation,
             });
         // Elites of the previous generation, best first (stable: lower index
         // wins ties), then the children in index order.
         let mut order: Vec<usize> = (0..self.parents.len()).collect();
-        order.sort_by(|&a, &b| rank(self.parents[a].cost).total_cmp(&rank(self.parents[b].cost)));
+        order.sort_by(|&a, &b| self.parents[a].rank().order(&self.parents[b].rank()));
         order.truncate(self.cfg.elitism as usize);
         let mut next: Vec<Member> = order.iter().map(|&i| self.parents[i].clone()).collect();
         next.extend(children);
@@ -301,7 +324,10 @@ impl Ga {
         let mut best = rng.random_range(0..self.parents.len());
         for _ in 1..self.cfg.tournament_size {
             let c = rng.random_range(0..self.parents.len());
-            if rank(self.parents[c].cost) < rank(self.parents[best].cost) {
+            if self.parents[c]
+                .rank()
+                .better_than(&self.parents[best].rank())
+            {
                 best = c;
             }
         }
@@ -349,9 +375,15 @@ impl Ga {
         self.stop
     }
 
-    /// The lowest finite cost seen and its parameters.
+    /// The best result seen (feasible first, then the lowest cost) and its
+    /// parameters.
     pub fn best(&self) -> Option<(Vec<f64>, f64)> {
         self.best.as_ref().map(|s| (s.params.clone(), s.cost))
+    }
+
+    /// The best result with its constraint violation.
+    pub fn best_score(&self) -> Option<(Vec<f64>, Score)> {
+        self.best.as_ref().map(|s| (s.params.clone(), s.score()))
     }
 
     pub fn evaluations(&self) -> u64 {
@@ -396,10 +428,7 @@ mod tests {
         let evals: Vec<Evaluation> = ga
             .ask()
             .iter()
-            .map(|c| Evaluation {
-                id: c.id,
-                cost: f(&c.params),
-            })
+            .map(|c| Evaluation::new(c.id, f(&c.params)))
             .collect();
         ga.tell(&evals)
     }
@@ -448,6 +477,64 @@ mod tests {
     }
 
     #[test]
+    fn ranking_is_feasibility_first() {
+        let m = |cost: Option<f64>, violation: f64| Member {
+            params: vec![],
+            cost,
+            violation,
+        };
+        // feasible dear < infeasible cheap < more infeasible < failed
+        let order = [
+            m(Some(9.0), 0.0),
+            m(Some(1.0), 0.2),
+            m(Some(0.5), 0.7),
+            m(None, 0.0),
+        ];
+        for (i, a) in order.iter().enumerate() {
+            for (j, b) in order.iter().enumerate() {
+                assert_eq!(a.rank().better_than(&b.rank()), i < j, "{i} vs {j}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_constrained_population_keeps_a_feasible_best() {
+        // cost: the sum of the genes; feasible only where gene 0 >= 5, so
+        // the unconstrained optimum (all zero) is out
+        let cfg = GaConfig {
+            population_size: 20,
+            generations: 30,
+            budget: 600,
+            ..Default::default()
+        };
+        let mut ga = Ga::new(cfg, bounds(), None, 3, 0).unwrap();
+        while !ga.is_done() {
+            let evals: Vec<Evaluation> = ga
+                .ask()
+                .iter()
+                .map(|c| {
+                    let v = (5.0 - c.params[0]).max(0.0);
+                    Evaluation::constrained(c.id, c.params.iter().sum(), v)
+                })
+                .collect();
+            ga.tell(&evals);
+        }
+        let (p, score) = ga.best_score().unwrap();
+        assert!(score.feasible(), "{score:?}");
+        assert!(p[0] >= 5.0 && p[0] < 6.5, "{p:?}");
+        let mut free = Ga::new(ga.cfg.clone(), bounds(), None, 3, 0).unwrap();
+        while !free.is_done() {
+            let evals: Vec<Evaluation> = free
+                .ask()
+                .iter()
+                .map(|c| Evaluation::new(c.id, c.params.iter().sum()))
+                .collect();
+            free.tell(&evals);
+        }
+        assert!(free.best().unwrap().0[0] < 2.0);
+    }
+
+    #[test]
     fn blx_children_stay_in_the_extended_parent_box_and_in_lambda() {
         let cfg = GaConfig {
             crossover_rate: 1.0,
@@ -461,10 +548,12 @@ mod tests {
             Member {
                 params: a.clone(),
                 cost: Some(1.0),
+                violation: 0.0,
             },
             Member {
                 params: b.clone(),
                 cost: Some(1.0),
+                violation: 0.0,
             },
         ];
         let mut rng = stream_rng(1, Stream::Genetic, 0, 1);

@@ -85,10 +85,66 @@ pub struct Candidate {
 }
 
 /// The cost of one candidate; non-finite means the evaluation failed.
+/// `violation` says how far its outcome breaks the campaign's constraints
+/// (0: feasible); a NaN or negative one fails the evaluation too.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Evaluation {
     pub id: CandidateId,
     pub cost: f64,
+    #[serde(default)]
+    pub violation: f64,
+}
+
+impl Evaluation {
+    /// An unconstrained result.
+    pub fn new(id: CandidateId, cost: f64) -> Self {
+        Evaluation {
+            id,
+            cost,
+            violation: 0.0,
+        }
+    }
+
+    pub fn constrained(id: CandidateId, cost: f64, violation: f64) -> Self {
+        Evaluation {
+            id,
+            cost,
+            violation,
+        }
+    }
+}
+
+/// A told result as the optimisers rank it: feasibility first (Deb's
+/// rules): a feasible point beats an infeasible one, two infeasible ones
+/// rank by violation, two feasible ones by cost. Without constraints every
+/// violation is 0 and this is the plain order on cost.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Score {
+    pub cost: f64,
+    pub violation: f64,
+}
+
+impl Score {
+    pub fn better_than(&self, other: &Score) -> bool {
+        self.order(other) == std::cmp::Ordering::Less
+    }
+
+    pub fn order(&self, other: &Score) -> std::cmp::Ordering {
+        let feasible = |s: &Score| s.violation <= 0.0;
+        match (feasible(self), feasible(other)) {
+            (true, true) => self.cost.total_cmp(&other.cost),
+            (true, false) => std::cmp::Ordering::Less,
+            (false, true) => std::cmp::Ordering::Greater,
+            (false, false) => self
+                .violation
+                .total_cmp(&other.violation)
+                .then(self.cost.total_cmp(&other.cost)),
+        }
+    }
+
+    pub fn feasible(&self) -> bool {
+        self.violation <= 0.0
+    }
 }
 
 /// What one `tell` call did.
@@ -151,6 +207,22 @@ impl Optimizer {
     }
     pub fn best(&self) -> Option<(Vec<f64>, f64)> {
         delegate!(self, o => o.best())
+    }
+    /// The incumbent with its violation (0 for `Bo`, which ranks by cost).
+    pub fn best_score(&self) -> Option<(Vec<f64>, Score)> {
+        match self {
+            Optimizer::RandomWalk(o) => o.best_score(),
+            Optimizer::Ga(o) => o.best_score(),
+            Optimizer::Bo(o) => o.best().map(|(p, cost)| {
+                (
+                    p,
+                    Score {
+                        cost,
+                        violation: 0.0,
+                    },
+                )
+            }),
+        }
     }
     pub fn evaluations(&self) -> u64 {
         delegate!(self, o => o.evaluations())
@@ -281,7 +353,7 @@ where
                 batch[start..end]
                     .iter()
                     .zip(&costs[start..end])
-                    .map(|(c, &cost)| Evaluation { id: c.id, cost }),
+                    .map(|(c, &cost)| Evaluation::new(c.id, cost)),
             );
             opts[i].tell(&evals);
         }

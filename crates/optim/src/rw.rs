@@ -118,6 +118,21 @@ impl RandomWalkConfig {
 pub(crate) struct Scored {
     pub params: Vec<f64>,
     pub cost: f64,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub violation: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
+impl Scored {
+    pub fn score(&self) -> crate::Score {
+        crate::Score {
+            cost: self.cost,
+            violation: self.violation,
+        }
+    }
 }
 
 /// One random-walk chain as an ask/tell state machine. Its serialised form
@@ -248,9 +263,18 @@ impl RandomWalk {
     fn advance(&mut self) -> bool {
         let n = self.batch.slots.len() as u64;
         let improved = match self.batch.best() {
-            Some((i, cost)) if self.incumbent.as_ref().is_none_or(|inc| cost < inc.cost) => {
+            Some((i, score))
+                if self
+                    .incumbent
+                    .as_ref()
+                    .is_none_or(|inc| score.better_than(&inc.score())) =>
+            {
                 let params = std::mem::take(&mut self.batch.slots[i].params);
-                self.incumbent = Some(Scored { params, cost });
+                self.incumbent = Some(Scored {
+                    params,
+                    cost: score.cost,
+                    violation: score.violation,
+                });
                 true
             }
             _ => false,
@@ -319,6 +343,13 @@ impl RandomWalk {
         self.incumbent.as_ref().map(|s| (s.params.clone(), s.cost))
     }
 
+    /// The incumbent with its constraint violation.
+    pub fn best_score(&self) -> Option<(Vec<f64>, crate::Score)> {
+        self.incumbent
+            .as_ref()
+            .map(|s| (s.params.clone(), s.score()))
+    }
+
     pub fn evaluations(&self) -> u64 {
         self.evaluations
     }
@@ -367,10 +398,7 @@ mod tests {
         let evals: Vec<Evaluation> = rw
             .ask()
             .iter()
-            .map(|c| Evaluation {
-                id: c.id,
-                cost: f(&c.params),
-            })
+            .map(|c| Evaluation::new(c.id, f(&c.params)))
             .collect();
         rw.tell(&evals)
     }

@@ -47,7 +47,7 @@ fn run_bo(seed: u64) -> Bo {
         let c = bo.ask();
         assert_eq!(c.len(), 1);
         let cost = noisy(&c[0].params, &mut noise);
-        let out = bo.tell(&[Evaluation { id: c[0].id, cost }]);
+        let out = bo.tell(&[Evaluation::new(c[0].id, cost)]);
         assert_eq!((out.applied, out.ignored), (1, 0));
     }
     bo
@@ -124,7 +124,7 @@ fn beats_the_start_and_random_search_on_a_noisy_sphere() {
 fn step(bo: &mut Bo, noise: &mut ChaCha8Rng) -> Candidate {
     let c = bo.ask().pop().expect("a pending candidate");
     let cost = noisy(&c.params, noise);
-    bo.tell(&[Evaluation { id: c.id, cost }]);
+    bo.tell(&[Evaluation::new(c.id, cost)]);
     c
 }
 
@@ -190,12 +190,13 @@ fn unknown_stale_and_duplicate_ids_are_ignored() {
         let c = plain.ask().pop().unwrap();
         assert_eq!(messy.ask(), vec![c.clone()]);
         let cost = noisy(&c.params, &mut noise);
-        let good = Evaluation { id: c.id, cost };
+        let good = Evaluation::new(c.id, cost);
         plain.tell(&[good]);
 
         let unknown = Evaluation {
             id: CandidateId { step: k, index: 1 },
             cost: 0.5,
+            violation: 0.0,
         };
         let future = Evaluation {
             id: CandidateId {
@@ -203,6 +204,7 @@ fn unknown_stale_and_duplicate_ids_are_ignored() {
                 index: 0,
             },
             cost: 0.5,
+            violation: 0.0,
         };
         let stale = Evaluation {
             id: CandidateId {
@@ -210,18 +212,12 @@ fn unknown_stale_and_duplicate_ids_are_ignored() {
                 index: 0,
             },
             cost: 0.5,
+            violation: 0.0,
         };
         assert_eq!(messy.tell(&[]), TellOutcome::default());
         let out = messy.tell(&[unknown, future, stale]);
         assert_eq!((out.applied, out.ignored, out.step_advanced), (0, 3, false));
-        let out = messy.tell(&[
-            stale,
-            good,
-            Evaluation {
-                id: c.id,
-                cost: 0.1,
-            },
-        ]);
+        let out = messy.tell(&[stale, good, Evaluation::new(c.id, 0.1)]);
         assert_eq!((out.applied, out.ignored, out.step_advanced), (1, 2, true));
         // the same result again, now stale
         assert_eq!(messy.tell(&[good]).ignored, 1);
@@ -242,10 +238,7 @@ fn failed_evaluations_count_and_never_become_best() {
     let mut failed_points = Vec::new();
     // the start fails first: nothing is best yet
     let c = bo.ask().pop().unwrap();
-    let out = bo.tell(&[Evaluation {
-        id: c.id,
-        cost: f64::NAN,
-    }]);
+    let out = bo.tell(&[Evaluation::new(c.id, f64::NAN)]);
     assert_eq!((out.applied, out.failed, out.improved), (1, 1, false));
     assert_eq!(bo.best(), None);
     failed_points.push(c.params);
@@ -256,12 +249,12 @@ fn failed_evaluations_count_and_never_become_best() {
         if bo.step().is_multiple_of(3) {
             let cost = bad[k % bad.len()];
             k += 1;
-            let out = bo.tell(&[Evaluation { id: c.id, cost }]);
+            let out = bo.tell(&[Evaluation::new(c.id, cost)]);
             assert_eq!(out.failed, 1, "cost {cost}");
             failed_points.push(c.params);
         } else {
             let cost = noisy(&c.params, &mut noise);
-            assert_eq!(bo.tell(&[Evaluation { id: c.id, cost }]).failed, 0);
+            assert_eq!(bo.tell(&[Evaluation::new(c.id, cost)]).failed, 0);
         }
     }
     assert_eq!(bo.evaluations(), 15);
@@ -294,22 +287,12 @@ fn stops_at_the_budget() {
     let mut bo = Bo::new(cfg, bounds(), start(), 0).unwrap();
     let c = bo.ask().pop().unwrap();
     assert_eq!(c.params, start());
-    let out = bo.tell(&[Evaluation {
-        id: c.id,
-        cost: 2.0,
-    }]);
+    let out = bo.tell(&[Evaluation::new(c.id, 2.0)]);
     assert!(out.step_advanced && out.improved);
     assert!(bo.is_done());
     assert_eq!(bo.stop_reason(), Some(StopReason::Budget));
     assert!(bo.ask().is_empty());
-    assert_eq!(
-        bo.tell(&[Evaluation {
-            id: c.id,
-            cost: 1.0
-        }])
-        .ignored,
-        1
-    );
+    assert_eq!(bo.tell(&[Evaluation::new(c.id, 1.0)]).ignored, 1);
     assert_eq!(bo.best(), Some((start(), 2.0)));
     assert_eq!((bo.evaluations(), bo.budget(), bo.step()), (1, 1, 1));
 }

@@ -52,10 +52,7 @@ type Trace = Vec<(CandidateId, Vec<f64>, u64)>;
 fn evals(cands: &[Candidate]) -> Vec<Evaluation> {
     cands
         .iter()
-        .map(|c| Evaluation {
-            id: c.id,
-            cost: cost(&c.params),
-        })
+        .map(|c| Evaluation::new(c.id, cost(&c.params)))
         .collect()
 }
 
@@ -150,10 +147,7 @@ fn run_scrambled(mut o: Optimizer, seed: u64) -> (Trace, Optimizer, usize) {
         }
         // a stale result from the previous step and a duplicate of this one
         let mut extra = previous.first().copied().into_iter().collect::<Vec<_>>();
-        extra.push(Evaluation {
-            id: ev[0].id,
-            cost: -1e9,
-        });
+        extra.push(Evaluation::new(ev[0].id, -1e9));
         let mut told = 0;
         let mut chunks = Vec::new();
         while told < ev.len() {
@@ -233,10 +227,7 @@ fn results_after_done_are_ignored() {
     let (trace, mut o) = run_plain(walk());
     let (id, _, _) = trace.last().unwrap();
     assert!(o.is_done());
-    let out = o.tell(&[Evaluation {
-        id: *id,
-        cost: -5.0,
-    }]);
+    let out = o.tell(&[Evaluation::new(*id, -5.0)]);
     assert_eq!((out.applied, out.ignored), (0, 1));
     assert!(o.ask().is_empty());
 }

@@ -67,6 +67,19 @@ pub struct OptimizerHistory {
     pub best_params: Vec<Vec<f64>>,
 }
 
+/// The best of one chain or population with its outcome: a point of the
+/// trade-off between cost and events a designer chooses from.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TradeoffPoint {
+    pub cost: f64,
+    pub event_ratio: f64,
+    /// Meets the campaign's `[constraints]`.
+    pub feasible: bool,
+    /// "chain-0", "population-1".
+    pub name: String,
+    pub plateau_end_error_um: f64,
+}
+
 /// One row of the comparison with the paper.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Comparison {
@@ -87,6 +100,12 @@ pub struct ReportData {
     pub param_names: Vec<String>,
     /// Fig. 7 and 8: every chain and population, then the refinement on the rig.
     pub optimizers: Vec<OptimizerHistory>,
+    /// Cost against event ratio of every chain's and population's best.
+    #[serde(default)]
+    pub tradeoff: Vec<TradeoffPoint>,
+    /// The campaign's `constraints.max_event_ratio`, drawn as a limit.
+    #[serde(default)]
+    pub max_event_ratio: Option<f64>,
     /// Fig. 9: the simulated optimum tracking on the surrogate.
     pub surrogate_run: Option<Run>,
     /// Fig. 10-12: on the rig before refinement (the simulated optimum) and

@@ -37,6 +37,7 @@ pub fn render_html(data: &ReportData) -> Result<String, ReportError> {
         crystal(data)?,
         model(data.model.as_ref())?,
         cost_evolution(&data.optimizers)?,
+        tradeoff(data)?,
         parameter_evolution(data)?,
         surrogate(data.surrogate_run.as_ref())?,
         rig_tracking(&data.rig_runs)?,
@@ -134,7 +135,7 @@ struct SectionSpec {
     caption: &'static str,
 }
 
-const SECTIONS: [SectionSpec; 11] = [
+const SECTIONS: [SectionSpec; 12] = [
     SectionSpec {
         id: "fig3",
         short: "Fig. 3",
@@ -162,6 +163,15 @@ const SECTIONS: [SectionSpec; 11] = [
                   minimum of 107 486 after 5000 iterations (a BLX-α genetic algorithm reached 144 477 after 18 000 \
                   simulations). Here: the best cost so far against evaluation for every chain and population on \
                   the surrogate and for the refinement on the rig.",
+    },
+    SectionSpec {
+        id: "tradeoff",
+        short: "cost and events",
+        heading: "Cost against events",
+        caption: "Not in the paper, which weighs an event by Kn = 2 in the cost and reports 230 events in 1000 \
+                  iterations. Here: the best of every chain and population on the surrogate, its cost against the \
+                  share of iterations that fired a pulse; filled dots meet the campaign's constraints (event ratio \
+                  and plateau-end error), rings do not; the dashed line is the event-ratio limit.",
     },
     SectionSpec {
         id: "fig8",
@@ -432,6 +442,61 @@ fn cost_evolution(optimizers: &[OptimizerHistory]) -> Result<String, ReportError
             optimizers.iter().map(|o| o.best_cost.len()).sum::<usize>()
         ));
     }
+    Ok(out)
+}
+
+fn tradeoff(data: &ReportData) -> Result<String, ReportError> {
+    let points: Vec<&crate::TradeoffPoint> = data
+        .tradeoff
+        .iter()
+        .filter(|p| p.cost.is_finite() && p.event_ratio.is_finite())
+        .collect();
+    if points.is_empty() {
+        return Ok(not_available("no optimiser recorded its best's events"));
+    }
+    let dots = |feasible: bool| -> Vec<(f64, f64)> {
+        points
+            .iter()
+            .filter(|p| p.feasible == feasible)
+            .map(|p| (p.event_ratio, p.cost))
+            .collect()
+    };
+    let mut marks = vec![
+        Mark::Points {
+            points: dots(true),
+            color: palette(0),
+            filled: true,
+        },
+        Mark::Points {
+            points: dots(false),
+            color: palette(1),
+            filled: false,
+        },
+    ];
+    if let Some(limit) = data.max_event_ratio.filter(|r| *r < 1.0) {
+        let lo = points.iter().map(|p| p.cost).fold(f64::INFINITY, f64::min);
+        let hi = points
+            .iter()
+            .map(|p| p.cost)
+            .fold(f64::NEG_INFINITY, f64::max);
+        marks.push(Mark::line(vec![(limit, lo), (limit, hi)], palette(2), 1));
+    }
+    let panel = Panel::new(
+        "event ratio (fired iterations / iterations)",
+        "cost J",
+        marks,
+    );
+    let legend = vec![
+        ("meets the constraints".to_string(), css(palette(0))),
+        ("misses them".to_string(), css(palette(1))),
+        ("event-ratio limit".to_string(), css(palette(2))),
+    ];
+    let mut out = html::figure(&draw("cost against events", &single(panel, 380))?, &legend);
+    let feasible = points.iter().filter(|p| p.feasible).count();
+    out.push_str(&format!(
+        "<p class=\"note\">{feasible} of {} optimisers' bests meet the constraints.</p>",
+        points.len()
+    ));
     Ok(out)
 }
 

@@ -71,12 +71,23 @@ pub struct LearningPoint {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct OptimizeResult {
+    /// How the scenarios' costs became one: "mean", "worst" or "cvar".
+    pub aggregate: String,
     /// The simulated optimum: what validation ran on the rig.
     pub best_params: Option<NamedParams>,
+    /// Whether the simulated optimum meets the constraints (on the surrogate).
+    pub feasible: Option<bool>,
     /// Every GA population together.
     pub ga: OptimizerSummary,
+    /// The campaign's outcome constraints.
+    pub max_event_ratio: f64,
+    pub max_plateau_end_error_um: f64,
+    /// Every chain's and population's best with its outcome.
+    pub optimizers: Vec<crate::TradeoffPoint>,
     /// Every random-walk chain together.
     pub random_walk: OptimizerSummary,
+    /// The scenarios each candidate was scored over.
+    pub scenarios: u32,
 }
 
 /// The best surrogate cost of one kind of optimiser and its evaluations.

@@ -234,6 +234,9 @@ pub(crate) mod contract {
             best_cost: cost,
             params: vec![1.0, 2.0],
             failed: false,
+            violation: 0.0,
+            event_ratio: 0.05,
+            plateau_end_error_um: 0.25,
         }
     }
 

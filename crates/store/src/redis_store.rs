@@ -7,7 +7,7 @@
 //! | `campaign:{id}` | STRING | [`CampaignRecord`] JSON |
 //! | `campaign:{id}:optimizers` | HASH | optimiser index -> optimiser state JSON |
 //! | `campaign:{id}:counts` | HASH | `applied`, `failed` |
-//! | `campaign:{id}:history` | STREAM | id `0-{n+1}` for evaluation n; fields `evaluation optimizer cost best_cost params failed` |
+//! | `campaign:{id}:history` | STREAM | id `0-{n+1}` for evaluation n; fields `evaluation optimizer cost best_cost params failed violation event_ratio plateau_end_error_um` |
 //! | `artifacts:{kind}` | ZSET | artifact ids of kind `model`/`dataset` |
 //! | `artifact:{kind}:{id}` | HASH | `info` ([`ArtifactInfo`] JSON), `data` (bytes) |
 //! | `worker:{id}` | STRING | [`WorkerInfo`] JSON, expiring (PX) |
@@ -315,6 +315,22 @@ fn parse_entry(
         best_cost: num("best_cost")?,
         params: decode("history params", &get("params")?)?,
         failed: get("failed")? == "1",
+        // absent in entries written before constraints: feasible
+        violation: if fields.contains_key("violation") {
+            num("violation")?
+        } else {
+            0.0
+        },
+        event_ratio: if fields.contains_key("event_ratio") {
+            num("event_ratio")?
+        } else {
+            f64::NAN
+        },
+        plateau_end_error_um: if fields.contains_key("plateau_end_error_um") {
+            num("plateau_end_error_um")?
+        } else {
+            f64::NAN
+        },
     })
 }
 
@@ -458,7 +474,13 @@ impl Store for RedisStore {
                         .arg("params")
                         .arg(encode(&e.params))
                         .arg("failed")
-                        .arg(if e.failed { "1" } else { "0" }),
+                        .arg(if e.failed { "1" } else { "0" })
+                        .arg("violation")
+                        .arg(e.violation.to_string())
+                        .arg("event_ratio")
+                        .arg(e.event_ratio.to_string())
+                        .arg("plateau_end_error_um")
+                        .arg(e.plateau_end_error_um.to_string()),
                 );
             }
             let trials: Vec<(String, String)> = c

@@ -38,6 +38,10 @@ pub struct CampaignSnapshot {
     pub failed: u64,
 }
 
+fn nan() -> f64 {
+    f64::NAN
+}
+
 /// One applied evaluation, enough to draw cost and parameter evolution.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct HistoryEntry {
@@ -50,6 +54,16 @@ pub struct HistoryEntry {
     pub best_cost: f64,
     pub params: Vec<f64>,
     pub failed: bool,
+    /// How far the outcome broke the campaign's constraints (0: feasible).
+    #[serde(default)]
+    pub violation: f64,
+    /// Fired iterations over all iterations (pooled over the scenarios);
+    /// NaN when unknown (a failed run, or an entry from before).
+    #[serde(default = "nan")]
+    pub event_ratio: f64,
+    /// Worst plateau-end |r - y| (aggregated like the cost); NaN when unknown.
+    #[serde(default = "nan")]
+    pub plateau_end_error_um: f64,
 }
 
 /// What one applied batch (or one finished rig trial) changes in one campaign.

@@ -313,18 +313,14 @@ impl Core {
         let Some(c) = self.campaigns.get_mut(cid) else {
             return false;
         };
+        let best = c.overall_best().map(|b| b.0);
         let Some(run) = c.rig.as_mut() else {
             return false;
         };
         if run.progress.phase == Phase::Optimize {
             run.progress.phase = Phase::Validate;
-            run.progress.validated_params = c
-                .optimizers
-                .iter()
-                .filter_map(|o| o.best())
-                .min_by(|a, b| a.1.total_cmp(&b.1))
-                .map(|b| b.0)
-                .unwrap_or_else(|| c.spec.start.to_array().to_vec());
+            run.progress.validated_params =
+                best.unwrap_or_else(|| c.spec.start.to_array().to_vec());
             c.record.rig = Some(serde_json::to_value(&run.progress).expect("progress serialises"));
         }
         true

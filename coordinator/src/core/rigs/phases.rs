@@ -287,31 +287,23 @@ fn start_confirm(run: &mut RigRun) {
     run.progress.confirm = Some(confirm);
 }
 
-/// Random plateaus over the campaign reference's range, holds between a
-/// tenth and a half of the reference's own plateau length.
+/// Random plateaus over the campaign reference's range, from the generator
+/// of the simulated phase's scenarios with a seed none of them used (the
+/// optimiser never saw this reference).
 fn check_reference(spec: &twintune_campaign::CampaignSpec) -> twintune_control::ReferenceSpec {
+    use twintune_control::robust::{check_seed, random_reference};
     use twintune_control::{Reference, ReferenceSpec};
-    let (lo, hi, hold) = match Reference::build(&spec.reference, spec.iterations) {
-        Ok(r) => {
-            let v = r.values_um();
-            let lo = v.iter().cloned().fold(f64::INFINITY, f64::min);
-            let hi = v.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-            let plateaus = r.plateau_ends().len().max(1);
-            (lo, hi, (spec.iterations / plateaus).max(4))
-        }
-        Err(_) => (40.0, 100.0, 100),
-    };
-    let (lo, hi) = if hi > lo {
-        (lo, hi)
-    } else {
-        (lo - 10.0, lo + 10.0)
-    };
-    ReferenceSpec::RandomPlateaus {
-        low_um: lo,
-        high_um: hi,
-        min_hold: (hold / 2).max(2),
-        max_hold: (hold * 3 / 2).max(3),
-        seed: spec.seed ^ 0x13,
+    match Reference::build(&spec.reference, spec.iterations) {
+        Ok(r) => random_reference(&r, check_seed(spec.seed)),
+        // a validated spec always builds; this keeps the check trial defined
+        Err(_) => ReferenceSpec::RandomPlateaus {
+            low_um: 40.0,
+            high_um: 100.0,
+            min_hold: 50,
+            max_hold: 150,
+            seed: check_seed(spec.seed),
+            small_step_share: 0.5,
+        },
     }
 }
 
@@ -471,7 +463,7 @@ pub(super) fn finish_trial(
                     _ => f64::NAN,
                 };
                 if let (Some(r), Some(id)) = (run.refine.as_mut(), trial.candidate) {
-                    r.tell(&[Evaluation { id, cost: told }]);
+                    r.tell(&[Evaluation::new(id, told)]);
                 }
                 if let Some(s) = run.progress.sim_to_real.as_mut()
                     && told.is_finite()

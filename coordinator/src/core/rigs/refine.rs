@@ -58,10 +58,7 @@ pub fn start_refiner(
         }
     };
     if let Some(first) = r.ask().into_iter().next() {
-        r.tell(&[Evaluation {
-            id: first.id,
-            cost: start_cost,
-        }]);
+        r.tell(&[Evaluation::new(first.id, start_cost)]);
     }
     Ok(r)
 }
@@ -302,10 +299,7 @@ mod tests {
             );
             for k in 0..3 {
                 let c = r.ask().remove(0);
-                r.tell(&[Evaluation {
-                    id: c.id,
-                    cost: 90.0 + k as f64,
-                }]);
+                r.tell(&[Evaluation::new(c.id, 90.0 + k as f64)]);
             }
             let mut back = Optimizer::from_json(&r.to_json()).unwrap();
             assert_eq!(back, r);

@@ -147,7 +147,7 @@ fn first_step_is_the_start_then_the_design_then_the_model() {
             assert!(x >= region.lo[i] && x <= region.hi[i], "in the region");
         }
         let cost = 1.0 + c[0].params.iter().map(|x| x * x).sum::<f64>();
-        let out = bo.tell(&[Evaluation { id: c[0].id, cost }]);
+        let out = bo.tell(&[Evaluation::new(c[0].id, cost)]);
         assert!(out.step_advanced && out.applied == 1);
     }
     // the 4 design points are one Latin hypercube over the region
@@ -159,10 +159,10 @@ fn first_step_is_the_start_then_the_design_then_the_model() {
 fn non_positive_cost_is_a_failed_evaluation() {
     let mut bo = unit_bo();
     let id = bo.ask()[0].id;
-    let out = bo.tell(&[Evaluation { id, cost: 0.0 }]);
+    let out = bo.tell(&[Evaluation::new(id, 0.0)]);
     assert_eq!((out.applied, out.failed, out.improved), (1, 1, false));
     let id = bo.ask()[0].id;
-    bo.tell(&[Evaluation { id, cost: -2.0 }]);
+    bo.tell(&[Evaluation::new(id, -2.0)]);
     assert_eq!(bo.failed_evaluations(), 2);
     assert!(bo.observations().is_empty() && bo.best().is_none());
 }

@@ -64,6 +64,12 @@ pub(crate) enum Mark {
         points: Vec<(f64, f64)>,
         color: RGBColor,
     },
+    /// A scatter: a dot per point, filled or a ring.
+    Points {
+        points: Vec<(f64, f64)>,
+        color: RGBColor,
+        filled: bool,
+    },
 }
 
 impl Mark {
@@ -78,7 +84,9 @@ impl Mark {
 
     fn points(&self) -> &[(f64, f64)] {
         match self {
-            Mark::Line { points, .. } | Mark::Stems { points, .. } => points,
+            Mark::Line { points, .. }
+            | Mark::Stems { points, .. }
+            | Mark::Points { points, .. } => points,
         }
     }
 }
@@ -157,6 +165,11 @@ enum Drawn {
         stems: Vec<(f64, f64, f64)>,
         color: RGBColor,
     },
+    Points {
+        points: Vec<(f64, f64)>,
+        color: RGBColor,
+        filled: bool,
+    },
 }
 
 fn draw_panel<DB: DrawingBackend>(
@@ -203,6 +216,11 @@ fn draw_panel<DB: DrawingBackend>(
             Mark::Stems { color, .. } => Drawn::Stems {
                 stems: decimate::stems(points, plot_px, (x_range.start, x_range.end)),
                 color: *color,
+            },
+            Mark::Points { color, filled, .. } => Drawn::Points {
+                points: points.clone(),
+                color: *color,
+                filled: *filled,
             },
         })
         .collect();
@@ -269,6 +287,18 @@ where
                 if *markers {
                     chart.draw_series(points.iter().map(|&p| Circle::new(p, 3, color.filled())))?;
                 }
+            }
+            Drawn::Points {
+                points,
+                color,
+                filled,
+            } => {
+                let style = if *filled {
+                    color.filled()
+                } else {
+                    color.stroke_width(2)
+                };
+                chart.draw_series(points.iter().map(|&p| Circle::new(p, 5, style)))?;
             }
             Drawn::Stems { stems, color } => {
                 // One polyline down and up along the zero line: a fraction

@@ -87,7 +87,7 @@ pub(crate) fn campaign(optimizers: usize, evaluations: usize, params: usize) -> 
     .take(params)
     .map(|s| s.to_string())
     .collect();
-    let histories = (0..optimizers)
+    let histories: Vec<OptimizerHistory> = (0..optimizers)
         .map(|i| {
             let floor = 1.0e5 * (1.0 + 0.5 * rng.next());
             let mut best = 5.0e7 * (1.0 + rng.next());
@@ -152,6 +152,18 @@ pub(crate) fn campaign(optimizers: usize, evaluations: usize, params: usize) -> 
             free_run_um: free,
         }),
         param_names,
+        tradeoff: histories
+            .iter()
+            .enumerate()
+            .map(|(i, h)| crate::TradeoffPoint {
+                name: h.name.clone(),
+                cost: h.best_cost.last().copied().unwrap_or(f64::NAN),
+                event_ratio: 0.04 + 0.03 * i as f64,
+                plateau_end_error_um: 0.2 + 0.1 * i as f64,
+                feasible: 0.04 + 0.03 * i as f64 <= 0.10,
+            })
+            .collect(),
+        max_event_ratio: Some(0.10),
         optimizers: histories,
         surrogate_run: Some(run(
             "simulated optimum on the surrogate",

@@ -2,8 +2,8 @@ use super::*;
 use crate::render::synthetic::campaign;
 
 /// The sections that hold a figure, by id.
-const FIGURE_SECTIONS: [&str; 9] = [
-    "fig3", "model", "fig7", "fig8", "fig9", "fig10", "fig11", "fig12", "fig13",
+const FIGURE_SECTIONS: [&str; 10] = [
+    "fig3", "model", "fig7", "tradeoff", "fig8", "fig9", "fig10", "fig11", "fig12", "fig13",
 ];
 
 /// The HTML of one section, by id.

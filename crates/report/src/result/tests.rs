@@ -60,6 +60,18 @@ fn filled() -> ResultJson {
                 best_cost: None,
                 evaluations: 0,
             },
+            scenarios: 4,
+            aggregate: "mean".into(),
+            max_event_ratio: 0.1,
+            max_plateau_end_error_um: 0.5,
+            feasible: Some(true),
+            optimizers: vec![crate::TradeoffPoint {
+                name: "population-0".into(),
+                cost: 14238.9,
+                event_ratio: 0.08,
+                plateau_end_error_um: 0.3,
+                feasible: true,
+            }],
         },
         rig: RigResult {
             check: TrialResult::default(),
