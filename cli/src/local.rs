@@ -22,7 +22,7 @@ pub struct SimulateArgs {
     /// Controller parameters (TOML with kp_c, ki_c, kp_e, ki_e, eps_c, eps_e, sigma_c, sigma_e).
     #[arg(long, value_name = "FILE")]
     pub params: PathBuf,
-    /// Reference: pulse:LOW,HIGH,PERIOD | steps:HOLD:L1,L2,.. | random:LOW,HIGH,MIN_HOLD,MAX_HOLD,SEED | csv:PATH.
+    /// Reference: pulse:LOW,HIGH,PERIOD | steps:HOLD:L1,L2,.. | random:LOW,HIGH,MIN_HOLD,MAX_HOLD,SEED[,SMALL_STEP_SHARE] | csv:PATH.
     #[arg(long, value_name = "SPEC", default_value = "pulse:40,100,200")]
     pub reference: String,
     /// Control iterations (about 3 s each on a real rig).

@@ -478,6 +478,58 @@ mod tests {
     }
 
     #[test]
+    fn robust_and_constraints_sections_default_on_and_bad_ones_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let crystal = dir.path().join("c.toml");
+        std::fs::write(&crystal, "x = 1").unwrap();
+        let base = "name = \"r\"\ncrystal = \"c.toml\"\n";
+        let s = CampaignSpec::from_toml_str(base, "r.toml", dir.path()).unwrap();
+        // on by default, from the method's constants
+        assert_eq!(s.robust, RobustConfig::default());
+        assert_eq!(s.constraints, Constraints::default());
+        assert_eq!(s.constraints.plateau_limit(s.loop_config.law.e_min_um), 0.5);
+        s.validate().unwrap();
+        let read = |extra: &str| {
+            CampaignSpec::from_toml_str(&format!("{base}{extra}"), "r.toml", dir.path())
+        };
+        let s = read("[robust]\nscenarios = 8\naggregate = \"cvar\"\ncvar_alpha = 0.5\n[constraints]\nmax_event_ratio = 0.2\nmax_plateau_end_error_um = 1.0\n").unwrap();
+        assert_eq!(s.robust.scenarios, 8);
+        assert_eq!(s.robust.aggregate, twintune_control::Aggregate::Cvar);
+        assert_eq!(s.constraints.plateau_limit(0.5), 1.0);
+        s.validate().unwrap();
+        for (extra, field) in [
+            ("[robust]\nscenarios = 0\n", "robust.scenarios"),
+            ("[robust]\ncvar_alpha = 0.0\n", "robust.cvar_alpha"),
+            ("[robust]\ncvar_alpha = 1.5\n", "robust.cvar_alpha"),
+            (
+                "[constraints]\nmax_event_ratio = 1.5\n",
+                "constraints.max_event_ratio",
+            ),
+            (
+                "[constraints]\nmax_event_ratio = -0.1\n",
+                "constraints.max_event_ratio",
+            ),
+            (
+                "[constraints]\nmax_event_ratio = nan\n",
+                "constraints.max_event_ratio",
+            ),
+            (
+                "[constraints]\nmax_plateau_end_error_um = -1.0\n",
+                "constraints.max_plateau_end_error_um",
+            ),
+        ] {
+            let e = read(extra).unwrap().validate().unwrap_err();
+            assert_eq!(e.field, field, "{extra}");
+        }
+        // an unknown aggregate is refused on parse, naming it
+        let e = read("[robust]\naggregate = \"median\"\n").unwrap_err();
+        assert!(
+            e.to_string().contains("median") && e.to_string().contains("aggregate"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn valid_spec_passes_and_builds_every_optimizer() {
         let s = CampaignSpec::example();
         s.validate().unwrap();

@@ -77,7 +77,7 @@ pub enum ReferenceError {
 }
 
 /// Parses the CLI form: `pulse:LOW,HIGH,PERIOD`, `steps:HOLD:L1,L2,...`,
-/// `random:LOW,HIGH,MIN_HOLD,MAX_HOLD,SEED`, `csv:PATH`.
+/// `random:LOW,HIGH,MIN_HOLD,MAX_HOLD,SEED[,SMALL_STEP_SHARE]`, `csv:PATH`.
 impl FromStr for ReferenceSpec {
     type Err = ReferenceError;
 
@@ -123,9 +123,21 @@ impl FromStr for ReferenceSpec {
                 }
             }
             "random" => {
+                // an optional sixth value: the share of small steps
+                let (rest, small_step_share) = if rest.split(',').count() == 6 {
+                    let (head, share) = rest.rsplit_once(',').expect("six values");
+                    let share = share.trim().parse::<f64>().map_err(|_| {
+                        bad(format!(
+                            "{s:?}: small-step share must be a number in [0, 1]"
+                        ))
+                    })?;
+                    (head, share)
+                } else {
+                    (rest, 0.0)
+                };
                 let (head, seed) = rest.rsplit_once(',').ok_or_else(|| {
                     bad(format!(
-                        "{s:?}: expected random:LOW,HIGH,MIN_HOLD,MAX_HOLD,SEED"
+                        "{s:?}: expected random:LOW,HIGH,MIN_HOLD,MAX_HOLD,SEED[,SMALL_STEP_SHARE]"
                     ))
                 })?;
                 let v = nums(head, 4, "low,high,min_hold,max_hold")?;
@@ -139,7 +151,7 @@ impl FromStr for ReferenceSpec {
                     min_hold: count(v[2], "min_hold")?,
                     max_hold: count(v[3], "max_hold")?,
                     seed,
-                    small_step_share: 0.0,
+                    small_step_share,
                 }
             }
             "csv" => ReferenceSpec::Csv {
@@ -445,6 +457,29 @@ mod tests {
         assert!(a.plateau_ends().len() > 5);
         let other: ReferenceSpec = "random:40,100,20,60,8".parse().unwrap();
         assert_ne!(Reference::build(&other, 500).unwrap(), a);
+    }
+
+    #[test]
+    fn a_small_step_share_keeps_steps_small_and_no_share_keeps_the_old_stream() {
+        let plain: ReferenceSpec = "random:40,100,20,60,7".parse().unwrap();
+        let zero: ReferenceSpec = "random:40,100,20,60,7,0".parse().unwrap();
+        assert_eq!(plain, zero);
+        let all: ReferenceSpec = "random:40,100,20,60,7,1".parse().unwrap();
+        let r = Reference::build(&all, 2000).unwrap();
+        let steps: Vec<f64> = r
+            .values_um()
+            .windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .filter(|d| *d > 0.0)
+            .collect();
+        assert!(steps.len() > 20);
+        // every change a small step (a reflection at the range's edge can
+        // only shorten one)
+        assert!(steps.iter().all(|d| *d <= 5.0 + 1e-9), "{steps:?}");
+        assert!(r.values_um().iter().all(|v| (40.0..=100.0).contains(v)));
+        for bad in ["random:40,100,20,60,7,1.5", "random:40,100,20,60,7,x"] {
+            assert!(bad.parse::<ReferenceSpec>().is_err(), "{bad}");
+        }
     }
 
     #[test]

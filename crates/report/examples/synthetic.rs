@@ -3,7 +3,9 @@
 //! [OPTIMISERS EVALUATIONS PARAMS]`.
 
 // synthetic.rs names the data types by `crate::` paths.
-use twintune_report::{Comparison, ModelValidation, OptimizerHistory, ReportData, Run, Series};
+use twintune_report::{
+    Comparison, ModelValidation, OptimizerHistory, ReportData, Run, Series, TradeoffPoint,
+};
 
 #[path = "../src/render/synthetic.rs"]
 #[allow(dead_code)]

@@ -2,7 +2,9 @@
 //! tests and for `cargo run -p twintune-report --example synthetic`, which
 //! includes this file (hence `crate::` paths that the example re-exports).
 
-use crate::{Comparison, ModelValidation, OptimizerHistory, ReportData, Run, Series};
+use crate::{
+    Comparison, ModelValidation, OptimizerHistory, ReportData, Run, Series, TradeoffPoint,
+};
 
 /// A tiny deterministic generator: the report crate needs no `rand`.
 struct Lcg(u64);
@@ -155,7 +157,7 @@ pub(crate) fn campaign(optimizers: usize, evaluations: usize, params: usize) -> 
         tradeoff: histories
             .iter()
             .enumerate()
-            .map(|(i, h)| crate::TradeoffPoint {
+            .map(|(i, h)| TradeoffPoint {
                 name: h.name.clone(),
                 cost: h.best_cost.last().copied().unwrap_or(f64::NAN),
                 event_ratio: 0.04 + 0.03 * i as f64,
