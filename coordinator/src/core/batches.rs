@@ -419,7 +419,7 @@ pub(crate) mod tests {
     use std::time::Duration;
     use twintune_campaign::CampaignSpec;
     use twintune_campaign::PlantSpec;
-    use twintune_optim::{GaConfig, RandomWalkConfig};
+    use twintune_optim::{GaConfig, Optimizer, RandomWalkConfig};
     use twintune_store::CampaignRecord;
 
     /// The shared example with `chains` random walks of `budget` each.
@@ -713,6 +713,91 @@ pub(crate) mod tests {
         assert_eq!(h.best_cost, h.cost, "the feasible one is the new best");
         let best = core.campaigns["a"].overall_best().unwrap();
         assert!(best.1.feasible() && best.1.cost == h.cost, "{best:?}");
+    }
+
+    #[test]
+    fn a_robust_constrained_campaign_resumes_bit_identically_from_its_stored_state() {
+        // four scenarios, mean, the default constraints; a made-up plant
+        // whose event count depends on the parameters, so some results
+        // are feasible and some are not
+        let robust_spec = || {
+            let mut s = spec(2, 24);
+            s.robust = twintune_control::RobustConfig::default();
+            s.constraints = twintune_control::Constraints::default();
+            s
+        };
+        let answer = |b: &pb::Batch| -> Vec<pb::CandidateResult> {
+            b.tasks
+                .iter()
+                .map(|t| {
+                    let events = (t.params[0] * 1000.0) as u64 % 80;
+                    let m = pb::CandidateMetrics {
+                        events,
+                        iterations: 400,
+                        mean_abs_error_um: t.params.iter().sum::<f64>() / 100.0,
+                        plateau_end_error_um: t.params[1] / 20.0,
+                        sum_abs_u: 1000.0,
+                    };
+                    let sum =
+                        20.0 * m.mean_abs_error_um * 400.0 + 0.1 * 1000.0 + 2.0 * events as f64;
+                    pb::CandidateResult {
+                        task: t.task,
+                        cost: sum / 4.0,
+                        metrics: Some(m),
+                        error: String::new(),
+                    }
+                })
+                .collect()
+        };
+        let new_campaign = |opts: Vec<Optimizer>, applied, failed| {
+            let s = robust_spec();
+            let budget = opts.iter().map(|o| o.budget()).sum();
+            let record = CampaignRecord {
+                id: "a".into(),
+                name: "t".into(),
+                state: CampaignState::Running,
+                spec: serde_json::to_value(&s).unwrap(),
+                budget,
+                created_unix_ms: 0,
+                updated_unix_ms: 0,
+                message: String::new(),
+                trace_context: Default::default(),
+                rig: None,
+            };
+            Campaign::new(record, s, opts, applied, failed).unwrap()
+        };
+        let run = |core: &mut Core, steps: usize| {
+            for _ in 0..steps {
+                let Some(b) = core.lease(64, Instant::now()) else {
+                    break;
+                };
+                assert!(b.contexts[0].robust_json.contains("\"scenarios\":4"));
+                core.complete(&b.batch_id, &answer(&b));
+            }
+        };
+        let mut straight = Core::new(64, Duration::from_secs(5));
+        straight.insert(new_campaign(robust_spec().optimizers().unwrap(), 0, 0));
+        run(&mut straight, 1000);
+        let mut first = Core::new(64, Duration::from_secs(5));
+        first.insert(new_campaign(robust_spec().optimizers().unwrap(), 0, 0));
+        run(&mut first, 5);
+        // what the store holds: the optimiser states as JSON and the counts
+        let c = &first.campaigns["a"];
+        let states: Vec<Optimizer> = c
+            .optimizers
+            .iter()
+            .map(|o| Optimizer::from_json(&o.to_json()).unwrap())
+            .collect();
+        let mut resumed = Core::new(64, Duration::from_secs(5));
+        resumed.insert(new_campaign(states, c.applied, c.failed));
+        run(&mut resumed, 1000);
+        let (a, b) = (&straight.campaigns["a"], &resumed.campaigns["a"]);
+        assert!(a.optimizers.iter().all(|o| o.is_done()));
+        assert_eq!(a.optimizers, b.optimizers);
+        assert_eq!(a.overall_best(), b.overall_best());
+        // constraints were in play: both kinds of result were told
+        let best = a.overall_best().unwrap();
+        assert!(best.1.feasible(), "{best:?}");
     }
 
     #[test]
