@@ -202,6 +202,20 @@ mod tests {
 
     use twintune_control::RobustConfig;
 
+    /// The crystal and the reference of `batch`'s context, to run by hand.
+    fn plant_and_reference(b: &pb::Batch) -> (CrystalParams, Reference) {
+        let crystal = match sources(b).remove(0).unwrap() {
+            PlantSource::Crystal(c) => c,
+            _ => unreachable!(),
+        };
+        let spec = ReferenceSpec::PulseTrain {
+            low_um: 40.0,
+            high_um: 100.0,
+            period: 20,
+        };
+        (crystal, Reference::build(&spec, 40).unwrap())
+    }
+
     fn robust(s: u32) -> RobustConfig {
         RobustConfig {
             scenarios: s,
@@ -215,19 +229,7 @@ mod tests {
         let p = ControllerParams::PAPER_SIMULATED;
         let b = batch(vec![p.to_array().to_vec()]);
         let r = evaluate_batch(&b, &sources(&b));
-        let crystal = match sources(&b).remove(0).unwrap() {
-            PlantSource::Crystal(c) => c,
-            _ => unreachable!(),
-        };
-        let reference = Reference::build(
-            &ReferenceSpec::PulseTrain {
-                low_um: 40.0,
-                high_um: 100.0,
-                period: 20,
-            },
-            40,
-        )
-        .unwrap();
+        let (crystal, reference) = plant_and_reference(&b);
         let mut plant = CrystalBatch::new(&crystal, 1, 1);
         let want =
             twintune_control::run_closed_loop(&mut plant, &[p], &reference, &LoopConfig::default())
@@ -247,19 +249,7 @@ mod tests {
         };
         b.contexts[0].robust_json = twintune_proto::robust_json(&cfg);
         let r = evaluate_batch(&b, &sources(&b));
-        let crystal = match sources(&b).remove(0).unwrap() {
-            PlantSource::Crystal(c) => c,
-            _ => unreachable!(),
-        };
-        let reference = Reference::build(
-            &ReferenceSpec::PulseTrain {
-                low_um: 40.0,
-                high_um: 100.0,
-                period: 20,
-            },
-            40,
-        )
-        .unwrap();
+        let (crystal, reference) = plant_and_reference(&b);
         // by hand: each scenario alone, one candidate at a time
         let runs = scenarios(&reference, 1, &cfg, LoopConfig::default().law.vmax_volts);
         assert_eq!(runs.len(), 3);

@@ -329,8 +329,9 @@ pub fn run_scenarios(
     for sc in scenarios {
         let mut p = plant(sc.plant_seed, b)?;
         let mut y = vec![0.0; b];
+        let mut volts = vec![None; b];
         for &v in &sc.preamble_volts {
-            let volts = vec![Some(v); b];
+            volts.fill(Some(v));
             p.step(&volts, &mut y)?;
         }
         let m = run_closed_loop(p.as_mut(), params, &sc.reference, loop_cfg)?;

@@ -20,12 +20,8 @@ pub(crate) struct Slot {
     pub params: Vec<f64>,
     pub told: Told,
     /// The told constraint violation (0: feasible, or unconstrained).
-    #[serde(default, skip_serializing_if = "is_zero")]
+    #[serde(default, skip_serializing_if = "crate::is_zero")]
     pub violation: f64,
-}
-
-fn is_zero(v: &f64) -> bool {
-    *v == 0.0
 }
 
 /// Counts of one `tell` call over a batch.

@@ -144,12 +144,8 @@ impl GaConfig {
 struct Member {
     params: Vec<f64>,
     cost: Option<f64>,
-    #[serde(default, skip_serializing_if = "is_zero")]
+    #[serde(default, skip_serializing_if = "crate::is_zero")]
     violation: f64,
-}
-
-fn is_zero(v: &f64) -> bool {
-    *v == 0.0
 }
 
 impl Member {

@@ -114,6 +114,12 @@ impl Evaluation {
     }
 }
 
+/// A violation of 0 is left out of stored states, so states written before
+/// constraints existed, and unconstrained ones, keep their bytes.
+pub(crate) fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
 /// A told result as the optimisers rank it: feasibility first (Deb's
 /// rules): a feasible point beats an infeasible one, two infeasible ones
 /// rank by violation, two feasible ones by cost. Without constraints every

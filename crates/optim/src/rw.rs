@@ -118,12 +118,8 @@ impl RandomWalkConfig {
 pub(crate) struct Scored {
     pub params: Vec<f64>,
     pub cost: f64,
-    #[serde(default, skip_serializing_if = "is_zero")]
+    #[serde(default, skip_serializing_if = "crate::is_zero")]
     pub violation: f64,
-}
-
-fn is_zero(v: &f64) -> bool {
-    *v == 0.0
 }
 
 impl Scored {

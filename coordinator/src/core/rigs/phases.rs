@@ -293,18 +293,11 @@ fn start_confirm(run: &mut RigRun) {
 fn check_reference(spec: &twintune_campaign::CampaignSpec) -> twintune_control::ReferenceSpec {
     use twintune_control::robust::{check_seed, random_reference};
     use twintune_control::{Reference, ReferenceSpec};
-    match Reference::build(&spec.reference, spec.iterations) {
-        Ok(r) => random_reference(&r, check_seed(spec.seed)),
-        // a validated spec always builds; this keeps the check trial defined
-        Err(_) => ReferenceSpec::RandomPlateaus {
-            low_um: 40.0,
-            high_um: 100.0,
-            min_hold: 50,
-            max_hold: 150,
-            seed: check_seed(spec.seed),
-            small_step_share: 0.5,
-        },
-    }
+    // a validated spec always builds; the paper's train keeps it defined
+    let base = Reference::build(&spec.reference, spec.iterations)
+        .or_else(|_| Reference::build(&ReferenceSpec::paper(), 1000))
+        .expect("the paper's reference builds");
+    random_reference(&base, check_seed(spec.seed))
 }
 
 /// The refiner from the validated optimum, its first point answered by the
