@@ -1,17 +1,21 @@
 #!/usr/bin/env bash
 # The whole test suite, as README.md and .ci/run call it. The cross-process
 # tests start their own redis-server on a free port and spawn the real
-# `twintune` binary, so both must exist first.
+# `twintune` binary, so both must exist first; the dashboard tests drive
+# Debian's headless Chromium through its chromedriver.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-if ! command -v redis-server >/dev/null 2>&1; then
-    echo "redis-server missing: installing the Debian package redis-server" >&2
-    if [ "$(id -u)" = 0 ]; then
-        apt-get update -qq && apt-get install -y -qq redis-server
-    else
-        sudo apt-get update -qq && sudo apt-get install -y -qq redis-server
-    fi
+missing=()
+command -v redis-server >/dev/null 2>&1 || missing+=(redis-server)
+command -v chromium >/dev/null 2>&1 || missing+=(chromium)
+command -v chromedriver >/dev/null 2>&1 || missing+=(chromium-driver)
+if [ "${#missing[@]}" -gt 0 ]; then
+    echo "installing the Debian packages the tests need: ${missing[*]}" >&2
+    sudo=""
+    [ "$(id -u)" = 0 ] || sudo=sudo
+    $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}"
 fi
 
 cargo build --locked -p twintune

@@ -58,6 +58,10 @@ pub struct CoordinatorArgs {
     /// Serve Prometheus metrics on http://ADDR/metrics (default: off).
     #[arg(long, value_name = "ADDR")]
     pub metrics: Option<std::net::SocketAddr>,
+    /// Serve the web dashboard on http://ADDR/ (https with --tls-cert); it
+    /// needs the operator token when tokens are on (default: off).
+    #[arg(long, value_name = "ADDR")]
+    pub dashboard: Option<std::net::SocketAddr>,
     /// Most campaigns running at once; a submit beyond it gets RESOURCE_EXHAUSTED.
     #[arg(long, default_value_t = twintune_coordinator::Limits::default().max_running_campaigns)]
     pub max_campaigns: usize,
@@ -162,6 +166,7 @@ pub async fn coordinator(args: CoordinatorArgs) -> anyhow::Result<i32> {
     cfg.batch_size = args.batch_size.max(1);
     cfg.lease = Duration::from_millis(args.lease_ms.max(1));
     cfg.metrics = args.metrics;
+    cfg.dashboard = args.dashboard;
     cfg.limits = twintune_coordinator::Limits {
         max_running_campaigns: args.max_campaigns,
         max_chains: args.max_chains,

@@ -342,28 +342,11 @@ pub fn crystal_curves(params: &CrystalParams) -> Vec<Series> {
 }
 
 fn histories(g: &Gathered) -> Vec<OptimizerHistory> {
-    let mut by: std::collections::BTreeMap<String, OptimizerHistory> = Default::default();
-    let mut order: Vec<String> = Vec::new();
+    let mut b = twintune_report::HistoryBuilder::default();
     for e in &g.history {
-        let h = by.entry(e.optimizer.clone()).or_insert_with(|| {
-            order.push(e.optimizer.clone());
-            OptimizerHistory {
-                name: e.optimizer.clone(),
-                ..Default::default()
-            }
-        });
-        // under constraints a feasible best can cost more than the
-        // infeasible one it replaces: any change is a new incumbent
-        let improved = h.best_cost.last().is_none_or(|b| e.best_cost != *b);
-        let params = if improved || h.best_params.is_empty() {
-            e.params.clone()
-        } else {
-            h.best_params.last().cloned().unwrap_or_default()
-        };
-        h.best_cost.push(e.best_cost);
-        h.best_params.push(params);
+        b.push(&e.optimizer, e.best_cost, &e.params);
     }
-    let mut out: Vec<OptimizerHistory> = order.into_iter().filter_map(|n| by.remove(&n)).collect();
+    let mut out = b.into_histories();
     // The refinement walk on the rig, from the validated optimum.
     let mut rig = OptimizerHistory {
         name: "refine (rig)".into(),

@@ -141,6 +141,8 @@ struct RigJson<'a> {
     firmware: &'a str,
     crystal: &'a str,
     state: &'a str,
+    /// Why the rig takes no job (an e-stop it holds); empty when it takes jobs.
+    hold: &'a str,
     online: bool,
     campaign_id: &'a str,
     last_seen_unix_ms: u64,
@@ -174,6 +176,7 @@ impl<'a> From<&'a pb::RigStatus> for RigJson<'a> {
             firmware: &r.firmware,
             crystal: &r.crystal,
             state: &r.state,
+            hold: &r.hold,
             online: r.online,
             campaign_id: &r.campaign_id,
             last_seen_unix_ms: r.last_seen_unix_ms,

@@ -47,6 +47,10 @@ pub struct TuneArgs {
     /// needs no pacing
     #[arg(long)]
     pub time_scale: Option<f64>,
+    /// Serve the web dashboard of this run on http://ADDR/ (loopback only);
+    /// log in with the token written to OUT/dashboard-token
+    #[arg(long, value_name = "ADDR")]
+    pub dashboard: Option<std::net::SocketAddr>,
 }
 
 fn load_spec(args: &TuneArgs) -> anyhow::Result<CampaignSpec> {
@@ -78,6 +82,13 @@ fn load_spec(args: &TuneArgs) -> anyhow::Result<CampaignSpec> {
 
 pub fn tune(args: TuneArgs) -> anyhow::Result<i32> {
     let spec = load_spec(&args)?;
+    if let Some(addr) = args.dashboard
+        && !addr.ip().is_loopback()
+    {
+        return Err(input_error(format!(
+            "--dashboard {addr}: tune serves its dashboard on loopback only (127.0.0.1 or [::1]); run a coordinator for a shared one"
+        )));
+    }
     if let Some(x) = args.time_scale
         && !(x.is_finite() && x > 0.0)
     {
@@ -127,6 +138,20 @@ pub fn tune(args: TuneArgs) -> anyhow::Result<i32> {
     rt.block_on(run(args, spec, device, crystal, workers))
 }
 
+/// A file only its owner can read.
+fn write_secret(path: &std::path::Path, text: &str) -> std::io::Result<()> {
+    use std::io::Write;
+    let mut o = std::fs::OpenOptions::new();
+    o.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut o, 0o600);
+    let mut f = o.open(path)?;
+    #[cfg(unix)]
+    f.set_permissions(std::os::unix::fs::PermissionsExt::from_mode(0o600))?;
+    f.write_all(text.as_bytes())?;
+    f.write_all(b"\n")
+}
+
 async fn run(
     args: TuneArgs,
     spec: CampaignSpec,
@@ -152,6 +177,19 @@ async fn run(
     let client = |t: &str| ClientSecurity::new(Some(Secret::from(t)), None);
     let mut opts = twintune_coordinator::ServeOptions::new(256, Duration::from_secs(300));
     opts.security.tokens = tokens;
+    if let Some(addr) = args.dashboard {
+        let l = tokio::net::TcpListener::bind(addr)
+            .await
+            .map_err(|e| input_error(format!("--dashboard {addr}: {e}")))?;
+        let path = args.out.join("dashboard-token");
+        write_secret(&path, &op).with_context(|| format!("writing {}", path.display()))?;
+        eprintln!(
+            "dashboard: http://{}/ (log in with the token in {})",
+            l.local_addr()?,
+            path.display()
+        );
+        opts.dashboard = Some(l);
+    }
     let coordinator = tokio::spawn({
         let stop = stop.clone();
         twintune_coordinator::serve(listener, store, opts, async move { stop.cancelled().await })

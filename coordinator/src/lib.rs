@@ -7,6 +7,7 @@
 //! adapters over it; [`run`] wires them to a listener and a store.
 
 pub mod core;
+pub mod dashboard;
 pub mod metrics;
 pub mod service;
 
@@ -29,6 +30,8 @@ pub struct CoordinatorConfig {
     pub lease: Duration,
     /// Where to serve Prometheus text on `GET /metrics`; `None`: nowhere.
     pub metrics: Option<SocketAddr>,
+    /// Where to serve the web dashboard; `None`: nowhere.
+    pub dashboard: Option<SocketAddr>,
     pub limits: Limits,
     pub security: twintune_security::ServerSecurity,
     /// Serve a non-loopback address without tokens (a trusted network only).
@@ -45,6 +48,7 @@ impl CoordinatorConfig {
             batch_size: 256,
             lease: Duration::from_secs(30),
             metrics: None,
+            dashboard: None,
             limits: Limits::default(),
             security: Default::default(),
             allow_unauthenticated: false,
@@ -96,11 +100,35 @@ pub async fn run(
         }
         None => None,
     };
+    let dashboard = match config.dashboard {
+        Some(addr) => {
+            if !addr.ip().is_loopback()
+                && config.security.tokens.is_empty()
+                && !config.allow_unauthenticated
+            {
+                anyhow::bail!(
+                    "refusing to serve the dashboard on {addr} without authentication: set TWINTUNE_OPERATOR_TOKEN (or --tokens-file), or pass --allow-unauthenticated on a trusted network"
+                );
+            }
+            let l = tokio::net::TcpListener::bind(addr)
+                .await
+                .with_context(|| format!("binding the dashboard address {addr}"))?;
+            let scheme = if config.security.metrics_tls.is_some() {
+                "https"
+            } else {
+                "http"
+            };
+            tracing::info!(url = %format!("{scheme}://{}/", l.local_addr()?), "serving the dashboard");
+            Some(l)
+        }
+        None => None,
+    };
     let opts = ServeOptions {
         batch_size: config.batch_size,
         lease: config.lease,
         limits: config.limits,
         metrics,
+        dashboard,
         security: config.security,
         leadership: config.leadership,
     };

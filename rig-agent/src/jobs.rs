@@ -22,7 +22,9 @@
 //!   next job the agent sends `RESET` when the e-stop was its own. When the
 //!   device itself refused a pulse with `ERR ESTOP` (an e-stop the agent did
 //!   not set), the agent never clears it: every later job is refused until
-//!   the agent is restarted with `--reset-estop`.
+//!   the agent is restarted with `--reset-estop`. An operator's e-stop
+//!   ([`DeviceHandle::estop`], the coordinator's `RigEstop`) holds the same
+//!   way: `ESTOP` at once, and every later job refused until that restart.
 //! - Pulse budget: one job is one trial of [`Safety`](twintune_rig_client::Safety); a
 //!   collection needs `samples <= max_pulses_per_trial` and a closed-loop
 //!   trial `iterations <= max_pulses_per_trial`, so the budget never ends a
@@ -97,6 +99,8 @@ pub struct Snapshot {
     /// Pulses the device answered `FIRED` to since the agent started.
     pub pulses_fired: u64,
     pub estopped: bool,
+    /// Why every job is refused (an e-stop the agent will not clear itself).
+    pub hold: Option<String>,
 }
 
 /// A job checked against the rig's limits, ready for the device thread.
@@ -417,6 +421,8 @@ enum Cmd {
     },
     /// Refresh position and temperature for telemetry (between jobs).
     Poll,
+    /// An operator's e-stop: `ESTOP` now, every later job refused.
+    Estop { reason: String },
 }
 
 /// The async side's handle on the device thread. Dropping it ends the
@@ -495,6 +501,7 @@ impl DeviceHandle {
                             let _ = events.send(JobEvent::Done { result, aborted });
                         }
                         Cmd::Poll => device.poll(),
+                        Cmd::Estop { reason } => device.hold(&reason),
                     }
                 }
                 device.close();
@@ -567,6 +574,22 @@ impl DeviceHandle {
         rx
     }
 
+    /// An operator's e-stop. Abort the running job first (its [`Abort`]):
+    /// this runs on the device thread after it. The hold shows in the
+    /// snapshot at once, so telemetry and later jobs see it.
+    pub fn estop(&self, reason: &str) {
+        self.snapshot
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .hold
+            .get_or_insert_with(|| operator_hold(reason));
+        if let Some(cmds) = &self.cmds {
+            let _ = cmds.send(Cmd::Estop {
+                reason: reason.to_string(),
+            });
+        }
+    }
+
     /// Asks the device thread to refresh the telemetry snapshot.
     pub fn poll(&self) {
         if let Some(cmds) = &self.cmds {
@@ -593,6 +616,10 @@ fn open_plant(url: &DeviceUrl, config: &RigConfig, reset: bool) -> Result<RigPla
     Ok(plant)
 }
 
+fn operator_hold(reason: &str) -> String {
+    format!("e-stopped by the operator: {reason}")
+}
+
 /// The device thread's state: the plant it owns and what it knows of the
 /// rig's e-stop between jobs.
 struct DeviceThread {
@@ -609,10 +636,38 @@ struct DeviceThread {
 
 impl DeviceThread {
     fn set_estopped(&self, estopped: bool) {
-        self.snapshot
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .estopped = estopped;
+        let mut s = self.snapshot.lock().unwrap_or_else(|p| p.into_inner());
+        s.estopped = estopped;
+        if let Some(why) = &self.foreign_estop {
+            s.hold.get_or_insert_with(|| why.clone());
+        }
+    }
+
+    /// An operator's e-stop: held like one the device reported, so nothing
+    /// but a restart with `--reset-estop` clears it. `ESTOP` goes to the
+    /// device even when the plant must be opened for it (after a device
+    /// error); the local e-stop holds whether or not the wire answers.
+    fn hold(&mut self, reason: &str) {
+        let why = operator_hold(reason);
+        if self.plant.is_none() {
+            match open_plant(&self.url, &self.config, false) {
+                Ok(p) => self.plant = Some(p),
+                Err(e) => {
+                    warn!(device = %self.url, error = %e, "opening the device for the operator's ESTOP failed; the agent refuses every job")
+                }
+            }
+        }
+        if let Some(plant) = &mut self.plant {
+            match plant.estop() {
+                Ok(()) => warn!(device = %self.url, reason = %why, "ESTOP sent to the device"),
+                Err(e) => {
+                    warn!(device = %self.url, reason = %why, error = %e, "ESTOP to the device failed; the agent refuses every job")
+                }
+            }
+        }
+        self.foreign_estop.get_or_insert(why);
+        self.own_estop = None;
+        self.set_estopped(true);
     }
 
     fn poll(&mut self) {

@@ -167,6 +167,8 @@ pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> any
             max_pulses_per_trial: opened.limits.max_pulses_per_trial,
         }),
         iteration_ms: millis(device.iteration()),
+        // filled from the device thread's snapshot on every session
+        hold: String::new(),
     };
     info!(rig = %hello.rig_id, device = %hello.device_id, crystal = %hello.crystal, iteration_ms = hello.iteration_ms, "rig agent starting");
     let mut agent = Agent {
@@ -428,6 +430,7 @@ impl Agent {
                 job_id,
                 job_done,
                 job_total,
+                hold: s.hold.unwrap_or_default(),
             })),
         }
     }
@@ -443,8 +446,14 @@ impl Agent {
             _ = stop.changed() => return Ok(SessionEnd::Stopped),
         };
         let (tx, rx) = mpsc::channel::<pb::RigMessage>(256);
+        // A hold outlives the session: the coordinator must not send a job
+        // that the agent would refuse.
+        let hello = pb::RigHello {
+            hold: self.device.snapshot().hold.unwrap_or_default(),
+            ..self.hello.clone()
+        };
         tx.send(pb::RigMessage {
-            msg: Some(pb::rig_message::Msg::Hello(self.hello.clone())),
+            msg: Some(pb::rig_message::Msg::Hello(hello)),
         })
         .await?;
         let mut client = RigServiceClient::new(self.security.wrap(channel))
@@ -549,6 +558,20 @@ impl Agent {
             Some(pb::rig_command::Msg::Welcome(w)) => {
                 info!(coordinator = %w.coordinator_id, "welcome again, ignored");
                 return Ok(());
+            }
+            Some(pb::rig_command::Msg::Estop(e)) => {
+                let reason = if e.reason.trim().is_empty() {
+                    "no reason given".to_string()
+                } else {
+                    e.reason
+                };
+                warn!(reason = %reason, "e-stop from the coordinator");
+                // No further pulse of the running job, then ESTOP on the
+                // device thread; the job's result is not sent (the
+                // coordinator has written it off).
+                self.abort_running(&format!("e-stopped by the operator: {reason}"), true);
+                self.device.estop(&reason);
+                return Ok(tx.send(self.telemetry()).await?);
             }
             None => return Ok(()),
         };

@@ -23,6 +23,12 @@
 //! `BENCH_REPEAT` (interleaved rounds of the real-plant paths, medians),
 //! `BENCH_NODELAY=off|on|both` (TCP_NODELAY on the coordinator's
 //! connections; `off` is how `twintune coordinator` runs today).
+//!
+//! 3. `BENCH_PARTS=dashboard`: the dispatch ceiling (2 fake workers, batch
+//!    256) with and without the web dashboard open, interleaved
+//!    `BENCH_REPEAT` rounds (default 5): `BENCH_VIEWERS` (default 3) event
+//!    streams read all the while (the index, the rigs page and the running
+//!    campaign's page), so every change the coordinator makes is drawn.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -190,6 +196,8 @@ fn spec(
 /// A coordinator on a loopback port over a fresh MemoryStore.
 struct Cluster {
     url: String,
+    /// The dashboard's port, when it serves one.
+    dashboard: Option<u16>,
     store: MemoryStore,
     stop: CancellationToken,
     server: tokio::task::JoinHandle<()>,
@@ -201,6 +209,10 @@ impl Cluster {
     /// sets no socket options on a caller's incoming stream), so this is how
     /// the bench measures the coordinator with Nagle's algorithm off.
     async fn start(batch_size: usize, nodelay: bool) -> Cluster {
+        Self::start_with(batch_size, nodelay, false).await
+    }
+
+    async fn start_with(batch_size: usize, nodelay: bool, dashboard: bool) -> Cluster {
         let socket = tokio::net::TcpSocket::new_v4().expect("a tcp socket");
         socket.set_nodelay(nodelay).expect("setting TCP_NODELAY");
         socket
@@ -210,17 +222,27 @@ impl Cluster {
         let url = format!("http://{}", listener.local_addr().unwrap());
         let store = MemoryStore::new();
         let stop = CancellationToken::new();
+        let mut opts = twintune_coordinator::ServeOptions::new(batch_size, LEASE);
+        let mut dash = None;
+        if dashboard {
+            let l = tokio::net::TcpListener::bind("127.0.0.1:0")
+                .await
+                .expect("binding the dashboard port");
+            dash = Some(l.local_addr().unwrap().port());
+            opts.dashboard = Some(l);
+        }
         let server = tokio::spawn({
             let serve = twintune_coordinator::serve(
                 listener,
                 store.clone(),
-                twintune_coordinator::ServeOptions::new(batch_size, LEASE),
+                opts,
                 stop.clone().cancelled_owned(),
             );
             async move { serve.await.expect("coordinator serves and drains") }
         });
         Cluster {
             url,
+            dashboard: dash,
             store,
             stop,
             server,
@@ -386,7 +408,67 @@ async fn dispatch_run(
     workers: usize,
     batch: usize,
 ) -> DispatchRow {
-    let cluster = Cluster::start(batch, nodelay).await;
+    dispatch_run_with(spec, credits, nodelay, workers, batch, 0)
+        .await
+        .0
+}
+
+/// Reads one page's event stream until `stop`; the bytes it got.
+async fn viewer(port: u16, path: String, stop: CancellationToken) -> u64 {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut sock = tokio::net::TcpStream::connect(("127.0.0.1", port))
+        .await
+        .expect("connecting to the dashboard");
+    let req = format!(
+        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nAccept: text/event-stream\r\n\r\n"
+    );
+    sock.write_all(req.as_bytes()).await.unwrap();
+    let mut buf = vec![0u8; 64 * 1024];
+    let mut got = 0;
+    loop {
+        tokio::select! {
+            _ = stop.cancelled() => return got,
+            r = sock.read(&mut buf) => match r {
+                Ok(0) | Err(_) => return got,
+                Ok(n) => got += n as u64,
+            },
+        }
+    }
+}
+
+/// [`dispatch_run`] with `viewers` dashboard event streams open all the
+/// while (0: no dashboard); also the bytes they read.
+async fn dispatch_run_with(
+    spec: &CampaignSpec,
+    credits: u32,
+    nodelay: bool,
+    workers: usize,
+    batch: usize,
+    viewers: usize,
+) -> (DispatchRow, u64) {
+    let cluster = Cluster::start_with(batch, nodelay, viewers > 0).await;
+    let watching = CancellationToken::new();
+    let mut streams = Vec::new();
+    if let Some(port) = cluster.dashboard {
+        for k in 0..viewers {
+            let stop = watching.clone();
+            let store = cluster.store.clone();
+            streams.push(tokio::spawn(async move {
+                let path = match k % 3 {
+                    0 => "/events?page=index".to_string(),
+                    1 => "/events?page=rigs".to_string(),
+                    _ => loop {
+                        // the campaign's page, once it is submitted
+                        if let Some(c) = store.campaigns().await.unwrap().first() {
+                            break format!("/events?page=campaign&id={}", c.id);
+                        }
+                        tokio::time::sleep(Duration::from_millis(5)).await;
+                    },
+                };
+                viewer(port, path, stop).await
+            }));
+        }
+    }
     let batches = Arc::new(AtomicU64::new(0));
     let mut fakes = Vec::new();
     for k in 0..workers {
@@ -401,18 +483,77 @@ async fn dispatch_run(
         rx.await.expect("fake worker welcomed");
     }
     let (status, took) = run_campaign(cluster.channel().await, spec).await;
+    watching.cancel();
+    let mut read = 0;
+    for s in streams {
+        read += s.await.expect("viewer task");
+    }
     cluster.stop().await;
     for f in fakes {
         f.await.expect("fake worker task");
     }
-    DispatchRow {
+    let row = DispatchRow {
         nodelay,
         workers,
         batch,
         evaluations: status.evaluations,
         batches: batches.load(Ordering::Relaxed),
         took,
+    };
+    (row, read)
+}
+
+/// The dispatch ceiling with the dashboard open against without, paired.
+async fn dashboard_part() {
+    let q = quick();
+    let chains = env_usize("BENCH_DISPATCH_CHAINS", if q { 128 } else { 256 }) as u32;
+    let evals = env_usize("BENCH_DISPATCH_EVALS", if q { 100 } else { 400 }) as u64;
+    let credits = env_usize("BENCH_CREDITS", 4) as u32;
+    let rounds = env_usize("BENCH_REPEAT", 5);
+    let viewers = env_usize("BENCH_VIEWERS", 3).max(1);
+    let s = spec(
+        "dispatch",
+        PlantSpec::Crystal {
+            toml: read_crystal(),
+        },
+        chains,
+        evals,
+        env_usize("BENCH_PROPOSALS", 4) as u32,
+        10,
+    );
+    println!(
+        "\n## dispatch with the dashboard open: 2 fake workers, batch 256, {chains} chains x {evals} evaluations, {rounds} interleaved rounds, {viewers} event streams\n"
+    );
+    println!(
+        "| round | evaluations/s without | evaluations/s with | with / without | cpu s without | cpu s with | event bytes read |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- |");
+    let (mut off, mut on) = (Vec::new(), Vec::new());
+    for round in 1..=rounds {
+        let (a, _) = dispatch_run_with(&s, credits, false, 2, 256, 0).await;
+        let (b, bytes) = dispatch_run_with(&s, credits, false, 2, 256, viewers).await;
+        let (ra, rb) = (
+            a.evaluations as f64 / a.took.wall,
+            b.evaluations as f64 / b.took.wall,
+        );
+        println!(
+            "| {round} | {ra:.0} | {rb:.0} | {:.3} | {:.2} | {:.2} | {bytes} |",
+            rb / ra,
+            a.took.cpu,
+            b.took.cpu
+        );
+        off.push(ra);
+        on.push(rb);
     }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (mo, mn) = (median(&mut off), median(&mut on));
+    println!(
+        "\nmedian evaluations/s: without {mo:.0}, with {mn:.0} (ratio {:.3})",
+        mn / mo
+    );
 }
 
 async fn dispatch_part() {
@@ -922,6 +1063,7 @@ async fn main() {
     for part in parts.split(',').map(str::trim) {
         match part {
             "dispatch" => dispatch_part().await,
+            "dashboard" => dashboard_part().await,
             "surrogate" => {
                 let plant = surrogate();
                 real_part(
@@ -940,7 +1082,7 @@ async fn main() {
                 .await
             }
             other => panic!(
-                "BENCH_PARTS: unknown part {other:?}, expected dispatch, surrogate or crystal"
+                "BENCH_PARTS: unknown part {other:?}, expected dispatch, dashboard, surrogate or crystal"
             ),
         }
     }

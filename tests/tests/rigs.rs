@@ -3,88 +3,9 @@
 //! file and a pulse log) and `twintune rig-agent`s attached to them over TCP.
 //! Needs `cargo build -p twintune` first (see twintune_tests::twintune_bin).
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 use std::time::Duration;
 use twintune_tests::*;
-
-fn rig_agent(coord: &str, rig: &str, device_port: u16, extra: &[&str]) -> Proc {
-    Proc::spawn(
-        rig,
-        Command::new(twintune_bin())
-            .args([
-                "rig-agent",
-                "--coordinator",
-                coord,
-                "--rig-id",
-                rig,
-                "--device",
-                &format!("tcp://127.0.0.1:{device_port}"),
-                "--min-interval-ms",
-                "0",
-            ])
-            .args(extra),
-    )
-}
-
-/// A small rig campaign: collect, train a few epochs, optimise a little,
-/// then P[0], the simulated optimum and `trials` refinement trials on the
-/// rig, one confirmation re-run of each leading candidate, and the check.
-fn rig_campaign(dir: &Path, rig: &str, samples: u64, iterations: u64, trials: u64) -> PathBuf {
-    rig_campaign_with(
-        dir,
-        rig,
-        samples,
-        iterations,
-        trials,
-        "[rig.confirm]\nrepeats = 1\n",
-    )
-}
-
-fn rig_campaign_with(
-    dir: &Path,
-    rig: &str,
-    samples: u64,
-    iterations: u64,
-    trials: u64,
-    extra: &str,
-) -> PathBuf {
-    let text = format!(
-        r#"name = "on {rig}"
-iterations = {iterations}
-seed = 3
-chains = 2
-populations = 1
-[reference]
-kind = "pulse_train"
-low_um = 40.0
-high_um = 100.0
-period = 50
-[random_walk]
-budget = 10
-patience = 10
-[ga]
-population_size = 4
-generations = 2
-budget = 8
-tournament_size = 2
-elitism = 1
-[rig]
-id = "{rig}"
-[rig.collect]
-samples = {samples}
-seed = 1
-[rig.train]
-epochs = 3
-seed = 1
-[rig.refine]
-trials = {trials}
-{extra}"#
-    );
-    let p = dir.join(format!("{rig}.toml"));
-    std::fs::write(&p, text).expect("writing campaign file");
-    p
-}
 
 fn wait_state(url: &str, id: &str, state: &str, timeout: Duration) -> serde_json::Value {
     let mut last = serde_json::Value::Null;

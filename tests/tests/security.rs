@@ -281,12 +281,16 @@ fn mutual_tls_lets_in_only_clients_with_a_certificate_from_the_ca() {
     let port = free_port();
     let metrics = free_port();
     let metrics_addr = format!("127.0.0.1:{metrics}");
+    let dashboard = free_port();
+    let dashboard_addr = format!("127.0.0.1:{dashboard}");
     let coord = Coordinator::start_with_env(
         &redis,
         port,
         &[
             "--metrics",
             &metrics_addr,
+            "--dashboard",
+            &dashboard_addr,
             "--tls-cert",
             &pki.path("server.pem"),
             "--tls-key",
@@ -359,16 +363,16 @@ fn mutual_tls_lets_in_only_clients_with_a_certificate_from_the_ca() {
             .output()
             .expect("curl on PATH")
     };
-    let url = format!("https://127.0.0.1:{metrics}/metrics");
-    let scraped = curl(&[
+    let mtls = [
         "--cacert",
         &pki.path("ca.pem"),
         "--cert",
         &pki.path("client.pem"),
         "--key",
         &pki.path("client.key"),
-        &url,
-    ]);
+    ];
+    let url = format!("https://127.0.0.1:{metrics}/metrics");
+    let scraped = curl(&[&mtls[..], &[url.as_str()]].concat());
     let text = String::from_utf8_lossy(&scraped.stdout);
     assert!(
         text.contains("twintune_evaluations_total"),
@@ -384,6 +388,41 @@ fn mutual_tls_lets_in_only_clients_with_a_certificate_from_the_ca() {
     assert!(
         !String::from_utf8_lossy(&plain.stdout).contains("twintune_"),
         "metrics in plain text"
+    );
+
+    // So has the dashboard: HTTPS with the client certificate, the
+    // operator's token, and a Secure cookie from its login.
+    let page = format!("https://127.0.0.1:{dashboard}/rigs");
+    let bearer = format!("Authorization: Bearer {OPERATOR}");
+    let served = curl(&[&mtls[..], &["-H", &bearer, &page]].concat());
+    let html = String::from_utf8_lossy(&served.stdout);
+    assert!(html.contains("<h1>Rigs</h1>"), "{html} {}", stderr(&served));
+    let login = curl(
+        &[
+            &mtls[..],
+            &[
+                "-i",
+                "--data",
+                &format!("token={OPERATOR}"),
+                &format!("https://127.0.0.1:{dashboard}/login"),
+            ],
+        ]
+        .concat(),
+    );
+    let head = String::from_utf8_lossy(&login.stdout).to_lowercase();
+    assert!(
+        head.contains("set-cookie: twintune_token=") && head.contains("; secure"),
+        "{head}"
+    );
+    let no_cert = curl(&["--cacert", &pki.path("ca.pem"), "-H", &bearer, &page]);
+    assert!(
+        !String::from_utf8_lossy(&no_cert.stdout).contains("<h1>"),
+        "the dashboard without a client certificate"
+    );
+    let plain = curl(&["-H", &bearer, &format!("http://127.0.0.1:{dashboard}/rigs")]);
+    assert!(
+        !String::from_utf8_lossy(&plain.stdout).contains("<h1>"),
+        "the dashboard in plain text"
     );
 }
 

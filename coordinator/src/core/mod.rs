@@ -24,6 +24,7 @@ pub use campaign::Campaign;
 pub use rigs::entry::RigEntry;
 pub(crate) use rigs::phases::recover;
 pub use rigs::run::{Phase, RigProgress};
+pub use rigs::{EstopError, RunningTrial};
 
 pub type ConnId = u64;
 
@@ -103,8 +104,26 @@ impl Core {
         self.campaigns.values()
     }
 
+    /// A running campaign whose rig holds an e-stop says that it waits.
     pub fn status(&self, id: &str) -> Option<pb::CampaignStatus> {
-        self.campaigns.get(id).map(Campaign::status)
+        let c = self.campaigns.get(id)?;
+        let mut s = c.status();
+        if c.state() == CampaignState::Running
+            && let Some(plan) = c.rig.as_ref().map(|r| &r.plan)
+            && let Some(hold) = self.rigs.get(&plan.id).and_then(|e| e.hold.as_ref())
+        {
+            s.message = format!(
+                "waiting: rig {} takes no job ({hold}); restart its agent with --reset-estop to go on",
+                plan.id
+            );
+        }
+        Some(s)
+    }
+
+    /// The trial running on any rig for campaign `id`.
+    pub fn running_trial_of(&self, id: &str) -> Option<RunningTrial> {
+        let rig = &self.campaigns.get(id)?.rig.as_ref()?.plan.id;
+        self.running_trial(rig).filter(|t| t.campaign == id)
     }
 
     /// Campaigns running now (ended ones do not count against the limit).

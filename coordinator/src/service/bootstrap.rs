@@ -28,6 +28,8 @@ pub struct ServeOptions {
     pub limits: Limits,
     /// Where to serve Prometheus text on `GET /metrics`.
     pub metrics: Option<tokio::net::TcpListener>,
+    /// Where to serve the web dashboard ([`crate::dashboard`]).
+    pub dashboard: Option<tokio::net::TcpListener>,
     pub security: twintune_security::ServerSecurity,
     pub leadership: Leadership,
 }
@@ -78,6 +80,7 @@ impl ServeOptions {
             lease,
             limits: Limits::default(),
             metrics: None,
+            dashboard: None,
             security: Default::default(),
             leadership: Leadership::default(),
         }
@@ -128,6 +131,7 @@ pub async fn serve<S: Store + Clone>(
         lease,
         limits,
         metrics,
+        dashboard,
         security,
         leadership,
     } = opts;
@@ -143,6 +147,15 @@ pub async fn serve<S: Store + Clone>(
                 Some(c) => c.metrics_text(),
                 None => crate::metrics::standby_text(),
             },
+            server_stop.clone(),
+        ));
+    }
+    if let Some(l) = dashboard {
+        tokio::spawn(crate::dashboard::serve_dashboard(
+            l,
+            security.metrics_tls.clone(),
+            slot.clone(),
+            security.tokens.clone(),
             server_stop.clone(),
         ));
     }

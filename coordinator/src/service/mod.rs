@@ -64,6 +64,9 @@ pub struct Coordinator<S: Store> {
     /// Cancelled when another coordinator took the lease: this one exits.
     step_down: CancellationToken,
     pub metrics: crate::metrics::Metrics,
+    /// Bumped on every change a watcher could see (status, rig messages):
+    /// the dashboard's streams draw again only when it moved.
+    changes: AtomicU64,
 }
 
 /// What the committer has not persisted, by campaign.
@@ -92,9 +95,37 @@ impl<S: Store + Clone> Coordinator<S> {
 
     /// Tells watchers (and the phase timers) about a campaign's new status.
     fn publish(&self, s: pb::CampaignStatus) {
+        self.touch();
         let terminal = pb::CampaignState::try_from(s.state).is_ok_and(|st| st.is_terminal());
         self.metrics.phase(&s.campaign_id, &s.phase, terminal);
         let _ = self.progress.send(s);
+    }
+
+    fn touch(&self) {
+        self.changes.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// A counter that moves whenever something a page shows may have changed.
+    pub fn changes(&self) -> u64 {
+        self.changes.load(Ordering::Relaxed)
+    }
+
+    /// The trial a rig runs now for campaign `id`, with its rows so far.
+    pub fn running_trial(&self, id: &str) -> Option<crate::core::RunningTrial> {
+        self.core().running_trial_of(id)
+    }
+
+    /// Up to `count` history entries of campaign `id` from `start`.
+    pub async fn history_page(
+        &self,
+        id: &str,
+        start: u64,
+        count: usize,
+    ) -> Result<Vec<twintune_store::HistoryEntry>, ServiceError> {
+        self.store
+            .history(id, start, count)
+            .await
+            .map_err(store_unavailable)
     }
 
     /// The Prometheus exposition of this coordinator.
@@ -261,6 +292,7 @@ impl<S: Store + Clone> Coordinator<S> {
     }
 
     fn after_change(&self, status: Option<pb::CampaignStatus>) {
+        self.touch();
         if let Some(s) = status {
             self.publish(s);
         }

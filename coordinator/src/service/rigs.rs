@@ -89,7 +89,11 @@ impl<S: Store + Clone> Coordinator<S> {
             tracing::warn!(rig = %rig, error = %e, "recording the rig failed");
         }
         tracing::info!(rig = %rig, device = %info.device_id, crystal = %info.crystal, vmax = info.vmax_volts, "rig connected");
-        self.core().rig_connected(info, conn);
+        let hold = (!hello.hold.is_empty()).then(|| hello.hold.clone());
+        if let Some(h) = &hold {
+            tracing::warn!(rig = %rig, hold = %h, "the rig holds an e-stop: no job goes to it until its agent is restarted with --reset-estop");
+        }
+        self.core().rig_connected(info, conn, hold);
         let welcome = pb::RigCommand {
             msg: Some(pb::rig_command::Msg::Welcome(pb::RigWelcome {
                 coordinator_id: String::new(),
@@ -114,6 +118,27 @@ impl<S: Store + Clone> Coordinator<S> {
             self.changed(&cid, commit);
         }
         tracing::info!(rig = %rig, "rig session ended");
+    }
+
+    /// An operator's e-stop of rig `rig` (the dashboard's control): the rig
+    /// gets no job from now on, its running job is written off and its
+    /// session is woken to send the agent `RigEstop` at once.
+    pub fn estop(&self, rig: &str, reason: &str) -> Result<(), ServiceError> {
+        let ended = self.core().rig_estop(rig, reason).map_err(|e| match e {
+            crate::core::EstopError::UnknownRig(id) => ServiceError::NotFound { what: "rig", id },
+            crate::core::EstopError::Offline(_) => ServiceError::FailedPrecondition(e.to_string()),
+        })?;
+        tracing::warn!(rig = %rig, %reason, "operator e-stop");
+        match ended {
+            Some((cid, commit)) => {
+                self.metrics
+                    .rig_trials_aborted
+                    .fetch_add(1, Ordering::Relaxed);
+                self.changed(&cid, commit);
+            }
+            None => self.work.notify_waiters(),
+        }
+        Ok(())
     }
 
     pub async fn rigs(&self) -> Result<Vec<pb::RigStatus>, ServiceError> {
@@ -161,6 +186,23 @@ impl<S: Store + Clone> Session for RigSession<S> {
     /// aborts it; either way the hardware never runs it twice. Until then
     /// the session keeps reading the agent (heartbeats) and starts nothing.
     async fn dispatch(&mut self, out: &Outbox<Self::Out>) {
+        let estop = self.coord.core().take_estop(&self.rig, self.conn);
+        if let Some(reason) = estop {
+            tracing::warn!(rig = %self.rig, %reason, "e-stop sent to the rig agent");
+            let msg = pb::RigCommand {
+                msg: Some(pb::rig_command::Msg::Estop(pb::RigEstop { reason })),
+            };
+            let _ = out.send(Ok(msg)).await;
+            // A job still waiting for its record was written off with the
+            // e-stop: it never goes out.
+            if let Some((job, _)) = self.unacked.take() {
+                self.coord
+                    .metrics
+                    .rig_jobs_awaiting_store
+                    .fetch_sub(1, Ordering::Relaxed);
+                tracing::info!(rig = %self.rig, job = %job.job_id, "job held for the store dropped: the rig was e-stopped");
+            }
+        }
         if let Some((job, mut ack)) = self.unacked.take() {
             let held = &self.coord.metrics.rig_jobs_awaiting_store;
             match ack.try_recv() {
@@ -244,6 +286,7 @@ impl<S: Store + Clone> Session for RigSession<S> {
     async fn receive(&mut self, msg: pb::RigMessage, _: &Outbox<Self::Out>) -> Flow {
         use pb::rig_message::Msg;
         self.last_heard = Instant::now();
+        self.coord.touch();
         let (me, rig, conn) = (&self.coord, self.rig.as_str(), self.conn);
         match msg.msg {
             None => {}

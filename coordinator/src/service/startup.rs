@@ -104,6 +104,7 @@ impl<S: Store + Clone> Coordinator<S> {
             unhealthy: CancellationToken::new(),
             step_down: CancellationToken::new(),
             metrics: crate::metrics::Metrics::default(),
+            changes: AtomicU64::new(0),
         });
         // Weak: the committer must not keep the coordinator (and so its own
         // channel) alive.

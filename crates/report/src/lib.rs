@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 mod render;
 mod result;
 
-pub use render::{ReportError, render_html, write_report};
+pub use render::{ReportError, live, render_html, write_report};
 pub use result::{
     ConfirmCandidate, LearningPoint, ModelResult, NamedParams, OptimizeResult, OptimizerSummary,
     PAPER_ITERATION_S, ResultJson, RigResult, RigTime, SimToRealRound, TrialResult,
@@ -67,6 +67,53 @@ pub struct OptimizerHistory {
     pub best_params: Vec<Vec<f64>>,
 }
 
+/// Every optimiser's history, in the order each first appears, built one
+/// history entry at a time (the report at the end, the dashboard as the
+/// entries arrive).
+#[derive(Clone, Debug, Default)]
+pub struct HistoryBuilder {
+    histories: Vec<OptimizerHistory>,
+    index: std::collections::HashMap<String, usize>,
+}
+
+impl HistoryBuilder {
+    /// One evaluation of `optimizer`: its best cost so far after it, and
+    /// the parameters it evaluated.
+    pub fn push(&mut self, optimizer: &str, best_cost: f64, params: &[f64]) {
+        let i = match self.index.get(optimizer) {
+            Some(&i) => i,
+            None => {
+                self.index
+                    .insert(optimizer.to_string(), self.histories.len());
+                self.histories.push(OptimizerHistory {
+                    name: optimizer.to_string(),
+                    ..Default::default()
+                });
+                self.histories.len() - 1
+            }
+        };
+        let h = &mut self.histories[i];
+        // under constraints a feasible best can cost more than the
+        // infeasible one it replaces: any change is a new incumbent
+        let improved = h.best_cost.last().is_none_or(|b| best_cost != *b);
+        let incumbent = if improved || h.best_params.is_empty() {
+            params.to_vec()
+        } else {
+            h.best_params.last().cloned().unwrap_or_default()
+        };
+        h.best_cost.push(best_cost);
+        h.best_params.push(incumbent);
+    }
+
+    pub fn histories(&self) -> &[OptimizerHistory] {
+        &self.histories
+    }
+
+    pub fn into_histories(self) -> Vec<OptimizerHistory> {
+        self.histories
+    }
+}
+
 /// The best of one chain or population with its outcome: a point of the
 /// trade-off between cost and events a designer chooses from.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -116,4 +163,24 @@ pub struct ReportData {
     pub comparison: Vec<Comparison>,
     /// Seconds per phase, in order.
     pub phase_seconds: Vec<(String, f64)>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn histories_keep_first_seen_order_and_the_incumbent_between_improvements() {
+        let mut b = HistoryBuilder::default();
+        b.push("chain-1", 5.0, &[1.0]);
+        b.push("chain-0", 7.0, &[2.0]);
+        b.push("chain-1", 5.0, &[3.0]);
+        b.push("chain-1", 4.0, &[4.0]);
+        let h = b.into_histories();
+        assert_eq!(h.len(), 2);
+        assert_eq!(h[0].name, "chain-1");
+        assert_eq!(h[0].best_cost, vec![5.0, 5.0, 4.0]);
+        assert_eq!(h[0].best_params, vec![vec![1.0], vec![1.0], vec![4.0]]);
+        assert_eq!(h[1].best_cost, vec![7.0]);
+    }
 }

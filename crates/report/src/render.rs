@@ -5,6 +5,7 @@
 mod decimate;
 mod format;
 mod html;
+pub mod live;
 mod plot;
 #[cfg(test)]
 mod synthetic;

@@ -272,6 +272,50 @@ async fn connection_loss_mid_trial_estops_then_the_agent_registers_again_and_res
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_operator_estop_stops_the_trial_at_once_and_holds_until_a_reset_restart() {
+    let sim = Sim::start().await;
+    let mut coord = Coordinator::start().await;
+    let (task, stopper) = agent(&coord.url, &sim, 400.0, Duration::from_millis(3));
+    let mut peer = coord.session().await;
+    assert_eq!(
+        peer.welcome(50).await.hold,
+        "",
+        "a fresh agent holds nothing"
+    );
+    peer.job("t1", trial_pb(paper(), 4_000, 400.0)).await;
+    loop {
+        if let Msg::TrialProgress(_) = peer.recv().await {
+            break;
+        }
+    }
+    peer.send(pb::rig_command::Msg::Estop(pb::RigEstop {
+        reason: "smoke at the rig".into(),
+    }))
+    .await;
+    let t = peer
+        .telemetry_where(|t| t.job_id.is_empty() && !t.hold.is_empty())
+        .await;
+    assert!(t.estopped, "{t:?}");
+    assert!(t.hold.contains("smoke at the rig"), "{}", t.hold);
+    let fired = sim.pulses().len();
+    assert_eq!(t.pulses_fired, fired as u64);
+    assert!(fired < 4_000, "the trial stopped early");
+    // no result for the written-off trial, and every later job is refused
+    // with nothing sent to the device
+    peer.job("c2", collect(4, 100.0, 1)).await;
+    let (chunks, _, r) = peer.until_result("c2").await;
+    assert!(chunks.is_empty());
+    assert!(r.error.contains("--reset-estop"), "{}", r.error);
+    assert_eq!(sim.pulses().len(), fired, "no pulse after the e-stop");
+    assert!(sim.estopped().await, "ESTOP reached the device");
+    // a new session still reports the hold in its hello
+    coord.proxy.cut();
+    let mut peer = coord.session().await;
+    assert!(peer.welcome(50).await.hold.contains("smoke at the rig"));
+    stop(task, stopper).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_bad_rig_id_or_missing_device_fails_before_connecting() {
     let sim = Sim::start().await;
     let mut config = AgentConfig::new("http://127.0.0.1:1", "rig a", sim.url());

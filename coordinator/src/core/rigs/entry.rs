@@ -15,6 +15,12 @@ pub struct RigEntry {
     pub telemetry: Option<pb::RigTelemetry>,
     /// (campaign, job id) of the job the rig runs.
     pub busy: Option<(String, String)>,
+    /// Why the rig takes no job (an e-stop its agent holds, from its hello
+    /// or telemetry, or one this coordinator sent); cleared only by a new
+    /// session whose hello holds none.
+    pub hold: Option<String>,
+    /// An operator's e-stop not yet sent to the agent.
+    pub estop_pending: Option<String>,
 }
 
 impl RigEntry {
@@ -23,7 +29,9 @@ impl RigEntry {
         if self.conn.is_none() {
             return "offline".into();
         }
-        if self.telemetry.as_ref().is_some_and(|t| t.estopped) && self.busy.is_none() {
+        if self.hold.is_some()
+            || self.telemetry.as_ref().is_some_and(|t| t.estopped) && self.busy.is_none()
+        {
             return "e-stopped".into();
         }
         let Some((cid, _)) = &self.busy else {
@@ -65,6 +73,7 @@ impl RigEntry {
             last_seen_unix_ms: self.info.last_seen_unix_ms,
             telemetry: self.telemetry.clone(),
             online: self.conn.is_some(),
+            hold: self.hold.clone().unwrap_or_default(),
         }
     }
 }

@@ -38,6 +38,29 @@ use entry::RigEntry;
 use phases::{Next, fail, finish_collect, finish_trial, next_rig_job};
 use run::{InFlight, JobState, Phase, RigRun};
 
+/// Why an operator's e-stop could not be sent.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum EstopError {
+    #[error("no rig {0:?} is known")]
+    UnknownRig(String),
+    #[error(
+        "rig {0} is offline: its agent is not connected, so nothing can be sent to it; stop it at the rig"
+    )]
+    Offline(String),
+}
+
+/// A trial running on a rig, as the dashboard draws it.
+#[derive(Clone, Debug)]
+pub struct RunningTrial {
+    pub campaign: String,
+    pub rig: String,
+    pub index: u64,
+    pub phase: String,
+    pub params: Vec<f64>,
+    pub iterations: u64,
+    pub rows: Vec<TraceRow>,
+}
+
 fn dataset_csv(samples: &[CollectedSample]) -> Vec<u8> {
     let mut out = String::from("voltage_v,position_um,t_ms\n");
     for s in samples {
@@ -87,28 +110,91 @@ impl Core {
     }
 
     /// A rig agent registered on connection `conn` (a returning rig replaces
-    /// its old session).
-    pub fn rig_connected(&mut self, info: RigInfo, conn: ConnId) {
+    /// its old session). `hold`: the e-stop its agent holds, if any.
+    pub fn rig_connected(&mut self, info: RigInfo, conn: ConnId, hold: Option<String>) {
         let id = info.id.clone();
         let entry = self.rigs.entry(id).or_insert(RigEntry {
             info: info.clone(),
             conn: None,
             telemetry: None,
             busy: None,
+            hold: None,
+            estop_pending: None,
         });
         entry.info = info;
         entry.conn = Some(conn);
         entry.telemetry = None;
         entry.busy = None;
+        entry.hold = hold;
+        entry.estop_pending = None;
     }
 
     pub fn rig_telemetry(&mut self, rig: &str, conn: ConnId, t: pb::RigTelemetry) {
         if let Some(e) = self.rigs.get_mut(rig)
             && e.conn == Some(conn)
         {
+            // Telemetry sets a hold, never clears one: a beat sent before the
+            // agent heard of an e-stop must not lift it.
+            if !t.hold.is_empty() {
+                e.hold.get_or_insert_with(|| t.hold.clone());
+            }
             e.telemetry = Some(t);
             e.info.last_seen_unix_ms = now_ms();
         }
+    }
+
+    /// An operator's e-stop of rig `rig`: from now on it gets no job, its
+    /// running job is written off at once (a trial stored aborted with its
+    /// partial trace, under the campaign's abort policy; a collection keeps
+    /// what arrived), and the agent is told to stop
+    /// ([`Self::take_estop`]). Its campaign waits until the agent is
+    /// restarted with `--reset-estop`.
+    pub fn rig_estop(
+        &mut self,
+        rig: &str,
+        reason: &str,
+    ) -> Result<Option<(String, Commit)>, EstopError> {
+        let entry = self
+            .rigs
+            .get_mut(rig)
+            .ok_or_else(|| EstopError::UnknownRig(rig.to_string()))?;
+        if entry.conn.is_none() {
+            return Err(EstopError::Offline(rig.to_string()));
+        }
+        let why = format!("e-stopped by the operator: {reason}");
+        entry.hold.get_or_insert_with(|| why.clone());
+        entry.estop_pending = Some(reason.to_string());
+        Ok(self.end_job(rig, why))
+    }
+
+    /// The e-stop to send the agent of `rig` on connection `conn`, once.
+    pub fn take_estop(&mut self, rig: &str, conn: ConnId) -> Option<String> {
+        let e = self.rigs.get_mut(rig)?;
+        if e.conn != Some(conn) {
+            return None;
+        }
+        e.estop_pending.take()
+    }
+
+    /// The trial rig `rig` runs now: its campaign, index, kind and the rows
+    /// streamed so far.
+    pub fn running_trial(&self, rig: &str) -> Option<RunningTrial> {
+        let (cid, _) = self.rigs.get(rig)?.busy.as_ref()?;
+        let c = self.campaigns.get(cid)?;
+        let run = c.rig.as_ref()?;
+        let t = run.progress.running.as_ref()?;
+        let JobState::Trial { rows, .. } = &run.job.as_ref()?.state else {
+            return None;
+        };
+        Some(RunningTrial {
+            campaign: cid.clone(),
+            rig: rig.to_string(),
+            index: t.index,
+            phase: t.phase.label().to_string(),
+            params: t.params.clone(),
+            iterations: t.iterations.unwrap_or(c.spec.iterations as u64),
+            rows: rows.clone(),
+        })
     }
 
     /// The next job for rig `rig` on connection `conn`, with the commit that
@@ -118,7 +204,7 @@ impl Core {
             return None;
         }
         let entry = self.rigs.get(rig)?;
-        if entry.conn != Some(conn) || entry.busy.is_some() {
+        if entry.conn != Some(conn) || entry.busy.is_some() || entry.hold.is_some() {
             return None;
         }
         let info = entry.info.clone();
@@ -281,7 +367,16 @@ impl Core {
         }
         entry.conn = None;
         entry.info.last_seen_unix_ms = now_ms();
-        let (cid, _) = entry.busy.take()?;
+        self.end_job(
+            rig,
+            format!("rig {rig} was lost mid-trial; the trial was stopped"),
+        )
+    }
+
+    /// Writes off the job rig `rig` runs: a trial is stored aborted with
+    /// `message` and its partial trace; a collection keeps what arrived.
+    fn end_job(&mut self, rig: &str, message: String) -> Option<(String, Commit)> {
+        let (cid, _) = self.rigs.get_mut(rig)?.busy.take()?;
         let c = self.campaigns.get_mut(&cid)?;
         let run = c.rig.as_mut()?;
         let job = run.job.take()?;
@@ -298,7 +393,7 @@ impl Core {
                 TrialState::Aborted,
                 None,
                 None,
-                format!("rig {rig} was lost mid-trial; the trial was stopped"),
+                message,
                 rows,
                 started_unix_ms,
             ),
@@ -334,6 +429,8 @@ impl Core {
                 conn: None,
                 telemetry: None,
                 busy: None,
+                hold: None,
+                estop_pending: None,
             };
             out.insert(e.info.id.clone(), e.to_pb(None));
         }

@@ -48,7 +48,7 @@ fn core_with(spec: CampaignSpec) -> Core {
     };
     let mut core = Core::new(64, Duration::from_secs(5));
     core.insert(Campaign::new(record, spec, opts, 0, 0).unwrap());
-    core.rig_connected(rig_info(), 9);
+    core.rig_connected(rig_info(), 9, None);
     core
 }
 
@@ -575,7 +575,7 @@ fn a_restart_during_confirm_resumes_without_re_running_a_finished_confirmation()
     assert_eq!(aborted.phase, "confirm");
     let mut core = Core::new(64, Duration::from_secs(5));
     core.insert(c);
-    core.rig_connected(rig_info(), 9);
+    core.rig_connected(rig_info(), 9, None);
     let mut after = Vec::new();
     while let Some(j) = next_trial_job(&mut core) {
         let phase = core.campaigns["c"]
@@ -658,7 +658,7 @@ fn a_lost_rig_aborts_its_trial_once_and_the_campaign_waits_for_it() {
         )
         .is_none()
     );
-    core.rig_connected(rig_info(), 10);
+    core.rig_connected(rig_info(), 10, None);
     let (next, _) = core.rig_job("rig-a", 10).unwrap();
     let Some(pb::rig_job::Job::Trial(_)) = &next.job else {
         panic!("a trial")
@@ -670,6 +670,85 @@ fn a_lost_rig_aborts_its_trial_once_and_the_campaign_waits_for_it() {
         "skip: not re-run"
     );
     assert_eq!(p.progress.initial_cost, None);
+}
+
+#[test]
+fn an_operator_estop_aborts_the_trial_holds_the_rig_and_the_campaign_waits() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    assert_eq!(
+        core.rig_estop("rig-x", "test"),
+        Err(EstopError::UnknownRig("rig-x".into()))
+    );
+    collect_and_train(&mut core);
+    optimize(&mut core);
+    let j = job(&mut core);
+    core.rig_trial_progress(
+        "rig-a",
+        &pb::TrialProgress {
+            job_id: j.job_id.clone(),
+            rows: vec![pb::TraceRow::default(); 4],
+        },
+    );
+    let running = core.running_trial_of("c").expect("a trial runs");
+    assert_eq!((running.rig.as_str(), running.rows.len()), ("rig-a", 4));
+    let (cid, commit) = core
+        .rig_estop("rig-a", "smoke")
+        .unwrap()
+        .expect("a trial ended");
+    assert_eq!(cid, "c");
+    let t = &commit.campaigns[0].trials[0];
+    assert_eq!(t.state, TrialState::Aborted);
+    assert_eq!(t.trace.len(), 4, "the partial trace is kept");
+    assert!(
+        t.message.contains("e-stopped by the operator: smoke"),
+        "{}",
+        t.message
+    );
+    assert!(core.running_trial_of("c").is_none());
+    // the agent is told once, on its own session only
+    assert_eq!(core.take_estop("rig-a", 8), None);
+    assert_eq!(core.take_estop("rig-a", 9).as_deref(), Some("smoke"));
+    assert_eq!(core.take_estop("rig-a", 9), None);
+    // nothing more goes to the rig, its late result changes nothing
+    assert!(core.rig_job("rig-a", 9).is_none(), "a held rig gets no job");
+    assert!(
+        core.rig_result(
+            "rig-a",
+            &pb::JobResult {
+                job_id: j.job_id,
+                ..Default::default()
+            }
+        )
+        .is_none()
+    );
+    let status = core.status("c").unwrap();
+    assert!(
+        status.message.starts_with("waiting: rig rig-a"),
+        "{}",
+        status.message
+    );
+    assert_eq!(core.rigs_pb(vec![])[0].state, "e-stopped");
+    // telemetry from before the stop does not lift it
+    core.rig_telemetry("rig-a", 9, pb::RigTelemetry::default());
+    assert!(core.rig_job("rig-a", 9).is_none());
+    // an agent that still holds it comes back held
+    core.rig_connected(
+        rig_info(),
+        10,
+        Some("e-stopped by the operator: smoke".into()),
+    );
+    assert!(core.rig_job("rig-a", 10).is_none());
+    // restarted with --reset-estop: the campaign goes on where it was
+    core.rig_connected(rig_info(), 11, None);
+    let (next, _) = core.rig_job("rig-a", 11).unwrap();
+    assert!(matches!(next.job, Some(pb::rig_job::Job::Trial(_))));
+    assert!(core.status("c").unwrap().message.is_empty());
+    // an offline rig cannot be stopped from here
+    core.rig_lost("rig-a", 11).unwrap();
+    assert_eq!(
+        core.rig_estop("rig-a", "late"),
+        Err(EstopError::Offline("rig-a".into()))
+    );
 }
 
 #[test]
@@ -742,7 +821,7 @@ fn rerun_policy_tries_the_aborted_parameters_again_as_a_new_trial() {
     optimize(&mut core);
     let j = job(&mut core);
     core.rig_lost("rig-a", 9).unwrap();
-    core.rig_connected(rig_info(), 10);
+    core.rig_connected(rig_info(), 10, None);
     let (_, commit) = core.rig_job("rig-a", 10).unwrap();
     let t = &commit.campaigns[0].trials[0];
     assert_eq!(t.index, 1, "a new trial, the aborted one stays as it was");
@@ -795,6 +874,7 @@ fn a_rig_below_the_loops_vmax_fails_the_campaign_with_a_clear_message() {
             ..rig_info()
         },
         11,
+        None,
     );
     let (j, _) = core.rig_job("rig-a", 11).unwrap();
     assert!(j.job.is_none());
@@ -976,7 +1056,7 @@ fn a_restart_mid_round_keeps_the_rounds_queue_and_needs_the_dataset_again() {
     run.set_dataset(b"voltage_v,position_um,t_ms\n1,2,3\n".to_vec());
     let mut core = Core::new(64, Duration::from_secs(5));
     core.insert(c);
-    core.rig_connected(rig_info(), 9);
+    core.rig_connected(rig_info(), 9, None);
     let j = next_trial_job(&mut core).unwrap();
     assert_eq!(trial_of(&j).unwrap().params, b, "the queue survived");
     trial_result(&mut core, &j, 360.0);
@@ -1037,7 +1117,7 @@ fn recover_stores_a_trial_left_running_as_aborted_and_never_resends_it_under_ski
 
         let mut core = Core::new(64, Duration::from_secs(5));
         core.insert(c);
-        core.rig_connected(rig_info(), 9);
+        core.rig_connected(rig_info(), 9, None);
         let next = next_trial_job(&mut core).unwrap();
         assert_ne!(next.job_id, j.job_id, "a new job, never the old one resent");
         let phase = core.campaigns["c"]

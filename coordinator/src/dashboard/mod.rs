@@ -1,0 +1,436 @@
+//! The web dashboard (`--dashboard ADDR`): campaigns, rigs and trials as
+//! they happen, for the control engineer watching a tuning, from this
+//! coordinator's own state. Server-rendered HTML with the report's figures
+//! and style; one small script swaps in fragments that a server-sent event
+//! stream pushes when something changed. Nothing is fetched from elsewhere.
+//!
+//! - [`auth`]: the operator token (a login form, an HttpOnly SameSite=Strict
+//!   cookie, or a bearer header), the CSRF check of every POST, and the
+//!   same-origin check that holds with tokens off too.
+//! - [`pages`]: the pages and their fragments, pure functions of what the
+//!   coordinator reports.
+//! - [`live`]: the event stream of one open page.
+//!
+//! Two controls change state: cancel a campaign, and e-stop a rig. The
+//! e-stop only stops; nothing the browser sends starts a pulse.
+
+mod auth;
+mod live;
+mod pages;
+
+use std::net::SocketAddr;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use axum::Router;
+use axum::extract::{Form, Path, Query, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Redirect, Response};
+use axum::routing::{get, post};
+use serde::Deserialize;
+use tokio_util::sync::CancellationToken;
+use twintune_proto::{ServiceError, pb};
+use twintune_store::Store;
+
+use crate::service::Coordinator;
+use auth::{Access, Gate};
+
+/// Most connections the dashboard holds at once; more wait in the accept
+/// queue until one closes.
+pub const MAX_CONNECTIONS: usize = 256;
+/// A request head must arrive within this.
+const HEADER_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// What every handler shares.
+struct Dash<S: Store> {
+    slot: Arc<OnceLock<Arc<Coordinator<S>>>>,
+    gate: Gate,
+    /// Ends the event streams (an open stream would hold a graceful
+    /// shutdown for ever).
+    stop: CancellationToken,
+}
+
+type Shared<S> = Arc<Dash<S>>;
+
+impl<S: Store + Clone> Dash<S> {
+    /// The coordinator once it serves; a page saying why not otherwise.
+    fn coord(&self) -> Result<&Arc<Coordinator<S>>, Response> {
+        let unavailable =
+            |why: String| pages::error_page(StatusCode::SERVICE_UNAVAILABLE, "Not serving", &why);
+        match self.slot.get() {
+            None => Err(unavailable(
+                "this coordinator is a standby: another one holds the lease and serves the campaigns"
+                    .into(),
+            )),
+            Some(c) => match c.halted() {
+                Some(why) => Err(unavailable(format!("this coordinator stopped serving: {why}"))),
+                None => Ok(c),
+            },
+        }
+    }
+}
+
+/// A coordinator error as a page with the right status.
+fn service_error(e: ServiceError) -> Response {
+    let (status, title) = match &e {
+        ServiceError::NotFound { .. } => (StatusCode::NOT_FOUND, "Not found"),
+        ServiceError::InvalidArgument { .. } => (StatusCode::BAD_REQUEST, "Bad request"),
+        ServiceError::FailedPrecondition(_) => (StatusCode::CONFLICT, "Not possible now"),
+        ServiceError::ResourceExhausted(_) | ServiceError::Unavailable(_) => {
+            (StatusCode::SERVICE_UNAVAILABLE, "Unavailable")
+        }
+        ServiceError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "Internal error"),
+    };
+    pages::error_page(status, title, &e.to_string())
+}
+
+/// Serves the dashboard on `listener` until `stop` (TLS when `tls` is
+/// given, the same certificate as the metrics listener).
+pub async fn serve_dashboard<S: Store + Clone>(
+    listener: tokio::net::TcpListener,
+    tls: Option<Arc<tokio_rustls::rustls::ServerConfig>>,
+    slot: Arc<OnceLock<Arc<Coordinator<S>>>>,
+    tokens: twintune_security::Tokens,
+    stop: CancellationToken,
+) {
+    let secure = tls.is_some();
+    let state: Shared<S> = Arc::new(Dash {
+        slot,
+        gate: Gate::new(tokens, secure),
+        stop: stop.clone(),
+    });
+    let app = router(state);
+    let acceptor = tls.map(tokio_rustls::TlsAcceptor::from);
+    let permits = Arc::new(tokio::sync::Semaphore::new(MAX_CONNECTIONS));
+    loop {
+        let permit = tokio::select! {
+            _ = stop.cancelled() => return,
+            p = permits.clone().acquire_owned() => p.expect("never closed"),
+        };
+        let (sock, peer) = tokio::select! {
+            _ = stop.cancelled() => return,
+            r = listener.accept() => match r {
+                Ok(s) => s,
+                Err(e) => {
+                    tracing::warn!(error = %e, "dashboard accept failed");
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                    continue;
+                }
+            },
+        };
+        let _ = sock.set_nodelay(true);
+        let app = app.clone();
+        let acceptor = acceptor.clone();
+        let stop = stop.clone();
+        tokio::spawn(async move {
+            let _permit = permit;
+            match acceptor {
+                None => connection(sock, app, peer, stop).await,
+                Some(a) => match tokio::time::timeout(HEADER_TIMEOUT, a.accept(sock)).await {
+                    Ok(Ok(s)) => connection(s, app, peer, stop).await,
+                    Ok(Err(e)) => {
+                        tracing::debug!(%peer, error = %e, "dashboard tls handshake failed")
+                    }
+                    Err(_) => tracing::debug!(%peer, "dashboard tls handshake timed out"),
+                },
+            }
+        });
+    }
+}
+
+async fn connection<IO>(io: IO, app: Router, peer: SocketAddr, stop: CancellationToken)
+where
+    IO: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+{
+    let service = hyper_util::service::TowerToHyperService::new(app);
+    let conn = hyper::server::conn::http1::Builder::new()
+        .timer(hyper_util::rt::TokioTimer::new())
+        .header_read_timeout(HEADER_TIMEOUT)
+        .serve_connection(hyper_util::rt::TokioIo::new(io), service);
+    tokio::pin!(conn);
+    tokio::select! {
+        r = conn.as_mut() => {
+            if let Err(e) = r {
+                tracing::debug!(%peer, error = %e, "dashboard connection ended");
+            }
+            return;
+        }
+        _ = stop.cancelled() => {}
+    }
+    // The event streams end on the same stop, so their responses complete.
+    conn.as_mut().graceful_shutdown();
+    let _ = tokio::time::timeout(Duration::from_secs(2), conn).await;
+}
+
+fn router<S: Store + Clone>(state: Shared<S>) -> Router {
+    Router::new()
+        .route("/", get(index::<S>))
+        .route("/campaigns/{id}", get(campaign::<S>))
+        .route("/campaigns/{id}/cancel", post(cancel::<S>))
+        .route("/rigs", get(rigs::<S>))
+        .route("/rigs/{id}/estop", post(estop::<S>))
+        .route("/events", get(events::<S>))
+        .route("/login", get(login_form::<S>).post(login::<S>))
+        .route("/logout", post(logout::<S>))
+        .route("/static/dashboard.css", get(css))
+        .route("/static/dashboard.js", get(js))
+        .fallback(not_found)
+        .with_state(state)
+}
+
+const CSS: &str = include_str!("assets/dashboard.css");
+const JS: &str = include_str!("assets/dashboard.js");
+
+async fn css() -> Response {
+    asset("text/css; charset=utf-8", CSS)
+}
+
+async fn js() -> Response {
+    asset("text/javascript; charset=utf-8", JS)
+}
+
+fn asset(content_type: &'static str, body: &'static str) -> Response {
+    (
+        [
+            (header::CONTENT_TYPE, content_type),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        body,
+    )
+        .into_response()
+}
+
+async fn not_found(uri: axum::http::Uri) -> Response {
+    pages::error_page(
+        StatusCode::NOT_FOUND,
+        "Not found",
+        &format!("no page {}", uri.path()),
+    )
+}
+
+/// Lets a request through, or answers it with the login page (no token),
+/// 401 (a token that is not valid) or 403 (a token of another role).
+macro_rules! admit {
+    ($state:expr, $headers:expr) => {
+        match $state.gate.admit(&$headers) {
+            Access::Allowed(viewer) => viewer,
+            denied => return $state.gate.refuse(denied),
+        }
+    };
+}
+
+async fn index<S: Store + Clone>(State(st): State<Shared<S>>, headers: HeaderMap) -> Response {
+    let viewer = admit!(st, headers);
+    let coord = match st.coord() {
+        Ok(c) => c,
+        Err(r) => return r,
+    };
+    match coord.list().await {
+        Ok(list) => pages::index_page(&viewer, &list),
+        Err(e) => service_error(e),
+    }
+}
+
+async fn campaign<S: Store + Clone>(
+    State(st): State<Shared<S>>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Response {
+    let viewer = admit!(st, headers);
+    let coord = match st.coord() {
+        Ok(c) => c,
+        Err(r) => return r,
+    };
+    match live::CampaignView::load(coord, &id).await {
+        Ok(view) => pages::campaign_page(&viewer, &view),
+        Err(ServiceError::NotFound { .. }) => pages::error_page(
+            StatusCode::NOT_FOUND,
+            "Not found",
+            &format!("no campaign {id:?} is known to this coordinator"),
+        ),
+        Err(e) => service_error(e),
+    }
+}
+
+async fn rigs<S: Store + Clone>(State(st): State<Shared<S>>, headers: HeaderMap) -> Response {
+    let viewer = admit!(st, headers);
+    let coord = match st.coord() {
+        Ok(c) => c,
+        Err(r) => return r,
+    };
+    match coord.rigs().await {
+        Ok(rigs) => pages::rigs_page(&viewer, &rigs),
+        Err(e) => service_error(e),
+    }
+}
+
+#[derive(Deserialize)]
+struct EventsQuery {
+    page: String,
+    #[serde(default)]
+    id: String,
+}
+
+async fn events<S: Store + Clone>(
+    State(st): State<Shared<S>>,
+    Query(q): Query<EventsQuery>,
+    headers: HeaderMap,
+) -> Response {
+    let viewer = admit!(st, headers);
+    let coord = match st.coord() {
+        Ok(c) => c.clone(),
+        Err(r) => return r,
+    };
+    let page = match q.page.as_str() {
+        "index" => live::Page::Index,
+        "rigs" => live::Page::Rigs,
+        "campaign" => {
+            if coord.status(&q.id).await.is_err() {
+                return pages::error_page(
+                    StatusCode::NOT_FOUND,
+                    "Not found",
+                    &format!("no campaign {:?} is known to this coordinator", q.id),
+                );
+            }
+            live::Page::Campaign(q.id)
+        }
+        other => {
+            return pages::error_page(
+                StatusCode::BAD_REQUEST,
+                "Bad request",
+                &format!("page {other:?} has no events; use index, rigs or campaign"),
+            );
+        }
+    };
+    live::stream(coord, page, viewer, st.stop.clone())
+}
+
+#[derive(Deserialize)]
+struct CsrfForm {
+    #[serde(default)]
+    csrf: String,
+}
+
+#[derive(Deserialize)]
+struct EstopForm {
+    #[serde(default)]
+    csrf: String,
+    #[serde(default)]
+    reason: String,
+}
+
+async fn cancel<S: Store + Clone>(
+    State(st): State<Shared<S>>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    Form(form): Form<CsrfForm>,
+) -> Response {
+    let viewer = admit!(st, headers);
+    if let Err(r) = st.gate.check_post(&headers, &viewer, &form.csrf) {
+        return r;
+    }
+    let coord = match st.coord() {
+        Ok(c) => c,
+        Err(r) => return r,
+    };
+    match coord.cancel(&id) {
+        Ok(_) => {
+            tracing::warn!(campaign = %id, "campaign cancelled from the dashboard");
+            Redirect::to(&format!("/campaigns/{}", pages::path_segment(&id))).into_response()
+        }
+        Err(ServiceError::NotFound { .. }) => pages::error_page(
+            StatusCode::NOT_FOUND,
+            "Not found",
+            &format!("no campaign {id:?} runs on this coordinator"),
+        ),
+        Err(e) => service_error(e),
+    }
+}
+
+async fn estop<S: Store + Clone>(
+    State(st): State<Shared<S>>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    Form(form): Form<EstopForm>,
+) -> Response {
+    let viewer = admit!(st, headers);
+    if let Err(r) = st.gate.check_post(&headers, &viewer, &form.csrf) {
+        return r;
+    }
+    let coord = match st.coord() {
+        Ok(c) => c,
+        Err(r) => return r,
+    };
+    let reason = match form.reason.trim() {
+        "" => "from the dashboard".to_string(),
+        r => format!(
+            "from the dashboard: {}",
+            r.chars().take(200).collect::<String>()
+        ),
+    };
+    match coord.estop(&id, &reason) {
+        Ok(()) => Redirect::to("/rigs").into_response(),
+        Err(ServiceError::NotFound { .. }) => pages::error_page(
+            StatusCode::NOT_FOUND,
+            "Not found",
+            &format!("no rig {id:?} is known to this coordinator"),
+        ),
+        Err(e) => service_error(e),
+    }
+}
+
+async fn login_form<S: Store + Clone>(State(st): State<Shared<S>>) -> Response {
+    pages::login_page(StatusCode::OK, None, st.gate.tokens_on())
+}
+
+#[derive(Deserialize)]
+struct LoginForm {
+    #[serde(default)]
+    token: String,
+}
+
+async fn login<S: Store + Clone>(
+    State(st): State<Shared<S>>,
+    headers: HeaderMap,
+    Form(form): Form<LoginForm>,
+) -> Response {
+    if !auth::same_origin(&headers) {
+        return pages::error_page(
+            StatusCode::FORBIDDEN,
+            "Forbidden",
+            "a login from another site is refused",
+        );
+    }
+    match st.gate.login(form.token.trim()) {
+        Ok(cookie) => {
+            let mut r = Redirect::to("/").into_response();
+            if let Ok(v) = HeaderValue::from_str(&cookie) {
+                r.headers_mut().insert(header::SET_COOKIE, v);
+            }
+            r
+        }
+        Err(why) => pages::login_page(StatusCode::UNAUTHORIZED, Some(why), true),
+    }
+}
+
+async fn logout<S: Store + Clone>(State(st): State<Shared<S>>, headers: HeaderMap) -> Response {
+    if !auth::same_origin(&headers) {
+        return pages::error_page(
+            StatusCode::FORBIDDEN,
+            "Forbidden",
+            "a request from another site is refused",
+        );
+    }
+    let mut r = Redirect::to("/login").into_response();
+    if let Ok(v) = HeaderValue::from_str(&st.gate.clear_cookie()) {
+        r.headers_mut().insert(header::SET_COOKIE, v);
+    }
+    r
+}
+
+/// A campaign's status, for the pages.
+pub(crate) fn state_label(s: &pb::CampaignStatus) -> &'static str {
+    pb::CampaignState::try_from(s.state)
+        .map(|st| st.label())
+        .unwrap_or("unknown")
+}

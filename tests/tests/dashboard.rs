@@ -1,0 +1,358 @@
+//! The web dashboard across processes, in a real browser: redis-server, a
+//! coordinator with `--dashboard`, a worker, a `twintune rig-sim` device
+//! with a pulse log and a rig agent, and headless Chromium driven over
+//! WebDriver (tests/src/browser.rs). Screenshots of each page go to
+//! `target/tmp/dashboard/`. Needs `cargo build -p twintune` and Debian's
+//! chromium and chromium-driver (scripts/test.sh installs both).
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use twintune_tests::browser::{Browser, http};
+use twintune_tests::*;
+
+fn shots() -> PathBuf {
+    PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("dashboard")
+}
+
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as u64
+}
+
+/// The CSRF value a page's forms carry.
+fn csrf_of(html: &str) -> String {
+    let at = html
+        .find("name=\"csrf\" value=\"")
+        .unwrap_or_else(|| panic!("no csrf field in {html}"));
+    let rest = &html[at + "name=\"csrf\" value=\"".len()..];
+    rest[..rest.find('"').unwrap()].to_string()
+}
+
+/// What must hold: a running campaign shows on the index; its page draws
+/// the running trial's trace and the trace grows while the trial runs
+/// (pushed by the event stream, not by reloading); the e-stop control
+/// stops the rig (no pulse in the device's log after it, the trial stored
+/// aborted, the campaign waiting); each page weighs under 300 KB; a POST
+/// from another origin changes nothing; unknown ids get a 404 naming them.
+#[test]
+fn the_dashboard_shows_a_campaign_live_and_its_estop_stops_the_rig() {
+    let redis = Redis::start();
+    let dash = free_port();
+    let coord = Coordinator::start(
+        &redis,
+        free_port(),
+        &[
+            "--batch-size",
+            "8",
+            "--dashboard",
+            &format!("127.0.0.1:{dash}"),
+        ],
+    );
+    let url = coord.url();
+    let _w = worker(&url, "w1");
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let log = dir.path().join("pulses.log");
+    let _sim = rig_sim("examples/crystal.toml", port, &log);
+    // 10 ms per iteration: a 3000-iteration trial lasts about 30 s.
+    let _agent = rig_agent(&url, "rig-d", port, &["--cooling-ms", "10"]);
+    let base = format!("http://127.0.0.1:{dash}");
+    let browser = Browser::start();
+
+    // A campaign that appears on the index as it is submitted.
+    browser.goto(&format!("{base}/"));
+    let id = submit(&url, &rig_campaign(dir.path(), "rig-d", 300, 3000, 1));
+    let row = format!("tr[data-campaign=\"{id}\"]");
+    wait_until("the campaign on the index", Duration::from_secs(20), || {
+        browser.attr(&row, "data-campaign").is_some()
+    });
+    assert!(
+        browser.text(&row).unwrap().contains("running"),
+        "{:?}",
+        browser.text(&row)
+    );
+    browser.screenshot(&shots().join("index.png"));
+
+    // Its page: the first rig trial's trace grows as it runs.
+    browser.goto(&format!("{base}/campaigns/{id}"));
+    let rows = |b: &Browser| {
+        b.attr("p.trace-info.running", "data-rows")
+            .and_then(|r| r.parse::<u64>().ok())
+    };
+    let mut first = 0;
+    wait_until(
+        "a trial running on the page",
+        Duration::from_secs(240),
+        || {
+            first = rows(&browser).unwrap_or(0);
+            first > 0
+        },
+    );
+    // Every swap of the running trial, with its time, as the page sees it.
+    browser.execute(
+        "window.__swaps = []; new MutationObserver(() => { \
+           const e = document.querySelector('p.trace-info.running'); \
+           if (e) window.__swaps.push([Date.now(), Number(e.dataset.rows)]); \
+         }).observe(document.getElementById('running'), { childList: true, subtree: true }); \
+         return null;",
+    );
+    let loaded_at = browser.execute("return performance.timeOrigin + performance.now();");
+    let mut grown = first;
+    wait_until(
+        "the trace to grow on the page",
+        Duration::from_secs(20),
+        || {
+            grown = rows(&browser).unwrap_or(0);
+            grown > first + 200
+        },
+    );
+    // the page was not reloaded: the rows came over the event stream
+    assert_eq!(
+        browser.execute("return performance.getEntriesByType('navigation').length;"),
+        1
+    );
+    assert!(loaded_at.is_number());
+    // How often the page drew new rows while they streamed in (a figure for
+    // BENCHMARKS.md, not a check: the agent sends rows every 20 or 1 s).
+    let swaps = browser.execute("return window.__swaps;");
+    let times: Vec<u64> = swaps
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p[0].as_f64().unwrap() as u64)
+        .collect();
+    let mut gaps: Vec<u64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+    gaps.sort_unstable();
+    eprintln!(
+        "running trial on the page: {} swaps, gap between swaps median {:?} ms, max {:?} ms",
+        times.len(),
+        gaps.get(gaps.len() / 2),
+        gaps.last()
+    );
+    let svg = browser.execute("return document.querySelectorAll('#running svg').length;");
+    assert_eq!(svg, 2, "tracking and voltage figures");
+    let weight = browser
+        .execute("return document.documentElement.outerHTML.length;")
+        .as_u64()
+        .unwrap();
+    assert!(weight < 300_000, "campaign page is {weight} bytes");
+    browser.screenshot(&shots().join("campaign.png"));
+
+    // Another origin cannot stop the rig or cancel the campaign.
+    let rigs_html = http(dash, "GET", "/rigs", &[], "").body;
+    let csrf = csrf_of(&rigs_html);
+    let form = format!("csrf={csrf}");
+    let evil = [
+        ("Origin", "http://evil.example"),
+        ("Content-Type", "application/x-www-form-urlencoded"),
+    ];
+    assert_eq!(
+        http(dash, "POST", "/rigs/rig-d/estop", &evil, &form).status,
+        403
+    );
+    assert_eq!(
+        http(
+            dash,
+            "POST",
+            &format!("/campaigns/{id}/cancel"),
+            &evil,
+            &form
+        )
+        .status,
+        403
+    );
+    let plain = [("Content-Type", "application/x-www-form-urlencoded")];
+    assert_eq!(
+        http(dash, "POST", "/rigs/rig-d/estop", &plain, "csrf=stale").status,
+        403,
+        "a stale CSRF value is refused"
+    );
+    let before = pulses(&log).len();
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(pulses(&log).len() > before, "the rig still fires");
+    assert_eq!(status(&url, &id).unwrap()["state"], "running");
+
+    // Unknown ids: a 404 naming them.
+    let missing = http(dash, "GET", "/campaigns/no-such-campaign", &[], "");
+    assert_eq!(missing.status, 404);
+    assert!(
+        missing.body.contains("no-such-campaign"),
+        "{}",
+        missing.body
+    );
+    let missing = http(dash, "POST", "/rigs/no-such-rig/estop", &plain, &form);
+    assert_eq!(missing.status, 404);
+    assert!(missing.body.contains("no-such-rig"), "{}", missing.body);
+
+    // The e-stop control, clicked as a user would, stops the rig.
+    browser.goto(&format!("{base}/rigs"));
+    let button = "button.estop[data-rig=\"rig-d\"]";
+    wait_until("the e-stop control", Duration::from_secs(10), || {
+        browser.attr(button, "data-rig").is_some()
+    });
+    browser.screenshot(&shots().join("rigs.png"));
+    let fired_before = pulses(&log).len();
+    let clicked = unix_ms();
+    browser.click(button);
+    assert!(browser.accept_dialog(), "the e-stop asks first");
+    let accepted = unix_ms();
+    wait_until(
+        "the rigs page after the e-stop",
+        Duration::from_secs(10),
+        || {
+            browser.current_url().ends_with("/rigs")
+                && browser
+                    .text("tr[data-rig=\"rig-d\"]")
+                    .is_some_and(|t| t.contains("e-stopped by the operator"))
+        },
+    );
+    browser.screenshot(&shots().join("rigs-estopped.png"));
+    // No pulse after it: one already on the wire may land a few ms later.
+    let watched = Instant::now();
+    while watched.elapsed() < Duration::from_secs(3) {
+        let late: Vec<(u64, f64)> = pulses(&log)
+            .into_iter()
+            .filter(|(t, _)| *t > accepted + 200)
+            .collect();
+        assert!(late.is_empty(), "pulses after the e-stop: {late:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let fired = pulses(&log);
+    assert!(
+        fired.len() >= fired_before,
+        "{} < {fired_before}",
+        fired.len()
+    );
+    eprintln!(
+        "e-stop: clicked at {clicked}, dialog accepted at {accepted}, last pulse at {:?}",
+        fired.last().map(|p| p.0)
+    );
+    // The trial is stored aborted with the reason; the campaign waits.
+    let trials = result(&url, &id)["rig"]["trial_log"].clone();
+    let aborted = trials
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["state"] == "aborted")
+        .unwrap_or_else(|| panic!("no aborted trial: {trials}"));
+    assert!(
+        aborted["message"]
+            .as_str()
+            .unwrap()
+            .contains("e-stopped by the operator"),
+        "{aborted}"
+    );
+    let s = status(&url, &id).unwrap();
+    assert_eq!(s["state"], "running", "{s}");
+    assert!(
+        s["message"].as_str().unwrap().contains("--reset-estop"),
+        "{s}"
+    );
+    // The held rig shows no e-stop control any more, only how to go on.
+    assert!(browser.attr(button, "data-rig").is_none());
+    assert_eq!(pulses(&log).len(), fired.len(), "still nothing fired");
+}
+
+/// With tokens on, every page needs the operator token: none or a bad one
+/// gets 401 and the login form, another role's 403; the login sets an
+/// HttpOnly SameSite=Strict cookie that then opens the pages; a POST still
+/// needs the CSRF value and the same origin.
+#[test]
+fn with_tokens_the_dashboard_needs_the_operator_token_and_a_csrf_value() {
+    const OPERATOR: &str = "operator-token-0123456789";
+    const WORKER: &str = "worker-token-0123456789ab";
+    let redis = Redis::start();
+    let dash = free_port();
+    let coord = Coordinator::start_with_env(
+        &redis,
+        free_port(),
+        &["--dashboard", &format!("127.0.0.1:{dash}")],
+        &[
+            ("TWINTUNE_OPERATOR_TOKEN", OPERATOR),
+            ("TWINTUNE_WORKER_TOKEN", WORKER),
+            ("TWINTUNE_RIG_TOKEN", "rig-token-0123456789abcdef"),
+        ],
+    );
+    wait_until("the dashboard to listen", Duration::from_secs(20), || {
+        std::net::TcpStream::connect(("127.0.0.1", dash)).is_ok()
+    });
+    let none = http(dash, "GET", "/", &[], "");
+    assert_eq!(none.status, 401);
+    assert!(
+        none.body.contains("name=\"token\""),
+        "the login form: {}",
+        none.body
+    );
+    let bad = http(
+        dash,
+        "GET",
+        "/rigs",
+        &[("Cookie", "twintune_token=not-hex")],
+        "",
+    );
+    assert_eq!(bad.status, 401, "a malformed token");
+    let wrong = http(
+        dash,
+        "GET",
+        "/",
+        &[("Authorization", "Bearer wrong-token-wrong-token")],
+        "",
+    );
+    assert_eq!(wrong.status, 401);
+    let worker = format!("Bearer {WORKER}");
+    let role = http(dash, "GET", "/", &[("Authorization", worker.as_str())], "");
+    assert_eq!(role.status, 403, "a worker token: {}", role.body);
+    let events = http(dash, "GET", "/events?page=index", &[], "");
+    assert_eq!(events.status, 401, "the event stream needs the token too");
+
+    let form = [("Content-Type", "application/x-www-form-urlencoded")];
+    let refused = http(dash, "POST", "/login", &form, &format!("token={WORKER}"));
+    assert_eq!(refused.status, 401);
+    assert!(refused.header("set-cookie").is_none());
+    let evil = [
+        ("Content-Type", "application/x-www-form-urlencoded"),
+        ("Origin", "http://evil.example"),
+    ];
+    assert_eq!(
+        http(dash, "POST", "/login", &evil, &format!("token={OPERATOR}")).status,
+        403
+    );
+    let login = http(dash, "POST", "/login", &form, &format!("token={OPERATOR}"));
+    assert_eq!(login.status, 303, "{login:?}");
+    let cookie = login.header("set-cookie").expect("a cookie").to_string();
+    assert!(
+        cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"),
+        "{cookie}"
+    );
+    let pair = cookie.split(';').next().unwrap().to_string();
+    let with = [("Cookie", pair.as_str())];
+    let page = http(dash, "GET", "/rigs", &with, "");
+    assert_eq!(page.status, 200, "{}", page.body);
+    let index = http(dash, "GET", "/", &with, "");
+    assert_eq!(index.status, 200);
+    let csrf = csrf_of(&index.body);
+
+    // The cookie alone does not change state: the CSRF value is needed.
+    let post = |headers: &[(&str, &str)], body: &str| {
+        http(dash, "POST", "/campaigns/none/cancel", headers, body).status
+    };
+    let cookie_form = [
+        ("Cookie", pair.as_str()),
+        ("Content-Type", "application/x-www-form-urlencoded"),
+    ];
+    assert_eq!(post(&cookie_form, ""), 403);
+    assert_eq!(
+        post(&cookie_form, &format!("csrf={csrf}")),
+        404,
+        "past the checks: no such campaign"
+    );
+    let cross = [
+        ("Cookie", pair.as_str()),
+        ("Content-Type", "application/x-www-form-urlencoded"),
+        ("Origin", "http://evil.example"),
+    ];
+    assert_eq!(post(&cross, &format!("csrf={csrf}")), 403);
+    drop(coord);
+}
