@@ -138,6 +138,11 @@ fn the_dashboard_shows_a_campaign_live_and_its_estop_stops_the_rig() {
         .as_u64()
         .unwrap();
     assert!(weight < 300_000, "campaign page is {weight} bytes");
+    let assets: usize = ["/static/dashboard.css", "/static/dashboard.js"]
+        .iter()
+        .map(|p| http(dash, "GET", p, &[], "").body.len())
+        .sum();
+    eprintln!("campaign page: {weight} bytes of markup, {assets} bytes of script and style");
     browser.screenshot(&shots().join("campaign.png"));
 
     // Another origin cannot stop the rig or cancel the campaign.
@@ -355,4 +360,71 @@ fn with_tokens_the_dashboard_needs_the_operator_token_and_a_csrf_value() {
     ];
     assert_eq!(post(&cross, &format!("csrf={csrf}")), 403);
     drop(coord);
+}
+
+/// `tune --dashboard`: the one-process run serves the same dashboard on
+/// loopback, behind a per-run operator token written beside the results
+/// (owner-only); anything but loopback is refused before anything runs.
+#[test]
+fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = rig_campaign(dir.path(), "local", 300, 200, 1);
+    let out = dir.path().join("out");
+    let public = std::process::Command::new(twintune_bin())
+        .args(["tune", "--config", config.to_str().unwrap()])
+        .args(["--out", out.to_str().unwrap(), "--dashboard", "0.0.0.0:0"])
+        .output()
+        .unwrap();
+    assert_eq!(public.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&public.stderr).contains("loopback"),
+        "{}",
+        String::from_utf8_lossy(&public.stderr)
+    );
+
+    let dash = free_port();
+    let mut tune = Proc::spawn(
+        "tune",
+        std::process::Command::new(twintune_bin())
+            .args(["tune", "--config", config.to_str().unwrap()])
+            .args(["--out", out.to_str().unwrap(), "--workers", "1"])
+            // 15 ms per control iteration: the run lasts some 20 s, not
+            // the fraction of a second an unpaced one takes
+            .args(["--time-scale", "200"])
+            .args(["--dashboard", &format!("127.0.0.1:{dash}")]),
+    );
+    let token_file = out.join("dashboard-token");
+    wait_until("the dashboard token file", Duration::from_secs(60), || {
+        std::fs::read_to_string(&token_file).is_ok_and(|t| !t.trim().is_empty())
+    });
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(&token_file).unwrap().permissions().mode();
+        assert_eq!(
+            mode & 0o077,
+            0,
+            "the token file is the owner's only: {mode:o}"
+        );
+    }
+    let token = std::fs::read_to_string(&token_file)
+        .unwrap()
+        .trim()
+        .to_string();
+    assert_eq!(http(dash, "GET", "/", &[], "").status, 401);
+    let bearer = format!("Bearer {token}");
+    wait_until(
+        "the campaign on tune's dashboard",
+        Duration::from_secs(60),
+        || {
+            let r = http(dash, "GET", "/", &[("Authorization", bearer.as_str())], "");
+            assert_eq!(r.status, 200, "{}", r.body);
+            r.body.contains("on local")
+        },
+    );
+    wait_until("tune to finish", Duration::from_secs(300), || {
+        tune.exited().is_some()
+    });
+    assert_eq!(tune.exited(), Some(Some(0)));
+    assert!(out.join("result.json").exists());
 }
