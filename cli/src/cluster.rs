@@ -58,6 +58,16 @@ pub struct CoordinatorArgs {
     /// Serve Prometheus metrics on http://ADDR/metrics (default: off).
     #[arg(long, value_name = "ADDR")]
     pub metrics: Option<std::net::SocketAddr>,
+    /// With tokens on, a metrics scrape must send the operator token
+    /// (Authorization: Bearer); default: metrics are open to whoever reaches ADDR.
+    #[arg(long)]
+    pub metrics_token: bool,
+    /// Most gRPC connections open at once; more wait until one closes.
+    #[arg(long, default_value_t = twintune_coordinator::ListenerLimits::default().max_connections)]
+    pub max_connections: usize,
+    /// Most concurrent calls (HTTP/2 streams) on one gRPC connection.
+    #[arg(long, default_value_t = twintune_coordinator::ListenerLimits::default().max_streams)]
+    pub max_streams: u32,
     /// Serve the web dashboard on http://ADDR/ (https with --tls-cert); it
     /// needs the operator token when tokens are on (default: off).
     #[arg(long, value_name = "ADDR")]
@@ -167,6 +177,12 @@ pub async fn coordinator(args: CoordinatorArgs) -> anyhow::Result<i32> {
     cfg.lease = Duration::from_millis(args.lease_ms.max(1));
     cfg.metrics = args.metrics;
     cfg.dashboard = args.dashboard;
+    cfg.metrics_token = args.metrics_token;
+    cfg.listener_limits = twintune_coordinator::ListenerLimits {
+        max_connections: args.max_connections,
+        max_streams: args.max_streams,
+    };
+    cfg.listener_limits.validate().map_err(input_error)?;
     cfg.limits = twintune_coordinator::Limits {
         max_running_campaigns: args.max_campaigns,
         max_chains: args.max_chains,

@@ -8,6 +8,7 @@
 
 pub mod core;
 pub mod dashboard;
+pub mod http;
 pub mod metrics;
 pub mod service;
 
@@ -15,7 +16,7 @@ use std::future::Future;
 use std::net::SocketAddr;
 use std::time::Duration;
 
-pub use service::{Coordinator, Leadership, Limits, ServeOptions, serve};
+pub use service::{Coordinator, Leadership, Limits, ListenerLimits, ServeOptions, serve};
 use twintune_store::{DEFAULT_PREFIX, RedisStore};
 
 #[derive(Clone, Debug)]
@@ -30,8 +31,11 @@ pub struct CoordinatorConfig {
     pub lease: Duration,
     /// Where to serve Prometheus text on `GET /metrics`; `None`: nowhere.
     pub metrics: Option<SocketAddr>,
+    /// A metrics scrape must send the operator token (when tokens are on).
+    pub metrics_token: bool,
     /// Where to serve the web dashboard; `None`: nowhere.
     pub dashboard: Option<SocketAddr>,
+    pub listener_limits: ListenerLimits,
     pub limits: Limits,
     pub security: twintune_security::ServerSecurity,
     /// Serve a non-loopback address without tokens (a trusted network only).
@@ -48,7 +52,9 @@ impl CoordinatorConfig {
             batch_size: 256,
             lease: Duration::from_secs(30),
             metrics: None,
+            metrics_token: false,
             dashboard: None,
+            listener_limits: ListenerLimits::default(),
             limits: Limits::default(),
             security: Default::default(),
             allow_unauthenticated: false,
@@ -128,7 +134,9 @@ pub async fn run(
         lease: config.lease,
         limits: config.limits,
         metrics,
+        metrics_token: config.metrics_token,
         dashboard,
+        listener: config.listener_limits,
         security: config.security,
         leadership: config.leadership,
     };

@@ -7,7 +7,6 @@ use std::fmt::Write as _;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 #[derive(Default)]
 pub struct Metrics {
@@ -254,89 +253,61 @@ fn escape(s: &str) -> String {
         .replace('\n', "\\n")
 }
 
-/// Answers `GET /metrics` with `body()`, anything else with 404, over TLS
-/// when `tls` is given (the gRPC listener's certificate, and its client CA
-/// when mutual). One request per connection: scrapers reconnect, and nothing
-/// here needs keep-alive.
+/// Most connections the metrics listener holds at once.
+pub const MAX_METRICS_CONNECTIONS: usize = 1024;
+
+/// Serves `GET /metrics` with `body()` on `listener` until `stop`, over TLS
+/// when `tls` is given. With `token` set, a scrape must send the operator
+/// token (`Authorization: Bearer`); anything else is 401.
 pub async fn serve_metrics<F>(
     listener: tokio::net::TcpListener,
     tls: Option<std::sync::Arc<tokio_rustls::rustls::ServerConfig>>,
     body: F,
+    token: Option<twintune_security::Tokens>,
     stop: tokio_util::sync::CancellationToken,
 ) where
     F: Fn() -> String + Send + Sync + 'static,
 {
+    use axum::http::{HeaderMap, StatusCode, header};
+    use axum::response::IntoResponse;
     let body = std::sync::Arc::new(body);
-    let acceptor = tls.map(tokio_rustls::TlsAcceptor::from);
-    loop {
-        let (sock, _) = tokio::select! {
-            _ = stop.cancelled() => return,
-            r = listener.accept() => match r {
-                Ok(s) => s,
-                Err(e) => {
-                    tracing::warn!(error = %e, "metrics accept failed");
-                    tokio::time::sleep(std::time::Duration::from_millis(100)).await;
-                    continue;
-                }
-            },
-        };
+    let token = std::sync::Arc::new(token);
+    let scrape = move |headers: HeaderMap| {
         let body = body.clone();
-        let acceptor = acceptor.clone();
-        tokio::spawn(async move {
-            match acceptor {
-                None => answer(sock, &*body).await,
-                Some(a) => {
-                    let handshake =
-                        tokio::time::timeout(std::time::Duration::from_secs(5), a.accept(sock));
-                    match handshake.await {
-                        Ok(Ok(s)) => answer(s, &*body).await,
-                        Ok(Err(e)) => tracing::debug!(error = %e, "metrics tls handshake failed"),
-                        Err(_) => tracing::debug!("metrics tls handshake timed out"),
-                    }
+        let token = token.clone();
+        async move {
+            if let Some(tokens) = token.as_ref() {
+                let presented = headers
+                    .get(header::AUTHORIZATION)
+                    .and_then(|v| v.to_str().ok())
+                    .and_then(|v| v.strip_prefix("Bearer "))
+                    .map(str::trim);
+                let role = presented.and_then(|t| tokens.role_of(t.as_bytes()));
+                if role != Some(twintune_security::Role::Operator) {
+                    return (
+                        StatusCode::UNAUTHORIZED,
+                        [(header::WWW_AUTHENTICATE, "Bearer")],
+                        "metrics need the operator token (Authorization: Bearer)\n",
+                    )
+                        .into_response();
                 }
             }
-        });
-    }
-}
-
-async fn answer<S>(mut sock: S, body: &(dyn Fn() -> String + Send + Sync))
-where
-    S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin,
-{
-    let mut buf = vec![0u8; 2048];
-    let mut n = 0;
-    // Read up to the end of the request head (or 2 KiB).
-    while n < buf.len() {
-        match tokio::time::timeout(std::time::Duration::from_secs(5), sock.read(&mut buf[n..]))
-            .await
-        {
-            Ok(Ok(0)) | Err(_) | Ok(Err(_)) => break,
-            Ok(Ok(k)) => {
-                n += k;
-                if buf[..n].windows(4).any(|w| w == b"\r\n\r\n") {
-                    break;
-                }
-            }
+            (
+                [(
+                    header::CONTENT_TYPE,
+                    "text/plain; version=0.0.4; charset=utf-8",
+                )],
+                body(),
+            )
+                .into_response()
         }
-    }
-    let head = String::from_utf8_lossy(&buf[..n]);
-    let path = head.split_whitespace().nth(1).unwrap_or("");
-    let ok = head.starts_with("GET ") && (path == "/metrics" || path.starts_with("/metrics?"));
-    let (status, ctype, text) = if ok {
-        ("200 OK", "text/plain; version=0.0.4; charset=utf-8", body())
-    } else {
-        (
-            "404 Not Found",
-            "text/plain; charset=utf-8",
-            "only GET /metrics is served\n".to_string(),
-        )
     };
-    let resp = format!(
-        "HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{text}",
-        text.len()
-    );
-    let _ = sock.write_all(resp.as_bytes()).await;
-    let _ = sock.shutdown().await;
+    let app = axum::Router::new()
+        .route("/metrics", axum::routing::get(scrape))
+        .fallback(|| async {
+            (StatusCode::NOT_FOUND, "only GET /metrics is served\n").into_response()
+        });
+    crate::http::serve(listener, tls, app, MAX_METRICS_CONNECTIONS, "metrics", stop).await
 }
 
 #[cfg(test)]
@@ -371,24 +342,75 @@ mod tests {
     }
 
     #[tokio::test]
-    async fn serves_get_metrics_and_404_otherwise() {
-        let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let addr = l.local_addr().unwrap();
-        let stop = tokio_util::sync::CancellationToken::new();
-        tokio::spawn(serve_metrics(l, None, || "x 1\n".to_string(), stop.clone()));
-        let get = |path: &'static str| async move {
+    async fn serves_get_metrics_and_404_otherwise_and_the_token_when_asked() {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let start = |token: Option<twintune_security::Tokens>| async move {
+            let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+            let addr = l.local_addr().unwrap();
+            let stop = tokio_util::sync::CancellationToken::new();
+            tokio::spawn(serve_metrics(
+                l,
+                None,
+                || "x 1\n".to_string(),
+                token,
+                stop.clone(),
+            ));
+            (addr, stop)
+        };
+        let get = |addr: std::net::SocketAddr, path: &'static str, auth: &'static str| async move {
             let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-            s.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes())
-                .await
-                .unwrap();
+            s.write_all(
+                format!("GET {path} HTTP/1.1\r\nHost: x\r\n{auth}Connection: close\r\n\r\n")
+                    .as_bytes(),
+            )
+            .await
+            .unwrap();
             let mut out = String::new();
             s.read_to_string(&mut out).await.unwrap();
             out
         };
-        let ok = get("/metrics").await;
+        let (open, stop) = start(None).await;
+        let ok = get(open, "/metrics", "").await;
         assert!(ok.starts_with("HTTP/1.1 200"), "{ok}");
         assert!(ok.ends_with("x 1\n"));
-        assert!(get("/other").await.starts_with("HTTP/1.1 404"));
+        assert!(get(open, "/other", "").await.starts_with("HTTP/1.1 404"));
+        stop.cancel();
+
+        let tokens = twintune_security::Tokens::from_pairs([
+            (
+                twintune_security::Role::Operator,
+                "operator-token-0123456789",
+                "test",
+            ),
+            (
+                twintune_security::Role::Worker,
+                "worker-token-0123456789ab",
+                "test",
+            ),
+        ])
+        .unwrap();
+        let (closed, stop) = start(Some(tokens)).await;
+        assert!(
+            get(closed, "/metrics", "")
+                .await
+                .starts_with("HTTP/1.1 401")
+        );
+        let worker = get(
+            closed,
+            "/metrics",
+            "Authorization: Bearer worker-token-0123456789ab\r\n",
+        );
+        assert!(worker.await.starts_with("HTTP/1.1 401"));
+        let op = get(
+            closed,
+            "/metrics",
+            "Authorization: Bearer operator-token-0123456789\r\n",
+        )
+        .await;
+        assert!(
+            op.starts_with("HTTP/1.1 200") && op.ends_with("x 1\n"),
+            "{op}"
+        );
         stop.cancel();
     }
 }

@@ -18,9 +18,7 @@ mod auth;
 mod live;
 mod pages;
 
-use std::net::SocketAddr;
 use std::sync::{Arc, OnceLock};
-use std::time::Duration;
 
 use axum::Router;
 use axum::extract::{Form, Path, Query, State};
@@ -37,9 +35,7 @@ use auth::{Access, Gate};
 
 /// Most connections the dashboard holds at once; more wait in the accept
 /// queue until one closes.
-pub const MAX_CONNECTIONS: usize = 256;
-/// A request head must arrive within this.
-const HEADER_TIMEOUT: Duration = Duration::from_secs(10);
+pub const MAX_CONNECTIONS: usize = 1024;
 
 /// What every handler shares.
 struct Dash<S: Store> {
@@ -85,7 +81,7 @@ fn service_error(e: ServiceError) -> Response {
 }
 
 /// Serves the dashboard on `listener` until `stop` (TLS when `tls` is
-/// given, the same certificate as the metrics listener).
+/// given, the same certificate as the gRPC listener).
 pub async fn serve_dashboard<S: Store + Clone>(
     listener: tokio::net::TcpListener,
     tls: Option<Arc<tokio_rustls::rustls::ServerConfig>>,
@@ -93,73 +89,20 @@ pub async fn serve_dashboard<S: Store + Clone>(
     tokens: twintune_security::Tokens,
     stop: CancellationToken,
 ) {
-    let secure = tls.is_some();
     let state: Shared<S> = Arc::new(Dash {
         slot,
-        gate: Gate::new(tokens, secure),
+        gate: Gate::new(tokens, tls.is_some()),
         stop: stop.clone(),
     });
-    let app = router(state);
-    let acceptor = tls.map(tokio_rustls::TlsAcceptor::from);
-    let permits = Arc::new(tokio::sync::Semaphore::new(MAX_CONNECTIONS));
-    loop {
-        let permit = tokio::select! {
-            _ = stop.cancelled() => return,
-            p = permits.clone().acquire_owned() => p.expect("never closed"),
-        };
-        let (sock, peer) = tokio::select! {
-            _ = stop.cancelled() => return,
-            r = listener.accept() => match r {
-                Ok(s) => s,
-                Err(e) => {
-                    tracing::warn!(error = %e, "dashboard accept failed");
-                    tokio::time::sleep(Duration::from_millis(100)).await;
-                    continue;
-                }
-            },
-        };
-        let _ = sock.set_nodelay(true);
-        let app = app.clone();
-        let acceptor = acceptor.clone();
-        let stop = stop.clone();
-        tokio::spawn(async move {
-            let _permit = permit;
-            match acceptor {
-                None => connection(sock, app, peer, stop).await,
-                Some(a) => match tokio::time::timeout(HEADER_TIMEOUT, a.accept(sock)).await {
-                    Ok(Ok(s)) => connection(s, app, peer, stop).await,
-                    Ok(Err(e)) => {
-                        tracing::debug!(%peer, error = %e, "dashboard tls handshake failed")
-                    }
-                    Err(_) => tracing::debug!(%peer, "dashboard tls handshake timed out"),
-                },
-            }
-        });
-    }
-}
-
-async fn connection<IO>(io: IO, app: Router, peer: SocketAddr, stop: CancellationToken)
-where
-    IO: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
-{
-    let service = hyper_util::service::TowerToHyperService::new(app);
-    let conn = hyper::server::conn::http1::Builder::new()
-        .timer(hyper_util::rt::TokioTimer::new())
-        .header_read_timeout(HEADER_TIMEOUT)
-        .serve_connection(hyper_util::rt::TokioIo::new(io), service);
-    tokio::pin!(conn);
-    tokio::select! {
-        r = conn.as_mut() => {
-            if let Err(e) = r {
-                tracing::debug!(%peer, error = %e, "dashboard connection ended");
-            }
-            return;
-        }
-        _ = stop.cancelled() => {}
-    }
-    // The event streams end on the same stop, so their responses complete.
-    conn.as_mut().graceful_shutdown();
-    let _ = tokio::time::timeout(Duration::from_secs(2), conn).await;
+    crate::http::serve(
+        listener,
+        tls,
+        router(state),
+        MAX_CONNECTIONS,
+        "dashboard",
+        stop,
+    )
+    .await
 }
 
 fn router<S: Store + Clone>(state: Shared<S>) -> Router {

@@ -28,11 +28,20 @@ pub struct ServeOptions {
     pub limits: Limits,
     /// Where to serve Prometheus text on `GET /metrics`.
     pub metrics: Option<tokio::net::TcpListener>,
+    /// With tokens on, a metrics scrape must send the operator token.
+    pub metrics_token: bool,
     /// Where to serve the web dashboard ([`crate::dashboard`]).
     pub dashboard: Option<tokio::net::TcpListener>,
+    /// Caps on the gRPC listener.
+    pub listener: super::ListenerLimits,
     pub security: twintune_security::ServerSecurity,
     pub leadership: Leadership,
 }
+
+/// HTTP/2 pings to every client of the gRPC listener, and how long one may
+/// go unanswered before the connection is closed.
+pub const SERVER_KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
+pub const SERVER_KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(20);
 
 /// The coordinator lease: how long it lasts without renewal (a standby
 /// takes over within about that long after the active one dies) and how
@@ -80,7 +89,9 @@ impl ServeOptions {
             lease,
             limits: Limits::default(),
             metrics: None,
+            metrics_token: false,
             dashboard: None,
+            listener: super::ListenerLimits::default(),
             security: Default::default(),
             leadership: Leadership::default(),
         }
@@ -131,11 +142,14 @@ pub async fn serve<S: Store + Clone>(
         lease,
         limits,
         metrics,
+        metrics_token,
         dashboard,
+        listener: caps,
         security,
         leadership,
     } = opts;
     leadership.validate().map_err(|e| anyhow::anyhow!(e))?;
+    caps.validate().map_err(|e| anyhow::anyhow!(e))?;
     let slot: Arc<OnceLock<Arc<Coordinator<S>>>> = Arc::default();
     let server_stop = CancellationToken::new();
     if let Some(l) = metrics {
@@ -147,6 +161,7 @@ pub async fn serve<S: Store + Clone>(
                 Some(c) => c.metrics_text(),
                 None => crate::metrics::standby_text(),
             },
+            (metrics_token && !security.tokens.is_empty()).then(|| security.tokens.clone()),
             server_stop.clone(),
         ));
     }
@@ -171,7 +186,12 @@ pub async fn serve<S: Store + Clone>(
         None
     };
     let h = Handle(slot.clone());
-    let mut server = tonic::transport::Server::builder();
+    // Keepalive from the server too: a client that vanished without a FIN
+    // (power cut, partition) frees its connection and its streams.
+    let mut server = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(SERVER_KEEPALIVE_INTERVAL))
+        .http2_keepalive_timeout(Some(SERVER_KEEPALIVE_TIMEOUT))
+        .max_concurrent_streams(Some(caps.max_streams));
     if let Some(tls) = security.tls {
         server = server
             .tls_config(tls)
@@ -205,7 +225,10 @@ pub async fn serve<S: Store + Clone>(
             // Nagle would hold each small stream message back for the peer's
             // delayed ack (10-40 ms per batch, measured); tonic sets no socket
             // options on a listener it did not bind, so ask for it here.
-            tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
+            super::incoming::capped(
+                tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
+                caps.max_connections,
+            ),
             server_stop.clone().cancelled_owned(),
         );
     tokio::pin!(shutdown);

@@ -6,6 +6,7 @@
 
 mod bootstrap;
 mod campaigns;
+mod incoming;
 mod limits;
 mod models;
 mod rigs;
@@ -27,6 +28,7 @@ use twintune_proto::{ServiceError, pb};
 use twintune_store::{Commit, Store};
 
 pub use bootstrap::{Leadership, ServeOptions, serve};
+pub use incoming::ListenerLimits;
 pub use limits::Limits;
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
