@@ -18,5 +18,12 @@ if [ "${#missing[@]}" -gt 0 ]; then
     DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}"
 fi
 
+# grpcio's own reflection client, for the reflection test (a client nobody
+# here wrote)
+if ! python3 -c "import grpc_reflection.v1alpha.reflection_pb2_grpc" >/dev/null 2>&1; then
+    echo "installing the Python packages the tests need: grpcio grpcio-reflection" >&2
+    python3 -m pip install --quiet --disable-pip-version-check "grpcio==1.86.1" "grpcio-reflection==1.85.5"
+fi
+
 cargo build --locked -p twintune
 cargo test --locked --workspace "$@"

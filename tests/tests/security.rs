@@ -206,6 +206,45 @@ fn health_is_open_and_reflection_is_off_unless_enabled() {
         );
         assert!(ask(channel(on.url()).await, Some(OPERATOR)).await.unwrap());
     });
+    // A client nobody here wrote: grpcio's own reflection client, which
+    // speaks only v1alpha (so do evans and older grpcurl).
+    let python = |url: &str, token: &str| {
+        const CLIENT: &str = "\
+import sys, grpc
+from grpc_reflection.v1alpha import reflection_pb2 as r, reflection_pb2_grpc as rg
+stub = rg.ServerReflectionStub(grpc.insecure_channel(sys.argv[1]))
+try:
+    reply = next(stub.ServerReflectionInfo(iter([r.ServerReflectionRequest(list_services='')]),
+        metadata=[('authorization', 'Bearer ' + sys.argv[2])], timeout=10))
+    print('\\n'.join(s.name for s in reply.list_services_response.service))
+except grpc.RpcError as e:
+    print(e.code().name)
+";
+        let out = Command::new("python3")
+            .args(["-c", CLIENT, url.trim_start_matches("http://"), token])
+            .output()
+            .expect("python3 on PATH");
+        assert!(
+            out.status.success(),
+            "the python grpcio reflection client (scripts/test.sh installs grpcio-reflection): {}",
+            stderr(&out)
+        );
+        String::from_utf8_lossy(&out.stdout).to_string()
+    };
+    let listed = python(&on.url(), OPERATOR);
+    for service in [
+        "twintune.v1.CampaignService",
+        "twintune.v1.WorkerService",
+        "twintune.v1.RigService",
+        "twintune.v1.ModelService",
+    ] {
+        assert!(
+            listed.lines().any(|l| l == service),
+            "{service} in {listed}"
+        );
+    }
+    assert_eq!(python(&on.url(), WORKER).trim(), "PERMISSION_DENIED");
+    assert_eq!(python(&off.url(), OPERATOR).trim(), "UNIMPLEMENTED");
 }
 
 struct Pki {

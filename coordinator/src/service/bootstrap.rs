@@ -176,15 +176,20 @@ pub async fn serve<S: Store + Clone>(
     }
     let (health, health_service) = tonic_health::server::health_reporter();
     set_health::<S>(&health, ServingStatus::NotServing).await;
-    let reflection = if security.reflection {
-        Some(
+    // Both versions: grpcurl and Postman speak v1, evans, grpcio's own
+    // reflection client and older grpcurl only v1alpha.
+    let reflection = |on: bool| {
+        on.then(|| {
             tonic_reflection::server::Builder::configure()
                 .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
-                .build_v1()?,
-        )
-    } else {
-        None
+        })
     };
+    let reflection_v1 = reflection(security.reflection)
+        .map(|b| b.build_v1())
+        .transpose()?;
+    let reflection_v1alpha = reflection(security.reflection)
+        .map(|b| b.build_v1alpha())
+        .transpose()?;
     let h = Handle(slot.clone());
     // Keepalive from the server too: a client that vanished without a FIN
     // (power cut, partition) frees its connection and its streams.
@@ -200,7 +205,8 @@ pub async fn serve<S: Store + Clone>(
     let server = server
         .layer(twintune_security::AuthLayer::new(security.tokens))
         .add_service(health_service)
-        .add_optional_service(reflection)
+        .add_optional_service(reflection_v1)
+        .add_optional_service(reflection_v1alpha)
         .add_service(
             CampaignServiceServer::new(h.clone())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
