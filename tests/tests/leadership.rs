@@ -525,3 +525,84 @@ fn a_lease_below_a_second_or_not_above_its_renewal_is_refused_at_start_naming_th
         assert!(err.contains(named), "{flags:?}: {err}");
     }
 }
+
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as u64
+}
+
+/// A rig trial running when the active coordinator is SIGKILLed: the agent
+/// stops firing at once (its session is gone), the standby takes over,
+/// stores that trial as aborted (its record was in the store before it was
+/// sent) and, under `abort_policy = "skip"`, never runs it again; the agent
+/// moves to the standby by its address list and the campaign finishes there.
+#[test]
+fn a_rig_trial_running_at_the_actives_kill_is_aborted_by_the_standby_and_never_run_again() {
+    let redis = Redis::start();
+    let mut a = Coordinator::start(&redis, free_port(), &LEADER);
+    wait_until(
+        "the first coordinator to serve",
+        Duration::from_secs(20),
+        || health(&a.url()) == SERVING,
+    );
+    let b = Coordinator::start(&redis, free_port(), &LEADER);
+    wait_until(
+        "the standby to answer health",
+        Duration::from_secs(20),
+        || health(&b.url()).is_some(),
+    );
+    let both = pair(&a.url(), &b.url());
+    let _w = worker(&both, "w");
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let log = dir.path().join("pulses.log");
+    let _sim = rig_sim("examples/crystal.toml", port, &log);
+    // 10 ms per iteration: a 600-iteration trial lasts about 6 s.
+    let _agent = rig_agent(&both, "rig-t", port, &["--cooling-ms", "10"]);
+    let id = submit(&a.url(), &rig_campaign(dir.path(), "rig-t", 300, 600, 1));
+    wait_until("the first trial to fire", Duration::from_secs(240), || {
+        let s = status(&a.url(), &id).unwrap();
+        assert_eq!(s["state"], "running", "{s}");
+        s["phase"] == "validate" && pulses(&log).len() > 300 + 5
+    });
+    a.proc.kill();
+    let killed = unix_ms();
+    wait_until("the standby to serve", Duration::from_secs(15), || {
+        health(&b.url()) == SERVING
+    });
+    let serving = unix_ms();
+    let fired: Vec<u64> = pulses(&log).into_iter().map(|(t, _)| t).collect();
+    assert!(
+        fired.iter().all(|&t| t <= killed + 100 || t >= serving),
+        "a pulse while no coordinator served: killed at {killed}, the standby served at {serving}, pulses {:?}",
+        fired.iter().filter(|&&t| t > killed).collect::<Vec<_>>()
+    );
+    let s = wait_done(&b.url(), &id, Duration::from_secs(240));
+    assert_eq!(s["state"], "done", "{s}");
+    let trials = result(&b.url(), &id)["rig"]["trial_log"].clone();
+    let initial: Vec<&serde_json::Value> = trials
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|t| t["phase"] == "initial")
+        .collect();
+    assert_eq!(initial.len(), 1, "P[0] is never run again: {trials}");
+    assert_eq!(initial[0]["state"], "aborted", "{}", initial[0]);
+    assert!(
+        initial[0]["message"]
+            .as_str()
+            .unwrap()
+            .contains("restarted mid-trial"),
+        "{}",
+        initial[0]
+    );
+    let aborted = trials
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|t| t["state"] == "aborted")
+        .count();
+    assert_eq!(aborted, 1, "only the trial cut by the kill: {trials}");
+}
