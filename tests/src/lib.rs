@@ -31,6 +31,16 @@ pub fn wait_until(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool)
     }
 }
 
+/// Polls `f` until it gives a value (at most `timeout`) and returns it.
+pub fn wait_until_some<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<T>) -> T {
+    let mut out = None;
+    wait_until(what, timeout, || {
+        out = f();
+        out.is_some()
+    });
+    out.expect("wait_until returned, so the value is there")
+}
+
 pub fn twintune_bin() -> PathBuf {
     twintune_bin_of("debug", "cargo build -p twintune")
 }

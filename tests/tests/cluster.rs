@@ -73,6 +73,11 @@ fn killed_worker_loses_nothing_and_nothing_is_counted_twice() {
     wait_until("some evaluations", Duration::from_secs(30), || {
         status(&coord.url(), &id).is_some_and(|s| field(&s, "evaluations") >= 4)
     });
+    let s = status(&coord.url(), &id).unwrap();
+    assert!(
+        s["state"] == "running" && field(&s, "evaluations") < 60,
+        "the kill must land mid-run: {s}"
+    );
     w1.kill();
     let _w2 = worker(&coord.url(), "w2");
     let s = wait_done(&coord.url(), &id, Duration::from_secs(60));
@@ -91,6 +96,11 @@ fn killed_coordinator_resumes_from_redis_and_applies_every_result_once() {
     wait_until("some evaluations", Duration::from_secs(30), || {
         status(&coord.url(), &id).is_some_and(|s| field(&s, "evaluations") >= 6)
     });
+    let s = status(&coord.url(), &id).unwrap();
+    assert!(
+        s["state"] == "running" && field(&s, "evaluations") < 60,
+        "the kill must land mid-run: {s}"
+    );
     coord.proc.kill();
     let coord = Coordinator::start(&redis, port, &["--batch-size", "2", "--lease-ms", "2000"]);
     let s = wait_done(&coord.url(), &id, Duration::from_secs(60));

@@ -272,10 +272,18 @@ fn fault_coordinator_sigkilled_three_times_gives_the_undisturbed_runs_result() {
 fn fault_redis_sigkilled_and_restarted_with_aof_the_campaign_completes_with_nothing_lost() {
     let aof = tempfile::tempdir().unwrap();
     let mut redis = Redis::start_aof(aof.path());
+    let metrics = free_port();
     let coord = Coordinator::start(
         &redis,
         free_port(),
-        &["--batch-size", "2", "--lease-ms", "2000"],
+        &[
+            "--batch-size",
+            "2",
+            "--lease-ms",
+            "2000",
+            "--metrics",
+            &format!("127.0.0.1:{metrics}"),
+        ],
     );
     let url = coord.url();
     let _w = worker(&url, "w");
@@ -286,11 +294,34 @@ fn fault_redis_sigkilled_and_restarted_with_aof_the_campaign_completes_with_noth
     });
     assert_running(&url, &id);
     redis.kill();
-    // The coordinator keeps serving from memory and queues its commits.
-    let during = evaluations(&url, &id).expect("status while redis is down");
+    let down = Instant::now();
+    // Held down for seconds, not one CLI call: the coordinator goes on from
+    // memory, and its commits fail, queue and are retried.
+    let at_kill = evaluations(&url, &id).expect("status while redis is down");
+    let mut queued = 0.0;
+    wait_until(
+        "progress from memory and queued commits while redis is down",
+        Duration::from_secs(30),
+        || {
+            queued = metric(metrics, "twintune_unpersisted_commits");
+            down.elapsed() >= Duration::from_secs(3)
+                && queued > 0.0
+                && metric(metrics, "twintune_store_failing_seconds") > 0.0
+                && evaluations(&url, &id).is_some_and(|n| n > at_kill)
+        },
+    );
+    let during = evaluations(&url, &id).unwrap();
+    eprintln!(
+        "redis down {:?}: evaluations {at_kill} -> {during}, {queued} commits queued",
+        down.elapsed()
+    );
     redis.restart();
+    wait_until(
+        "the queued commits to land",
+        Duration::from_secs(30),
+        || metric(metrics, "twintune_unpersisted_commits") == 0.0,
+    );
     wait_done(&url, &id, Duration::from_secs(120));
-    assert!(during >= 10);
     assert_each_evaluation_applied_once(&redis, &url, &id, 80);
 }
 
@@ -379,8 +410,19 @@ fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_
         .parse()
         .unwrap();
     assert_eq!(history_evaluations(&redis, &id).len() as u64, applied);
-    // The collection the agent was running is not half-applied as done.
-    let _ = rid;
+    // The collection the agent was running is not half-applied as done: a
+    // new coordinator finds it still collecting, with what was stored.
+    // (it stands by until the drained one's lease lapses)
+    let again = Coordinator::start(&redis, free_port(), &[]);
+    let s = wait_until_some(
+        "the new coordinator to serve",
+        Duration::from_secs(20),
+        || status(&again.url(), &rid),
+    );
+    assert_eq!(s["state"], "running", "{s}");
+    assert_eq!(s["phase"], "collect", "{s}");
+    let collected = s["rig"]["samples_collected"].as_u64().unwrap_or(0);
+    assert!(collected > 0 && collected < 5000, "{s}");
 }
 
 #[test]

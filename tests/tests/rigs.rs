@@ -378,14 +378,20 @@ fn a_rig_agent_cut_off_mid_trial_fires_no_pulse_once_it_notices_and_nothing_is_r
         Duration::from_secs(10),
         || unix_ms() > bound,
     );
-    let fired = pulses(&log);
-    let last = fired.last().unwrap().0;
-    assert!(
-        last <= bound,
-        "a pulse {} ms after the cut (bound {} ms)",
-        last - cut,
-        bound - cut
-    );
+    // Silent from the bound on, watched for 3 s more while the link stays
+    // cut (the agent lives: only its session is gone).
+    let watched = std::time::Instant::now();
+    let mut last = 0;
+    while watched.elapsed() < Duration::from_secs(3) {
+        last = pulses(&log).last().unwrap().0;
+        assert!(
+            last <= bound,
+            "a pulse {} ms after the cut (bound {} ms)",
+            last - cut,
+            bound - cut
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
     eprintln!("last pulse {} ms after the cut", last.saturating_sub(cut));
     link.heal();
     wait_state(&url, &id, "done", Duration::from_secs(240));
@@ -598,13 +604,8 @@ fn a_rig_below_the_campaigns_voltage_never_sees_a_pulse_above_its_limit() {
 }
 
 /// Polls `f` until it gives a value (60 s at most).
-fn wait_until_value<T>(what: &str, mut f: impl FnMut() -> Option<T>) -> T {
-    let mut out = None;
-    wait_until(what, Duration::from_secs(60), || {
-        out = f();
-        out.is_some()
-    });
-    out.unwrap()
+fn wait_until_value<T>(what: &str, f: impl FnMut() -> Option<T>) -> T {
+    wait_until_some(what, Duration::from_secs(60), f)
 }
 
 /// Waits until the campaign is validating on the rig and its first trial
