@@ -598,3 +598,34 @@ fn a_cap_of_zero_is_refused_at_start_naming_the_flag() {
         assert!(err.contains(flag), "{flag}: {err}");
     }
 }
+
+/// A message over the 256 MiB cap is refused with OUT_OF_RANGE before any
+/// handler runs, and nothing of it is stored.
+#[test]
+fn a_message_over_the_256_mib_cap_is_refused_out_of_range_and_stores_nothing() {
+    use twintune_proto::pb;
+    let redis = Redis::start();
+    let coord = Coordinator::start(&redis, free_port(), &[]);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let status = rt.block_on(async {
+        let ch = tonic::transport::Endpoint::from_shared(coord.url())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut c = pb::campaign_service_client::CampaignServiceClient::new(ch)
+            .max_encoding_message_size(usize::MAX);
+        let spec = pb::CampaignSpec {
+            name: "x".repeat(twintune_proto::MAX_MESSAGE_BYTES + 1),
+            ..Default::default()
+        };
+        c.submit(pb::SubmitCampaignRequest { spec: Some(spec) })
+            .await
+            .unwrap_err()
+    });
+    assert_eq!(status.code(), tonic::Code::OutOfRange, "{status}");
+    assert_eq!(redis.cli(&["KEYS", "twintune:campaign:*"]), "");
+    // and the coordinator still serves
+    let out = cli(&coord.url(), &["campaign", "list", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+}
