@@ -613,3 +613,65 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
         "5 pulses within {tightest} ms, limit 20 ms apart"
     );
 }
+
+/// Fault: the store goes silent (its link black-holed) while a campaign of
+/// one-candidate batches runs. What must hold: commits queue, and once 1024
+/// wait no further batch is leased (a few already out may still come back),
+/// so the coordinator's memory stays bounded; once the link heals the queue
+/// drains and every evaluation is applied once.
+#[test]
+fn fault_a_silent_store_stops_leasing_at_1024_queued_commits_and_loses_nothing() {
+    let redis = Redis::start();
+    let link = Proxy::start(redis.port);
+    let store = format!("redis://127.0.0.1:{}/", link.port);
+    let mport = free_port();
+    let coord = Coordinator::start_on(
+        &store,
+        free_port(),
+        &[
+            "--batch-size",
+            "1",
+            "--lease-ms",
+            "120000",
+            "--metrics",
+            &format!("127.0.0.1:{mport}"),
+        ],
+    );
+    let url = coord.url();
+    let _w = worker(&url, "w");
+    let dir = tempfile::tempdir().unwrap();
+    let budget = 16 * 150;
+    let id = submit(&url, &small_campaign(dir.path(), 16, 150));
+    wait_until("some evaluations", Duration::from_secs(60), || {
+        evaluations(&url, &id).is_some_and(|n| n >= 16)
+    });
+    link.blackhole();
+    wait_until("1024 commits queued", Duration::from_secs(120), || {
+        metric(mport, "twintune_unpersisted_commits") >= 1024.0
+    });
+    let leased = metric(mport, "twintune_batches_leased_total");
+    let since = Instant::now();
+    while since.elapsed() < Duration::from_secs(2) {
+        assert_eq!(
+            metric(mport, "twintune_batches_leased_total"),
+            leased,
+            "a batch was leased with 1024 commits waiting"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let queued = metric(mport, "twintune_unpersisted_commits");
+    // the worker's credits: batches already out when the cap was reached
+    assert!(queued <= 1024.0 + 8.0, "{queued} commits queued");
+    let s = status(&url, &id).unwrap();
+    assert!(
+        s["state"] == "running" && s["evaluations"].as_u64().unwrap() < budget,
+        "the cap must bite mid-run: {s}"
+    );
+    eprintln!("{queued} commits queued, {leased} batches leased, nothing more for 2 s");
+    link.heal();
+    wait_until("the queue to drain", Duration::from_secs(60), || {
+        metric(mport, "twintune_unpersisted_commits") == 0.0
+    });
+    wait_done(&url, &id, Duration::from_secs(120));
+    assert_each_evaluation_applied_once(&redis, &url, &id, budget);
+}
