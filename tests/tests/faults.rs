@@ -330,10 +330,18 @@ fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_
     // The stated deadlines: worker 30 s (its DRAIN_TIMEOUT), rig agent 5 s,
     // rig-sim 5 s, coordinator 15 s; measured figures are far below.
     let redis = Redis::start();
+    let mport = free_port();
     let mut coord = Coordinator::start(
         &redis,
         free_port(),
-        &["--batch-size", "64", "--lease-ms", "30000"],
+        &[
+            "--batch-size",
+            "64",
+            "--lease-ms",
+            "30000",
+            "--metrics",
+            &format!("127.0.0.1:{mport}"),
+        ],
     );
     let url = coord.url();
     let dir = tempfile::tempdir().unwrap();
@@ -349,6 +357,17 @@ fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_
         "worker exit code"
     );
     eprintln!("worker drained in {:?}", t.elapsed());
+    // Its batches came back, answered or released, well inside their
+    // 30 s lease: none is left to expire.
+    wait_until("the worker's batches back", Duration::from_secs(5), || {
+        metric(mport, "twintune_batches_leased_total")
+            == metric(mport, "twintune_batches_completed_total")
+                + metric(mport, "twintune_batches_released_total")
+    });
+    assert!(metric(mport, "twintune_batches_completed_total") > 0.0);
+    assert_eq!(metric(mport, "twintune_leases_expired_total"), 0.0);
+    // Training and the rig's optimisation need a worker.
+    let _w2 = worker(&url, "w2");
 
     let port = free_port();
     let log = dir.path().join("pulses.log");
@@ -370,15 +389,21 @@ fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_
         ]),
     );
     let rig_file = dir.path().join("rig.toml");
+    // 2000 iterations at 5 ms: the first trial lasts about 10 s.
     std::fs::write(
         &rig_file,
-        "name = \"sigterm\"\niterations = 50\nchains = 1\n[random_walk]\nbudget = 2\npatience = 2\n[rig]\nid = \"rig-t\"\n[rig.collect]\nsamples = 5000\n",
+        "name = \"sigterm\"\niterations = 2000\nchains = 1\n[random_walk]\nbudget = 2\npatience = 2\n[rig]\nid = \"rig-t\"\n[rig.collect]\nsamples = 200\nseed = 1\n[rig.train]\nepochs = 3\nseed = 1\n",
     )
     .unwrap();
     let rid = submit(&url, &rig_file);
-    wait_until("the rig to fire pulses", Duration::from_secs(60), || {
-        std::fs::read_to_string(&log).is_ok_and(|t| t.lines().count() > 20)
-    });
+    wait_until(
+        "the rig's first trial to fire",
+        Duration::from_secs(120),
+        || {
+            let s = status(&url, &rid).unwrap();
+            s["phase"] == "validate" && pulses(&log).len() > 200 + 5
+        },
+    );
     let t = Instant::now();
     assert_eq!(
         agent.terminate(Duration::from_secs(5)),
@@ -393,6 +418,7 @@ fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_
         stopped,
         "no pulse after the agent exited"
     );
+    assert!(device_estopped(port), "the agent left the device e-stopped");
     assert_eq!(
         sim.terminate(Duration::from_secs(5)),
         Some(0),
@@ -410,19 +436,34 @@ fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_
         .parse()
         .unwrap();
     assert_eq!(history_evaluations(&redis, &id).len() as u64, applied);
-    // The collection the agent was running is not half-applied as done: a
-    // new coordinator finds it still collecting, with what was stored.
-    // (it stands by until the drained one's lease lapses)
+    // The trial the agent was running is stored aborted, not half-applied
+    // as done: a new coordinator finds it so (it stands by until the
+    // drained one's lease lapses).
     let again = Coordinator::start(&redis, free_port(), &[]);
-    let s = wait_until_some(
+    wait_until_some(
         "the new coordinator to serve",
         Duration::from_secs(20),
         || status(&again.url(), &rid),
     );
-    assert_eq!(s["state"], "running", "{s}");
-    assert_eq!(s["phase"], "collect", "{s}");
-    let collected = s["rig"]["samples_collected"].as_u64().unwrap_or(0);
-    assert!(collected > 0 && collected < 5000, "{s}");
+    let trials = result(&again.url(), &rid)["rig"]["trial_log"].clone();
+    let first = &trials[0];
+    assert_eq!(first["phase"], "initial", "{trials}");
+    assert_eq!(first["state"], "aborted", "{trials}");
+    assert!(first["iterations_run"].as_u64().unwrap() > 0, "{first}");
+}
+
+/// Asks a rig-sim directly, on a connection of its own, whether it is
+/// e-stopped (fires one pulse when it is not).
+fn device_estopped(port: u16) -> bool {
+    use std::io::{BufRead, BufReader, Write};
+    let s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    let mut r = BufReader::new(s.try_clone().unwrap());
+    (&s).write_all(b"HELLO 1\nFIRE 1\nBYE\n").unwrap();
+    let mut line = String::new();
+    r.read_line(&mut line).unwrap();
+    line.clear();
+    r.read_line(&mut line).unwrap();
+    line.starts_with("ERR ESTOP")
 }
 
 #[test]
