@@ -330,6 +330,17 @@ pub fn wait_done(url: &str, id: &str, timeout: Duration) -> serde_json::Value {
 
 /// Writes a small campaign (crystal plant, short reference, small budget)
 /// into `dir` and returns its path.
+/// [`small_campaign`] with 2000 control iterations per evaluation, so that
+/// a run lasts long enough for a fault to land in it.
+pub fn slow_campaign(dir: &std::path::Path, chains: u32, budget: u64) -> PathBuf {
+    let file = small_campaign(dir, chains, budget);
+    let text = std::fs::read_to_string(&file)
+        .unwrap()
+        .replace("iterations = 100", "iterations = 2000");
+    std::fs::write(&file, text).unwrap();
+    file
+}
+
 pub fn small_campaign(dir: &std::path::Path, chains: u32, budget: u64) -> PathBuf {
     let crystal = workspace_file("examples/crystal.toml");
     let text = format!(

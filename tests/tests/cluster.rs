@@ -69,20 +69,20 @@ fn killed_worker_loses_nothing_and_nothing_is_counted_twice() {
     );
     let mut w1 = worker(&coord.url(), "w1");
     let dir = tempfile::tempdir().unwrap();
-    let id = submit(&coord.url(), &small_campaign(dir.path(), 4, 15));
+    let id = submit(&coord.url(), &slow_campaign(dir.path(), 4, 100));
     wait_until("some evaluations", Duration::from_secs(30), || {
         status(&coord.url(), &id).is_some_and(|s| field(&s, "evaluations") >= 4)
     });
     let s = status(&coord.url(), &id).unwrap();
     assert!(
-        s["state"] == "running" && field(&s, "evaluations") < 60,
+        s["state"] == "running" && field(&s, "evaluations") < 400,
         "the kill must land mid-run: {s}"
     );
     w1.kill();
     let _w2 = worker(&coord.url(), "w2");
-    let s = wait_done(&coord.url(), &id, Duration::from_secs(60));
-    assert_eq!(field(&s, "evaluations"), 60);
-    assert_eq!(history_len(&redis, &id), 60);
+    let s = wait_done(&coord.url(), &id, Duration::from_secs(120));
+    assert_eq!(field(&s, "evaluations"), 400);
+    assert_eq!(history_len(&redis, &id), 400);
 }
 
 #[test]
@@ -92,20 +92,20 @@ fn killed_coordinator_resumes_from_redis_and_applies_every_result_once() {
     let mut coord = Coordinator::start(&redis, port, &["--batch-size", "2", "--lease-ms", "2000"]);
     let _w = worker(&coord.url(), "w1");
     let dir = tempfile::tempdir().unwrap();
-    let id = submit(&coord.url(), &small_campaign(dir.path(), 3, 20));
+    let id = submit(&coord.url(), &slow_campaign(dir.path(), 3, 100));
     wait_until("some evaluations", Duration::from_secs(30), || {
         status(&coord.url(), &id).is_some_and(|s| field(&s, "evaluations") >= 6)
     });
     let s = status(&coord.url(), &id).unwrap();
     assert!(
-        s["state"] == "running" && field(&s, "evaluations") < 60,
+        s["state"] == "running" && field(&s, "evaluations") < 300,
         "the kill must land mid-run: {s}"
     );
     coord.proc.kill();
     let coord = Coordinator::start(&redis, port, &["--batch-size", "2", "--lease-ms", "2000"]);
-    let s = wait_done(&coord.url(), &id, Duration::from_secs(60));
-    assert_eq!(field(&s, "evaluations"), 60);
-    assert_eq!(history_len(&redis, &id), 60);
+    let s = wait_done(&coord.url(), &id, Duration::from_secs(120));
+    assert_eq!(field(&s, "evaluations"), 300);
+    assert_eq!(history_len(&redis, &id), 300);
 }
 
 #[test]

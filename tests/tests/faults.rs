@@ -84,14 +84,6 @@ fn assert_each_evaluation_applied_once(redis: &Redis, url: &str, id: &str, budge
 
 /// `small_campaign` with 2000-iteration closed loops: long enough that a
 /// fault injected after N evaluations lands while the campaign runs.
-fn slow_campaign(dir: &Path, chains: u32, budget: u64) -> std::path::PathBuf {
-    let file = small_campaign(dir, chains, budget);
-    let text = std::fs::read_to_string(&file)
-        .unwrap()
-        .replace("iterations = 100", "iterations = 2000");
-    std::fs::write(&file, text).unwrap();
-    file
-}
 
 fn assert_running(url: &str, id: &str) {
     let s = status(url, id).unwrap();
