@@ -22,7 +22,10 @@ fi
 # here wrote)
 if ! python3 -c "import grpc_reflection.v1alpha.reflection_pb2_grpc" >/dev/null 2>&1; then
     echo "installing the Python packages the tests need: grpcio grpcio-reflection" >&2
-    python3 -m pip install --quiet --disable-pip-version-check "grpcio==1.86.1" "grpcio-reflection==1.85.5"
+    pkgs=("grpcio==1.86.1" "grpcio-reflection==1.85.5")
+    # (a distribution's own Python marks itself externally managed)
+    python3 -m pip install --quiet --disable-pip-version-check "${pkgs[@]}" ||
+        python3 -m pip install --quiet --disable-pip-version-check --break-system-packages "${pkgs[@]}"
 fi
 
 cargo build --locked -p twintune
