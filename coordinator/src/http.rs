@@ -12,6 +12,20 @@ use std::time::Duration;
 use axum::Router;
 use tokio_util::sync::CancellationToken;
 
+/// The token of an `Authorization: Bearer` header: `None` without the
+/// header, `Some(Err(()))` for another scheme or an empty token.
+pub fn bearer(headers: &axum::http::HeaderMap) -> Option<Result<&str, ()>> {
+    let v = headers.get(axum::http::header::AUTHORIZATION)?;
+    Some(
+        v.to_str()
+            .ok()
+            .and_then(|s| s.strip_prefix("Bearer "))
+            .map(str::trim)
+            .filter(|t| !t.is_empty())
+            .ok_or(()),
+    )
+}
+
 /// A request head (or a TLS handshake) must arrive within this.
 pub const HEAD_TIMEOUT: Duration = Duration::from_secs(10);
 

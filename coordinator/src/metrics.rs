@@ -277,12 +277,9 @@ pub async fn serve_metrics<F>(
         let token = token.clone();
         async move {
             if let Some(tokens) = token.as_ref() {
-                let presented = headers
-                    .get(header::AUTHORIZATION)
-                    .and_then(|v| v.to_str().ok())
-                    .and_then(|v| v.strip_prefix("Bearer "))
-                    .map(str::trim);
-                let role = presented.and_then(|t| tokens.role_of(t.as_bytes()));
+                let role = crate::http::bearer(&headers)
+                    .and_then(Result::ok)
+                    .and_then(|t| tokens.role_of(t.as_bytes()));
                 if role != Some(twintune_security::Role::Operator) {
                     return (
                         StatusCode::UNAUTHORIZED,

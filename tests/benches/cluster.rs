@@ -505,22 +505,15 @@ async fn dispatch_run_with(
 
 /// The dispatch ceiling with the dashboard open against without, paired.
 async fn dashboard_part() {
-    let q = quick();
-    let chains = env_usize("BENCH_DISPATCH_CHAINS", if q { 128 } else { 256 }) as u32;
-    let evals = env_usize("BENCH_DISPATCH_EVALS", if q { 100 } else { 400 }) as u64;
-    let credits = env_usize("BENCH_CREDITS", 4) as u32;
-    let rounds = env_usize("BENCH_REPEAT", 5);
-    let viewers = env_usize("BENCH_VIEWERS", 3).max(1);
-    let s = spec(
-        "dispatch",
-        PlantSpec::Crystal {
-            toml: read_crystal(),
-        },
+    let DispatchSetup {
+        spec: s,
         chains,
         evals,
-        env_usize("BENCH_PROPOSALS", 4) as u32,
-        10,
-    );
+        credits,
+        ..
+    } = dispatch_setup();
+    let rounds = env_usize("BENCH_REPEAT", 5);
+    let viewers = env_usize("BENCH_VIEWERS", 3).max(1);
     println!(
         "\n## dispatch with the dashboard open: 2 fake workers, batch 256, {chains} chains x {evals} evaluations, {rounds} interleaved rounds, {viewers} event streams\n"
     );
@@ -545,24 +538,28 @@ async fn dashboard_part() {
         off.push(ra);
         on.push(rb);
     }
-    let median = |v: &mut Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    let (mo, mn) = (median(&mut off), median(&mut on));
+    let (mo, mn) = (median(off), median(on));
     println!(
         "\nmedian evaluations/s: without {mo:.0}, with {mn:.0} (ratio {:.3})",
         mn / mo
     );
 }
 
-async fn dispatch_part() {
+/// The dispatch ceiling's campaign, sized by the environment.
+struct DispatchSetup {
+    spec: CampaignSpec,
+    chains: u32,
+    evals: u64,
+    proposals: u32,
+    credits: u32,
+}
+
+fn dispatch_setup() -> DispatchSetup {
     let q = quick();
     let chains = env_usize("BENCH_DISPATCH_CHAINS", if q { 128 } else { 256 }) as u32;
     let evals = env_usize("BENCH_DISPATCH_EVALS", if q { 100 } else { 400 }) as u64;
     let proposals = env_usize("BENCH_PROPOSALS", 4) as u32;
-    let credits = env_usize("BENCH_CREDITS", 4) as u32;
-    let s = spec(
+    let spec = spec(
         "dispatch",
         PlantSpec::Crystal {
             toml: read_crystal(),
@@ -573,6 +570,23 @@ async fn dispatch_part() {
         // Nothing is simulated; the context still carries it.
         10,
     );
+    DispatchSetup {
+        spec,
+        chains,
+        evals,
+        proposals,
+        credits: env_usize("BENCH_CREDITS", 4) as u32,
+    }
+}
+
+async fn dispatch_part() {
+    let DispatchSetup {
+        spec: s,
+        chains,
+        evals,
+        proposals,
+        credits,
+    } = dispatch_setup();
     println!(
         "\n## dispatch ceiling: coordinator + K fake workers (answer at once), MemoryStore\n\
          campaign: {chains} chains x {evals} evaluations, {proposals} proposals per step \

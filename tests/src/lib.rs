@@ -366,16 +366,11 @@ patience = {budget}
     p
 }
 
-/// `GET /metrics` on a coordinator's metrics port: the whole response.
+/// `GET /metrics` on a coordinator's metrics port: the exposition text.
 pub fn scrape_metrics(port: u16) -> String {
-    use std::io::{Read, Write};
-    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).expect("metrics port");
-    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n")
-        .unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).unwrap();
-    assert!(out.starts_with("HTTP/1.1 200"), "{out}");
-    out
+    let r = browser::http(port, "GET", "/metrics", &[], "");
+    assert_eq!(r.status, 200, "{}", r.body);
+    r.body
 }
 
 /// The value of the unlabelled sample `name` in a metrics exposition.

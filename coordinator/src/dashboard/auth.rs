@@ -176,10 +176,10 @@ enum Presented {
 
 /// The token of a request: `Authorization: Bearer`, else the cookie.
 fn presented(headers: &HeaderMap) -> Presented {
-    if let Some(v) = headers.get(header::AUTHORIZATION) {
-        return match v.to_str().ok().and_then(|s| s.strip_prefix("Bearer ")) {
-            Some(t) if !t.trim().is_empty() => Presented::Token(t.trim().as_bytes().to_vec()),
-            _ => Presented::Malformed,
+    if let Some(b) = crate::http::bearer(headers) {
+        return match b {
+            Ok(t) => Presented::Token(t.as_bytes().to_vec()),
+            Err(()) => Presented::Malformed,
         };
     }
     for v in headers.get_all(header::COOKIE) {

@@ -31,7 +31,7 @@ use twintune_proto::{ServiceError, pb};
 use twintune_store::Store;
 
 use crate::service::Coordinator;
-use auth::{Access, Gate};
+use auth::{Access, Gate, Viewer};
 
 /// Most connections the dashboard holds at once; more wait in the accept
 /// queue until one closes.
@@ -48,7 +48,29 @@ struct Dash<S: Store> {
 
 type Shared<S> = Arc<Dash<S>>;
 
+/// A handler's answer: the page, or the error page that replaces it.
+type Page = Result<Response, Response>;
+
 impl<S: Store + Clone> Dash<S> {
+    /// Lets a request in: its viewer and the serving coordinator, or the
+    /// login page (no token), 401 (a token that is not valid), 403 (a token
+    /// of another role) or 503 (a standby, a halted coordinator).
+    fn enter(&self, headers: &HeaderMap) -> Result<(Viewer, Arc<Coordinator<S>>), Response> {
+        let viewer = match self.gate.admit(headers) {
+            Access::Allowed(viewer) => viewer,
+            denied => return Err(self.gate.refuse(denied)),
+        };
+        Ok((viewer, self.coord()?.clone()))
+    }
+
+    /// A state-changing request: [`Self::enter`], then the same-origin and
+    /// CSRF checks.
+    fn enter_post(&self, headers: &HeaderMap, csrf: &str) -> Result<Arc<Coordinator<S>>, Response> {
+        let (viewer, coord) = self.enter(headers)?;
+        self.gate.check_post(headers, &viewer, csrf)?;
+        Ok(coord)
+    }
+
     /// The coordinator once it serves; a page saying why not otherwise.
     fn coord(&self) -> Result<&Arc<Coordinator<S>>, Response> {
         let unavailable =
@@ -66,10 +88,18 @@ impl<S: Store + Clone> Dash<S> {
     }
 }
 
-/// A coordinator error as a page with the right status.
+/// A coordinator error as a page with the right status; an unknown
+/// campaign or rig is named.
 fn service_error(e: ServiceError) -> Response {
+    if let ServiceError::NotFound { what, id } = &e {
+        return pages::error_page(
+            StatusCode::NOT_FOUND,
+            "Not found",
+            &format!("no {what} {id:?} is known to this coordinator"),
+        );
+    }
     let (status, title) = match &e {
-        ServiceError::NotFound { .. } => (StatusCode::NOT_FOUND, "Not found"),
+        ServiceError::NotFound { .. } => unreachable!("answered above"),
         ServiceError::InvalidArgument { .. } => (StatusCode::BAD_REQUEST, "Bad request"),
         ServiceError::FailedPrecondition(_) => (StatusCode::CONFLICT, "Not possible now"),
         ServiceError::ResourceExhausted(_) | ServiceError::Unavailable(_) => {
@@ -151,60 +181,28 @@ async fn not_found(uri: axum::http::Uri) -> Response {
     )
 }
 
-/// Lets a request through, or answers it with the login page (no token),
-/// 401 (a token that is not valid) or 403 (a token of another role).
-macro_rules! admit {
-    ($state:expr, $headers:expr) => {
-        match $state.gate.admit(&$headers) {
-            Access::Allowed(viewer) => viewer,
-            denied => return $state.gate.refuse(denied),
-        }
-    };
-}
-
-async fn index<S: Store + Clone>(State(st): State<Shared<S>>, headers: HeaderMap) -> Response {
-    let viewer = admit!(st, headers);
-    let coord = match st.coord() {
-        Ok(c) => c,
-        Err(r) => return r,
-    };
-    match coord.list().await {
-        Ok(list) => pages::index_page(&viewer, &list),
-        Err(e) => service_error(e),
-    }
+async fn index<S: Store + Clone>(State(st): State<Shared<S>>, headers: HeaderMap) -> Page {
+    let (viewer, coord) = st.enter(&headers)?;
+    let list = coord.list().await.map_err(service_error)?;
+    Ok(pages::index_page(&viewer, &list))
 }
 
 async fn campaign<S: Store + Clone>(
     State(st): State<Shared<S>>,
     Path(id): Path<String>,
     headers: HeaderMap,
-) -> Response {
-    let viewer = admit!(st, headers);
-    let coord = match st.coord() {
-        Ok(c) => c,
-        Err(r) => return r,
-    };
-    match live::CampaignView::load(coord, &id).await {
-        Ok(view) => pages::campaign_page(&viewer, &view),
-        Err(ServiceError::NotFound { .. }) => pages::error_page(
-            StatusCode::NOT_FOUND,
-            "Not found",
-            &format!("no campaign {id:?} is known to this coordinator"),
-        ),
-        Err(e) => service_error(e),
-    }
+) -> Page {
+    let (viewer, coord) = st.enter(&headers)?;
+    let view = live::CampaignView::load(&coord, &id)
+        .await
+        .map_err(service_error)?;
+    Ok(pages::campaign_page(&viewer, &view))
 }
 
-async fn rigs<S: Store + Clone>(State(st): State<Shared<S>>, headers: HeaderMap) -> Response {
-    let viewer = admit!(st, headers);
-    let coord = match st.coord() {
-        Ok(c) => c,
-        Err(r) => return r,
-    };
-    match coord.rigs().await {
-        Ok(rigs) => pages::rigs_page(&viewer, &rigs),
-        Err(e) => service_error(e),
-    }
+async fn rigs<S: Store + Clone>(State(st): State<Shared<S>>, headers: HeaderMap) -> Page {
+    let (viewer, coord) = st.enter(&headers)?;
+    let rigs = coord.rigs().await.map_err(service_error)?;
+    Ok(pages::rigs_page(&viewer, &rigs))
 }
 
 #[derive(Deserialize)]
@@ -218,34 +216,24 @@ async fn events<S: Store + Clone>(
     State(st): State<Shared<S>>,
     Query(q): Query<EventsQuery>,
     headers: HeaderMap,
-) -> Response {
-    let viewer = admit!(st, headers);
-    let coord = match st.coord() {
-        Ok(c) => c.clone(),
-        Err(r) => return r,
-    };
+) -> Page {
+    let (viewer, coord) = st.enter(&headers)?;
     let page = match q.page.as_str() {
         "index" => live::Page::Index,
         "rigs" => live::Page::Rigs,
         "campaign" => {
-            if coord.status(&q.id).await.is_err() {
-                return pages::error_page(
-                    StatusCode::NOT_FOUND,
-                    "Not found",
-                    &format!("no campaign {:?} is known to this coordinator", q.id),
-                );
-            }
+            coord.status(&q.id).await.map_err(service_error)?;
             live::Page::Campaign(q.id)
         }
         other => {
-            return pages::error_page(
+            return Err(pages::error_page(
                 StatusCode::BAD_REQUEST,
                 "Bad request",
                 &format!("page {other:?} has no events; use index, rigs or campaign"),
-            );
+            ));
         }
     };
-    live::stream(coord, page, viewer, st.stop.clone())
+    Ok(live::stream(coord, page, viewer, st.stop.clone()))
 }
 
 #[derive(Deserialize)]
@@ -267,27 +255,11 @@ async fn cancel<S: Store + Clone>(
     Path(id): Path<String>,
     headers: HeaderMap,
     Form(form): Form<CsrfForm>,
-) -> Response {
-    let viewer = admit!(st, headers);
-    if let Err(r) = st.gate.check_post(&headers, &viewer, &form.csrf) {
-        return r;
-    }
-    let coord = match st.coord() {
-        Ok(c) => c,
-        Err(r) => return r,
-    };
-    match coord.cancel(&id) {
-        Ok(_) => {
-            tracing::warn!(campaign = %id, "campaign cancelled from the dashboard");
-            Redirect::to(&format!("/campaigns/{}", pages::path_segment(&id))).into_response()
-        }
-        Err(ServiceError::NotFound { .. }) => pages::error_page(
-            StatusCode::NOT_FOUND,
-            "Not found",
-            &format!("no campaign {id:?} runs on this coordinator"),
-        ),
-        Err(e) => service_error(e),
-    }
+) -> Page {
+    let coord = st.enter_post(&headers, &form.csrf)?;
+    coord.cancel(&id).map_err(service_error)?;
+    tracing::warn!(campaign = %id, "campaign cancelled from the dashboard");
+    Ok(Redirect::to(&format!("/campaigns/{}", pages::path_segment(&id))).into_response())
 }
 
 async fn estop<S: Store + Clone>(
@@ -295,15 +267,8 @@ async fn estop<S: Store + Clone>(
     Path(id): Path<String>,
     headers: HeaderMap,
     Form(form): Form<EstopForm>,
-) -> Response {
-    let viewer = admit!(st, headers);
-    if let Err(r) = st.gate.check_post(&headers, &viewer, &form.csrf) {
-        return r;
-    }
-    let coord = match st.coord() {
-        Ok(c) => c,
-        Err(r) => return r,
-    };
+) -> Page {
+    let coord = st.enter_post(&headers, &form.csrf)?;
     let reason = match form.reason.trim() {
         "" => "from the dashboard".to_string(),
         r => format!(
@@ -311,15 +276,8 @@ async fn estop<S: Store + Clone>(
             r.chars().take(200).collect::<String>()
         ),
     };
-    match coord.estop(&id, &reason) {
-        Ok(()) => Redirect::to("/rigs").into_response(),
-        Err(ServiceError::NotFound { .. }) => pages::error_page(
-            StatusCode::NOT_FOUND,
-            "Not found",
-            &format!("no rig {id:?} is known to this coordinator"),
-        ),
-        Err(e) => service_error(e),
-    }
+    coord.estop(&id, &reason).map_err(service_error)?;
+    Ok(Redirect::to("/rigs").into_response())
 }
 
 async fn login_form<S: Store + Clone>(State(st): State<Shared<S>>) -> Response {

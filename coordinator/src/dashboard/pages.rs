@@ -7,7 +7,7 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use twintune_proto::pb;
 use twintune_report::Run;
-use twintune_report::live::{STYLE, cost_figure, escape, number, trial_figure};
+use twintune_report::live::{STYLE, cost_figure, escape, number, seconds, trial_figure};
 
 use super::auth::Viewer;
 use super::live::CampaignView;
@@ -138,12 +138,7 @@ fn utc(ms: u64) -> String {
 }
 
 fn duration_ms(ms: u64) -> String {
-    let s = ms / 1000;
-    match s {
-        0..60 => format!("{s} s"),
-        60..3600 => format!("{} min {} s", s / 60, s % 60),
-        _ => format!("{} h {} min", s / 3600, s % 3600 / 60),
-    }
+    seconds(ms as f64 / 1000.0)
 }
 
 fn campaign_link(id: &str, text: &str) -> String {

@@ -294,9 +294,9 @@ impl<S: Store + Clone> Coordinator<S> {
     }
 
     fn after_change(&self, status: Option<pb::CampaignStatus>) {
-        self.touch();
-        if let Some(s) = status {
-            self.publish(s);
+        match status {
+            Some(s) => self.publish(s),
+            None => self.touch(),
         }
         self.work.notify_waiters();
     }

@@ -625,19 +625,35 @@ fn a_restart_during_confirm_resumes_without_re_running_a_finished_confirmation()
     assert_eq!(core.campaigns["c"].record.state, CampaignState::Done);
 }
 
-#[test]
-fn a_lost_rig_aborts_its_trial_once_and_the_campaign_waits_for_it() {
-    let mut core = core_with(spec(AbortPolicy::Skip));
-    collect_and_train(&mut core);
-    optimize(&mut core);
-    let j = job(&mut core);
+/// Collection, training and optimisation, then the first rig trial with
+/// `rows` of its trace streamed.
+fn first_trial_with_rows(core: &mut Core, rows: usize) -> pb::RigJob {
+    collect_and_train(core);
+    optimize(core);
+    let j = job(core);
     core.rig_trial_progress(
         "rig-a",
         &pb::TrialProgress {
             job_id: j.job_id.clone(),
-            rows: vec![pb::TraceRow::default(); 3],
+            rows: vec![pb::TraceRow::default(); rows],
         },
     );
+    j
+}
+
+/// A result of job `job_id` arriving now changes nothing.
+fn late_result_is_ignored(core: &mut Core, job_id: &str) -> bool {
+    let r = pb::JobResult {
+        job_id: job_id.to_string(),
+        ..Default::default()
+    };
+    core.rig_result("rig-a", &r).is_none()
+}
+
+#[test]
+fn a_lost_rig_aborts_its_trial_once_and_the_campaign_waits_for_it() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    let j = first_trial_with_rows(&mut core, 3);
     let (_, commit) = core.rig_lost("rig-a", 9).unwrap();
     let t = &commit.campaigns[0].trials[0];
     assert_eq!(t.state, TrialState::Aborted);
@@ -648,16 +664,7 @@ fn a_lost_rig_aborts_its_trial_once_and_the_campaign_waits_for_it() {
         "offline rig gets nothing"
     );
     // Its late result is ignored.
-    assert!(
-        core.rig_result(
-            "rig-a",
-            &pb::JobResult {
-                job_id: j.job_id,
-                ..Default::default()
-            }
-        )
-        .is_none()
-    );
+    assert!(late_result_is_ignored(&mut core, &j.job_id));
     core.rig_connected(rig_info(), 10, None);
     let (next, _) = core.rig_job("rig-a", 10).unwrap();
     let Some(pb::rig_job::Job::Trial(_)) = &next.job else {
@@ -679,16 +686,7 @@ fn an_operator_estop_aborts_the_trial_holds_the_rig_and_the_campaign_waits() {
         core.rig_estop("rig-x", "test"),
         Err(EstopError::UnknownRig("rig-x".into()))
     );
-    collect_and_train(&mut core);
-    optimize(&mut core);
-    let j = job(&mut core);
-    core.rig_trial_progress(
-        "rig-a",
-        &pb::TrialProgress {
-            job_id: j.job_id.clone(),
-            rows: vec![pb::TraceRow::default(); 4],
-        },
-    );
+    let j = first_trial_with_rows(&mut core, 4);
     let running = core.running_trial_of("c").expect("a trial runs");
     assert_eq!((running.rig.as_str(), running.rows.len()), ("rig-a", 4));
     let (cid, commit) = core
@@ -711,16 +709,7 @@ fn an_operator_estop_aborts_the_trial_holds_the_rig_and_the_campaign_waits() {
     assert_eq!(core.take_estop("rig-a", 9), None);
     // nothing more goes to the rig, its late result changes nothing
     assert!(core.rig_job("rig-a", 9).is_none(), "a held rig gets no job");
-    assert!(
-        core.rig_result(
-            "rig-a",
-            &pb::JobResult {
-                job_id: j.job_id,
-                ..Default::default()
-            }
-        )
-        .is_none()
-    );
+    assert!(late_result_is_ignored(&mut core, &j.job_id));
     let status = core.status("c").unwrap();
     assert!(
         status.message.starts_with("waiting: rig rig-a"),

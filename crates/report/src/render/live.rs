@@ -18,6 +18,11 @@ pub fn number(v: f64) -> String {
     super::format::number(v)
 }
 
+/// A duration as the report prints it ("12.3 s", "243 s (4 min 03 s)").
+pub fn seconds(s: f64) -> String {
+    super::format::seconds(s)
+}
+
 /// Fig. 7: the best cost so far of every chain and population.
 pub fn cost_figure(optimizers: &[OptimizerHistory]) -> Result<String, ReportError> {
     cost_evolution(optimizers)
