@@ -68,6 +68,11 @@ pub struct CoordinatorArgs {
     /// Most concurrent calls (HTTP/2 streams) on one gRPC connection.
     #[arg(long, default_value_t = twintune_coordinator::ListenerLimits::default().max_streams)]
     pub max_streams: u32,
+    /// Milliseconds the server gives one call: a unary request received,
+    /// handled and answered, or a stream opened (a client's shorter
+    /// deadline wins); past it the call ends CANCELLED.
+    #[arg(long, default_value_t = twintune_coordinator::ListenerLimits::default().request_timeout.as_millis() as u64)]
+    pub request_timeout_ms: u64,
     /// Serve the web dashboard on http://ADDR/ (https with --tls-cert); it
     /// needs the operator token when tokens are on (default: off).
     #[arg(long, value_name = "ADDR")]
@@ -181,6 +186,7 @@ pub async fn coordinator(args: CoordinatorArgs) -> anyhow::Result<i32> {
     cfg.listener_limits = twintune_coordinator::ListenerLimits {
         max_connections: args.max_connections,
         max_streams: args.max_streams,
+        request_timeout: Duration::from_millis(args.request_timeout_ms),
     };
     cfg.listener_limits.validate().map_err(input_error)?;
     cfg.limits = twintune_coordinator::Limits {

@@ -149,8 +149,8 @@ impl Drop for Proc {
 pub struct Redis {
     pub port: u16,
     proc: Proc,
-    /// With AOF: the directory its files live in.
-    aof_dir: Option<PathBuf>,
+    /// With AOF: the directory its files live in, and its fsync policy.
+    aof: Option<(PathBuf, String)>,
 }
 
 impl Redis {
@@ -160,31 +160,48 @@ impl Redis {
         Redis {
             port,
             proc,
-            aof_dir: None,
+            aof: None,
         }
     }
 
     /// With the append-only file in `dir`, fsynced on every write
     /// (`appendfsync always`): what Redis acknowledged is on disk.
     pub fn start_aof(dir: &std::path::Path) -> Redis {
-        let port = free_port();
-        let proc = Self::spawn(port, Some(dir));
-        Redis {
-            port,
-            proc,
-            aof_dir: Some(dir.to_path_buf()),
-        }
+        Self::start_aof_fsync(dir, "always")
     }
 
-    fn spawn(port: u16, aof: Option<&std::path::Path>) -> Proc {
+    /// With the append-only file in `dir`, fsynced as deployed
+    /// (`appendfsync` of deploy/k8s/redis/redis.conf, `everysec`): the
+    /// kernel holds what was written, so a SIGKILL of the server loses
+    /// nothing it acknowledged; a machine crash could lose about a second.
+    pub fn start_aof_as_deployed(dir: &std::path::Path) -> Redis {
+        let conf = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/k8s/redis/redis.conf");
+        let text = std::fs::read_to_string(conf).unwrap_or_else(|e| panic!("{conf}: {e}"));
+        let fsync = text
+            .lines()
+            .find_map(|l| l.trim().strip_prefix("appendfsync "))
+            .unwrap_or_else(|| panic!("{conf}: no appendfsync"))
+            .trim()
+            .to_string();
+        Self::start_aof_fsync(dir, &fsync)
+    }
+
+    fn start_aof_fsync(dir: &std::path::Path, fsync: &str) -> Redis {
+        let port = free_port();
+        let aof = Some((dir.to_path_buf(), fsync.to_string()));
+        let proc = Self::spawn(port, aof.as_ref());
+        Redis { port, proc, aof }
+    }
+
+    fn spawn(port: u16, aof: Option<&(PathBuf, String)>) -> Proc {
         let mut cmd = Command::new("redis-server");
         cmd.args(["--port", &port.to_string(), "--save", ""]);
         match aof {
-            Some(dir) => cmd.args([
+            Some((dir, fsync)) => cmd.args([
                 "--appendonly",
                 "yes",
                 "--appendfsync",
-                "always",
+                fsync,
                 "--dir",
                 dir.to_str().expect("utf-8 dir"),
             ]),
@@ -212,7 +229,7 @@ impl Redis {
     /// Starts it again on the same port (and AOF directory).
     pub fn restart(&mut self) {
         self.proc.kill();
-        self.proc = Self::spawn(self.port, self.aof_dir.as_deref());
+        self.proc = Self::spawn(self.port, self.aof.as_ref());
     }
 
     pub fn url(&self) -> String {

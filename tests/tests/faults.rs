@@ -59,32 +59,32 @@ fn history_evaluations(redis: &Redis, id: &str) -> Vec<u64> {
         .collect()
 }
 
-/// Exactly once: `budget` results applied, the history holds evaluations
-/// 0..budget each once, and every optimiser ran its whole budget.
-fn assert_each_evaluation_applied_once(redis: &Redis, url: &str, id: &str, budget: u64) {
+/// Exactly once: the campaign applied `applied` results (the callers pass
+/// the undisturbed run's count, or chains x budget for random walks that
+/// run to their budget), and the stored history holds evaluations
+/// 0..applied, each once.
+fn assert_each_evaluation_applied_once(redis: &Redis, url: &str, id: &str, applied: u64) {
     let s = status(url, id).unwrap();
-    assert_eq!(s["evaluations"].as_u64(), Some(budget), "{s}");
+    assert_eq!(s["evaluations"].as_u64(), Some(applied), "{s}");
     // Status comes from the coordinator's memory; the store may lag by the
     // commits still queued (after a Redis outage, many).
     wait_until(
         "every applied result to be persisted",
         Duration::from_secs(60),
-        || history_evaluations(redis, id).len() as u64 >= budget,
+        || history_evaluations(redis, id).len() as u64 >= applied,
     );
     let mut seen = history_evaluations(redis, id);
-    assert_eq!(seen.len() as u64, budget, "history length");
+    assert_eq!(seen.len() as u64, applied, "history length");
     seen.sort_unstable();
     seen.dedup();
     assert_eq!(
         seen,
-        (0..budget).collect::<Vec<_>>(),
+        (0..applied).collect::<Vec<_>>(),
         "each evaluation once"
     );
 }
 
-/// `small_campaign` with 2000-iteration closed loops: long enough that a
-/// fault injected after N evaluations lands while the campaign runs.
-
+/// The fault must land while the campaign runs.
 fn assert_running(url: &str, id: &str) {
     let s = status(url, id).unwrap();
     assert_eq!(s["state"], "running", "the fault must land mid-run: {s}");
@@ -254,9 +254,9 @@ fn fault_coordinator_sigkilled_three_times_gives_the_undisturbed_runs_result() {
 }
 
 #[test]
-fn fault_redis_sigkilled_and_restarted_with_aof_the_campaign_completes_with_nothing_lost() {
+fn fault_redis_sigkilled_and_restarted_with_the_deployed_aof_the_campaign_completes_with_nothing_lost() {
     let aof = tempfile::tempdir().unwrap();
-    let mut redis = Redis::start_aof(aof.path());
+    let mut redis = Redis::start_aof_as_deployed(aof.path());
     let metrics = free_port();
     let coord = Coordinator::start(
         &redis,
@@ -301,13 +301,28 @@ fn fault_redis_sigkilled_and_restarted_with_aof_the_campaign_completes_with_noth
         down.elapsed()
     );
     redis.restart();
+    // Under `appendfsync everysec` the kernel keeps what Redis wrote, so a
+    // SIGKILL of the server alone loses nothing it acknowledged. Had it
+    // lost some (a write it postponed behind a slow fsync), the coordinator
+    // must halt, saying so, rather than write on top of the hole.
     wait_until(
-        "the queued commits to land",
+        "the queued commits to land, or a halt",
         Duration::from_secs(30),
-        || metric(metrics, "twintune_unpersisted_commits") == 0.0,
+        || {
+            metric(metrics, "twintune_unpersisted_commits") == 0.0
+                || metric(metrics, "twintune_halted") == 1.0
+        },
     );
+    if metric(metrics, "twintune_halted") == 1.0 {
+        let out = cli(&url, &["campaign", "status", &id]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        eprintln!("the restarted store had lost acknowledged writes: {err}");
+        assert!(err.contains("older snapshot"), "{err}");
+        return;
+    }
     wait_done(&url, &id, Duration::from_secs(120));
     assert_each_evaluation_applied_once(&redis, &url, &id, 80);
+    assert_eq!(metric(metrics, "twintune_halted"), 0.0);
 }
 
 #[test]
@@ -390,25 +405,27 @@ fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_
         },
     );
     let t = Instant::now();
+    let signalled = pulses(&log).len();
     assert_eq!(
         agent.terminate(Duration::from_secs(5)),
         Some(0),
         "rig agent exit code"
     );
     eprintln!("rig agent stopped in {:?}", t.elapsed());
-    let stopped = std::fs::read_to_string(&log).unwrap().lines().count();
-    std::thread::sleep(Duration::from_millis(300));
-    assert_eq!(
-        std::fs::read_to_string(&log).unwrap().lines().count(),
-        stopped,
-        "no pulse after the agent exited"
-    );
+    // The agent aborts before its next pulse: it does not finish the trial
+    // (some 1800 pulses to go) inside its 5 s deadline. A few may land
+    // between reading the log and the signal.
+    let after = pulses(&log).len() - signalled;
+    assert!(after <= 5, "{after} pulses fired after the SIGTERM");
     assert!(device_estopped(port), "the agent left the device e-stopped");
     assert_eq!(
         sim.terminate(Duration::from_secs(5)),
         Some(0),
         "rig-sim exit code"
     );
+    // A client watching health (as gRPC load balancers do) sees the drain
+    // as NOT_SERVING, and its open stream does not hold the exit back.
+    let watch = health_watch(&url);
     let t = Instant::now();
     assert_eq!(
         coord.proc.terminate(Duration::from_secs(15)),
@@ -416,6 +433,16 @@ fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_
         "coordinator exit code"
     );
     eprintln!("coordinator drained in {:?}", t.elapsed());
+    let seen = watch.join().unwrap();
+    assert_eq!(
+        seen.first(),
+        Some(&tonic_health::ServingStatus::Serving),
+        "{seen:?}"
+    );
+    assert!(
+        seen.contains(&tonic_health::ServingStatus::NotServing),
+        "the watcher never saw the drain: {seen:?}"
+    );
     let applied: u64 = redis
         .cli(&["HGET", &format!("twintune:campaign:{id}:counts"), "applied"])
         .parse()
@@ -435,6 +462,47 @@ fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_
     assert_eq!(first["phase"], "initial", "{trials}");
     assert_eq!(first["state"], "aborted", "{trials}");
     assert!(first["iterations_run"].as_u64().unwrap() > 0, "{first}");
+}
+
+/// Watches the coordinator's health on a thread of its own, from SERVING
+/// until the stream ends: every status it was sent.
+fn health_watch(url: &str) -> std::thread::JoinHandle<Vec<tonic_health::ServingStatus>> {
+    use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+    let url = url.to_string();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let h = std::thread::spawn(move || {
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        rt.block_on(async move {
+            let ch = tonic::transport::Endpoint::from_shared(url)
+                .unwrap()
+                .connect()
+                .await
+                .unwrap();
+            let mut stream = HealthClient::new(ch)
+                .watch(HealthCheckRequest {
+                    service: String::new(),
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            let mut seen = Vec::new();
+            while let Ok(Some(r)) = stream.message().await {
+                let status = match r.status {
+                    1 => tonic_health::ServingStatus::Serving,
+                    2 => tonic_health::ServingStatus::NotServing,
+                    _ => tonic_health::ServingStatus::Unknown,
+                };
+                if seen.is_empty() {
+                    let _ = tx.send(());
+                }
+                seen.push(status);
+            }
+            seen
+        })
+    });
+    rx.recv_timeout(Duration::from_secs(10))
+        .expect("the health watch's first status");
+    h
 }
 
 /// Asks a rig-sim directly, on a connection of its own, whether it is

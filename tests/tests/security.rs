@@ -579,18 +579,23 @@ fn a_coordinator_on_a_public_address_without_tokens_refuses_to_start() {
     );
 }
 
-/// A connection or stream cap of 0 would refuse everyone: exit 2 at start,
-/// naming the flag, before anything is bound or stored.
+/// A connection or stream cap of 0 would refuse everyone, and a request
+/// deadline under a second every upload: exit 2 at start, naming the flag,
+/// before anything is bound or stored.
 #[test]
-fn a_cap_of_zero_is_refused_at_start_naming_the_flag() {
-    for flag in ["--max-connections", "--max-streams"] {
+fn a_zero_cap_or_a_sub_second_request_deadline_is_refused_at_start_naming_the_flag() {
+    for (flag, value) in [
+        ("--max-connections", "0"),
+        ("--max-streams", "0"),
+        ("--request-timeout-ms", "999"),
+    ] {
         let out = Command::new(twintune_bin())
             .args([
                 "coordinator",
                 "--listen",
                 &format!("127.0.0.1:{}", free_port()),
             ])
-            .args(["--redis", "redis://127.0.0.1:1/", flag, "0"])
+            .args(["--redis", "redis://127.0.0.1:1/", flag, value])
             .output()
             .unwrap();
         let err = stderr(&out);

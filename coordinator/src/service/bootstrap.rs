@@ -43,6 +43,10 @@ pub struct ServeOptions {
 pub const SERVER_KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
 pub const SERVER_KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(20);
 
+/// How long the gRPC server's graceful stop may wait for clients to close
+/// their streams (a health Watch, a campaign watch) after the drain.
+pub const SERVER_STOP_GRACE: Duration = Duration::from_secs(3);
+
 /// The coordinator lease: how long it lasts without renewal (a standby
 /// takes over within about that long after the active one dies) and how
 /// often it is renewed (and a standby tries to take it).
@@ -196,10 +200,11 @@ pub async fn serve<S: Store + Clone>(
     let mut server = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(SERVER_KEEPALIVE_INTERVAL))
         .http2_keepalive_timeout(Some(SERVER_KEEPALIVE_TIMEOUT))
-        .max_concurrent_streams(Some(caps.max_streams));
+        .max_concurrent_streams(Some(caps.max_streams))
+        .timeout(caps.request_timeout);
     if let Some(tls) = security.tls {
         server = server
-            .tls_config(tls)
+            .tls_config(tls.timeout(super::incoming::OPENING_DEADLINE))
             .map_err(|e| anyhow::anyhow!("tls: {}", twintune_security::error_chain(&e)))?;
     }
     let server = server
@@ -234,6 +239,7 @@ pub async fn serve<S: Store + Clone>(
             super::incoming::capped(
                 tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
                 caps.max_connections,
+                super::incoming::OPENING_DEADLINE,
             ),
             server_stop.clone().cancelled_owned(),
         );
@@ -264,7 +270,20 @@ pub async fn serve<S: Store + Clone>(
     >|
            -> anyhow::Result<()> {
         server_stop.cancel();
-        server.await??;
+        // A graceful stop waits for every open stream, and a client's
+        // health Watch never ends by itself: past the grace, the rest are
+        // cut (everything that mattered was drained before this).
+        let abort = server.abort_handle();
+        match tokio::time::timeout(SERVER_STOP_GRACE, server).await {
+            Ok(r) => r??,
+            Err(_) => {
+                tracing::warn!(
+                    grace_s = SERVER_STOP_GRACE.as_secs(),
+                    "streams still open after the grace; closing them"
+                );
+                abort.abort();
+            }
+        }
         tracing::info!("coordinator stopped");
         Ok(())
     };
