@@ -175,7 +175,10 @@ impl Redis {
     /// kernel holds what was written, so a SIGKILL of the server loses
     /// nothing it acknowledged; a machine crash could lose about a second.
     pub fn start_aof_as_deployed(dir: &std::path::Path) -> Redis {
-        let conf = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/k8s/redis/redis.conf");
+        let conf = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../deploy/k8s/redis/redis.conf"
+        );
         let text = std::fs::read_to_string(conf).unwrap_or_else(|e| panic!("{conf}: {e}"));
         let fsync = text
             .lines()

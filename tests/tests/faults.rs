@@ -254,7 +254,8 @@ fn fault_coordinator_sigkilled_three_times_gives_the_undisturbed_runs_result() {
 }
 
 #[test]
-fn fault_redis_sigkilled_and_restarted_with_the_deployed_aof_the_campaign_completes_with_nothing_lost() {
+fn fault_redis_sigkilled_and_restarted_with_the_deployed_aof_the_campaign_completes_with_nothing_lost()
+ {
     let aof = tempfile::tempdir().unwrap();
     let mut redis = Redis::start_aof_as_deployed(aof.path());
     let metrics = free_port();

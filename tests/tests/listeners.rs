@@ -96,10 +96,7 @@ fn a_flood_of_idle_and_slow_connections_starves_nobody_and_memory_stays_bounded(
         "the server to close the gRPC flood",
         Duration::from_secs(30),
         || {
-            open = flood[..500]
-                .iter()
-                .filter(|s| !closed_by_server(s))
-                .count();
+            open = flood[..500].iter().filter(|s| !closed_by_server(s)).count();
             open == 0 || (open < 500 && flooded.elapsed() < Duration::from_millis(9500))
         },
     );
