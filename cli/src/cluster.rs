@@ -256,27 +256,7 @@ fn status_json(s: &pb::CampaignStatus) -> serde_json::Value {
 }
 
 fn rig_json(r: &pb::RigProgress) -> serde_json::Value {
-    serde_json::json!({
-        "rig_id": r.rig_id,
-        "crystal": r.crystal,
-        "dataset_id": r.dataset_id,
-        "model_id": r.model_id,
-        "samples_collected": r.samples_collected,
-        "samples_wanted": r.samples_wanted,
-        "teacher_forced_error_pct": r.teacher_forced_error_pct,
-        "free_run_error_pct": r.free_run_error_pct,
-        "trials_done": r.trials_done,
-        "trials_planned": r.trials_planned,
-        "initial_cost": r.initial_cost,
-        "validated_cost": r.validated_cost,
-        "final_cost": r.final_cost,
-        "final_cost_sd": r.final_cost_sd,
-        "final_runs": r.final_runs,
-        "final_params": crate::report::named(&r.final_params),
-        "check_cost": r.check_cost,
-        "time": crate::report::rig_time(r),
-        "sim_to_real": crate::report::sim_to_real_rounds(r),
-    })
+    serde_json::to_value(crate::report::rig_progress_view(r)).expect("plain data serialises")
 }
 
 fn trial_state(t: &pb::Trial) -> &'static str {

@@ -182,70 +182,66 @@ fn pass_rule(g: &Gathered) -> (f64, f64) {
     )
 }
 
-/// The confirm stage from the campaign's trials: confirmation re-runs
-/// grouped by parameters, in the order they were first run, each with the
-/// statistics of its re-runs.
+/// The confirm stage as the coordinator keeps it (`RigProgress.confirm`,
+/// the state that chose the final parameters), each candidate with the
+/// statistics of its re-runs under the campaign's pass rule.
 fn confirm_candidates(
     g: &Gathered,
     final_params: &[f64],
 ) -> Vec<(ConfirmCandidate, Option<twintune_control::RerunStats>)> {
     let (e_min, ratio) = pass_rule(g);
-    let validated = g
-        .trials
+    let confirm = g.status.rig.as_ref().map_or(&[][..], |r| &r.confirm[..]);
+    confirm
         .iter()
-        .find(|t| t.phase == "validate")
-        .map(|t| &t.params);
-    let mut groups: Vec<(Vec<f64>, Vec<&pb::Trial>)> = Vec::new();
-    for t in g.trials.iter().filter(|t| t.phase == "confirm") {
-        match groups.iter_mut().find(|(p, _)| *p == t.params) {
-            Some((_, v)) => v.push(t),
-            None => groups.push((t.params.clone(), vec![t])),
-        }
-    }
-    let mut refined = 0;
-    groups
-        .into_iter()
-        .map(|(params, runs)| {
-            let source = if Some(&params) == validated {
-                "simulated optimum".to_string()
-            } else {
-                refined += 1;
-                if refined == 1 {
-                    "refined".to_string()
-                } else {
-                    format!("refined #{refined}")
-                }
-            };
-            let ok = |t: &&pb::Trial| done(t).then_some(t.metrics).flatten();
-            let reruns: Vec<twintune_control::Rerun> = runs
-                .iter()
-                .filter_map(|t| {
-                    let m = twintune_proto::metrics_from_pb(t.cost?, &ok(t)?);
-                    Some(twintune_control::Rerun::from(&m))
-                })
-                .collect();
+        .map(|c| {
+            let runs: Vec<Option<twintune_control::Rerun>> =
+                c.runs.iter().map(twintune_proto::rerun_from_pb).collect();
+            let reruns: Vec<twintune_control::Rerun> = runs.iter().flatten().copied().collect();
             let stats = twintune_control::rerun_stats(&reruns, e_min, ratio);
             let candidate = ConfirmCandidate {
-                source,
-                params: named(&params),
-                costs: runs
-                    .iter()
-                    .map(|t| done(t).then_some(t.cost).flatten())
-                    .collect(),
-                events: runs.iter().map(|t| ok(t).map(|m| m.events)).collect(),
+                source: c.source.clone(),
+                params: named(&c.params),
+                costs: runs.iter().map(|r| r.map(|r| r.cost)).collect(),
+                events: runs.iter().map(|r| r.map(|r| r.events)).collect(),
                 plateau_end_error_um: runs
                     .iter()
-                    .map(|t| ok(t).map(|m| m.plateau_end_error_um))
+                    .map(|r| r.map(|r| r.plateau_end_error_um))
                     .collect(),
                 mean: stats.map(|s| s.mean_cost),
                 sd: stats.map(|s| s.sd_cost),
                 passes: stats.map_or(0, |s| s.passes),
                 runs: stats.map_or(0, |s| s.runs),
-                chosen: params == final_params,
+                chosen: c.params == final_params,
             };
             (candidate, stats)
         })
         .collect()
+}
+
+/// The rig phase's progress from the wire, as every JSON output shows it.
+pub fn rig_progress_view(r: &pb::RigProgress) -> twintune_report::RigProgressView {
+    twintune_report::RigProgressView {
+        check_cost: r.check_cost,
+        crystal: r.crystal.clone(),
+        dataset_id: r.dataset_id.clone(),
+        final_cost: r.final_cost,
+        final_cost_sd: r.final_cost_sd,
+        final_params: named(&r.final_params),
+        final_runs: r.final_runs,
+        free_run_error_pct: r.free_run_error_pct,
+        initial_cost: r.initial_cost,
+        model_id: r.model_id.clone(),
+        pruned_trials: r.pruned_trials,
+        rig_id: r.rig_id.clone(),
+        samples_collected: r.samples_collected,
+        samples_wanted: r.samples_wanted,
+        sim_to_real: sim_to_real_rounds(r),
+        teacher_forced_error_pct: r.teacher_forced_error_pct,
+        time: rig_time(r),
+        trials_done: r.trials_done,
+        trials_planned: r.trials_planned,
+        validated_cost: r.validated_cost,
+    }
 }
 
 /// `rig.time`: what the campaign spent of the rig.
@@ -522,17 +518,8 @@ fn result_json(
             optimizers: tradeoff_points(g),
         },
         rig: RigResult {
-            rig_id: rig.rig_id.clone(),
-            crystal: rig.crystal.clone(),
-            initial_cost: rig.initial_cost,
-            validated_cost: rig.validated_cost,
-            final_cost: rig.final_cost,
-            final_cost_sd: rig.final_cost_sd,
-            final_runs: rig.final_runs,
             final_passes: winner_stats.map(|s| s.passes),
             trials: g.trials.len() as u64,
-            pruned_trials: rig.pruned_trials,
-            final_params: named(&rig.final_params),
             plateau_end_error_um: winner_stats
                 .map(|s| s.median_plateau_end_error_um)
                 .or(fm.as_ref().map(|m| m.plateau_end_error_um)),
@@ -541,12 +528,11 @@ fn result_json(
                 .or(fm.as_ref().map(|m| m.events)),
             iterations: fm.as_ref().map(|m| m.iterations),
             confirm,
-            time: rig_time(&rig),
-            sim_to_real: sim_to_real_rounds(&rig),
             initial: trial("initial"),
             validated: trial("validate"),
             final_trial: trial_result(fin),
             check: trial("check"),
+            ..RigResult::from_progress(rig_progress_view(&rig))
         },
         // a phase entered twice (adaptive collection) keeps its last time
         seconds: phase_seconds.iter().cloned().collect(),
@@ -717,4 +703,81 @@ pub fn write(dir: &Path, result: &ResultJson, report: &ReportData) -> anyhow::Re
     let html = dir.join("report.html");
     write_report(report, &html).with_context(|| format!("writing {}", html.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(cost: f64) -> pb::ConfirmRun {
+        twintune_proto::rerun_to_pb(Some(&twintune_control::Rerun {
+            cost,
+            events: 10,
+            iterations: 1000,
+            plateau_end_error_um: 0.2,
+        }))
+    }
+
+    /// What must hold: the report's confirm stage is the coordinator's
+    /// (its candidates, order, labels and re-runs), never regrouped from
+    /// the trial log, whose trials it cannot tell apart.
+    #[test]
+    fn the_confirm_stage_is_read_from_the_coordinator_not_rebuilt_from_trials() {
+        let (a, b) = (vec![1.0; 8], vec![2.0; 8]);
+        let confirm = vec![
+            pb::ConfirmCandidate {
+                source: "refined".into(),
+                params: a.clone(),
+                runs: vec![run(100.0), twintune_proto::rerun_to_pb(None), run(120.0)],
+            },
+            pb::ConfirmCandidate {
+                source: "simulated optimum".into(),
+                params: b.clone(),
+                runs: vec![run(150.0)],
+            },
+        ];
+        // A confirm trial in the log that the coordinator did not count
+        // (aborted and run again under "rerun") must not show up.
+        let stray = pb::Trial {
+            phase: "confirm".into(),
+            params: vec![3.0; 8],
+            state: pb::TrialState::Done as i32,
+            cost: Some(1.0),
+            ..Default::default()
+        };
+        let g = Gathered {
+            status: pb::CampaignStatus {
+                rig: Some(pb::RigProgress {
+                    final_params: a.clone(),
+                    confirm,
+                    ..Default::default()
+                }),
+                ..Default::default()
+            },
+            result: Default::default(),
+            spec: CampaignSpec {
+                rig: Some(Default::default()),
+                ..CampaignSpec::example()
+            },
+            trials: vec![stray],
+            history: vec![],
+            model: None,
+            dataset: None,
+        };
+        let got = confirm_candidates(&g, &a);
+        assert_eq!(got.len(), 2);
+        let (refined, stats) = &got[0];
+        assert_eq!(refined.source, "refined");
+        assert!(refined.chosen);
+        assert_eq!(refined.costs, vec![Some(100.0), None, Some(120.0)]);
+        assert_eq!(refined.events, vec![Some(10), None, Some(10)]);
+        assert_eq!(refined.runs, 2);
+        assert_eq!(refined.mean, Some(110.0));
+        assert_eq!(stats.map(|s| s.runs), Some(2));
+        assert_eq!(refined.passes, 2, "0.2 um and 1 % events pass");
+        let (simulated, _) = &got[1];
+        assert_eq!(simulated.source, "simulated optimum");
+        assert!(!simulated.chosen);
+        assert_eq!(simulated.costs, vec![Some(150.0)]);
+    }
 }

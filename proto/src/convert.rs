@@ -461,3 +461,28 @@ mod tests {
         assert_eq!(CampaignSpec::try_from(wire).unwrap_err().field, "reference");
     }
 }
+
+/// A confirmation re-run on the wire: `None` (failed or aborted) as
+/// `finished = false`.
+pub fn rerun_to_pb(r: Option<&twintune_control::Rerun>) -> pb::ConfirmRun {
+    match r {
+        Some(r) => pb::ConfirmRun {
+            finished: true,
+            cost: r.cost,
+            events: r.events,
+            iterations: r.iterations,
+            plateau_end_error_um: r.plateau_end_error_um,
+        },
+        None => pb::ConfirmRun::default(),
+    }
+}
+
+/// The re-run a [`pb::ConfirmRun`] stands for, when it finished.
+pub fn rerun_from_pb(r: &pb::ConfirmRun) -> Option<twintune_control::Rerun> {
+    r.finished.then_some(twintune_control::Rerun {
+        cost: r.cost,
+        events: r.events,
+        iterations: r.iterations,
+        plateau_end_error_um: r.plateau_end_error_um,
+    })
+}

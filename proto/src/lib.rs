@@ -9,7 +9,9 @@ mod error;
 #[cfg(feature = "test-support")]
 pub mod fake_rig;
 
-pub use convert::{context_robust, metrics_from_pb, metrics_to_pb, robust_json};
+pub use convert::{
+    context_robust, metrics_from_pb, metrics_to_pb, rerun_from_pb, rerun_to_pb, robust_json,
+};
 pub use error::{ServiceError, refused};
 // Decoding fails with the domain's error, naming the field at fault.
 use twintune_campaign::SpecError;

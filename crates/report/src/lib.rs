@@ -16,7 +16,8 @@ mod result;
 pub use render::{ReportError, live, render_html, write_report};
 pub use result::{
     ConfirmCandidate, LearningPoint, ModelResult, NamedParams, OptimizeResult, OptimizerSummary,
-    PAPER_ITERATION_S, ResultJson, RigResult, RigTime, SimToRealRound, TrialResult,
+    PAPER_ITERATION_S, ResultJson, RigProgressView, RigResult, RigTime, SimToRealRound,
+    TrialResult,
 };
 
 /// One (x, y) series of a figure.

@@ -98,13 +98,50 @@ pub struct OptimizerSummary {
     pub evaluations: u64,
 }
 
+/// The rig phase as the coordinator reports it: `rig` in `campaign status
+/// --json` and `campaign result --json`; result.json's `rig` takes its
+/// shared fields from it ([`RigResult::from_progress`]).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RigProgressView {
+    /// The final parameters' J on the random-plateau check reference.
+    pub check_cost: Option<f64>,
+    /// The crystal label the rig reported.
+    pub crystal: String,
+    pub dataset_id: String,
+    /// The mean of the confirmation re-runs of `final_params`, not one trial.
+    pub final_cost: Option<f64>,
+    pub final_cost_sd: Option<f64>,
+    pub final_params: Option<NamedParams>,
+    pub final_runs: u64,
+    /// The model's held-out free-run error, % of the observed range.
+    pub free_run_error_pct: Option<f64>,
+    pub initial_cost: Option<f64>,
+    pub model_id: String,
+    pub pruned_trials: u64,
+    pub rig_id: String,
+    pub samples_collected: u64,
+    pub samples_wanted: u64,
+    /// `rig.refine.method = "sim_to_real"`: each round's corrected model;
+    /// empty for the other methods.
+    pub sim_to_real: Vec<SimToRealRound>,
+    pub teacher_forced_error_pct: Option<f64>,
+    pub time: RigTime,
+    /// Trials finished (done, failed, pruned or aborted) and planned.
+    pub trials_done: u64,
+    pub trials_planned: u64,
+    /// The simulated optimum's J on the rig, before refinement.
+    pub validated_cost: Option<f64>,
+}
+
 /// The rig phases: validation, refinement, confirmation, the check.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct RigResult {
     /// The final parameters on the random-plateau reference.
     pub check: TrialResult,
-    /// The confirm stage's candidates, in the order they were first run.
+    /// The confirm stage's candidates, in the order the coordinator chose
+    /// them.
     pub confirm: Vec<ConfirmCandidate>,
     pub crystal: String,
     /// Median events of the chosen candidate's re-runs (else the final trial's).
@@ -141,6 +178,27 @@ pub struct RigResult {
     pub validated_cost: Option<f64>,
 }
 
+impl RigResult {
+    /// The fields result.json's `rig` shares with the coordinator's view,
+    /// taken from it; the trials' results are the caller's to fill.
+    pub fn from_progress(v: RigProgressView) -> RigResult {
+        RigResult {
+            crystal: v.crystal,
+            final_cost: v.final_cost,
+            final_cost_sd: v.final_cost_sd,
+            final_params: v.final_params,
+            final_runs: v.final_runs,
+            initial_cost: v.initial_cost,
+            pruned_trials: v.pruned_trials,
+            rig_id: v.rig_id,
+            sim_to_real: v.sim_to_real,
+            time: v.time,
+            validated_cost: v.validated_cost,
+            ..Default::default()
+        }
+    }
+}
+
 /// One rig trial's cost and metrics; all `null` when it did not run or
 /// did not finish.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -159,7 +217,8 @@ pub struct TrialResult {
 pub struct ConfirmCandidate {
     /// The campaign kept this one (the best mean).
     pub chosen: bool,
-    /// Per re-run, in order; null for one that failed or was aborted.
+    /// Per re-run, in order; null for one that failed, or was aborted
+    /// under `abort_policy = "skip"` (under "rerun" it ran again).
     pub costs: Vec<Option<f64>>,
     pub events: Vec<Option<u64>>,
     pub mean: Option<f64>,

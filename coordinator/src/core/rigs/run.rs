@@ -231,6 +231,20 @@ impl RigRun {
                     .map(|(i, m)| m.to_pb(i as u64 + 1))
                     .collect()
             }),
+            confirm: p.confirm.as_ref().map_or_else(Vec::new, |c| {
+                c.candidates
+                    .iter()
+                    .map(|c| pb::ConfirmCandidate {
+                        source: c.source.clone(),
+                        params: c.params.clone(),
+                        runs: c
+                            .runs
+                            .iter()
+                            .map(|r| twintune_proto::rerun_to_pb(r.as_ref()))
+                            .collect(),
+                    })
+                    .collect()
+            }),
         }
     }
 
