@@ -13,9 +13,9 @@ use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 use twintune_proto::pb::model_service_client::ModelServiceClient;
 use twintune_proto::{MAX_MESSAGE_BYTES, pb};
 use twintune_report::{
-    Comparison, ConfirmCandidate, LearningPoint, ModelResult, ModelValidation, NamedParams,
-    OptimizeResult, OptimizerHistory, OptimizerSummary, PAPER_ITERATION_S, ReportData, ResultJson,
-    RigResult, RigTime, Run, Series, TrialResult, write_report,
+    Comparison, ConfirmCandidate, ModelResult, ModelValidation, NamedParams, OptimizeResult,
+    OptimizerHistory, OptimizerSummary, PAPER_ITERATION_S, ReportData, ResultJson, RigResult,
+    RigTime, Run, Series, TrialResult, write_report,
 };
 use twintune_surrogate::{ModelFile, SurrogatePlant, evaluate};
 
@@ -488,14 +488,7 @@ fn result_json(
             learning_curve: rig
                 .learning_curve
                 .iter()
-                .map(|l| LearningPoint {
-                    samples: l.samples,
-                    free_run_error_pct: l.free_run_error_pct,
-                    free_run_error_se_pct: l.free_run_error_se_pct,
-                    gain_pct: l.gain_pct,
-                    gain_se_pct: l.gain_se_pct,
-                    kept_earlier: l.kept_earlier,
-                })
+                .map(twintune_proto::learning_point_from_pb)
                 .collect(),
         },
         optimize: OptimizeResult {

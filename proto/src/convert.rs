@@ -486,3 +486,25 @@ pub fn rerun_from_pb(r: &pb::ConfirmRun) -> Option<twintune_control::Rerun> {
         plateau_end_error_um: r.plateau_end_error_um,
     })
 }
+
+pub fn learning_point_to_pb(l: &twintune_campaign::LearningPoint) -> pb::LearningPoint {
+    pb::LearningPoint {
+        samples: l.samples,
+        free_run_error_pct: l.free_run_error_pct,
+        free_run_error_se_pct: l.free_run_error_se_pct,
+        gain_pct: l.gain_pct,
+        gain_se_pct: l.gain_se_pct,
+        kept_earlier: l.kept_earlier,
+    }
+}
+
+pub fn learning_point_from_pb(l: &pb::LearningPoint) -> twintune_campaign::LearningPoint {
+    twintune_campaign::LearningPoint {
+        samples: l.samples,
+        free_run_error_pct: l.free_run_error_pct,
+        free_run_error_se_pct: l.free_run_error_se_pct,
+        gain_pct: l.gain_pct,
+        gain_se_pct: l.gain_se_pct,
+        kept_earlier: l.kept_earlier,
+    }
+}

@@ -14,7 +14,7 @@ mod spec;
 
 pub use bounds::ParamBounds;
 pub use error::SpecError;
-pub use records::{ArtifactInfo, ArtifactKind, CampaignState, CollectedSample};
+pub use records::{ArtifactInfo, ArtifactKind, CampaignState, CollectedSample, LearningPoint};
 pub use rig::{
     AbortPolicy, CollectPlan, ConfirmPlan, REFINE_METHODS, RefinePlan, RigPlan, TrainPlan,
 };

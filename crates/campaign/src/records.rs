@@ -20,6 +20,27 @@ impl CampaignState {
     }
 }
 
+/// One checkpoint of a rig's adaptive collection: the model trained on the
+/// samples so far, measured on the held-out tail. Stored in the campaign
+/// record, carried on the wire, written to result.json (fields in
+/// alphabetical order, as result.json has them).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LearningPoint {
+    /// Held-out free-run error, % of the observed range.
+    pub free_run_error_pct: f64,
+    /// Its standard error over five blocks of the held-out data.
+    pub free_run_error_se_pct: f64,
+    /// Free-run error the added data took off (the checkpoint before minus
+    /// this one, same held-out blocks); absent at the first checkpoint.
+    pub gain_pct: Option<f64>,
+    pub gain_se_pct: Option<f64>,
+    /// This checkpoint's model did worse than the one before: that one is kept.
+    pub kept_earlier: bool,
+    /// Samples the model was trained on.
+    pub samples: u64,
+}
+
 /// One pulse of a rig's data collection and the position it gave.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CollectedSample {

@@ -52,20 +52,8 @@ pub struct ModelResult {
     pub teacher_forced_error_pct: Option<f64>,
 }
 
-/// One checkpoint of the adaptive collection.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct LearningPoint {
-    pub free_run_error_pct: f64,
-    pub free_run_error_se_pct: f64,
-    /// Free-run error the added data took off (the checkpoint before minus
-    /// this one, same held-out blocks); absent at the first checkpoint.
-    pub gain_pct: Option<f64>,
-    pub gain_se_pct: Option<f64>,
-    /// This checkpoint's model did worse than the one before: that one is kept.
-    pub kept_earlier: bool,
-    pub samples: u64,
-}
+/// One checkpoint of the adaptive collection (the domain record itself).
+pub use twintune_campaign::LearningPoint;
 
 /// The simulation phase on the surrogate.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

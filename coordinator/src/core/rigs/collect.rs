@@ -12,24 +12,7 @@
 //! model. `collect.samples` is the cap. When the gain is negative the
 //! worker returns the earlier model: it did better on data neither saw.
 
-use serde::{Deserialize, Serialize};
-
-/// One checkpoint of the learning curve.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct LearningPoint {
-    pub samples: u64,
-    pub free_run_error_pct: f64,
-    pub free_run_error_se_pct: f64,
-    /// Free-run error the model of the checkpoint before had on this
-    /// checkpoint's held-out tail, minus this model's; None at the first.
-    #[serde(default)]
-    pub gain_pct: Option<f64>,
-    #[serde(default)]
-    pub gain_se_pct: Option<f64>,
-    /// The model of the checkpoint before did better and is the one kept.
-    #[serde(default)]
-    pub kept_earlier: bool,
-}
+pub use twintune_campaign::LearningPoint;
 
 /// The first checkpoint: one chunk, or everything when `chunk` is 0 (off).
 pub fn first_target(chunk: u64, cap: u64) -> u64 {

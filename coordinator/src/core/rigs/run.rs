@@ -209,14 +209,7 @@ impl RigRun {
             learning_curve: p
                 .learning_curve
                 .iter()
-                .map(|l| pb::LearningPoint {
-                    samples: l.samples,
-                    free_run_error_pct: l.free_run_error_pct,
-                    free_run_error_se_pct: l.free_run_error_se_pct,
-                    gain_pct: l.gain_pct,
-                    gain_se_pct: l.gain_se_pct,
-                    kept_earlier: l.kept_earlier,
-                })
+                .map(twintune_proto::learning_point_to_pb)
                 .collect(),
             final_cost_sd: confirmed.map(|s| s.sd_cost),
             final_runs: confirmed.map_or(0, |s| s.runs),
