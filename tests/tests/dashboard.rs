@@ -426,5 +426,16 @@ fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
         tune.exited().is_some()
     });
     assert_eq!(tune.exited(), Some(Some(0)));
-    assert!(out.join("result.json").exists());
+    // result.json reads the coordinator's state: the learning curve it
+    // kept, and its confirm stage, whose chosen candidate's mean is the
+    // final cost.
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("result.json")).unwrap()).unwrap();
+    let curve = r["model"]["learning_curve"].as_array().unwrap();
+    assert_eq!(curve.last().unwrap()["samples"], 300, "{curve:?}");
+    let confirm = r["rig"]["confirm"].as_array().unwrap();
+    let chosen: Vec<_> = confirm.iter().filter(|c| c["chosen"] == true).collect();
+    assert_eq!(chosen.len(), 1, "{confirm:?}");
+    assert_eq!(chosen[0]["mean"], r["rig"]["final_cost"], "{confirm:?}");
+    assert_eq!(chosen[0]["params"], r["rig"]["final_params"]);
 }
