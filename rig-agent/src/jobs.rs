@@ -32,10 +32,14 @@
 //! - After a device error (timeout, closed connection, a reply out of step)
 //!   the plant is dropped and opened again before the next job.
 
+mod pacing;
+
+use pacing::wait_until;
+pub use pacing::{Abort, Pacer};
+
 use std::cell::Cell;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
-use std::thread::{self, Thread};
+use std::thread;
 use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
@@ -48,48 +52,6 @@ use twintune_control::{
 use twintune_line_protocol::ErrorCode;
 use twintune_proto::{metrics_to_pb, pb};
 use twintune_rig_client::{DeviceInfo, DeviceUrl, OpenError, RigConfig, RigPlant, SafetyLimits};
-
-/// Stops one job. Set once and never cleared, so an abort that arrives late
-/// can never stop the job after it.
-#[derive(Clone, Debug)]
-pub struct Abort {
-    flag: Arc<AtomicBool>,
-    reason: Arc<Mutex<Option<String>>>,
-    /// The device thread, woken from a pacing wait by [`Abort::abort`].
-    thread: Thread,
-}
-
-impl Abort {
-    pub fn new(device_thread: Thread) -> Abort {
-        Abort {
-            flag: Arc::default(),
-            reason: Arc::default(),
-            thread: device_thread,
-        }
-    }
-
-    /// Stops the job before its next pulse; the first reason given is kept.
-    pub fn abort(&self, reason: &str) {
-        self.reason
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .get_or_insert_with(|| reason.to_string());
-        self.flag.store(true, Ordering::SeqCst);
-        self.thread.unpark();
-    }
-
-    pub fn is_set(&self) -> bool {
-        self.flag.load(Ordering::SeqCst)
-    }
-
-    pub fn reason(&self) -> String {
-        self.reason
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .clone()
-            .unwrap_or_default()
-    }
-}
 
 /// What the device thread last knew, for telemetry.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -221,69 +183,6 @@ pub enum JobEvent {
         result: pb::JobResult,
         aborted: bool,
     },
-}
-
-/// Wall-clock pacing of control iterations; see the module docs.
-#[derive(Clone, Debug)]
-pub struct Pacer {
-    cooling: Duration,
-    iteration: Duration,
-    last_start: Option<Instant>,
-    last_end: Option<Instant>,
-}
-
-impl Pacer {
-    /// `min_interval` is the effective one (the tighter of device and agent).
-    pub fn new(min_interval: Duration, cooling: Duration) -> Pacer {
-        Pacer {
-            cooling,
-            iteration: min_interval + cooling,
-            last_start: None,
-            last_end: None,
-        }
-    }
-
-    /// Wall time of one control iteration.
-    pub fn iteration(&self) -> Duration {
-        self.iteration
-    }
-
-    /// When the next step may start.
-    fn ready_at(
-        &self,
-        last_fire: Option<Instant>,
-        min_interval: Duration,
-        pulse: bool,
-    ) -> Option<Instant> {
-        [
-            self.last_start.map(|t| t + self.iteration),
-            self.last_end.map(|t| t + self.cooling),
-            last_fire.filter(|_| pulse).map(|t| t + min_interval),
-        ]
-        .into_iter()
-        .flatten()
-        .max()
-    }
-
-    fn record(&mut self, start: Instant, end: Instant) {
-        self.last_start = Some(start);
-        self.last_end = Some(end);
-    }
-}
-
-/// Parks the device thread until `deadline`; `false` when aborted first.
-fn wait_until(deadline: Instant, abort: &Abort) -> bool {
-    loop {
-        if abort.is_set() {
-            return false;
-        }
-        let now = Instant::now();
-        if now >= deadline {
-            return true;
-        }
-        // Spurious wake-ups are fine: the loop checks again.
-        thread::park_timeout(deadline - now);
-    }
 }
 
 fn aborted_error() -> PlantError {

@@ -1,6 +1,13 @@
 //! [`ReportData`] as one self-contained HTML page: inline CSS, inline SVG,
 //! no script and nothing fetched, so the file can be mailed or archived
 //! beside the campaign and still open years later.
+//!
+//! Longer than most files (some 860 lines) on purpose: it is the page, one
+//! section function per part of the paper in the order the page shows them
+//! (crystal, model, optimisers, rig runs, comparison), and reads top to
+//! bottom as the report does. The pieces that stand alone already live in
+//! the children: the figures (`plot`), decimation, number formats and the
+//! HTML scaffolding.
 
 mod decimate;
 mod format;
