@@ -184,14 +184,16 @@ fn pass_rule(g: &Gathered) -> (f64, f64) {
 
 /// The confirm stage as the coordinator keeps it (`RigProgress.confirm`,
 /// the state that chose the final parameters), each candidate with the
-/// statistics of its re-runs under the campaign's pass rule.
+/// statistics of its re-runs under the campaign's pass rule; `chosen` is
+/// the one whose parameters are the coordinator's final ones.
 fn confirm_candidates(
     g: &Gathered,
-    final_params: &[f64],
 ) -> Vec<(ConfirmCandidate, Option<twintune_control::RerunStats>)> {
     let (e_min, ratio) = pass_rule(g);
-    let confirm = g.status.rig.as_ref().map_or(&[][..], |r| &r.confirm[..]);
-    confirm
+    let Some(rig) = g.status.rig.as_ref() else {
+        return Vec::new();
+    };
+    rig.confirm
         .iter()
         .map(|c| {
             let runs: Vec<Option<twintune_control::Rerun>> =
@@ -211,7 +213,7 @@ fn confirm_candidates(
                 sd: stats.map(|s| s.sd_cost),
                 passes: stats.map_or(0, |s| s.passes),
                 runs: stats.map_or(0, |s| s.runs),
-                chosen: c.params == final_params,
+                chosen: c.params == rig.final_params,
             };
             (candidate, stats)
         })
@@ -460,8 +462,7 @@ fn result_json(
     let rig = g.status.rig.clone().unwrap_or_default();
     let fin = final_trial(&g.trials, &rig.final_params);
     let fm = fin.and_then(|t| t.metrics);
-    let (confirm, stats): (Vec<_>, Vec<_>) =
-        confirm_candidates(g, &rig.final_params).into_iter().unzip();
+    let (confirm, stats): (Vec<_>, Vec<_>) = confirm_candidates(g).into_iter().unzip();
     let winner_stats = confirm
         .iter()
         .zip(&stats)
@@ -757,7 +758,7 @@ mod tests {
             model: None,
             dataset: None,
         };
-        let got = confirm_candidates(&g, &a);
+        let got = confirm_candidates(&g);
         assert_eq!(got.len(), 2);
         let (refined, stats) = &got[0];
         assert_eq!(refined.source, "refined");

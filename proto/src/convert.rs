@@ -399,6 +399,53 @@ pub fn metrics_from_pb(cost: f64, m: &pb::CandidateMetrics) -> RunMetrics {
     }
 }
 
+/// A confirmation re-run on the wire: `None` (failed or aborted) as
+/// `finished = false`.
+pub fn rerun_to_pb(r: Option<&twintune_control::Rerun>) -> pb::ConfirmRun {
+    match r {
+        Some(r) => pb::ConfirmRun {
+            finished: true,
+            cost: r.cost,
+            events: r.events,
+            iterations: r.iterations,
+            plateau_end_error_um: r.plateau_end_error_um,
+        },
+        None => pb::ConfirmRun::default(),
+    }
+}
+
+/// The re-run a [`pb::ConfirmRun`] stands for, when it finished.
+pub fn rerun_from_pb(r: &pb::ConfirmRun) -> Option<twintune_control::Rerun> {
+    r.finished.then_some(twintune_control::Rerun {
+        cost: r.cost,
+        events: r.events,
+        iterations: r.iterations,
+        plateau_end_error_um: r.plateau_end_error_um,
+    })
+}
+
+pub fn learning_point_to_pb(l: &twintune_campaign::LearningPoint) -> pb::LearningPoint {
+    pb::LearningPoint {
+        samples: l.samples,
+        free_run_error_pct: l.free_run_error_pct,
+        free_run_error_se_pct: l.free_run_error_se_pct,
+        gain_pct: l.gain_pct,
+        gain_se_pct: l.gain_se_pct,
+        kept_earlier: l.kept_earlier,
+    }
+}
+
+pub fn learning_point_from_pb(l: &pb::LearningPoint) -> twintune_campaign::LearningPoint {
+    twintune_campaign::LearningPoint {
+        samples: l.samples,
+        free_run_error_pct: l.free_run_error_pct,
+        free_run_error_se_pct: l.free_run_error_se_pct,
+        gain_pct: l.gain_pct,
+        gain_se_pct: l.gain_se_pct,
+        kept_earlier: l.kept_earlier,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -459,52 +506,5 @@ mod tests {
         let mut wire: pb::CampaignSpec = (&CampaignSpec::example()).try_into().unwrap();
         wire.reference = None;
         assert_eq!(CampaignSpec::try_from(wire).unwrap_err().field, "reference");
-    }
-}
-
-/// A confirmation re-run on the wire: `None` (failed or aborted) as
-/// `finished = false`.
-pub fn rerun_to_pb(r: Option<&twintune_control::Rerun>) -> pb::ConfirmRun {
-    match r {
-        Some(r) => pb::ConfirmRun {
-            finished: true,
-            cost: r.cost,
-            events: r.events,
-            iterations: r.iterations,
-            plateau_end_error_um: r.plateau_end_error_um,
-        },
-        None => pb::ConfirmRun::default(),
-    }
-}
-
-/// The re-run a [`pb::ConfirmRun`] stands for, when it finished.
-pub fn rerun_from_pb(r: &pb::ConfirmRun) -> Option<twintune_control::Rerun> {
-    r.finished.then_some(twintune_control::Rerun {
-        cost: r.cost,
-        events: r.events,
-        iterations: r.iterations,
-        plateau_end_error_um: r.plateau_end_error_um,
-    })
-}
-
-pub fn learning_point_to_pb(l: &twintune_campaign::LearningPoint) -> pb::LearningPoint {
-    pb::LearningPoint {
-        samples: l.samples,
-        free_run_error_pct: l.free_run_error_pct,
-        free_run_error_se_pct: l.free_run_error_se_pct,
-        gain_pct: l.gain_pct,
-        gain_se_pct: l.gain_se_pct,
-        kept_earlier: l.kept_earlier,
-    }
-}
-
-pub fn learning_point_from_pb(l: &pb::LearningPoint) -> twintune_campaign::LearningPoint {
-    twintune_campaign::LearningPoint {
-        samples: l.samples,
-        free_run_error_pct: l.free_run_error_pct,
-        free_run_error_se_pct: l.free_run_error_se_pct,
-        gain_pct: l.gain_pct,
-        gain_se_pct: l.gain_se_pct,
-        kept_earlier: l.kept_earlier,
     }
 }
