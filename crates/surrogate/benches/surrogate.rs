@@ -3,7 +3,8 @@
 //! `cargo bench -p twintune-surrogate` prints: closed-loop evaluations/s (1000
 //! iterations, P controller with set-and-forget dead band) at batch 1, 64,
 //! 256, 1024 for both presets, FLOPs per evaluation, achieved GFLOP/s, this
-//! machine's dense f32 matmul GFLOP/s (burn flex), and training time on 13,000
+//! machine's dense f32 matmul GFLOP/s (burn flex, and the `gemm` crate as the
+//! BLAS-class reference the batch-256 rate is given against), and training time on 13,000
 //! toy-actuator samples. Env: `BENCH_PAPER_EPOCHS` (default 1),
 //! `BENCH_COMPACT_EPOCHS` (default 150), `BENCH_PRESETS` (default `compact,paper`), `BENCH_PAPER_ITERS` (default 20:
 //! the paper preset is timed over fewer iterations and scaled to 1000),
@@ -67,10 +68,57 @@ fn matmul_gflops() -> f64 {
     2.0 * (n * n * n * reps) as f64 / start.elapsed().as_secs_f64() / 1e9
 }
 
+/// The BLAS-class reference: the `gemm` crate's f32 product at 1024^3 on all
+/// of rayon's threads (as fast as OpenBLAS on this machine, BENCHMARKS.md),
+/// the best of `reps` runs.
+fn gemm_gflops() -> f64 {
+    let n: usize = 1024;
+    let (a, b) = (vec![1.0f32; n * n], vec![0.5f32; n * n]);
+    let mut c = vec![0.0f32; n * n];
+    let threads = rayon::current_num_threads();
+    let mut best = 0.0f64;
+    for _ in 0..6 {
+        let start = Instant::now();
+        // SAFETY: a, b and c are n x n row-major buffers that outlive the
+        // call, and c aliases neither input.
+        unsafe {
+            gemm::gemm(
+                n,
+                n,
+                n,
+                c.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                a.as_ptr(),
+                1,
+                n as isize,
+                b.as_ptr(),
+                1,
+                n as isize,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::Rayon(threads),
+            );
+        }
+        best = best.max(2.0 * (n * n * n) as f64 / start.elapsed().as_secs_f64() / 1e9);
+    }
+    assert_eq!(c[0], 512.0, "the reference product is wrong");
+    best
+}
+
 fn main() {
     println!(
         "dense f32 matmul 1024^3 (burn flex): {:.1} GFLOP/s",
         matmul_gflops()
+    );
+    let blas = gemm_gflops();
+    println!(
+        "dense f32 matmul 1024^3 (gemm crate, {} threads, best of 6): {blas:.1} GFLOP/s",
+        rayon::current_num_threads()
     );
     let data = toy::dataset(13_000, 11);
     let fresh = toy::dataset(13_000, 12);
@@ -137,6 +185,14 @@ fn main() {
                 fired * 100.0,
                 evals * flops_per_eval * fired / 1e9
             );
+            if batch == 256 {
+                // Issue 16's measure: the closed loop against the BLAS-class
+                // rate of the same run.
+                println!(
+                    "{preset} batch  256: {:.0} % of the gemm crate's 1024^3 rate",
+                    100.0 * evals * flops_per_eval * fired / 1e9 / blas
+                );
+            }
         }
     }
 }

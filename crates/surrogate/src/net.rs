@@ -178,13 +178,15 @@ fn axpy(z: &mut [f32], a: f32, w: &[f32]) {
 #[inline(always)]
 pub fn branch_features(w: &NetWeights, x: &[f32; N_INPUTS], feat: &mut [f32]) {
     let d = w.shape.dense;
-    for k in 0..N_INPUTS {
-        let (wk, bk) = (
-            &w.branch_w[k * d..(k + 1) * d],
-            &w.branch_b[k * d..(k + 1) * d],
-        );
-        for j in 0..d {
-            feat[k * d + j] = fast_tanh(wk[j] * x[k] + bk[j]);
+    // Zipped chunks, not indices: no bounds checks, so the loop vectorises.
+    for (((f, wk), bk), &xk) in feat
+        .chunks_exact_mut(d)
+        .zip(w.branch_w.chunks_exact(d))
+        .zip(w.branch_b.chunks_exact(d))
+        .zip(x)
+    {
+        for ((fj, &wj), &bj) in f.iter_mut().zip(wk).zip(bk) {
+            *fj = fast_tanh(wj * xk + bj);
         }
     }
 }
@@ -218,7 +220,7 @@ pub fn cell(l: &LstmWeights, zx: &[f32], h: &mut [f32], c: &mut [f32], z: &mut [
 /// Candidates a block pass advances at once: every weight row loaded serves
 /// this many candidates, which is what makes a batch cheaper per candidate
 /// than one candidate alone (a lone step streams all weights for one use each).
-pub const BLOCK: usize = 4;
+pub const BLOCK: usize = 6;
 
 /// Per-candidate recurrent state of the inference path.
 #[derive(Clone, Debug)]
@@ -360,6 +362,7 @@ impl NetWeights {
         while at < idx.len() {
             let (i, x, o) = (&idx[at..], &xs[at..], &mut out[at..]);
             at += match i.len() {
+                n if n >= 6 => self.block::<6, 16, FUSED>(i, x, h, c, o, sc),
                 n if n >= 4 => self.block::<4, 16, FUSED>(i, x, h, c, o, sc),
                 n if n >= 2 => self.block::<2, 32, FUSED>(i, x, h, c, o, sc),
                 _ => self.block::<1, 64, FUSED>(i, x, h, c, o, sc),
@@ -523,13 +526,21 @@ fn gates(z: &[f32], h: &mut [f32], c: &mut [f32]) {
     let (zi, rest) = z.split_at(hd);
     let (zf, rest) = rest.split_at(hd);
     let (zg, zo) = rest.split_at(hd);
-    for j in 0..hd {
-        let ig = sigmoid(zi[j]);
-        let fg = sigmoid(zf[j]);
-        let gg = fast_tanh(zg[j]);
-        let og = sigmoid(zo[j]);
-        c[j] = fg * c[j] + ig * gg;
-        h[j] = og * fast_tanh(c[j]);
+    let zo = &zo[..hd];
+    for (((((hj, cj), &zi), &zf), &zg), &zo) in h
+        .iter_mut()
+        .zip(c.iter_mut())
+        .zip(zi)
+        .zip(zf)
+        .zip(zg)
+        .zip(zo)
+    {
+        let ig = sigmoid(zi);
+        let fg = sigmoid(zf);
+        let gg = fast_tanh(zg);
+        let og = sigmoid(zo);
+        *cj = fg * *cj + ig * gg;
+        *hj = og * fast_tanh(*cj);
     }
 }
 
@@ -614,33 +625,35 @@ mod tests {
                 window: 0,
             };
             let w = random_weights(shape, 11);
-            let n = 7; // blocks of 4, 2 and 1
-            let (mut h, mut c) = (vec![0.0; n * hidden], vec![0.0; n * hidden]);
-            let mut sc = w.new_scratch();
-            let mut lone: Vec<_> = (0..n).map(|_| w.new_state()).collect();
-            let idx: Vec<u32> = (0..n as u32).collect();
-            for step in 0..4 {
-                let xs: Vec<[f32; 4]> = (0..n)
-                    .map(|k| {
-                        [
-                            0.3 * k as f32 - 0.5,
-                            0.1 * step as f32,
-                            -0.2,
-                            0.05 * k as f32,
-                        ]
-                    })
-                    .collect();
-                let mut out = vec![0.0; n];
-                w.advance_stateful(&idx, &xs, &mut h, &mut c, &mut out, &mut sc);
-                for k in 0..n {
-                    assert_eq!(
-                        out[k],
-                        w.step(&mut lone[k], &xs[k], &mut sc),
-                        "hidden {hidden} candidate {k}"
-                    );
+            // 9 candidates go in blocks of 6, 2 and 1; 11 in blocks of 6, 4 and 1.
+            for n in [9, 11] {
+                let (mut h, mut c) = (vec![0.0; n * hidden], vec![0.0; n * hidden]);
+                let mut sc = w.new_scratch();
+                let mut lone: Vec<_> = (0..n).map(|_| w.new_state()).collect();
+                let idx: Vec<u32> = (0..n as u32).collect();
+                for step in 0..4 {
+                    let xs: Vec<[f32; 4]> = (0..n)
+                        .map(|k| {
+                            [
+                                0.3 * k as f32 - 0.5,
+                                0.1 * step as f32,
+                                -0.2,
+                                0.05 * k as f32,
+                            ]
+                        })
+                        .collect();
+                    let mut out = vec![0.0; n];
+                    w.advance_stateful(&idx, &xs, &mut h, &mut c, &mut out, &mut sc);
+                    for k in 0..n {
+                        assert_eq!(
+                            out[k],
+                            w.step(&mut lone[k], &xs[k], &mut sc),
+                            "hidden {hidden} candidate {k}"
+                        );
+                    }
                 }
+                assert_eq!(h[hidden..2 * hidden], lone[1].h[..]);
             }
-            assert_eq!(h[hidden..2 * hidden], lone[1].h[..]);
         }
     }
 

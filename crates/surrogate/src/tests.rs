@@ -110,6 +110,55 @@ fn burn_forward_matches_the_f32_inference_path() {
 }
 
 #[test]
+fn batched_fast_path_matches_burn_to_1e_5_on_random_weights_and_inputs() {
+    use rand::{Rng, SeedableRng};
+    // The compact preset's shape: the blocked kernel (blocks of 6, 4, 2 and
+    // 1 over 13 candidates) against burn's own LSTM, the reference.
+    let shape = NetShape {
+        dense: 16,
+        hidden: 32,
+        bidirectional: false,
+        window: 0,
+    };
+    let w = crate::net::tests_support::random_weights(shape, 21);
+    let device = Device::flex();
+    let net = SurrogateNet::from_weights(&w, &device);
+    let (n, steps, h) = (13usize, 10usize, shape.hidden);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let xs: Vec<Vec<[f32; N_INPUTS]>> = (0..steps)
+        .map(|_| {
+            (0..n)
+                .map(|_| std::array::from_fn(|_| rng.random_range(-1.0f32..1.0)))
+                .collect()
+        })
+        .collect();
+    // burn: [n, steps, 4], candidate-major.
+    let flat: Vec<f32> = (0..n)
+        .flat_map(|k| xs.iter().flat_map(move |step| step[k]))
+        .collect();
+    let zeros = || Tensor::<2>::zeros([n, h], &device);
+    let (y, _) = net.forward_seq(
+        Tensor::<3>::from_data(TensorData::new(flat, [n, steps, N_INPUTS]), &device),
+        (zeros(), zeros()),
+        h,
+    );
+    let burn_out: Vec<f32> = y.into_data().try_to_vec::<f32>().unwrap();
+    assert_eq!(burn_out.len(), n * steps);
+    let (mut hs, mut cs) = (vec![0.0; n * h], vec![0.0; n * h]);
+    let mut sc = w.new_scratch();
+    let idx: Vec<u32> = (0..n as u32).collect();
+    let mut worst = 0.0f32;
+    for (t, step) in xs.iter().enumerate() {
+        let mut out = vec![0.0; n];
+        w.advance_stateful(&idx, step, &mut hs, &mut cs, &mut out, &mut sc);
+        for (k, o) in out.iter().enumerate() {
+            worst = worst.max((o - burn_out[k * steps + t]).abs());
+        }
+    }
+    assert!(worst < 1e-5, "largest difference {worst}");
+}
+
+#[test]
 fn burn_window_forward_matches_the_f32_inference_path() {
     let shape = NetShape {
         dense: 3,
