@@ -71,11 +71,15 @@ fn matmul_gflops() -> f64 {
 /// The BLAS-class reference: the `gemm` crate's f32 product at 1024^3 on all
 /// of rayon's threads (as fast as OpenBLAS on this machine, BENCHMARKS.md),
 /// the best of `reps` runs.
-fn gemm_gflops() -> f64 {
+fn gemm_gflops(threads: usize) -> f64 {
     let n: usize = 1024;
     let (a, b) = (vec![1.0f32; n * n], vec![0.5f32; n * n]);
     let mut c = vec![0.0f32; n * n];
-    let threads = rayon::current_num_threads();
+    let par = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
     let mut best = 0.0f64;
     for _ in 0..6 {
         let start = Instant::now();
@@ -101,7 +105,7 @@ fn gemm_gflops() -> f64 {
                 false,
                 false,
                 false,
-                gemm::Parallelism::Rayon(threads),
+                par,
             );
         }
         best = best.max(2.0 * (n * n * n) as f64 / start.elapsed().as_secs_f64() / 1e9);
@@ -115,10 +119,12 @@ fn main() {
         "dense f32 matmul 1024^3 (burn flex): {:.1} GFLOP/s",
         matmul_gflops()
     );
-    let blas = gemm_gflops();
+    let threads = rayon::current_num_threads();
+    let blas_one = gemm_gflops(1);
+    let blas = gemm_gflops(threads);
     println!(
-        "dense f32 matmul 1024^3 (gemm crate, {} threads, best of 6): {blas:.1} GFLOP/s",
-        rayon::current_num_threads()
+        "dense f32 matmul 1024^3 (gemm crate, best of 6): {blas_one:.1} GFLOP/s on 1 thread, \
+         {blas:.1} GFLOP/s on {threads}"
     );
     let data = toy::dataset(13_000, 11);
     let fresh = toy::dataset(13_000, 12);
@@ -187,12 +193,38 @@ fn main() {
             );
             if batch == 256 {
                 // Issue 16's measure: the closed loop against the BLAS-class
-                // rate of the same run.
+                // rate of the same run. A compact plant runs on one thread,
+                // so against one thread's GEMM here, and below all threads,
+                // one batch each, against the GEMM on all of them.
                 println!(
-                    "{preset} batch  256: {:.0} % of the gemm crate's 1024^3 rate",
-                    100.0 * evals * flops_per_eval * fired / 1e9 / blas
+                    "{preset} batch  256: {:.0} % of the gemm crate's 1-thread 1024^3 rate",
+                    100.0 * evals * flops_per_eval * fired / 1e9 / blas_one
                 );
             }
+        }
+        if preset == Preset::Compact {
+            // What a worker with `threads` threads (or tune's workers) does:
+            // that many batches of 256 at once, one per thread.
+            let start = Instant::now();
+            let fired: f64 = std::thread::scope(|s| {
+                let runs: Vec<_> = (0..threads)
+                    .map(|_| {
+                        s.spawn(|| {
+                            let mut plant = SurrogatePlant::new(&model, 256).unwrap();
+                            closed_loop(&mut plant, iters).1
+                        })
+                    })
+                    .collect();
+                runs.into_iter().map(|r| r.join().unwrap()).sum::<f64>() / threads as f64
+            });
+            let secs = start.elapsed().as_secs_f64();
+            let evals = (256 * threads) as f64 / (secs * 1000.0 / iters as f64);
+            let gflops = evals * flops_per_eval * fired / 1e9;
+            println!(
+                "{preset} {threads} batches of 256 at once: {evals:.1} evaluations/s, {gflops:.2} GFLOP/s, \
+                 {:.0} % of the gemm crate's {threads}-thread 1024^3 rate",
+                100.0 * gflops / blas
+            );
         }
     }
 }

@@ -1,9 +1,15 @@
 //! The surrogate as a batched plant: B independent candidates advanced one
-//! control iteration per call, on the hand-written f32 path, spread over the
-//! rayon pool in contiguous chunks with preallocated scratch (no per-step
-//! allocation). Stateful nets keep every candidate's h and c in two contiguous
-//! `[B, H]` buffers and advance the fired candidates of a chunk in blocks that
-//! share each pass over the weights.
+//! control iteration per call, on the hand-written f32 path, with
+//! preallocated scratch (no per-step allocation). Stateful nets keep every
+//! candidate's h and c in two contiguous `[B, H]` buffers and advance the
+//! fired candidates in blocks that share each pass over the weights.
+//!
+//! A stateful (compact) plant runs on one thread. A step of 256 candidates
+//! is some 100 us of work, and splitting it over rayon's pool cost more than
+//! it saved (BENCHMARKS.md: batch 256 ran at 36 GFLOP/s on two threads
+//! against 44 on one, the pool's wake-up per step): cores are used by
+//! running several batches at once (the worker's threads), not by splitting
+//! a step. Windowed nets, whose step costs milliseconds, do split it.
 
 use rayon::prelude::*;
 use twintune_control::{BatchPlant, PlantError};
@@ -11,10 +17,6 @@ use twintune_control::{BatchPlant, PlantError};
 use crate::file::Normalisation;
 use crate::net::{CandidateState, N_INPUTS, NetWeights, Scratch};
 use crate::{ModelFile, SurrogateError};
-
-/// Candidates per rayon task: below this, splitting costs more than it saves
-/// (a stateful step is well under a microsecond per candidate).
-const MIN_CHUNK: usize = 64;
 
 /// Recurrent state of every candidate.
 enum States {
@@ -24,10 +26,10 @@ enum States {
     Windowed(Vec<CandidateState>),
 }
 
-/// Per-chunk scratch, sized once for the chunk.
-struct ChunkScratch {
+/// Scratch sized once for the batch.
+struct StepScratch {
     net: Scratch,
-    /// Chunk-local indices and inputs of the candidates that fire this step.
+    /// Indices and inputs of the candidates that fire this step.
     fired: Vec<u32>,
     xs: Vec<[f32; N_INPUTS]>,
     out: Vec<f32>,
@@ -39,8 +41,7 @@ pub struct SurrogatePlant {
     /// y_{n-1}, y_{n-2}, y_{n-3} in um, per candidate.
     hist: Vec<[f64; 3]>,
     states: States,
-    scratch: Vec<ChunkScratch>,
-    chunk: usize,
+    scratch: StepScratch,
 }
 
 impl SurrogatePlant {
@@ -53,16 +54,12 @@ impl SurrogatePlant {
         }
         let weights = model.weights().clone();
         let norm = *model.normalisation();
-        let threads = rayon::current_num_threads().max(1);
-        let chunk = batch.div_ceil(threads).max(MIN_CHUNK).min(batch);
-        let scratch = (0..batch.div_ceil(chunk))
-            .map(|_| ChunkScratch {
-                net: weights.new_scratch(),
-                fired: Vec::with_capacity(chunk),
-                xs: Vec::with_capacity(chunk),
-                out: Vec::with_capacity(chunk),
-            })
-            .collect();
+        let scratch = StepScratch {
+            net: weights.new_scratch(),
+            fired: Vec::with_capacity(batch),
+            xs: Vec::with_capacity(batch),
+            out: Vec::with_capacity(batch),
+        };
         let states = Self::fresh_states(&weights, batch);
         Ok(SurrogatePlant {
             hist: vec![[norm.y_initial; 3]; batch],
@@ -70,7 +67,6 @@ impl SurrogatePlant {
             norm,
             states,
             scratch,
-            chunk,
         })
     }
 
@@ -132,90 +128,50 @@ impl BatchPlant for SurrogatePlant {
                 reason: "not a finite voltage".into(),
             });
         }
-        let (w, norm, chunk) = (&self.weights, &self.norm, self.chunk);
-        let hd = w.shape.hidden;
+        let (w, norm, sc) = (&self.weights, &self.norm, &mut self.scratch);
+        let hist = &mut self.hist;
         // No event: set-and-forget, the crystal holds and the model's state
         // stays where the last pulse left it (data has one row per pulse).
         match &mut self.states {
             States::Stateful { h, c } => {
-                let run = |((((hist, vs), ps), (h, c)), sc): (
-                    (
-                        ((&mut [[f64; 3]], &[Option<f64>]), &mut [f64]),
-                        (&mut [f32], &mut [f32]),
-                    ),
-                    &mut ChunkScratch,
-                )| {
-                    sc.fired.clear();
-                    sc.xs.clear();
-                    for (i, (hi, v)) in hist.iter().zip(vs).enumerate() {
-                        if let Some(v) = *v {
-                            sc.fired.push(i as u32);
-                            sc.xs.push(norm.inputs(v, hi[0], hi[1], hi[2]));
-                        }
+                sc.fired.clear();
+                sc.xs.clear();
+                for (i, (hi, v)) in hist.iter().zip(volts).enumerate() {
+                    if let Some(v) = *v {
+                        sc.fired.push(i as u32);
+                        sc.xs.push(norm.inputs(v, hi[0], hi[1], hi[2]));
                     }
-                    sc.out.clear();
-                    sc.out.resize(sc.fired.len(), 0.0);
-                    w.advance_stateful(&sc.fired, &sc.xs, h, c, &mut sc.out, &mut sc.net);
-                    for (&i, &o) in sc.fired.iter().zip(&sc.out) {
-                        advance_hist(norm, &mut hist[i as usize], o);
-                    }
-                    for (p, hi) in ps.iter_mut().zip(hist.iter()) {
-                        *p = hi[0];
-                    }
-                };
-                if b <= chunk {
-                    run((
-                        (
-                            ((&mut self.hist[..], volts), positions_um),
-                            (&mut h[..], &mut c[..]),
-                        ),
-                        &mut self.scratch[0],
-                    ));
-                } else {
-                    self.hist
-                        .par_chunks_mut(chunk)
-                        .zip(volts.par_chunks(chunk))
-                        .zip(positions_um.par_chunks_mut(chunk))
-                        .zip(
-                            h.par_chunks_mut(chunk * hd)
-                                .zip(c.par_chunks_mut(chunk * hd)),
-                        )
-                        .zip(self.scratch.par_iter_mut())
-                        .for_each(run);
+                }
+                sc.out.clear();
+                sc.out.resize(sc.fired.len(), 0.0);
+                w.advance_stateful(&sc.fired, &sc.xs, h, c, &mut sc.out, &mut sc.net);
+                for (&i, &o) in sc.fired.iter().zip(&sc.out) {
+                    advance_hist(norm, &mut hist[i as usize], o);
                 }
             }
             States::Windowed(states) => {
-                let run = |((((hist, vs), ps), sts), sc): (
-                    (
-                        ((&mut [[f64; 3]], &[Option<f64>]), &mut [f64]),
-                        &mut [CandidateState],
-                    ),
-                    &mut ChunkScratch,
-                )| {
-                    for (((hi, v), p), st) in hist.iter_mut().zip(vs).zip(ps.iter_mut()).zip(sts) {
-                        if let Some(v) = *v {
-                            let x = norm.inputs(v, hi[0], hi[1], hi[2]);
-                            let out = w.step(st, &x, &mut sc.net);
-                            advance_hist(norm, hi, out);
+                // A windowed step is the window's recurrent products per
+                // candidate (the paper preset: milliseconds), so here the
+                // candidates are spread over rayon's pool, each chunk with
+                // its own scratch.
+                let chunk = b.div_ceil(rayon::current_num_threads().max(1));
+                hist.par_chunks_mut(chunk)
+                    .zip(volts.par_chunks(chunk))
+                    .zip(states.par_chunks_mut(chunk))
+                    .for_each(|((hist, volts), states)| {
+                        let mut net = w.new_scratch();
+                        for ((hi, v), st) in hist.iter_mut().zip(volts).zip(states) {
+                            if let Some(v) = *v {
+                                let x = norm.inputs(v, hi[0], hi[1], hi[2]);
+                                let out = w.step(st, &x, &mut net);
+                                advance_hist(norm, hi, out);
+                            }
                         }
-                        *p = hi[0];
-                    }
-                };
-                if b <= chunk {
-                    run((
-                        (((&mut self.hist[..], volts), positions_um), &mut states[..]),
-                        &mut self.scratch[0],
-                    ));
-                } else {
-                    self.hist
-                        .par_chunks_mut(chunk)
-                        .zip(volts.par_chunks(chunk))
-                        .zip(positions_um.par_chunks_mut(chunk))
-                        .zip(states.par_chunks_mut(chunk))
-                        .zip(self.scratch.par_iter_mut())
-                        .for_each(run);
-                }
+                    });
             }
+        }
+        for (p, hi) in positions_um.iter_mut().zip(hist.iter()) {
+            *p = hi[0];
         }
         Ok(())
     }

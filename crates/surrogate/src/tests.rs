@@ -234,7 +234,7 @@ fn plant_starts_at_initial_position_and_holds_on_no_event() {
 #[test]
 fn batched_plant_equals_per_candidate_runs() {
     let m = trained();
-    let b = 70; // more than one rayon chunk
+    let b = 70; // blocks of 6 and a tail, fired or not by lane
     let volts = |k: usize, i: usize| -> Option<f64> {
         if (k + i) % 5 == 0 {
             None
