@@ -4,7 +4,7 @@
 use std::sync::Arc;
 use twintune_control::{
     BatchPlant, ControllerParams, LoopConfig, PlantError, Reference, ReferenceSpec, run_scenarios,
-    scenarios,
+    run_scenarios_fused, scenarios,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
 use twintune_proto::{metrics_to_pb, pb};
@@ -89,17 +89,25 @@ fn run_group(
         return Ok(out);
     }
     let params: Vec<ControllerParams> = good.iter().map(|g| g.1).collect();
-    let mut plant = |seed: u64, n: usize| -> Result<Box<dyn BatchPlant>, PlantError> {
-        Ok(match source {
-            PlantSource::Crystal(c) => Box::new(CrystalBatch::new(c, seed, n)),
-            PlantSource::Model(m) => {
-                Box::new(SurrogatePlant::new(m, n).map_err(|e| PlantError::Model(e.to_string()))?)
-            }
-        })
-    };
     let runs = scenarios(&reference, ctx.seed, &robust, cfg.law.vmax_volts);
-    let metrics =
-        run_scenarios(&mut plant, &params, &runs, &robust, &cfg).map_err(|e| e.to_string())?;
+    let metrics = match source {
+        // The surrogate needs no seed and holds a lane without a pulse, so
+        // the scenarios share one plant: S times the candidates per step for
+        // its blocked kernel, the same metrics bitwise.
+        PlantSource::Model(m) => {
+            let mut plant =
+                SurrogatePlant::new(m, params.len() * runs.len()).map_err(|e| e.to_string())?;
+            run_scenarios_fused(&mut plant, &params, &runs, &robust, &cfg)
+        }
+        // Each scenario's crystal has its own noise seed: one plant each.
+        PlantSource::Crystal(c) => {
+            let mut plant = |seed: u64, n: usize| -> Result<Box<dyn BatchPlant>, PlantError> {
+                Ok(Box::new(CrystalBatch::new(c, seed, n)))
+            };
+            run_scenarios(&mut plant, &params, &runs, &robust, &cfg)
+        }
+    }
+    .map_err(|e| e.to_string())?;
     for ((task, _), m) in good.iter().zip(metrics) {
         out.push(pb::CandidateResult {
             task: *task,
@@ -278,6 +286,59 @@ mod tests {
             assert_eq!(got.metrics.unwrap().iterations, 120);
             // the scenarios differ, or robust scoring would be a no-op
             assert!(costs.iter().any(|c| *c != costs[0]), "{costs:?}");
+        }
+    }
+
+    #[test]
+    fn a_surrogate_runs_its_scenarios_fused_with_each_scenarios_metrics_bitwise() {
+        use twintune_surrogate::{TrainConfig, toy, train};
+        let cfg = TrainConfig {
+            epochs: 2,
+            batch_size: 4,
+            seq_len: 8,
+            patience: 5,
+            ..TrainConfig::default()
+        };
+        let model = Arc::new(train(&toy::dataset(300, 1), &cfg, |_| {}).unwrap());
+        let candidates = [
+            ControllerParams::PAPER_SIMULATED,
+            ControllerParams::from_slice(&[4.0, 40.0, 4.0, 4.0, 0.2, 0.2, 0.0, 0.0]).unwrap(),
+            ControllerParams::from_slice(&[0.5, 5.0, 0.5, 1.0, 1.0, 1.0, 0.1, 0.1]).unwrap(),
+        ];
+        let mut b = batch(candidates.iter().map(|p| p.to_array().to_vec()).collect());
+        let robust = robust(4);
+        b.contexts[0].robust_json = twintune_proto::robust_json(&robust);
+        let r = evaluate_batch(&b, &[Ok(PlantSource::Model(model.clone()))]);
+        let (_, reference) = plant_and_reference(&b);
+        let runs = scenarios(&reference, 1, &robust, LoopConfig::default().law.vmax_volts);
+        for (lane, params) in candidates.into_iter().enumerate() {
+            // by hand: each scenario on its own plant, one candidate at a time
+            let per: Vec<twintune_control::RunMetrics> = runs
+                .iter()
+                .map(|sc| {
+                    let mut plant = SurrogatePlant::new(&model, 1).unwrap();
+                    let mut y = [0.0];
+                    for &v in &sc.preamble_volts {
+                        plant.step(&[Some(v)], &mut y).unwrap();
+                    }
+                    twintune_control::run_closed_loop(
+                        &mut plant,
+                        &[params],
+                        &sc.reference,
+                        &LoopConfig::default(),
+                    )
+                    .unwrap()[0]
+                })
+                .collect();
+            let want = twintune_control::robust::combine(&per, &robust);
+            let got = r.iter().find(|x| x.task == lane as u64).unwrap();
+            assert!(got.error.is_empty(), "{}", got.error);
+            assert_eq!(got.cost, want.cost, "lane {lane}");
+            assert_eq!(got.metrics.unwrap(), metrics_to_pb(&want), "lane {lane}");
+            assert!(
+                per.iter().any(|m| m.cost != per[0].cost),
+                "lane {lane}: scenarios alike"
+            );
         }
     }
 

@@ -156,34 +156,78 @@ pub fn run_closed_loop_pruned(
             got: b,
         });
     }
-    let mut ctrl = BatchController::new(params, cfg.law);
+    let mut lanes = LoopLanes::new(params, reference, cfg);
     let mut y = vec![0.0; b];
-    let mut errors = vec![0.0; b];
     let mut volts: Vec<Option<f64>> = vec![None; b];
-    let mut metrics = vec![RunMetrics::default(); b];
-    let mut sum_abs_e = vec![0.0; b];
-    let ends = reference.plateau_ends();
-    let mut next_end = 0;
-    let w = cfg.weights;
-
     plant.measure(&mut y)?;
-    for (n, &r) in reference.values_um().iter().enumerate() {
+    for n in 0..reference.len() {
         // Checked before the controller acts, so every event counted was
         // fired and every iteration counted was stepped.
         if let Some(limit) = prune_above
-            && metrics.iter().all(|m| m.cost > limit)
+            && lanes.metrics.iter().all(|m| m.cost > limit)
         {
-            return Ok((finish(metrics, sum_abs_e, n as u64), true));
+            return Ok((lanes.finish(n as u64), true));
         }
-        for i in 0..b {
-            errors[i] = r - y[i];
+        lanes.act(n, &y, &mut volts, observe);
+        plant.step(&volts, &mut y)?;
+    }
+    Ok((lanes.finish(reference.len() as u64), false))
+}
+
+/// The lanes of one closed loop over one reference, apart from the plant:
+/// the controller, the errors and the cost of each lane. Split from the
+/// plant so several loops can drive one plant in lockstep, each on its own
+/// lanes (the robust scenarios, [`crate::robust::run_scenarios_fused`]).
+pub(crate) struct LoopLanes<'r> {
+    ctrl: BatchController,
+    errors: Vec<f64>,
+    metrics: Vec<RunMetrics>,
+    sum_abs_e: Vec<f64>,
+    reference: &'r Reference,
+    ends: Vec<usize>,
+    next_end: usize,
+    weights: CostWeights,
+}
+
+impl<'r> LoopLanes<'r> {
+    pub(crate) fn new(
+        params: &[ControllerParams],
+        reference: &'r Reference,
+        cfg: &LoopConfig,
+    ) -> Self {
+        let b = params.len();
+        LoopLanes {
+            ctrl: BatchController::new(params, cfg.law),
+            errors: vec![0.0; b],
+            metrics: vec![RunMetrics::default(); b],
+            sum_abs_e: vec![0.0; b],
+            reference,
+            ends: reference.plateau_ends(),
+            next_end: 0,
+            weights: cfg.weights,
         }
-        ctrl.update(r, &errors, &mut volts);
-        let plateau_end = ends.get(next_end) == Some(&n);
-        for i in 0..b {
-            let e = errors[i].abs();
-            let m = &mut metrics[i];
-            sum_abs_e[i] += e;
+    }
+
+    /// Iteration `n`: the controller reads this loop's positions `y` and
+    /// writes the pulses to fire into `volts`; the cost is charged.
+    pub(crate) fn act(
+        &mut self,
+        n: usize,
+        y: &[f64],
+        volts: &mut [Option<f64>],
+        observe: &mut dyn FnMut(usize, TraceRow),
+    ) {
+        let r = self.reference.values_um()[n];
+        for (e, yi) in self.errors.iter_mut().zip(y) {
+            *e = r - yi;
+        }
+        self.ctrl.update(r, &self.errors, volts);
+        let plateau_end = self.ends.get(self.next_end) == Some(&n);
+        let w = self.weights;
+        for i in 0..self.errors.len() {
+            let e = self.errors[i].abs();
+            let m = &mut self.metrics[i];
+            self.sum_abs_e[i] += e;
             let u = volts[i].unwrap_or(0.0);
             m.cost += w.ke * e + w.ku * u.abs() + if volts[i].is_some() { w.kn } else { 0.0 };
             if volts[i].is_some() {
@@ -205,11 +249,13 @@ pub fn run_closed_loop_pruned(
             );
         }
         if plateau_end {
-            next_end += 1;
+            self.next_end += 1;
         }
-        plant.step(&volts, &mut y)?;
     }
-    Ok((finish(metrics, sum_abs_e, reference.len() as u64), false))
+
+    pub(crate) fn finish(self, iterations: u64) -> Vec<RunMetrics> {
+        finish(self.metrics, self.sum_abs_e, iterations)
+    }
 }
 
 fn finish(mut metrics: Vec<RunMetrics>, sum_abs_e: Vec<f64>, iterations: u64) -> Vec<RunMetrics> {

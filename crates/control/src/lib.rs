@@ -24,7 +24,9 @@ pub use params::{ControllerParams, DEFAULT_LAMBDA, PARAM_NAMES, ParamsError};
 pub use plant::{BatchPlant, PlantError};
 pub use reference::{Reference, ReferenceError, ReferenceSpec};
 pub use rerun::{Rerun, RerunStats, rerun_stats};
-pub use robust::{Aggregate, Constraints, RobustConfig, Scenario, run_scenarios, scenarios};
+pub use robust::{
+    Aggregate, Constraints, RobustConfig, Scenario, run_scenarios, run_scenarios_fused, scenarios,
+};
 
 /// Writes `bytes` to `path` through a sibling temporary file and a rename, so
 /// readers never see a half-written file.

@@ -24,7 +24,7 @@
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use crate::closed_loop::{LoopConfig, RunMetrics, run_closed_loop};
+use crate::closed_loop::{LoopConfig, LoopLanes, RunMetrics, run_closed_loop};
 use crate::params::ControllerParams;
 use crate::plant::{BatchPlant, PlantError};
 use crate::reference::{Reference, ReferenceSpec};
@@ -342,6 +342,81 @@ pub fn run_scenarios(
     Ok(per.iter().map(|runs| combine(runs, cfg)).collect())
 }
 
+/// As [`run_scenarios`], with all scenarios in lockstep on one plant of
+/// `params.len() * scenarios.len()` lanes (lane `s * B + i` is candidate `i`
+/// in scenario `s`): S times the candidates per plant step, so a batched
+/// plant shares each pass over its weights among more of them (the
+/// surrogate's kernel runs the fired candidates in blocks of 6; with a tenth
+/// of the lanes firing, a batch of 16 alone is mostly blocks of one).
+///
+/// Only for a plant whose lanes need no seed and which leaves a lane as it
+/// was on a step without a pulse (the surrogate): the preambles run
+/// together, the shorter ones (scenario 0 has none) padded with steps
+/// without a pulse, and the scenarios' plant seeds are not used. On such a
+/// plant the metrics equal [`run_scenarios`]'s bitwise (tested). Every
+/// scenario's reference must have the same length: a mismatch is an error.
+pub fn run_scenarios_fused(
+    plant: &mut dyn BatchPlant,
+    params: &[ControllerParams],
+    scenarios: &[Scenario],
+    cfg: &RobustConfig,
+    loop_cfg: &LoopConfig,
+) -> Result<Vec<RunMetrics>, PlantError> {
+    let (b, s) = (params.len(), scenarios.len());
+    if plant.batch_size() != b * s {
+        return Err(PlantError::BatchMismatch {
+            plant: plant.batch_size(),
+            got: b * s,
+        });
+    }
+    let Some(first) = scenarios.first() else {
+        return Ok(vec![combine(&[], cfg); b]);
+    };
+    let len = first.reference.len();
+    if let Some(k) = scenarios.iter().position(|sc| sc.reference.len() != len) {
+        return Err(PlantError::Model(format!(
+            "scenario {k} has a reference of {} iterations, scenario 0 of {len}: fused scenarios need one length",
+            scenarios[k].reference.len()
+        )));
+    }
+    let mut volts = vec![None; b * s];
+    let mut y = vec![0.0; b * s];
+    let preamble = scenarios
+        .iter()
+        .map(|sc| sc.preamble_volts.len())
+        .max()
+        .unwrap_or(0);
+    for k in 0..preamble {
+        for (sc, lanes) in scenarios.iter().zip(volts.chunks_exact_mut(b)) {
+            lanes.fill(sc.preamble_volts.get(k).copied());
+        }
+        plant.step(&volts, &mut y)?;
+    }
+    plant.measure(&mut y)?;
+    let mut loops: Vec<LoopLanes> = scenarios
+        .iter()
+        .map(|sc| LoopLanes::new(params, &sc.reference, loop_cfg))
+        .collect();
+    for n in 0..len {
+        for ((l, ys), vs) in loops
+            .iter_mut()
+            .zip(y.chunks_exact(b))
+            .zip(volts.chunks_exact_mut(b))
+        {
+            l.act(n, ys, vs, &mut |_, _| {});
+        }
+        plant.step(&volts, &mut y)?;
+    }
+    let per_scenario: Vec<Vec<RunMetrics>> =
+        loops.into_iter().map(|l| l.finish(len as u64)).collect();
+    Ok((0..b)
+        .map(|i| {
+            let runs: Vec<RunMetrics> = per_scenario.iter().map(|m| m[i]).collect();
+            combine(&runs, cfg)
+        })
+        .collect())
+}
+
 /// One candidate's scenario runs as one [`RunMetrics`].
 pub fn combine(runs: &[RunMetrics], cfg: &RobustConfig) -> RunMetrics {
     if runs.len() == 1 {
@@ -492,5 +567,108 @@ mod tests {
                 "constraints.max_plateau_end_error_um"
             );
         }
+    }
+
+    /// A seedless toy whose lanes hold still without a pulse: each pulse
+    /// moves a lane by a saturating step that shrinks with the lane's count
+    /// of pulses so far (a memory, like the surrogate's state).
+    struct Toy {
+        pos: Vec<f64>,
+        pulses: Vec<f64>,
+    }
+
+    impl Toy {
+        fn new(n: usize) -> Toy {
+            Toy {
+                pos: vec![50.0; n],
+                pulses: vec![0.0; n],
+            }
+        }
+    }
+
+    impl BatchPlant for Toy {
+        fn batch_size(&self) -> usize {
+            self.pos.len()
+        }
+        fn measure(&mut self, out: &mut [f64]) -> Result<(), PlantError> {
+            out.copy_from_slice(&self.pos);
+            Ok(())
+        }
+        fn step(&mut self, volts: &[Option<f64>], out: &mut [f64]) -> Result<(), PlantError> {
+            for ((p, k), v) in self.pos.iter_mut().zip(&mut self.pulses).zip(volts) {
+                if let Some(v) = v {
+                    *p += 8.0 * (v / 200.0).tanh() / (1.0 + 0.01 * *k);
+                    *k += 1.0;
+                }
+            }
+            out.copy_from_slice(&self.pos);
+            Ok(())
+        }
+    }
+
+    fn candidates() -> Vec<ControllerParams> {
+        [0.5, 2.0, 6.0]
+            .iter()
+            .map(|&kp| ControllerParams {
+                kp_c: kp,
+                ki_c: 10.0 * kp,
+                kp_e: kp,
+                ki_e: 5.0 * kp,
+                eps_c: 0.3,
+                eps_e: 0.3,
+                sigma_c: 0.0,
+                sigma_e: 0.0,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn fused_scenarios_equal_the_scenarios_run_one_by_one_bitwise() {
+        let params = candidates();
+        let reference = Reference::build(&ReferenceSpec::paper(), 400).unwrap();
+        for aggregate in [Aggregate::Mean, Aggregate::Worst, Aggregate::Cvar] {
+            let cfg = RobustConfig {
+                scenarios: 5,
+                aggregate,
+                ..RobustConfig::default()
+            };
+            let runs = scenarios(&reference, 3, &cfg, 400.0);
+            let loop_cfg = LoopConfig::default();
+            let mut make = |_seed: u64, n: usize| -> Result<Box<dyn BatchPlant>, PlantError> {
+                Ok(Box::new(Toy::new(n)))
+            };
+            let one_by_one = run_scenarios(&mut make, &params, &runs, &cfg, &loop_cfg).unwrap();
+            let mut plant = Toy::new(params.len() * runs.len());
+            let fused = run_scenarios_fused(&mut plant, &params, &runs, &cfg, &loop_cfg).unwrap();
+            assert_eq!(fused, one_by_one, "{aggregate:?}");
+            // The scenarios differ, or the test would prove little.
+            assert!(one_by_one.iter().all(|m| m.events > 0));
+            assert_ne!(one_by_one[0].cost, one_by_one[2].cost);
+        }
+    }
+
+    #[test]
+    fn fused_scenarios_refuse_a_wrong_batch_or_unequal_lengths() {
+        let params = candidates();
+        let reference = Reference::build(&ReferenceSpec::paper(), 400).unwrap();
+        let cfg = RobustConfig {
+            scenarios: 3,
+            ..RobustConfig::default()
+        };
+        let mut runs = scenarios(&reference, 3, &cfg, 400.0);
+        let loop_cfg = LoopConfig::default();
+        let err = run_scenarios_fused(&mut Toy::new(3), &params, &runs, &cfg, &loop_cfg);
+        assert!(
+            matches!(err, Err(PlantError::BatchMismatch { plant: 3, got: 9 })),
+            "{err:?}"
+        );
+        runs[2].reference = Reference::build(&ReferenceSpec::paper(), 300).unwrap();
+        let err = run_scenarios_fused(&mut Toy::new(9), &params, &runs, &cfg, &loop_cfg)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("scenario 2 has a reference of 300 iterations"),
+            "{err}"
+        );
     }
 }
