@@ -1,10 +1,11 @@
 //! One batch, evaluated: the candidates of each campaign run as one batched
 //! closed loop on that campaign's plant.
 
+use rayon::prelude::*;
 use std::sync::Arc;
 use twintune_control::{
-    BatchPlant, ControllerParams, LoopConfig, PlantError, Reference, ReferenceSpec, run_scenarios,
-    run_scenarios_fused, scenarios,
+    BatchPlant, ControllerParams, LoopConfig, PlantError, Reference, ReferenceSpec, RobustConfig,
+    RunMetrics, Scenario, run_scenarios, run_scenarios_fused, scenarios,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
 use twintune_proto::{metrics_to_pb, pb};
@@ -90,24 +91,24 @@ fn run_group(
     }
     let params: Vec<ControllerParams> = good.iter().map(|g| g.1).collect();
     let runs = scenarios(&reference, ctx.seed, &robust, cfg.law.vmax_volts);
-    let metrics = match source {
-        // The surrogate needs no seed and holds a lane without a pulse, so
-        // the scenarios share one plant: S times the candidates per step for
-        // its blocked kernel, the same metrics bitwise.
-        PlantSource::Model(m) => {
-            let mut plant =
-                SurrogatePlant::new(m, params.len() * runs.len()).map_err(|e| e.to_string())?;
-            run_scenarios_fused(&mut plant, &params, &runs, &robust, &cfg)
-        }
-        // Each scenario's crystal has its own noise seed: one plant each.
-        PlantSource::Crystal(c) => {
-            let mut plant = |seed: u64, n: usize| -> Result<Box<dyn BatchPlant>, PlantError> {
-                Ok(Box::new(CrystalBatch::new(c, seed, n)))
-            };
-            run_scenarios(&mut plant, &params, &runs, &robust, &cfg)
-        }
-    }
-    .map_err(|e| e.to_string())?;
+    // The batch is split over rayon's pool, a chunk per thread. A
+    // candidate's metrics do not depend on the others sharing its plant (the
+    // surrogate's kernel sums each element in one order; a crystal batch is
+    // clones of one crystal), so the split changes no result, and a worker
+    // uses its cores even while the coordinator has one batch out at a time
+    // (tune's optimise phase ran on one of two cores before).
+    let chunk = params
+        .len()
+        .div_ceil(rayon::current_num_threads().max(1))
+        .max(MIN_CHUNK);
+    let metrics: Vec<RunMetrics> = params
+        .par_chunks(chunk)
+        .map(|p| run_chunk(source, p, &runs, &robust, &cfg))
+        .collect::<Result<Vec<Vec<RunMetrics>>, PlantError>>()
+        .map_err(|e| e.to_string())?
+        .into_iter()
+        .flatten()
+        .collect();
     for ((task, _), m) in good.iter().zip(metrics) {
         out.push(pb::CandidateResult {
             task: *task,
@@ -117,6 +118,38 @@ fn run_group(
         });
     }
     Ok(out)
+}
+
+/// Candidates below which a chunk is not split further: a candidate is a
+/// thousand iterations per scenario (a tenth of a millisecond and more), the
+/// pool's fork and join a few microseconds.
+const MIN_CHUNK: usize = 4;
+
+/// Runs the scenarios of `params` on their own plant.
+fn run_chunk(
+    source: &PlantSource,
+    params: &[ControllerParams],
+    runs: &[Scenario],
+    robust: &RobustConfig,
+    cfg: &LoopConfig,
+) -> Result<Vec<RunMetrics>, PlantError> {
+    match source {
+        // The surrogate needs no seed and holds a lane without a pulse, so
+        // the scenarios share one plant: S times the candidates per step for
+        // its blocked kernel, the same metrics bitwise.
+        PlantSource::Model(m) => {
+            let mut plant = SurrogatePlant::new(m, params.len() * runs.len())
+                .map_err(|e| PlantError::Model(e.to_string()))?;
+            run_scenarios_fused(&mut plant, params, runs, robust, cfg)
+        }
+        // Each scenario's crystal has its own noise seed: one plant each.
+        PlantSource::Crystal(c) => {
+            let mut plant = |seed: u64, n: usize| -> Result<Box<dyn BatchPlant>, PlantError> {
+                Ok(Box::new(CrystalBatch::new(c, seed, n)))
+            };
+            run_scenarios(&mut plant, params, runs, robust, cfg)
+        }
+    }
 }
 
 #[cfg(test)]
@@ -208,8 +241,6 @@ mod tests {
         assert!(r.iter().all(|x| x.error.contains("not found")));
     }
 
-    use twintune_control::RobustConfig;
-
     /// The crystal and the reference of `batch`'s context, to run by hand.
     fn plant_and_reference(b: &pb::Batch) -> (CrystalParams, Reference) {
         let crystal = match sources(b).remove(0).unwrap() {
@@ -300,11 +331,15 @@ mod tests {
             ..TrainConfig::default()
         };
         let model = Arc::new(train(&toy::dataset(300, 1), &cfg, |_| {}).unwrap());
-        let candidates = [
-            ControllerParams::PAPER_SIMULATED,
-            ControllerParams::from_slice(&[4.0, 40.0, 4.0, 4.0, 0.2, 0.2, 0.0, 0.0]).unwrap(),
-            ControllerParams::from_slice(&[0.5, 5.0, 0.5, 1.0, 1.0, 1.0, 0.1, 0.1]).unwrap(),
-        ];
+        // Ten candidates: more than MIN_CHUNK per thread, so the batch is
+        // split over the pool (where it has more than one thread).
+        let candidates: Vec<ControllerParams> = (0..10)
+            .map(|k| {
+                let g = 0.5 + 0.6 * k as f64;
+                ControllerParams::from_slice(&[g, 10.0 * g, g, 4.0, 0.2, 0.2, 0.0, 0.0]).unwrap()
+            })
+            .collect();
+        assert!(candidates.len() > 2 * MIN_CHUNK);
         let mut b = batch(candidates.iter().map(|p| p.to_array().to_vec()).collect());
         let robust = robust(4);
         b.contexts[0].robust_json = twintune_proto::robust_json(&robust);
