@@ -276,6 +276,31 @@ mod tests {
         assert_eq!(r[0].cost, want[0].cost);
     }
 
+    /// Each scenario by hand: its own plant, its preamble pulsed, then the
+    /// closed loop for the one candidate `params`.
+    fn by_hand(
+        runs: &[Scenario],
+        params: ControllerParams,
+        plant: &mut dyn FnMut(&Scenario) -> Box<dyn BatchPlant>,
+    ) -> Vec<RunMetrics> {
+        runs.iter()
+            .map(|sc| {
+                let mut plant = plant(sc);
+                let mut y = [0.0];
+                for &v in &sc.preamble_volts {
+                    plant.step(&[Some(v)], &mut y).unwrap();
+                }
+                twintune_control::run_closed_loop(
+                    plant.as_mut(),
+                    &[params],
+                    &sc.reference,
+                    &LoopConfig::default(),
+                )
+                .unwrap()[0]
+            })
+            .collect()
+    }
+
     #[test]
     fn a_robust_context_aggregates_its_scenarios() {
         let p = ControllerParams::PAPER_SIMULATED;
@@ -293,24 +318,12 @@ mod tests {
         let runs = scenarios(&reference, 1, &cfg, LoopConfig::default().law.vmax_volts);
         assert_eq!(runs.len(), 3);
         for (lane, params) in [p, other].into_iter().enumerate() {
-            let costs: Vec<f64> = runs
-                .iter()
-                .map(|sc| {
-                    let mut plant = CrystalBatch::new(&crystal, sc.plant_seed, 1);
-                    let mut y = [0.0];
-                    for &v in &sc.preamble_volts {
-                        plant.step(&[Some(v)], &mut y).unwrap();
-                    }
-                    twintune_control::run_closed_loop(
-                        &mut plant,
-                        &[params],
-                        &sc.reference,
-                        &LoopConfig::default(),
-                    )
-                    .unwrap()[0]
-                        .cost
-                })
-                .collect();
+            let costs: Vec<f64> = by_hand(&runs, params, &mut |sc| {
+                Box::new(CrystalBatch::new(&crystal, sc.plant_seed, 1))
+            })
+            .iter()
+            .map(|m| m.cost)
+            .collect();
             let worst = costs.iter().cloned().fold(f64::MIN, f64::max);
             let got = r.iter().find(|x| x.task == lane as u64).unwrap();
             assert_eq!(got.cost, worst, "lane {lane}: {costs:?}");
@@ -348,23 +361,9 @@ mod tests {
         let runs = scenarios(&reference, 1, &robust, LoopConfig::default().law.vmax_volts);
         for (lane, params) in candidates.into_iter().enumerate() {
             // by hand: each scenario on its own plant, one candidate at a time
-            let per: Vec<twintune_control::RunMetrics> = runs
-                .iter()
-                .map(|sc| {
-                    let mut plant = SurrogatePlant::new(&model, 1).unwrap();
-                    let mut y = [0.0];
-                    for &v in &sc.preamble_volts {
-                        plant.step(&[Some(v)], &mut y).unwrap();
-                    }
-                    twintune_control::run_closed_loop(
-                        &mut plant,
-                        &[params],
-                        &sc.reference,
-                        &LoopConfig::default(),
-                    )
-                    .unwrap()[0]
-                })
-                .collect();
+            let per = by_hand(&runs, params, &mut |_| {
+                Box::new(SurrogatePlant::new(&model, 1).unwrap())
+            });
             let want = twintune_control::robust::combine(&per, &robust);
             let got = r.iter().find(|x| x.task == lane as u64).unwrap();
             assert!(got.error.is_empty(), "{}", got.error);
