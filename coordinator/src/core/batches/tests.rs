@@ -42,15 +42,25 @@ fn campaign(id: &str, chains: u32, budget: u64) -> Campaign {
     Campaign::new(record, s, opts, 0, 0).unwrap()
 }
 
+/// A worker's answer for `task`.
+fn result(task: u64, cost: f64, metrics: Option<pb::CandidateMetrics>) -> pb::CandidateResult {
+    pb::CandidateResult {
+        task,
+        cost,
+        metrics,
+        error: String::new(),
+    }
+}
+
+/// Eq. 3's J of `m` at the default weights (Ke 20, Ku 0.1, Kn 2).
+fn j(m: &pb::CandidateMetrics) -> f64 {
+    20.0 * m.mean_abs_error_um * m.iterations as f64 + 0.1 * m.sum_abs_u + 2.0 * m.events as f64
+}
+
 fn answer(b: &pb::Batch) -> Vec<pb::CandidateResult> {
     b.tasks
         .iter()
-        .map(|t| pb::CandidateResult {
-            task: t.task,
-            cost: t.params.iter().sum(),
-            metrics: None,
-            error: String::new(),
-        })
+        .map(|t| result(t.task, t.params.iter().sum(), None))
         .collect()
 }
 
@@ -142,12 +152,7 @@ fn out_of_range_task_indices_are_refused_and_their_candidates_asked_again() {
     core.insert(campaign("a", 2, 5));
     let b = core.lease(1, Instant::now()).unwrap();
     assert_eq!(b.tasks.len(), 2);
-    let bogus = |task: u64| pb::CandidateResult {
-        task,
-        cost: 1.0,
-        metrics: None,
-        error: String::new(),
-    };
+    let bogus = |task: u64| result(task, 1.0, None);
     // Past the end, far past it, and u64::MAX (beyond usize on 32 bits).
     let r = vec![bogus(2), bogus(1 << 40), bogus(u64::MAX)];
     let a = core.complete(&b.batch_id, &r);
@@ -231,15 +236,7 @@ fn over_scenarios_a_cost_must_agree_with_its_aggregate() {
             aggregate,
             ..Default::default()
         };
-        plausible_cost(
-            &pb::CandidateResult {
-                task: 0,
-                cost,
-                metrics: Some(m),
-                error: String::new(),
-            },
-            &s,
-        )
+        plausible_cost(&result(0, cost, Some(m)), &s)
     };
     assert!(ok(Aggregate::Mean, 4070.0 / 4.0));
     assert!(!ok(Aggregate::Mean, 4070.0));
@@ -258,18 +255,14 @@ fn a_result_that_breaks_the_constraints_is_never_best_over_a_feasible_one() {
     let b = core.lease(1, Instant::now()).unwrap();
     assert_eq!(b.tasks.len(), 1);
     // P[0] fires on half the iterations: infeasible, though cheap
-    let r = vec![pb::CandidateResult {
-        task: b.tasks[0].task,
-        cost: 20.0 * 0.1 * 100.0 + 0.1 * 500.0 + 2.0 * 50.0,
-        metrics: Some(pb::CandidateMetrics {
-            events: 50,
-            iterations: 100,
-            mean_abs_error_um: 0.1,
-            plateau_end_error_um: 0.1,
-            sum_abs_u: 500.0,
-        }),
-        error: String::new(),
-    }];
+    let m = pb::CandidateMetrics {
+        events: 50,
+        iterations: 100,
+        mean_abs_error_um: 0.1,
+        plateau_end_error_um: 0.1,
+        sum_abs_u: 500.0,
+    };
+    let r = vec![result(b.tasks[0].task, j(&m), Some(m))];
     let a = core.complete(&b.batch_id, &r);
     let h = &a.commit.campaigns[0].history[0];
     // 50 % events against a 10 % limit: four limits over
@@ -278,18 +271,14 @@ fn a_result_that_breaks_the_constraints_is_never_best_over_a_feasible_one() {
     assert!(!h.failed);
     // the next one costs ten times more but meets the constraints
     let b = core.lease(1, Instant::now()).unwrap();
-    let r = vec![pb::CandidateResult {
-        task: b.tasks[0].task,
-        cost: 20.0 * 1.0 * 100.0 + 0.1 * 5000.0 + 2.0 * 5.0,
-        metrics: Some(pb::CandidateMetrics {
-            events: 5,
-            iterations: 100,
-            mean_abs_error_um: 1.0,
-            plateau_end_error_um: 0.3,
-            sum_abs_u: 5000.0,
-        }),
-        error: String::new(),
-    }];
+    let m = pb::CandidateMetrics {
+        events: 5,
+        iterations: 100,
+        mean_abs_error_um: 1.0,
+        plateau_end_error_um: 0.3,
+        sum_abs_u: 5000.0,
+    };
+    let r = vec![result(b.tasks[0].task, j(&m), Some(m))];
     let a = core.complete(&b.batch_id, &r);
     let h = &a.commit.campaigns[0].history[0];
     assert_eq!(h.violation, 0.0);
@@ -321,13 +310,8 @@ fn a_robust_constrained_campaign_resumes_bit_identically_from_its_stored_state()
                     plateau_end_error_um: t.params[1] / 20.0,
                     sum_abs_u: 1000.0,
                 };
-                let sum = 20.0 * m.mean_abs_error_um * 400.0 + 0.1 * 1000.0 + 2.0 * events as f64;
-                pb::CandidateResult {
-                    task: t.task,
-                    cost: sum / 4.0,
-                    metrics: Some(m),
-                    error: String::new(),
-                }
+                // pooled over the four scenarios, the cost is their mean
+                result(t.task, j(&m) / 4.0, Some(m))
             })
             .collect()
     };
@@ -399,15 +383,7 @@ fn failed_evaluations_are_counted() {
 fn a_negative_or_inconsistent_cost_is_a_failed_evaluation_never_the_best() {
     let one = spec(1, 5);
     let ok = |cost: f64, metrics: Option<pb::CandidateMetrics>| {
-        plausible_cost(
-            &pb::CandidateResult {
-                task: 0,
-                cost,
-                metrics,
-                error: String::new(),
-            },
-            &one,
-        )
+        plausible_cost(&result(0, cost, metrics), &one)
     };
     let m = pb::CandidateMetrics {
         events: 10,
