@@ -289,11 +289,20 @@ pub(crate) mod tests {
     use crate::net::tests_support::random_weights;
 
     pub(crate) fn tiny_model() -> ModelFile {
-        let shape = NetShape {
+        model_of(NetShape {
             dense: 2,
             hidden: 3,
             bidirectional: false,
             window: 0,
+        })
+    }
+
+    /// A model of `shape` with random weights.
+    pub(crate) fn model_of(shape: NetShape) -> ModelFile {
+        let preset = if shape.window > 0 {
+            Preset::Paper
+        } else {
+            Preset::Compact
         };
         let norm = Normalisation {
             v_mean: 0.0,
@@ -305,7 +314,7 @@ pub(crate) mod tests {
             y_initial: 42.0,
         };
         ModelFile::new(
-            Preset::Compact,
+            preset,
             TrainConfig::default(),
             norm,
             TrainingMetrics::default(),

@@ -33,6 +33,9 @@ struct StepScratch {
     fired: Vec<u32>,
     xs: Vec<[f32; N_INPUTS]>,
     out: Vec<f32>,
+    /// Windowed nets: candidates per rayon task, and one scratch per task.
+    chunk: usize,
+    chunks: Vec<Scratch>,
 }
 
 pub struct SurrogatePlant {
@@ -54,7 +57,13 @@ impl SurrogatePlant {
         }
         let weights = model.weights().clone();
         let norm = *model.normalisation();
+        let chunk = batch.div_ceil(rayon::current_num_threads().max(1));
+        let windowed = weights.shape.window > 0;
         let scratch = StepScratch {
+            chunk,
+            chunks: (0..if windowed { batch.div_ceil(chunk) } else { 0 })
+                .map(|_| weights.new_scratch())
+                .collect(),
             net: weights.new_scratch(),
             fired: Vec::with_capacity(batch),
             xs: Vec::with_capacity(batch),
@@ -154,16 +163,16 @@ impl BatchPlant for SurrogatePlant {
                 // candidate (the paper preset: milliseconds), so here the
                 // candidates are spread over rayon's pool, each chunk with
                 // its own scratch.
-                let chunk = b.div_ceil(rayon::current_num_threads().max(1));
+                let chunk = sc.chunk;
                 hist.par_chunks_mut(chunk)
                     .zip(volts.par_chunks(chunk))
                     .zip(states.par_chunks_mut(chunk))
-                    .for_each(|((hist, volts), states)| {
-                        let mut net = w.new_scratch();
+                    .zip(sc.chunks.par_iter_mut())
+                    .for_each(|(((hist, volts), states), net)| {
                         for ((hi, v), st) in hist.iter_mut().zip(volts).zip(states) {
                             if let Some(v) = *v {
                                 let x = norm.inputs(v, hi[0], hi[1], hi[2]);
-                                let out = w.step(st, &x, &mut net);
+                                let out = w.step(st, &x, net);
                                 advance_hist(norm, hi, out);
                             }
                         }

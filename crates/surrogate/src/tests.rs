@@ -263,6 +263,39 @@ fn batched_plant_equals_per_candidate_runs() {
 }
 
 #[test]
+fn a_windowed_batched_plant_split_over_the_pool_equals_per_candidate_runs() {
+    let m = crate::file::tests::model_of(NetShape {
+        dense: 3,
+        hidden: 4,
+        bidirectional: true,
+        window: 3,
+    });
+    let b = 7; // an odd count: the last chunk is short
+    let volts = |k: usize, i: usize| -> Option<f64> {
+        ((k + i) % 3 != 0).then(|| ((k * 37 + i * 101) % 800) as f64 - 400.0)
+    };
+    let mut batch = SurrogatePlant::new(&m, b).unwrap();
+    let mut y = vec![0.0; b];
+    let mut hist = vec![Vec::new(); b];
+    for k in 0..8 {
+        let v: Vec<_> = (0..b).map(|i| volts(k, i)).collect();
+        batch.step(&v, &mut y).unwrap();
+        for i in 0..b {
+            hist[i].push(y[i]);
+        }
+    }
+    for i in 0..b {
+        let mut single = SurrogatePlant::new(&m, 1).unwrap();
+        let mut z = [0.0];
+        for k in 0..8 {
+            single.step(&[volts(k, i)], &mut z).unwrap();
+            assert_eq!(z[0], hist[i][k], "candidate {i} iteration {k}");
+        }
+        assert_ne!(hist[i][7], hist[i][0], "candidate {i} never moved");
+    }
+}
+
+#[test]
 fn plant_refuses_wrong_batch_length() {
     let m = trained();
     let mut p = SurrogatePlant::new(&m, 3).unwrap();
