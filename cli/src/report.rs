@@ -405,7 +405,7 @@ fn tradeoff_points(g: &Gathered) -> Vec<twintune_report::TradeoffPoint> {
                 .history
                 .iter()
                 .rev()
-                .find(|e| e.optimizer == o.optimizer && e.params == o.best_params)
+                .find(|e| e.optimizer == o.optimizer && e.params == o.best_params && !e.pruned)
                 // JSON has no NaN: an entry without its outcome is left out
                 .filter(|e| e.event_ratio.is_finite() && e.plateau_end_error_um.is_finite())?;
             Some(twintune_report::TradeoffPoint {

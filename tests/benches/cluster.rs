@@ -368,6 +368,7 @@ async fn fake_worker(
                         cost: t.params.iter().sum(),
                         metrics: None,
                         error: String::new(),
+                        pruned: false,
                     })
                     .collect();
                 let result = pb::BatchResult {
@@ -692,6 +693,7 @@ fn in_process(spec: &CampaignSpec, plant: &RealPlant, batch: usize) -> (u64, Ela
                     context: 0,
                     task: i as u64,
                     params: c.params.clone(),
+                    prune_above: None,
                 })
                 .collect(),
             trace_context: Default::default(),

@@ -5,7 +5,7 @@ use rayon::prelude::*;
 use std::sync::Arc;
 use twintune_control::{
     BatchPlant, ControllerParams, LoopConfig, PlantError, Reference, ReferenceSpec, RobustConfig,
-    RunMetrics, Scenario, run_scenarios, run_scenarios_fused, scenarios,
+    RunMetrics, Scenario, run_scenarios, run_scenarios_fused_pruned, scenarios,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
 use twintune_proto::{metrics_to_pb, pb};
@@ -23,6 +23,7 @@ fn failed(task: u64, error: String) -> pb::CandidateResult {
         cost: f64::NAN,
         metrics: None,
         error,
+        pruned: false,
     }
 }
 
@@ -79,10 +80,10 @@ fn run_group(
     let robust = twintune_proto::context_robust(ctx)?;
     // Invalid parameter vectors fail alone; the rest run together.
     let mut out = Vec::new();
-    let mut good: Vec<(u64, ControllerParams)> = Vec::new();
+    let mut good: Vec<(u64, ControllerParams, Option<f64>)> = Vec::new();
     for t in tasks {
         match ControllerParams::from_slice(&t.params) {
-            Ok(p) => good.push((t.task, p)),
+            Ok(p) => good.push((t.task, p, t.prune_above)),
             Err(e) => out.push(failed(t.task, e.to_string())),
         }
     }
@@ -90,6 +91,7 @@ fn run_group(
         return Ok(out);
     }
     let params: Vec<ControllerParams> = good.iter().map(|g| g.1).collect();
+    let limits: Vec<Option<f64>> = good.iter().map(|g| g.2).collect();
     let runs = scenarios(&reference, ctx.seed, &robust, cfg.law.vmax_volts);
     // The batch is split over rayon's pool, a chunk per thread. A
     // candidate's metrics do not depend on the others sharing its plant (the
@@ -101,20 +103,22 @@ fn run_group(
         .len()
         .div_ceil(rayon::current_num_threads().max(1))
         .max(MIN_CHUNK);
-    let metrics: Vec<RunMetrics> = params
+    let metrics: Vec<(RunMetrics, bool)> = params
         .par_chunks(chunk)
-        .map(|p| run_chunk(source, p, &runs, &robust, &cfg))
-        .collect::<Result<Vec<Vec<RunMetrics>>, PlantError>>()
+        .zip(limits.par_chunks(chunk))
+        .map(|(p, l)| run_chunk(source, p, l, &runs, &robust, &cfg))
+        .collect::<Result<Vec<Vec<(RunMetrics, bool)>>, PlantError>>()
         .map_err(|e| e.to_string())?
         .into_iter()
         .flatten()
         .collect();
-    for ((task, _), m) in good.iter().zip(metrics) {
+    for ((task, _, _), (m, pruned)) in good.iter().zip(metrics) {
         out.push(pb::CandidateResult {
             task: *task,
             cost: m.cost,
             metrics: Some(metrics_to_pb(&m)),
             error: String::new(),
+            pruned,
         });
     }
     Ok(out)
@@ -125,29 +129,35 @@ fn run_group(
 /// pool's fork and join a few microseconds.
 const MIN_CHUNK: usize = 4;
 
-/// Runs the scenarios of `params` on their own plant.
+/// Runs the scenarios of `params` on their own plant; a candidate with a
+/// limit may stop once it reaches it (`true` beside its partial metrics).
 fn run_chunk(
     source: &PlantSource,
     params: &[ControllerParams],
+    limits: &[Option<f64>],
     runs: &[Scenario],
     robust: &RobustConfig,
     cfg: &LoopConfig,
-) -> Result<Vec<RunMetrics>, PlantError> {
+) -> Result<Vec<(RunMetrics, bool)>, PlantError> {
     match source {
         // The surrogate needs no seed and holds a lane without a pulse, so
         // the scenarios share one plant: S times the candidates per step for
-        // its blocked kernel, the same metrics bitwise.
+        // its blocked kernel, the same metrics bitwise. A stopped candidate
+        // fires no more, and a lane without a pulse costs the kernel nothing.
         PlantSource::Model(m) => {
             let mut plant = SurrogatePlant::new(m, params.len() * runs.len())
                 .map_err(|e| PlantError::Model(e.to_string()))?;
-            run_scenarios_fused(&mut plant, params, runs, robust, cfg)
+            run_scenarios_fused_pruned(&mut plant, params, runs, robust, cfg, limits)
         }
-        // Each scenario's crystal has its own noise seed: one plant each.
+        // Each scenario's crystal has its own noise seed: one plant each,
+        // run whole (a crystal steps every lane, pulse or not, so stopping
+        // one would save little).
         PlantSource::Crystal(c) => {
             let mut plant = |seed: u64, n: usize| -> Result<Box<dyn BatchPlant>, PlantError> {
                 Ok(Box::new(CrystalBatch::new(c, seed, n)))
             };
-            run_scenarios(&mut plant, params, runs, robust, cfg)
+            let m = run_scenarios(&mut plant, params, runs, robust, cfg)?;
+            Ok(m.into_iter().map(|m| (m, false)).collect())
         }
     }
 }
@@ -189,6 +199,7 @@ mod tests {
                     context: 0,
                     task: i as u64,
                     params,
+                    prune_above: None,
                 })
                 .collect(),
             trace_context: Default::default(),
@@ -373,6 +384,32 @@ mod tests {
                 per.iter().any(|m| m.cost != per[0].cost),
                 "lane {lane}: scenarios alike"
             );
+            assert!(!got.pruned);
+        }
+        // Limits on every other candidate, at half its cost: those stop at
+        // or above it, the rest come back as they were, bitwise.
+        let whole = r.clone();
+        for t in b.tasks.iter_mut().filter(|t| t.task % 2 == 0) {
+            let j = whole.iter().find(|x| x.task == t.task).unwrap().cost;
+            t.prune_above = Some(j / 2.0);
+        }
+        let pruned = evaluate_batch(&b, &[Ok(PlantSource::Model(model.clone()))]);
+        for t in &b.tasks {
+            let got = pruned.iter().find(|x| x.task == t.task).unwrap();
+            let want = whole.iter().find(|x| x.task == t.task).unwrap();
+            match t.prune_above {
+                Some(limit) => {
+                    assert!(got.pruned, "task {}", t.task);
+                    assert!(
+                        got.cost >= limit && got.cost <= want.cost,
+                        "task {}",
+                        t.task
+                    );
+                    let (g, w) = (got.metrics.unwrap(), want.metrics.unwrap());
+                    assert!(g.iterations < w.iterations, "task {}", t.task);
+                }
+                None => assert_eq!(got, want, "task {}", t.task),
+            }
         }
     }
 

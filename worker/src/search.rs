@@ -1,10 +1,12 @@
 //! The search half of a sim-to-real round: random-walk chains on the model
 //! just trained (on the rig's closed-loop traces too), in a box around the
 //! rig's incumbent. Every chain's step is evaluated in one batched closed
-//! loop, so a round costs `budget` batches of `chains` runs.
+//! loop, so a round costs `budget` batches of `chains` runs; a run stops
+//! once it can no longer beat its chain's incumbent (the same walk).
 
 use twintune_control::{
-    ControllerParams, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec, run_closed_loop,
+    ControllerParams, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec, RobustConfig, Scenario,
+    run_scenarios_fused_pruned,
 };
 use twintune_optim::{Bounds, Evaluation, RandomWalk, RandomWalkConfig, Shrink};
 use twintune_proto::pb;
@@ -41,7 +43,14 @@ pub fn search(model: &ModelFile, s: &pb::RefineSearch) -> Result<Vec<pb::SearchC
             min_scale: (s.step_scale / 16.0).max(1e-6),
         }),
         proposals_per_step: 1,
+        prune: true,
     };
+    // the reference alone: one scenario from the model's start state
+    let single = [Scenario {
+        reference,
+        plant_seed: 0,
+        preamble_volts: Vec::new(),
+    }];
     let mut chains = RandomWalk::chains(&rw, &bounds, Some(center), s.seed, s.chains)
         .map_err(|e| format!("search chains: {e}"))?;
     loop {
@@ -60,9 +69,17 @@ pub fn search(model: &ModelFile, s: &pb::RefineSearch) -> Result<Vec<pb::SearchC
             .collect::<Result<Vec<_>, _>>()?;
         // a fresh plant per step: every run starts from the model's start state
         let mut plant = SurrogatePlant::new(model, params.len()).map_err(|e| e.to_string())?;
-        let metrics =
-            run_closed_loop(&mut plant, &params, &reference, &cfg).map_err(|e| e.to_string())?;
-        for ((i, a), m) in asks.iter().zip(metrics) {
+        let limits: Vec<Option<f64>> = asks.iter().map(|(i, _)| chains[*i].prune_bound()).collect();
+        let metrics = run_scenarios_fused_pruned(
+            &mut plant,
+            &params,
+            &single,
+            &RobustConfig::single(),
+            &cfg,
+            &limits,
+        )
+        .map_err(|e| e.to_string())?;
+        for ((i, a), (m, _)) in asks.iter().zip(metrics) {
             chains[*i].tell(&[Evaluation::new(a.id, m.cost)]);
         }
     }

@@ -111,10 +111,15 @@ impl Core {
                     contexts.push(c.context.clone());
                     (contexts.len() - 1) as u32
                 });
+                // A walk's proposal that reaches its incumbent's cost is
+                // rejected whatever it goes on to cost: the worker may stop
+                // it there (most of a converged walk's proposals).
+                let prune_above = self.campaigns[&t.campaign].optimizers[t.optimizer].prune_bound();
                 pb::EvalTask {
                     context: ctx,
                     task: i as u64,
                     params: t.candidate.params.clone(),
+                    prune_above,
                 }
             })
             .collect();
@@ -190,12 +195,19 @@ impl Core {
                 continue;
             }
             let score = match self.campaigns.get(&t.campaign) {
-                Some(c) if r.error.is_empty() && plausible_cost(r, &c.spec) => outcome(r, &c.spec),
+                Some(c)
+                    if r.error.is_empty()
+                        && plausible_cost(r, &c.spec)
+                        && plausible_prune(r, c.optimizers.get(t.optimizer)) =>
+                {
+                    outcome(r, &c.spec)
+                }
                 _ => Outcome {
                     cost: f64::NAN,
                     violation: 0.0,
                     event_ratio: f64::NAN,
                     plateau_end_error_um: f64::NAN,
+                    pruned: false,
                 },
             };
             groups
@@ -275,6 +287,7 @@ impl Core {
                     violation: if failed { 0.0 } else { r.violation },
                     event_ratio: r.event_ratio,
                     plateau_end_error_um: r.plateau_end_error_um,
+                    pruned: r.pruned && !failed,
                 });
                 c.applied += 1;
                 if failed {
@@ -377,6 +390,13 @@ fn plausible_cost(r: &pb::CandidateResult, spec: &twintune_campaign::CampaignSpe
     }
 }
 
+/// A run stopped early claims a cost at or above its optimiser's prune
+/// bound (what it was sent); one below it, or with no bound to stop at, is
+/// a broken worker's, and its partial cost must not become an incumbent.
+fn plausible_prune(r: &pb::CandidateResult, o: Option<&twintune_optim::Optimizer>) -> bool {
+    !r.pruned || o.and_then(|o| o.prune_bound()).is_some_and(|b| r.cost >= b)
+}
+
 /// One result as the campaign judges it.
 #[derive(Clone, Copy)]
 struct Outcome {
@@ -385,6 +405,8 @@ struct Outcome {
     violation: f64,
     event_ratio: f64,
     plateau_end_error_um: f64,
+    /// Stopped at its prune bound: cost and outcome are partial.
+    pruned: bool,
 }
 
 fn outcome(r: &pb::CandidateResult, spec: &twintune_campaign::CampaignSpec) -> Outcome {
@@ -396,6 +418,7 @@ fn outcome(r: &pb::CandidateResult, spec: &twintune_campaign::CampaignSpec) -> O
             violation: 0.0,
             event_ratio: f64::NAN,
             plateau_end_error_um: f64::NAN,
+            pruned: r.pruned,
         };
     };
     let m = twintune_proto::metrics_from_pb(r.cost, m);
@@ -410,6 +433,7 @@ fn outcome(r: &pb::CandidateResult, spec: &twintune_campaign::CampaignSpec) -> O
             f64::NAN
         },
         plateau_end_error_um: m.plateau_end_error_um,
+        pruned: r.pruned,
     }
 }
 

@@ -382,6 +382,7 @@ impl<S: Store + Clone> CampaignService for Handle<S> {
                 violation: e.violation,
                 event_ratio: e.event_ratio,
                 plateau_end_error_um: e.plateau_end_error_um,
+                pruned: e.pruned,
             })
             .collect();
         Ok(Response::new(pb::CampaignHistory { entries, total }))

@@ -187,6 +187,9 @@ pub(crate) struct LoopLanes<'r> {
     ends: Vec<usize>,
     next_end: usize,
     weights: CostWeights,
+    /// Per lane: the iteration it was stopped before ([`LoopLanes::stop`]);
+    /// `None` while it runs.
+    stopped: Vec<Option<u64>>,
 }
 
 impl<'r> LoopLanes<'r> {
@@ -205,7 +208,24 @@ impl<'r> LoopLanes<'r> {
             ends: reference.plateau_ends(),
             next_end: 0,
             weights: cfg.weights,
+            stopped: vec![None; b],
         }
+    }
+
+    /// Lane `i`'s cost so far.
+    pub(crate) fn cost(&self, i: usize) -> f64 {
+        self.metrics[i].cost
+    }
+
+    pub(crate) fn is_stopped(&self, i: usize) -> bool {
+        self.stopped[i].is_some()
+    }
+
+    /// Stops lane `i` before iteration `n`: from now on it fires nothing
+    /// and is charged nothing, and its metrics are those of its first `n`
+    /// iterations.
+    pub(crate) fn stop(&mut self, i: usize, n: usize) {
+        self.stopped[i].get_or_insert(n as u64);
     }
 
     /// Iteration `n`: the controller reads this loop's positions `y` and
@@ -225,6 +245,10 @@ impl<'r> LoopLanes<'r> {
         let plateau_end = self.ends.get(self.next_end) == Some(&n);
         let w = self.weights;
         for i in 0..self.errors.len() {
+            if self.stopped[i].is_some() {
+                volts[i] = None;
+                continue;
+            }
             let e = self.errors[i].abs();
             let m = &mut self.metrics[i];
             self.sum_abs_e[i] += e;
@@ -253,13 +277,19 @@ impl<'r> LoopLanes<'r> {
         }
     }
 
+    /// The metrics after `iterations` (a stopped lane's: up to its stop).
     pub(crate) fn finish(self, iterations: u64) -> Vec<RunMetrics> {
-        finish(self.metrics, self.sum_abs_e, iterations)
+        let ran: Vec<u64> = self
+            .stopped
+            .iter()
+            .map(|s| s.unwrap_or(iterations))
+            .collect();
+        finish(self.metrics, self.sum_abs_e, &ran)
     }
 }
 
-fn finish(mut metrics: Vec<RunMetrics>, sum_abs_e: Vec<f64>, iterations: u64) -> Vec<RunMetrics> {
-    for (m, s) in metrics.iter_mut().zip(sum_abs_e) {
+fn finish(mut metrics: Vec<RunMetrics>, sum_abs_e: Vec<f64>, ran: &[u64]) -> Vec<RunMetrics> {
+    for ((m, s), &iterations) in metrics.iter_mut().zip(sum_abs_e).zip(ran) {
         m.iterations = iterations;
         m.mean_abs_error_um = s / iterations as f64;
         if !m.cost.is_finite() {

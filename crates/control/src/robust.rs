@@ -362,7 +362,35 @@ pub fn run_scenarios_fused(
     cfg: &RobustConfig,
     loop_cfg: &LoopConfig,
 ) -> Result<Vec<RunMetrics>, PlantError> {
+    let none = vec![None; params.len()];
+    let runs = run_scenarios_fused_pruned(plant, params, scenarios, cfg, loop_cfg, &none)?;
+    Ok(runs.into_iter().map(|(m, _)| m).collect())
+}
+
+/// As [`run_scenarios_fused`], stopping candidate `i` in every scenario
+/// before the next iteration once the aggregate of its partial scenario
+/// costs reaches `prune_above[i]`. Each scenario's J only grows along its
+/// run and every aggregate grows with each of its values, so a stopped
+/// candidate cannot end below its limit: a random walk that would reject it
+/// rejects it on the partial cost as well (its limit is the incumbent's
+/// cost), and the lanes of stopped candidates fire nothing, which the
+/// surrogate does not compute. Returns per candidate its metrics (partial
+/// when stopped; `iterations` says how many ran) and whether it stopped.
+pub fn run_scenarios_fused_pruned(
+    plant: &mut dyn BatchPlant,
+    params: &[ControllerParams],
+    scenarios: &[Scenario],
+    cfg: &RobustConfig,
+    loop_cfg: &LoopConfig,
+    prune_above: &[Option<f64>],
+) -> Result<Vec<(RunMetrics, bool)>, PlantError> {
     let (b, s) = (params.len(), scenarios.len());
+    if prune_above.len() != b {
+        return Err(PlantError::BatchMismatch {
+            plant: b,
+            got: prune_above.len(),
+        });
+    }
     if plant.batch_size() != b * s {
         return Err(PlantError::BatchMismatch {
             plant: plant.batch_size(),
@@ -370,7 +398,7 @@ pub fn run_scenarios_fused(
         });
     }
     let Some(first) = scenarios.first() else {
-        return Ok(vec![combine(&[], cfg); b]);
+        return Ok(vec![(combine(&[], cfg), false); b]);
     };
     let len = first.reference.len();
     if let Some(k) = scenarios.iter().position(|sc| sc.reference.len() != len) {
@@ -397,7 +425,26 @@ pub fn run_scenarios_fused(
         .iter()
         .map(|sc| LoopLanes::new(params, &sc.reference, loop_cfg))
         .collect();
+    let watched: Vec<usize> = (0..b).filter(|&i| prune_above[i].is_some()).collect();
+    let mut costs = vec![0.0; s];
     for n in 0..len {
+        // Checked before the controllers act, as in a pruned single run;
+        // never before the first iteration (a run of none has no metrics).
+        if n > 0 {
+            for &i in &watched {
+                let (Some(limit), false) = (prune_above[i], loops[0].is_stopped(i)) else {
+                    continue;
+                };
+                for (c, l) in costs.iter_mut().zip(&loops) {
+                    *c = l.cost(i);
+                }
+                if cfg.aggregate(&costs) >= limit {
+                    for l in &mut loops {
+                        l.stop(i, n);
+                    }
+                }
+            }
+        }
         for ((l, ys), vs) in loops
             .iter_mut()
             .zip(y.chunks_exact(b))
@@ -407,12 +454,13 @@ pub fn run_scenarios_fused(
         }
         plant.step(&volts, &mut y)?;
     }
+    let stopped: Vec<bool> = (0..b).map(|i| loops[0].is_stopped(i)).collect();
     let per_scenario: Vec<Vec<RunMetrics>> =
         loops.into_iter().map(|l| l.finish(len as u64)).collect();
     Ok((0..b)
         .map(|i| {
             let runs: Vec<RunMetrics> = per_scenario.iter().map(|m| m[i]).collect();
-            combine(&runs, cfg)
+            (combine(&runs, cfg), stopped[i])
         })
         .collect())
 }
@@ -669,6 +717,66 @@ mod tests {
         assert!(
             err.contains("scenario 2 has a reference of 300 iterations"),
             "{err}"
+        );
+    }
+
+    #[test]
+    fn a_pruned_candidate_stops_at_its_limit_and_the_others_are_untouched() {
+        let params = candidates();
+        let reference = Reference::build(&ReferenceSpec::paper(), 400).unwrap();
+        let loop_cfg = LoopConfig::default();
+        for aggregate in [Aggregate::Mean, Aggregate::Worst, Aggregate::Cvar] {
+            let cfg = RobustConfig {
+                scenarios: 4,
+                aggregate,
+                ..RobustConfig::default()
+            };
+            let runs = scenarios(&reference, 3, &cfg, 400.0);
+            let lanes = params.len() * runs.len();
+            let full =
+                run_scenarios_fused(&mut Toy::new(lanes), &params, &runs, &cfg, &loop_cfg).unwrap();
+            // candidate 0: a limit at half its cost; 1: a limit it stays
+            // under; 2: none
+            let limits = [Some(full[0].cost / 2.0), Some(full[1].cost * 1.01), None];
+            let pruned = run_scenarios_fused_pruned(
+                &mut Toy::new(lanes),
+                &params,
+                &runs,
+                &cfg,
+                &loop_cfg,
+                &limits,
+            )
+            .unwrap();
+            let (m0, stopped0) = pruned[0];
+            assert!(stopped0, "{aggregate:?}");
+            // it cannot end below its limit, and reports no more than it ran
+            assert!(m0.cost >= full[0].cost / 2.0, "{aggregate:?} {m0:?}");
+            assert!(m0.cost <= full[0].cost, "{aggregate:?} {m0:?}");
+            assert!(m0.iterations < full[0].iterations, "{aggregate:?}");
+            assert!(m0.events < full[0].events, "{aggregate:?}");
+            assert_eq!(
+                m0.iterations % runs.len() as u64,
+                0,
+                "all scenarios stop together"
+            );
+            // the others are what they are alone, bitwise
+            assert_eq!(pruned[1], (full[1], false), "{aggregate:?}");
+            assert_eq!(pruned[2], (full[2], false), "{aggregate:?}");
+        }
+        // a limit per candidate or an error
+        let cfg = RobustConfig::default();
+        let runs = scenarios(&reference, 3, &cfg, 400.0);
+        let err = run_scenarios_fused_pruned(
+            &mut Toy::new(params.len() * runs.len()),
+            &params,
+            &runs,
+            &cfg,
+            &loop_cfg,
+            &[None],
+        );
+        assert!(
+            matches!(err, Err(PlantError::BatchMismatch { plant: 3, got: 1 })),
+            "{err:?}"
         );
     }
 }

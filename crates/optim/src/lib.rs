@@ -230,6 +230,17 @@ impl Optimizer {
             }),
         }
     }
+    /// A cost at or above which a pending candidate cannot change what the
+    /// optimiser does, so its evaluation may stop there and report the
+    /// partial cost: the random walk's feasible incumbent
+    /// ([`RandomWalk::prune_bound`]). The GA ranks its whole population and
+    /// BO models every cost: `None`.
+    pub fn prune_bound(&self) -> Option<f64> {
+        match self {
+            Optimizer::RandomWalk(o) => o.prune_bound(),
+            Optimizer::Ga(_) | Optimizer::Bo(_) => None,
+        }
+    }
     pub fn evaluations(&self) -> u64 {
         delegate!(self, o => o.evaluations())
     }

@@ -54,6 +54,11 @@ pub struct RandomWalkConfig {
     /// Proposals evaluated as one batch per step, the best one taken. Default
     /// 1 (the paper's walk).
     pub proposals_per_step: u32,
+    /// Let an evaluation stop once its partial cost reaches the feasible
+    /// incumbent's ([`RandomWalk::prune_bound`]): the walk is the same, its
+    /// rejected proposals cost less to run, and their recorded costs are
+    /// partial. `false` runs every proposal whole. Default true.
+    pub prune: bool,
 }
 
 impl Default for RandomWalkConfig {
@@ -68,6 +73,7 @@ impl Default for RandomWalkConfig {
                 min_scale: 1e-4,
             }),
             proposals_per_step: 1,
+            prune: true,
         }
     }
 }
@@ -337,6 +343,23 @@ impl RandomWalk {
     /// The incumbent `(P[n], J[n])`: the lowest finite cost seen.
     pub fn best(&self) -> Option<(Vec<f64>, f64)> {
         self.incumbent.as_ref().map(|s| (s.params.clone(), s.cost))
+    }
+
+    /// A cost at or above which no candidate of the current step can be
+    /// accepted: the incumbent's, while it is feasible (a feasible proposal
+    /// must cost strictly less, an infeasible one never wins). `None` while
+    /// there is no incumbent or it is infeasible, when any feasible proposal
+    /// wins whatever it costs. An evaluation may stop once its partial cost
+    /// reaches this and be told that partial cost: the walk goes on exactly
+    /// as with the whole one (tested).
+    pub fn prune_bound(&self) -> Option<f64> {
+        if !self.cfg.prune {
+            return None;
+        }
+        self.incumbent
+            .as_ref()
+            .filter(|inc| inc.violation <= 0.0 && inc.cost.is_finite())
+            .map(|inc| inc.cost)
     }
 
     /// The incumbent with its constraint violation.
@@ -629,5 +652,52 @@ mod tests {
         assert_eq!(starts[0], vec![0.5; 3]);
         starts.dedup();
         assert_eq!(starts.len(), 4, "distinct starts");
+    }
+
+    #[test]
+    fn telling_a_partial_cost_at_the_prune_bound_changes_nothing() {
+        // a constrained bowl: feasible where a + b <= 0.5
+        let cost = |p: &[f64]| p.iter().map(|x| (x - 0.2) * (x - 0.2)).sum::<f64>();
+        let violation = |p: &[f64]| (p[0] + p[1] - 0.5).max(0.0);
+        let cfg = RandomWalkConfig {
+            proposals_per_step: 3,
+            ..Default::default()
+        };
+        let mut whole = RandomWalk::new(cfg.clone(), bounds(), Some(vec![0.9; 3]), 4, 0).unwrap();
+        let mut partial = whole.clone();
+        let (mut pruned, mut unbounded) = (0, 0);
+        for _ in 0..400 {
+            let bound = partial.prune_bound();
+            if bound.is_none() {
+                unbounded += 1;
+            }
+            let evals = |rw: &mut RandomWalk, prune: bool| -> Vec<Evaluation> {
+                rw.ask()
+                    .iter()
+                    .map(|c| {
+                        let (j, v) = (cost(&c.params), violation(&c.params));
+                        match bound {
+                            // stopped on the way: some partial cost between
+                            // the bound and the whole one, partial metrics
+                            Some(b) if prune && j >= b => {
+                                Evaluation::constrained(c.id, b + 0.3 * (j - b), 0.0)
+                            }
+                            _ => Evaluation::constrained(c.id, j, v),
+                        }
+                    })
+                    .collect()
+            };
+            let a = evals(&mut whole, false);
+            let b = evals(&mut partial, true);
+            pruned += a.iter().zip(&b).filter(|(x, y)| x != y).count();
+            assert_eq!(whole.tell(&a), partial.tell(&b));
+            assert_eq!(whole, partial, "the walks part");
+        }
+        assert_eq!(whole.prune_bound(), partial.prune_bound());
+        // the test proves something: many runs stopped, and the start (the
+        // infeasible 0.9, 0.9) had no bound until a feasible point came
+        assert!(pruned > 300, "{pruned}");
+        assert!(unbounded >= 1);
+        assert!(whole.best_score().unwrap().1.feasible());
     }
 }

@@ -237,6 +237,7 @@ pub(crate) mod contract {
             violation: 0.0,
             event_ratio: 0.05,
             plateau_end_error_um: 0.25,
+            pruned: n % 3 == 1,
         }
     }
 

@@ -7,7 +7,7 @@
 //! | `campaign:{id}` | STRING | [`CampaignRecord`] JSON |
 //! | `campaign:{id}:optimizers` | HASH | optimiser index -> optimiser state JSON |
 //! | `campaign:{id}:counts` | HASH | `applied`, `failed` |
-//! | `campaign:{id}:history` | STREAM | id `0-{n+1}` for evaluation n; fields `evaluation optimizer cost best_cost params failed violation event_ratio plateau_end_error_um` |
+//! | `campaign:{id}:history` | STREAM | id `0-{n+1}` for evaluation n; fields `evaluation optimizer cost best_cost params failed violation event_ratio plateau_end_error_um pruned` |
 //! | `artifacts:{kind}` | ZSET | artifact ids of kind `model`/`dataset` |
 //! | `artifact:{kind}:{id}` | HASH | `info` ([`ArtifactInfo`] JSON), `data` (bytes) |
 //! | `worker:{id}` | STRING | [`WorkerInfo`] JSON, expiring (PX) |
@@ -331,6 +331,8 @@ fn parse_entry(
         } else {
             f64::NAN
         },
+        // absent in entries written before pruning: a whole run
+        pruned: fields.contains_key("pruned") && get("pruned")? == "1",
     })
 }
 
@@ -480,7 +482,9 @@ impl Store for RedisStore {
                         .arg("event_ratio")
                         .arg(e.event_ratio.to_string())
                         .arg("plateau_end_error_um")
-                        .arg(e.plateau_end_error_um.to_string()),
+                        .arg(e.plateau_end_error_um.to_string())
+                        .arg("pruned")
+                        .arg(if e.pruned { "1" } else { "0" }),
                 );
             }
             let trials: Vec<(String, String)> = c

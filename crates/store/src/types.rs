@@ -64,6 +64,10 @@ pub struct HistoryEntry {
     /// Worst plateau-end |r - y| (aggregated like the cost); NaN when unknown.
     #[serde(default = "nan")]
     pub plateau_end_error_um: f64,
+    /// The run was stopped once it could no longer beat its chain's
+    /// incumbent: cost and outcome are of the iterations it ran.
+    #[serde(default)]
+    pub pruned: bool,
 }
 
 /// What one applied batch (or one finished rig trial) changes in one campaign.

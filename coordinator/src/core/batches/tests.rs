@@ -49,6 +49,7 @@ fn result(task: u64, cost: f64, metrics: Option<pb::CandidateMetrics>) -> pb::Ca
         cost,
         metrics,
         error: String::new(),
+        pruned: false,
     }
 }
 
@@ -412,4 +413,39 @@ fn a_negative_or_inconsistent_cost_is_a_failed_evaluation_never_the_best() {
             .is_none_or(|b| b.1 >= 0.0),
         "a negative cost never becomes the best"
     );
+}
+
+#[test]
+fn a_walk_sends_its_feasible_incumbent_as_prune_bound_and_refuses_a_pruned_cost_below_it() {
+    let mut core = Core::new(64, Duration::from_secs(5));
+    core.insert(campaign("a", 1, 10));
+    let t0 = Instant::now();
+    let b = core.lease(1, t0).unwrap();
+    assert_eq!(b.tasks[0].prune_above, None, "no incumbent yet");
+    let start: f64 = b.tasks[0].params.iter().sum();
+    core.complete(&b.batch_id, &answer(&b));
+    // stopped at the bound: applied, not the best, marked in the history
+    let b = core.lease(1, t0).unwrap();
+    assert_eq!(b.tasks[0].prune_above, Some(start));
+    let stopped = pb::CandidateResult {
+        pruned: true,
+        ..result(0, start + 1.0, None)
+    };
+    let a = core.complete(&b.batch_id, &[stopped]);
+    let h = &a.commit.campaigns[0].history[0];
+    assert!(h.pruned && !h.failed, "{h:?}");
+    assert_eq!((h.cost, h.best_cost), (start + 1.0, start));
+    // a "stopped" cost below the bound is a broken worker's: failed, so
+    // its partial cost never becomes the incumbent
+    let b = core.lease(1, t0).unwrap();
+    assert_eq!(b.tasks[0].prune_above, Some(start));
+    let bogus = pb::CandidateResult {
+        pruned: true,
+        ..result(0, start / 2.0, None)
+    };
+    let a = core.complete(&b.batch_id, &[bogus]);
+    let h = &a.commit.campaigns[0].history[0];
+    assert!(h.failed && !h.pruned, "{h:?}");
+    assert_eq!(core.campaigns["a"].optimizers[0].best().unwrap().1, start);
+    assert_eq!(core.campaigns["a"].failed, 1);
 }

@@ -45,6 +45,8 @@ pub fn start_refiner(
                     min_scale: (scale / 16.0).max(1e-6),
                 }),
                 proposals_per_step: 1,
+                // trials stop by the rig plan's own margin (noise-aware)
+                prune: false,
             };
             RandomWalk::new(cfg, bounds.clone(), Some(start), seed ^ 0x72_1e_f1_4e, 0)?.into()
         }
