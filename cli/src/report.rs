@@ -434,6 +434,11 @@ fn optimizer_summary(g: &Gathered, prefix: &str) -> OptimizerSummary {
             s.best_cost = Some(s.best_cost.map_or(c, |b| b.min(c)));
         }
     }
+    s.pruned = g
+        .history
+        .iter()
+        .filter(|e| e.pruned && e.optimizer.starts_with(prefix))
+        .count() as u64;
     s
 }
 

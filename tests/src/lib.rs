@@ -545,6 +545,32 @@ pub fn rig_sim(crystal: &str, port: u16, log: &std::path::Path) -> Proc {
     p
 }
 
+/// One simulated rig as the rig tests attach it: a [`rig_sim`] of
+/// `crystal` on a free port, logging every pulse to `{dir}/{rig}.pulses.log`,
+/// and a [`rig_agent`] for `rig` on it (`extra` as there), connected to
+/// `coord`. Dropped, the agent stops before the device.
+pub struct SimRig {
+    pub agent: Proc,
+    pub device: Proc,
+    pub port: u16,
+    pub log: PathBuf,
+}
+
+impl SimRig {
+    pub fn start(coord: &str, dir: &Path, crystal: &str, rig: &str, extra: &[&str]) -> SimRig {
+        let port = free_port();
+        let log = dir.join(format!("{rig}.pulses.log"));
+        let device = rig_sim(crystal, port, &log);
+        let agent = rig_agent(coord, rig, port, extra);
+        SimRig {
+            agent,
+            device,
+            port,
+            log,
+        }
+    }
+}
+
 /// (unix ms, volts) of every pulse the device fired.
 pub fn pulses(log: &std::path::Path) -> Vec<(u64, f64)> {
     std::fs::read_to_string(log)

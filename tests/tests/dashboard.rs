@@ -53,11 +53,15 @@ fn the_dashboard_shows_a_campaign_live_and_its_estop_stops_the_rig() {
     let url = coord.url();
     let _w = worker(&url, "w1");
     let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let log = dir.path().join("pulses.log");
-    let _sim = rig_sim("examples/crystal.toml", port, &log);
     // 10 ms per iteration: a 3000-iteration trial lasts about 30 s.
-    let _agent = rig_agent(&url, "rig-d", port, &["--cooling-ms", "10"]);
+    let sim = SimRig::start(
+        &url,
+        dir.path(),
+        "examples/crystal.toml",
+        "rig-d",
+        &["--cooling-ms", "10"],
+    );
+    let log = sim.log.clone();
     let base = format!("http://127.0.0.1:{dash}");
     let browser = Browser::start();
 

@@ -556,11 +556,15 @@ fn a_rig_trial_running_at_the_actives_kill_is_aborted_by_the_standby_and_never_r
     let both = pair(&a.url(), &b.url());
     let _w = worker(&both, "w");
     let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let log = dir.path().join("pulses.log");
-    let _sim = rig_sim("examples/crystal.toml", port, &log);
     // 10 ms per iteration: a 600-iteration trial lasts about 6 s.
-    let _agent = rig_agent(&both, "rig-t", port, &["--cooling-ms", "10"]);
+    let sim = SimRig::start(
+        &both,
+        dir.path(),
+        "examples/crystal.toml",
+        "rig-t",
+        &["--cooling-ms", "10"],
+    );
+    let log = sim.log.clone();
     let id = submit(&a.url(), &rig_campaign(dir.path(), "rig-t", 300, 600, 1));
     wait_until("the first trial to fire", Duration::from_secs(240), || {
         let s = status(&a.url(), &id).unwrap();

@@ -60,12 +60,21 @@ fn two_rigs_each_collect_train_optimise_and_refine_their_own_campaign() {
     let url = coord.url();
     let _w = worker(&url, "w1");
     let dir = tempfile::tempdir().unwrap();
-    let (pa, pb) = (free_port(), free_port());
-    let (log_a, log_b) = (dir.path().join("a.log"), dir.path().join("b.log"));
-    let _sim_a = rig_sim("examples/crystal.toml", pa, &log_a);
-    let _sim_b = rig_sim("examples/crystal-b.toml", pb, &log_b);
-    let _agent_a = rig_agent(&url, "rig-a", pa, &["--sleep-ms", "0"]);
-    let _agent_b = rig_agent(&url, "rig-b", pb, &["--sleep-ms", "0"]);
+    let rig_a = SimRig::start(
+        &url,
+        dir.path(),
+        "examples/crystal.toml",
+        "rig-a",
+        &["--sleep-ms", "0"],
+    );
+    let rig_b = SimRig::start(
+        &url,
+        dir.path(),
+        "examples/crystal-b.toml",
+        "rig-b",
+        &["--sleep-ms", "0"],
+    );
+    let (log_a, log_b) = (rig_a.log.clone(), rig_b.log.clone());
     wait_until("both rigs to register", Duration::from_secs(20), || {
         let all = rigs(&url);
         all.len() == 2 && all.iter().all(|r| r["state"] == "idle")
@@ -148,11 +157,15 @@ fn a_rig_campaign_prunes_confirms_interleaved_and_a_restart_mid_confirm_repeats_
     let url = coord.url();
     let _w = worker(&url, "w1");
     let dir = tempfile::tempdir().unwrap();
-    let dev = free_port();
-    let log = dir.path().join("pulses.log");
-    let _sim = rig_sim("examples/crystal-b.toml", dev, &log);
     // 5 ms after each iteration: a trial of 100 lasts about half a second.
-    let _agent = rig_agent(&url, "rig-p", dev, &["--sleep-ms", "5"]);
+    let sim = SimRig::start(
+        &url,
+        dir.path(),
+        "examples/crystal-b.toml",
+        "rig-p",
+        &["--sleep-ms", "5"],
+    );
+    let log = sim.log.clone();
     // margin 0: a refinement trial stops as soon as it cannot beat the
     // incumbent; the Bo's first points, spread over +-10 % of Lambda, do not
     let campaign = rig_campaign_with(
@@ -265,14 +278,18 @@ fn a_rig_agent_killed_mid_trial_leaves_an_aborted_trial_and_the_campaign_resumes
     let url = coord.url();
     let _w = worker(&url, "w1");
     let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let log = dir.path().join("pulses.log");
-    let _sim = rig_sim("examples/crystal.toml", port, &log);
     // 10 ms per iteration: a 400-iteration trial lasts about 4 s.
-    let mut agent = rig_agent(&url, "rig-k", port, &["--sleep-ms", "10"]);
+    let mut sim = SimRig::start(
+        &url,
+        dir.path(),
+        "examples/crystal.toml",
+        "rig-k",
+        &["--sleep-ms", "10"],
+    );
+    let log = sim.log.clone();
     let id = submit(&url, &rig_campaign(dir.path(), "rig-k", 300, 400, 1));
     wait_first_trial_firing(&url, &id, &log, 300);
-    agent.kill();
+    sim.agent.kill();
     let killed = unix_ms();
     let aborted = first_trial_aborted(&url, &id);
     assert_eq!(aborted["phase"], "initial");
@@ -291,7 +308,7 @@ fn a_rig_agent_killed_mid_trial_leaves_an_aborted_trial_and_the_campaign_resumes
     );
     let s = status(&url, &id).unwrap();
     assert_eq!(s["state"], "running", "the campaign waits for its rig: {s}");
-    let _agent = rig_agent(&url, "rig-k", port, &["--sleep-ms", "0"]);
+    let _agent = rig_agent(&url, "rig-k", sim.port, &["--sleep-ms", "0"]);
     wait_state(&url, &id, "done", Duration::from_secs(120));
     assert_only_the_initial_trial_aborted(&url, &id);
 }
@@ -311,11 +328,15 @@ fn a_coordinator_killed_mid_collection_resumes_it_from_the_stored_samples() {
     let url = coord.url();
     let _w = worker(&url, "w1");
     let dir = tempfile::tempdir().unwrap();
-    let dev = free_port();
-    let log = dir.path().join("pulses.log");
-    let _sim = rig_sim("examples/crystal.toml", dev, &log);
     // 5 ms after each pulse: the collection of 600 lasts a few seconds.
-    let _agent = rig_agent(&url, "rig-c", dev, &["--sleep-ms", "5"]);
+    let sim = SimRig::start(
+        &url,
+        dir.path(),
+        "examples/crystal.toml",
+        "rig-c",
+        &["--sleep-ms", "5"],
+    );
+    let log = sim.log.clone();
     let samples = 600u64;
     let id = submit(&url, &rig_campaign(dir.path(), "rig-c", samples, 100, 1));
     let at_kill = wait_until_value("200 samples collected", || {
@@ -358,13 +379,17 @@ fn a_rig_agent_cut_off_mid_trial_fires_no_pulse_once_it_notices_and_nothing_is_r
     let url = coord.url();
     let _w = worker(&url, "w1");
     let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let log = dir.path().join("pulses.log");
-    let _sim = rig_sim("examples/crystal.toml", port, &log);
     let link = Proxy::start(coord.port);
     let via = format!("http://127.0.0.1:{}", link.port);
     // 10 ms per iteration: a 1000-iteration trial lasts about 10 s.
-    let _agent = rig_agent(&via, "rig-c", port, &["--sleep-ms", "10"]);
+    let sim = SimRig::start(
+        &via,
+        dir.path(),
+        "examples/crystal.toml",
+        "rig-c",
+        &["--sleep-ms", "10"],
+    );
+    let log = sim.log.clone();
     let id = submit(&url, &rig_campaign(dir.path(), "rig-c", 300, 1000, 1));
     wait_first_trial_firing(&url, &id, &log, 300);
     link.blackhole();
@@ -416,10 +441,14 @@ fn a_trial_waits_for_its_record_in_the_store_so_a_stall_and_a_kill_repeat_nothin
     let url = coord.url();
     let _w = worker(&url, "w1");
     let dir = tempfile::tempdir().unwrap();
-    let dev = free_port();
-    let log = dir.path().join("pulses.log");
-    let _sim = rig_sim("examples/crystal.toml", dev, &log);
-    let _agent = rig_agent(&url, "rig-c", dev, &["--cooling-ms", "0"]);
+    let sim = SimRig::start(
+        &url,
+        dir.path(),
+        "examples/crystal.toml",
+        "rig-c",
+        &["--cooling-ms", "0"],
+    );
+    let log = sim.log.clone();
     let samples = 300u64;
     let id = submit(&url, &rig_campaign(dir.path(), "rig-c", samples, 100, 1));
     wait_until("the collection to end", Duration::from_secs(120), || {
@@ -467,10 +496,14 @@ fn a_sim_to_real_campaign_trains_on_its_trials_traces_round_by_round() {
     let url = coord.url();
     let _w = worker(&url, "w1");
     let dir = tempfile::tempdir().unwrap();
-    let dev = free_port();
-    let log = dir.path().join("pulses.log");
-    let _sim = rig_sim("examples/crystal.toml", dev, &log);
-    let _agent = rig_agent(&url, "rig-s", dev, &["--cooling-ms", "0"]);
+    let sim = SimRig::start(
+        &url,
+        dir.path(),
+        "examples/crystal.toml",
+        "rig-s",
+        &["--cooling-ms", "0"],
+    );
+    let log = sim.log.clone();
     let extra = "method = \"sim_to_real\"\nrounds = 2\nsearch_evaluations = 8\n[rig.confirm]\nrepeats = 1\n";
     let file = rig_campaign_with(dir.path(), "rig-s", 300, 100, 2, extra);
     let id = submit(&url, &file);
@@ -521,11 +554,15 @@ fn a_store_outage_stops_the_collection_until_the_store_is_back() {
     );
     let url = coord.url();
     let _w = worker(&url, "w1");
-    let dev = free_port();
-    let log = dir.path().join("pulses.log");
-    let _sim = rig_sim("examples/crystal.toml", dev, &log);
     // 5 ms after each pulse: the 2000 pulses would take 10 s and more.
-    let _agent = rig_agent(&url, "rig-o", dev, &["--cooling-ms", "5"]);
+    let sim = SimRig::start(
+        &url,
+        dir.path(),
+        "examples/crystal.toml",
+        "rig-o",
+        &["--cooling-ms", "5"],
+    );
+    let log = sim.log.clone();
     let samples = 2000u64;
     let id = submit(&url, &rig_campaign(dir.path(), "rig-o", samples, 100, 1));
     wait_until("200 collection pulses", Duration::from_secs(120), || {
@@ -584,10 +621,14 @@ fn a_rig_below_the_campaigns_voltage_never_sees_a_pulse_above_its_limit() {
     let url = coord.url();
     let _w = worker(&url, "w1");
     let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let log = dir.path().join("pulses.log");
-    let _sim = rig_sim("examples/crystal.toml", port, &log);
-    let _agent = rig_agent(&url, "rig-v", port, &["--sleep-ms", "0", "--vmax", "150"]);
+    let sim = SimRig::start(
+        &url,
+        dir.path(),
+        "examples/crystal.toml",
+        "rig-v",
+        &["--sleep-ms", "0", "--vmax", "150"],
+    );
+    let log = sim.log.clone();
     let id = submit(&url, &rig_campaign(dir.path(), "rig-v", 200, 50, 1));
     let s = wait_state(&url, &id, "failed", Duration::from_secs(240));
     assert!(

@@ -84,6 +84,9 @@ pub struct OptimizeResult {
 pub struct OptimizerSummary {
     pub best_cost: Option<f64>,
     pub evaluations: u64,
+    /// Evaluations stopped once they could no longer beat their chain's
+    /// incumbent (`[random_walk] prune`); their costs are partial.
+    pub pruned: u64,
 }
 
 /// The rig phase as the coordinator reports it: `rig` in `campaign status

@@ -55,10 +55,12 @@ fn filled() -> ResultJson {
             ga: OptimizerSummary {
                 best_cost: Some(14238.9),
                 evaluations: 9804,
+                pruned: 0,
             },
             random_walk: OptimizerSummary {
                 best_cost: None,
                 evaluations: 0,
+                pruned: 0,
             },
             scenarios: 4,
             aggregate: "mean".into(),
