@@ -158,14 +158,13 @@ fn a_rig_campaign_prunes_confirms_interleaved_and_a_restart_mid_confirm_repeats_
     let _w = worker(&url, "w1");
     let dir = tempfile::tempdir().unwrap();
     // 5 ms after each iteration: a trial of 100 lasts about half a second.
-    let sim = SimRig::start(
+    let _sim = SimRig::start(
         &url,
         dir.path(),
         "examples/crystal-b.toml",
         "rig-p",
         &["--sleep-ms", "5"],
     );
-    let log = sim.log.clone();
     // margin 0: a refinement trial stops as soon as it cannot beat the
     // incumbent; the Bo's first points, spread over +-10 % of Lambda, do not
     let campaign = rig_campaign_with(
@@ -496,14 +495,13 @@ fn a_sim_to_real_campaign_trains_on_its_trials_traces_round_by_round() {
     let url = coord.url();
     let _w = worker(&url, "w1");
     let dir = tempfile::tempdir().unwrap();
-    let sim = SimRig::start(
+    let _sim = SimRig::start(
         &url,
         dir.path(),
         "examples/crystal.toml",
         "rig-s",
         &["--cooling-ms", "0"],
     );
-    let log = sim.log.clone();
     let extra = "method = \"sim_to_real\"\nrounds = 2\nsearch_evaluations = 8\n[rig.confirm]\nrepeats = 1\n";
     let file = rig_campaign_with(dir.path(), "rig-s", 300, 100, 2, extra);
     let id = submit(&url, &file);
