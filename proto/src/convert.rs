@@ -9,7 +9,7 @@ use twintune_campaign::{
 use twintune_control::closed_loop::CostWeights;
 use twintune_control::controller::{ControlLaw, DeadbandIntegral, IntegralRestart, SettleBand};
 use twintune_control::{
-    ControllerParams, LoopConfig, PARAM_NAMES, ReferenceSpec, RobustConfig, RunMetrics,
+    Constraints, ControllerParams, LoopConfig, PARAM_NAMES, ReferenceSpec, RobustConfig, RunMetrics,
 };
 
 fn usize_field(field: &str, v: u64) -> Result<usize, SpecError> {
@@ -371,6 +371,19 @@ pub fn context_robust(ctx: &pb::EvalContext) -> Result<RobustConfig, String> {
     r.validate()
         .map_err(|(field, m)| format!("context {field}: {m}"))?;
     Ok(r)
+}
+
+/// The constraints a context's stopped runs are judged by; none when the
+/// context names none.
+pub fn context_constraints(ctx: &pb::EvalContext) -> Result<Constraints, String> {
+    if ctx.constraints_json.is_empty() {
+        return Ok(Constraints::none());
+    }
+    let c: Constraints = serde_json::from_str(&ctx.constraints_json)
+        .map_err(|e| format!("context constraints_json: {e}"))?;
+    c.validate()
+        .map_err(|(field, m)| format!("context {field}: {m}"))?;
+    Ok(c)
 }
 
 /// The wire form of a context's scenarios (see [`context_robust`]).

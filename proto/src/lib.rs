@@ -10,8 +10,8 @@ mod error;
 pub mod fake_rig;
 
 pub use convert::{
-    context_robust, learning_point_from_pb, learning_point_to_pb, metrics_from_pb, metrics_to_pb,
-    rerun_from_pb, rerun_to_pb, robust_json,
+    context_constraints, context_robust, learning_point_from_pb, learning_point_to_pb,
+    metrics_from_pb, metrics_to_pb, rerun_from_pb, rerun_to_pb, robust_json,
 };
 pub use error::{ServiceError, refused};
 // Decoding fails with the domain's error, naming the field at fault.

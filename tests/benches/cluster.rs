@@ -693,7 +693,7 @@ fn in_process(spec: &CampaignSpec, plant: &RealPlant, batch: usize) -> (u64, Ela
                     context: 0,
                     task: i as u64,
                     params: c.params.clone(),
-                    prune_above: None,
+                    prune: None,
                 })
                 .collect(),
             trace_context: Default::default(),

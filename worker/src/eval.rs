@@ -4,8 +4,9 @@
 use rayon::prelude::*;
 use std::sync::Arc;
 use twintune_control::{
-    BatchPlant, ControllerParams, LoopConfig, PlantError, Reference, ReferenceSpec, RobustConfig,
-    RunMetrics, Scenario, run_scenarios, run_scenarios_fused_pruned, scenarios,
+    BatchPlant, Constraints, ControllerParams, LoopConfig, PlantError, PruneAt, Reference,
+    ReferenceSpec, RobustConfig, RunMetrics, Scenario, run_scenarios, run_scenarios_fused_pruned,
+    scenarios,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
 use twintune_proto::{metrics_to_pb, pb};
@@ -78,12 +79,17 @@ fn run_group(
     let reference = Reference::build(&spec, ctx.iterations as usize).map_err(|e| e.to_string())?;
     let cfg: LoopConfig = ctx.r#loop.ok_or("context has no loop config")?.into();
     let robust = twintune_proto::context_robust(ctx)?;
+    let constraints = twintune_proto::context_constraints(ctx)?;
     // Invalid parameter vectors fail alone; the rest run together.
     let mut out = Vec::new();
-    let mut good: Vec<(u64, ControllerParams, Option<f64>)> = Vec::new();
+    let mut good: Vec<(u64, ControllerParams, Option<PruneAt>)> = Vec::new();
     for t in tasks {
+        let prune = t.prune.map(|b| PruneAt {
+            cost: b.cost,
+            violation: b.violation,
+        });
         match ControllerParams::from_slice(&t.params) {
-            Ok(p) => good.push((t.task, p, t.prune_above)),
+            Ok(p) => good.push((t.task, p, prune)),
             Err(e) => out.push(failed(t.task, e.to_string())),
         }
     }
@@ -91,7 +97,7 @@ fn run_group(
         return Ok(out);
     }
     let params: Vec<ControllerParams> = good.iter().map(|g| g.1).collect();
-    let limits: Vec<Option<f64>> = good.iter().map(|g| g.2).collect();
+    let limits: Vec<Option<PruneAt>> = good.iter().map(|g| g.2).collect();
     let runs = scenarios(&reference, ctx.seed, &robust, cfg.law.vmax_volts);
     // The batch is split over rayon's pool, a chunk per thread. A
     // candidate's metrics do not depend on the others sharing its plant (the
@@ -106,7 +112,7 @@ fn run_group(
     let metrics: Vec<(RunMetrics, bool)> = params
         .par_chunks(chunk)
         .zip(limits.par_chunks(chunk))
-        .map(|(p, l)| run_chunk(source, p, l, &runs, &robust, &cfg))
+        .map(|(p, l)| run_chunk(source, p, l, &runs, &robust, &constraints, &cfg))
         .collect::<Result<Vec<Vec<(RunMetrics, bool)>>, PlantError>>()
         .map_err(|e| e.to_string())?
         .into_iter()
@@ -130,13 +136,15 @@ fn run_group(
 const MIN_CHUNK: usize = 4;
 
 /// Runs the scenarios of `params` on their own plant; a candidate with a
-/// limit may stop once it reaches it (`true` beside its partial metrics).
+/// bound may stop once it cannot rank before it (`true` beside its partial
+/// metrics).
 fn run_chunk(
     source: &PlantSource,
     params: &[ControllerParams],
-    limits: &[Option<f64>],
+    limits: &[Option<PruneAt>],
     runs: &[Scenario],
     robust: &RobustConfig,
+    constraints: &Constraints,
     cfg: &LoopConfig,
 ) -> Result<Vec<(RunMetrics, bool)>, PlantError> {
     match source {
@@ -147,7 +155,7 @@ fn run_chunk(
         PlantSource::Model(m) => {
             let mut plant = SurrogatePlant::new(m, params.len() * runs.len())
                 .map_err(|e| PlantError::Model(e.to_string()))?;
-            run_scenarios_fused_pruned(&mut plant, params, runs, robust, cfg, limits)
+            run_scenarios_fused_pruned(&mut plant, params, runs, robust, cfg, constraints, limits)
         }
         // Each scenario's crystal has its own noise seed: one plant each,
         // run whole (a crystal steps every lane, pulse or not, so stopping
@@ -191,6 +199,7 @@ mod tests {
                 r#loop: Some((&LoopConfig::default()).into()),
                 seed: 1,
                 robust_json: String::new(),
+                constraints_json: String::new(),
             }],
             tasks: params
                 .into_iter()
@@ -199,7 +208,7 @@ mod tests {
                     context: 0,
                     task: i as u64,
                     params,
-                    prune_above: None,
+                    prune: None,
                 })
                 .collect(),
             trace_context: Default::default(),
@@ -386,22 +395,25 @@ mod tests {
             );
             assert!(!got.pruned);
         }
-        // Limits on every other candidate, at half its cost: those stop at
-        // or above it, the rest come back as they were, bitwise.
+        // A feasible bound on every other candidate at half its cost: those
+        // stop at or above it, the rest come back as they were, bitwise.
         let whole = r.clone();
         for t in b.tasks.iter_mut().filter(|t| t.task % 2 == 0) {
             let j = whole.iter().find(|x| x.task == t.task).unwrap().cost;
-            t.prune_above = Some(j / 2.0);
+            t.prune = Some(pb::PruneBound {
+                cost: j / 2.0,
+                violation: 0.0,
+            });
         }
         let pruned = evaluate_batch(&b, &[Ok(PlantSource::Model(model.clone()))]);
         for t in &b.tasks {
             let got = pruned.iter().find(|x| x.task == t.task).unwrap();
             let want = whole.iter().find(|x| x.task == t.task).unwrap();
-            match t.prune_above {
-                Some(limit) => {
+            match t.prune {
+                Some(bound) => {
                     assert!(got.pruned, "task {}", t.task);
                     assert!(
-                        got.cost >= limit && got.cost <= want.cost,
+                        got.cost >= bound.cost && got.cost <= want.cost,
                         "task {}",
                         t.task
                     );

@@ -111,15 +111,20 @@ impl Core {
                     contexts.push(c.context.clone());
                     (contexts.len() - 1) as u32
                 });
-                // A walk's proposal that reaches its incumbent's cost is
-                // rejected whatever it goes on to cost: the worker may stop
-                // it there (most of a converged walk's proposals).
-                let prune_above = self.campaigns[&t.campaign].optimizers[t.optimizer].prune_bound();
+                // A walk's proposal that can no longer rank before its
+                // incumbent is rejected whatever it goes on to do: the worker
+                // may stop it there (most of a walk's proposals).
+                let prune = self.campaigns[&t.campaign].optimizers[t.optimizer]
+                    .prune_bound()
+                    .map(|s| pb::PruneBound {
+                        cost: s.cost,
+                        violation: s.violation,
+                    });
                 pb::EvalTask {
                     context: ctx,
                     task: i as u64,
                     params: t.candidate.params.clone(),
-                    prune_above,
+                    prune,
                 }
             })
             .collect();
@@ -194,15 +199,15 @@ impl Core {
                 out.ignored += 1;
                 continue;
             }
-            let score = match self.campaigns.get(&t.campaign) {
-                Some(c)
-                    if r.error.is_empty()
-                        && plausible_cost(r, &c.spec)
-                        && plausible_prune(r, c.optimizers.get(t.optimizer)) =>
-                {
-                    outcome(r, &c.spec)
+            let judged = match self.campaigns.get(&t.campaign) {
+                Some(c) if r.error.is_empty() && plausible_cost(r, &c.spec) => {
+                    Some(outcome(r, &c.spec)).filter(|o| plausible_prune(o, c, t.optimizer))
                 }
-                _ => Outcome {
+                _ => None,
+            };
+            let score = match judged {
+                Some(o) => o,
+                None => Outcome {
                     cost: f64::NAN,
                     violation: 0.0,
                     event_ratio: f64::NAN,
@@ -390,11 +395,17 @@ fn plausible_cost(r: &pb::CandidateResult, spec: &twintune_campaign::CampaignSpe
     }
 }
 
-/// A run stopped early claims a cost at or above its optimiser's prune
-/// bound (what it was sent); one below it, or with no bound to stop at, is
-/// a broken worker's, and its partial cost must not become an incumbent.
-fn plausible_prune(r: &pb::CandidateResult, o: Option<&twintune_optim::Optimizer>) -> bool {
-    !r.pruned || o.and_then(|o| o.prune_bound()).is_some_and(|b| r.cost >= b)
+/// A run stopped early ranks no better than its optimiser's prune bound
+/// (what it was stopped against); one that does, or had no bound to stop
+/// at, is a broken worker's, and its partial score must not become an
+/// incumbent.
+fn plausible_prune(o: &Outcome, c: &Campaign, optimizer: usize) -> bool {
+    let bound = c.optimizers.get(optimizer).and_then(|o| o.prune_bound());
+    let partial = Score {
+        cost: o.cost,
+        violation: o.violation,
+    };
+    !o.pruned || bound.is_some_and(|b| !partial.better_than(&b))
 }
 
 /// One result as the campaign judges it.

@@ -55,6 +55,8 @@ impl Campaign {
             r#loop: Some((&spec.loop_config).into()),
             seed: spec.seed,
             robust_json: twintune_proto::robust_json(&spec.robust),
+            constraints_json: serde_json::to_string(&spec.constraints)
+                .expect("constraints serialise"),
         };
         let mut c = Campaign {
             record,

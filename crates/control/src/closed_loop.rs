@@ -212,9 +212,10 @@ impl<'r> LoopLanes<'r> {
         }
     }
 
-    /// Lane `i`'s cost so far.
-    pub(crate) fn cost(&self, i: usize) -> f64 {
-        self.metrics[i].cost
+    /// Lane `i`'s metrics so far (`iterations` and the mean error are only
+    /// set by [`LoopLanes::finish`]).
+    pub(crate) fn so_far(&self, i: usize) -> &RunMetrics {
+        &self.metrics[i]
     }
 
     pub(crate) fn is_stopped(&self, i: usize) -> bool {

@@ -25,7 +25,7 @@ pub use plant::{BatchPlant, PlantError};
 pub use reference::{Reference, ReferenceError, ReferenceSpec};
 pub use rerun::{Rerun, RerunStats, rerun_stats};
 pub use robust::{
-    Aggregate, Constraints, RobustConfig, Scenario, run_scenarios, run_scenarios_fused,
+    Aggregate, Constraints, PruneAt, RobustConfig, Scenario, run_scenarios, run_scenarios_fused,
     run_scenarios_fused_pruned, scenarios,
 };
 

@@ -363,32 +363,72 @@ pub fn run_scenarios_fused(
     loop_cfg: &LoopConfig,
 ) -> Result<Vec<RunMetrics>, PlantError> {
     let none = vec![None; params.len()];
-    let runs = run_scenarios_fused_pruned(plant, params, scenarios, cfg, loop_cfg, &none)?;
+    let runs = run_scenarios_fused_pruned(
+        plant,
+        params,
+        scenarios,
+        cfg,
+        loop_cfg,
+        &Constraints::none(),
+        &none,
+    )?;
     Ok(runs.into_iter().map(|(m, _)| m).collect())
 }
 
+/// A score a run is stopped against (a random walk's incumbent), ranked as
+/// the optimisers rank (`twintune_optim::Score`): feasible first, then by
+/// violation, then by cost.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PruneAt {
+    pub cost: f64,
+    pub violation: f64,
+}
+
+impl PruneAt {
+    /// Whether a run that will end with a cost of at least `cost` and a
+    /// violation of at least `violation` cannot rank before this score.
+    pub fn unbeatable_by(&self, cost: f64, violation: f64) -> bool {
+        if !(cost.is_finite() && violation.is_finite()) {
+            return false;
+        }
+        if self.violation <= 0.0 {
+            // beating a feasible score takes feasibility and a lower cost
+            violation > 0.0 || cost >= self.cost
+        } else {
+            // ... an infeasible one a smaller violation, or as small and a
+            // lower cost
+            violation > self.violation || (violation >= self.violation && cost >= self.cost)
+        }
+    }
+}
+
 /// As [`run_scenarios_fused`], stopping candidate `i` in every scenario
-/// before the next iteration once the aggregate of its partial scenario
-/// costs reaches `prune_above[i]`. Each scenario's J only grows along its
-/// run and every aggregate grows with each of its values, so a stopped
-/// candidate cannot end below its limit: a random walk that would reject it
-/// rejects it on the partial cost as well (its limit is the incumbent's
-/// cost), and the lanes of stopped candidates fire nothing, which the
-/// surrogate does not compute. Returns per candidate its metrics (partial
-/// when stopped; `iterations` says how many ran) and whether it stopped.
+/// before the next iteration once it provably cannot rank before
+/// `prune[i]`. Along a run each scenario's J, its events and its worst
+/// plateau-end error so far only grow, every aggregate grows with each of
+/// its values, and so do the cost and the violation (under `constraints`,
+/// the event ratio taken over the whole run's iterations) computed from
+/// them: they bound the whole run's from below. A stopped candidate's
+/// partial metrics score no better than those bounds, so an optimiser that
+/// would reject the whole run rejects the partial one (the random walk's
+/// incumbent is its bound), and the lanes of stopped candidates fire
+/// nothing, which the surrogate does not compute. Returns per candidate its
+/// metrics (partial when stopped; `iterations` says how many ran) and
+/// whether it stopped.
 pub fn run_scenarios_fused_pruned(
     plant: &mut dyn BatchPlant,
     params: &[ControllerParams],
     scenarios: &[Scenario],
     cfg: &RobustConfig,
     loop_cfg: &LoopConfig,
-    prune_above: &[Option<f64>],
+    constraints: &Constraints,
+    prune: &[Option<PruneAt>],
 ) -> Result<Vec<(RunMetrics, bool)>, PlantError> {
     let (b, s) = (params.len(), scenarios.len());
-    if prune_above.len() != b {
+    if prune.len() != b {
         return Err(PlantError::BatchMismatch {
             plant: b,
-            got: prune_above.len(),
+            got: prune.len(),
         });
     }
     if plant.batch_size() != b * s {
@@ -425,20 +465,32 @@ pub fn run_scenarios_fused_pruned(
         .iter()
         .map(|sc| LoopLanes::new(params, &sc.reference, loop_cfg))
         .collect();
-    let watched: Vec<usize> = (0..b).filter(|&i| prune_above[i].is_some()).collect();
-    let mut costs = vec![0.0; s];
+    let watched: Vec<usize> = (0..b).filter(|&i| prune[i].is_some()).collect();
+    let (mut costs, mut ends) = (vec![0.0; s], vec![0.0; s]);
+    let whole = (s * len) as u64;
     for n in 0..len {
         // Checked before the controllers act, as in a pruned single run;
         // never before the first iteration (a run of none has no metrics).
         if n > 0 {
             for &i in &watched {
-                let (Some(limit), false) = (prune_above[i], loops[0].is_stopped(i)) else {
+                let (Some(at), false) = (prune[i], loops[0].is_stopped(i)) else {
                     continue;
                 };
-                for (c, l) in costs.iter_mut().zip(&loops) {
-                    *c = l.cost(i);
+                let mut events = 0;
+                for ((c, e), l) in costs.iter_mut().zip(&mut ends).zip(&loops) {
+                    let m = l.so_far(i);
+                    (*c, *e) = (m.cost, m.plateau_end_error_um);
+                    events += m.events;
                 }
-                if cfg.aggregate(&costs) >= limit {
+                let bound = RunMetrics {
+                    cost: cfg.aggregate(&costs),
+                    events,
+                    iterations: whole,
+                    plateau_end_error_um: cfg.aggregate(&ends),
+                    ..RunMetrics::default()
+                };
+                let violation = constraints.violation(&bound, loop_cfg.law.e_min_um);
+                if at.unbeatable_by(bound.cost, violation) {
                     for l in &mut loops {
                         l.stop(i, n);
                     }
@@ -735,15 +787,26 @@ mod tests {
             let lanes = params.len() * runs.len();
             let full =
                 run_scenarios_fused(&mut Toy::new(lanes), &params, &runs, &cfg, &loop_cfg).unwrap();
-            // candidate 0: a limit at half its cost; 1: a limit it stays
-            // under; 2: none
-            let limits = [Some(full[0].cost / 2.0), Some(full[1].cost * 1.01), None];
+            // candidate 0: a feasible score at half its cost; 1: one it
+            // stays under; 2: none
+            let feasible = |cost| {
+                Some(PruneAt {
+                    cost,
+                    violation: 0.0,
+                })
+            };
+            let limits = [
+                feasible(full[0].cost / 2.0),
+                feasible(full[1].cost * 1.01),
+                None,
+            ];
             let pruned = run_scenarios_fused_pruned(
                 &mut Toy::new(lanes),
                 &params,
                 &runs,
                 &cfg,
                 &loop_cfg,
+                &Constraints::none(),
                 &limits,
             )
             .unwrap();
@@ -772,11 +835,97 @@ mod tests {
             &runs,
             &cfg,
             &loop_cfg,
+            &Constraints::none(),
             &[None],
         );
         assert!(
             matches!(err, Err(PlantError::BatchMismatch { plant: 3, got: 1 })),
             "{err:?}"
+        );
+    }
+
+    #[test]
+    fn against_an_infeasible_score_a_run_stops_once_its_violation_so_far_is_larger() {
+        let params = candidates();
+        let reference = Reference::build(&ReferenceSpec::paper(), 400).unwrap();
+        let loop_cfg = LoopConfig::default();
+        let cfg = RobustConfig {
+            scenarios: 3,
+            ..RobustConfig::default()
+        };
+        let runs = scenarios(&reference, 3, &cfg, 400.0);
+        let lanes = params.len() * runs.len();
+        let full =
+            run_scenarios_fused(&mut Toy::new(lanes), &params, &runs, &cfg, &loop_cfg).unwrap();
+        let ratio = |m: &RunMetrics| m.events as f64 / m.iterations as f64;
+        // an event ratio limit a quarter of candidate 0's: its whole run
+        // breaks it by 3 (the plateau limit is out of reach)
+        let constraints = Constraints {
+            max_event_ratio: ratio(&full[0]) / 4.0,
+            max_plateau_end_error_um: Some(1e9),
+        };
+        let v = |m: &RunMetrics| constraints.violation(m, loop_cfg.law.e_min_um);
+        assert!((v(&full[0]) - 3.0).abs() < 1e-9, "{}", v(&full[0]));
+        // an incumbent that breaks it by 1, at any cost: once candidate 0 has
+        // fired half its events, no end can break it by less
+        let at = PruneAt {
+            cost: f64::MAX,
+            violation: 1.0,
+        };
+        // candidate 1 against its own whole score: it ties, so it stops
+        // only once its cost has caught up too
+        let own = PruneAt {
+            cost: full[1].cost,
+            violation: v(&full[1]),
+        };
+        let pruned = run_scenarios_fused_pruned(
+            &mut Toy::new(lanes),
+            &params,
+            &runs,
+            &cfg,
+            &loop_cfg,
+            &constraints,
+            &[Some(at), Some(own), None],
+        )
+        .unwrap();
+        let (m0, stopped) = pruned[0];
+        assert!(stopped);
+        assert!(m0.iterations < full[0].iterations);
+        // partial metrics score no better than the bound
+        assert!(v(&m0) > 1.0, "{}", v(&m0));
+        assert!(at.unbeatable_by(m0.cost, v(&m0)));
+        let (m1, _) = pruned[1];
+        assert!(own.unbeatable_by(m1.cost, v(&m1)), "{m1:?}");
+        assert_eq!(pruned[2], (full[2], false));
+    }
+
+    #[test]
+    fn a_score_is_unbeatable_as_the_optimisers_rank() {
+        let feasible = PruneAt {
+            cost: 10.0,
+            violation: 0.0,
+        };
+        assert!(feasible.unbeatable_by(10.0, 0.0), "a tie is no better");
+        assert!(!feasible.unbeatable_by(9.0, 0.0));
+        assert!(
+            feasible.unbeatable_by(1.0, 0.1),
+            "infeasible never beats feasible"
+        );
+        let infeasible = PruneAt {
+            cost: 10.0,
+            violation: 0.5,
+        };
+        assert!(
+            !infeasible.unbeatable_by(1e9, 0.0),
+            "feasible beats it at any cost"
+        );
+        assert!(!infeasible.unbeatable_by(1e9, 0.4));
+        assert!(infeasible.unbeatable_by(1.0, 0.6));
+        assert!(!infeasible.unbeatable_by(9.0, 0.5));
+        assert!(infeasible.unbeatable_by(10.0, 0.5));
+        assert!(
+            !feasible.unbeatable_by(f64::NAN, 1.0),
+            "nothing known: run on"
         );
     }
 }

@@ -230,12 +230,12 @@ impl Optimizer {
             }),
         }
     }
-    /// A cost at or above which a pending candidate cannot change what the
-    /// optimiser does, so its evaluation may stop there and report the
-    /// partial cost: the random walk's feasible incumbent
+    /// A score a pending candidate must rank before to change what the
+    /// optimiser does, so its evaluation may stop once it provably cannot
+    /// and report its partial score: the random walk's incumbent
     /// ([`RandomWalk::prune_bound`]). The GA ranks its whole population and
     /// BO models every cost: `None`.
-    pub fn prune_bound(&self) -> Option<f64> {
+    pub fn prune_bound(&self) -> Option<Score> {
         match self {
             Optimizer::RandomWalk(o) => o.prune_bound(),
             Optimizer::Ga(_) | Optimizer::Bo(_) => None,

@@ -345,21 +345,19 @@ impl RandomWalk {
         self.incumbent.as_ref().map(|s| (s.params.clone(), s.cost))
     }
 
-    /// A cost at or above which no candidate of the current step can be
-    /// accepted: the incumbent's, while it is feasible (a feasible proposal
-    /// must cost strictly less, an infeasible one never wins). `None` while
-    /// there is no incumbent or it is infeasible, when any feasible proposal
-    /// wins whatever it costs. An evaluation may stop once its partial cost
-    /// reaches this and be told that partial cost: the walk goes on exactly
-    /// as with the whole one (tested).
-    pub fn prune_bound(&self) -> Option<f64> {
+    /// The score a candidate of the current step must rank before to be
+    /// accepted: the incumbent's (`None` before there is one, or with
+    /// `prune` off). An evaluation may stop once it provably cannot, and be
+    /// told its partial cost and violation, which rank no better: the walk
+    /// goes on exactly as with the whole run (tested).
+    pub fn prune_bound(&self) -> Option<crate::Score> {
         if !self.cfg.prune {
             return None;
         }
         self.incumbent
             .as_ref()
-            .filter(|inc| inc.violation <= 0.0 && inc.cost.is_finite())
-            .map(|inc| inc.cost)
+            .filter(|inc| inc.cost.is_finite() && inc.violation.is_finite())
+            .map(|inc| inc.score())
     }
 
     /// The incumbent with its constraint violation.
@@ -655,7 +653,7 @@ mod tests {
     }
 
     #[test]
-    fn telling_a_partial_cost_at_the_prune_bound_changes_nothing() {
+    fn telling_a_partial_score_no_better_than_the_prune_bound_changes_nothing() {
         // a constrained bowl: feasible where a + b <= 0.5
         let cost = |p: &[f64]| p.iter().map(|x| (x - 0.2) * (x - 0.2)).sum::<f64>();
         let violation = |p: &[f64]| (p[0] + p[1] - 0.5).max(0.0);
@@ -676,11 +674,29 @@ mod tests {
                     .iter()
                     .map(|c| {
                         let (j, v) = (cost(&c.params), violation(&c.params));
+                        let whole = crate::Score {
+                            cost: j,
+                            violation: v,
+                        };
                         match bound {
-                            // stopped on the way: some partial cost between
-                            // the bound and the whole one, partial metrics
-                            Some(b) if prune && j >= b => {
-                                Evaluation::constrained(c.id, b + 0.3 * (j - b), 0.0)
+                            // stopped on the way: a partial score between
+                            // the bound and the whole one
+                            Some(b) if prune && !whole.better_than(&b) => {
+                                // each no more than the whole run's, and
+                                // together no better than the bound
+                                let (pc, pv) = if v > b.violation {
+                                    (0.5 * j, b.violation + 0.3 * (v - b.violation))
+                                } else {
+                                    // as feasible or as infeasible: the
+                                    // cost decides
+                                    (b.cost + 0.3 * (j - b.cost), v)
+                                };
+                                let partial = crate::Score {
+                                    cost: pc,
+                                    violation: pv,
+                                };
+                                assert!(!partial.better_than(&b), "{partial:?} {b:?}");
+                                Evaluation::constrained(c.id, pc, pv)
                             }
                             _ => Evaluation::constrained(c.id, j, v),
                         }
@@ -694,10 +710,10 @@ mod tests {
             assert_eq!(whole, partial, "the walks part");
         }
         assert_eq!(whole.prune_bound(), partial.prune_bound());
-        // the test proves something: many runs stopped, and the start (the
-        // infeasible 0.9, 0.9) had no bound until a feasible point came
+        // the test proves something: many runs stopped, from the start (the
+        // infeasible 0.9, 0.9) on
         assert!(pruned > 300, "{pruned}");
-        assert!(unbounded >= 1);
+        assert_eq!(unbounded, 1, "only the start has no incumbent");
         assert!(whole.best_score().unwrap().1.feasible());
     }
 }

@@ -416,17 +416,21 @@ fn a_negative_or_inconsistent_cost_is_a_failed_evaluation_never_the_best() {
 }
 
 #[test]
-fn a_walk_sends_its_feasible_incumbent_as_prune_bound_and_refuses_a_pruned_cost_below_it() {
+fn a_walk_sends_its_incumbent_as_prune_bound_and_refuses_a_pruned_score_better_than_it() {
     let mut core = Core::new(64, Duration::from_secs(5));
     core.insert(campaign("a", 1, 10));
     let t0 = Instant::now();
     let b = core.lease(1, t0).unwrap();
-    assert_eq!(b.tasks[0].prune_above, None, "no incumbent yet");
+    assert_eq!(b.tasks[0].prune, None, "no incumbent yet");
     let start: f64 = b.tasks[0].params.iter().sum();
     core.complete(&b.batch_id, &answer(&b));
     // stopped at the bound: applied, not the best, marked in the history
     let b = core.lease(1, t0).unwrap();
-    assert_eq!(b.tasks[0].prune_above, Some(start));
+    let bound = pb::PruneBound {
+        cost: start,
+        violation: 0.0,
+    };
+    assert_eq!(b.tasks[0].prune, Some(bound));
     let stopped = pb::CandidateResult {
         pruned: true,
         ..result(0, start + 1.0, None)
@@ -438,7 +442,7 @@ fn a_walk_sends_its_feasible_incumbent_as_prune_bound_and_refuses_a_pruned_cost_
     // a "stopped" cost below the bound is a broken worker's: failed, so
     // its partial cost never becomes the incumbent
     let b = core.lease(1, t0).unwrap();
-    assert_eq!(b.tasks[0].prune_above, Some(start));
+    assert_eq!(b.tasks[0].prune, Some(bound));
     let bogus = pb::CandidateResult {
         pruned: true,
         ..result(0, start / 2.0, None)
