@@ -772,10 +772,20 @@ mod tests {
         );
     }
 
-    #[test]
-    fn a_pruned_candidate_stops_at_its_limit_and_the_others_are_untouched() {
+    /// The three candidates, `cfg`'s scenarios of a 400-iteration pulse
+    /// train, and the candidates' whole fused runs on the toy.
+    fn whole_runs(cfg: &RobustConfig) -> (Vec<ControllerParams>, Vec<Scenario>, Vec<RunMetrics>) {
         let params = candidates();
         let reference = Reference::build(&ReferenceSpec::paper(), 400).unwrap();
+        let runs = scenarios(&reference, 3, cfg, 400.0);
+        let mut plant = Toy::new(params.len() * runs.len());
+        let full =
+            run_scenarios_fused(&mut plant, &params, &runs, cfg, &LoopConfig::default()).unwrap();
+        (params, runs, full)
+    }
+
+    #[test]
+    fn a_pruned_candidate_stops_at_its_limit_and_the_others_are_untouched() {
         let loop_cfg = LoopConfig::default();
         for aggregate in [Aggregate::Mean, Aggregate::Worst, Aggregate::Cvar] {
             let cfg = RobustConfig {
@@ -783,10 +793,8 @@ mod tests {
                 aggregate,
                 ..RobustConfig::default()
             };
-            let runs = scenarios(&reference, 3, &cfg, 400.0);
+            let (params, runs, full) = whole_runs(&cfg);
             let lanes = params.len() * runs.len();
-            let full =
-                run_scenarios_fused(&mut Toy::new(lanes), &params, &runs, &cfg, &loop_cfg).unwrap();
             // candidate 0: a feasible score at half its cost; 1: one it
             // stays under; 2: none
             let feasible = |cost| {
@@ -828,7 +836,7 @@ mod tests {
         }
         // a limit per candidate or an error
         let cfg = RobustConfig::default();
-        let runs = scenarios(&reference, 3, &cfg, 400.0);
+        let (params, runs, _) = whole_runs(&cfg);
         let err = run_scenarios_fused_pruned(
             &mut Toy::new(params.len() * runs.len()),
             &params,
@@ -846,17 +854,13 @@ mod tests {
 
     #[test]
     fn against_an_infeasible_score_a_run_stops_once_its_violation_so_far_is_larger() {
-        let params = candidates();
-        let reference = Reference::build(&ReferenceSpec::paper(), 400).unwrap();
         let loop_cfg = LoopConfig::default();
         let cfg = RobustConfig {
             scenarios: 3,
             ..RobustConfig::default()
         };
-        let runs = scenarios(&reference, 3, &cfg, 400.0);
+        let (params, runs, full) = whole_runs(&cfg);
         let lanes = params.len() * runs.len();
-        let full =
-            run_scenarios_fused(&mut Toy::new(lanes), &params, &runs, &cfg, &loop_cfg).unwrap();
         let ratio = |m: &RunMetrics| m.events as f64 / m.iterations as f64;
         // an event ratio limit a quarter of candidate 0's: its whole run
         // breaks it by 3 (the plateau limit is out of reach)
