@@ -7,7 +7,10 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 use twintune_campaign::ParamBounds;
-use twintune_control::{ControllerParams, LoopConfig, PARAM_NAMES, Reference, run_closed_loop};
+use twintune_control::{
+    Constraints, ControllerParams, LoopConfig, PARAM_NAMES, PruneAt, Reference, RobustConfig,
+    Scenario, run_scenarios_fused_pruned,
+};
 use twintune_optim::{
     Candidate, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig,
 };
@@ -39,7 +42,8 @@ pub struct OptimizeArgs {
     pub threads: Option<usize>,
     #[arg(long)]
     pub json: bool,
-    /// Per-evaluation history: evaluation,chain,cost,best_cost,<params> (Fig. 7, Fig. 8).
+    /// Per-evaluation history: evaluation,chain,cost,best_cost,pruned,<params>
+    /// (Fig. 7, Fig. 8); a pruned run's cost is partial.
     #[arg(long, value_name = "FILE.csv")]
     pub history: Option<PathBuf>,
 }
@@ -92,6 +96,8 @@ struct ChainResult {
     best_cost: f64,
     evaluations: u64,
     failed_evaluations: u64,
+    /// Runs stopped once they could no longer beat the chain's incumbent.
+    pruned_evaluations: u64,
     best_params: Option<ControllerParams>,
 }
 
@@ -104,33 +110,62 @@ struct OptimizeOutput {
     initial_cost: f64,
     evaluations: u64,
     failed_evaluations: u64,
+    pruned_evaluations: u64,
     seconds: f64,
     chains: Vec<ChainResult>,
 }
 
 /// Simulates every candidate in `cands` on `threads` threads, each thread a
 /// batched plant of its share; a failed simulation costs +inf (a failed
-/// evaluation to the optimisers).
+/// evaluation to the optimisers). Candidate `i` stops once its partial cost
+/// reaches `limits[i]` (an empty `limits`: none stops); its cost is then
+/// partial and it comes back marked `true`.
 pub fn evaluate_batch(
     source: &PlantSource,
     cands: &[ControllerParams],
+    limits: &[Option<f64>],
     reference: &Reference,
     cfg: &LoopConfig,
     seed: u64,
     threads: usize,
-) -> anyhow::Result<Vec<f64>> {
+) -> anyhow::Result<Vec<(f64, bool)>> {
     if cands.is_empty() {
         return Ok(Vec::new());
     }
+    let limits: Vec<Option<PruneAt>> = (0..cands.len())
+        .map(|i| {
+            limits.get(i).copied().flatten().map(|cost| PruneAt {
+                cost,
+                violation: 0.0,
+            })
+        })
+        .collect();
+    // The reference alone, from the plant's start: one scenario, which on
+    // any plant is the plain closed loop.
+    let single = [Scenario {
+        reference: reference.clone(),
+        plant_seed: seed,
+        preamble_volts: Vec::new(),
+    }];
     let chunk = cands.len().div_ceil(threads.max(1));
-    let results: Vec<anyhow::Result<Vec<f64>>> = std::thread::scope(|s| {
+    let results: Vec<anyhow::Result<Vec<(f64, bool)>>> = std::thread::scope(|s| {
         let handles: Vec<_> = cands
             .chunks(chunk)
-            .map(|part| {
-                s.spawn(move || -> anyhow::Result<Vec<f64>> {
+            .zip(limits.chunks(chunk))
+            .map(|(part, limits)| {
+                let single = &single;
+                s.spawn(move || -> anyhow::Result<Vec<(f64, bool)>> {
                     let mut plant = source.open(part.len(), seed)?;
-                    let m = run_closed_loop(plant.as_mut(), part, reference, cfg)?;
-                    Ok(m.iter().map(|m| m.cost).collect())
+                    let m = run_scenarios_fused_pruned(
+                        plant.as_mut(),
+                        part,
+                        single,
+                        &RobustConfig::single(),
+                        cfg,
+                        &Constraints::none(),
+                        limits,
+                    )?;
+                    Ok(m.iter().map(|(m, pruned)| (m.cost, *pruned)).collect())
                 })
             })
             .collect();
@@ -197,11 +232,13 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
     let initial_cost = evaluate_batch(
         &source,
         &[cfg.start],
+        &[],
         &reference,
         &cfg.loop_config,
         args.seed,
         1,
-    )?[0];
+    )?[0]
+        .0;
     let total: u64 = opts.iter().map(|o| o.budget()).sum();
     let bar = indicatif::ProgressBar::new(total).with_style(
         indicatif::ProgressStyle::with_template(
@@ -214,7 +251,7 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
     }
     let mut history = String::new();
     if args.history.is_some() {
-        history.push_str("evaluation,chain,cost,best_cost");
+        history.push_str("evaluation,chain,cost,best_cost,pruned");
         for n in PARAM_NAMES {
             history.push(',');
             history.push_str(n);
@@ -222,6 +259,7 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
         history.push('\n');
     }
     let mut evaluation = 0u64;
+    let mut pruned_count = vec![0u64; opts.len()];
     let mut best_overall = f64::INFINITY;
     loop {
         let asked: Vec<(usize, Vec<Candidate>)> = opts
@@ -243,25 +281,33 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
                 ControllerParams::from_array(c.params.as_slice().try_into().expect("8 parameters"))
             })
             .collect();
+        // a walk's proposal that reaches its incumbent's cost is rejected
+        // whatever it goes on to cost (these chains rank by cost alone)
+        let limits: Vec<Option<f64>> = flat
+            .iter()
+            .map(|(i, _)| opts[*i].prune_bound().map(|s| s.cost))
+            .collect();
         let costs = evaluate_batch(
             &source,
             &params,
+            &limits,
             &reference,
             &cfg.loop_config,
             args.seed,
             threads,
         )
         .context("simulating a batch of candidates")?;
-        for (k, ((i, cand), cost)) in flat.iter().zip(&costs).enumerate() {
-            let _ = k;
+        for ((i, cand), (cost, pruned)) in flat.iter().zip(&costs) {
             opts[*i].tell(&[Evaluation::new(cand.id, *cost)]);
             evaluation += 1;
+            pruned_count[*i] += *pruned as u64;
             if cost.is_finite() && *cost < best_overall {
                 best_overall = *cost;
             }
             if args.history.is_some() {
                 let chain_best = opts[*i].best().map_or(f64::INFINITY, |b| b.1);
-                history.push_str(&format!("{evaluation},{i},{cost},{chain_best}"));
+                let pruned = *pruned as u8;
+                history.push_str(&format!("{evaluation},{i},{cost},{chain_best},{pruned}"));
                 for p in &cand.params {
                     history.push_str(&format!(",{p}"));
                 }
@@ -286,6 +332,7 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
                 best_cost: best.as_ref().map_or(f64::INFINITY, |b| b.1),
                 evaluations: o.evaluations(),
                 failed_evaluations: o.failed_evaluations(),
+                pruned_evaluations: pruned_count[c],
                 best_params: best
                     .map(|b| ControllerParams::from_array(b.0.as_slice().try_into().expect("8"))),
             }
@@ -304,6 +351,7 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
         initial_cost,
         evaluations: chains.iter().map(|c| c.evaluations).sum(),
         failed_evaluations: chains.iter().map(|c| c.failed_evaluations).sum(),
+        pruned_evaluations: chains.iter().map(|c| c.pruned_evaluations).sum(),
         seconds: started.elapsed().as_secs_f64(),
         chains,
     };
@@ -314,8 +362,8 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
         println!("initial J      {:.1} (P[0])", out.initial_cost);
         println!("best J         {:.1}", out.best_cost);
         println!(
-            "evaluations    {} ({} failed) in {:.1} s",
-            out.evaluations, out.failed_evaluations, out.seconds
+            "evaluations    {} ({} failed, {} stopped early) in {:.1} s",
+            out.evaluations, out.failed_evaluations, out.pruned_evaluations, out.seconds
         );
         println!(
             "best params    {}",

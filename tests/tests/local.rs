@@ -308,3 +308,59 @@ fn bad_input_exits_2_naming_the_problem() {
         );
     }
 }
+
+/// `optimize --algo rw`: pruned runs leave every chain's walk as it was.
+#[test]
+fn optimize_with_pruned_runs_walks_as_without_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let walk = |prune: bool| {
+        let tag = if prune { "on" } else { "off" };
+        let cfg = dir.path().join(format!("{tag}.toml"));
+        std::fs::write(
+            &cfg,
+            format!("iterations = 300\n[random_walk]\nbudget = 60\nprune = {prune}\n"),
+        )
+        .unwrap();
+        let history = dir.path().join(format!("{tag}.csv"));
+        let out = json(&run(&[
+            "optimize",
+            "--crystal",
+            "examples/crystal.toml",
+            "--algo",
+            "rw",
+            "--chains",
+            "3",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--json",
+            "--history",
+            history.to_str().unwrap(),
+        ]));
+        let rows: Vec<Vec<String>> = std::fs::read_to_string(&history)
+            .unwrap()
+            .lines()
+            .map(|l| l.split(',').map(String::from).collect())
+            .collect();
+        (out, rows)
+    };
+    let (off, rows_off) = walk(false);
+    let (on, rows_on) = walk(true);
+    assert_eq!(off["pruned_evaluations"], 0);
+    let pruned = on["pruned_evaluations"].as_u64().unwrap();
+    assert!(pruned > 60, "most of 180 proposals stop early: {pruned}");
+    for key in ["best_cost", "best_params", "evaluations", "initial_cost"] {
+        assert_eq!(on[key], off[key], "{key}");
+    }
+    assert_eq!(rows_on[0][4], "pruned");
+    assert_eq!(rows_on.len(), rows_off.len());
+    let marked = rows_on.iter().skip(1).filter(|r| r[4] == "1").count();
+    assert_eq!(marked as u64, pruned);
+    // the same evaluations, chains, best-so-far curves and parameters; only
+    // a pruned run's own cost is partial, never above its whole cost
+    for (a, b) in rows_on.iter().zip(&rows_off).skip(1) {
+        let skip_cost = |r: &[String]| [&r[..2], &r[3..4], &r[5..]].concat();
+        assert_eq!(skip_cost(a), skip_cost(b));
+        let (part, whole): (f64, f64) = (a[2].parse().unwrap(), b[2].parse().unwrap());
+        assert!(part <= whole, "{part} > {whole}");
+    }
+}

@@ -468,6 +468,7 @@ pub fn run_scenarios_fused_pruned(
     let watched: Vec<usize> = (0..b).filter(|&i| prune[i].is_some()).collect();
     let (mut costs, mut ends) = (vec![0.0; s], vec![0.0; s]);
     let whole = (s * len) as u64;
+    let mut running = b;
     for n in 0..len {
         // Checked before the controllers act, as in a pruned single run;
         // never before the first iteration (a run of none has no metrics).
@@ -494,7 +495,12 @@ pub fn run_scenarios_fused_pruned(
                     for l in &mut loops {
                         l.stop(i, n);
                     }
+                    running -= 1;
                 }
+            }
+            if running == 0 {
+                // every candidate stopped: nothing left to step
+                break;
             }
         }
         for ((l, ys), vs) in loops
