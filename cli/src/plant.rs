@@ -31,8 +31,11 @@ pub enum PlantSource {
         params: CrystalParams,
         origin: String,
     },
+    /// Loaded once here: `optimize` opens a plant per batch of a few
+    /// candidates, thousands of times.
     Model {
         path: PathBuf,
+        model: std::sync::Arc<twintune_surrogate::ModelFile>,
     },
     Device {
         url: DeviceUrl,
@@ -43,7 +46,12 @@ pub enum PlantSource {
 impl PlantArgs {
     pub fn resolve(&self) -> anyhow::Result<PlantSource> {
         if let Some(path) = &self.model {
-            return Ok(PlantSource::Model { path: path.clone() });
+            let model = twintune_surrogate::ModelFile::load(path)
+                .input(format!("model file {}", path.display()))?;
+            return Ok(PlantSource::Model {
+                path: path.clone(),
+                model: std::sync::Arc::new(model),
+            });
         }
         if let Some(text) = &self.device {
             let url: DeviceUrl = text.parse().input("--device")?;
@@ -73,7 +81,7 @@ impl PlantSource {
     pub fn describe(&self) -> String {
         match self {
             PlantSource::Crystal { origin, .. } => format!("crystal ({origin})"),
-            PlantSource::Model { path } => format!("model {}", path.display()),
+            PlantSource::Model { path, .. } => format!("model {}", path.display()),
             PlantSource::Device { text, .. } => format!("device {text}"),
         }
     }
@@ -92,13 +100,9 @@ impl PlantSource {
             PlantSource::Crystal { params, .. } => {
                 Ok(Box::new(CrystalBatch::new(params, seed, batch)))
             }
-            PlantSource::Model { path } => {
-                let model = twintune_surrogate::ModelFile::load(path)
-                    .input(format!("model file {}", path.display()))?;
-                Ok(Box::new(twintune_surrogate::SurrogatePlant::new(
-                    &model, batch,
-                )?))
-            }
+            PlantSource::Model { model, .. } => Ok(Box::new(
+                twintune_surrogate::SurrogatePlant::new(model, batch)?,
+            )),
             PlantSource::Device { url, text } => {
                 anyhow::ensure!(
                     batch == 1,
