@@ -8,11 +8,11 @@ use anyhow::Context;
 use serde::{Deserialize, Serialize};
 use twintune_campaign::ParamBounds;
 use twintune_control::{
-    Constraints, ControllerParams, LoopConfig, PARAM_NAMES, PruneAt, Reference, RobustConfig,
-    Scenario, run_scenarios_fused_pruned,
+    Constraints, ControllerParams, LoopConfig, PARAM_NAMES, Reference, RobustConfig, Scenario,
+    run_scenarios_fused_pruned,
 };
 use twintune_optim::{
-    Candidate, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig,
+    Candidate, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig, Score,
 };
 
 use crate::exit::{InputContext, input_error};
@@ -117,13 +117,13 @@ struct OptimizeOutput {
 
 /// Simulates every candidate in `cands` on `threads` threads, each thread a
 /// batched plant of its share; a failed simulation costs +inf (a failed
-/// evaluation to the optimisers). Candidate `i` stops once its partial cost
-/// reaches `limits[i]` (an empty `limits`: none stops); its cost is then
-/// partial and it comes back marked `true`.
+/// evaluation to the optimisers). Candidate `i` stops once it can no longer
+/// rank before `limits[i]` (an empty `limits`: none stops); its cost is
+/// then partial and it comes back marked `true`.
 pub fn evaluate_batch(
     source: &PlantSource,
     cands: &[ControllerParams],
-    limits: &[Option<f64>],
+    limits: &[Option<Score>],
     reference: &Reference,
     cfg: &LoopConfig,
     seed: u64,
@@ -132,13 +132,8 @@ pub fn evaluate_batch(
     if cands.is_empty() {
         return Ok(Vec::new());
     }
-    let limits: Vec<Option<PruneAt>> = (0..cands.len())
-        .map(|i| {
-            limits.get(i).copied().flatten().map(|cost| PruneAt {
-                cost,
-                violation: 0.0,
-            })
-        })
+    let limits: Vec<Option<Score>> = (0..cands.len())
+        .map(|i| limits.get(i).copied().flatten())
         .collect();
     // The reference alone, from the plant's start: one scenario, which on
     // any plant is the plain closed loop.
@@ -283,10 +278,7 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
             .collect();
         // a walk's proposal that reaches its incumbent's cost is rejected
         // whatever it goes on to cost (these chains rank by cost alone)
-        let limits: Vec<Option<f64>> = flat
-            .iter()
-            .map(|(i, _)| opts[*i].prune_bound().map(|s| s.cost))
-            .collect();
+        let limits: Vec<Option<Score>> = flat.iter().map(|(i, _)| opts[*i].prune_bound()).collect();
         let costs = evaluate_batch(
             &source,
             &params,

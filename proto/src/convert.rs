@@ -373,6 +373,24 @@ pub fn context_robust(ctx: &pb::EvalContext) -> Result<RobustConfig, String> {
     Ok(r)
 }
 
+impl From<twintune_optim::Score> for pb::PruneBound {
+    fn from(s: twintune_optim::Score) -> Self {
+        pb::PruneBound {
+            cost: s.cost,
+            violation: s.violation,
+        }
+    }
+}
+
+impl From<pb::PruneBound> for twintune_optim::Score {
+    fn from(b: pb::PruneBound) -> Self {
+        twintune_optim::Score {
+            cost: b.cost,
+            violation: b.violation,
+        }
+    }
+}
+
 /// The constraints a context's stopped runs are judged by; none when the
 /// context names none.
 pub fn context_constraints(ctx: &pb::EvalContext) -> Result<Constraints, String> {

@@ -4,11 +4,11 @@
 use rayon::prelude::*;
 use std::sync::Arc;
 use twintune_control::{
-    BatchPlant, Constraints, ControllerParams, LoopConfig, PlantError, PruneAt, Reference,
-    ReferenceSpec, RobustConfig, RunMetrics, Scenario, run_scenarios, run_scenarios_fused_pruned,
-    scenarios,
+    BatchPlant, Constraints, ControllerParams, LoopConfig, PlantError, Reference, ReferenceSpec,
+    RobustConfig, RunMetrics, Scenario, run_scenarios, run_scenarios_fused_pruned, scenarios,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
+use twintune_optim::Score;
 use twintune_proto::{metrics_to_pb, pb};
 use twintune_surrogate::{ModelFile, SurrogatePlant};
 
@@ -82,14 +82,10 @@ fn run_group(
     let constraints = twintune_proto::context_constraints(ctx)?;
     // Invalid parameter vectors fail alone; the rest run together.
     let mut out = Vec::new();
-    let mut good: Vec<(u64, ControllerParams, Option<PruneAt>)> = Vec::new();
+    let mut good: Vec<(u64, ControllerParams, Option<Score>)> = Vec::new();
     for t in tasks {
-        let prune = t.prune.map(|b| PruneAt {
-            cost: b.cost,
-            violation: b.violation,
-        });
         match ControllerParams::from_slice(&t.params) {
-            Ok(p) => good.push((t.task, p, prune)),
+            Ok(p) => good.push((t.task, p, t.prune.map(Score::from))),
             Err(e) => out.push(failed(t.task, e.to_string())),
         }
     }
@@ -97,7 +93,7 @@ fn run_group(
         return Ok(out);
     }
     let params: Vec<ControllerParams> = good.iter().map(|g| g.1).collect();
-    let limits: Vec<Option<PruneAt>> = good.iter().map(|g| g.2).collect();
+    let limits: Vec<Option<Score>> = good.iter().map(|g| g.2).collect();
     let runs = scenarios(&reference, ctx.seed, &robust, cfg.law.vmax_volts);
     // The batch is split over rayon's pool, a chunk per thread. A
     // candidate's metrics do not depend on the others sharing its plant (the
@@ -141,7 +137,7 @@ const MIN_CHUNK: usize = 4;
 fn run_chunk(
     source: &PlantSource,
     params: &[ControllerParams],
-    limits: &[Option<PruneAt>],
+    limits: &[Option<Score>],
     runs: &[Scenario],
     robust: &RobustConfig,
     constraints: &Constraints,

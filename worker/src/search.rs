@@ -5,8 +5,8 @@
 //! once it can no longer beat its chain's incumbent (the same walk).
 
 use twintune_control::{
-    Constraints, ControllerParams, LoopConfig, PARAM_NAMES, PruneAt, Reference, ReferenceSpec,
-    RobustConfig, Scenario, run_scenarios_fused_pruned,
+    Constraints, ControllerParams, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec, RobustConfig,
+    Scenario, run_scenarios_fused_pruned,
 };
 use twintune_optim::{Bounds, Evaluation, RandomWalk, RandomWalkConfig, Shrink};
 use twintune_proto::pb;
@@ -69,15 +69,7 @@ pub fn search(model: &ModelFile, s: &pb::RefineSearch) -> Result<Vec<pb::SearchC
             .collect::<Result<Vec<_>, _>>()?;
         // a fresh plant per step: every run starts from the model's start state
         let mut plant = SurrogatePlant::new(model, params.len()).map_err(|e| e.to_string())?;
-        let limits: Vec<Option<PruneAt>> = asks
-            .iter()
-            .map(|(i, _)| {
-                chains[*i].prune_bound().map(|s| PruneAt {
-                    cost: s.cost,
-                    violation: s.violation,
-                })
-            })
-            .collect();
+        let limits: Vec<_> = asks.iter().map(|(i, _)| chains[*i].prune_bound()).collect();
         // unconstrained: the chains rank by cost alone
         let metrics = run_scenarios_fused_pruned(
             &mut plant,

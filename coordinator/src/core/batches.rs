@@ -116,10 +116,7 @@ impl Core {
                 // may stop it there (most of a walk's proposals).
                 let prune = self.campaigns[&t.campaign].optimizers[t.optimizer]
                     .prune_bound()
-                    .map(|s| pb::PruneBound {
-                        cost: s.cost,
-                        violation: s.violation,
-                    });
+                    .map(pb::PruneBound::from);
                 pb::EvalTask {
                     context: ctx,
                     task: i as u64,

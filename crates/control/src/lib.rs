@@ -25,8 +25,8 @@ pub use plant::{BatchPlant, PlantError};
 pub use reference::{Reference, ReferenceError, ReferenceSpec};
 pub use rerun::{Rerun, RerunStats, rerun_stats};
 pub use robust::{
-    Aggregate, Constraints, PruneAt, RobustConfig, Scenario, run_scenarios, run_scenarios_fused,
-    run_scenarios_fused_pruned, scenarios,
+    Aggregate, Constraints, RobustConfig, Scenario, run_scenarios, run_scenarios_fused,
+    run_scenarios_fused_pruned, scenarios, unbeatable,
 };
 
 /// Writes `bytes` to `path` through a sibling temporary file and a rename, so

@@ -23,6 +23,7 @@
 
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
+use twintune_optim::Score;
 
 use crate::closed_loop::{LoopConfig, LoopLanes, RunMetrics, run_closed_loop};
 use crate::params::ControllerParams;
@@ -375,36 +376,17 @@ pub fn run_scenarios_fused(
     Ok(runs.into_iter().map(|(m, _)| m).collect())
 }
 
-/// A score a run is stopped against (a random walk's incumbent), ranked as
-/// the optimisers rank (`twintune_optim::Score`): feasible first, then by
-/// violation, then by cost.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct PruneAt {
-    pub cost: f64,
-    pub violation: f64,
-}
-
-impl PruneAt {
-    /// Whether a run that will end with a cost of at least `cost` and a
-    /// violation of at least `violation` cannot rank before this score.
-    pub fn unbeatable_by(&self, cost: f64, violation: f64) -> bool {
-        if !(cost.is_finite() && violation.is_finite()) {
-            return false;
-        }
-        if self.violation <= 0.0 {
-            // beating a feasible score takes feasibility and a lower cost
-            violation > 0.0 || cost >= self.cost
-        } else {
-            // ... an infeasible one a smaller violation, or as small and a
-            // lower cost
-            violation > self.violation || (violation >= self.violation && cost >= self.cost)
-        }
-    }
+/// Whether a run whose whole score is at least `lower` (in cost and in
+/// violation) can no longer rank before `at`: the optimisers' order never
+/// improves as cost or violation grows, so if `lower` does not rank before
+/// `at`, nothing above it does. Nothing known (a non-finite bound): it can.
+pub fn unbeatable(at: &Score, lower: &Score) -> bool {
+    lower.cost.is_finite() && lower.violation.is_finite() && !lower.better_than(at)
 }
 
 /// As [`run_scenarios_fused`], stopping candidate `i` in every scenario
 /// before the next iteration once it provably cannot rank before
-/// `prune[i]`. Along a run each scenario's J, its events and its worst
+/// `prune[i]` (a random walk's incumbent, [`unbeatable`]). Along a run each scenario's J, its events and its worst
 /// plateau-end error so far only grow, every aggregate grows with each of
 /// its values, and so do the cost and the violation (under `constraints`,
 /// the event ratio taken over the whole run's iterations) computed from
@@ -422,7 +404,7 @@ pub fn run_scenarios_fused_pruned(
     cfg: &RobustConfig,
     loop_cfg: &LoopConfig,
     constraints: &Constraints,
-    prune: &[Option<PruneAt>],
+    prune: &[Option<Score>],
 ) -> Result<Vec<(RunMetrics, bool)>, PlantError> {
     let (b, s) = (params.len(), scenarios.len());
     if prune.len() != b {
@@ -490,8 +472,11 @@ pub fn run_scenarios_fused_pruned(
                     plateau_end_error_um: cfg.aggregate(&ends),
                     ..RunMetrics::default()
                 };
-                let violation = constraints.violation(&bound, loop_cfg.law.e_min_um);
-                if at.unbeatable_by(bound.cost, violation) {
+                let lower = Score {
+                    cost: bound.cost,
+                    violation: constraints.violation(&bound, loop_cfg.law.e_min_um),
+                };
+                if unbeatable(&at, &lower) {
                     for l in &mut loops {
                         l.stop(i, n);
                     }
@@ -804,7 +789,7 @@ mod tests {
             // candidate 0: a feasible score at half its cost; 1: one it
             // stays under; 2: none
             let feasible = |cost| {
-                Some(PruneAt {
+                Some(Score {
                     cost,
                     violation: 0.0,
                 })
@@ -878,13 +863,13 @@ mod tests {
         assert!((v(&full[0]) - 3.0).abs() < 1e-9, "{}", v(&full[0]));
         // an incumbent that breaks it by 1, at any cost: once candidate 0 has
         // fired half its events, no end can break it by less
-        let at = PruneAt {
+        let at = Score {
             cost: f64::MAX,
             violation: 1.0,
         };
         // candidate 1 against its own whole score: it ties, so it stops
         // only once its cost has caught up too
-        let own = PruneAt {
+        let own = Score {
             cost: full[1].cost,
             violation: v(&full[1]),
         };
@@ -902,39 +887,38 @@ mod tests {
         assert!(stopped);
         assert!(m0.iterations < full[0].iterations);
         // partial metrics score no better than the bound
+        let score = |m: &RunMetrics| Score {
+            cost: m.cost,
+            violation: v(m),
+        };
         assert!(v(&m0) > 1.0, "{}", v(&m0));
-        assert!(at.unbeatable_by(m0.cost, v(&m0)));
+        assert!(unbeatable(&at, &score(&m0)));
         let (m1, _) = pruned[1];
-        assert!(own.unbeatable_by(m1.cost, v(&m1)), "{m1:?}");
+        assert!(unbeatable(&own, &score(&m1)), "{m1:?}");
         assert_eq!(pruned[2], (full[2], false));
     }
 
     #[test]
     fn a_score_is_unbeatable_as_the_optimisers_rank() {
-        let feasible = PruneAt {
-            cost: 10.0,
-            violation: 0.0,
-        };
-        assert!(feasible.unbeatable_by(10.0, 0.0), "a tie is no better");
-        assert!(!feasible.unbeatable_by(9.0, 0.0));
+        let s = |cost, violation| Score { cost, violation };
+        let feasible = s(10.0, 0.0);
+        assert!(unbeatable(&feasible, &s(10.0, 0.0)), "a tie is no better");
+        assert!(!unbeatable(&feasible, &s(9.0, 0.0)));
         assert!(
-            feasible.unbeatable_by(1.0, 0.1),
+            unbeatable(&feasible, &s(1.0, 0.1)),
             "infeasible never beats feasible"
         );
-        let infeasible = PruneAt {
-            cost: 10.0,
-            violation: 0.5,
-        };
+        let infeasible = s(10.0, 0.5);
         assert!(
-            !infeasible.unbeatable_by(1e9, 0.0),
+            !unbeatable(&infeasible, &s(1e9, 0.0)),
             "feasible beats it at any cost"
         );
-        assert!(!infeasible.unbeatable_by(1e9, 0.4));
-        assert!(infeasible.unbeatable_by(1.0, 0.6));
-        assert!(!infeasible.unbeatable_by(9.0, 0.5));
-        assert!(infeasible.unbeatable_by(10.0, 0.5));
+        assert!(!unbeatable(&infeasible, &s(1e9, 0.4)));
+        assert!(unbeatable(&infeasible, &s(1.0, 0.6)));
+        assert!(!unbeatable(&infeasible, &s(9.0, 0.5)));
+        assert!(unbeatable(&infeasible, &s(10.0, 0.5)));
         assert!(
-            !feasible.unbeatable_by(f64::NAN, 1.0),
+            !unbeatable(&feasible, &s(f64::NAN, 1.0)),
             "nothing known: run on"
         );
     }
