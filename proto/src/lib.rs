@@ -8,6 +8,7 @@ mod convert;
 mod error;
 #[cfg(feature = "test-support")]
 pub mod fake_rig;
+mod work;
 
 pub use convert::{
     context_constraints, context_robust, learning_point_from_pb, learning_point_to_pb,

@@ -3,9 +3,9 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::time::Instant;
+use twintune_campaign::{EvalBatch, EvalContext, EvalResult, EvalTask, Measured};
 use twintune_control::Aggregate;
 use twintune_optim::{CandidateId, Evaluation, Score};
-use twintune_proto::pb;
 use twintune_store::{CampaignCommit, CampaignState, Commit, HistoryEntry};
 
 use super::campaign::Campaign;
@@ -23,7 +23,7 @@ impl Core {
 
     /// A batch for connection `conn`, or None when there is no work (or the
     /// coordinator is draining).
-    pub fn lease(&mut self, conn: ConnId, now: Instant) -> Option<pb::Batch> {
+    pub fn lease(&mut self, conn: ConnId, now: Instant) -> Option<EvalBatch> {
         if self.draining {
             return None;
         }
@@ -93,11 +93,11 @@ impl Core {
         Some(self.wire(&id))
     }
 
-    fn wire(&self, id: &str) -> pb::Batch {
+    fn wire(&self, id: &str) -> EvalBatch {
         let entry = &self.batches[id];
-        let mut contexts: Vec<pb::EvalContext> = Vec::new();
+        let mut contexts: Vec<EvalContext> = Vec::new();
         let mut index: HashMap<&str, u32> = HashMap::new();
-        let mut trace_context = std::collections::HashMap::new();
+        let mut trace_context = BTreeMap::new();
         let tasks = entry
             .tasks
             .iter()
@@ -106,7 +106,7 @@ impl Core {
                 let ctx = *index.entry(t.campaign.as_str()).or_insert_with(|| {
                     let c = &self.campaigns[&t.campaign];
                     if trace_context.is_empty() {
-                        trace_context = c.record.trace_context.clone().into_iter().collect();
+                        trace_context = c.record.trace_context.clone();
                     }
                     contexts.push(c.context.clone());
                     (contexts.len() - 1) as u32
@@ -114,10 +114,8 @@ impl Core {
                 // A walk's proposal that can no longer rank before its
                 // incumbent is rejected whatever it goes on to do: the worker
                 // may stop it there (most of a walk's proposals).
-                let prune = self.campaigns[&t.campaign].optimizers[t.optimizer]
-                    .prune_bound()
-                    .map(pb::PruneBound::from);
-                pb::EvalTask {
+                let prune = self.campaigns[&t.campaign].optimizers[t.optimizer].prune_bound();
+                EvalTask {
                     context: ctx,
                     task: i as u64,
                     params: t.candidate.params.clone(),
@@ -129,8 +127,8 @@ impl Core {
             .lease
             .map(|(_, d)| d.saturating_duration_since(Instant::now()))
             .unwrap_or_default();
-        pb::Batch {
-            batch_id: id.to_string(),
+        EvalBatch {
+            id: id.to_string(),
             deadline_unix_ms: now_ms() + deadline.as_millis() as u64,
             contexts,
             tasks,
@@ -173,7 +171,7 @@ impl Core {
     /// duplicate, or a late answer to a batch that was already answered by
     /// another worker) changes nothing, and so does a candidate its optimiser
     /// no longer waits for.
-    pub fn complete(&mut self, id: &str, results: &[pb::CandidateResult]) -> Applied {
+    pub fn complete(&mut self, id: &str, results: &[EvalResult]) -> Applied {
         let mut out = Applied::default();
         let Some(entry) = self.batches.remove(id) else {
             out.ignored = results.len();
@@ -196,9 +194,9 @@ impl Core {
                 out.ignored += 1;
                 continue;
             }
-            let judged = match self.campaigns.get(&t.campaign) {
-                Some(c) if r.error.is_empty() && plausible_cost(r, &c.spec) => {
-                    Some(outcome(r, &c.spec)).filter(|o| plausible_prune(o, c, t.optimizer))
+            let judged = match (self.campaigns.get(&t.campaign), &r.outcome) {
+                (Some(c), Ok(m)) if plausible_cost(m, &c.spec) => {
+                    Some(outcome(m, &c.spec)).filter(|o| plausible_prune(o, c, t.optimizer))
                 }
                 _ => None,
             };
@@ -368,7 +366,7 @@ impl Core {
 /// the metrics pool every run, so their J is the sum of the S costs: the
 /// mean aggregate is that over S, and the worst or a CVaR lies between the
 /// mean and the sum.
-fn plausible_cost(r: &pb::CandidateResult, spec: &twintune_campaign::CampaignSpec) -> bool {
+fn plausible_cost(r: &Measured, spec: &twintune_campaign::CampaignSpec) -> bool {
     if !(r.cost.is_finite() && r.cost >= 0.0) {
         return false;
     }
@@ -417,7 +415,7 @@ struct Outcome {
     pruned: bool,
 }
 
-fn outcome(r: &pb::CandidateResult, spec: &twintune_campaign::CampaignSpec) -> Outcome {
+fn outcome(r: &Measured, spec: &twintune_campaign::CampaignSpec) -> Outcome {
     let Some(m) = &r.metrics else {
         // nothing to judge the constraints by (a worker that sends only
         // costs): ranked by cost alone
@@ -429,12 +427,9 @@ fn outcome(r: &pb::CandidateResult, spec: &twintune_campaign::CampaignSpec) -> O
             pruned: r.pruned,
         };
     };
-    let m = twintune_proto::metrics_from_pb(r.cost, m);
     Outcome {
         cost: r.cost,
-        violation: spec
-            .constraints
-            .violation(&m, spec.loop_config.law.e_min_um),
+        violation: spec.constraints.violation(m, spec.loop_config.law.e_min_um),
         event_ratio: if m.iterations > 0 {
             m.events as f64 / m.iterations as f64
         } else {

@@ -3,9 +3,8 @@
 //! commits that write it back.
 
 use std::collections::HashSet;
-use twintune_campaign::{CampaignSpec, PlantSpec};
+use twintune_campaign::{CampaignSpec, EvalContext, PlantSpec};
 use twintune_optim::{CandidateId, Optimizer, Score};
-use twintune_proto::pb;
 use twintune_store::{CampaignCommit, CampaignRecord, CampaignState, Commit, TrialRecord};
 
 use super::now_ms;
@@ -17,7 +16,7 @@ pub struct Campaign {
     pub(super) optimizers: Vec<Optimizer>,
     pub(super) applied: u64,
     pub(super) failed: u64,
-    pub(super) context: pb::EvalContext,
+    pub(super) context: EvalContext,
     /// Candidates in some batch, so they are not handed out twice.
     pub(super) inflight: HashSet<(usize, CandidateId)>,
     /// The hardware phases, for a campaign with a rig.
@@ -43,21 +42,7 @@ impl Campaign {
             }
             None => None,
         };
-        let context = pb::EvalContext {
-            campaign_id: record.id.clone(),
-            plant: Some((&spec.plant).into()),
-            reference: Some(
-                (&spec.reference)
-                    .try_into()
-                    .expect("validated spec has a wire reference"),
-            ),
-            iterations: spec.iterations as u64,
-            r#loop: Some((&spec.loop_config).into()),
-            seed: spec.seed,
-            robust_json: twintune_proto::robust_json(&spec.robust),
-            constraints_json: serde_json::to_string(&spec.constraints)
-                .expect("constraints serialise"),
-        };
+        let context = EvalContext::of(&record.id, &spec);
         let mut c = Campaign {
             record,
             spec,
@@ -95,7 +80,7 @@ impl Campaign {
     /// Optimise on model `id` (the rig crystal's surrogate).
     pub fn set_model(&mut self, id: &str) {
         if matches!(self.spec.plant, PlantSpec::FromRig) {
-            self.context.plant = Some((&PlantSpec::Model { id: id.to_string() }).into());
+            self.context.plant = PlantSpec::Model { id: id.to_string() };
         }
     }
 
@@ -127,53 +112,30 @@ impl Campaign {
         best
     }
 
-    pub fn status(&self) -> pb::CampaignStatus {
-        pb::CampaignStatus {
-            campaign_id: self.record.id.clone(),
-            name: self.record.name.clone(),
-            state: pb::CampaignState::from(self.record.state) as i32,
-            evaluations: self.applied,
-            budget: self.record.budget,
-            failed_evaluations: self.failed,
-            best_cost: self.best(),
-            created_unix_ms: self.record.created_unix_ms,
-            updated_unix_ms: self.record.updated_unix_ms,
-            message: self.record.message.clone(),
-            phase: self.phase().label().to_string(),
-            rig: self.rig.as_ref().map(|r| r.to_pb()),
-        }
+    pub fn record(&self) -> &CampaignRecord {
+        &self.record
     }
 
-    pub fn result(&self) -> pb::CampaignResult {
-        let mut optimizers: Vec<pb::OptimizerBest> = Vec::new();
-        let best = self.overall_best();
-        let overall = pb::OptimizerBest {
-            optimizer: "overall".into(),
-            evaluations: self.applied,
-            best_cost: best.as_ref().map(|b| b.1.cost),
-            best_violation: best.as_ref().map(|b| b.1.violation),
-            best_params: best.map(|b| b.0).unwrap_or_default(),
-        };
-        for (i, o) in self.optimizers.iter().enumerate() {
-            let best = o.best_score();
-            optimizers.push(pb::OptimizerBest {
-                optimizer: self.spec.optimizer_name(i),
-                evaluations: o.evaluations(),
-                best_cost: best.as_ref().map(|b| b.1.cost),
-                best_violation: best.as_ref().map(|b| b.1.violation),
-                best_params: best.map(|b| b.0).unwrap_or_default(),
-            });
-        }
-        pb::CampaignResult {
-            status: Some(self.status()),
-            param_names: twintune_control::PARAM_NAMES
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
-            optimizers,
-            overall: Some(overall),
-            spec: pb::CampaignSpec::try_from(&self.spec).ok(),
-        }
+    pub fn spec(&self) -> &CampaignSpec {
+        &self.spec
+    }
+
+    pub fn optimizers(&self) -> &[Optimizer] {
+        &self.optimizers
+    }
+
+    /// Evaluations applied so far, failed ones included.
+    pub fn applied(&self) -> u64 {
+        self.applied
+    }
+
+    pub fn failed(&self) -> u64 {
+        self.failed
+    }
+
+    /// The hardware side, for a campaign with a rig.
+    pub fn rig(&self) -> Option<&RigRun> {
+        self.rig.as_ref()
     }
 
     pub(super) fn running(&self) -> bool {

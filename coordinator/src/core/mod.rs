@@ -15,15 +15,15 @@ mod rigs;
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::time::{Duration, Instant};
 use twintune_optim::Candidate;
-use twintune_proto::pb;
 use twintune_store::{CampaignState, Commit, CrystalModel};
 
 #[cfg(test)]
 pub(crate) use batches::tests;
 pub use campaign::Campaign;
 pub use rigs::entry::RigEntry;
+pub use rigs::phases::Next as RigNext;
 pub(crate) use rigs::phases::recover;
-pub use rigs::run::{Phase, RigProgress};
+pub use rigs::run::{Phase, RigProgress, RigRun};
 pub use rigs::{EstopError, RunningTrial};
 
 pub type ConnId = u64;
@@ -104,20 +104,17 @@ impl Core {
         self.campaigns.values()
     }
 
-    /// A running campaign whose rig holds an e-stop says that it waits.
-    pub fn status(&self, id: &str) -> Option<pb::CampaignStatus> {
-        let c = self.campaigns.get(id)?;
-        let mut s = c.status();
-        if c.state() == CampaignState::Running
-            && let Some(plan) = c.rig.as_ref().map(|r| &r.plan)
-            && let Some(hold) = self.rigs.get(&plan.id).and_then(|e| e.hold.as_ref())
-        {
-            s.message = format!(
-                "waiting: rig {} takes no job ({hold}); restart its agent with --reset-estop to go on",
-                plan.id
-            );
+    /// What a running campaign whose rig holds an e-stop says: that it waits.
+    pub fn waiting_message(&self, c: &Campaign) -> Option<String> {
+        if c.state() != CampaignState::Running {
+            return None;
         }
-        Some(s)
+        let plan = &c.rig.as_ref()?.plan;
+        let hold = self.rigs.get(&plan.id)?.hold.as_ref()?;
+        Some(format!(
+            "waiting: rig {} takes no job ({hold}); restart its agent with --reset-estop to go on",
+            plan.id
+        ))
     }
 
     /// The trial running on any rig for campaign `id`.
@@ -147,9 +144,15 @@ impl Core {
             .collect()
     }
 
-    /// The status of the campaign rig `rig` works for.
-    pub fn busy_campaign_status(&self, rig: &str) -> Option<pb::CampaignStatus> {
-        self.busy_for(self.rigs.get(rig)?).map(Campaign::status)
+    /// The campaign rig `rig` works for.
+    pub fn busy_campaign(&self, rig: &str) -> Option<&Campaign> {
+        self.busy_for(self.rigs.get(rig)?)
+    }
+
+    /// The rigs connected since this coordinator started, each with the
+    /// campaign it is busy for.
+    pub fn rig_entries(&self) -> impl Iterator<Item = (&RigEntry, Option<&Campaign>)> {
+        self.rigs.values().map(|e| (e, self.busy_for(e)))
     }
 
     /// Whether rig `rig` is firing a collection job now.

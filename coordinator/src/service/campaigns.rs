@@ -14,7 +14,7 @@ use twintune_proto::{ServiceError, pb};
 use twintune_store::{ArtifactKind, CampaignRecord, CampaignState, Store};
 use twintune_telemetry::FutureExt as _;
 
-use super::{BoxStream, Coordinator, Handle, store_unavailable};
+use super::{BoxStream, Coordinator, Handle, store_unavailable, views};
 use crate::core::{Campaign, Phase, RigProgress, now_ms};
 
 impl<S: Store + Clone> Coordinator<S> {
@@ -98,7 +98,7 @@ impl<S: Store + Clone> Coordinator<S> {
             .fetch_add(1, Ordering::Relaxed);
         let status = {
             let c = Campaign::new(record, spec, opts, 0, 0).map_err(ServiceError::Internal)?;
-            let s = c.status();
+            let s = views::campaign_status(&c);
             self.core().insert(c);
             s
         };
@@ -109,7 +109,7 @@ impl<S: Store + Clone> Coordinator<S> {
 
     /// Status from memory for campaigns this coordinator runs, else from the store.
     pub async fn status(&self, id: &str) -> Result<pb::CampaignStatus, ServiceError> {
-        if let Some(s) = self.core().status(id) {
+        if let Some(s) = views::status(&self.core(), id) {
             return Ok(s);
         }
         let snap = self
@@ -122,7 +122,7 @@ impl<S: Store + Clone> Coordinator<S> {
                 id: id.to_string(),
             })?;
         let c = self.load(snap)?;
-        Ok(c.status())
+        Ok(views::campaign_status(&c))
     }
 
     fn load(&self, snap: twintune_store::CampaignSnapshot) -> Result<Campaign, ServiceError> {
@@ -139,7 +139,7 @@ impl<S: Store + Clone> Coordinator<S> {
     }
 
     pub async fn result(&self, id: &str) -> Result<pb::CampaignResult, ServiceError> {
-        if let Some(r) = self.core().campaign(id).map(|c| c.result()) {
+        if let Some(r) = self.core().campaign(id).map(views::campaign_result) {
             return Ok(r);
         }
         let snap = self
@@ -151,7 +151,7 @@ impl<S: Store + Clone> Coordinator<S> {
                 what: "campaign",
                 id: id.to_string(),
             })?;
-        Ok(self.load(snap)?.result())
+        Ok(views::campaign_result(&self.load(snap)?))
     }
 
     pub async fn list(&self) -> Result<Vec<pb::CampaignStatus>, ServiceError> {
@@ -171,7 +171,7 @@ impl<S: Store + Clone> Coordinator<S> {
                 id: id.to_string(),
             })?;
             self.queue_commit(commit);
-            core.status(id).expect("just cancelled")
+            views::status(&core, id).expect("just cancelled")
         };
         self.publish(status.clone());
         Ok(status)

@@ -12,6 +12,7 @@ mod models;
 mod rigs;
 mod session;
 mod startup;
+mod views;
 mod workers;
 
 use crate::core::Core;
@@ -83,6 +84,10 @@ pub const STORE_DRAIN_DEADLINE: Duration = Duration::from_secs(10);
 
 /// Commits queued for the store beyond which no new batch is leased.
 pub const MAX_UNPERSISTED_COMMITS: u64 = 1024;
+
+/// Why encoding a job cannot fail: its reference came in over the wire (a
+/// CSV file arrives read into its values), so it goes back out.
+const WIRE_REFERENCE: &str = "a campaign's reference came over the wire and goes back on it";
 
 /// The one mapping of a store failure: the store is away, so the call may
 /// succeed later (UNAVAILABLE), never a client error.
@@ -276,7 +281,7 @@ impl<S: Store + Clone> Coordinator<S> {
         let status = {
             let core = self.core();
             self.queue_commit(commit);
-            core.status(cid)
+            views::status(&core, cid)
         };
         self.after_change(status);
     }
@@ -287,7 +292,7 @@ impl<S: Store + Clone> Coordinator<S> {
         let (status, ack) = {
             let core = self.core();
             let ack = self.queue_commit_acked(commit);
-            (core.status(cid), ack)
+            (views::status(&core, cid), ack)
         };
         self.after_change(status);
         ack

@@ -7,13 +7,14 @@ use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
 use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status};
+use twintune_campaign::{CollectedSample, JobResult, RigJob, RigTelemetry};
 use twintune_proto::pb::rig_service_server::RigService;
 use twintune_proto::{ServiceError, pb};
-use twintune_store::Store;
+use twintune_store::{Store, TraceRow};
 
 use super::session::{self, Flow, Outbox, Session};
-use super::{BoxStream, Coordinator, Handle, store_unavailable};
-use crate::core::{ConnId, now_ms};
+use super::{BoxStream, Coordinator, Handle, WIRE_REFERENCE, store_unavailable, views};
+use crate::core::{ConnId, RigNext, now_ms};
 
 /// How often rig agents send telemetry; three missed beats end the session.
 const RIG_HEARTBEAT: Duration = Duration::from_millis(1000);
@@ -143,7 +144,7 @@ impl<S: Store + Clone> Coordinator<S> {
 
     pub async fn rigs(&self) -> Result<Vec<pb::RigStatus>, ServiceError> {
         let stored = self.store.rigs().await.map_err(store_unavailable)?;
-        Ok(self.core().rigs_pb(stored))
+        Ok(views::rigs(&self.core(), stored))
     }
 }
 
@@ -155,15 +156,16 @@ struct RigSession<S: Store> {
     rig: String,
     last_heard: Instant,
     /// A job made and not yet sent: its record is on its way to the store.
-    unacked: Option<(pb::RigJob, oneshot::Receiver<()>)>,
+    unacked: Option<(RigJob, oneshot::Receiver<()>)>,
     waiting_since: Instant,
     warned: bool,
 }
 
 impl<S: Store + Clone> RigSession<S> {
-    async fn send_job(&self, job: pb::RigJob, out: &Outbox<pb::RigCommand>) {
+    async fn send_job(&self, job: RigJob, out: &Outbox<pb::RigCommand>) {
         tracing::info!(rig = %self.rig, job = %job.job_id, campaign = %job.campaign_id, "rig job sent");
         self.coord.metrics.rig_jobs.fetch_add(1, Ordering::Relaxed);
+        let job = pb::RigJob::try_from(&job).expect(WIRE_REFERENCE);
         let msg = pb::RigCommand {
             msg: Some(pb::rig_command::Msg::Job(job)),
         };
@@ -227,21 +229,16 @@ impl<S: Store + Clone> Session for RigSession<S> {
         let (me, rig) = (&self.coord, &self.rig);
         loop {
             let next = me.core().rig_job(rig, self.conn);
-            let Some((job, commit)) = next else { break };
-            let cid = if job.campaign_id.is_empty() {
-                commit
-                    .campaigns
-                    .first()
-                    .map(|c| c.id.clone())
-                    .unwrap_or_default()
-            } else {
-                job.campaign_id.clone()
+            let (job, commit) = match next {
+                None => break,
+                Some(RigNext::Changed(commit)) => {
+                    let cid = commit.campaigns.first().map(|c| c.id.clone());
+                    me.changed(&cid.unwrap_or_default(), commit);
+                    continue;
+                }
+                Some(RigNext::Job(job, commit)) => (job, commit),
             };
-            if job.job.is_none() {
-                me.changed(&cid, commit);
-                continue;
-            }
-            let mut ack = me.changed_acked(&cid, commit);
+            let mut ack = me.changed_acked(&job.campaign_id, commit);
             if ack.try_recv().is_ok() {
                 self.send_job(job, out).await;
             } else {
@@ -291,22 +288,27 @@ impl<S: Store + Clone> Session for RigSession<S> {
         match msg.msg {
             None => {}
             Some(Msg::Hello(_)) => tracing::warn!(rig = %rig, "second RigHello ignored"),
-            Some(Msg::Telemetry(t)) => me.core().rig_telemetry(rig, conn, t),
+            Some(Msg::Telemetry(t)) => me.core().rig_telemetry(rig, conn, RigTelemetry::from(&t)),
             Some(Msg::CollectProgress(p)) => {
                 let status = {
                     let mut core = me.core();
-                    if let Some(commit) = core.rig_collect_progress(rig, &p) {
+                    let samples: Vec<CollectedSample> =
+                        p.samples.iter().map(CollectedSample::from).collect();
+                    if let Some(commit) = core.rig_collect_progress(rig, &p.job_id, &samples) {
                         me.queue_commit(commit);
                     }
-                    core.busy_campaign_status(rig)
+                    core.busy_campaign(rig).map(views::campaign_status)
                 };
                 if let Some(s) = status {
                     me.publish(s);
                 }
             }
-            Some(Msg::TrialProgress(p)) => me.core().rig_trial_progress(rig, &p),
+            Some(Msg::TrialProgress(p)) => {
+                let rows: Vec<TraceRow> = p.rows.iter().map(trace_row).collect();
+                me.core().rig_trial_progress(rig, &p.job_id, &rows)
+            }
             Some(Msg::Result(r)) => {
-                let out = me.core().rig_result(rig, &r);
+                let out = me.core().rig_result(rig, &JobResult::from(&r));
                 match out {
                     Some((cid, commit)) => {
                         tracing::info!(rig = %rig, job = %r.job_id, error = %r.error, "rig job finished");
@@ -367,5 +369,15 @@ impl<S: Store + Clone> RigService for Handle<S> {
         Ok(Response::new(pb::ListRigsResponse {
             rigs: self.c()?.rigs().await?,
         }))
+    }
+}
+
+/// A streamed trace row as the store keeps it.
+fn trace_row(r: &pb::TraceRow) -> TraceRow {
+    TraceRow {
+        r_um: r.r_um,
+        y_um: r.y_um,
+        u_volts: r.u_volts,
+        event: r.event,
     }
 }

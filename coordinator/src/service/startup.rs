@@ -13,7 +13,7 @@ use twintune_campaign::CampaignSpec;
 use twintune_optim::Optimizer;
 use twintune_store::{ArtifactKind, CampaignState, Commit, Store};
 
-use super::{Coordinator, Limits};
+use super::{Coordinator, Limits, views};
 use crate::core::{Campaign, Core, Phase};
 
 impl<S: Store + Clone> Coordinator<S> {
@@ -191,7 +191,7 @@ impl<S: Store + Clone> Coordinator<S> {
                         .iter()
                         .filter_map(|c| {
                             core.fail(&c.id, reason.clone());
-                            core.status(&c.id)
+                            views::status(&core, &c.id)
                         })
                         .collect()
                 };

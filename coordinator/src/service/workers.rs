@@ -5,12 +5,13 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 use tonic::{Request, Response, Status};
+use twintune_campaign::{EvalResult, TrainResult};
 use twintune_proto::pb;
 use twintune_proto::pb::worker_service_server::WorkerService;
 use twintune_store::{Store, WorkerInfo};
 
 use super::session::{self, Flow, Outbox, Session};
-use super::{BoxStream, Coordinator, Handle, MAX_UNPERSISTED_COMMITS};
+use super::{BoxStream, Coordinator, Handle, MAX_UNPERSISTED_COMMITS, WIRE_REFERENCE, views};
 use crate::core::{ConnId, now_ms};
 
 impl<S: Store + Clone> Coordinator<S> {
@@ -18,7 +19,8 @@ impl<S: Store + Clone> Coordinator<S> {
     pub fn complete(&self, result: &pb::BatchResult) {
         let statuses: Vec<pb::CampaignStatus> = {
             let mut core = self.core();
-            let applied = core.complete(&result.batch_id, &result.results);
+            let results: Vec<EvalResult> = result.results.iter().map(EvalResult::from).collect();
+            let applied = core.complete(&result.batch_id, &results);
             let m = &self.metrics;
             m.batches_completed.fetch_add(1, Ordering::Relaxed);
             m.evaluations
@@ -39,7 +41,10 @@ impl<S: Store + Clone> Coordinator<S> {
             }
             let touched = applied.touched.clone();
             self.queue_commit(applied.commit);
-            touched.iter().filter_map(|id| core.status(id)).collect()
+            touched
+                .iter()
+                .filter_map(|id| views::status(&core, id))
+                .collect()
         };
         for s in statuses {
             self.publish(s);
@@ -50,11 +55,11 @@ impl<S: Store + Clone> Coordinator<S> {
     fn train_done(&self, r: &pb::TrainResult) {
         let out = {
             let mut core = self.core();
-            let out = core.train_result(r);
+            let out = core.train_result(&TrainResult::from(r));
             if let Some((_, commit)) = &out {
                 self.queue_commit(commit.clone());
             }
-            out.map(|(cid, _)| (core.status(&cid), cid))
+            out.map(|(cid, _)| (views::status(&core, &cid), cid))
         };
         match out {
             Some((status, cid)) => {
@@ -75,7 +80,8 @@ impl<S: Store + Clone> Coordinator<S> {
         if self.unpersisted.load(Ordering::SeqCst) >= MAX_UNPERSISTED_COMMITS {
             return None;
         }
-        let mut batch = self.core().lease(conn, Instant::now())?;
+        let batch = self.core().lease(conn, Instant::now())?;
+        let mut batch = pb::Batch::try_from(&batch).expect(WIRE_REFERENCE);
         // Opened only once there is a batch: a span closed unused would still
         // be exported, once per idle poll of every worker.
         let span = tracing::info_span!("lease_batch", batch = %batch.batch_id, candidates = batch.tasks.len());
@@ -159,6 +165,7 @@ impl<S: Store + Clone> Session for WorkerSession<S> {
                 tracing::info!(worker = %self.worker, job = %job.job_id, campaign = %job.campaign_id, "training job leased");
                 me.metrics.training_jobs.fetch_add(1, Ordering::Relaxed);
                 self.credits -= 1;
+                let job = pb::TrainJob::try_from(&job).expect(WIRE_REFERENCE);
                 let msg = pb::CoordinatorMessage {
                     msg: Some(pb::coordinator_message::Msg::Train(job)),
                 };

@@ -11,6 +11,7 @@ mod error;
 mod records;
 pub mod rig;
 mod spec;
+mod work;
 
 pub use bounds::ParamBounds;
 pub use error::SpecError;
@@ -19,3 +20,7 @@ pub use rig::{
     AbortPolicy, CollectPlan, ConfirmPlan, REFINE_METHODS, RefinePlan, RigPlan, TrainPlan,
 };
 pub use spec::{CampaignSpec, PlantSpec};
+pub use work::{
+    CollectJob, EvalBatch, EvalContext, EvalResult, EvalTask, JobResult, Measured, RefineSearch,
+    RigJob, RigTelemetry, RigWork, SearchCandidate, TrainJob, TrainResult, TrainedModel, TrialJob,
+};

@@ -2,6 +2,7 @@ use super::*;
 use std::time::Duration;
 use twintune_campaign::CampaignSpec;
 use twintune_campaign::PlantSpec;
+use twintune_control::RunMetrics;
 use twintune_optim::{GaConfig, Optimizer, RandomWalkConfig};
 use twintune_store::CampaignRecord;
 
@@ -43,22 +44,29 @@ fn campaign(id: &str, chains: u32, budget: u64) -> Campaign {
 }
 
 /// A worker's answer for `task`.
-fn result(task: u64, cost: f64, metrics: Option<pb::CandidateMetrics>) -> pb::CandidateResult {
-    pb::CandidateResult {
+fn result(task: u64, cost: f64, metrics: Option<RunMetrics>) -> EvalResult {
+    EvalResult {
         task,
-        cost,
-        metrics,
-        error: String::new(),
-        pruned: false,
+        outcome: Ok(Measured {
+            cost,
+            metrics: metrics.map(|m| RunMetrics { cost, ..m }),
+            pruned: false,
+        }),
     }
 }
 
+/// `r`, stopped at its prune bound.
+fn pruned(mut r: EvalResult) -> EvalResult {
+    r.outcome.as_mut().expect("a measurement").pruned = true;
+    r
+}
+
 /// Eq. 3's J of `m` at the default weights (Ke 20, Ku 0.1, Kn 2).
-fn j(m: &pb::CandidateMetrics) -> f64 {
+fn j(m: &RunMetrics) -> f64 {
     20.0 * m.mean_abs_error_um * m.iterations as f64 + 0.1 * m.sum_abs_u + 2.0 * m.events as f64
 }
 
-fn answer(b: &pb::Batch) -> Vec<pb::CandidateResult> {
+fn answer(b: &EvalBatch) -> Vec<EvalResult> {
     b.tasks
         .iter()
         .map(|t| result(t.task, t.params.iter().sum(), None))
@@ -86,10 +94,10 @@ fn duplicate_and_late_results_are_applied_once() {
     core.insert(campaign("a", 2, 5));
     let b = core.lease(1, Instant::now()).unwrap();
     let r = answer(&b);
-    let first = core.complete(&b.batch_id, &r);
+    let first = core.complete(&b.id, &r);
     assert_eq!(first.applied, 2);
     assert_eq!(first.commit.campaigns[0].history.len(), 2);
-    let again = core.complete(&b.batch_id, &r);
+    let again = core.complete(&b.id, &r);
     assert_eq!(again.applied, 0);
     assert!(again.commit.campaigns.is_empty());
     assert_eq!(core.campaigns["a"].applied, 2);
@@ -104,13 +112,13 @@ fn expired_lease_is_redispatched_and_answered_once() {
     assert!(core.lease(2, t0).is_none());
     assert_eq!(
         core.expire(t0 + Duration::from_millis(20)),
-        vec![b.batch_id.clone()]
+        vec![b.id.clone()]
     );
     let again = core.lease(2, t0 + Duration::from_millis(20)).unwrap();
-    assert_eq!(again.batch_id, b.batch_id);
-    assert_eq!(core.complete(&again.batch_id, &answer(&again)).applied, 2);
+    assert_eq!(again.id, b.id);
+    assert_eq!(core.complete(&again.id, &answer(&again)).applied, 2);
     // The first worker's late answer is harmless.
-    assert_eq!(core.complete(&b.batch_id, &answer(&b)).applied, 0);
+    assert_eq!(core.complete(&b.id, &answer(&b)).applied, 0);
     assert_eq!(core.campaigns["a"].applied, 2);
 }
 
@@ -122,12 +130,12 @@ fn a_late_result_for_an_expired_batch_is_applied_at_most_once_in_either_order() 
     let t0 = Instant::now();
     let late = core.lease(1, t0).unwrap();
     let t1 = t0 + Duration::from_millis(20);
-    assert_eq!(core.expire(t1), vec![late.batch_id.clone()]);
+    assert_eq!(core.expire(t1), vec![late.id.clone()]);
     let again = core.lease(2, t1).unwrap();
-    assert_eq!(again.batch_id, late.batch_id, "re-leased as the same batch");
-    let first = core.complete(&late.batch_id, &answer(&late));
+    assert_eq!(again.id, late.id, "re-leased as the same batch");
+    let first = core.complete(&late.id, &answer(&late));
     assert_eq!(first.applied, 2);
-    let second = core.complete(&again.batch_id, &answer(&again));
+    let second = core.complete(&again.id, &answer(&again));
     assert_eq!((second.applied, second.ignored), (0, 2));
     assert!(second.commit.campaigns.is_empty(), "nothing to persist");
     assert_eq!(core.campaigns["a"].applied, 2);
@@ -138,12 +146,12 @@ fn a_late_result_for_an_expired_batch_is_applied_at_most_once_in_either_order() 
     core.insert(campaign("a", 2, 5));
     let late = core.lease(1, t0).unwrap();
     core.expire(t1);
-    assert_eq!(core.complete(&late.batch_id, &answer(&late)).applied, 2);
+    assert_eq!(core.complete(&late.id, &answer(&late)).applied, 2);
     let next = core.lease(2, t1).unwrap();
-    assert_ne!(next.batch_id, late.batch_id, "the answered batch is gone");
+    assert_ne!(next.id, late.id, "the answered batch is gone");
     let asked: Vec<u64> = next.tasks.iter().map(|t| t.task).collect();
     assert_eq!(asked, vec![0, 1], "the chains' next candidates, once each");
-    assert_eq!(core.complete(&late.batch_id, &answer(&late)).applied, 0);
+    assert_eq!(core.complete(&late.id, &answer(&late)).applied, 0);
     assert_eq!(core.campaigns["a"].applied, 2);
 }
 
@@ -156,20 +164,20 @@ fn out_of_range_task_indices_are_refused_and_their_candidates_asked_again() {
     let bogus = |task: u64| result(task, 1.0, None);
     // Past the end, far past it, and u64::MAX (beyond usize on 32 bits).
     let r = vec![bogus(2), bogus(1 << 40), bogus(u64::MAX)];
-    let a = core.complete(&b.batch_id, &r);
+    let a = core.complete(&b.id, &r);
     assert_eq!((a.applied, a.ignored), (0, 3));
     assert!(a.commit.campaigns.is_empty(), "nothing to persist");
     assert_eq!(core.campaigns["a"].applied, 0);
     assert!(core.campaigns["a"].inflight.is_empty());
     // Nothing was told to the optimisers: the same candidates go out again.
     let again = core.lease(2, Instant::now()).unwrap();
-    let params = |b: &pb::Batch| b.tasks.iter().map(|t| t.params.clone()).collect::<Vec<_>>();
+    let params = |b: &EvalBatch| b.tasks.iter().map(|t| t.params.clone()).collect::<Vec<_>>();
     assert_eq!(params(&again), params(&b));
     // In range beside out of range: only the valid one counts.
     let mut r = answer(&again);
     r.truncate(1);
     r.push(bogus(7));
-    let a = core.complete(&again.batch_id, &r);
+    let a = core.complete(&again.id, &r);
     assert_eq!((a.applied, a.ignored), (1, 1));
     assert_eq!(core.campaigns["a"].applied, 1);
 }
@@ -180,8 +188,8 @@ fn released_worker_batches_go_to_the_next_worker() {
     core.insert(campaign("a", 2, 5));
     let now = Instant::now();
     let b = core.lease(7, now).unwrap();
-    assert_eq!(core.release(7), vec![b.batch_id.clone()]);
-    assert_eq!(core.lease(8, now).unwrap().batch_id, b.batch_id);
+    assert_eq!(core.release(7), vec![b.id.clone()]);
+    assert_eq!(core.lease(8, now).unwrap().id, b.id);
 }
 
 #[test]
@@ -191,7 +199,7 @@ fn campaign_runs_to_budget_exactly_and_is_done() {
     let mut history = 0;
     let mut guard = 0;
     while let Some(b) = core.lease(1, Instant::now()) {
-        let a = core.complete(&b.batch_id, &answer(&b));
+        let a = core.complete(&b.id, &answer(&b));
         history += a
             .commit
             .campaigns
@@ -205,7 +213,7 @@ fn campaign_runs_to_budget_exactly_and_is_done() {
     assert_eq!(c.applied, 21);
     assert_eq!(history, 21);
     assert_eq!(c.record.state, CampaignState::Done);
-    assert_eq!(c.result().optimizers.len(), 3);
+    assert_eq!(c.optimizers().len(), 3);
 }
 
 #[test]
@@ -214,7 +222,7 @@ fn draining_core_leases_nothing_and_cancelled_results_are_ignored() {
     core.insert(campaign("a", 2, 5));
     let b = core.lease(1, Instant::now()).unwrap();
     core.cancel("a").unwrap();
-    assert_eq!(core.complete(&b.batch_id, &answer(&b)).applied, 0);
+    assert_eq!(core.complete(&b.id, &answer(&b)).applied, 0);
     core.insert(campaign("b", 2, 5));
     core.draining = true;
     assert!(core.lease(1, Instant::now()).is_none());
@@ -223,7 +231,8 @@ fn draining_core_leases_nothing_and_cancelled_results_are_ignored() {
 #[test]
 fn over_scenarios_a_cost_must_agree_with_its_aggregate() {
     // metrics pooled over 4 scenarios: their J is 4070, the sum
-    let m = pb::CandidateMetrics {
+    let m = RunMetrics {
+        cost: 0.0,
         events: 10,
         iterations: 100,
         mean_abs_error_um: 2.0,
@@ -237,7 +246,7 @@ fn over_scenarios_a_cost_must_agree_with_its_aggregate() {
             aggregate,
             ..Default::default()
         };
-        plausible_cost(&result(0, cost, Some(m)), &s)
+        plausible_cost(result(0, cost, Some(m)).outcome.as_ref().unwrap(), &s)
     };
     assert!(ok(Aggregate::Mean, 4070.0 / 4.0));
     assert!(!ok(Aggregate::Mean, 4070.0));
@@ -256,7 +265,8 @@ fn a_result_that_breaks_the_constraints_is_never_best_over_a_feasible_one() {
     let b = core.lease(1, Instant::now()).unwrap();
     assert_eq!(b.tasks.len(), 1);
     // P[0] fires on half the iterations: infeasible, though cheap
-    let m = pb::CandidateMetrics {
+    let m = RunMetrics {
+        cost: 0.0,
         events: 50,
         iterations: 100,
         mean_abs_error_um: 0.1,
@@ -264,7 +274,7 @@ fn a_result_that_breaks_the_constraints_is_never_best_over_a_feasible_one() {
         sum_abs_u: 500.0,
     };
     let r = vec![result(b.tasks[0].task, j(&m), Some(m))];
-    let a = core.complete(&b.batch_id, &r);
+    let a = core.complete(&b.id, &r);
     let h = &a.commit.campaigns[0].history[0];
     // 50 % events against a 10 % limit: four limits over
     assert!((h.violation - 4.0).abs() < 1e-9, "{h:?}");
@@ -272,7 +282,8 @@ fn a_result_that_breaks_the_constraints_is_never_best_over_a_feasible_one() {
     assert!(!h.failed);
     // the next one costs ten times more but meets the constraints
     let b = core.lease(1, Instant::now()).unwrap();
-    let m = pb::CandidateMetrics {
+    let m = RunMetrics {
+        cost: 0.0,
         events: 5,
         iterations: 100,
         mean_abs_error_um: 1.0,
@@ -280,7 +291,7 @@ fn a_result_that_breaks_the_constraints_is_never_best_over_a_feasible_one() {
         sum_abs_u: 5000.0,
     };
     let r = vec![result(b.tasks[0].task, j(&m), Some(m))];
-    let a = core.complete(&b.batch_id, &r);
+    let a = core.complete(&b.id, &r);
     let h = &a.commit.campaigns[0].history[0];
     assert_eq!(h.violation, 0.0);
     assert_eq!(h.best_cost, h.cost, "the feasible one is the new best");
@@ -299,12 +310,13 @@ fn a_robust_constrained_campaign_resumes_bit_identically_from_its_stored_state()
         s.constraints = twintune_control::Constraints::default();
         s
     };
-    let answer = |b: &pb::Batch| -> Vec<pb::CandidateResult> {
+    let answer = |b: &EvalBatch| -> Vec<EvalResult> {
         b.tasks
             .iter()
             .map(|t| {
                 let events = (t.params[0] * 1000.0) as u64 % 80;
-                let m = pb::CandidateMetrics {
+                let m = RunMetrics {
+                    cost: 0.0,
                     events,
                     iterations: 400,
                     mean_abs_error_um: t.params.iter().sum::<f64>() / 100.0,
@@ -338,8 +350,8 @@ fn a_robust_constrained_campaign_resumes_bit_identically_from_its_stored_state()
             let Some(b) = core.lease(64, Instant::now()) else {
                 break;
             };
-            assert!(b.contexts[0].robust_json.contains("\"scenarios\":4"));
-            core.complete(&b.batch_id, &answer(&b));
+            assert_eq!(b.contexts[0].robust.scenarios, 4);
+            core.complete(&b.id, &answer(&b));
         }
     };
     let mut straight = Core::new(64, Duration::from_secs(5));
@@ -373,8 +385,8 @@ fn failed_evaluations_are_counted() {
     core.insert(campaign("a", 1, 5));
     let b = core.lease(1, Instant::now()).unwrap();
     let mut r = answer(&b);
-    r[0].error = "plant: model exploded".into();
-    let a = core.complete(&b.batch_id, &r);
+    r[0].outcome = Err("plant: model exploded".into());
+    let a = core.complete(&b.id, &r);
     assert_eq!(a.applied, 1);
     assert!(a.commit.campaigns[0].history[0].failed);
     assert_eq!(core.campaigns["a"].failed, 1);
@@ -383,10 +395,11 @@ fn failed_evaluations_are_counted() {
 #[test]
 fn a_negative_or_inconsistent_cost_is_a_failed_evaluation_never_the_best() {
     let one = spec(1, 5);
-    let ok = |cost: f64, metrics: Option<pb::CandidateMetrics>| {
-        plausible_cost(&result(0, cost, metrics), &one)
+    let ok = |cost: f64, metrics: Option<RunMetrics>| {
+        plausible_cost(result(0, cost, metrics).outcome.as_ref().unwrap(), &one)
     };
-    let m = pb::CandidateMetrics {
+    let m = RunMetrics {
+        cost: 0.0,
         events: 10,
         iterations: 100,
         mean_abs_error_um: 2.0,
@@ -404,8 +417,8 @@ fn a_negative_or_inconsistent_cost_is_a_failed_evaluation_never_the_best() {
     core.insert(campaign("a", 1, 5));
     let b = core.lease(1, Instant::now()).unwrap();
     let mut r = answer(&b);
-    r[0].cost = -1e300;
-    core.complete(&b.batch_id, &r);
+    r[0].outcome.as_mut().unwrap().cost = -1e300;
+    core.complete(&b.id, &r);
     assert_eq!(core.campaigns["a"].failed, 1);
     assert!(
         core.campaigns["a"].optimizers[0]
@@ -423,19 +436,16 @@ fn a_walk_sends_its_incumbent_as_prune_bound_and_refuses_a_pruned_score_better_t
     let b = core.lease(1, t0).unwrap();
     assert_eq!(b.tasks[0].prune, None, "no incumbent yet");
     let start: f64 = b.tasks[0].params.iter().sum();
-    core.complete(&b.batch_id, &answer(&b));
+    core.complete(&b.id, &answer(&b));
     // stopped at the bound: applied, not the best, marked in the history
     let b = core.lease(1, t0).unwrap();
-    let bound = pb::PruneBound {
+    let bound = Score {
         cost: start,
         violation: 0.0,
     };
     assert_eq!(b.tasks[0].prune, Some(bound));
-    let stopped = pb::CandidateResult {
-        pruned: true,
-        ..result(0, start + 1.0, None)
-    };
-    let a = core.complete(&b.batch_id, &[stopped]);
+    let stopped = pruned(result(0, start + 1.0, None));
+    let a = core.complete(&b.id, &[stopped]);
     let h = &a.commit.campaigns[0].history[0];
     assert!(h.pruned && !h.failed, "{h:?}");
     assert_eq!((h.cost, h.best_cost), (start + 1.0, start));
@@ -443,11 +453,8 @@ fn a_walk_sends_its_incumbent_as_prune_bound_and_refuses_a_pruned_score_better_t
     // its partial cost never becomes the incumbent
     let b = core.lease(1, t0).unwrap();
     assert_eq!(b.tasks[0].prune, Some(bound));
-    let bogus = pb::CandidateResult {
-        pruned: true,
-        ..result(0, start / 2.0, None)
-    };
-    let a = core.complete(&b.batch_id, &[bogus]);
+    let bogus = pruned(result(0, start / 2.0, None));
+    let a = core.complete(&b.id, &[bogus]);
     let h = &a.commit.campaigns[0].history[0];
     assert!(h.failed && !h.pruned, "{h:?}");
     assert_eq!(core.campaigns["a"].optimizers[0].best().unwrap().1, start);

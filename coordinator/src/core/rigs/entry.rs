@@ -1,6 +1,6 @@
 //! A rig agent as the coordinator knows it, and its state as users see it.
 
-use twintune_proto::pb;
+use twintune_campaign::RigTelemetry;
 use twintune_store::RigInfo;
 
 use super::run::Phase;
@@ -12,7 +12,7 @@ pub struct RigEntry {
     pub info: RigInfo,
     /// The live session, if connected.
     pub conn: Option<ConnId>,
-    pub telemetry: Option<pb::RigTelemetry>,
+    pub telemetry: Option<RigTelemetry>,
     /// (campaign, job id) of the job the rig runs.
     pub busy: Option<(String, String)>,
     /// Why the rig takes no job (an e-stop its agent holds, from its hello
@@ -24,6 +24,18 @@ pub struct RigEntry {
 }
 
 impl RigEntry {
+    /// A rig the store knows and no agent of which is connected here.
+    pub fn offline(info: RigInfo) -> Self {
+        RigEntry {
+            info,
+            conn: None,
+            telemetry: None,
+            busy: None,
+            hold: None,
+            estop_pending: None,
+        }
+    }
+
     /// `campaign`: the one it is busy for, if any.
     pub fn state_label(&self, campaign: Option<&Campaign>) -> String {
         if self.conn.is_none() {
@@ -54,26 +66,6 @@ impl RigEntry {
                 run.progress.trials_started,
                 run.plan.trials_planned()
             ),
-        }
-    }
-
-    pub fn to_pb(&self, campaign: Option<&Campaign>) -> pb::RigStatus {
-        pb::RigStatus {
-            rig_id: self.info.id.clone(),
-            device_id: self.info.device_id.clone(),
-            firmware: self.info.firmware.clone(),
-            crystal: self.info.crystal.clone(),
-            limits: Some(pb::RigLimits {
-                vmax_volts: self.info.vmax_volts,
-                min_interval_ms: self.info.min_interval_ms,
-                max_pulses_per_trial: self.info.max_pulses_per_trial,
-            }),
-            state: self.state_label(campaign),
-            campaign_id: self.busy.as_ref().map(|b| b.0.clone()).unwrap_or_default(),
-            last_seen_unix_ms: self.info.last_seen_unix_ms,
-            telemetry: self.telemetry.clone(),
-            online: self.conn.is_some(),
-            hold: self.hold.clone().unwrap_or_default(),
         }
     }
 }

@@ -25,8 +25,7 @@ pub(crate) mod sim_to_real;
 mod tests;
 mod training;
 
-use std::collections::BTreeMap;
-use twintune_proto::pb;
+use twintune_campaign::{JobResult, RigTelemetry};
 use twintune_store::{
     CampaignCommit, CampaignState, CollectedSample, Commit, CrystalModel, RigInfo, SampleChunk,
     TraceRow, TrialState,
@@ -71,15 +70,10 @@ fn dataset_csv(samples: &[CollectedSample]) -> Vec<u8> {
 
 /// The rows as stored; a row with a non-finite value (a broken sensor, a bad
 /// agent) is dropped: JSON has no NaN, and the trace must load again.
-fn trace_rows(rows: &[pb::TraceRow]) -> impl Iterator<Item = TraceRow> + '_ {
+fn trace_rows(rows: &[TraceRow]) -> impl Iterator<Item = TraceRow> + '_ {
     rows.iter()
         .filter(|r| r.r_um.is_finite() && r.y_um.is_finite() && r.u_volts.is_finite())
-        .map(|r| TraceRow {
-            r_um: r.r_um,
-            y_um: r.y_um,
-            u_volts: r.u_volts,
-            event: r.event,
-        })
+        .copied()
 }
 
 impl Core {
@@ -113,14 +107,10 @@ impl Core {
     /// its old session). `hold`: the e-stop its agent holds, if any.
     pub fn rig_connected(&mut self, info: RigInfo, conn: ConnId, hold: Option<String>) {
         let id = info.id.clone();
-        let entry = self.rigs.entry(id).or_insert(RigEntry {
-            info: info.clone(),
-            conn: None,
-            telemetry: None,
-            busy: None,
-            hold: None,
-            estop_pending: None,
-        });
+        let entry = self
+            .rigs
+            .entry(id)
+            .or_insert_with(|| RigEntry::offline(info.clone()));
         entry.info = info;
         entry.conn = Some(conn);
         entry.telemetry = None;
@@ -129,7 +119,7 @@ impl Core {
         entry.estop_pending = None;
     }
 
-    pub fn rig_telemetry(&mut self, rig: &str, conn: ConnId, t: pb::RigTelemetry) {
+    pub fn rig_telemetry(&mut self, rig: &str, conn: ConnId, t: RigTelemetry) {
         if let Some(e) = self.rigs.get_mut(rig)
             && e.conn == Some(conn)
         {
@@ -197,9 +187,9 @@ impl Core {
         })
     }
 
-    /// The next job for rig `rig` on connection `conn`, with the commit that
-    /// records it (a trial is stored as running before it is sent).
-    pub fn rig_job(&mut self, rig: &str, conn: ConnId) -> Option<(pb::RigJob, Commit)> {
+    /// What rig `rig` on connection `conn` does next: a job with the commit
+    /// that records it, or a phase change to persist before asking again.
+    pub fn rig_job(&mut self, rig: &str, conn: ConnId) -> Option<Next> {
         if self.draining {
             return None;
         }
@@ -216,17 +206,10 @@ impl Core {
                 continue;
             };
             self.next_batch += 1;
-            match out {
-                Next::Job(job, commit) => {
-                    self.rigs.get_mut(rig).expect("checked").busy = Some((cid, job_id));
-                    return Some((job, commit));
-                }
-                Next::Changed(commit) => {
-                    // A phase moved on without a job (a fresh model was found,
-                    // the campaign failed); the caller persists it and asks again.
-                    return Some((pb::RigJob::default(), commit));
-                }
+            if let Next::Job(..) = out {
+                self.rigs.get_mut(rig).expect("checked").busy = Some((cid, job_id));
             }
+            return Some(out);
         }
         None
     }
@@ -243,20 +226,24 @@ impl Core {
     /// Samples a collection streamed; returns the commit that stores them
     /// (a collection is hours of pulses on a real rig: a coordinator restart
     /// resumes it from what is stored instead of starting again).
-    pub fn rig_collect_progress(&mut self, rig: &str, p: &pb::CollectProgress) -> Option<Commit> {
+    pub fn rig_collect_progress(
+        &mut self,
+        rig: &str,
+        job_id: &str,
+        samples: &[CollectedSample],
+    ) -> Option<Commit> {
         let cid = self.rigs.get(rig)?.busy.as_ref()?.0.clone();
-        let run = self.job_run(rig, &p.job_id)?;
+        let run = self.job_run(rig, job_id)?;
         if !matches!(run.job.as_ref().map(|j| &j.state), Some(JobState::Collect)) {
             return None;
         }
         let room = (run.collect_target() as usize).saturating_sub(run.samples.len());
         // A non-finite sample would poison the dataset and the model.
-        let finite: Vec<CollectedSample> = p
-            .samples
+        let finite: Vec<CollectedSample> = samples
             .iter()
             .filter(|x| x.voltage_v.is_finite() && x.position_um.is_finite())
             .take(room)
-            .map(CollectedSample::from)
+            .copied()
             .collect();
         if finite.is_empty() {
             return None;
@@ -278,14 +265,16 @@ impl Core {
         })
     }
 
-    pub fn rig_trial_progress(&mut self, rig: &str, p: &pb::TrialProgress) {
-        if let Some(run) = self.job_run(rig, &p.job_id)
+    pub fn rig_trial_progress(&mut self, rig: &str, job_id: &str, rows: &[TraceRow]) {
+        if let Some(run) = self.job_run(rig, job_id)
             && let Some(InFlight {
-                state: JobState::Trial { rows, .. },
+                state: JobState::Trial {
+                    rows: rows_so_far, ..
+                },
                 ..
             }) = &mut run.job
         {
-            rows.extend(trace_rows(&p.rows));
+            rows_so_far.extend(trace_rows(rows));
         }
     }
 
@@ -302,55 +291,49 @@ impl Core {
     }
 
     /// Applies a job's result; an unknown or stale job id changes nothing.
-    pub fn rig_result(&mut self, rig: &str, r: &pb::JobResult) -> Option<(String, Commit)> {
+    pub fn rig_result(&mut self, rig: &str, r: &JobResult) -> Option<(String, Commit)> {
         self.job_run(rig, &r.job_id)?;
         let (cid, _) = self.rigs.get_mut(rig)?.busy.take()?;
         let c = self.campaigns.get_mut(&cid)?;
         let run = c.rig.as_mut()?;
         let job = run.job.take()?;
         let commit = match job.state {
-            JobState::Collect => {
-                if !r.error.is_empty() {
-                    fail(c, format!("collection on rig {rig} failed: {}", r.error))
-                } else {
-                    finish_collect(c)
-                }
-            }
+            JobState::Collect => match &r.outcome {
+                Err(e) => fail(c, format!("collection on rig {rig} failed: {e}")),
+                Ok(_) => finish_collect(c),
+            },
             JobState::Trial {
                 rows,
                 started_unix_ms,
             } => {
-                let finite = r.cost.is_finite()
-                    && r.metrics.as_ref().is_none_or(|m| {
-                        m.mean_abs_error_um.is_finite()
-                            && m.plateau_end_error_um.is_finite()
-                            && m.sum_abs_u.is_finite()
-                    });
                 let prunable = run
                     .progress
                     .running
                     .as_ref()
                     .is_some_and(|t| t.prune_above.is_some());
-                let error = if r.error.is_empty() && !finite {
-                    format!("rig {rig} reported a non-finite cost or metric")
-                } else if r.error.is_empty() && r.pruned && !prunable {
-                    format!("rig {rig} pruned a trial that was sent without a prune limit")
-                } else {
-                    r.error.clone()
-                };
-                let (state, cost, metrics) = if error.is_empty() {
-                    let m = r
-                        .metrics
-                        .as_ref()
-                        .map(|m| twintune_proto::metrics_from_pb(r.cost, m));
-                    let state = if r.pruned {
-                        TrialState::Pruned
+                let judged = r.outcome.clone().and_then(|m| {
+                    let finite = m.cost.is_finite()
+                        && m.metrics.as_ref().is_none_or(|m| {
+                            m.mean_abs_error_um.is_finite()
+                                && m.plateau_end_error_um.is_finite()
+                                && m.sum_abs_u.is_finite()
+                        });
+                    if !finite {
+                        Err(format!("rig {rig} reported a non-finite cost or metric"))
+                    } else if m.pruned && !prunable {
+                        Err(format!(
+                            "rig {rig} pruned a trial that was sent without a prune limit"
+                        ))
                     } else {
-                        TrialState::Done
-                    };
-                    (state, Some(r.cost), m)
-                } else {
-                    (TrialState::Failed, None, None)
+                        Ok(m)
+                    }
+                });
+                let (state, cost, metrics, error) = match judged {
+                    Ok(m) if m.pruned => {
+                        (TrialState::Pruned, Some(m.cost), m.metrics, String::new())
+                    }
+                    Ok(m) => (TrialState::Done, Some(m.cost), m.metrics, String::new()),
+                    Err(e) => (TrialState::Failed, None, None, e),
                 };
                 finish_trial(c, state, cost, metrics, error, rows, started_unix_ms)
             }
@@ -419,24 +402,5 @@ impl Core {
             c.record.rig = Some(serde_json::to_value(&run.progress).expect("progress serialises"));
         }
         true
-    }
-
-    pub fn rigs_pb(&self, stored: Vec<RigInfo>) -> Vec<pb::RigStatus> {
-        let mut out: BTreeMap<String, pb::RigStatus> = BTreeMap::new();
-        for info in stored {
-            let e = RigEntry {
-                info,
-                conn: None,
-                telemetry: None,
-                busy: None,
-                hold: None,
-                estop_pending: None,
-            };
-            out.insert(e.info.id.clone(), e.to_pb(None));
-        }
-        for (id, e) in &self.rigs {
-            out.insert(id.clone(), e.to_pb(self.busy_for(e)));
-        }
-        out.into_values().collect()
     }
 }

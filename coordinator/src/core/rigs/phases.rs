@@ -3,10 +3,9 @@
 
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
-use twintune_campaign::AbortPolicy;
+use twintune_campaign::{AbortPolicy, CollectJob, RigJob, RigWork, TrialJob};
 use twintune_control::{Rerun, RunMetrics};
 use twintune_optim::Evaluation;
-use twintune_proto::pb;
 use twintune_store::{
     ArtifactInfo, ArtifactKind, CampaignState, Commit, CrystalModel, RigInfo, TraceRow,
     TrialRecord, TrialState,
@@ -20,8 +19,12 @@ use crate::core::campaign::{Campaign, commit_progress};
 use crate::core::now_ms;
 
 /// What a campaign wants of a rig now.
-pub(super) enum Next {
-    Job(pb::RigJob, Commit),
+pub enum Next {
+    /// A job to send, with the commit that records it (a trial is stored
+    /// as running before it is sent).
+    Job(RigJob, Commit),
+    /// A phase moved on without a job (a fresh model was found, the
+    /// campaign failed): persist it and ask again.
     Changed(Commit),
 }
 
@@ -70,7 +73,7 @@ pub(super) fn next_rig_job(
                 job_id: job_id.to_string(),
                 state: JobState::Collect,
             });
-            pb::rig_job::Job::Collect(pb::CollectJob {
+            RigWork::Collect(CollectJob {
                 samples: target.saturating_sub(have).max(1),
                 vmax_volts: run.plan.collect.vmax_volts.min(rig.vmax_volts),
                 // A resumed collection draws new voltages, not the same ones again.
@@ -126,20 +129,16 @@ pub(super) fn next_rig_job(
                 },
             });
             let commit = commit_progress(c, vec![record]);
-            let job = pb::RigJob {
+            let job = RigJob {
                 job_id: job_id.to_string(),
                 campaign_id: c.record.id.clone(),
-                job: Some(pb::rig_job::Job::Trial(pb::TrialJob {
+                work: RigWork::Trial(TrialJob {
                     params,
-                    reference: Some(
-                        (&reference)
-                            .try_into()
-                            .expect("validated spec has a wire reference"),
-                    ),
+                    reference,
                     iterations,
-                    r#loop: Some((&c.spec.loop_config).into()),
+                    loop_config: c.spec.loop_config,
                     prune_above,
-                })),
+                }),
             };
             return Some(Next::Job(job, commit));
         }
@@ -147,10 +146,10 @@ pub(super) fn next_rig_job(
     };
     let commit = commit_progress(c, vec![]);
     Some(Next::Job(
-        pb::RigJob {
+        RigJob {
             job_id: job_id.to_string(),
             campaign_id: c.record.id.clone(),
-            job: Some(job),
+            work: job,
         },
         commit,
     ))

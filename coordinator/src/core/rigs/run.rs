@@ -4,7 +4,6 @@
 use serde::{Deserialize, Serialize};
 use twintune_campaign::RigPlan;
 use twintune_optim::Optimizer;
-use twintune_proto::pb;
 use twintune_store::{CollectedSample, TraceRow};
 
 use super::collect::{LearningPoint, first_target};
@@ -186,59 +185,11 @@ impl RigRun {
         })
     }
 
-    pub fn to_pb(&self) -> pb::RigProgress {
-        let p = &self.progress;
-        let (final_cost, final_params) = self.final_best();
-        let confirmed = self.confirmed();
-        pb::RigProgress {
-            rig_id: self.plan.id.clone(),
-            crystal: p.crystal.clone(),
-            dataset_id: p.dataset_id.clone(),
-            model_id: p.model_id.clone(),
-            samples_collected: p.samples_collected.max(self.samples.len() as u64),
-            samples_wanted: self.plan.collect.samples,
-            teacher_forced_error_pct: p.teacher_forced_error_pct,
-            free_run_error_pct: p.free_run_error_pct,
-            trials_done: p.trials_done,
-            trials_planned: self.plan.trials_planned(),
-            initial_cost: p.initial_cost,
-            validated_cost: p.validated_cost,
-            final_cost,
-            final_params,
-            check_cost: p.check_cost,
-            learning_curve: p
-                .learning_curve
-                .iter()
-                .map(twintune_proto::learning_point_to_pb)
-                .collect(),
-            final_cost_sd: confirmed.map(|s| s.sd_cost),
-            final_runs: confirmed.map_or(0, |s| s.runs),
-            collection_pulses: p.collection_pulses,
-            trial_iterations: p.trial_iterations,
-            pruned_trials: p.pruned_params.len() as u64,
-            iteration_ms: p.iteration_ms,
-            sim_to_real: p.sim_to_real.as_ref().map_or_else(Vec::new, |s| {
-                s.models
-                    .iter()
-                    .enumerate()
-                    .map(|(i, m)| m.to_pb(i as u64 + 1))
-                    .collect()
-            }),
-            confirm: p.confirm.as_ref().map_or_else(Vec::new, |c| {
-                c.candidates
-                    .iter()
-                    .map(|c| pb::ConfirmCandidate {
-                        source: c.source.clone(),
-                        params: c.params.clone(),
-                        runs: c
-                            .runs
-                            .iter()
-                            .map(|r| twintune_proto::rerun_to_pb(r.as_ref()))
-                            .collect(),
-                    })
-                    .collect()
-            }),
-        }
+    /// Samples collected, those stored and those still in memory.
+    pub fn samples_collected(&self) -> u64 {
+        self.progress
+            .samples_collected
+            .max(self.samples.len() as u64)
     }
 
     pub fn phase(&self) -> Phase {
@@ -272,7 +223,7 @@ impl RigRun {
         self.progress.confirm.as_ref()?.winner()
     }
 
-    fn confirmed(&self) -> Option<twintune_control::RerunStats> {
+    pub fn confirmed(&self) -> Option<twintune_control::RerunStats> {
         self.confirm_winner().map(|w| w.1)
     }
 

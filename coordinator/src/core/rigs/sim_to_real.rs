@@ -15,8 +15,7 @@
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
-use twintune_campaign::CampaignSpec;
-use twintune_proto::pb;
+use twintune_campaign::{CampaignSpec, EvalContext, RefineSearch, SearchCandidate};
 use twintune_store::{ArtifactInfo, ArtifactKind, Commit, TraceRow};
 
 use super::run::{Phase, RigRun};
@@ -35,19 +34,6 @@ pub struct RoundModel {
     pub predicted_cost: Option<f64>,
     /// Candidates it sent to the rig.
     pub candidates: u64,
-}
-
-impl RoundModel {
-    pub fn to_pb(&self, round: u64) -> pb::SimToRealRound {
-        pb::SimToRealRound {
-            round,
-            model_id: self.model_id.clone(),
-            samples: self.samples,
-            free_run_error_pct: self.free_run_error_pct,
-            predicted_cost: self.predicted_cost,
-            candidates: self.candidates,
-        }
-    }
 }
 
 /// The stored state of the rounds.
@@ -101,7 +87,7 @@ impl SimToReal {
 
     /// The round's candidates from the search's (cheapest first): those
     /// not measured or queued already, at most `n`.
-    pub fn queue_found(&mut self, found: &[pb::SearchCandidate], n: u64) {
+    pub fn queue_found(&mut self, found: &[SearchCandidate], n: u64) {
         for c in found {
             if self.queue.len() as u64 >= n {
                 break;
@@ -183,8 +169,8 @@ pub fn begin_round(c: &mut Campaign) -> Commit {
 pub fn search_for(
     run: &RigRun,
     spec: &CampaignSpec,
-    context: &pb::EvalContext,
-) -> Option<pb::RefineSearch> {
+    context: &EvalContext,
+) -> Option<RefineSearch> {
     let s = run.progress.sim_to_real.as_ref()?;
     let (center, _) = s.best()?;
     let bounds = spec.bounds.to_bounds().ok()?;
@@ -196,13 +182,13 @@ pub fn search_for(
         upper.push(bounds.clip(i, x + w));
     }
     let chains = (2 * plan.per_round()) as u32;
-    Some(pb::RefineSearch {
+    Some(RefineSearch {
         center,
         lower,
         upper,
         reference: context.reference.clone(),
         iterations: context.iterations,
-        r#loop: context.r#loop,
+        loop_config: context.loop_config,
         seed: spec.seed ^ (0x5172_0000 + s.round),
         chains,
         budget: (plan.search_evaluations / chains as u64).max(1),
@@ -265,7 +251,7 @@ mod tests {
         s.tried.push((vec![3.0, 3.0], f64::NAN));
         assert_eq!(s.best(), Some((vec![2.0, 2.0], 8.0)));
         assert_eq!(s.ranking(), vec![vec![2.0, 2.0], vec![1.0, 1.0]]);
-        let found = |p: Vec<f64>, cost: f64| pb::SearchCandidate { params: p, cost };
+        let found = |p: Vec<f64>, cost: f64| SearchCandidate { params: p, cost };
         s.queue_found(
             &[
                 found(vec![2.0, 2.0], 1.0),

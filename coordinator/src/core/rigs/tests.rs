@@ -7,8 +7,61 @@ use crate::core::rigs::run::TrialKind;
 use std::time::{Duration, Instant};
 use twintune_campaign::{AbortPolicy, RigPlan};
 use twintune_campaign::{CampaignSpec, CollectPlan, PlantSpec, RefinePlan};
+use twintune_campaign::{
+    EvalResult, Measured, RigJob, RigWork, SearchCandidate, TrainResult, TrainedModel, TrialJob,
+};
+use twintune_control::RunMetrics;
 use twintune_store::CampaignRecord;
-use twintune_store::{ArtifactKind, CollectedSample, SampleChunk, TrialState};
+use twintune_store::{ArtifactKind, CollectedSample, SampleChunk, TraceRow, TrialState};
+
+impl Next {
+    /// The job (none for a phase move) and the commit.
+    fn split(self) -> (Option<RigJob>, Commit) {
+        match self {
+            Next::Job(j, c) => (Some(j), c),
+            Next::Changed(c) => (None, c),
+        }
+    }
+}
+
+/// A trace row at zero.
+fn row() -> TraceRow {
+    TraceRow {
+        r_um: 0.0,
+        y_um: 0.0,
+        u_volts: 0.0,
+        event: false,
+    }
+}
+
+/// Job `job_id` finished with `cost` (a collection: 0).
+fn done(job_id: &str, cost: f64) -> JobResult {
+    JobResult {
+        job_id: job_id.to_string(),
+        outcome: Ok(Measured {
+            cost,
+            metrics: None,
+            pruned: false,
+        }),
+    }
+}
+
+/// Training job `job_id` returned model `model_id` with these held-out errors.
+fn trained(job_id: &str, model_id: &str, model: Vec<u8>, free_run: (f64, f64)) -> TrainResult {
+    TrainResult {
+        job_id: job_id.to_string(),
+        outcome: Ok(TrainedModel {
+            model,
+            model_id: model_id.to_string(),
+            teacher_forced_error_pct: 0.5,
+            free_run_error_pct: free_run.0,
+            free_run_error_se_pct: free_run.1,
+            gain: None,
+            kept_earlier: false,
+            candidates: vec![],
+        }),
+    }
+}
 
 fn spec(policy: AbortPolicy) -> CampaignSpec {
     CampaignSpec {
@@ -66,18 +119,18 @@ fn rig_info() -> RigInfo {
     }
 }
 
-fn job(core: &mut Core) -> pb::RigJob {
+fn job(core: &mut Core) -> RigJob {
     loop {
-        let (job, _) = core.rig_job("rig-a", 9).expect("a job");
-        if job.job.is_some() {
+        let (job, _) = core.rig_job("rig-a", 9).map(Next::split).expect("a job");
+        if let Some(job) = job {
             return job;
         }
     }
 }
 
-fn samples(n: usize) -> Vec<pb::Sample> {
+fn samples(n: usize) -> Vec<CollectedSample> {
     (0..n)
-        .map(|i| pb::Sample {
+        .map(|i| CollectedSample {
             voltage_v: 100.0,
             position_um: i as f64,
             t_ms: i as u64,
@@ -88,26 +141,12 @@ fn samples(n: usize) -> Vec<pb::Sample> {
 /// Collect and train, ending in the optimize phase.
 fn collect_and_train(core: &mut Core) {
     let j = job(core);
-    let Some(pb::rig_job::Job::Collect(cj)) = &j.job else {
+    let RigWork::Collect(cj) = &j.work else {
         panic!("first job is the collection: {j:?}")
     };
     assert_eq!(cj.samples, 120);
-    core.rig_collect_progress(
-        "rig-a",
-        &pb::CollectProgress {
-            job_id: j.job_id.clone(),
-            samples: samples(120),
-        },
-    );
-    let (_, commit) = core
-        .rig_result(
-            "rig-a",
-            &pb::JobResult {
-                job_id: j.job_id.clone(),
-                ..Default::default()
-            },
-        )
-        .unwrap();
+    core.rig_collect_progress("rig-a", &j.job_id, &samples(120));
+    let (_, commit) = core.rig_result("rig-a", &done(&j.job_id, 0.0)).unwrap();
     let (info, data) = &commit.artifacts[0];
     assert_eq!(info.kind, ArtifactKind::Dataset);
     assert_eq!(info.labels["rig"], "rig-a");
@@ -125,16 +164,7 @@ fn collect_and_train(core: &mut Core) {
     let t = core.train_job(1).expect("training job");
     assert!(core.train_job(2).is_none(), "one training job per campaign");
     let (_, commit) = core
-        .train_result(&pb::TrainResult {
-            job_id: t.job_id,
-            model: vec![1, 2, 3],
-            model_id: "m1".into(),
-            teacher_forced_error_pct: 0.5,
-            free_run_error_pct: 1.5,
-            free_run_error_se_pct: 0.1,
-            error: String::new(),
-            ..Default::default()
-        })
+        .train_result(&trained(&t.job_id, "m1", vec![1, 2, 3], (1.5, 0.1)))
         .unwrap();
     assert_eq!(commit.crystal_models[0].crystal, "xtal-a");
     assert_eq!(core.campaigns["c"].phase(), Phase::Optimize);
@@ -142,67 +172,63 @@ fn collect_and_train(core: &mut Core) {
 
 fn optimize(core: &mut Core) {
     while let Some(b) = core.lease(1, Instant::now()) {
-        assert_eq!(
-            b.contexts[0].plant.as_ref().unwrap().plant,
-            Some(pb::plant_spec::Plant::ModelId("m1".into()))
-        );
-        let r: Vec<pb::CandidateResult> = b
+        assert_eq!(b.contexts[0].plant, PlantSpec::Model { id: "m1".into() });
+        let r: Vec<EvalResult> = b
             .tasks
             .iter()
-            .map(|t| pb::CandidateResult {
+            .map(|t| EvalResult {
                 task: t.task,
-                cost: 100.0 + t.params[0],
-                ..Default::default()
+                outcome: Ok(Measured {
+                    cost: 100.0 + t.params[0],
+                    metrics: None,
+                    pruned: false,
+                }),
             })
             .collect();
-        core.complete(&b.batch_id, &r);
+        core.complete(&b.id, &r);
     }
     assert_eq!(core.campaigns["c"].phase(), Phase::Validate);
 }
 
-fn trial_result(core: &mut Core, j: &pb::RigJob, cost: f64) -> Commit {
+fn trial_result(core: &mut Core, j: &RigJob, cost: f64) -> Commit {
     trial_result_pruned(core, j, cost, false)
 }
 
-fn trial_result_pruned(core: &mut Core, j: &pb::RigJob, cost: f64, pruned: bool) -> Commit {
-    core.rig_trial_progress(
-        "rig-a",
-        &pb::TrialProgress {
-            job_id: j.job_id.clone(),
-            rows: vec![pb::TraceRow::default(); 4],
-        },
-    );
+fn trial_result_pruned(core: &mut Core, j: &RigJob, cost: f64, pruned: bool) -> Commit {
+    core.rig_trial_progress("rig-a", &j.job_id, &[row(); 4]);
     core.rig_result(
         "rig-a",
-        &pb::JobResult {
+        &JobResult {
             job_id: j.job_id.clone(),
-            cost,
-            metrics: Some(pb::CandidateMetrics {
-                iterations: if pruned { 4 } else { 40 },
-                events: 2,
-                plateau_end_error_um: 0.1,
-                ..Default::default()
+            outcome: Ok(Measured {
+                cost,
+                metrics: Some(RunMetrics {
+                    cost,
+                    iterations: if pruned { 4 } else { 40 },
+                    events: 2,
+                    plateau_end_error_um: 0.1,
+                    ..Default::default()
+                }),
+                pruned,
             }),
-            error: String::new(),
-            pruned,
         },
     )
     .unwrap()
     .1
 }
 
-fn trial_of(j: &pb::RigJob) -> Option<&pb::TrialJob> {
-    match &j.job {
-        Some(pb::rig_job::Job::Trial(t)) => Some(t),
-        _ => None,
+fn trial_of(j: &RigJob) -> Option<&TrialJob> {
+    match &j.work {
+        RigWork::Trial(t) => Some(t),
+        RigWork::Collect(_) => None,
     }
 }
 
 /// The next trial job, skipping phase moves that dispatch nothing.
-fn next_trial_job(core: &mut Core) -> Option<pb::RigJob> {
+fn next_trial_job(core: &mut Core) -> Option<RigJob> {
     loop {
-        let (j, _) = core.rig_job("rig-a", 9)?;
-        if trial_of(&j).is_some() {
+        let (j, _) = core.rig_job("rig-a", 9)?.split();
+        if let Some(j) = j.filter(|j| trial_of(j).is_some()) {
             return Some(j);
         }
     }
@@ -213,27 +239,15 @@ fn non_finite_rows_are_dropped_and_a_non_finite_cost_fails_the_trial() {
     let mut core = core_with(spec(AbortPolicy::Skip));
     collect_and_train(&mut core);
     optimize(&mut core);
-    let (j, _) = core.rig_job("rig-a", 9).expect("the first trial");
-    let nan_row = pb::TraceRow {
+    let (j, _) = core.rig_job("rig-a", 9).map(Next::split).expect("a move");
+    let j = j.expect("the first trial");
+    let nan_row = TraceRow {
         y_um: f64::NAN,
-        ..Default::default()
+        ..row()
     };
-    core.rig_trial_progress(
-        "rig-a",
-        &pb::TrialProgress {
-            job_id: j.job_id.clone(),
-            rows: vec![pb::TraceRow::default(), nan_row, pb::TraceRow::default()],
-        },
-    );
+    core.rig_trial_progress("rig-a", &j.job_id, &[row(), nan_row, row()]);
     let (_, commit) = core
-        .rig_result(
-            "rig-a",
-            &pb::JobResult {
-                job_id: j.job_id.clone(),
-                cost: f64::NAN,
-                ..Default::default()
-            },
-        )
+        .rig_result("rig-a", &done(&j.job_id, f64::NAN))
         .unwrap();
     let stored = &commit.campaigns[0].trials[0];
     assert_eq!(stored.state, TrialState::Failed);
@@ -310,20 +324,23 @@ fn campaign_runs_every_phase_and_keeps_the_best_confirmed_mean() {
     assert_eq!(sent[2].2, Some(300.0 * 1.25));
     let c = &core.campaigns["c"];
     assert_eq!(c.record.state, CampaignState::Done);
-    let p = c.rig.as_ref().unwrap().to_pb();
+    let run = c.rig.as_ref().unwrap();
+    let p = &run.progress;
     assert_eq!(p.initial_cost, Some(500.0));
     assert_eq!(p.validated_cost, Some(300.0));
+    let (final_cost, final_params) = run.final_best();
     assert_eq!(
-        p.final_cost,
+        final_cost,
         Some(250.0),
         "the best mean of re-runs, not the luckiest refinement trial (200)"
     );
-    assert_eq!(p.final_params, validated);
-    assert_eq!(p.final_runs, 3);
-    assert!((p.final_cost_sd.unwrap() - 5.0).abs() < 1e-9);
+    assert_eq!(final_params, validated);
+    let confirmed = run.confirmed().unwrap();
+    assert_eq!(confirmed.runs, 3);
+    assert!((confirmed.sd_cost - 5.0).abs() < 1e-9);
     assert_eq!(sent[11].1, validated, "the check runs the confirmed winner");
     assert_eq!(p.trials_done, 12);
-    assert_eq!(p.trials_planned, 12);
+    assert_eq!(run.plan.trials_planned(), 12);
     assert_eq!(p.collection_pulses, 120);
     assert_eq!(p.trial_iterations, 12 * 40);
     assert_eq!(p.iteration_ms, 3000);
@@ -348,7 +365,7 @@ fn adaptive_collection_collects_in_chunks_until_the_model_stops_improving() {
     let mut asked = Vec::new();
     loop {
         let j = job(&mut core);
-        let Some(pb::rig_job::Job::Collect(cj)) = &j.job else {
+        let RigWork::Collect(cj) = &j.work else {
             break;
         };
         asked.push(cj.samples);
@@ -357,23 +374,9 @@ fn adaptive_collection_collects_in_chunks_until_the_model_stops_improving() {
         for (k, s) in chunk.iter_mut().enumerate() {
             s.position_um = (have + k) as f64;
         }
-        core.rig_collect_progress(
-            "rig-a",
-            &pb::CollectProgress {
-                job_id: j.job_id.clone(),
-                samples: chunk,
-            },
-        )
-        .unwrap();
-        let (_, commit) = core
-            .rig_result(
-                "rig-a",
-                &pb::JobResult {
-                    job_id: j.job_id.clone(),
-                    ..Default::default()
-                },
-            )
+        core.rig_collect_progress("rig-a", &j.job_id, &chunk)
             .unwrap();
+        let (_, commit) = core.rig_result("rig-a", &done(&j.job_id, 0.0)).unwrap();
         let (info, data) = &commit.artifacts[0];
         assert_eq!(info.kind, ArtifactKind::Dataset);
         assert_eq!(
@@ -388,16 +391,12 @@ fn adaptive_collection_collects_in_chunks_until_the_model_stops_improving() {
         let t = core.train_job(1).expect("training after each chunk");
         let (err, se) = errors.next().unwrap();
         let (_, commit) = core
-            .train_result(&pb::TrainResult {
-                job_id: t.job_id,
-                model: vec![1, 2, 3, asked.len() as u8],
-                model_id: format!("m{}", asked.len()),
-                teacher_forced_error_pct: 0.5,
-                free_run_error_pct: err,
-                free_run_error_se_pct: se,
-                error: String::new(),
-                ..Default::default()
-            })
+            .train_result(&trained(
+                &t.job_id,
+                &format!("m{}", asked.len()),
+                vec![1, 2, 3, asked.len() as u8],
+                (err, se),
+            ))
             .unwrap();
         let phase = core.campaigns["c"].phase();
         if phase == Phase::Optimize {
@@ -411,8 +410,8 @@ fn adaptive_collection_collects_in_chunks_until_the_model_stops_improving() {
     }
     assert_eq!(asked, [100, 100, 100], "stopped below the cap of 400");
     let run = core.campaigns["c"].rig.as_ref().unwrap();
-    let p = run.to_pb();
-    assert_eq!(p.samples_collected, 300);
+    assert_eq!(run.samples_collected(), 300);
+    let p = &run.progress;
     assert_eq!(p.collection_pulses, 300);
     assert_eq!(p.model_id, "m3");
     assert_eq!(
@@ -456,7 +455,7 @@ fn a_pruned_trial_is_stored_as_pruned_and_never_confirmed_or_completed() {
         }
     }
     let run = core.campaigns["c"].rig.as_ref().unwrap();
-    assert_eq!(run.to_pb().pruned_trials, 1);
+    assert_eq!(run.progress.pruned_params.len(), 1);
     let confirm = run.progress.confirm.as_ref().unwrap();
     assert!(
         confirm
@@ -466,8 +465,7 @@ fn a_pruned_trial_is_stored_as_pruned_and_never_confirmed_or_completed() {
         "a pruned point is never a candidate"
     );
     // its partial iterations count as rig time
-    let p = run.to_pb();
-    assert_eq!(p.trial_iterations, (n - 1) * 40 + 4);
+    assert_eq!(run.progress.trial_iterations, (n - 1) * 40 + 4);
 }
 
 #[test]
@@ -627,26 +625,17 @@ fn a_restart_during_confirm_resumes_without_re_running_a_finished_confirmation()
 
 /// Collection, training and optimisation, then the first rig trial with
 /// `rows` of its trace streamed.
-fn first_trial_with_rows(core: &mut Core, rows: usize) -> pb::RigJob {
+fn first_trial_with_rows(core: &mut Core, rows: usize) -> RigJob {
     collect_and_train(core);
     optimize(core);
     let j = job(core);
-    core.rig_trial_progress(
-        "rig-a",
-        &pb::TrialProgress {
-            job_id: j.job_id.clone(),
-            rows: vec![pb::TraceRow::default(); rows],
-        },
-    );
+    core.rig_trial_progress("rig-a", &j.job_id, &vec![row(); rows]);
     j
 }
 
 /// A result of job `job_id` arriving now changes nothing.
 fn late_result_is_ignored(core: &mut Core, job_id: &str) -> bool {
-    let r = pb::JobResult {
-        job_id: job_id.to_string(),
-        ..Default::default()
-    };
+    let r = done(job_id, 0.0);
     core.rig_result("rig-a", &r).is_none()
 }
 
@@ -666,8 +655,8 @@ fn a_lost_rig_aborts_its_trial_once_and_the_campaign_waits_for_it() {
     // Its late result is ignored.
     assert!(late_result_is_ignored(&mut core, &j.job_id));
     core.rig_connected(rig_info(), 10, None);
-    let (next, _) = core.rig_job("rig-a", 10).unwrap();
-    let Some(pb::rig_job::Job::Trial(_)) = &next.job else {
+    let (next, _) = core.rig_job("rig-a", 10).map(Next::split).unwrap();
+    let Some(RigWork::Trial(_)) = next.map(|j| j.work) else {
         panic!("a trial")
     };
     let p = core.campaigns["c"].rig.as_ref().unwrap();
@@ -710,15 +699,11 @@ fn an_operator_estop_aborts_the_trial_holds_the_rig_and_the_campaign_waits() {
     // nothing more goes to the rig, its late result changes nothing
     assert!(core.rig_job("rig-a", 9).is_none(), "a held rig gets no job");
     assert!(late_result_is_ignored(&mut core, &j.job_id));
-    let status = core.status("c").unwrap();
-    assert!(
-        status.message.starts_with("waiting: rig rig-a"),
-        "{}",
-        status.message
-    );
-    assert_eq!(core.rigs_pb(vec![])[0].state, "e-stopped");
+    let waiting = core.waiting_message(&core.campaigns["c"]).unwrap();
+    assert!(waiting.starts_with("waiting: rig rig-a"), "{waiting}");
+    assert_eq!(core.rig_state_labels(), ["e-stopped"]);
     // telemetry from before the stop does not lift it
-    core.rig_telemetry("rig-a", 9, pb::RigTelemetry::default());
+    core.rig_telemetry("rig-a", 9, twintune_campaign::RigTelemetry::default());
     assert!(core.rig_job("rig-a", 9).is_none());
     // an agent that still holds it comes back held
     core.rig_connected(
@@ -729,9 +714,9 @@ fn an_operator_estop_aborts_the_trial_holds_the_rig_and_the_campaign_waits() {
     assert!(core.rig_job("rig-a", 10).is_none());
     // restarted with --reset-estop: the campaign goes on where it was
     core.rig_connected(rig_info(), 11, None);
-    let (next, _) = core.rig_job("rig-a", 11).unwrap();
-    assert!(matches!(next.job, Some(pb::rig_job::Job::Trial(_))));
-    assert!(core.status("c").unwrap().message.is_empty());
+    let (next, _) = core.rig_job("rig-a", 11).map(Next::split).unwrap();
+    assert!(matches!(next.map(|j| j.work), Some(RigWork::Trial(_))));
+    assert_eq!(core.waiting_message(&core.campaigns["c"]), None);
     // an offline rig cannot be stopped from here
     core.rig_lost("rig-a", 11).unwrap();
     assert_eq!(
@@ -751,13 +736,7 @@ fn collected_samples_are_committed_as_they_arrive_and_a_restart_resumes_from_the
         let mut chunk = samples(30);
         chunk[0].position_um = f64::NAN; // dropped, never stored
         let commit = core
-            .rig_collect_progress(
-                "rig-a",
-                &pb::CollectProgress {
-                    job_id: j.job_id.clone(),
-                    samples: chunk,
-                },
-            )
+            .rig_collect_progress("rig-a", &j.job_id, &chunk)
             .expect("samples to store");
         let c = &commit.campaigns[0];
         assert_eq!(c.id, "c");
@@ -775,14 +754,8 @@ fn collected_samples_are_committed_as_they_arrive_and_a_restart_resumes_from_the
     }
     // a stale job id stores nothing
     assert!(
-        core.rig_collect_progress(
-            "rig-a",
-            &pb::CollectProgress {
-                job_id: "old".into(),
-                samples: samples(5),
-            },
-        )
-        .is_none()
+        core.rig_collect_progress("rig-a", "old", &samples(5))
+            .is_none()
     );
     // A new coordinator: the campaign as stored, its samples from the store.
     let mut core = core_with(spec(AbortPolicy::Skip));
@@ -795,12 +768,12 @@ fn collected_samples_are_committed_as_they_arrive_and_a_restart_resumes_from_the
         .unwrap()
         .set_samples(&all);
     let j = job(&mut core);
-    let Some(pb::rig_job::Job::Collect(cj)) = &j.job else {
+    let RigWork::Collect(cj) = &j.work else {
         panic!("the collection goes on: {j:?}")
     };
     assert_eq!(cj.samples, 120 - 58, "only what is missing");
     let run = core.campaigns["c"].rig.as_ref().unwrap();
-    assert_eq!(run.to_pb().samples_collected, 58);
+    assert_eq!(run.samples_collected(), 58);
 }
 
 #[test]
@@ -811,11 +784,11 @@ fn rerun_policy_tries_the_aborted_parameters_again_as_a_new_trial() {
     let j = job(&mut core);
     core.rig_lost("rig-a", 9).unwrap();
     core.rig_connected(rig_info(), 10, None);
-    let (_, commit) = core.rig_job("rig-a", 10).unwrap();
+    let (_, commit) = core.rig_job("rig-a", 10).map(Next::split).unwrap();
     let t = &commit.campaigns[0].trials[0];
     assert_eq!(t.index, 1, "a new trial, the aborted one stays as it was");
     assert_eq!(t.phase, "initial");
-    let Some(pb::rig_job::Job::Trial(first)) = j.job else {
+    let RigWork::Trial(first) = j.work else {
         panic!()
     };
     assert_eq!(t.params, first.params);
@@ -836,8 +809,8 @@ fn a_fresh_model_of_the_crystal_skips_collection_and_training() {
             free_run_error_pct: 2.0,
         },
     );
-    let (j, _) = core.rig_job("rig-a", 9).unwrap();
-    assert!(j.job.is_none());
+    let (j, _) = core.rig_job("rig-a", 9).map(Next::split).unwrap();
+    assert!(j.is_none());
     assert_eq!(core.campaigns["c"].phase(), Phase::Optimize);
     assert_eq!(
         core.campaigns["c"].rig.as_ref().unwrap().progress.model_id,
@@ -849,7 +822,7 @@ fn a_fresh_model_of_the_crystal_skips_collection_and_training() {
     let mut core2 = core_with(s);
     core2.crystal_models = core.crystal_models.clone();
     let j = job(&mut core2);
-    assert!(matches!(j.job, Some(pb::rig_job::Job::Collect(_))));
+    assert!(matches!(j.work, RigWork::Collect(_)));
 }
 
 #[test]
@@ -865,8 +838,8 @@ fn a_rig_below_the_loops_vmax_fails_the_campaign_with_a_clear_message() {
         11,
         None,
     );
-    let (j, _) = core.rig_job("rig-a", 11).unwrap();
-    assert!(j.job.is_none());
+    let (j, _) = core.rig_job("rig-a", 11).map(Next::split).unwrap();
+    assert!(j.is_none());
     let c = &core.campaigns["c"];
     assert_eq!(c.record.state, CampaignState::Failed);
     assert!(
@@ -890,8 +863,20 @@ fn sim_to_real_spec() -> CampaignSpec {
     s
 }
 
-fn found(params: Vec<f64>, cost: f64) -> pb::SearchCandidate {
-    pb::SearchCandidate { params, cost }
+/// A sim-to-real round's model (free-run error 2 %) and its search's finds.
+fn searched(
+    job_id: &str,
+    model_id: &str,
+    model: Vec<u8>,
+    found: Vec<SearchCandidate>,
+) -> TrainResult {
+    let mut r = trained(job_id, model_id, model, (2.0, 0.0));
+    r.outcome.as_mut().unwrap().candidates = found;
+    r
+}
+
+fn found(params: Vec<f64>, cost: f64) -> SearchCandidate {
+    SearchCandidate { params, cost }
 }
 
 /// Lines of a dataset CSV, its header included.
@@ -915,8 +900,8 @@ fn sim_to_real_rounds_train_on_the_trials_traces_and_trial_what_the_search_found
     for round in 1..=2u64 {
         // The round begins: the dataset grows by the traces, is stored,
         // and a worker gets it with a search around the incumbent.
-        let (j, commit) = core.rig_job("rig-a", 9).unwrap();
-        assert!(j.job.is_none(), "a round starts with no rig job");
+        let (j, commit) = core.rig_job("rig-a", 9).map(Next::split).unwrap();
+        assert!(j.is_none(), "a round starts with no rig job");
         let (info, data) = &commit.artifacts[0];
         assert_eq!(info.kind, ArtifactKind::Dataset);
         datasets.push(lines(data));
@@ -940,19 +925,17 @@ fn sim_to_real_rounds_train_on_the_trials_traces_and_trial_what_the_search_found
             p
         };
         let (_, commit) = core
-            .train_result(&pb::TrainResult {
-                job_id: t.job_id,
-                model: vec![round as u8],
-                model_id: format!("corrected{round}"),
-                free_run_error_pct: 2.0,
-                candidates: vec![
+            .train_result(&searched(
+                &t.job_id,
+                &format!("corrected{round}"),
+                vec![round as u8],
+                vec![
                     found(s.center.clone(), 300.0),
                     found(new(1.0), 310.0),
                     found(new(2.0), 320.0),
                     found(new(3.0), 330.0),
                 ],
-                ..Default::default()
-            })
+            ))
             .unwrap();
         assert!(
             commit.crystal_models.is_empty(),
@@ -1017,13 +1000,12 @@ fn a_restart_mid_round_keeps_the_rounds_queue_and_needs_the_dataset_again() {
     a[1] = s.lower[1];
     let mut b = s.center.clone();
     b[1] = s.upper[1];
-    core.train_result(&pb::TrainResult {
-        job_id: t.job_id,
-        model: vec![1],
-        model_id: "corrected1".into(),
-        candidates: vec![found(a.clone(), 1.0), found(b.clone(), 2.0)],
-        ..Default::default()
-    })
+    core.train_result(&searched(
+        &t.job_id,
+        "corrected1",
+        vec![1],
+        vec![found(a.clone(), 1.0), found(b.clone(), 2.0)],
+    ))
     .unwrap();
     let j = next_trial_job(&mut core).unwrap();
     assert_eq!(trial_of(&j).unwrap().params, a);
@@ -1049,8 +1031,8 @@ fn a_restart_mid_round_keeps_the_rounds_queue_and_needs_the_dataset_again() {
     let j = next_trial_job(&mut core).unwrap();
     assert_eq!(trial_of(&j).unwrap().params, b, "the queue survived");
     trial_result(&mut core, &j, 360.0);
-    let (j, commit) = core.rig_job("rig-a", 9).unwrap();
-    assert!(j.job.is_none());
+    let (j, commit) = core.rig_job("rig-a", 9).map(Next::split).unwrap();
+    assert!(j.is_none());
     // the stored dataset, then the traces of the two trials of round 1
     assert_eq!(lines(&commit.artifacts[0].1), 2 + 6);
 }

@@ -2,10 +2,10 @@
 //! back and the campaign moves on (or collects more).
 
 use std::collections::BTreeMap;
-use twintune_proto::pb;
+use twintune_campaign::{TrainJob, TrainResult, TrainedModel};
 use twintune_store::{ArtifactInfo, ArtifactKind, CampaignState, Commit, CrystalModel};
 
-use super::collect::{LearningPoint, next_target};
+use super::collect::next_target;
 use super::phases::fail;
 use super::run::Phase;
 use super::sim_to_real::{RoundModel, search_for};
@@ -13,7 +13,7 @@ use crate::core::campaign::{Campaign, commit_progress};
 use crate::core::{ConnId, Core, now_ms};
 
 impl Core {
-    pub fn train_job(&mut self, conn: ConnId) -> Option<pb::TrainJob> {
+    pub fn train_job(&mut self, conn: ConnId) -> Option<TrainJob> {
         if self.draining {
             return None;
         }
@@ -34,7 +34,7 @@ impl Core {
             run.train = Some((job_id.clone(), conn));
             let search = search_for(run, &c.spec, &c.context);
             let plan = &run.plan.train;
-            return Some(pb::TrainJob {
+            return Some(TrainJob {
                 job_id,
                 campaign_id: c.record.id.clone(),
                 dataset_csv: csv.as_ref().clone(),
@@ -69,19 +69,20 @@ impl Core {
 
     /// Applies a training result: the model is stored, becomes the crystal's
     /// current model, and the campaign optimises on it.
-    pub fn train_result(&mut self, r: &pb::TrainResult) -> Option<(String, Commit)> {
+    pub fn train_result(&mut self, result: &TrainResult) -> Option<(String, Commit)> {
         let (cid, c) = self.campaigns.iter_mut().find(|(_, c)| {
             c.rig
                 .as_ref()
                 .and_then(|run| run.train.as_ref())
-                .is_some_and(|(j, _)| *j == r.job_id)
+                .is_some_and(|(j, _)| *j == result.job_id)
         })?;
         let cid = cid.clone();
         let run = c.rig.as_mut().expect("found by its rig run");
         run.train = None;
-        if !r.error.is_empty() {
-            return Some((cid, fail(c, format!("training failed: {}", r.error))));
-        }
+        let r = match &result.outcome {
+            Ok(r) => r,
+            Err(e) => return Some((cid, fail(c, format!("training failed: {e}")))),
+        };
         if r.model.is_empty() || !twintune_control::Label::is_valid(&r.model_id) {
             let msg = format!("training returned no usable model (id {:?})", r.model_id);
             return Some((cid, fail(c, msg)));
@@ -90,14 +91,9 @@ impl Core {
         if run.progress.sim_to_real.is_some() {
             return Some((cid, round_result(c, r)));
         }
-        run.progress.learning_curve.push(LearningPoint {
-            samples: run.progress.samples_collected,
-            free_run_error_pct: r.free_run_error_pct,
-            free_run_error_se_pct: r.free_run_error_se_pct,
-            gain_pct: r.compared.then_some(r.gain_pct),
-            gain_se_pct: r.compared.then_some(r.gain_se_pct),
-            kept_earlier: r.kept_earlier,
-        });
+        run.progress
+            .learning_curve
+            .push(r.learning_point(run.progress.samples_collected));
         if let Some(next) = next_target(
             &run.progress.learning_curve,
             run.plan.collect.chunk(),
@@ -174,7 +170,7 @@ impl Core {
 /// the rig and refinement goes on; the model is stored for the record (the
 /// crystal's model stays the one of the collection: these traces are of
 /// this campaign's controllers).
-fn round_result(c: &mut Campaign, r: &pb::TrainResult) -> Commit {
+fn round_result(c: &mut Campaign, r: &TrainedModel) -> Commit {
     let cid = c.record.id.clone();
     let run = c.rig.as_mut().expect("rig campaign");
     let per_round = run.plan.refine.per_round();
