@@ -188,7 +188,9 @@ async fn run(
             l.local_addr()?,
             path.display()
         );
-        opts.dashboard = Some(l);
+        let tokens = opts.security.tokens.clone();
+        opts.companions
+            .push(twintune_coordinator::dashboard::companion(l, None, tokens));
     }
     let coordinator = tokio::spawn({
         let stop = stop.clone();

@@ -129,13 +129,23 @@ pub async fn run(
         }
         None => None,
     };
+    let companions = dashboard
+        .map(|l| {
+            dashboard::companion(
+                l,
+                config.security.metrics_tls.clone(),
+                config.security.tokens.clone(),
+            )
+        })
+        .into_iter()
+        .collect();
     let opts = ServeOptions {
         batch_size: config.batch_size,
         lease: config.lease,
         limits: config.limits,
         metrics,
         metrics_token: config.metrics_token,
-        dashboard,
+        companions,
         listener: config.listener_limits,
         security: config.security,
         leadership: config.leadership,

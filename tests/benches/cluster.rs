@@ -229,7 +229,12 @@ impl Cluster {
                 .await
                 .expect("binding the dashboard port");
             dash = Some(l.local_addr().unwrap().port());
-            opts.dashboard = Some(l);
+            opts.companions
+                .push(twintune_coordinator::dashboard::companion(
+                    l,
+                    None,
+                    Default::default(),
+                ));
         }
         let server = tokio::spawn({
             let serve = twintune_coordinator::serve(

@@ -13,16 +13,9 @@ use sha2::{Digest, Sha256};
 use twintune_security::{Role, Tokens};
 
 use super::pages;
+use super::view::Viewer;
 
 const COOKIE: &str = "twintune_token";
-
-/// A request that may see the pages, and the CSRF value its forms carry.
-#[derive(Clone, Debug)]
-pub(crate) struct Viewer {
-    pub csrf: String,
-    /// Tokens are on: the pages offer a logout.
-    pub tokens_on: bool,
-}
 
 pub(super) enum Access {
     Allowed(Viewer),

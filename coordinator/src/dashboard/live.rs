@@ -19,9 +19,8 @@ use twintune_proto::{ServiceError, pb};
 use twintune_report::HistoryBuilder;
 use twintune_store::Store;
 
-use super::auth::Viewer;
 use super::pages;
-use crate::core::RunningTrial;
+use super::view::{CampaignView, Viewer};
 use crate::service::Coordinator;
 
 /// How often an open page's stream looks for changes.
@@ -34,20 +33,6 @@ pub(super) enum Page {
     Index,
     Rigs,
     Campaign(String),
-}
-
-/// Everything a campaign's page draws.
-pub(crate) struct CampaignView {
-    pub status: pb::CampaignStatus,
-    pub result: pb::CampaignResult,
-    /// Finished and running trials, newest last, without traces.
-    pub trials: Vec<pb::Trial>,
-    /// The trace of the last finished trial, shown while none runs.
-    pub last_trace: Option<pb::Trial>,
-    pub history: HistoryBuilder,
-    /// History entries read so far.
-    pub history_read: u64,
-    pub running: Option<RunningTrial>,
 }
 
 impl CampaignView {

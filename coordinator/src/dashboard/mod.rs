@@ -9,7 +9,10 @@
 //!   same-origin check that holds with tokens off too.
 //! - [`pages`]: the pages and their fragments, pure functions of what the
 //!   coordinator reports.
-//! - [`live`]: the event stream of one open page.
+//! - [`live`]: the event stream of one open page, and the loading of a
+//!   campaign's view.
+//! - [`view`]: what the pages draw (the viewer, a campaign's view), plain
+//!   data that the gate, the pages and the stream share.
 //!
 //! Two controls change state: cancel a campaign, and e-stop a rig. The
 //! e-stop only stops; nothing the browser sends starts a pulse.
@@ -17,8 +20,9 @@
 mod auth;
 mod live;
 mod pages;
+mod view;
 
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 
 use axum::Router;
 use axum::extract::{Form, Path, Query, State};
@@ -27,11 +31,12 @@ use axum::response::{IntoResponse, Redirect, Response};
 use axum::routing::{get, post};
 use serde::Deserialize;
 use tokio_util::sync::CancellationToken;
-use twintune_proto::{ServiceError, pb};
+use twintune_proto::ServiceError;
 use twintune_store::Store;
 
-use crate::service::Coordinator;
-use auth::{Access, Gate, Viewer};
+use crate::service::{Companion, Coordinator, Slot};
+use auth::{Access, Gate};
+use view::Viewer;
 
 /// Most connections the dashboard holds at once; more wait in the accept
 /// queue until one closes.
@@ -39,7 +44,7 @@ pub const MAX_CONNECTIONS: usize = 1024;
 
 /// What every handler shares.
 struct Dash<S: Store> {
-    slot: Arc<OnceLock<Arc<Coordinator<S>>>>,
+    slot: Slot<S>,
     gate: Gate,
     /// Ends the event streams (an open stream would hold a graceful
     /// shutdown for ever).
@@ -110,12 +115,24 @@ fn service_error(e: ServiceError) -> Response {
     pages::error_page(status, title, &e.to_string())
 }
 
-/// Serves the dashboard on `listener` until `stop` (TLS when `tls` is
-/// given, the same certificate as the gRPC listener).
-pub async fn serve_dashboard<S: Store + Clone>(
+/// The dashboard on `listener`, as a companion of [`crate::serve`]: served
+/// while the gRPC listener is (TLS when `tls` is given, the same
+/// certificate as the gRPC listener).
+pub fn companion<S: Store + Clone>(
     listener: tokio::net::TcpListener,
     tls: Option<Arc<tokio_rustls::rustls::ServerConfig>>,
-    slot: Arc<OnceLock<Arc<Coordinator<S>>>>,
+    tokens: twintune_security::Tokens,
+) -> Companion<S> {
+    Box::new(move |slot, stop| {
+        tokio::spawn(serve_dashboard(listener, tls, slot, tokens, stop));
+    })
+}
+
+/// Serves the dashboard on `listener` until `stop`.
+async fn serve_dashboard<S: Store + Clone>(
+    listener: tokio::net::TcpListener,
+    tls: Option<Arc<tokio_rustls::rustls::ServerConfig>>,
+    slot: Slot<S>,
     tokens: twintune_security::Tokens,
     stop: CancellationToken,
 ) {
@@ -193,7 +210,7 @@ async fn campaign<S: Store + Clone>(
     headers: HeaderMap,
 ) -> Page {
     let (viewer, coord) = st.enter(&headers)?;
-    let view = live::CampaignView::load(&coord, &id)
+    let view = view::CampaignView::load(&coord, &id)
         .await
         .map_err(service_error)?;
     Ok(pages::campaign_page(&viewer, &view))
@@ -327,11 +344,4 @@ async fn logout<S: Store + Clone>(State(st): State<Shared<S>>, headers: HeaderMa
         r.headers_mut().insert(header::SET_COOKIE, v);
     }
     r
-}
-
-/// A campaign's status, for the pages.
-pub(crate) fn state_label(s: &pb::CampaignStatus) -> &'static str {
-    pb::CampaignState::try_from(s.state)
-        .map(|st| st.label())
-        .unwrap_or("unknown")
 }

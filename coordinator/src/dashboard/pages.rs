@@ -9,9 +9,7 @@ use twintune_proto::pb;
 use twintune_report::Run;
 use twintune_report::live::{STYLE, cost_figure, escape, number, seconds, trial_figure};
 
-use super::auth::Viewer;
-use super::live::CampaignView;
-use super::state_label;
+use super::view::{CampaignView, Viewer, state_label};
 
 /// Where a page's live updates come from.
 enum Live<'a> {

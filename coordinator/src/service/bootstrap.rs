@@ -19,8 +19,17 @@ use twintune_store::Store;
 
 use super::{Coordinator, Handle, Limits};
 
+/// Where the coordinator lands once this process holds the lease; empty
+/// while it is a standby. What is served beside the gRPC listener reads it.
+pub type Slot<S> = Arc<OnceLock<Arc<Coordinator<S>>>>;
+
+/// A listener served beside the gRPC one (the web dashboard), given by the
+/// caller so that the service knows nothing of it: started with the slot
+/// and the token that stops it with the server.
+pub type Companion<S> = Box<dyn FnOnce(Slot<S>, CancellationToken) + Send>;
+
 /// How [`serve`] runs: batching, leases, limits, metrics and security.
-pub struct ServeOptions {
+pub struct ServeOptions<S: Store> {
     /// Most candidates per batch.
     pub batch_size: usize,
     /// How long a worker has to answer a batch before it is handed out again.
@@ -30,8 +39,8 @@ pub struct ServeOptions {
     pub metrics: Option<tokio::net::TcpListener>,
     /// With tokens on, a metrics scrape must send the operator token.
     pub metrics_token: bool,
-    /// Where to serve the web dashboard ([`crate::dashboard`]).
-    pub dashboard: Option<tokio::net::TcpListener>,
+    /// Started beside the gRPC listener (`crate::dashboard::companion`).
+    pub companions: Vec<Companion<S>>,
     /// Caps on the gRPC listener.
     pub listener: super::ListenerLimits,
     pub security: twintune_security::ServerSecurity,
@@ -86,15 +95,15 @@ impl Leadership {
     }
 }
 
-impl ServeOptions {
-    pub fn new(batch_size: usize, lease: Duration) -> ServeOptions {
+impl<S: Store> ServeOptions<S> {
+    pub fn new(batch_size: usize, lease: Duration) -> ServeOptions<S> {
         ServeOptions {
             batch_size,
             lease,
             limits: Limits::default(),
             metrics: None,
             metrics_token: false,
-            dashboard: None,
+            companions: Vec::new(),
             listener: super::ListenerLimits::default(),
             security: Default::default(),
             leadership: Leadership::default(),
@@ -120,66 +129,20 @@ async fn set_health<S: Store + Clone>(health: &HealthReporter, status: ServingSt
     }
 }
 
-/// This coordinator's name in the lease: host, process and a random part.
-fn owner_id() -> String {
-    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
-        .map(|h| h.trim().to_string())
-        .unwrap_or_else(|_| "host".into());
-    let tag = uuid::Uuid::new_v4().simple().to_string();
-    format!("{host}-{}-{}", std::process::id(), &tag[..8])
-}
-
-/// Serves every service (plus health, and reflection when enabled) on
-/// `listener` until `shutdown`, then drains and returns. Every call passes
-/// the token check first (none when no tokens are configured). Until this
-/// process holds the coordinator lease it is a standby: health NOT_SERVING,
-/// every call UNAVAILABLE. An error: it stepped down (another coordinator
-/// took the lease) or the drain could not persist everything.
-pub async fn serve<S: Store + Clone>(
+/// The gRPC server on `listener`, not yet running: the four services over
+/// `slot`, health (its reporter returned), reflection when enabled, the
+/// token check, keepalive, the listener's caps and TLS; it stops at `stop`.
+fn grpc_server<S: Store + Clone>(
     listener: tokio::net::TcpListener,
-    store: S,
-    opts: ServeOptions,
-    shutdown: impl Future<Output = ()> + Send + 'static,
-) -> anyhow::Result<()> {
-    let ServeOptions {
-        batch_size,
-        lease,
-        limits,
-        metrics,
-        metrics_token,
-        dashboard,
-        listener: caps,
-        security,
-        leadership,
-    } = opts;
-    leadership.validate().map_err(|e| anyhow::anyhow!(e))?;
-    caps.validate().map_err(|e| anyhow::anyhow!(e))?;
-    let slot: Arc<OnceLock<Arc<Coordinator<S>>>> = Arc::default();
-    let server_stop = CancellationToken::new();
-    if let Some(l) = metrics {
-        let slot = slot.clone();
-        tokio::spawn(crate::metrics::serve_metrics(
-            l,
-            security.metrics_tls.clone(),
-            move || match slot.get() {
-                Some(c) => c.metrics_text(),
-                None => crate::metrics::standby_text(),
-            },
-            (metrics_token && !security.tokens.is_empty()).then(|| security.tokens.clone()),
-            server_stop.clone(),
-        ));
-    }
-    if let Some(l) = dashboard {
-        tokio::spawn(crate::dashboard::serve_dashboard(
-            l,
-            security.metrics_tls.clone(),
-            slot.clone(),
-            security.tokens.clone(),
-            server_stop.clone(),
-        ));
-    }
+    slot: &Slot<S>,
+    caps: &super::ListenerLimits,
+    security: twintune_security::ServerSecurity,
+    stop: CancellationToken,
+) -> anyhow::Result<(
+    HealthReporter,
+    impl Future<Output = Result<(), tonic::transport::Error>> + Send + use<S>,
+)> {
     let (health, health_service) = tonic_health::server::health_reporter();
-    set_health::<S>(&health, ServingStatus::NotServing).await;
     // Both versions: grpcurl and Postman speak v1, evans, grpcio's own
     // reflection client and older grpcurl only v1alpha.
     let reflection = |on: bool| {
@@ -241,8 +204,65 @@ pub async fn serve<S: Store + Clone>(
                 caps.max_connections,
                 super::incoming::OPENING_DEADLINE,
             ),
-            server_stop.clone().cancelled_owned(),
+            stop.cancelled_owned(),
         );
+    Ok((health, server))
+}
+
+/// This coordinator's name in the lease: host, process and a random part.
+fn owner_id() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_string())
+        .unwrap_or_else(|_| "host".into());
+    let tag = uuid::Uuid::new_v4().simple().to_string();
+    format!("{host}-{}-{}", std::process::id(), &tag[..8])
+}
+
+/// Serves every service (plus health, and reflection when enabled) on
+/// `listener` until `shutdown`, then drains and returns. Every call passes
+/// the token check first (none when no tokens are configured). Until this
+/// process holds the coordinator lease it is a standby: health NOT_SERVING,
+/// every call UNAVAILABLE. An error: it stepped down (another coordinator
+/// took the lease) or the drain could not persist everything.
+pub async fn serve<S: Store + Clone>(
+    listener: tokio::net::TcpListener,
+    store: S,
+    opts: ServeOptions<S>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let ServeOptions {
+        batch_size,
+        lease,
+        limits,
+        metrics,
+        metrics_token,
+        companions,
+        listener: caps,
+        security,
+        leadership,
+    } = opts;
+    leadership.validate().map_err(|e| anyhow::anyhow!(e))?;
+    caps.validate().map_err(|e| anyhow::anyhow!(e))?;
+    let slot: Slot<S> = Arc::default();
+    let server_stop = CancellationToken::new();
+    if let Some(l) = metrics {
+        let slot = slot.clone();
+        tokio::spawn(crate::metrics::serve_metrics(
+            l,
+            security.metrics_tls.clone(),
+            move || match slot.get() {
+                Some(c) => c.metrics_text(),
+                None => crate::metrics::standby_text(),
+            },
+            (metrics_token && !security.tokens.is_empty()).then(|| security.tokens.clone()),
+            server_stop.clone(),
+        ));
+    }
+    for start in companions {
+        start(slot.clone(), server_stop.clone());
+    }
+    let (health, server) = grpc_server(listener, &slot, &caps, security, server_stop.clone())?;
+    set_health::<S>(&health, ServingStatus::NotServing).await;
     tokio::pin!(shutdown);
     let owner = owner_id();
     // The usual case, one coordinator: the lease is free, and the campaigns

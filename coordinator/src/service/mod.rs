@@ -28,7 +28,7 @@ use tonic::Status;
 use twintune_proto::{ServiceError, pb};
 use twintune_store::{Commit, Store};
 
-pub use bootstrap::{Leadership, ServeOptions, serve};
+pub use bootstrap::{Companion, Leadership, ServeOptions, Slot, serve};
 pub use incoming::ListenerLimits;
 pub use limits::Limits;
 

@@ -14,7 +14,6 @@ use twintune_store::{
 use super::dataset_csv;
 use super::refine::{ConfirmProgress, pruned_estimate, start_refiner};
 use super::run::{InFlight, JobState, PendingTrial, Phase, RigRun, TrialKind};
-use super::sim_to_real::begin_round;
 use crate::core::campaign::{Campaign, commit_progress};
 use crate::core::now_ms;
 
@@ -153,6 +152,21 @@ pub(super) fn next_rig_job(
         },
         commit,
     ))
+}
+
+/// Starts a sim-to-real round: the dataset grows by the pending traces, is
+/// stored, and the campaign waits for a worker to train and search.
+fn begin_round(c: &mut Campaign) -> Commit {
+    let cid = c.record.id.clone();
+    let run = c.rig.as_mut().expect("rig campaign");
+    let prev = run.dataset_csv.clone().unwrap_or_default();
+    let s = run.progress.sim_to_real.as_mut().expect("sim_to_real");
+    let (info, csv) = s.next_dataset(&prev, &cid, &run.plan.id, &run.progress.crystal);
+    run.progress.phase = Phase::Train;
+    run.dataset_csv = Some(std::sync::Arc::new(csv.clone()));
+    let mut commit = commit_progress(c, vec![]);
+    commit.artifacts.push((info, csv));
+    commit
 }
 
 /// The next trial of the rig phases, or None when they are over; moves

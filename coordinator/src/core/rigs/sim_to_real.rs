@@ -9,17 +9,16 @@
 //! traces correct the next round's model where the search went (a model
 //! is trusted only where it has seen the controller run).
 //!
-//! Pure state, stored in the campaign's rig progress; the worker does the
-//! training and the search (one `TrainJob` with a `RefineSearch`).
+//! Pure state, stored in the campaign's rig progress (the phase moves are
+//! in [`super::phases`]); the worker does the training and the search (one
+//! `TrainJob` with a `RefineSearch`).
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
-use twintune_campaign::{CampaignSpec, EvalContext, RefineSearch, SearchCandidate};
-use twintune_store::{ArtifactInfo, ArtifactKind, Commit, TraceRow};
+use twintune_campaign::{CampaignSpec, EvalContext, RefinePlan, RefineSearch, SearchCandidate};
+use twintune_store::{ArtifactInfo, ArtifactKind, TraceRow};
 
-use super::run::{Phase, RigRun};
-use crate::core::campaign::{Campaign, commit_progress};
 use crate::core::now_ms;
 
 /// One round's model, for the report.
@@ -124,77 +123,78 @@ pub fn extend_dataset(prev: &[u8], rows: &[(f64, f64)]) -> Vec<u8> {
     out
 }
 
-/// Starts the next round: the dataset grows by the pending traces, is
-/// stored, and the campaign waits for a worker to train and search.
-pub fn begin_round(c: &mut Campaign) -> Commit {
-    let cid = c.record.id.clone();
-    let run = c.rig.as_mut().expect("rig campaign");
-    let s = run.progress.sim_to_real.as_mut().expect("sim_to_real");
-    let prev = run.dataset_csv.clone().unwrap_or_default();
-    if prev.is_empty() {
-        tracing::warn!(rig = %run.plan.id, "sim-to-real round without the collection's data in memory (the crystal's stored model was reused): training on the trials' traces alone");
+impl SimToReal {
+    /// Starts the next round's dataset: `prev` (the collection, or the last
+    /// round's) grown by the pending traces; returns its artifact and
+    /// contents for the store, the round's id and size kept here.
+    pub fn next_dataset(
+        &mut self,
+        prev: &[u8],
+        campaign: &str,
+        rig: &str,
+        crystal: &str,
+    ) -> (ArtifactInfo, Vec<u8>) {
+        if prev.is_empty() {
+            tracing::warn!(%rig, "sim-to-real round without the collection's data in memory (the crystal's stored model was reused): training on the trials' traces alone");
+        }
+        let csv = extend_dataset(prev, &self.pending);
+        self.pending.clear();
+        self.round += 1;
+        let id = hex::encode(Sha256::digest(&csv));
+        let info = ArtifactInfo {
+            kind: ArtifactKind::Dataset,
+            id: id.clone(),
+            size: csv.len() as u64,
+            name: format!(
+                "sim-to-real round {} of campaign {campaign}: the collection and the rig trials' traces",
+                self.round
+            ),
+            created_unix_ms: now_ms(),
+            labels: BTreeMap::from([
+                ("rig".to_string(), rig.to_string()),
+                ("crystal".to_string(), crystal.to_string()),
+                ("campaign".to_string(), campaign.to_string()),
+            ]),
+        };
+        tracing::info!(%rig, round = self.round, dataset = %self.dataset_id, samples = self.dataset_samples, "sim-to-real round: training on the rig's traces");
+        self.dataset_id = id;
+        self.dataset_samples =
+            (csv.iter().filter(|b| **b == b'\n').count() as u64).saturating_sub(1);
+        (info, csv)
     }
-    let csv = extend_dataset(&prev, &s.pending);
-    s.pending.clear();
-    s.round += 1;
-    let id = hex::encode(Sha256::digest(&csv));
-    let info = ArtifactInfo {
-        kind: ArtifactKind::Dataset,
-        id: id.clone(),
-        size: csv.len() as u64,
-        name: format!(
-            "sim-to-real round {} of campaign {cid}: the collection and the rig trials' traces",
-            s.round
-        ),
-        created_unix_ms: now_ms(),
-        labels: BTreeMap::from([
-            ("rig".to_string(), run.plan.id.clone()),
-            ("crystal".to_string(), run.progress.crystal.clone()),
-            ("campaign".to_string(), cid),
-        ]),
-    };
-    tracing::info!(rig = %run.plan.id, round = s.round, dataset = %s.dataset_id, samples = s.dataset_samples, "sim-to-real round: training on the rig's traces");
-    s.dataset_id = id;
-    s.dataset_samples = (csv.iter().filter(|b| **b == b'\n').count() as u64).saturating_sub(1);
-    run.progress.phase = Phase::Train;
-    run.dataset_csv = Some(std::sync::Arc::new(csv.clone()));
-    let mut commit = commit_progress(c, vec![]);
-    commit.artifacts.push((info, csv));
-    commit
-}
 
-/// The search a round's training job carries: around the incumbent, in a
-/// box of +-`width` of Lambda, on what the campaign's simulated candidates
-/// run (`context`: its whole reference, iterations and loop).
-pub fn search_for(
-    run: &RigRun,
-    spec: &CampaignSpec,
-    context: &EvalContext,
-) -> Option<RefineSearch> {
-    let s = run.progress.sim_to_real.as_ref()?;
-    let (center, _) = s.best()?;
-    let bounds = spec.bounds.to_bounds().ok()?;
-    let plan = &run.plan.refine;
-    let (mut lower, mut upper) = (Vec::new(), Vec::new());
-    for (i, x) in center.iter().enumerate() {
-        let w = plan.width * bounds.width(i);
-        lower.push(bounds.clip(i, x - w));
-        upper.push(bounds.clip(i, x + w));
+    /// The search a round's training job carries: around the incumbent, in
+    /// a box of +-`plan.width` of Lambda, on what the campaign's simulated
+    /// candidates run (`context`: its whole reference, iterations and loop).
+    pub fn search(
+        &self,
+        plan: &RefinePlan,
+        spec: &CampaignSpec,
+        context: &EvalContext,
+    ) -> Option<RefineSearch> {
+        let (center, _) = self.best()?;
+        let bounds = spec.bounds.to_bounds().ok()?;
+        let (mut lower, mut upper) = (Vec::new(), Vec::new());
+        for (i, x) in center.iter().enumerate() {
+            let w = plan.width * bounds.width(i);
+            lower.push(bounds.clip(i, x - w));
+            upper.push(bounds.clip(i, x + w));
+        }
+        let chains = (2 * plan.per_round()) as u32;
+        Some(RefineSearch {
+            center,
+            lower,
+            upper,
+            reference: context.reference.clone(),
+            iterations: context.iterations,
+            loop_config: context.loop_config,
+            seed: spec.seed ^ (0x5172_0000 + self.round),
+            chains,
+            budget: (plan.search_evaluations / chains as u64).max(1),
+            // the refinement's step, relative to the box instead of Lambda
+            step_scale: (plan.step_scale / (2.0 * plan.width)).min(1.0),
+        })
     }
-    let chains = (2 * plan.per_round()) as u32;
-    Some(RefineSearch {
-        center,
-        lower,
-        upper,
-        reference: context.reference.clone(),
-        iterations: context.iterations,
-        loop_config: context.loop_config,
-        seed: spec.seed ^ (0x5172_0000 + s.round),
-        chains,
-        budget: (plan.search_evaluations / chains as u64).max(1),
-        // the refinement's step, relative to the box instead of Lambda
-        step_scale: (plan.step_scale / (2.0 * plan.width)).min(1.0),
-    })
 }
 
 #[cfg(test)]

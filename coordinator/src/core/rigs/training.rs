@@ -8,7 +8,7 @@ use twintune_store::{ArtifactInfo, ArtifactKind, CampaignState, Commit, CrystalM
 use super::collect::next_target;
 use super::phases::fail;
 use super::run::Phase;
-use super::sim_to_real::{RoundModel, search_for};
+use super::sim_to_real::RoundModel;
 use crate::core::campaign::{Campaign, commit_progress};
 use crate::core::{ConnId, Core, now_ms};
 
@@ -32,7 +32,11 @@ impl Core {
             let job_id = format!("{epoch}-t{}", self.next_batch);
             self.next_batch += 1;
             run.train = Some((job_id.clone(), conn));
-            let search = search_for(run, &c.spec, &c.context);
+            let search = run
+                .progress
+                .sim_to_real
+                .as_ref()
+                .and_then(|s| s.search(&run.plan.refine, &c.spec, &c.context));
             let plan = &run.plan.train;
             return Some(TrainJob {
                 job_id,
