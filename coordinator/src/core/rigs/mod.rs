@@ -35,7 +35,7 @@ use super::campaign::{campaign_counts, commit_progress};
 use super::{ConnId, Core, now_ms};
 use entry::RigEntry;
 use phases::{Next, fail, finish_collect, finish_trial, next_rig_job};
-use run::{InFlight, JobState, Phase, RigRun};
+use run::{InFlight, JobState, Phase, RigRun, Step};
 
 /// Why an operator's e-stop could not be sent.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -396,7 +396,7 @@ impl Core {
             return false;
         };
         if run.progress.phase == Phase::Optimize {
-            run.progress.phase = Phase::Validate;
+            run.progress.step(Step::Optimized);
             run.progress.validated_params =
                 best.unwrap_or_else(|| c.spec.start.to_array().to_vec());
             c.record.rig = Some(serde_json::to_value(&run.progress).expect("progress serialises"));

@@ -13,7 +13,7 @@ use twintune_store::{
 
 use super::dataset_csv;
 use super::refine::{ConfirmProgress, pruned_estimate, start_refiner};
-use super::run::{InFlight, JobState, PendingTrial, Phase, RigRun, TrialKind};
+use super::run::{InFlight, JobState, PendingTrial, Phase, RigRun, Step, TrialKind};
 use crate::core::campaign::{Campaign, commit_progress};
 use crate::core::now_ms;
 
@@ -61,7 +61,7 @@ pub(super) fn next_rig_job(
                 run.progress.dataset_id = m.dataset_id.clone();
                 run.progress.teacher_forced_error_pct = Some(m.teacher_forced_error_pct);
                 run.progress.free_run_error_pct = Some(m.free_run_error_pct);
-                run.progress.phase = Phase::Optimize;
+                run.progress.step(Step::FreshModel);
                 c.set_model(&m.model_id);
                 return Some(Next::Changed(commit_progress(c, vec![])));
             }
@@ -94,7 +94,7 @@ pub(super) fn next_rig_job(
                     return Some(Next::Changed(begin_round(c)));
                 }
                 // Nothing left to try: the campaign is done.
-                run.progress.phase = Phase::Done;
+                run.progress.step(Step::Finished);
                 c.record.state = CampaignState::Done;
                 return Some(Next::Changed(commit_progress(c, vec![])));
             };
@@ -162,7 +162,6 @@ fn begin_round(c: &mut Campaign) -> Commit {
     let prev = run.dataset_csv.clone().unwrap_or_default();
     let s = run.progress.sim_to_real.as_mut().expect("sim_to_real");
     let (info, csv) = s.next_dataset(&prev, &cid, &run.plan.id, &run.progress.crystal);
-    run.progress.phase = Phase::Train;
     run.dataset_csv = Some(std::sync::Arc::new(csv.clone()));
     let mut commit = commit_progress(c, vec![]);
     commit.artifacts.push((info, csv));
@@ -219,7 +218,7 @@ fn next_trial(
         {
             if s.queue.is_empty() {
                 // The round is over: the next one trains on its traces.
-                run.progress.phase = Phase::Train;
+                run.progress.step(Step::RoundOver);
                 return None;
             }
             s.trials += 1;
@@ -259,7 +258,7 @@ fn next_trial(
             // time, but never move on past an unrecorded re-run).
             return None;
         }
-        run.progress.phase = Phase::Check;
+        run.progress.step(Step::Confirmed);
     }
     if run.progress.phase == Phase::Check && run.plan.check_trial && !run.progress.check_done {
         let (_, params) = run.final_best();
@@ -276,7 +275,7 @@ fn next_trial(
 
 /// The confirm stage's candidates, once refinement is over.
 fn start_confirm(run: &mut RigRun) {
-    run.progress.phase = Phase::Confirm;
+    run.progress.step(Step::Refined);
     let refined = run.refine_best().map(|b| b.0);
     let ranking = run.refine_ranking();
     let simulated = if run.progress.validated_cost.is_some() {
@@ -316,7 +315,7 @@ fn check_reference(spec: &twintune_campaign::CampaignSpec) -> twintune_control::
 /// The refiner from the validated optimum, its first point answered by the
 /// validation trial itself (no repeat on the hardware).
 fn start_refine(run: &mut RigRun, spec: &twintune_campaign::CampaignSpec, seed: u64) {
-    run.progress.phase = Phase::Refine;
+    run.progress.step(Step::Validated);
     let Some(cost) = run.progress.validated_cost else {
         // Validation gave no cost (failed or aborted under `skip`): refining
         // from an unmeasured point would re-run it, so refinement is skipped.
@@ -378,7 +377,7 @@ pub(super) fn finish_collect(c: &mut Campaign) -> Commit {
     };
     run.progress.dataset_id = id;
     run.progress.samples_collected = run.samples.len() as u64;
-    run.progress.phase = Phase::Train;
+    run.progress.step(Step::Collected);
     // The last checkpoint: nothing more will be collected.
     let last = run.collect_target() >= run.plan.collect.samples;
     if last {

@@ -24,7 +24,56 @@ pub enum Phase {
     Done,
 }
 
+/// What moves a rig campaign on. [`Phase::after`] is the one table of the
+/// moves, and every change of phase goes through [`RigProgress::step`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Step {
+    /// collect -> train: the collection (or a chunk of it) is stored.
+    Collected,
+    /// collect -> optimize: the rig's crystal has a fresh model already.
+    FreshModel,
+    /// train -> collect: the model still improves with more data.
+    MoreData,
+    /// train -> optimize: the model is trained.
+    Trained,
+    /// optimize -> validate: the simulated optimisers are done.
+    Optimized,
+    /// validate -> refine: the start and the simulated optimum are measured.
+    Validated,
+    /// refine -> train: a sim-to-real round's trials are over; the next
+    /// round trains on their traces.
+    RoundOver,
+    /// train -> refine: a round's model and search came back.
+    RoundSearched,
+    /// refine -> confirm: refinement is over.
+    Refined,
+    /// confirm -> check: the leading candidates are re-run.
+    Confirmed,
+    /// validate, refine, confirm or check -> done: no trial is left.
+    Finished,
+}
+
 impl Phase {
+    /// Where `step` moves a campaign from `self`; `None`: it does not apply.
+    pub fn after(self, step: Step) -> Option<Phase> {
+        use Phase as P;
+        use Step as S;
+        Some(match (self, step) {
+            (P::Collect, S::Collected) => P::Train,
+            (P::Collect, S::FreshModel) => P::Optimize,
+            (P::Train, S::MoreData) => P::Collect,
+            (P::Train, S::Trained) => P::Optimize,
+            (P::Optimize, S::Optimized) => P::Validate,
+            (P::Validate, S::Validated) => P::Refine,
+            (P::Refine, S::RoundOver) => P::Train,
+            (P::Train, S::RoundSearched) => P::Refine,
+            (P::Refine, S::Refined) => P::Confirm,
+            (P::Confirm, S::Confirmed) => P::Check,
+            (P::Validate | P::Refine | P::Confirm | P::Check, S::Finished) => P::Done,
+            _ => return None,
+        })
+    }
+
     pub fn label(self) -> &'static str {
         match self {
             Phase::Collect => "collect",
@@ -136,6 +185,20 @@ pub struct RigProgress {
     pub collection_pulses: u64,
     pub trial_iterations: u64,
     pub iteration_ms: u64,
+}
+
+impl RigProgress {
+    /// Moves the phase by `step`. A step that does not apply is a bug of
+    /// the state machine: the phase stays, it is logged, and tests fail.
+    pub fn step(&mut self, step: Step) {
+        match self.phase.after(step) {
+            Some(p) => self.phase = p,
+            None => {
+                debug_assert!(false, "no move {step:?} from {:?}", self.phase);
+                tracing::error!(phase = ?self.phase, ?step, "a phase move that does not apply; the phase stays");
+            }
+        }
+    }
 }
 
 /// A rig job in flight, in memory only: what it streamed so far.
@@ -288,5 +351,70 @@ impl RigRun {
 
     pub(crate) fn save_refine(&mut self) {
         self.progress.refine = self.refine.as_ref().map(Optimizer::to_json);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const STEPS: [Step; 11] = [
+        Step::Collected,
+        Step::FreshModel,
+        Step::MoreData,
+        Step::Trained,
+        Step::Optimized,
+        Step::Validated,
+        Step::RoundOver,
+        Step::RoundSearched,
+        Step::Refined,
+        Step::Confirmed,
+        Step::Finished,
+    ];
+
+    #[test]
+    fn a_campaign_moves_through_every_phase_only_as_the_table_says() {
+        use Step::*;
+        // adaptive collection, then a sim-to-real round, to the end
+        let path = [
+            Collected,
+            MoreData,
+            Collected,
+            Trained,
+            Optimized,
+            Validated,
+            RoundOver,
+            RoundSearched,
+            Refined,
+            Confirmed,
+            Finished,
+        ];
+        let mut p = Phase::Collect;
+        for s in path {
+            p = p
+                .after(s)
+                .unwrap_or_else(|| panic!("{s:?} does not apply in {p:?}"));
+        }
+        assert_eq!(p, Phase::Done);
+        for s in STEPS {
+            assert_eq!(
+                Phase::Done.after(s),
+                None,
+                "{s:?} moved a finished campaign"
+            );
+        }
+        assert_eq!(
+            Phase::Collect.after(Optimized),
+            None,
+            "no step skips training"
+        );
+        assert_eq!(
+            Phase::Optimize.after(Finished),
+            None,
+            "a rig campaign is done only after its rig trials"
+        );
+        let mut progress = RigProgress::default();
+        progress.step(FreshModel);
+        assert_eq!(progress.phase, Phase::Optimize);
     }
 }

@@ -7,7 +7,7 @@ use twintune_store::{ArtifactInfo, ArtifactKind, CampaignState, Commit, CrystalM
 
 use super::collect::next_target;
 use super::phases::fail;
-use super::run::Phase;
+use super::run::{Phase, Step};
 use super::sim_to_real::RoundModel;
 use crate::core::campaign::{Campaign, commit_progress};
 use crate::core::{ConnId, Core, now_ms};
@@ -112,7 +112,7 @@ impl Core {
                 "the model still improves with more data: collecting more"
             );
             run.progress.collect_target = next;
-            run.progress.phase = Phase::Collect;
+            run.progress.step(Step::MoreData);
             run.dataset_csv = None;
             return Some((cid, commit_progress(c, vec![])));
         }
@@ -125,7 +125,7 @@ impl Core {
         run.progress.model_id = id.clone();
         run.progress.teacher_forced_error_pct = Some(r.teacher_forced_error_pct);
         run.progress.free_run_error_pct = Some(r.free_run_error_pct);
-        run.progress.phase = Phase::Optimize;
+        run.progress.step(Step::Trained);
         if !run.plan.refine.sim_to_real() {
             // (sim_to_real's rounds extend it)
             run.dataset_csv = None;
@@ -209,7 +209,7 @@ fn round_result(c: &mut Campaign, r: &TrainedModel) -> Commit {
         free_run_error_pct = r.free_run_error_pct,
         "sim-to-real round: candidates for the rig"
     );
-    run.progress.phase = Phase::Refine;
+    run.progress.step(Step::RoundSearched);
     let now = now_ms();
     let mut commit = commit_progress(c, vec![]);
     commit.artifacts.push((
