@@ -364,3 +364,36 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
     }
     Ok(0)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn example() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/optimize.toml")
+    }
+
+    #[test]
+    fn the_example_config_holds_the_defaults() {
+        let read = read_config(Some(&example())).expect("examples/optimize.toml reads");
+        assert_eq!(
+            serde_json::to_value(&read).unwrap(),
+            serde_json::to_value(OptimizeConfig::default()).unwrap(),
+            "examples/optimize.toml says it holds every default"
+        );
+    }
+
+    #[test]
+    fn an_unknown_field_is_refused_naming_the_file_and_the_field() {
+        let path = std::env::temp_dir().join(format!(
+            "twintune-optimize-unknown-{}.toml",
+            std::process::id()
+        ));
+        std::fs::write(&path, "iterations = 10\nchainz = 3\n").unwrap();
+        let err = read_config(Some(&path)).expect_err("an unknown field is refused");
+        std::fs::remove_file(&path).ok();
+        let msg = format!("{err:#}");
+        assert!(msg.contains(&path.display().to_string()), "{msg}");
+        assert!(msg.contains("chainz"), "{msg}");
+    }
+}
