@@ -226,22 +226,33 @@ impl Browser {
         self.execute(&script).as_str().map(str::to_string)
     }
 
-    /// Clicks the first element matching `css` as a user would.
+    /// Clicks the first element matching `css` as a user would. A live
+    /// page may swap the element between finding and clicking it (WebDriver
+    /// then answers "stale element reference"): it is found again, as a
+    /// user's second click would find the new one.
     pub fn click(&self, css: &str) {
-        let r = self.cmd(
-            "POST",
-            "/element",
-            Some(json!({ "using": "css selector", "value": css })),
-        );
-        let id = r["value"][ELEMENT]
-            .as_str()
-            .unwrap_or_else(|| panic!("no element {css}: {r}"))
-            .to_string();
-        let r = self.cmd("POST", &format!("/element/{id}/click"), Some(json!({})));
-        assert!(
-            r["value"].is_null() || r["value"]["error"] == "unexpected alert open",
-            "clicking {css}: {r}"
-        );
+        const TRIES: usize = 5;
+        for _ in 0..TRIES {
+            let r = self.cmd(
+                "POST",
+                "/element",
+                Some(json!({ "using": "css selector", "value": css })),
+            );
+            let id = r["value"][ELEMENT]
+                .as_str()
+                .unwrap_or_else(|| panic!("no element {css}: {r}"))
+                .to_string();
+            let r = self.cmd("POST", &format!("/element/{id}/click"), Some(json!({})));
+            if r["value"]["error"] == "stale element reference" {
+                continue;
+            }
+            assert!(
+                r["value"].is_null() || r["value"]["error"] == "unexpected alert open",
+                "clicking {css}: {r}"
+            );
+            return;
+        }
+        panic!("clicking {css}: the element went stale {TRIES} times in a row");
     }
 
     /// Accepts an open `confirm()`; false when none is open.
