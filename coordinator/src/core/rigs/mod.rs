@@ -25,10 +25,12 @@ pub(crate) mod sim_to_real;
 mod tests;
 mod training;
 
+use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
 use twintune_campaign::{JobResult, RigTelemetry};
 use twintune_store::{
-    CampaignCommit, CampaignState, CollectedSample, Commit, CrystalModel, RigInfo, SampleChunk,
-    TraceRow, TrialState,
+    ArtifactInfo, ArtifactKind, CampaignCommit, CampaignState, CollectedSample, Commit,
+    CrystalModel, RigInfo, SampleChunk, TraceRow, TrialState,
 };
 
 use super::campaign::{campaign_counts, commit_progress};
@@ -58,6 +60,29 @@ pub struct RunningTrial {
     pub params: Vec<f64>,
     pub iterations: u64,
     pub rows: Vec<TraceRow>,
+}
+
+/// A dataset's artifact record: its content hash is its id, its labels
+/// name the rig, the crystal and the campaign it came from.
+fn dataset_artifact(
+    csv: &[u8],
+    name: String,
+    rig: &str,
+    crystal: &str,
+    campaign: &str,
+) -> ArtifactInfo {
+    ArtifactInfo {
+        kind: ArtifactKind::Dataset,
+        id: hex::encode(Sha256::digest(csv)),
+        size: csv.len() as u64,
+        name,
+        created_unix_ms: now_ms(),
+        labels: BTreeMap::from([
+            ("rig".to_string(), rig.to_string()),
+            ("crystal".to_string(), crystal.to_string()),
+            ("campaign".to_string(), campaign.to_string()),
+        ]),
+    }
 }
 
 fn dataset_csv(samples: &[CollectedSample]) -> Vec<u8> {

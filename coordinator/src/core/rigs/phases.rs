@@ -1,19 +1,16 @@
 //! The transitions of the hardware phases: which job a campaign wants of
 //! its rig next, what a finished job changes, and what a restart leaves.
 
-use sha2::{Digest, Sha256};
-use std::collections::BTreeMap;
 use twintune_campaign::{AbortPolicy, CollectJob, RigJob, RigWork, TrialJob};
 use twintune_control::{Rerun, RunMetrics};
 use twintune_optim::Evaluation;
 use twintune_store::{
-    ArtifactInfo, ArtifactKind, CampaignState, Commit, CrystalModel, RigInfo, TraceRow,
-    TrialRecord, TrialState,
+    CampaignState, Commit, CrystalModel, RigInfo, TraceRow, TrialRecord, TrialState,
 };
 
-use super::dataset_csv;
 use super::refine::{ConfirmProgress, pruned_estimate, start_refiner};
 use super::run::{InFlight, JobState, PendingTrial, Phase, RigRun, Step, TrialKind};
+use super::{dataset_artifact, dataset_csv};
 use crate::core::campaign::{Campaign, commit_progress};
 use crate::core::now_ms;
 
@@ -356,25 +353,19 @@ fn start_refine(run: &mut RigRun, spec: &twintune_campaign::CampaignSpec, seed: 
 pub(super) fn finish_collect(c: &mut Campaign) -> Commit {
     let run = c.rig.as_mut().expect("rig campaign");
     let csv = dataset_csv(&run.samples);
-    let id = hex::encode(Sha256::digest(&csv));
-    let now = now_ms();
-    let info = ArtifactInfo {
-        kind: ArtifactKind::Dataset,
-        id: id.clone(),
-        size: csv.len() as u64,
-        name: format!(
+    let info = dataset_artifact(
+        &csv,
+        format!(
             "{} samples from rig {} ({})",
             run.samples.len(),
             run.plan.id,
             run.progress.crystal
         ),
-        created_unix_ms: now,
-        labels: BTreeMap::from([
-            ("rig".to_string(), run.plan.id.clone()),
-            ("crystal".to_string(), run.progress.crystal.clone()),
-            ("campaign".to_string(), c.record.id.clone()),
-        ]),
-    };
+        &run.plan.id,
+        &run.progress.crystal,
+        &c.record.id,
+    );
+    let id = info.id.clone();
     run.progress.dataset_id = id;
     run.progress.samples_collected = run.samples.len() as u64;
     run.progress.step(Step::Collected);

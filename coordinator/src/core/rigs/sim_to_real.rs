@@ -14,12 +14,10 @@
 //! `TrainJob` with a `RefineSearch`).
 
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
-use std::collections::BTreeMap;
 use twintune_campaign::{CampaignSpec, EvalContext, RefinePlan, RefineSearch, SearchCandidate};
-use twintune_store::{ArtifactInfo, ArtifactKind, TraceRow};
+use twintune_store::{ArtifactInfo, TraceRow};
 
-use crate::core::now_ms;
+use super::dataset_artifact;
 
 /// One round's model, for the report.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -140,22 +138,17 @@ impl SimToReal {
         let csv = extend_dataset(prev, &self.pending);
         self.pending.clear();
         self.round += 1;
-        let id = hex::encode(Sha256::digest(&csv));
-        let info = ArtifactInfo {
-            kind: ArtifactKind::Dataset,
-            id: id.clone(),
-            size: csv.len() as u64,
-            name: format!(
+        let info = dataset_artifact(
+            &csv,
+            format!(
                 "sim-to-real round {} of campaign {campaign}: the collection and the rig trials' traces",
                 self.round
             ),
-            created_unix_ms: now_ms(),
-            labels: BTreeMap::from([
-                ("rig".to_string(), rig.to_string()),
-                ("crystal".to_string(), crystal.to_string()),
-                ("campaign".to_string(), campaign.to_string()),
-            ]),
-        };
+            rig,
+            crystal,
+            campaign,
+        );
+        let id = info.id.clone();
         tracing::info!(%rig, round = self.round, dataset = %self.dataset_id, samples = self.dataset_samples, "sim-to-real round: training on the rig's traces");
         self.dataset_id = id;
         self.dataset_samples =
