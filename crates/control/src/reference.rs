@@ -21,7 +21,9 @@ pub enum ReferenceSpec {
     /// Each level held `hold` iterations in turn, the last one to the end.
     Steps { levels_um: Vec<f64>, hold: usize },
     /// Plateaus at uniform random levels in [low, high], each held a uniform
-    /// random number of iterations in [min_hold, max_hold]. With
+    /// random number of iterations in [min_hold, max_hold]; the last one runs
+    /// to the end and holds at least `min_hold` (unless the whole run is
+    /// shorter), so every plateau gives the controller time to settle. With
     /// `small_step_share` > 0 that share of the level changes are small
     /// steps of 0.5-5 um from the previous level (reflected into the range),
     /// where a controller's integral has to do the work.
@@ -303,7 +305,13 @@ impl Reference {
                         rng.random_range(*low_um..=*high_um)
                     };
                     let hold = rng.random_range(*min_hold..=*max_hold);
-                    v.extend(std::iter::repeat_n(level, hold.min(iterations - v.len())));
+                    // A plateau that would leave less than `min_hold` to the
+                    // run's end takes the rest: a last plateau cut to a few
+                    // iterations is no plateau, and its "end" error would
+                    // score the run's end, not how the controller settles.
+                    let rest = iterations - v.len();
+                    let hold = if rest < hold + min_hold { rest } else { hold };
+                    v.extend(std::iter::repeat_n(level, hold));
                 }
                 v
             }
@@ -457,6 +465,40 @@ mod tests {
         assert!(a.plateau_ends().len() > 5);
         let other: ReferenceSpec = "random:40,100,20,60,8".parse().unwrap();
         assert_ne!(Reference::build(&other, 500).unwrap(), a);
+    }
+
+    #[test]
+    fn every_random_plateau_holds_at_least_min_hold_the_last_one_too() {
+        for seed in 0..200u64 {
+            for iterations in [137usize, 500, 1000] {
+                let spec = ReferenceSpec::RandomPlateaus {
+                    low_um: 40.0,
+                    high_um: 100.0,
+                    min_hold: 20,
+                    max_hold: 60,
+                    seed,
+                    small_step_share: 0.5,
+                };
+                let r = Reference::build(&spec, iterations).unwrap();
+                assert_eq!(r.len(), iterations);
+                let mut start = 0;
+                for end in r.plateau_ends() {
+                    let len = end + 1 - start;
+                    assert!(
+                        len >= 20,
+                        "seed {seed}, {iterations} iterations: plateau {start}..={end} holds {len}"
+                    );
+                    start = end + 1;
+                }
+                assert_eq!(start, iterations, "the plateaus cover the run");
+            }
+        }
+        // a run shorter than min_hold is one plateau
+        let spec: ReferenceSpec = "random:40,100,50,60,3".parse().unwrap();
+        assert_eq!(
+            Reference::build(&spec, 30).unwrap().plateau_ends(),
+            vec![29]
+        );
     }
 
     #[test]

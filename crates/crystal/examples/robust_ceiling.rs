@@ -1,0 +1,204 @@
+//! How far can the control law go on random plateaus when the model is
+//! perfect? The simulated phase of `twintune tune` (S scenarios, the
+//! default constraints, feasibility first) run on the crystal itself instead
+//! of a surrogate, then the tuned controller re-run on unseen random-plateau
+//! references (the check trial's generator, seeds no scenario uses) and on
+//! the paper's pulse train, from a fresh crystal, several noise seeds each.
+//!
+//! It separates the law's limit from the model's: if controllers tuned on
+//! the true crystal fail the check trial's target (every plateau within
+//! 0.5 um, at most 15 % of iterations firing), no better surrogate makes
+//! them pass.
+//!
+//! `cargo run --release -p twintune-crystal --example robust_ceiling -- [--scenarios S] [--max-event-ratio R] CRYSTAL.toml ...`
+
+use rayon::prelude::*;
+use twintune_control::robust::{check_seed, random_reference};
+use twintune_control::{
+    Constraints, ControllerParams, DEFAULT_LAMBDA, LoopConfig, PARAM_NAMES, Reference,
+    ReferenceSpec, RobustConfig, RunMetrics, Scenario, run_closed_loop, run_scenarios, scenarios,
+};
+use twintune_crystal::{CrystalBatch, CrystalParams};
+use twintune_optim::{Bounds, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig};
+
+const NOISE_SEEDS: std::ops::Range<u64> = 500..504;
+const CHECK_REFERENCES: u64 = 3;
+
+struct Setup<'a> {
+    cp: &'a CrystalParams,
+    scenarios: Vec<Scenario>,
+    robust: RobustConfig,
+    constraints: Constraints,
+    cfg: LoopConfig,
+}
+
+impl Setup<'_> {
+    fn score(&self, params: &[ControllerParams]) -> Vec<RunMetrics> {
+        let mut plant = |seed: u64, b: usize| -> Result<Box<dyn twintune_control::BatchPlant>, _> {
+            Ok(Box::new(CrystalBatch::new(self.cp, seed, b)))
+        };
+        run_scenarios(&mut plant, params, &self.scenarios, &self.robust, &self.cfg)
+            .expect("the crystal accepts every clamped pulse")
+    }
+
+    fn drive(&self, opt: &mut Optimizer) {
+        while !opt.is_done() {
+            let cands = opt.ask();
+            let params: Vec<ControllerParams> = cands
+                .iter()
+                .map(|c| ControllerParams::from_slice(&c.params).expect("inside Lambda"))
+                .collect();
+            let metrics: Vec<RunMetrics> = params
+                .par_chunks(8)
+                .flat_map_iter(|c| self.score(c))
+                .collect();
+            let evals: Vec<Evaluation> = cands
+                .iter()
+                .zip(&metrics)
+                .map(|(c, m)| {
+                    let v = self.constraints.violation(m, self.cfg.law.e_min_um);
+                    Evaluation::constrained(c.id, m.cost, v)
+                })
+                .collect();
+            opt.tell(&evals);
+        }
+    }
+}
+
+fn fresh(
+    cp: &CrystalParams,
+    p: ControllerParams,
+    r: &Reference,
+    cfg: &LoopConfig,
+) -> Vec<RunMetrics> {
+    NOISE_SEEDS
+        .into_par_iter()
+        .map(|s| {
+            let mut plant = CrystalBatch::new(cp, s, 1);
+            run_closed_loop(&mut plant, &[p], r, cfg).expect("clamped pulses")[0]
+        })
+        .collect()
+}
+
+fn summary(runs: &[RunMetrics]) -> String {
+    let n = runs.len() as f64;
+    let j = runs.iter().map(|m| m.cost).sum::<f64>() / n;
+    let ev = runs
+        .iter()
+        .map(|m| m.events as f64 / m.iterations as f64)
+        .sum::<f64>()
+        / n;
+    let end = runs
+        .iter()
+        .map(|m| m.plateau_end_error_um)
+        .fold(0.0, f64::max);
+    let pass = runs
+        .iter()
+        .filter(|m| m.plateau_end_error_um < 0.5 && m.events as f64 <= 0.15 * m.iterations as f64)
+        .count();
+    format!("{j:.0}, {ev:.3}, {end:.2}, {pass}/{}", runs.len())
+}
+
+fn main() {
+    let mut args: Vec<String> = std::env::args().skip(1).collect();
+    let mut robust = RobustConfig::default();
+    let mut constraints = Constraints::default();
+    while args.first().is_some_and(|a| a.starts_with("--")) {
+        let flag = args.remove(0);
+        let value: f64 = args
+            .first()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| {
+                eprintln!("error: {flag} needs a number");
+                std::process::exit(2)
+            });
+        args.remove(0);
+        match flag.as_str() {
+            "--scenarios" => robust.scenarios = value as u32,
+            "--max-event-ratio" => constraints.max_event_ratio = value,
+            _ => {
+                eprintln!("error: unknown flag {flag}");
+                std::process::exit(2)
+            }
+        }
+    }
+    if args.is_empty() {
+        eprintln!("usage: robust_ceiling [--scenarios S] [--max-event-ratio R] CRYSTAL.toml ...");
+        std::process::exit(2);
+    }
+    let cfg = LoopConfig::default();
+    let paper = Reference::build(&ReferenceSpec::paper(), 1000).expect("the paper's reference");
+    let bounds = Bounds::new(
+        DEFAULT_LAMBDA.iter().map(|b| b[0]).collect(),
+        DEFAULT_LAMBDA.iter().map(|b| b[1]).collect(),
+        &PARAM_NAMES,
+    )
+    .expect("valid bounds");
+    let p0 = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
+    println!(
+        "S = {}, max_event_ratio = {}; per reference: mean J, mean event ratio, worst plateau end um, passing",
+        robust.scenarios, constraints.max_event_ratio
+    );
+    println!("crystal | tuned J (viol) | pulse train | random A | random B | random C");
+    for file in &args {
+        let cp = CrystalParams::load(std::path::Path::new(file)).unwrap_or_else(|e| {
+            eprintln!("error: {e}");
+            std::process::exit(2)
+        });
+        let seed = 1u64;
+        let setup = Setup {
+            cp: &cp,
+            scenarios: scenarios(&paper, seed, &robust, cfg.law.vmax_volts),
+            robust,
+            constraints,
+            cfg,
+        };
+        let ga = GaConfig {
+            population_size: 60,
+            generations: 40,
+            budget: 2400,
+            ..GaConfig::default()
+        };
+        let mut opt = Optimizer::Ga(
+            Ga::new(ga, bounds.clone(), Some(p0.clone()), seed, 0).expect("valid GA"),
+        );
+        setup.drive(&mut opt);
+        let (best, _) = opt.best().expect("a best after the budget");
+        let rw = RandomWalkConfig {
+            budget: 600,
+            ..RandomWalkConfig::default()
+        };
+        let mut opt = Optimizer::RandomWalk(
+            RandomWalk::new(rw, bounds.clone(), Some(best), seed, 0).expect("valid walk"),
+        );
+        setup.drive(&mut opt);
+        let (best, cost) = opt.best().expect("a best after the budget");
+        let p = ControllerParams::from_slice(&best).expect("inside Lambda");
+        let m = setup.score(&[p])[0];
+        let viol = constraints.violation(&m, cfg.law.e_min_um);
+        let mut row = format!(
+            "{file} | {cost:.0} ({viol:.2}) | {}",
+            summary(&fresh(&cp, p, &paper, &cfg))
+        );
+        for k in 0..CHECK_REFERENCES {
+            let spec: ReferenceSpec = random_reference(&paper, check_seed(seed + 100 + k));
+            if let ReferenceSpec::RandomPlateaus {
+                low_um,
+                high_um,
+                min_hold,
+                max_hold,
+                seed,
+                small_step_share,
+            } = &spec
+            {
+                eprintln!(
+                    "random {k}: random:{low_um},{high_um},{min_hold},{max_hold},{seed},{small_step_share}"
+                );
+            }
+            let r = Reference::build(&spec, 1000).expect("valid random reference");
+            row.push_str(&format!(" | {}", summary(&fresh(&cp, p, &r, &cfg))));
+        }
+        println!("{row}");
+        println!("  params {:?}", p.to_array());
+    }
+}
