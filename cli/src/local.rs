@@ -31,7 +31,7 @@ pub struct SimulateArgs {
     /// Seed of the simulated crystal's run noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Loop settings (TOML: e_min_um, vmax_volts, integral_dt_s, deadband_integral, integral_restart, settle_band, [weights] ke, ku, kn).
+    /// Loop settings (TOML: e_min_um, vmax_volts, integral_dt_s, deadband_integral, integral_restart, settle_band, overshoot, [weights] ke, ku, kn).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Print one JSON object instead of text.

@@ -7,7 +7,9 @@ use twintune_campaign::{
     PlantSpec, SpecError,
 };
 use twintune_control::closed_loop::CostWeights;
-use twintune_control::controller::{ControlLaw, DeadbandIntegral, IntegralRestart, SettleBand};
+use twintune_control::controller::{
+    ControlLaw, DeadbandIntegral, IntegralRestart, Overshoot, SettleBand,
+};
 use twintune_control::{
     Constraints, ControllerParams, LoopConfig, PARAM_NAMES, ReferenceSpec, RobustConfig, RunMetrics,
 };
@@ -101,6 +103,7 @@ impl From<&LoopConfig> for pb::LoopConfig {
             clear_integral_in_deadband: c.law.deadband_integral == DeadbandIntegral::Clear,
             restart_integral_from_zero: c.law.integral_restart == IntegralRestart::Zero,
             settle_in_half_band: c.law.settle_band == SettleBand::Half,
+            no_overshoot_bracket: c.law.overshoot == Overshoot::None,
         }
     }
 }
@@ -126,6 +129,11 @@ impl From<pb::LoopConfig> for LoopConfig {
                     SettleBand::Half
                 } else {
                     SettleBand::None
+                },
+                overshoot: if c.no_overshoot_bracket {
+                    Overshoot::None
+                } else {
+                    Overshoot::Bisect
                 },
             },
             weights: CostWeights {
@@ -506,6 +514,7 @@ mod tests {
                 deadband_integral: DeadbandIntegral::Clear,
                 integral_restart: IntegralRestart::Zero,
                 settle_band: SettleBand::Half,
+                overshoot: Overshoot::None,
                 ..ControlLaw::default()
             },
             ..LoopConfig::default()

@@ -77,6 +77,26 @@
 //!    u_{k+1} = u_n, when |u_k - u_n| > sigma_m |u_n| + eps_m and u_n != 0;
 //!    otherwise no pulse is fired and u_k is kept.
 //! 6. S_n = S_{n-1} + dt * e_n (unless saturated, see 4).
+//! 7. **Overshoot bracket** (`overshoot = "bisect"`, the default; `none`
+//!    restores the older law): within one move (between reference steps)
+//!    each direction keeps a bracket [lo, hi] of pulse magnitudes: hi the
+//!    smallest pulse whose overshoot left a larger error than the one it
+//!    was fired at (the next reading on the other side, outside the
+//!    deadband: a swing that grows, so the loop diverges), lo the largest
+//!    that fell short of the reference. A small overshoot moves neither:
+//!    the integral's bisection (3) settles it. Once a direction has overshot, its pulses are
+//!    capped at (lo + hi) / 2, a bisection in volts; when the bracket is
+//!    narrower than the event law can resolve (half of it within
+//!    sigma |u| + eps) it is forgotten and the PI action applies again, so
+//!    a capped lane can never stall outside the deadband.
+//!
+//!    Why: a large proportional gain turns a big overshoot into a full
+//!    pulse the other way, which on a crystal whose full pulse crosses the
+//!    stroke overshoots again: a limit cycle between the ends of the stroke
+//!    at +-vmax for the rest of the plateau (seen on random-plateau checks
+//!    of tuned controllers, plateau ends 40-75 um off; RESULTS.md,
+//!    "Overshoot bracket"). The integral's bisection (3) cannot stop it:
+//!    the proportional term alone saturates.
 
 use crate::params::ControllerParams;
 
@@ -97,6 +117,23 @@ pub struct ControlLaw {
     pub integral_restart: IntegralRestart,
     /// Where a woken controller stops acting.
     pub settle_band: SettleBand,
+    /// Whether pulses are bisected between an overshoot and an undershoot.
+    pub overshoot: Overshoot,
+}
+
+/// What the controller does with the pulses of a direction that overshot
+/// (see the module documentation, step 7).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Overshoot {
+    /// Capped at the middle of the bracket [largest pulse short of the
+    /// reference, smallest one past it] until the next reference step (the
+    /// default).
+    #[default]
+    Bisect,
+    /// Nothing: the PI action alone (this project's law until 2026-12-17;
+    /// kept to reproduce earlier results).
+    None,
 }
 
 /// Where a controller that the error woke stops acting (see the module
@@ -162,6 +199,7 @@ impl Default for ControlLaw {
             deadband_integral: DeadbandIntegral::Freeze,
             integral_restart: IntegralRestart::Bisect,
             settle_band: SettleBand::None,
+            overshoot: Overshoot::Bisect,
         }
     }
 }
@@ -181,7 +219,16 @@ pub struct BatchController {
     last_reference: Option<f64>,
     /// Lanes woken by the error and not yet settled.
     active: Vec<bool>,
+    /// Per lane and direction ([0] contraction, [1] expansion) the bracket
+    /// [lo, hi] of pulse magnitudes of the current move (step 7).
+    bracket: Vec<[[f64; 2]; 2]>,
+    /// The pulse each lane fired on the previous update, to judge by the
+    /// reading it produced: (direction, |volts|, |error| it was fired at).
+    fired: Vec<Option<(usize, f64, f64)>>,
 }
+
+/// A bracket that knows nothing: no pulse capped.
+const OPEN: [f64; 2] = [0.0, f64::INFINITY];
 
 /// Index into `left_at` of the direction a signed value points to.
 fn direction(x: f64) -> usize {
@@ -199,6 +246,8 @@ impl BatchController {
             left_at: vec![[0.0; 2]; b],
             last_reference: None,
             active: vec![false; b],
+            bracket: vec![[OPEN; 2]; b],
+            fired: vec![None; b],
         }
     }
 
@@ -219,10 +268,31 @@ impl BatchController {
             // a new move: the memory of each direction is kept
             self.integral.fill(0.0);
         }
+        if step {
+            // what overshot the last level says nothing about this one
+            self.bracket.fill([OPEN; 2]);
+        }
         let settle_um = law.settle_band.fraction() * law.e_min_um;
         for b in 0..self.params.len() {
             let e = errors[b];
             let p = &self.params[b];
+            if let Some((d, v, before)) = self.fired[b].take()
+                && law.overshoot == Overshoot::Bisect
+                && !step
+                && e.is_finite()
+            {
+                // the reading this pulse produced: past the reference by
+                // more than the error it was fired against (a swing that
+                // grows: the loop diverges), short of it, or neither (a
+                // small overshoot, which the integral's bisection handles)
+                let other_side = direction(e) != d && e.abs() >= law.e_min_um;
+                let br = &mut self.bracket[b][d];
+                if other_side && e.abs() >= before {
+                    br[1] = br[1].min(v);
+                } else if !other_side && v < br[1] {
+                    br[0] = br[0].max(v);
+                }
+            }
             if e.abs() >= law.e_min_um {
                 self.active[b] = true;
             } else if e.abs() < settle_um {
@@ -255,7 +325,7 @@ impl BatchController {
             } else {
                 0.0
             };
-            let u = raw.clamp(-law.vmax_volts, law.vmax_volts);
+            let mut u = raw.clamp(-law.vmax_volts, law.vmax_volts);
             let saturated_along_error = raw.abs() >= law.vmax_volts && raw.signum() == e.signum();
             if !saturated_along_error {
                 self.integral[b] = s + law.integral_dt_s * e;
@@ -265,9 +335,22 @@ impl BatchController {
             } else {
                 (p.sigma_e, p.eps_e)
             };
+            if law.overshoot == Overshoot::Bisect && u != 0.0 {
+                let br = &mut self.bracket[b][direction(u)];
+                if br[1].is_finite() {
+                    let cap = 0.5 * (br[0] + br[1]);
+                    if 0.5 * (br[1] - br[0]) <= sigma * cap + eps {
+                        // narrower than the event law resolves: forget it
+                        *br = OPEN;
+                    } else if u.abs() > cap {
+                        u = cap * u.signum();
+                    }
+                }
+            }
             let uk = self.last_applied[b];
             if u != 0.0 && (uk - u).abs() > sigma * u.abs() + eps {
                 self.last_applied[b] = u;
+                self.fired[b] = Some((direction(u), u.abs(), e.abs()));
                 out[b] = Some(u);
             } else {
                 out[b] = None;
@@ -423,7 +506,13 @@ mod tests {
 
     #[test]
     fn a_reversal_resumes_at_half_the_integral_that_direction_was_left_with() {
-        let mut c = BatchController::new(&[p(0.0, 1000.0, 0.0, 0.0)], ControlLaw::default());
+        // the integral's law alone: every reversal here overshoots, which
+        // the bracket (tested below) would cap
+        let law = ControlLaw {
+            overshoot: Overshoot::None,
+            ..ControlLaw::default()
+        };
+        let mut c = BatchController::new(&[p(0.0, 1000.0, 0.0, 0.0)], law);
         one(&mut c, 10.0); // S = 0.1
         one(&mut c, 10.0); // S = 0.2, contraction left with it below
         // first expansion ever: nothing remembered, S restarts from 0
@@ -480,5 +569,46 @@ mod tests {
         assert!((u - 100.0).abs() < 1e-9);
         // sign change: S restarts from 0, u_C = 0 not > 0, u_E = 0 <= 0 -> u = 0 -> no event
         assert_eq!(one(&mut c, -10.0), None);
+    }
+
+    #[test]
+    fn after_an_overshoot_a_direction_is_bisected_until_the_next_step() {
+        let mut c = BatchController::new(&[p(5.0, 0.0, 0.0, 0.0)], ControlLaw::default());
+        assert_eq!(one(&mut c, 40.0), Some(200.0));
+        // 200 V carried the crystal 40 um past: the expansion is still open
+        assert_eq!(one(&mut c, -40.0), Some(-200.0));
+        // ... and so was -200 V: contraction is capped at (0 + 200) / 2
+        assert_eq!(one(&mut c, 40.0), Some(100.0));
+        // 100 V fell short (lo = 100): the cap is now (100 + 200) / 2
+        assert_eq!(one(&mut c, 39.0), Some(150.0));
+        // expansion: capped at (0 + 200) / 2 after its overshoot
+        assert_eq!(one(&mut c, -30.0), Some(-100.0));
+        // a reference step forgets both brackets
+        assert_eq!(at(&mut c, 40.0, 60.0), Some(300.0));
+    }
+
+    #[test]
+    fn a_bracket_the_event_law_cannot_resolve_is_forgotten() {
+        // sigma 0.2: the event law tells pulses apart by 20 % of them
+        let mut c = BatchController::new(&[p(5.0, 0.0, 0.0, 0.2)], ControlLaw::default());
+        assert_eq!(one(&mut c, 40.0), Some(200.0));
+        assert_eq!(one(&mut c, -40.0), Some(-200.0));
+        assert_eq!(one(&mut c, 40.0), Some(100.0)); // capped: [0, 200]
+        assert_eq!(one(&mut c, 30.0), Some(150.0)); // [100, 200]: 150
+        // [150, 200]: half of it (25) is within 0.2 * 175, so it is
+        // forgotten and the PI pulse applies, not a cap of 175
+        assert_eq!(one(&mut c, 40.0), Some(200.0));
+    }
+
+    #[test]
+    fn without_the_bracket_a_big_overshoot_fires_the_full_pi_pulse() {
+        let law = ControlLaw {
+            overshoot: Overshoot::None,
+            ..ControlLaw::default()
+        };
+        let mut c = BatchController::new(&[p(5.0, 0.0, 0.0, 0.0)], law);
+        assert_eq!(one(&mut c, 40.0), Some(200.0));
+        assert_eq!(one(&mut c, -40.0), Some(-200.0));
+        assert_eq!(one(&mut c, 40.0), Some(200.0));
     }
 }

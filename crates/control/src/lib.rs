@@ -17,7 +17,9 @@ pub use closed_loop::{
     CostWeights, LoopConfig, LoopConfigError, RunMetrics, TraceRow, run_closed_loop,
     run_closed_loop_observed, run_closed_loop_pruned, run_closed_loop_traced,
 };
-pub use controller::{BatchController, ControlLaw, DeadbandIntegral, IntegralRestart, SettleBand};
+pub use controller::{
+    BatchController, ControlLaw, DeadbandIntegral, IntegralRestart, Overshoot, SettleBand,
+};
 pub use dataset::{Dataset, DatasetError, Sample};
 pub use label::{LABEL_MAX, Label, LabelError};
 pub use params::{ControllerParams, DEFAULT_LAMBDA, PARAM_NAMES, ParamsError};

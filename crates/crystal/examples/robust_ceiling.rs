@@ -10,7 +10,7 @@
 //! 0.5 um, at most 15 % of iterations firing), no better surrogate makes
 //! them pass.
 //!
-//! `cargo run --release -p twintune-crystal --example robust_ceiling -- [--scenarios S] [--max-event-ratio R] CRYSTAL.toml ...`
+//! `cargo run --release -p twintune-crystal --example robust_ceiling -- [--no-overshoot-bracket] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ...`
 
 use rayon::prelude::*;
 use twintune_control::robust::{check_seed, random_reference};
@@ -103,6 +103,12 @@ fn main() {
     let mut args: Vec<String> = std::env::args().skip(1).collect();
     let mut robust = RobustConfig::default();
     let mut constraints = Constraints::default();
+    let mut cfg = LoopConfig::default();
+    let mut seed = 1u64;
+    if args.first().is_some_and(|a| a == "--no-overshoot-bracket") {
+        args.remove(0);
+        cfg.law.overshoot = twintune_control::Overshoot::None;
+    }
     while args.first().is_some_and(|a| a.starts_with("--")) {
         let flag = args.remove(0);
         let value: f64 = args
@@ -116,6 +122,7 @@ fn main() {
         match flag.as_str() {
             "--scenarios" => robust.scenarios = value as u32,
             "--max-event-ratio" => constraints.max_event_ratio = value,
+            "--seed" => seed = value as u64,
             _ => {
                 eprintln!("error: unknown flag {flag}");
                 std::process::exit(2)
@@ -123,10 +130,11 @@ fn main() {
         }
     }
     if args.is_empty() {
-        eprintln!("usage: robust_ceiling [--scenarios S] [--max-event-ratio R] CRYSTAL.toml ...");
+        eprintln!(
+            "usage: robust_ceiling [--no-overshoot-bracket] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ..."
+        );
         std::process::exit(2);
     }
-    let cfg = LoopConfig::default();
     let paper = Reference::build(&ReferenceSpec::paper(), 1000).expect("the paper's reference");
     let bounds = Bounds::new(
         DEFAULT_LAMBDA.iter().map(|b| b[0]).collect(),
@@ -136,8 +144,8 @@ fn main() {
     .expect("valid bounds");
     let p0 = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
     println!(
-        "S = {}, max_event_ratio = {}; per reference: mean J, mean event ratio, worst plateau end um, passing",
-        robust.scenarios, constraints.max_event_ratio
+        "overshoot = {:?}, S = {}, max_event_ratio = {}; per reference: mean J, mean event ratio, worst plateau end um, passing",
+        cfg.law.overshoot, robust.scenarios, constraints.max_event_ratio
     );
     println!("crystal | tuned J (viol) | pulse train | random A | random B | random C");
     for file in &args {
@@ -145,7 +153,6 @@ fn main() {
             eprintln!("error: {e}");
             std::process::exit(2)
         });
-        let seed = 1u64;
         let setup = Setup {
             cp: &cp,
             scenarios: scenarios(&paper, seed, &robust, cfg.law.vmax_volts),
@@ -197,6 +204,23 @@ fn main() {
             }
             let r = Reference::build(&spec, 1000).expect("valid random reference");
             row.push_str(&format!(" | {}", summary(&fresh(&cp, p, &r, &cfg))));
+        }
+        println!("{row}");
+        // the same controller under the other overshoot law, untuned for it
+        let mut other = cfg;
+        other.law.overshoot = match cfg.law.overshoot {
+            twintune_control::Overshoot::None => twintune_control::Overshoot::Bisect,
+            twintune_control::Overshoot::Bisect => twintune_control::Overshoot::None,
+        };
+        let mut row = format!(
+            "  same params, overshoot = {:?} | | {}",
+            other.law.overshoot,
+            summary(&fresh(&cp, p, &paper, &other))
+        );
+        for k in 0..CHECK_REFERENCES {
+            let spec: ReferenceSpec = random_reference(&paper, check_seed(seed + 100 + k));
+            let r = Reference::build(&spec, 1000).expect("valid random reference");
+            row.push_str(&format!(" | {}", summary(&fresh(&cp, p, &r, &other))));
         }
         println!("{row}");
         println!("  params {:?}", p.to_array());
