@@ -83,7 +83,9 @@ if [ -n "$config" ]; then
   method=$(awk '/^\[rig.refine\]/{f=1;next} /^\[/{f=0} f && /^method/' "$config" | sed 's/.*= *"\(.*\)".*/\1/')
   [ -n "$method" ] || method="(config has none: the binary's default)"
 else
-  method=$(grep -a -o 'method = "[a-z_]*"' "$tt" | head -1 | sed 's/.*"\(.*\)"/\1/')
+  # the embedded examples/tune.toml's own line, not the first such text in
+  # the binary (doc strings and messages quote other methods)
+  method=$(grep -a -o '^method = "[a-z_]*"' "$tt" | head -1 | sed 's/.*"\(.*\)"/\1/')
   [ -n "$method" ] || method="random_walk (no method field in the built-in config)"
 fi
 git_rev=$(git -C "$root" rev-parse --short HEAD 2>/dev/null || echo unknown)
