@@ -583,6 +583,7 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
                     clear_integral_in_deadband: false,
                     restart_integral_from_zero: false,
                     settle_in_half_band: false,
+                    no_overshoot_bracket: false,
                 }),
                 prune_above: None,
             })),
