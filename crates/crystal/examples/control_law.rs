@@ -20,7 +20,7 @@
 use rayon::prelude::*;
 use twintune_control::{
     ControlLaw, ControllerParams, DEFAULT_LAMBDA, DeadbandIntegral, IntegralRestart, LoopConfig,
-    PARAM_NAMES, Reference, ReferenceSpec, RunMetrics, SettleBand, run_closed_loop,
+    Overshoot, PARAM_NAMES, Reference, ReferenceSpec, RunMetrics, SettleBand, run_closed_loop,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
 use twintune_optim::{Bounds, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig};
@@ -119,6 +119,9 @@ fn main() {
                     deadband_integral: deadband,
                     integral_restart: restart,
                     settle_band: settle,
+                    // the four laws as RESULTS.md measured them, before the
+                    // overshoot bracket (robust_ceiling measures that)
+                    overshoot: Overshoot::None,
                     ..ControlLaw::default()
                 },
                 ..LoopConfig::default()
