@@ -183,46 +183,33 @@ fn main() {
         let p = ControllerParams::from_slice(&best).expect("inside Lambda");
         let m = setup.score(&[p])[0];
         let viol = constraints.violation(&m, cfg.law.e_min_um);
-        let mut row = format!(
-            "{file} | {cost:.0} ({viol:.2}) | {}",
-            summary(&fresh(&cp, p, &paper, &cfg))
-        );
-        for k in 0..CHECK_REFERENCES {
-            let spec: ReferenceSpec = random_reference(&paper, check_seed(seed + 100 + k));
-            if let ReferenceSpec::RandomPlateaus {
-                low_um,
-                high_um,
-                min_hold,
-                max_hold,
-                seed,
-                small_step_share,
-            } = &spec
-            {
-                eprintln!(
-                    "random {k}: random:{low_um},{high_um},{min_hold},{max_hold},{seed},{small_step_share}"
-                );
-            }
-            let r = Reference::build(&spec, 1000).expect("valid random reference");
-            row.push_str(&format!(" | {}", summary(&fresh(&cp, p, &r, &cfg))));
-        }
-        println!("{row}");
+        // the check references: the check trial's generator, seeds no
+        // scenario uses
+        let checks: Vec<Reference> = (0..CHECK_REFERENCES)
+            .map(|k| {
+                let spec = random_reference(&paper, check_seed(seed + 100 + k));
+                Reference::build(&spec, 1000).expect("valid random reference")
+            })
+            .collect();
+        let cells = |cfg: &LoopConfig| -> String {
+            std::iter::once(&paper)
+                .chain(&checks)
+                .map(|r| summary(&fresh(&cp, p, r, cfg)))
+                .collect::<Vec<_>>()
+                .join(" | ")
+        };
+        println!("{file} | {cost:.0} ({viol:.2}) | {}", cells(&cfg));
         // the same controller under the other overshoot law, untuned for it
         let mut other = cfg;
         other.law.overshoot = match cfg.law.overshoot {
             twintune_control::Overshoot::None => twintune_control::Overshoot::Bisect,
             twintune_control::Overshoot::Bisect => twintune_control::Overshoot::None,
         };
-        let mut row = format!(
+        println!(
             "  same params, overshoot = {:?} | | {}",
             other.law.overshoot,
-            summary(&fresh(&cp, p, &paper, &other))
+            cells(&other)
         );
-        for k in 0..CHECK_REFERENCES {
-            let spec: ReferenceSpec = random_reference(&paper, check_seed(seed + 100 + k));
-            let r = Reference::build(&spec, 1000).expect("valid random reference");
-            row.push_str(&format!(" | {}", summary(&fresh(&cp, p, &r, &other))));
-        }
-        println!("{row}");
         println!("  params {:?}", p.to_array());
     }
 }
