@@ -84,9 +84,9 @@
 //!    was fired at (the next reading on the other side, outside the
 //!    deadband: a swing that grows, so the loop diverges), lo the largest
 //!    that fell short of the reference. A small overshoot moves neither:
-//!    the integral's bisection (3) settles it. Once a direction has overshot, its pulses are
-//!    capped at (lo + hi) / 2, a bisection in volts; when the bracket is
-//!    narrower than the event law can resolve (half of it within
+//!    the integral's bisection (3) settles it. Once a direction has
+//!    overshot so, its pulses are capped at (lo + hi) / 2, a bisection in
+//!    volts; when the bracket is narrower than the event law can resolve (half of it within
 //!    sigma |u| + eps) it is forgotten and the PI action applies again, so
 //!    a capped lane can never stall outside the deadband.
 //!
@@ -94,8 +94,8 @@
 //!    pulse the other way, which on a crystal whose full pulse crosses the
 //!    stroke overshoots again: a limit cycle between the ends of the stroke
 //!    at +-vmax for the rest of the plateau (seen on random-plateau checks
-//!    of tuned controllers, plateau ends 40-75 um off; RESULTS.md,
-//!    "Overshoot bracket"). The integral's bisection (3) cannot stop it:
+//!    of tuned controllers, plateau ends 37-88 um off; RESULTS.md, "What
+//!    the law can do with a perfect model, and the overshoot bracket"). The integral's bisection (3) cannot stop it:
 //!    the proportional term alone saturates.
 
 use crate::params::ControllerParams;

@@ -19,11 +19,13 @@
 
 use rayon::prelude::*;
 use twintune_control::{
-    ControlLaw, ControllerParams, DEFAULT_LAMBDA, DeadbandIntegral, IntegralRestart, LoopConfig,
-    Overshoot, PARAM_NAMES, Reference, ReferenceSpec, RunMetrics, SettleBand, run_closed_loop,
+    ControlLaw, ControllerParams, DeadbandIntegral, IntegralRestart, LoopConfig, Overshoot,
+    Reference, ReferenceSpec, Rerun, RunMetrics, SettleBand, run_closed_loop,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
-use twintune_optim::{Bounds, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig};
+use twintune_optim::{Evaluation, Optimizer};
+
+mod support;
 
 const FRESH_SEEDS: std::ops::Range<u64> = 1000..1012;
 
@@ -71,14 +73,6 @@ fn main() {
         std::process::exit(2);
     }
     let r = Reference::build(&ReferenceSpec::paper(), 1000).expect("the paper's reference");
-    // the default Lambda (examples/tune.toml's too)
-    let bounds = Bounds::new(
-        DEFAULT_LAMBDA.iter().map(|b| b[0]).collect(),
-        DEFAULT_LAMBDA.iter().map(|b| b[1]).collect(),
-        &PARAM_NAMES,
-    )
-    .expect("valid bounds");
-    let p0 = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
     println!(
         "crystal | law | seed | J (tuning seed) | pass of 12 | median plateau-end um | median events | median mean abs error um | median J"
     );
@@ -127,34 +121,14 @@ fn main() {
                 ..LoopConfig::default()
             };
             for seed in 1..=3u64 {
-                let ga = GaConfig {
-                    population_size: 60,
-                    generations: 40,
-                    budget: 2400,
-                    ..GaConfig::default()
-                };
-                let mut opt = Optimizer::Ga(
-                    Ga::new(ga, bounds.clone(), Some(p0.clone()), seed, 0).expect("valid GA"),
-                );
-                drive(&mut opt, &cp, seed, &r, &cfg);
-                let (best, _) = opt.best().expect("a best after the budget");
-                let rw = RandomWalkConfig {
-                    budget: 600,
-                    ..RandomWalkConfig::default()
-                };
-                let mut opt = Optimizer::RandomWalk(
-                    RandomWalk::new(rw, bounds.clone(), Some(best), seed, 0).expect("valid walk"),
-                );
-                drive(&mut opt, &cp, seed, &r, &cfg);
-                let (best, cost) = opt.best().expect("a best after the budget");
-                let p = ControllerParams::from_slice(&best).expect("inside Lambda");
+                let (p, cost) = support::ga_then_walk(seed, |opt| drive(opt, &cp, seed, &r, &cfg));
                 let fresh: Vec<RunMetrics> = FRESH_SEEDS
                     .into_par_iter()
                     .map(|s| run(&cp, s, &[p], &r, &cfg)[0])
                     .collect();
                 let pass = fresh
                     .iter()
-                    .filter(|m| m.plateau_end_error_um < 0.5 && m.events * 4 <= m.iterations)
+                    .filter(|m| Rerun::from(*m).passes(0.5, 0.25))
                     .count();
                 println!(
                     "{file} | {mode} | {seed} | {cost:.0} | {pass} | {:.2} | {:.0} | {:.2} | {:.0}",

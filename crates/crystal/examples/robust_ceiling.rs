@@ -15,11 +15,13 @@
 use rayon::prelude::*;
 use twintune_control::robust::{check_seed, random_reference};
 use twintune_control::{
-    Constraints, ControllerParams, DEFAULT_LAMBDA, LoopConfig, PARAM_NAMES, Reference,
-    ReferenceSpec, RobustConfig, RunMetrics, Scenario, run_closed_loop, run_scenarios, scenarios,
+    Constraints, ControllerParams, LoopConfig, Overshoot, Reference, ReferenceSpec, Rerun,
+    RobustConfig, RunMetrics, Scenario, run_closed_loop, run_scenarios, scenarios,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
-use twintune_optim::{Bounds, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig};
+use twintune_optim::{Evaluation, Optimizer};
+
+mod support;
 
 const NOISE_SEEDS: std::ops::Range<u64> = 500..504;
 const CHECK_REFERENCES: u64 = 3;
@@ -94,7 +96,7 @@ fn summary(runs: &[RunMetrics]) -> String {
         .fold(0.0, f64::max);
     let pass = runs
         .iter()
-        .filter(|m| m.plateau_end_error_um < 0.5 && m.events as f64 <= 0.15 * m.iterations as f64)
+        .filter(|m| Rerun::from(*m).passes(0.5, 0.15))
         .count();
     format!("{j:.0}, {ev:.3}, {end:.2}, {pass}/{}", runs.len())
 }
@@ -105,12 +107,12 @@ fn main() {
     let mut constraints = Constraints::default();
     let mut cfg = LoopConfig::default();
     let mut seed = 1u64;
-    if args.first().is_some_and(|a| a == "--no-overshoot-bracket") {
-        args.remove(0);
-        cfg.law.overshoot = twintune_control::Overshoot::None;
-    }
     while args.first().is_some_and(|a| a.starts_with("--")) {
         let flag = args.remove(0);
+        if flag == "--no-overshoot-bracket" {
+            cfg.law.overshoot = Overshoot::None;
+            continue;
+        }
         let value: f64 = args
             .first()
             .and_then(|v| v.parse().ok())
@@ -136,13 +138,6 @@ fn main() {
         std::process::exit(2);
     }
     let paper = Reference::build(&ReferenceSpec::paper(), 1000).expect("the paper's reference");
-    let bounds = Bounds::new(
-        DEFAULT_LAMBDA.iter().map(|b| b[0]).collect(),
-        DEFAULT_LAMBDA.iter().map(|b| b[1]).collect(),
-        &PARAM_NAMES,
-    )
-    .expect("valid bounds");
-    let p0 = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
     println!(
         "overshoot = {:?}, S = {}, max_event_ratio = {}; per reference: mean J, mean event ratio, worst plateau end um, passing",
         cfg.law.overshoot, robust.scenarios, constraints.max_event_ratio
@@ -160,27 +155,7 @@ fn main() {
             constraints,
             cfg,
         };
-        let ga = GaConfig {
-            population_size: 60,
-            generations: 40,
-            budget: 2400,
-            ..GaConfig::default()
-        };
-        let mut opt = Optimizer::Ga(
-            Ga::new(ga, bounds.clone(), Some(p0.clone()), seed, 0).expect("valid GA"),
-        );
-        setup.drive(&mut opt);
-        let (best, _) = opt.best().expect("a best after the budget");
-        let rw = RandomWalkConfig {
-            budget: 600,
-            ..RandomWalkConfig::default()
-        };
-        let mut opt = Optimizer::RandomWalk(
-            RandomWalk::new(rw, bounds.clone(), Some(best), seed, 0).expect("valid walk"),
-        );
-        setup.drive(&mut opt);
-        let (best, cost) = opt.best().expect("a best after the budget");
-        let p = ControllerParams::from_slice(&best).expect("inside Lambda");
+        let (p, cost) = support::ga_then_walk(seed, |opt| setup.drive(opt));
         let m = setup.score(&[p])[0];
         let viol = constraints.violation(&m, cfg.law.e_min_um);
         // the check references: the check trial's generator, seeds no
@@ -202,8 +177,8 @@ fn main() {
         // the same controller under the other overshoot law, untuned for it
         let mut other = cfg;
         other.law.overshoot = match cfg.law.overshoot {
-            twintune_control::Overshoot::None => twintune_control::Overshoot::Bisect,
-            twintune_control::Overshoot::Bisect => twintune_control::Overshoot::None,
+            Overshoot::None => Overshoot::Bisect,
+            Overshoot::Bisect => Overshoot::None,
         };
         println!(
             "  same params, overshoot = {:?} | | {}",
