@@ -609,6 +609,9 @@ pub fn rig_agent(coord: &str, rig: &str, device_port: u16, extra: &[&str]) -> Pr
 /// A small rig campaign: collect, train a few epochs, optimise a little,
 /// then P[0], the simulated optimum and `trials` refinement trials on the
 /// rig, one confirmation re-run of each leading candidate, and the check.
+/// It refines with `bo`, whose trials follow the validation at once; the
+/// default `sim_to_real` trains and searches before each round (its own
+/// test, `a_sim_to_real_campaign_trains_on_its_trials_traces_round_by_round`).
 pub fn rig_campaign(dir: &Path, rig: &str, samples: u64, iterations: u64, trials: u64) -> PathBuf {
     rig_campaign_with(
         dir,
@@ -616,10 +619,12 @@ pub fn rig_campaign(dir: &Path, rig: &str, samples: u64, iterations: u64, trials
         samples,
         iterations,
         trials,
-        "[rig.confirm]\nrepeats = 1\n",
+        "method = \"bo\"\n[rig.confirm]\nrepeats = 1\n",
     )
 }
 
+/// [`rig_campaign`] with `extra` after `[rig.refine]`'s `trials` (it
+/// names the refinement method, if not the default).
 pub fn rig_campaign_with(
     dir: &Path,
     rig: &str,

@@ -173,7 +173,7 @@ fn a_rig_campaign_prunes_confirms_interleaved_and_a_restart_mid_confirm_repeats_
         300,
         100,
         4,
-        "prune_margin = 0.0\n[rig.confirm]\nrepeats = 2\ncandidates = 2\n",
+        "method = \"bo\"\nprune_margin = 0.0\n[rig.confirm]\nrepeats = 2\ncandidates = 2\n",
     );
     let id = submit(&url, &campaign);
     let before = wait_until_value("a confirmation to finish", || {

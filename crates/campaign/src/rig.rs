@@ -73,6 +73,11 @@ impl Default for TrainPlan {
     }
 }
 
+/// sim_to_real's rounds when `rig.refine.rounds` is unset: four rounds of
+/// five at the paper's 20 trials, measured against ten of two (RESULTS.md,
+/// "Sim-to-real rounds").
+pub const DEFAULT_ROUNDS: u64 = 4;
+
 /// The refinement methods `rig.refine.method` names.
 pub const REFINE_METHODS: [&str; 3] = ["bo", "random_walk", "sim_to_real"];
 
@@ -90,8 +95,9 @@ pub struct RefinePlan {
     /// region around the rig's incumbent, trial its best few on the rig).
     pub method: String,
     /// sim_to_real: the rounds the trials are split into (each round
-    /// trains once and trials `trials / rounds` candidates, rounded up).
-    pub rounds: u64,
+    /// trains once and trials `trials / rounds` candidates, rounded up);
+    /// unset, [`DEFAULT_ROUNDS`] or one per trial when there are fewer.
+    pub rounds: Option<u64>,
     /// sim_to_real: simulated evaluations of each round's search on the
     /// corrected model (split over two chains per candidate of the round).
     pub search_evaluations: u64,
@@ -121,9 +127,16 @@ impl RefinePlan {
         self.method == "sim_to_real"
     }
 
+    /// sim_to_real: the rounds the trials run in.
+    pub fn rounds(&self) -> u64 {
+        self.rounds
+            .unwrap_or(DEFAULT_ROUNDS.min(self.trials))
+            .max(1)
+    }
+
     /// sim_to_real: the candidates each round trials.
     pub fn per_round(&self) -> u64 {
-        self.trials.div_ceil(self.rounds.max(1)).max(1)
+        self.trials.div_ceil(self.rounds()).max(1)
     }
 }
 
@@ -131,8 +144,8 @@ impl Default for RefinePlan {
     fn default() -> Self {
         RefinePlan {
             trials: 20,
-            method: "bo".into(),
-            rounds: 4,
+            method: "sim_to_real".into(),
+            rounds: None,
             search_evaluations: 3000,
             step_scale: 0.02,
             width: 0.1,
@@ -315,13 +328,14 @@ impl RigPlan {
             ));
         }
         if self.refine.sim_to_real() {
-            if !(1..=self.refine.trials.max(1)).contains(&self.refine.rounds) {
+            if let Some(rounds) = self.refine.rounds
+                && !(1..=self.refine.trials.max(1)).contains(&rounds)
+            {
                 return Err(SpecError::new(
                     "rig.refine.rounds",
                     format!(
-                        "must be in 1..={} (rig.refine.trials), got {}",
+                        "must be in 1..={} (rig.refine.trials), got {rounds}",
                         self.refine.trials.max(1),
-                        self.refine.rounds
                     ),
                 ));
             }
@@ -427,14 +441,22 @@ mod tests {
         p.refine.method = "hill_climb".into();
         assert_eq!(p.validate().unwrap_err().field, "rig.refine.method");
         let mut p = ok.clone();
-        p.refine.method = "sim_to_real".into();
+        assert!(p.refine.sim_to_real(), "the default refinement");
         p.validate().unwrap();
         assert_eq!(p.refine.per_round(), 5, "20 trials in 4 rounds");
-        p.refine.rounds = 0;
+        p.refine.trials = 2;
+        p.validate().unwrap();
+        assert_eq!(
+            (p.refine.rounds(), p.refine.per_round()),
+            (2, 1),
+            "fewer trials than the default rounds: a round per trial"
+        );
+        p.refine.trials = 20;
+        p.refine.rounds = Some(0);
         assert_eq!(p.validate().unwrap_err().field, "rig.refine.rounds");
-        p.refine.rounds = p.refine.trials + 1;
+        p.refine.rounds = Some(p.refine.trials + 1);
         assert_eq!(p.validate().unwrap_err().field, "rig.refine.rounds");
-        p.refine.rounds = 4;
+        p.refine.rounds = Some(4);
         p.refine.search_evaluations = 9;
         assert_eq!(
             p.validate().unwrap_err().field,

@@ -857,7 +857,7 @@ fn sim_to_real_spec() -> CampaignSpec {
     let refine = &mut s.rig.as_mut().unwrap().refine;
     refine.method = "sim_to_real".into();
     refine.trials = 4;
-    refine.rounds = 2;
+    refine.rounds = Some(2);
     refine.search_evaluations = 8;
     s.validate().unwrap();
     s
