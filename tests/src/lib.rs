@@ -609,6 +609,9 @@ pub fn rig_agent(coord: &str, rig: &str, device_port: u16, extra: &[&str]) -> Pr
 /// A small rig campaign: collect, train a few epochs, optimise a little,
 /// then P[0], the simulated optimum and `trials` refinement trials on the
 /// rig, one confirmation re-run of each leading candidate, and the check.
+/// Every trial runs the whole reference (P[0] too, which otherwise runs
+/// as long as a refinement trial), so the first trial lasts as long as the
+/// timings of the tests that stop it assume.
 /// It refines with `bo`, whose trials follow the validation at once; the
 /// default `sim_to_real` trains and searches before each round (its own
 /// test, `a_sim_to_real_campaign_trains_on_its_trials_traces_round_by_round`).
@@ -663,6 +666,7 @@ epochs = 3
 seed = 1
 [rig.refine]
 trials = {trials}
+iterations = {iterations}
 {extra}"#
     );
     let p = dir.join(format!("{rig}.toml"));

@@ -390,10 +390,11 @@ fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_
         ]),
     );
     let rig_file = dir.path().join("rig.toml");
-    // 2000 iterations at 5 ms: the first trial lasts about 10 s.
+    // 2000 iterations at 5 ms: the first trial (P[0], as long as a
+    // refinement trial, here the whole run) lasts about 10 s.
     std::fs::write(
         &rig_file,
-        "name = \"sigterm\"\niterations = 2000\nchains = 1\n[random_walk]\nbudget = 2\npatience = 2\n[rig]\nid = \"rig-t\"\n[rig.collect]\nsamples = 200\nseed = 1\n[rig.train]\nepochs = 3\nseed = 1\n",
+        "name = \"sigterm\"\niterations = 2000\nchains = 1\n[random_walk]\nbudget = 2\npatience = 2\n[rig]\nid = \"rig-t\"\n[rig.collect]\nsamples = 200\nseed = 1\n[rig.train]\nepochs = 3\nseed = 1\n[rig.refine]\niterations = 2000\n",
     )
     .unwrap();
     let rid = submit(&url, &rig_file);

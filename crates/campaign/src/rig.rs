@@ -194,7 +194,9 @@ pub struct RigPlan {
     /// rebuilt its model every 6 months).
     pub rebuild_after_days: f64,
     pub abort_policy: AbortPolicy,
-    /// Also run P[0] on the rig first, so the result shows what tuning gained.
+    /// Also run P[0] on the rig first, so the result shows what tuning
+    /// gained; it runs as long as a refinement trial (`refine.iterations`)
+    /// and is scored, as those are, in whole-run units.
     pub initial_trial: bool,
     /// After refinement, one more trial of the final parameters on a
     /// reference they were not tuned on (the paper's Fig. 13): random

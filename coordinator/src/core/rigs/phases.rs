@@ -189,7 +189,14 @@ fn next_trial(
     };
     if run.progress.phase == Phase::Validate {
         if run.plan.initial_trial && !run.progress.initial_done {
-            return Some(trial(TrialKind::Initial, spec.start.to_array().to_vec()));
+            // P[0] is run for the figure of what tuning gained, not to
+            // choose anything: a refinement-length trial, scaled as those
+            // are, gives it at a fraction of the rig time.
+            let short = spec.refine_iterations() as u64;
+            return Some(PendingTrial {
+                iterations: (short < spec.iterations as u64).then_some(short),
+                ..trial(TrialKind::Initial, spec.start.to_array().to_vec())
+            });
         }
         if !run.progress.validate_done {
             return Some(trial(
@@ -426,8 +433,11 @@ pub(super) fn finish_trial(
     } else {
         match trial.phase {
             TrialKind::Initial => {
+                // in whole-run units (a refinement-length trial, scaled)
+                let whole = c.spec.iterations as u64;
+                let scale = whole as f64 / trial.iterations.unwrap_or(whole) as f64;
                 run.progress.initial_done = true;
-                run.progress.initial_cost = cost;
+                run.progress.initial_cost = cost.map(|c| c * scale);
             }
             TrialKind::Validate => {
                 run.progress.validate_done = true;

@@ -476,9 +476,10 @@ fn refinement_trials_run_two_periods_and_are_scored_at_the_whole_length() {
     collect_and_train(&mut core);
     optimize(&mut core);
     let mut sent = Vec::new();
-    // initial 500, validate 300 over 100 iterations; a refinement trial
-    // of 40 iterations costing 100 is 250 over the whole run: accepted
-    let mut costs = [500.0, 300.0, 100.0, 200.0, 200.0].into_iter();
+    // initial 200 over 40 iterations (500 over the run), validate 300
+    // over 100; a refinement trial of 40 iterations costing 100 is 250
+    // over the whole run: accepted
+    let mut costs = [200.0, 300.0, 100.0, 200.0, 200.0].into_iter();
     while let Some(j) = next_trial_job(&mut core) {
         let t = trial_of(&j).unwrap().clone();
         let phase = core.campaigns["c"]
@@ -499,10 +500,15 @@ fn refinement_trials_run_two_periods_and_are_scored_at_the_whole_length() {
         if phase == "refine" {
             assert_eq!(*iterations, 40, "two periods");
             assert!(limit.is_some());
+        } else if phase == "initial" {
+            assert_eq!(*iterations, 40, "P[0] runs as long as a refinement");
+            assert!(limit.is_none(), "P[0] is not pruned");
         } else {
             assert_eq!(*iterations, 100, "{phase} runs the whole reference");
         }
     }
+    let p = &core.campaigns["c"].rig.as_ref().unwrap().progress;
+    assert_eq!(p.initial_cost, Some(500.0), "P[0] in whole-run units");
     // the first refinement's limit: 300 * 1.25 over 40 of 100 iterations
     assert!((sent[2].2.unwrap() - 300.0 * 1.25 * 0.4).abs() < 1e-9);
     // the second's: the accepted 250 (100 scaled), + 25 %, scaled back
