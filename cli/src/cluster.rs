@@ -317,10 +317,22 @@ fn rig_time_estimate(phase: &str, r: &pb::RigProgress, iterations: u64) -> Optio
         }
         "validate" | "refine" | "confirm" | "check" => {
             let left = r.trials_planned.saturating_sub(r.trials_done);
-            (
-                format!("up to {left} trials of {iterations} iterations"),
-                left * iterations,
-            )
+            if left == 0 {
+                return None;
+            }
+            if r.trial_iterations_planned > 0 {
+                // P[0] and the refinement trials are shorter than the rest
+                let units = r
+                    .trial_iterations_planned
+                    .saturating_sub(r.trial_iterations);
+                (format!("up to {left} trials, {units} iterations"), units)
+            } else {
+                // an older coordinator: every trial at its longest
+                (
+                    format!("up to {left} trials of {iterations} iterations"),
+                    left * iterations,
+                )
+            }
         }
         _ => return None,
     };

@@ -242,6 +242,7 @@ pub fn rig_progress_view(r: &pb::RigProgress) -> twintune_report::RigProgressVie
         time: rig_time(r),
         trials_done: r.trials_done,
         trials_planned: r.trials_planned,
+        trial_iterations_planned: r.trial_iterations_planned,
         validated_cost: r.validated_cost,
     }
 }

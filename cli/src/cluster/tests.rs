@@ -47,9 +47,19 @@ fn rig_phases_say_how_long_they_take_at_the_rigs_and_the_papers_pace() {
     let line = rig_time_estimate("refine", &r, 1000).unwrap();
     assert!(
         line.contains("up to 20 trials of 1000 iterations"),
-        "{line}"
+        "an older coordinator's progress: {line}"
     );
     assert!(line.contains("16.7 h"), "{line}");
+    // P[0], the validation and 7 refinements of 400 done (3800); the plan
+    // is 21 x 400 + 8 x 1000
+    let planned = pb::RigProgress {
+        trial_iterations_planned: 16_400,
+        trial_iterations: 3_800,
+        ..r.clone()
+    };
+    let line = rig_time_estimate("refine", &planned, 1000).unwrap();
+    assert!(line.contains("up to 20 trials, 12600 iterations"), "{line}");
+    assert!(line.contains("10.5 h at the paper's 3 s"), "{line}");
     let virtual_clock = pb::RigProgress {
         iteration_ms: 0,
         ..r.clone()

@@ -3,6 +3,7 @@
 //! no wire types; a field users see is added to the proto and here.
 
 use std::collections::BTreeMap;
+use twintune_campaign::CampaignSpec;
 use twintune_proto::pb;
 use twintune_store::RigInfo;
 
@@ -33,7 +34,7 @@ pub fn campaign_status(c: &Campaign) -> pb::CampaignStatus {
         updated_unix_ms: r.updated_unix_ms,
         message: r.message.clone(),
         phase: c.phase().label().to_string(),
-        rig: c.rig().map(rig_progress),
+        rig: c.rig().map(|r| rig_progress(r, c.spec())),
     }
 }
 
@@ -73,7 +74,7 @@ pub fn campaign_result(c: &Campaign) -> pb::CampaignResult {
     }
 }
 
-pub fn rig_progress(run: &RigRun) -> pb::RigProgress {
+pub fn rig_progress(run: &RigRun, spec: &CampaignSpec) -> pb::RigProgress {
     let p = &run.progress;
     let (final_cost, final_params) = run.final_best();
     let confirmed = run.confirmed();
@@ -102,6 +103,9 @@ pub fn rig_progress(run: &RigRun) -> pb::RigProgress {
         final_runs: confirmed.map_or(0, |s| s.runs),
         collection_pulses: p.collection_pulses,
         trial_iterations: p.trial_iterations,
+        trial_iterations_planned: run
+            .plan
+            .trial_iterations_planned(spec.iterations as u64, spec.refine_iterations() as u64),
         pruned_trials: p.pruned_params.len() as u64,
         iteration_ms: p.iteration_ms,
         sim_to_real: p.sim_to_real.as_ref().map_or_else(Vec::new, |s| {

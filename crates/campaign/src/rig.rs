@@ -396,6 +396,18 @@ impl RigPlan {
             + self.confirm.candidates * self.confirm.repeats
             + u64::from(self.check_trial)
     }
+
+    /// The rig iterations those trials run, at most: P[0] and the
+    /// refinement trials at `short` (`CampaignSpec::refine_iterations`),
+    /// the others the whole reference (`whole`); pruning only shortens it.
+    pub fn trial_iterations_planned(&self, whole: u64, short: u64) -> u64 {
+        let short = short.min(whole);
+        u64::from(self.initial_trial) * short
+            + whole
+            + self.refine.trials * short
+            + self.confirm.candidates * self.confirm.repeats * whole
+            + u64::from(self.check_trial) * whole
+    }
 }
 
 #[cfg(test)]
@@ -410,6 +422,10 @@ mod tests {
         p.validate().unwrap();
         assert_eq!(p.collect.samples, 13_000);
         assert_eq!(p.trials_planned(), 29);
+        // P[0] and 20 refinements of 400, the validation, 2 x 3
+        // confirmations and the check of 1000
+        assert_eq!(p.trial_iterations_planned(1000, 400), 21 * 400 + 8 * 1000);
+        assert_eq!(p.trial_iterations_planned(1000, 5000), 29 * 1000);
     }
 
     #[test]

@@ -121,6 +121,9 @@ pub struct RigProgressView {
     /// Trials finished (done, failed, pruned or aborted) and planned.
     pub trials_done: u64,
     pub trials_planned: u64,
+    /// The trial iterations planned, at most (pruning only shortens it);
+    /// `time.trial_iterations` is what has run.
+    pub trial_iterations_planned: u64,
     /// The simulated optimum's J on the rig, before refinement.
     pub validated_cost: Option<f64>,
 }
