@@ -272,7 +272,7 @@ fn bad_input_exits_2_naming_the_problem() {
     let mut cases = cases;
     for (line, bad, field) in [
         (
-            "method = \"bo\"",
+            "method = \"sim_to_real\"",
             "method = \"hill_climb\"",
             "rig.refine.method",
         ),
