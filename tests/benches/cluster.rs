@@ -659,15 +659,10 @@ impl RealPlant {
 /// iterations that fired a pulse.
 fn in_process(spec: &CampaignSpec, plant: &RealPlant, batch: usize) -> (u64, Elapsed, f64) {
     let mut opts = spec.optimizers().expect("valid spec");
-    let context = pb::EvalContext {
-        campaign_id: "in-process".into(),
-        plant: Some((&spec.plant).into()),
-        reference: Some((&spec.reference).try_into().expect("wire reference")),
-        iterations: spec.iterations as u64,
-        r#loop: Some((&spec.loop_config).into()),
-        seed: spec.seed,
-        robust_json: twintune_proto::robust_json(&spec.robust),
-    };
+    // the context as the coordinator sends it (scenarios and constraints too)
+    let context =
+        pb::EvalContext::try_from(&twintune_campaign::EvalContext::of("in-process", spec))
+            .expect("wire context");
     let start = Stopwatch::start();
     let mut told = 0u64;
     let (mut events, mut iterations) = (0u64, 0u64);
