@@ -12,7 +12,7 @@ use twintune_tests::*;
 /// take over within about 6 s.
 const LEADER: [&str; 4] = ["--leader-lease-ms", "2000", "--leader-renew-ms", "400"];
 
-fn args<'a>(metrics: &'a str) -> Vec<&'a str> {
+fn args(metrics: &str) -> Vec<&str> {
     let mut a = vec![
         "--batch-size",
         "3",

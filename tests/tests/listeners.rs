@@ -143,7 +143,7 @@ fn a_flood_of_idle_and_slow_connections_starves_nobody_and_memory_stays_bounded(
     wait_until(
         "every silent connection closed by the server",
         Duration::from_secs(5),
-        || flood.iter().all(|s| closed_by_server(s)),
+        || flood.iter().all(closed_by_server),
     );
 }
 

@@ -170,7 +170,7 @@ pub(super) fn campaigns_table(_viewer: &Viewer, list: &[pb::CampaignStatus]) -> 
         return "<p class=\"na\">no campaign yet: submit one with <code>twintune campaign submit FILE</code></p>".into();
     }
     let mut rows: Vec<&pb::CampaignStatus> = list.iter().collect();
-    rows.sort_by(|a, b| b.created_unix_ms.cmp(&a.created_unix_ms));
+    rows.sort_by_key(|r| std::cmp::Reverse(r.created_unix_ms));
     let mut out = String::from(
         "<table class=\"campaigns\"><thead><tr><th>name</th><th>id</th><th>state</th><th>phase</th><th>progress</th><th>best J</th><th>created (UTC)</th></tr></thead><tbody>",
     );
@@ -589,7 +589,7 @@ pub(super) fn rigs_table(viewer: &Viewer, rigs: &[pb::RigStatus]) -> String {
     );
     for r in rigs {
         let t = r.telemetry.clone().unwrap_or_default();
-        let limits = r.limits.clone().unwrap_or_default();
+        let limits = r.limits.unwrap_or_default();
         let state = if r.hold.is_empty() {
             escape(&r.state)
         } else {
