@@ -86,17 +86,18 @@
 //!    that fell short of the reference. A small overshoot moves neither:
 //!    the integral's bisection (3) settles it. Once a direction has
 //!    overshot so, its pulses are capped at (lo + hi) / 2, a bisection in
-//!    volts; when the bracket is narrower than the event law can resolve (half of it within
-//!    sigma |u| + eps) it is forgotten and the PI action applies again, so
-//!    a capped lane can never stall outside the deadband.
+//!    volts; when the bracket is narrower than the event law can resolve
+//!    (half of it within sigma |u| + eps) it is forgotten and the PI action
+//!    applies again, so a capped lane can never stall outside the deadband.
 //!
 //!    Why: a large proportional gain turns a big overshoot into a full
 //!    pulse the other way, which on a crystal whose full pulse crosses the
 //!    stroke overshoots again: a limit cycle between the ends of the stroke
 //!    at +-vmax for the rest of the plateau (seen on random-plateau checks
 //!    of tuned controllers, plateau ends 37-88 um off; RESULTS.md, "What
-//!    the law can do with a perfect model, and the overshoot bracket"). The integral's bisection (3) cannot stop it:
-//!    the proportional term alone saturates.
+//!    the law can do with a perfect model, and the overshoot bracket").
+//!    The integral's bisection (3) cannot stop it: the proportional term
+//!    alone saturates.
 
 use crate::params::ControllerParams;
 

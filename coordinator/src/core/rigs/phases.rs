@@ -177,6 +177,9 @@ fn next_trial(
         t.index = index;
         return Some(t);
     }
+    // a refinement-length trial's iterations, when shorter than the run
+    let short = spec.refine_iterations() as u64;
+    let short_iterations = (short < spec.iterations as u64).then_some(short);
     let trial = |phase: TrialKind, params: Vec<f64>| PendingTrial {
         index,
         phase,
@@ -192,9 +195,8 @@ fn next_trial(
             // P[0] is run for the figure of what tuning gained, not to
             // choose anything: a refinement-length trial, scaled as those
             // are, gives it at a fraction of the rig time.
-            let short = spec.refine_iterations() as u64;
             return Some(PendingTrial {
-                iterations: (short < spec.iterations as u64).then_some(short),
+                iterations: short_iterations,
                 ..trial(TrialKind::Initial, spec.start.to_array().to_vec())
             });
         }
@@ -209,7 +211,7 @@ fn next_trial(
     if run.progress.phase == Phase::Refine {
         // The refiner's costs are in whole-run units; a shorter trial's J
         // is compared after scaling by its share of the run.
-        let (whole, short) = (spec.iterations as f64, spec.refine_iterations() as f64);
+        let (whole, short) = (spec.iterations as f64, short as f64);
         let limit = match run.refine_best() {
             Some((_, best)) if run.plan.refine.prune => {
                 Some(best * (1.0 + run.plan.refine.prune_margin) * short / whole)
@@ -229,7 +231,7 @@ fn next_trial(
             let params = s.queue.remove(0);
             return Some(PendingTrial {
                 prune_above: limit.filter(|l| l.is_finite()),
-                iterations: (short < whole).then_some(short as u64),
+                iterations: short_iterations,
                 ..trial(TrialKind::Refine, params)
             });
         }
@@ -240,7 +242,7 @@ fn next_trial(
             return Some(PendingTrial {
                 candidate: Some(cand.id),
                 prune_above: limit.filter(|l| l.is_finite()),
-                iterations: (short < whole).then_some(short as u64),
+                iterations: short_iterations,
                 ..trial(TrialKind::Refine, cand.params)
             });
         }
@@ -434,8 +436,7 @@ pub(super) fn finish_trial(
         match trial.phase {
             TrialKind::Initial => {
                 // in whole-run units (a refinement-length trial, scaled)
-                let whole = c.spec.iterations as u64;
-                let scale = whole as f64 / trial.iterations.unwrap_or(whole) as f64;
+                let scale = trial.whole_run_scale(c.spec.iterations as u64);
                 run.progress.initial_done = true;
                 run.progress.initial_cost = cost.map(|c| c * scale);
             }
@@ -459,7 +460,7 @@ pub(super) fn finish_trial(
             TrialKind::Refine => {
                 // in whole-run units, like the validation trial it started from
                 let whole = c.spec.iterations as u64;
-                let scale = whole as f64 / trial.iterations.unwrap_or(whole) as f64;
+                let scale = trial.whole_run_scale(whole);
                 let told = match (state, cost, trial.prune_above) {
                     (TrialState::Pruned, Some(partial), Some(limit)) => {
                         run.progress.pruned_params.push(trial.params.clone());

@@ -140,6 +140,14 @@ pub struct PendingTrial {
     pub iterations: Option<u64>,
 }
 
+impl PendingTrial {
+    /// The factor that puts this trial's J in whole-run units (`whole`
+    /// iterations): J accumulates over the reference's periods.
+    pub fn whole_run_scale(&self, whole: u64) -> f64 {
+        whole as f64 / self.iterations.unwrap_or(whole) as f64
+    }
+}
+
 /// The stored progress of the hardware phases (`CampaignRecord::rig`).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
