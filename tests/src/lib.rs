@@ -622,7 +622,7 @@ pub fn rig_campaign(dir: &Path, rig: &str, samples: u64, iterations: u64, trials
         samples,
         iterations,
         trials,
-        "method = \"bo\"\n[rig.confirm]\nrepeats = 1\n",
+        "method = \"bo\"\n[rig.confirm]\nrepeats = 1\nmax_repeats = 1\n",
     )
 }
 

@@ -282,6 +282,16 @@ fn bad_input_exits_2_naming_the_problem() {
             "rig.refine.prune_margin",
         ),
         ("repeats = 3", "repeats = 0", "rig.confirm.repeats"),
+        (
+            "max_repeats = 5",
+            "max_repeats = 2",
+            "rig.confirm.max_repeats",
+        ),
+        (
+            "separation = 1.0",
+            "separation = -1.0",
+            "rig.confirm.separation",
+        ),
     ] {
         assert!(tune_config.contains(line), "examples/tune.toml has {line}");
         let text = tune_config.replace(line, bad);

@@ -173,7 +173,7 @@ fn a_rig_campaign_prunes_confirms_interleaved_and_a_restart_mid_confirm_repeats_
         300,
         100,
         4,
-        "method = \"bo\"\nprune_margin = 0.0\n[rig.confirm]\nrepeats = 2\ncandidates = 2\n",
+        "method = \"bo\"\nprune_margin = 0.0\n[rig.confirm]\nrepeats = 2\nmax_repeats = 3\ncandidates = 2\n",
     );
     let id = submit(&url, &campaign);
     let before = wait_until_value("a confirmation to finish", || {
@@ -214,8 +214,9 @@ fn a_rig_campaign_prunes_confirms_interleaved_and_a_restart_mid_confirm_repeats_
         s["rig"]["time"]["pruned_trials"].as_u64(),
         Some(pruned.len() as u64)
     );
-    // confirmations: two candidates, two rounds, in turn; at most the one on
-    // the rig at the kill aborted, none repeated
+    // confirmations: two candidates, two rounds, a third only where the
+    // first two leave them within one standard error, in turn; at most the
+    // one on the rig at the kill aborted, none repeated
     let confirms: Vec<&serde_json::Value> =
         trials.iter().filter(|t| t["phase"] == "confirm").collect();
     let mut candidates: Vec<&serde_json::Value> = Vec::new();
@@ -225,7 +226,39 @@ fn a_rig_campaign_prunes_confirms_interleaved_and_a_restart_mid_confirm_repeats_
         }
     }
     assert!((1..=2).contains(&candidates.len()), "{confirms:?}");
-    assert_eq!(confirms.len(), candidates.len() * 2, "{confirms:?}");
+    let rounds = confirms.len() / candidates.len();
+    assert_eq!(confirms.len(), candidates.len() * rounds, "{confirms:?}");
+    assert!((2..=3).contains(&rounds), "{confirms:?}");
+    if candidates.len() == 2 {
+        // mean and squared standard error of candidate k's finished re-runs
+        // in the first two rounds
+        let stats = |k: usize| {
+            let x: Vec<f64> = confirms[..4]
+                .iter()
+                .skip(k)
+                .step_by(2)
+                .filter(|c| c["state"] == "done")
+                .map(|c| c["cost"].as_f64().unwrap())
+                .collect();
+            let n = x.len() as f64;
+            let mean = x.iter().sum::<f64>() / n;
+            let var = if x.len() > 1 {
+                x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0)
+            } else {
+                0.0
+            };
+            (mean, var / n)
+        };
+        let ((ma, va), (mb, vb)) = (stats(0), stats(1));
+        let separated = (ma - mb).abs() > (va + vb).sqrt();
+        assert_eq!(
+            rounds == 2,
+            separated,
+            "a third round exactly when the first two do not separate the candidates: {confirms:?}"
+        );
+    } else {
+        assert_eq!(rounds, 2, "one candidate: nothing to separate");
+    }
     for (k, c) in confirms.iter().enumerate() {
         assert_eq!(
             &c["params"],
@@ -502,7 +535,7 @@ fn a_sim_to_real_campaign_trains_on_its_trials_traces_round_by_round() {
         "rig-s",
         &["--cooling-ms", "0"],
     );
-    let extra = "method = \"sim_to_real\"\nrounds = 2\nsearch_evaluations = 8\n[rig.confirm]\nrepeats = 1\n";
+    let extra = "method = \"sim_to_real\"\nrounds = 2\nsearch_evaluations = 8\n[rig.confirm]\nrepeats = 1\nmax_repeats = 1\n";
     let file = rig_campaign_with(dir.path(), "rig-s", 300, 100, 2, extra);
     let id = submit(&url, &file);
     wait_state(&url, &id, "done", Duration::from_secs(300));

@@ -88,7 +88,7 @@ pub fn rig_progress(run: &RigRun, spec: &CampaignSpec) -> pb::RigProgress {
         teacher_forced_error_pct: p.teacher_forced_error_pct,
         free_run_error_pct: p.free_run_error_pct,
         trials_done: p.trials_done,
-        trials_planned: run.plan.trials_planned(),
+        trials_planned: run.trials_planned(),
         initial_cost: p.initial_cost,
         validated_cost: p.validated_cost,
         final_cost,
@@ -104,7 +104,6 @@ pub fn rig_progress(run: &RigRun, spec: &CampaignSpec) -> pb::RigProgress {
         collection_pulses: p.collection_pulses,
         trial_iterations: p.trial_iterations,
         trial_iterations_planned: run
-            .plan
             .trial_iterations_planned(spec.iterations as u64, spec.refine_iterations() as u64),
         pruned_trials: p.pruned_params.len() as u64,
         iteration_ms: p.iteration_ms,

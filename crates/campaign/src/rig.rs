@@ -160,12 +160,22 @@ impl Default for RefinePlan {
 /// best and the simulated optimum at least) are re-run `repeats` times
 /// each, interleaved, and the campaign keeps the one with the best mean of
 /// those re-runs; the minimum of noisy trials is luck, the mean of re-runs
-/// is what the controller costs.
+/// is what the controller costs. Where the leader is not yet ahead of the
+/// others by `separation` standard errors, one more round is run, up to
+/// `max_repeats`: re-runs are spent where the choice is still noise.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ConfirmPlan {
     /// Re-runs per candidate, at least 1.
     pub repeats: u64,
+    /// Re-runs per candidate at most, while the leader is within
+    /// `separation` standard errors of another candidate; unset:
+    /// `repeats + 2`. Equal to `repeats`: a fixed number of re-runs.
+    pub max_repeats: Option<u64>,
+    /// How far ahead the leader's mean must be, in standard errors of the
+    /// difference of two means, for the confirm stage to stop at
+    /// `repeats` (or at any later round).
+    pub separation: f64,
     /// Candidates re-run: the refined best, the simulated optimum, then the
     /// next best refinement trials; 1 to 10.
     pub candidates: u64,
@@ -178,9 +188,19 @@ impl Default for ConfirmPlan {
     fn default() -> Self {
         ConfirmPlan {
             repeats: 3,
+            max_repeats: None,
+            separation: 1.0,
             candidates: 2,
             max_event_ratio: 0.25,
         }
+    }
+}
+
+impl ConfirmPlan {
+    /// Re-runs per candidate at most (`max_repeats`, unset: two rounds
+    /// more than `repeats`).
+    pub fn max_repeats(&self) -> u64 {
+        self.max_repeats.unwrap_or(self.repeats + 2)
     }
 }
 
@@ -370,6 +390,24 @@ impl RigPlan {
                 format!("must be in 1..=100, got {}", self.confirm.repeats),
             ));
         }
+        if let Some(m) = self.confirm.max_repeats
+            && !(self.confirm.repeats..=100).contains(&m)
+        {
+            return Err(SpecError::new(
+                "rig.confirm.max_repeats",
+                format!(
+                    "must be in rig.confirm.repeats..=100 ({}..=100), got {m}",
+                    self.confirm.repeats
+                ),
+            ));
+        }
+        let z = self.confirm.separation;
+        if !(z.is_finite() && z >= 0.0) {
+            return Err(SpecError::new(
+                "rig.confirm.separation",
+                format!("must be finite and >= 0 (standard errors), got {z}"),
+            ));
+        }
         if !(1..=10).contains(&self.confirm.candidates) {
             return Err(SpecError::new(
                 "rig.confirm.candidates",
@@ -393,7 +431,7 @@ impl RigPlan {
         u64::from(self.initial_trial)
             + 1
             + self.refine.trials
-            + self.confirm.candidates * self.confirm.repeats
+            + self.confirm.candidates * self.confirm.max_repeats()
             + u64::from(self.check_trial)
     }
 
@@ -405,7 +443,7 @@ impl RigPlan {
         u64::from(self.initial_trial) * short
             + whole
             + self.refine.trials * short
-            + self.confirm.candidates * self.confirm.repeats * whole
+            + self.confirm.candidates * self.confirm.max_repeats() * whole
             + u64::from(self.check_trial) * whole
     }
 }
@@ -421,11 +459,13 @@ mod tests {
         p.id = "rig-a".into();
         p.validate().unwrap();
         assert_eq!(p.collect.samples, 13_000);
+        assert_eq!(p.trials_planned(), 33);
+        // P[0] and 20 refinements of 400, the validation, 2 x 5
+        // confirmations at most and the check of 1000
+        assert_eq!(p.trial_iterations_planned(1000, 400), 21 * 400 + 12 * 1000);
+        assert_eq!(p.trial_iterations_planned(1000, 5000), 33 * 1000);
+        p.confirm.max_repeats = Some(3);
         assert_eq!(p.trials_planned(), 29);
-        // P[0] and 20 refinements of 400, the validation, 2 x 3
-        // confirmations and the check of 1000
-        assert_eq!(p.trial_iterations_planned(1000, 400), 21 * 400 + 8 * 1000);
-        assert_eq!(p.trial_iterations_planned(1000, 5000), 29 * 1000);
     }
 
     #[test]
@@ -489,6 +529,15 @@ mod tests {
         let mut p = ok.clone();
         p.confirm.candidates = 0;
         assert_eq!(p.validate().unwrap_err().field, "rig.confirm.candidates");
+        let mut p = ok.clone();
+        p.confirm.max_repeats = Some(2);
+        assert_eq!(p.validate().unwrap_err().field, "rig.confirm.max_repeats");
+        p.confirm.max_repeats = Some(3);
+        p.validate().unwrap();
+        p.confirm.separation = -0.5;
+        assert_eq!(p.validate().unwrap_err().field, "rig.confirm.separation");
+        p.confirm.separation = f64::NAN;
+        assert_eq!(p.validate().unwrap_err().field, "rig.confirm.separation");
         let mut p = ok.clone();
         p.refine.width = 0.0;
         assert_eq!(p.validate().unwrap_err().field, "rig.refine.width");

@@ -64,7 +64,7 @@ impl RigEntry {
             _ => format!(
                 "trial {} of {}",
                 run.progress.trials_started,
-                run.plan.trials_planned()
+                run.trials_planned()
             ),
         }
     }

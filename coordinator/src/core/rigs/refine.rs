@@ -8,7 +8,12 @@
 //! winner's curse). The candidates are re-run `repeats` times each, in
 //! rounds (A B A B A B, so a drift of the crystal hits all of them alike),
 //! and only those re-runs count: the run that selected a candidate is left
-//! out of its mean, or the selection's luck would be back in it.
+//! out of its mean, or the selection's luck would be back in it. After
+//! `repeats` rounds the stage goes on, one round at a time up to
+//! `max_repeats`, only while the leader's mean is within `separation`
+//! standard errors of another's: three re-runs at a 10 % spread do not
+//! rank two candidates a few per cent apart, and where one is clearly
+//! ahead more re-runs would buy nothing.
 
 use serde::{Deserialize, Serialize};
 use twintune_campaign::{ConfirmPlan, RefinePlan};
@@ -89,7 +94,16 @@ pub struct ConfirmCandidate {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ConfirmProgress {
     pub candidates: Vec<ConfirmCandidate>,
+    /// Re-runs per candidate at least.
     pub repeats: u64,
+    /// Re-runs per candidate at most (0, as stored before it existed: the
+    /// same as `repeats`).
+    #[serde(default)]
+    pub max_repeats: u64,
+    /// Standard errors the leader must be ahead by to stop before
+    /// `max_repeats`.
+    #[serde(default)]
+    pub separation: f64,
     /// Confirmation trials started so far.
     pub started: u64,
 }
@@ -140,12 +154,75 @@ impl ConfirmProgress {
         ConfirmProgress {
             candidates: out,
             repeats: plan.repeats,
+            max_repeats: plan.max_repeats(),
+            separation: plan.separation,
             started: 0,
         }
     }
 
+    /// Confirmation trials planned as things stand: every candidate
+    /// [`planned_repeats`](Self::planned_repeats) times.
     pub fn total(&self) -> u64 {
-        self.candidates.len() as u64 * self.repeats
+        self.candidates.len() as u64 * self.planned_repeats()
+    }
+
+    /// Rounds finished: re-runs recorded (failed ones too) of the
+    /// candidate with the fewest.
+    fn rounds_done(&self) -> u64 {
+        self.candidates
+            .iter()
+            .map(|c| c.runs.len() as u64)
+            .min()
+            .unwrap_or(0)
+    }
+
+    /// Re-runs per candidate planned now: `repeats`, then one round more
+    /// at a time while the finished rounds leave the leader within
+    /// `separation` standard errors of another candidate, up to
+    /// `max_repeats`. Decided on finished rounds only, so a round once
+    /// begun is always completed.
+    pub fn planned_repeats(&self) -> u64 {
+        let max = self.max_repeats.max(self.repeats);
+        let done = self.rounds_done();
+        if done < self.repeats {
+            self.repeats
+        } else if done >= max || self.separated(done) {
+            done.min(max)
+        } else {
+            done + 1
+        }
+    }
+
+    /// Whether, over each candidate's first `rounds` re-runs, the cheapest
+    /// mean is below every other candidate's by more than `separation`
+    /// standard errors of the difference (candidates without a finished
+    /// re-run do not count).
+    pub fn separated(&self, rounds: u64) -> bool {
+        let stats: Vec<RerunStats> = self
+            .candidates
+            .iter()
+            .filter_map(|c| {
+                let runs: Vec<Rerun> = c
+                    .runs
+                    .iter()
+                    .take(rounds as usize)
+                    .flatten()
+                    .copied()
+                    .collect();
+                rerun_stats(&runs, f64::INFINITY, 1.0)
+            })
+            .collect();
+        let Some(lead) = stats
+            .iter()
+            .min_by(|a, b| a.mean_cost.total_cmp(&b.mean_cost))
+        else {
+            return true;
+        };
+        let var = |s: &RerunStats| s.sd_cost * s.sd_cost / s.runs.max(1) as f64;
+        stats
+            .iter()
+            .filter(|s| !std::ptr::eq(*s, lead))
+            .all(|s| s.mean_cost - lead.mean_cost > self.separation * (var(s) + var(lead)).sqrt())
     }
 
     /// The candidate the next confirmation re-runs: rounds over all
@@ -206,12 +283,103 @@ mod tests {
         })
     }
 
+    /// A fixed number of re-runs.
     fn plan(candidates: u64, repeats: u64) -> ConfirmPlan {
         ConfirmPlan {
             candidates,
             repeats,
+            max_repeats: Some(repeats),
             ..ConfirmPlan::default()
         }
+    }
+
+    /// Runs the stage to its end, candidate `i`'s `k`-th re-run costing
+    /// `cost(i, k)`; returns the order of the re-runs.
+    fn drive(p: &mut ConfirmProgress, cost: impl Fn(usize, usize) -> f64) -> Vec<usize> {
+        let mut order = Vec::new();
+        while let Some(i) = p.next() {
+            p.started += 1;
+            let k = p.candidates[i].runs.len();
+            p.record(i, run(cost(i, k)));
+            order.push(i);
+            assert!(order.len() <= 100, "the stage does not end");
+        }
+        assert!(p.finished());
+        order
+    }
+
+    fn adaptive() -> ConfirmProgress {
+        let (a, b) = (vec![1.0; 8], vec![2.0; 8]);
+        // the defaults: 3 re-runs, up to 5, one standard error
+        let plan = ConfirmPlan {
+            candidates: 2,
+            ..ConfirmPlan::default()
+        };
+        ConfirmProgress::new(&plan, Some(&a), &b, &[], &[])
+    }
+
+    #[test]
+    fn a_clear_leader_after_the_first_rounds_ends_the_stage_there() {
+        let mut p = adaptive();
+        let noise = [0.0, 1.0, -1.0, 0.5, -0.5];
+        // 100 +- 1 against 150 +- 1: fifty standard errors apart
+        let order = drive(&mut p, |i, k| 100.0 + 50.0 * i as f64 + noise[k]);
+        assert_eq!(order, [0, 1, 0, 1, 0, 1]);
+        assert!(p.separated(3));
+        assert_eq!(p.winner().unwrap().0, 0);
+    }
+
+    #[test]
+    fn candidates_within_noise_get_more_rounds_up_to_the_cap() {
+        let mut p = adaptive();
+        // means 1 apart at an sd of 10: never separated
+        let noise = [0.0, 10.0, -10.0, 5.0, -5.0];
+        let order = drive(&mut p, |i, k| 100.0 + i as f64 + noise[k]);
+        assert_eq!(order, [0, 1, 0, 1, 0, 1, 0, 1, 0, 1], "interleaved, 5 each");
+        assert_eq!(p.total(), 10);
+        assert!(p.candidates.iter().all(|c| c.runs.len() == 5));
+    }
+
+    #[test]
+    fn the_stage_stops_at_the_round_that_separates_the_candidates() {
+        let mut p = adaptive();
+        // three rounds close (hand-computed: means 100 and 102, sd 10 and
+        // 9, se of the difference 7.77 > 2), the fourth far apart: means
+        // 100 and 114, sd 8.16 and 25.10, se 13.20 < 14
+        let a = [90.0, 110.0, 100.0, 100.0, 100.0];
+        let b = [93.0, 111.0, 102.0, 150.0, 150.0];
+        let order = drive(&mut p, |i, k| if i == 0 { a[k] } else { b[k] });
+        assert!(!p.separated(3));
+        assert!(p.separated(4));
+        assert_eq!(order.len(), 8, "one round more than the minimum");
+        assert_eq!(p.planned_repeats(), 4);
+    }
+
+    #[test]
+    fn a_round_once_begun_is_completed_whatever_its_first_re_run_says() {
+        let mut p = adaptive();
+        for k in 0..3 {
+            for (i, c) in [(0, 100.0), (1, 101.0)] {
+                p.started += 1;
+                p.record(i, run(c + if k == 1 { 10.0 } else { 0.0 }));
+            }
+        }
+        assert_eq!(p.planned_repeats(), 4, "three close rounds: a fourth");
+        // the fourth round's first re-run alone would separate them
+        assert_eq!(p.next(), Some(0));
+        p.started += 1;
+        p.record(0, run(10.0));
+        assert_eq!(p.next(), Some(1), "its second half still runs");
+        assert!(!p.finished());
+    }
+
+    #[test]
+    fn a_stage_stored_before_max_repeats_existed_keeps_its_fixed_count() {
+        let json = r#"{"candidates":[{"source":"refined","params":[1.0],"runs":[]},
+            {"source":"simulated optimum","params":[2.0],"runs":[]}],"repeats":2,"started":0}"#;
+        let mut p: ConfirmProgress = serde_json::from_str(json).unwrap();
+        let order = drive(&mut p, |i, _| 100.0 + i as f64);
+        assert_eq!(order, [0, 1, 0, 1], "never separated, yet 2 each");
     }
 
     #[test]

@@ -289,6 +289,29 @@ impl RigRun {
         }
     }
 
+    /// Trials planned: the plan's upper bound until the confirm stage
+    /// begins, then with the stage's own count (fewer candidates when
+    /// refinement found fewer, and fewer rounds once its leader is clear).
+    pub fn trials_planned(&self) -> u64 {
+        self.plan.trials_planned() - self.unplanned_confirmations()
+    }
+
+    /// The rig iterations those trials run, at most (see
+    /// [`RigPlan::trial_iterations_planned`]).
+    pub fn trial_iterations_planned(&self, whole: u64, short: u64) -> u64 {
+        self.plan.trial_iterations_planned(whole, short) - self.unplanned_confirmations() * whole
+    }
+
+    /// Confirmations in the plan's bound that the confirm stage, once it
+    /// began, does not plan (any more).
+    fn unplanned_confirmations(&self) -> u64 {
+        let bound = self.plan.confirm.candidates * self.plan.confirm.max_repeats();
+        self.progress
+            .confirm
+            .as_ref()
+            .map_or(0, |c| bound.saturating_sub(c.total()))
+    }
+
     /// The confirm stage's winner and the statistics of its re-runs.
     fn confirm_winner(&self) -> Option<(usize, twintune_control::RerunStats)> {
         self.progress.confirm.as_ref()?.winner()

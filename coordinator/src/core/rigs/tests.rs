@@ -85,6 +85,14 @@ fn spec(policy: AbortPolicy) -> CampaignSpec {
     }
 }
 
+/// `spec` with exactly `repeats` re-runs per confirmed candidate.
+fn fixed_confirm(mut spec: CampaignSpec, repeats: u64) -> CampaignSpec {
+    let confirm = &mut spec.rig.as_mut().unwrap().confirm;
+    confirm.repeats = repeats;
+    confirm.max_repeats = Some(repeats);
+    spec
+}
+
 fn core_with(spec: CampaignSpec) -> Core {
     let opts = spec.optimizers().unwrap();
     let record = CampaignRecord {
@@ -340,7 +348,16 @@ fn campaign_runs_every_phase_and_keeps_the_best_confirmed_mean() {
     assert!((confirmed.sd_cost - 5.0).abs() < 1e-9);
     assert_eq!(sent[11].1, validated, "the check runs the confirmed winner");
     assert_eq!(p.trials_done, 12);
-    assert_eq!(run.plan.trials_planned(), 12);
+    assert_eq!(
+        run.plan.trials_planned(),
+        16,
+        "the plan's bound: up to 5 re-runs each"
+    );
+    assert_eq!(
+        run.trials_planned(),
+        12,
+        "the candidates were 3 standard errors apart after 3 re-runs each"
+    );
     assert_eq!(p.collection_pulses, 120);
     assert_eq!(p.trial_iterations, 12 * 40);
     assert_eq!(p.iteration_ms, 3000);
@@ -350,6 +367,56 @@ fn campaign_runs_every_phase_and_keeps_the_best_confirmed_mean() {
         Some(900.0),
         "the check does not change the final cost"
     );
+}
+
+#[test]
+fn candidates_within_noise_are_confirmed_in_more_rounds_and_the_count_follows() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    collect_and_train(&mut core);
+    optimize(&mut core);
+    // initial, validate, three refine trials, then confirmations 1 apart at
+    // a spread of 20: never separated, so 5 rounds of 2, then the check
+    let mut costs = [500.0, 300.0, 250.0, 400.0, 200.0].into_iter();
+    let mut phases = Vec::new();
+    let mut planned = Vec::new();
+    while let Some(j) = next_trial_job(&mut core) {
+        let run = core.campaigns["c"].rig.as_ref().unwrap();
+        let phase = run
+            .progress
+            .running
+            .as_ref()
+            .unwrap()
+            .phase
+            .label()
+            .to_string();
+        planned.push(run.trials_planned());
+        let cost = match (phase.as_str(), costs.next()) {
+            (_, Some(c)) => c,
+            ("confirm", None) => {
+                let confirm = run.progress.confirm.as_ref().unwrap();
+                let i = run.progress.running.as_ref().unwrap().confirm.unwrap();
+                let k = confirm.candidates[i].runs.len();
+                250.0 + i as f64 + [0.0, 20.0, -20.0, 10.0, -10.0][k]
+            }
+            _ => 900.0,
+        };
+        trial_result(&mut core, &j, cost);
+        phases.push(phase);
+    }
+    let confirms = phases.iter().filter(|p| *p == "confirm").count();
+    assert_eq!(confirms, 10, "5 re-runs each, the cap");
+    assert_eq!(phases.last().map(String::as_str), Some("check"));
+    let run = core.campaigns["c"].rig.as_ref().unwrap();
+    assert_eq!(run.trials_planned(), 16);
+    assert_eq!(run.progress.trials_done, 16);
+    // the plan's bound before the confirm stage, then 3 rounds, then one
+    // more each time the finished rounds leave them within noise
+    let mut want = vec![16; 5];
+    want.extend([12; 6]);
+    want.extend([14; 2]);
+    want.extend([16; 3]);
+    assert_eq!(planned, want, "trials planned as each trial started");
+    assert_eq!(run.confirmed().unwrap().runs, 5);
 }
 
 #[test]
@@ -538,7 +605,7 @@ fn a_pruned_result_for_a_trial_sent_without_a_limit_fails_it() {
 
 #[test]
 fn a_restart_during_confirm_resumes_without_re_running_a_finished_confirmation() {
-    let mut core = core_with(spec(AbortPolicy::Skip));
+    let mut core = core_with(fixed_confirm(spec(AbortPolicy::Skip), 3));
     collect_and_train(&mut core);
     optimize(&mut core);
     let mut sent: Vec<(u64, String)> = Vec::new();
