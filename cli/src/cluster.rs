@@ -312,8 +312,9 @@ fn trial_line(t: &pb::Trial) -> String {
 fn rig_time_estimate(phase: &str, r: &pb::RigProgress, iterations: u64) -> Option<String> {
     let (what, units) = match phase {
         "collect" => {
+            // the cap: the adaptive rule usually stops well before it
             let left = r.samples_wanted.saturating_sub(r.samples_collected);
-            (format!("{left} pulses"), left)
+            (format!("up to {left} pulses"), left)
         }
         "validate" | "refine" | "confirm" | "check" => {
             let left = r.trials_planned.saturating_sub(r.trials_done);
@@ -349,8 +350,13 @@ fn rig_time_estimate(phase: &str, r: &pb::RigProgress, iterations: u64) -> Optio
     } else {
         "the rig runs on its own clock".to_string()
     };
+    let note = if phase == "collect" {
+        "; it stops earlier once more pulses no longer improve the model"
+    } else {
+        ""
+    };
     Some(format!(
-        "{phase}: {what} left on rig {}: {pace}, {:.1} h at the paper's 3 s per iteration",
+        "{phase}: {what} left on rig {}: {pace}, {:.1} h at the paper's 3 s per iteration{note}",
         r.rig_id,
         hours(twintune_report::PAPER_ITERATION_S * 1000.0)
     ))

@@ -38,7 +38,8 @@ fn rig_phases_say_how_long_they_take_at_the_rigs_and_the_papers_pace() {
     };
     let line = rig_time_estimate("collect", &r, 1000).unwrap();
     // 12,000 pulses at 3 s: 10 h both ways
-    assert!(line.contains("12000 pulses"), "{line}");
+    assert!(line.contains("up to 12000 pulses"), "{line}");
+    assert!(line.ends_with("no longer improve the model"), "{line}");
     assert!(
         line.contains("10.0 h at this rig's pace (3000 ms"),
         "{line}"
