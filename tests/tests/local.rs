@@ -283,8 +283,8 @@ fn bad_input_exits_2_naming_the_problem() {
         ),
         ("repeats = 3", "repeats = 0", "rig.confirm.repeats"),
         (
-            "max_repeats = 5",
-            "max_repeats = 2",
+            "repeats = 3\n",
+            "repeats = 3\nmax_repeats = 2\n",
             "rig.confirm.max_repeats",
         ),
         (

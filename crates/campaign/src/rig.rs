@@ -169,8 +169,9 @@ pub struct ConfirmPlan {
     /// Re-runs per candidate, at least 1.
     pub repeats: u64,
     /// Re-runs per candidate at most, while the leader is within
-    /// `separation` standard errors of another candidate; unset:
-    /// `repeats + 2`. Equal to `repeats`: a fixed number of re-runs.
+    /// `separation` standard errors of another candidate; unset: `repeats`
+    /// (a fixed number of re-runs: the extra rounds did not pay for their
+    /// rig time on seven crystals, RESULTS.md).
     pub max_repeats: Option<u64>,
     /// How far ahead the leader's mean must be, in standard errors of the
     /// difference of two means, for the confirm stage to stop at
@@ -197,10 +198,9 @@ impl Default for ConfirmPlan {
 }
 
 impl ConfirmPlan {
-    /// Re-runs per candidate at most (`max_repeats`, unset: two rounds
-    /// more than `repeats`).
+    /// Re-runs per candidate at most (`max_repeats`, unset: `repeats`).
     pub fn max_repeats(&self) -> u64 {
-        self.max_repeats.unwrap_or(self.repeats + 2)
+        self.max_repeats.unwrap_or(self.repeats)
     }
 }
 
@@ -459,13 +459,14 @@ mod tests {
         p.id = "rig-a".into();
         p.validate().unwrap();
         assert_eq!(p.collect.samples, 13_000);
-        assert_eq!(p.trials_planned(), 33);
-        // P[0] and 20 refinements of 400, the validation, 2 x 5
-        // confirmations at most and the check of 1000
-        assert_eq!(p.trial_iterations_planned(1000, 400), 21 * 400 + 12 * 1000);
-        assert_eq!(p.trial_iterations_planned(1000, 5000), 33 * 1000);
-        p.confirm.max_repeats = Some(3);
         assert_eq!(p.trials_planned(), 29);
+        // P[0] and 20 refinements of 400, the validation, 2 x 3
+        // confirmations and the check of 1000
+        assert_eq!(p.trial_iterations_planned(1000, 400), 21 * 400 + 8 * 1000);
+        assert_eq!(p.trial_iterations_planned(1000, 5000), 29 * 1000);
+        // up to 5 re-runs each: the bound counts them all
+        p.confirm.max_repeats = Some(5);
+        assert_eq!(p.trials_planned(), 33);
     }
 
     #[test]

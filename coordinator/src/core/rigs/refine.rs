@@ -310,9 +310,10 @@ mod tests {
 
     fn adaptive() -> ConfirmProgress {
         let (a, b) = (vec![1.0; 8], vec![2.0; 8]);
-        // the defaults: 3 re-runs, up to 5, one standard error
+        // 3 re-runs, up to 5, one standard error
         let plan = ConfirmPlan {
             candidates: 2,
+            max_repeats: Some(5),
             ..ConfirmPlan::default()
         };
         ConfirmProgress::new(&plan, Some(&a), &b, &[], &[])

@@ -85,14 +85,6 @@ fn spec(policy: AbortPolicy) -> CampaignSpec {
     }
 }
 
-/// `spec` with exactly `repeats` re-runs per confirmed candidate.
-fn fixed_confirm(mut spec: CampaignSpec, repeats: u64) -> CampaignSpec {
-    let confirm = &mut spec.rig.as_mut().unwrap().confirm;
-    confirm.repeats = repeats;
-    confirm.max_repeats = Some(repeats);
-    spec
-}
-
 fn core_with(spec: CampaignSpec) -> Core {
     let opts = spec.optimizers().unwrap();
     let record = CampaignRecord {
@@ -348,16 +340,8 @@ fn campaign_runs_every_phase_and_keeps_the_best_confirmed_mean() {
     assert!((confirmed.sd_cost - 5.0).abs() < 1e-9);
     assert_eq!(sent[11].1, validated, "the check runs the confirmed winner");
     assert_eq!(p.trials_done, 12);
-    assert_eq!(
-        run.plan.trials_planned(),
-        16,
-        "the plan's bound: up to 5 re-runs each"
-    );
-    assert_eq!(
-        run.trials_planned(),
-        12,
-        "the candidates were 3 standard errors apart after 3 re-runs each"
-    );
+    assert_eq!(run.plan.trials_planned(), 12);
+    assert_eq!(run.trials_planned(), 12);
     assert_eq!(p.collection_pulses, 120);
     assert_eq!(p.trial_iterations, 12 * 40);
     assert_eq!(p.iteration_ms, 3000);
@@ -371,7 +355,9 @@ fn campaign_runs_every_phase_and_keeps_the_best_confirmed_mean() {
 
 #[test]
 fn candidates_within_noise_are_confirmed_in_more_rounds_and_the_count_follows() {
-    let mut core = core_with(spec(AbortPolicy::Skip));
+    let mut spec = spec(AbortPolicy::Skip);
+    spec.rig.as_mut().unwrap().confirm.max_repeats = Some(5);
+    let mut core = core_with(spec);
     collect_and_train(&mut core);
     optimize(&mut core);
     // initial, validate, three refine trials, then confirmations 1 apart at
@@ -605,7 +591,7 @@ fn a_pruned_result_for_a_trial_sent_without_a_limit_fails_it() {
 
 #[test]
 fn a_restart_during_confirm_resumes_without_re_running_a_finished_confirmation() {
-    let mut core = core_with(fixed_confirm(spec(AbortPolicy::Skip), 3));
+    let mut core = core_with(spec(AbortPolicy::Skip));
     collect_and_train(&mut core);
     optimize(&mut core);
     let mut sent: Vec<(u64, String)> = Vec::new();
