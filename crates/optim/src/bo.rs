@@ -250,14 +250,41 @@ impl Bo {
 
     /// The GP on the finite observations, `None` below two of them.
     fn fit(&self) -> Option<Gp> {
-        fit_on(&self.region(), &self.observations)
+        if self.observations.len() < 2 {
+            return None;
+        }
+        let region = self.region();
+        let z = self
+            .observations
+            .iter()
+            .map(|(p, _)| {
+                p.iter()
+                    .enumerate()
+                    .map(|(i, &x)| (x - region.lo[i]) / region.width(i))
+                    .collect()
+            })
+            .collect();
+        let y: Vec<f64> = self.observations.iter().map(|o| o.1.ln()).collect();
+        Some(Gp::fit(z, &y))
     }
 
     /// Observed points sorted by posterior mean of the log cost, lowest
     /// first (ties: told first), each with `exp(posterior mean)` as its cost
     /// estimate. Below 3 finite observations: by observed cost, with it.
     pub fn posterior_ranking(&self) -> Vec<(Vec<f64>, f64)> {
-        posterior_ranking(&self.region(), &self.observations)
+        let estimates: Vec<f64> = if self.observations.len() >= MODEL_BEST_FROM {
+            let gp = self.fit().expect("enough observations to fit");
+            gp.z.iter().map(|z| gp.predict(z).0.exp()).collect()
+        } else {
+            self.observations.iter().map(|o| o.1).collect()
+        };
+        let mut order: Vec<usize> = (0..estimates.len()).collect();
+        // stable: ties keep telling order
+        order.sort_by(|&a, &b| estimates[a].total_cmp(&estimates[b]));
+        order
+            .into_iter()
+            .map(|i| (self.observations[i].0.clone(), estimates[i]))
+            .collect()
     }
 
     /// The observed point with the lowest posterior mean and its estimated
@@ -461,57 +488,6 @@ fn expected_improvement(eta: f64, mean: f64, sd: f64) -> f64 {
     let cdf = 0.5 * erfc(-u / std::f64::consts::SQRT_2);
     let pdf = (-0.5 * u * u).exp() / (std::f64::consts::TAU).sqrt();
     (d * cdf + sd * pdf).max(0.0)
-}
-
-/// The GP of ln(cost) on `observations` (finite, positive costs), inputs
-/// normalised to `[0, 1]` over `region`; `None` below two of them.
-fn fit_on(region: &Bounds, observations: &[(Vec<f64>, f64)]) -> Option<Gp> {
-    if observations.len() < 2 {
-        return None;
-    }
-    let z = observations
-        .iter()
-        .map(|(p, _)| {
-            p.iter()
-                .enumerate()
-                .map(|(i, &x)| (x - region.lo[i]) / region.width(i))
-                .collect()
-        })
-        .collect();
-    let y: Vec<f64> = observations.iter().map(|o| o.1.ln()).collect();
-    Some(Gp::fit(z, &y))
-}
-
-/// `observations` (`(params, cost)`, measured elsewhere: the sim-to-real
-/// rounds' rig trials) ranked as [`Bo::posterior_ranking`] ranks its own:
-/// by the posterior mean of ln(cost) of a GP with fitted observation noise,
-/// inputs normalised over `region`, lowest first (ties: given first), each
-/// with `exp(posterior mean)` as its cost estimate. Why: under noise the
-/// lowest observed cost is the luckiest trial; the posterior mean weighs
-/// it against its neighbours. Costs that are not finite and positive are
-/// left out; below 3 of the rest, the ranking is by observed cost.
-pub fn posterior_ranking(
-    region: &Bounds,
-    observations: &[(Vec<f64>, f64)],
-) -> Vec<(Vec<f64>, f64)> {
-    let obs: Vec<(Vec<f64>, f64)> = observations
-        .iter()
-        .filter(|o| o.1.is_finite() && o.1 > 0.0)
-        .cloned()
-        .collect();
-    let estimates: Vec<f64> = if obs.len() >= MODEL_BEST_FROM {
-        let gp = fit_on(region, &obs).expect("enough observations to fit");
-        gp.z.iter().map(|z| gp.predict(z).0.exp()).collect()
-    } else {
-        obs.iter().map(|o| o.1).collect()
-    };
-    let mut order: Vec<usize> = (0..estimates.len()).collect();
-    // stable: ties keep the given order
-    order.sort_by(|&a, &b| estimates[a].total_cmp(&estimates[b]));
-    order
-        .into_iter()
-        .map(|i| (obs[i].0.clone(), estimates[i]))
-        .collect()
 }
 
 /// A fitted GP on normalised inputs. The prior covariance is

@@ -60,7 +60,7 @@ mod ga;
 mod rng;
 mod rw;
 
-pub use bo::{Bo, BoConfig, posterior_ranking};
+pub use bo::{Bo, BoConfig};
 pub use bounds::Bounds;
 pub use error::OptimError;
 pub use ga::{Ga, GaConfig};

@@ -343,12 +343,6 @@ fn start_refine(run: &mut RigRun, spec: &twintune_campaign::CampaignSpec, seed: 
             .sim_to_real
             .get_or_insert_with(Default::default);
         s.tried = vec![(run.progress.validated_params.clone(), cost)];
-        let bounds = spec.bounds.to_bounds().expect("validated bounds");
-        s.set_region(
-            &run.progress.validated_params,
-            &bounds,
-            run.plan.refine.width,
-        );
         run.refine = None;
         return;
     }

@@ -15,8 +15,6 @@
 
 use serde::{Deserialize, Serialize};
 use twintune_campaign::{CampaignSpec, EvalContext, RefinePlan, RefineSearch, SearchCandidate};
-use twintune_control::PARAM_NAMES;
-use twintune_optim::{Bounds, posterior_ranking};
 use twintune_store::{ArtifactInfo, TraceRow};
 
 use super::dataset_artifact;
@@ -55,66 +53,23 @@ pub struct SimToReal {
     pub dataset_id: String,
     pub dataset_samples: u64,
     pub models: Vec<RoundModel>,
-    /// The box (lower, upper) the trials' GP normalises its inputs over:
-    /// the validated optimum +- `refine.width` of Lambda.
-    pub region: Option<(Vec<f64>, Vec<f64>)>,
-}
-
-/// `center +- width * (hi - lo)` of `bounds`, clipped to them.
-fn trust_box(center: &[f64], bounds: &Bounds, width: f64) -> (Vec<f64>, Vec<f64>) {
-    let (mut lower, mut upper) = (Vec::new(), Vec::new());
-    for (i, x) in center.iter().enumerate() {
-        let w = width * bounds.width(i);
-        lower.push(bounds.clip(i, x - w));
-        upper.push(bounds.clip(i, x + w));
-    }
-    (lower, upper)
 }
 
 impl SimToReal {
-    /// The measured point the rig's trials rank first, with its estimated
-    /// cost in whole-run units: the search's next centre, and the refined
-    /// candidate the confirm stage re-runs.
+    /// The cheapest point measured so far.
     pub fn best(&self) -> Option<(Vec<f64>, f64)> {
-        self.estimates().into_iter().next()
-    }
-
-    /// Measured points, best first (see [`Self::estimates`]).
-    pub fn ranking(&self) -> Vec<Vec<f64>> {
-        self.estimates().into_iter().map(|t| t.0).collect()
-    }
-
-    /// Every measured point with its cost estimate, best first: the
-    /// posterior mean of a GP with fitted noise over the trials
-    /// (`twintune_optim::posterior_ranking`, normalised over `region`),
-    /// since the lowest of 20 noisy trials is mostly the luckiest; by the
-    /// measured cost where no region is stored (rounds stored before it).
-    fn estimates(&self) -> Vec<(Vec<f64>, f64)> {
-        let finite: Vec<(Vec<f64>, f64)> = self
-            .tried
+        self.tried
             .iter()
             .filter(|t| t.1.is_finite())
+            .min_by(|a, b| a.1.total_cmp(&b.1))
             .cloned()
-            .collect();
-        // (names only label errors)
-        let names: Vec<&str> = (0..self.region.as_ref().map_or(0, |r| r.0.len()))
-            .map(|i| PARAM_NAMES.get(i).copied().unwrap_or("param"))
-            .collect();
-        if let Some((lo, hi)) = &self.region
-            && let Ok(region) = Bounds::new(lo.clone(), hi.clone(), &names)
-        {
-            return posterior_ranking(&region, &finite);
-        }
-        let mut t = finite;
-        t.sort_by(|a, b| a.1.total_cmp(&b.1));
-        t
     }
 
-    /// The first search's box, `center +- width` of `bounds` (clipped),
-    /// kept as the GP's normalisation.
-    pub fn set_region(&mut self, center: &[f64], bounds: &Bounds, width: f64) {
-        let (lo, hi) = trust_box(center, bounds, width);
-        self.region = Some((lo, hi));
+    /// Measured points, cheapest first.
+    pub fn ranking(&self) -> Vec<Vec<f64>> {
+        let mut t: Vec<&(Vec<f64>, f64)> = self.tried.iter().filter(|t| t.1.is_finite()).collect();
+        t.sort_by(|a, b| a.1.total_cmp(&b.1));
+        t.into_iter().map(|t| t.0.clone()).collect()
     }
 
     /// A finished trial's trace: as dataset rows, each pulse beside the
@@ -212,7 +167,12 @@ impl SimToReal {
     ) -> Option<RefineSearch> {
         let (center, _) = self.best()?;
         let bounds = spec.bounds.to_bounds().ok()?;
-        let (lower, upper) = trust_box(&center, &bounds, plan.width);
+        let (mut lower, mut upper) = (Vec::new(), Vec::new());
+        for (i, x) in center.iter().enumerate() {
+            let w = plan.width * bounds.width(i);
+            lower.push(bounds.clip(i, x - w));
+            upper.push(bounds.clip(i, x + w));
+        }
         let chains = (2 * plan.per_round()) as u32;
         Some(RefineSearch {
             center,
@@ -275,36 +235,6 @@ mod tests {
             "voltage_v,position_um,t_ms\n5,6,1\n",
             "without a collection, the traces under the header"
         );
-    }
-
-    #[test]
-    fn with_a_region_a_lucky_trial_among_dearer_neighbours_does_not_become_the_incumbent() {
-        // a smooth bowl around (3, 3), measured with a few per cent of
-        // noise at 16 points; one trial on its slope (the bowl: 112.5), whose
-        // neighbours measured 103-126, came out at 95, below all of them
-        let mut s = started(&[3.0, 3.0], 102.0);
-        let noise = [0.98, 1.03, 0.99, 1.02, 1.0, 0.97, 1.01, 1.04];
-        for k in 0..15 {
-            let (x, y) = (1.0 + (k % 5) as f64, 2.0 + (k / 5) as f64);
-            let bowl = 100.0 + 20.0 * ((x - 3.0).powi(2) + (y - 3.0).powi(2)) / 4.0;
-            s.tried.push((vec![x, y], bowl * noise[k % noise.len()]));
-        }
-        s.tried.push((vec![4.5, 3.5], 95.0));
-        assert_eq!(
-            s.best().unwrap().0,
-            vec![4.5, 3.5],
-            "without a region: the lowest measured cost"
-        );
-        let bounds = Bounds::new(vec![0.0, 0.0], vec![10.0, 10.0], &["a", "b"]).unwrap();
-        s.set_region(&[3.0, 3.0], &bounds, 0.5);
-        assert_eq!(s.region, Some((vec![0.0, 0.0], vec![8.0, 8.0])));
-        let (best, estimate) = s.best().unwrap();
-        let d = ((best[0] - 3.0).powi(2) + (best[1] - 3.0).powi(2)).sqrt();
-        assert!(d <= 1.5, "the bowl's bottom, not the lucky trial: {best:?}");
-        assert!((90.0..115.0).contains(&estimate), "{estimate}");
-        assert_eq!(s.ranking().len(), 17);
-        let lucky = s.ranking().iter().position(|p| p == &[4.5, 3.5]).unwrap();
-        assert!(lucky >= 3, "weighed against its neighbours: rank {lucky}");
     }
 
     #[test]
