@@ -85,6 +85,18 @@ fn spec(policy: AbortPolicy) -> CampaignSpec {
     }
 }
 
+/// The phase of campaign "c"'s trial on the rig.
+fn running_phase(core: &Core) -> String {
+    let run = core.campaigns["c"].rig.as_ref().unwrap();
+    run.progress
+        .running
+        .as_ref()
+        .unwrap()
+        .phase
+        .label()
+        .to_string()
+}
+
 fn core_with(spec: CampaignSpec) -> Core {
     let opts = spec.optimizers().unwrap();
     let record = CampaignRecord {
@@ -367,14 +379,7 @@ fn candidates_within_noise_are_confirmed_in_more_rounds_and_the_count_follows() 
     let mut planned = Vec::new();
     while let Some(j) = next_trial_job(&mut core) {
         let run = core.campaigns["c"].rig.as_ref().unwrap();
-        let phase = run
-            .progress
-            .running
-            .as_ref()
-            .unwrap()
-            .phase
-            .label()
-            .to_string();
+        let phase = running_phase(&core);
         planned.push(run.trials_planned());
         let cost = match (phase.as_str(), costs.next()) {
             (_, Some(c)) => c,
@@ -535,17 +540,7 @@ fn refinement_trials_run_two_periods_and_are_scored_at_the_whole_length() {
     let mut costs = [200.0, 300.0, 100.0, 200.0, 200.0].into_iter();
     while let Some(j) = next_trial_job(&mut core) {
         let t = trial_of(&j).unwrap().clone();
-        let phase = core.campaigns["c"]
-            .rig
-            .as_ref()
-            .unwrap()
-            .progress
-            .running
-            .as_ref()
-            .unwrap()
-            .phase
-            .label()
-            .to_string();
+        let phase = running_phase(&core);
         trial_result(&mut core, &j, costs.next().unwrap_or(280.0));
         sent.push((phase, t.iterations, t.prune_above));
     }
@@ -599,17 +594,7 @@ fn a_restart_during_confirm_resumes_without_re_running_a_finished_confirmation()
     // run until two confirmations are done and a third is on the rig
     loop {
         let j = next_trial_job(&mut core).unwrap();
-        let phase = core.campaigns["c"]
-            .rig
-            .as_ref()
-            .unwrap()
-            .progress
-            .running
-            .as_ref()
-            .unwrap()
-            .phase
-            .label()
-            .to_string();
+        let phase = running_phase(&core);
         if phase == "confirm" && confirms_done == 2 {
             break;
         }
@@ -635,17 +620,7 @@ fn a_restart_during_confirm_resumes_without_re_running_a_finished_confirmation()
     core.rig_connected(rig_info(), 9, None);
     let mut after = Vec::new();
     while let Some(j) = next_trial_job(&mut core) {
-        let phase = core.campaigns["c"]
-            .rig
-            .as_ref()
-            .unwrap()
-            .progress
-            .running
-            .as_ref()
-            .unwrap()
-            .phase
-            .label()
-            .to_string();
+        let phase = running_phase(&core);
         let t = trial_result(&mut core, &j, 300.0);
         after.push((t.campaigns[0].trials[0].index, phase));
     }
