@@ -198,31 +198,20 @@ impl ConfirmProgress {
     /// standard errors of the difference (candidates without a finished
     /// re-run do not count).
     pub fn separated(&self, rounds: u64) -> bool {
-        let stats: Vec<RerunStats> = self
-            .candidates
-            .iter()
-            .filter_map(|c| {
-                let runs: Vec<Rerun> = c
-                    .runs
-                    .iter()
-                    .take(rounds as usize)
-                    .flatten()
-                    .copied()
-                    .collect();
-                rerun_stats(&runs, f64::INFINITY, 1.0)
-            })
+        let stats: Vec<RerunStats> = (0..self.candidates.len())
+            .filter_map(|i| self.stats_over(i, rounds as usize, f64::INFINITY, 1.0))
             .collect();
-        let Some(lead) = stats
-            .iter()
-            .min_by(|a, b| a.mean_cost.total_cmp(&b.mean_cost))
+        let Some(lead) =
+            (0..stats.len()).min_by(|&a, &b| stats[a].mean_cost.total_cmp(&stats[b].mean_cost))
         else {
             return true;
         };
         let var = |s: &RerunStats| s.sd_cost * s.sd_cost / s.runs.max(1) as f64;
-        stats
-            .iter()
-            .filter(|s| !std::ptr::eq(*s, lead))
-            .all(|s| s.mean_cost - lead.mean_cost > self.separation * (var(s) + var(lead)).sqrt())
+        let l = &stats[lead];
+        (0..stats.len()).filter(|&i| i != lead).all(|i| {
+            let s = &stats[i];
+            s.mean_cost - l.mean_cost > self.separation * (var(s) + var(l)).sqrt()
+        })
     }
 
     /// The candidate the next confirmation re-runs: rounds over all
@@ -256,8 +245,19 @@ impl ConfirmProgress {
         e_min_um: f64,
         max_event_ratio: f64,
     ) -> Option<RerunStats> {
+        self.stats_over(candidate, usize::MAX, e_min_um, max_event_ratio)
+    }
+
+    /// [`Self::stats`] over the candidate's first `rounds` re-runs.
+    fn stats_over(
+        &self,
+        candidate: usize,
+        rounds: usize,
+        e_min_um: f64,
+        max_event_ratio: f64,
+    ) -> Option<RerunStats> {
         let c = self.candidates.get(candidate)?;
-        let runs: Vec<Rerun> = c.runs.iter().flatten().copied().collect();
+        let runs: Vec<Rerun> = c.runs.iter().take(rounds).flatten().copied().collect();
         rerun_stats(&runs, e_min_um, max_event_ratio)
     }
 
