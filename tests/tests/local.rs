@@ -292,6 +292,12 @@ fn bad_input_exits_2_naming_the_problem() {
             "separation = -1.0",
             "rig.confirm.separation",
         ),
+        // the trials alone plan 16,400 rig iterations at most
+        (
+            "# max_iterations = 18000",
+            "max_iterations = 16000",
+            "rig.max_iterations",
+        ),
     ] {
         assert!(tune_config.contains(line), "examples/tune.toml has {line}");
         let text = tune_config.replace(line, bad);

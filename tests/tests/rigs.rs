@@ -170,11 +170,20 @@ fn a_rig_campaign_prunes_confirms_interleaved_and_a_restart_mid_confirm_repeats_
     let campaign = rig_campaign_with(
         dir.path(),
         "rig-p",
-        300,
+        400,
         100,
         4,
         "method = \"bo\"\nprune_margin = 0.0\n[rig.confirm]\nrepeats = 2\nmax_repeats = 3\ncandidates = 2\n",
     );
+    // a bound on the rig iterations: the trials plan 1300 at most (P[0],
+    // the validation, 4 refinements, 2 x 3 confirmations and the check of
+    // 100), so the collection's cap of 400 comes down to 300
+    let text = std::fs::read_to_string(&campaign).unwrap();
+    std::fs::write(
+        &campaign,
+        text.replace("[rig.collect]", "max_iterations = 1600\n[rig.collect]"),
+    )
+    .unwrap();
     let id = submit(&url, &campaign);
     let before = wait_until_value("a confirmation to finish", || {
         let r = result(&url, &id);
@@ -299,6 +308,10 @@ fn a_rig_campaign_prunes_confirms_interleaved_and_a_restart_mid_confirm_repeats_
     assert!(
         time["trial_iterations"].as_u64().unwrap() >= iterations,
         "{time} against {iterations} rows stored"
+    );
+    assert!(
+        time["rig_iterations"].as_u64().unwrap() <= 1600,
+        "within rig.max_iterations: {time}"
     );
     assert_eq!(s["phase"], "done");
 }

@@ -24,7 +24,9 @@ impl<S: Store + Clone> Coordinator<S> {
     /// write of the campaign joins that trace.
     #[tracing::instrument(name = "campaign", skip_all, fields(campaign = tracing::field::Empty))]
     pub async fn submit(&self, spec: pb::CampaignSpec) -> Result<String, ServiceError> {
-        let spec = CampaignSpec::try_from(spec)?;
+        let mut spec = CampaignSpec::try_from(spec)?;
+        // a spec from the wire may not have been parsed from a file here
+        spec.apply_rig_budget();
         spec.validate()?;
         match &spec.plant {
             PlantSpec::Crystal { toml } => {

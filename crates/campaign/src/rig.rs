@@ -78,6 +78,9 @@ impl Default for TrainPlan {
 /// "Sim-to-real rounds").
 pub const DEFAULT_ROUNDS: u64 = 4;
 
+/// The fewest pulses a collection takes (`rig.collect.samples`).
+pub const MIN_COLLECTION: u64 = 100;
+
 /// The refinement methods `rig.refine.method` names.
 pub const REFINE_METHODS: [&str; 3] = ["bo", "random_walk", "sim_to_real"];
 
@@ -222,6 +225,12 @@ pub struct RigPlan {
     /// reference they were not tuned on (the paper's Fig. 13): random
     /// plateaus over the campaign reference's range.
     pub check_trial: bool,
+    /// A bound on the whole procedure's rig iterations: collection pulses
+    /// plus trial iterations, the planned trials counted at most
+    /// ([`Self::trial_iterations_planned`]). The collection's cap becomes
+    /// what the trials leave, where that is below `collect.samples`
+    /// ([`crate::CampaignSpec::apply_rig_budget`]). Unset: no bound.
+    pub max_iterations: Option<u64>,
     pub collect: CollectPlan,
     pub train: TrainPlan,
     pub refine: RefinePlan,
@@ -236,6 +245,7 @@ impl Default for RigPlan {
             abort_policy: AbortPolicy::Skip,
             initial_trial: true,
             check_trial: true,
+            max_iterations: None,
             collect: CollectPlan::default(),
             train: TrainPlan::default(),
             refine: RefinePlan::default(),
@@ -268,10 +278,13 @@ impl RigPlan {
                 format!("must be finite and >= 0, got {}", self.rebuild_after_days),
             ));
         }
-        if !(100..=1_000_000).contains(&self.collect.samples) {
+        if !(MIN_COLLECTION..=1_000_000).contains(&self.collect.samples) {
             return Err(SpecError::new(
                 "rig.collect.samples",
-                format!("must be in 100..=1000000, got {}", self.collect.samples),
+                format!(
+                    "must be in {MIN_COLLECTION}..=1000000, got {}",
+                    self.collect.samples
+                ),
             ));
         }
         if let Some(chunk) = self.collect.chunk
@@ -280,8 +293,13 @@ impl RigPlan {
             return Err(SpecError::new(
                 "rig.collect.chunk",
                 format!(
-                    "{chunk} is above rig.collect.samples = {}, the cap of the collection",
-                    self.collect.samples
+                    "{chunk} is above rig.collect.samples = {}, the cap of the collection{}",
+                    self.collect.samples,
+                    if self.max_iterations.is_some() {
+                        " (what rig.max_iterations leaves after the trials)"
+                    } else {
+                        ""
+                    }
                 ),
             ));
         }
@@ -445,6 +463,14 @@ impl RigPlan {
             + self.refine.trials * short
             + self.confirm.candidates * self.confirm.max_repeats() * whole
             + u64::from(self.check_trial) * whole
+    }
+
+    /// Collection pulses `max_iterations` leaves after the trials' planned
+    /// iterations (at most; `whole` and `short` as there); None without a
+    /// bound.
+    pub fn collection_budget(&self, whole: u64, short: u64) -> Option<u64> {
+        self.max_iterations
+            .map(|m| m.saturating_sub(self.trial_iterations_planned(whole, short)))
     }
 }
 

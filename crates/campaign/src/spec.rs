@@ -5,7 +5,7 @@
 
 use crate::SpecError;
 use crate::bounds::ParamBounds;
-use crate::rig::RigPlan;
+use crate::rig::{MIN_COLLECTION, RigPlan};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use twintune_control::{
@@ -185,7 +185,32 @@ impl CampaignSpec {
             robust: f.robust,
             constraints: f.constraints,
             rig: f.rig,
-        })
+        }
+        .with_rig_budget())
+    }
+
+    /// Applies `rig.max_iterations`: `rig.collect.samples` is lowered to
+    /// the pulses the planned trials leave of the bound, where those are at
+    /// least the collection's minimum of 100 ([`Self::validate`] names the
+    /// bound when they are not). Idempotent; parsing applies it, and the
+    /// coordinator to a spec from the wire.
+    pub fn apply_rig_budget(&mut self) {
+        let (whole, short) = (self.iterations as u64, self.refine_iterations() as u64);
+        // only on fields in range: the arithmetic cannot overflow, and a
+        // bad field is left for validate to name
+        if self.iterations <= 1_000_000
+            && let Some(rig) = self.rig.as_mut()
+            && rig.validate().is_ok()
+            && let Some(left) = rig.collection_budget(whole, short)
+            && left >= MIN_COLLECTION
+        {
+            rig.collect.samples = rig.collect.samples.min(left);
+        }
+    }
+
+    fn with_rig_budget(mut self) -> Self {
+        self.apply_rig_budget();
+        self
     }
 
     /// Every check that does not need the plant's content (the coordinator
@@ -332,6 +357,29 @@ impl CampaignSpec {
                     ),
                 ));
             }
+            let (whole, short) = (self.iterations as u64, self.refine_iterations() as u64);
+            if let Some(max) = rig.max_iterations {
+                let trials = rig.trial_iterations_planned(whole, short);
+                let left = max.saturating_sub(trials);
+                if left < MIN_COLLECTION {
+                    return Err(SpecError::new(
+                        "rig.max_iterations",
+                        format!(
+                            "{max} leaves {left} collection pulses after the {trials} iterations the trials plan at most ({} trials); the collection needs at least {MIN_COLLECTION}",
+                            rig.trials_planned()
+                        ),
+                    ));
+                }
+                if rig.collect.samples > left {
+                    return Err(SpecError::new(
+                        "rig.collect.samples",
+                        format!(
+                            "{} pulses and the trials' {trials} iterations at most are above rig.max_iterations = {max} (apply_rig_budget lowers it to {left})",
+                            rig.collect.samples
+                        ),
+                    ));
+                }
+            }
         }
         Ok(())
     }
@@ -475,6 +523,66 @@ mod tests {
 
     fn field_of(s: &CampaignSpec) -> String {
         s.validate().unwrap_err().field
+    }
+
+    #[test]
+    fn a_rig_iteration_bound_caps_the_collection_at_what_the_trials_leave() {
+        let dir = tempfile::tempdir().unwrap();
+        let text = |max: u64, collect: &str| {
+            format!(
+                "name = \"r\"\niterations = 1000\n[reference]\nkind = \"pulse_train\"\nlow_um = 40.0\nhigh_um = 100.0\nperiod = 200\n[rig]\nid = \"rig-a\"\nmax_iterations = {max}\n[rig.collect]\n{collect}"
+            )
+        };
+        let parse = |t: &str| CampaignSpec::from_toml_str(t, "r.toml", dir.path());
+        // P[0] and 20 refinements of 400, the validation, 2 x 3
+        // confirmations and the check of 1000
+        let trials = 21 * 400 + 8 * 1000;
+        let s = parse(&text(18_000, "samples = 13000\n")).unwrap();
+        s.validate().unwrap();
+        let rig = s.rig.as_ref().unwrap();
+        assert_eq!(rig.trial_iterations_planned(1000, 400), trials);
+        assert_eq!(
+            rig.collect.samples,
+            18_000 - trials,
+            "the cap is what the trials leave"
+        );
+        assert_eq!(rig.collect.chunk(), 1000);
+        // applied again (the coordinator does, to a spec from the wire):
+        // the same
+        let mut again = s.clone();
+        again.apply_rig_budget();
+        assert_eq!(again, s);
+        // a bound above what the collection wants changes nothing
+        let s = parse(&text(100_000, "samples = 4000\n")).unwrap();
+        assert_eq!(s.rig.as_ref().unwrap().collect.samples, 4000);
+        s.validate().unwrap();
+        // a bound the trials alone (nearly) use up is named, with the count
+        let e = parse(&text(trials + 99, "samples = 13000\n"))
+            .unwrap()
+            .validate()
+            .unwrap_err();
+        assert_eq!(e.field, "rig.max_iterations");
+        assert!(
+            e.to_string().contains(&format!("{trials} iterations")),
+            "{e}"
+        );
+        parse(&text(trials + 100, "samples = 13000\n"))
+            .unwrap()
+            .validate()
+            .unwrap();
+        // an explicit chunk above the lowered cap
+        let e = parse(&text(18_000, "samples = 13000\nchunk = 2000\n"))
+            .unwrap()
+            .validate()
+            .unwrap_err();
+        assert_eq!(e.field, "rig.collect.chunk");
+        assert!(e.to_string().contains("rig.max_iterations"), "{e}");
+        // a spec that skipped the lowering (built by hand, not parsed)
+        let mut hand = parse(&text(100_000, "samples = 13000\n")).unwrap();
+        hand.rig.as_mut().unwrap().max_iterations = Some(18_000);
+        assert_eq!(field_of(&hand), "rig.collect.samples");
+        hand.apply_rig_budget();
+        hand.validate().unwrap();
     }
 
     #[test]
