@@ -358,9 +358,10 @@ impl CampaignSpec {
                 ));
             }
             let (whole, short) = (self.iterations as u64, self.refine_iterations() as u64);
-            if let Some(max) = rig.max_iterations {
+            if let (Some(max), Some(left)) =
+                (rig.max_iterations, rig.collection_budget(whole, short))
+            {
                 let trials = rig.trial_iterations_planned(whole, short);
-                let left = max.saturating_sub(trials);
                 if left < MIN_COLLECTION {
                     return Err(SpecError::new(
                         "rig.max_iterations",
