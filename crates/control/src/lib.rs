@@ -3,6 +3,7 @@
 //!
 //! Knows nothing of gRPC, Redis or burn: plants plug in through [`BatchPlant`].
 
+pub mod check;
 pub mod closed_loop;
 pub mod controller;
 pub mod dataset;
@@ -13,6 +14,10 @@ pub mod reference;
 pub mod rerun;
 pub mod robust;
 
+pub use check::{
+    CheckRun, CheckSummary, ControllerCheck, DeadZone, controller_check, dead_zone, spearman,
+    summarise,
+};
 pub use closed_loop::{
     CostWeights, LoopConfig, LoopConfigError, RunMetrics, TraceRow, run_closed_loop,
     run_closed_loop_observed, run_closed_loop_pruned, run_closed_loop_traced,
