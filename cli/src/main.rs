@@ -2,6 +2,7 @@
 //! every command's work lives in its module or in the role crates.
 
 mod auth;
+mod check;
 mod cluster;
 mod exit;
 mod local;
@@ -89,6 +90,8 @@ enum ModelCommand {
     Upload(model::UploadArgs),
     /// Models stored on a coordinator.
     List(model::ListArgs),
+    /// Closed-loop check against a device: a panel of controllers on the model and on the device, J, events and dead zones side by side.
+    Check(check::CheckArgs),
 }
 
 fn main() {
@@ -113,6 +116,9 @@ fn main() {
         Command::Model {
             command: ModelCommand::List(args),
         } => block_on(model::list(args)),
+        Command::Model {
+            command: ModelCommand::Check(args),
+        } => check::check(args),
         Command::Coordinator(args) => block_on(cluster::coordinator(args)),
         Command::Worker(args) => block_on(cluster::worker(args)),
         Command::RigAgent(args) => block_on(rig::rig_agent(args)),
