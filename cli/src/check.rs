@@ -66,7 +66,7 @@ pub struct CheckArgs {
     /// Loop settings (TOML: e_min_um, vmax_volts, integral_dt_s, deadband_integral, integral_restart, settle_band, overshoot, [weights] ke, ku, kn).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Seed of the panel's draw (ChaCha8) and of the simulated crystal's run noise.
+    /// Seed of the panel's draw (ChaCha8) and of the run noise of --crystal and sim: (a tcp device has its own).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Print one JSON object instead of the table.
