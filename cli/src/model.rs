@@ -30,6 +30,14 @@ pub struct TrainArgs {
     pub seq_len: Option<usize>,
     #[arg(long)]
     pub learning_rate: Option<f64>,
+    /// Train without the move gate (the increment head alone, as models
+    /// before format version 2 were).
+    #[arg(long)]
+    pub no_gate: bool,
+    /// The move gate's threshold (um): a step below it counts as a pulse that
+    /// moved nothing [default: estimated from the data's reading noise].
+    #[arg(long, value_name = "UM", conflicts_with = "no_gate")]
+    pub dead_zone_um: Option<f64>,
     /// Output model file.
     #[arg(long, value_name = "MODEL")]
     pub out: PathBuf,
@@ -87,6 +95,15 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
     }
     if let Some(v) = args.learning_rate {
         cfg.learning_rate = v;
+    }
+    cfg.gate = !args.no_gate;
+    if let Some(v) = args.dead_zone_um {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(input_error(format!(
+                "--dead-zone-um must be finite and >= 0, got {v}"
+            )));
+        }
+        cfg.dead_zone_um = Some(v);
     }
     let model =
         twintune_surrogate::train_with_progress(&data, &cfg).input("training configuration")?;

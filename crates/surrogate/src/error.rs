@@ -17,7 +17,9 @@ pub enum SurrogateError {
         needed: usize,
         got: usize,
     },
-    #[error("{origin}: model file format version {found}, this build reads version {expected}")]
+    #[error(
+        "{origin}: model file format version {found}, this build reads versions 1 to {expected}"
+    )]
     Version {
         origin: String,
         found: u32,

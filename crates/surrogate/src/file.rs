@@ -13,7 +13,12 @@ use crate::net::{N_INPUTS, NetShape, NetWeights};
 use crate::{Preset, SurrogateError, TrainConfig};
 
 pub const MAGIC: &[u8; 8] = b"TWTSURRO";
-pub const FORMAT_VERSION: u32 = 1;
+/// Version 2 added the move gate (`NetShape::gated`, the `gate_w` and
+/// `gate_b` tensors, `Normalisation::dead_zone_um`); version 1 files still
+/// load, as ungated models.
+pub const FORMAT_VERSION: u32 = 2;
+/// The oldest format version this build reads.
+pub const OLDEST_FORMAT_VERSION: u32 = 1;
 const HASH_LEN: usize = 32;
 
 /// Affine normalisation of inputs and output; travels with the model.
@@ -29,6 +34,10 @@ pub struct Normalisation {
     /// The training data's first position: the plant's position before its
     /// first iteration.
     pub y_initial: f64,
+    /// Gated models: a step smaller than this (um) was labelled "moved
+    /// nothing" in training; 0 for ungated models (and files before version 2).
+    #[serde(default)]
+    pub dead_zone_um: f64,
 }
 
 impl Normalisation {
@@ -183,7 +192,7 @@ impl ModelFile {
             return Err(truncated("the fixed preamble", fixed));
         }
         let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
-        if version != FORMAT_VERSION {
+        if !(OLDEST_FORMAT_VERSION..=FORMAT_VERSION).contains(&version) {
             return Err(SurrogateError::Version {
                 origin: origin.to_string(),
                 found: version,
@@ -294,6 +303,7 @@ pub(crate) mod tests {
             hidden: 3,
             bidirectional: false,
             window: 0,
+            gated: false,
         })
     }
 
@@ -312,6 +322,7 @@ pub(crate) mod tests {
             dy_mean: 0.0,
             dy_std: 2.0,
             y_initial: 42.0,
+            dead_zone_um: if shape.gated { 0.1 } else { 0.0 },
         };
         ModelFile::new(
             preset,
@@ -382,6 +393,66 @@ pub(crate) mod tests {
             err.contains("old.twsm") && err.contains("version 7"),
             "{err}"
         );
+    }
+
+    /// A version 1 file as that build wrote it: no gate fields anywhere.
+    fn version_1_bytes(m: &ModelFile) -> Vec<u8> {
+        let mut header = serde_json::to_value(&m.header).unwrap();
+        header["format_version"] = 1.into();
+        for (obj, key) in [
+            ("shape", "gated"),
+            ("train_config", "gate"),
+            ("train_config", "dead_zone_um"),
+            ("normalisation", "dead_zone_um"),
+        ] {
+            header[obj].as_object_mut().unwrap().remove(key).unwrap();
+        }
+        let json = serde_json::to_vec(&header).unwrap();
+        let mut b = Vec::new();
+        b.extend_from_slice(MAGIC);
+        b.extend_from_slice(&1u32.to_le_bytes());
+        b.extend_from_slice(&(json.len() as u64).to_le_bytes());
+        b.extend_from_slice(&json);
+        for (_, t) in m.weights.tensors() {
+            for x in t {
+                b.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        let hash = Sha256::digest(&b);
+        b.extend_from_slice(&hash);
+        b
+    }
+
+    #[test]
+    fn a_version_1_file_loads_as_an_ungated_model_with_its_own_id() {
+        let m = tiny_model();
+        let old = version_1_bytes(&m);
+        let back = ModelFile::from_bytes(&old, "v1.twsm").unwrap();
+        assert!(!back.shape().gated && !back.train_config().gate);
+        assert_eq!(back.weights(), m.weights());
+        assert_eq!(back.normalisation().dead_zone_um, 0.0);
+        assert_eq!(
+            back.to_bytes(),
+            old,
+            "kept byte for byte: the id is its hash"
+        );
+        assert_ne!(back.id(), m.id());
+    }
+
+    #[test]
+    fn a_gated_model_round_trips_with_its_gate() {
+        let m = model_of(NetShape {
+            dense: 2,
+            hidden: 3,
+            bidirectional: false,
+            window: 0,
+            gated: true,
+        });
+        let back = ModelFile::from_bytes(&m.to_bytes(), "g.twsm").unwrap();
+        assert!(back.shape().gated);
+        assert_eq!(back.weights().gate_w.len(), 3);
+        assert_eq!(back.weights(), m.weights());
+        assert_eq!(back.normalisation().dead_zone_um, 0.1);
     }
 
     #[test]

@@ -6,6 +6,17 @@
 //! increment y_n - y_{n-1} in normalised units (predicting y_n itself makes a
 //! free run drift much faster: an error in the level is fed straight back).
 //!
+//! A gated model (the default since format version 2) has a second head, the
+//! logit of "this pulse moves the crystal at all", trained with a binary
+//! cross-entropy beside the increment's MSE (which is then taken over the
+//! rows that moved: a hurdle model). Where the logit is not positive the
+//! model predicts no move. A crystal below the thresholds of its current
+//! state either stays or jumps; a regression alone predicts a small move for
+//! every pulse (an increment of 0.1 um is a few thousandths of its scale),
+//! so the closed loop settled on the model while the crystal kept firing.
+//! The gate is deterministic (the likelier outcome), so a candidate's run
+//! needs no random stream and does not depend on its batch.
+//!
 //! burn trains the network (`model.rs`, `training.rs`); inference runs on a
 //! hand-written f32 path over the trained weights (`net.rs`), which the plant
 //! and the evaluation share. The model file carries the configuration, the
@@ -25,7 +36,7 @@ pub use eval::{EvalReport, evaluate, plot_validation};
 pub use file::{FORMAT_VERSION, ModelFile, Normalisation, TrainingMetrics};
 pub use net::NetShape;
 pub use plant::SurrogatePlant;
-pub use training::{EpochReport, train, train_with_progress};
+pub use training::{EpochReport, estimate_dead_zone_um, train, train_with_progress};
 
 use serde::{Deserialize, Serialize};
 
@@ -49,12 +60,14 @@ impl Preset {
                 hidden: 32,
                 bidirectional: false,
                 window: 0,
+                gated: false,
             },
             Preset::Paper => NetShape {
                 dense: 1000,
                 hidden: 200,
                 bidirectional: true,
                 window: 8,
+                gated: false,
             },
         }
     }
@@ -109,6 +122,18 @@ pub struct TrainConfig {
     pub validation_fraction: f64,
     /// Epochs without validation improvement before stopping. Default 20.
     pub patience: usize,
+    /// Train the move gate (a second head: does this pulse move the crystal
+    /// at all?) beside the increment. Default true; files written before
+    /// the gate read as false. The compact preset only: the paper preset
+    /// stays the paper's network, for the paper's comparison.
+    #[serde(default)]
+    pub gate: bool,
+    /// The gate's threshold: a training row whose |y_n - y_{n-1}| is below it
+    /// counts as a pulse that moved nothing. None (the default): twice the
+    /// reading noise of a still step, estimated from the data
+    /// ([`estimate_dead_zone_um`]).
+    #[serde(default)]
+    pub dead_zone_um: Option<f64>,
 }
 
 impl Default for TrainConfig {
@@ -122,6 +147,8 @@ impl Default for TrainConfig {
             seed: 0,
             validation_fraction: 0.1,
             patience: 20,
+            gate: true,
+            dead_zone_um: None,
         }
     }
 }

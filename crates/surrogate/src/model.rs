@@ -44,13 +44,24 @@ fn initial_weights(shape: NetShape, rng: &mut impl Rng) -> NetWeights {
         })
         .collect();
     let fan_out = h * shape.directions();
+    let out_w = uniform(rng, fan_out, fan_out);
+    let out_b = uniform(rng, fan_out, 1)[0];
+    // Drawn after the ungated net's weights, so an ungated model's start is
+    // what it was before the gate existed.
+    let (gate_w, gate_b) = if shape.gated {
+        (uniform(rng, fan_out, fan_out), uniform(rng, fan_out, 1)[0])
+    } else {
+        (Vec::new(), 0.0)
+    };
     NetWeights {
         shape,
         branch_w,
         branch_b,
         lstm,
-        out_w: uniform(rng, fan_out, fan_out),
-        out_b: uniform(rng, fan_out, 1)[0],
+        out_w,
+        out_b,
+        gate_w,
+        gate_b,
     }
 }
 
@@ -69,6 +80,8 @@ pub struct SurrogateNet {
     /// Forward direction first; a second one runs in reverse over the window.
     pub lstm: Vec<LstmCellModule>,
     pub out: Linear,
+    /// The move gate's logit head (gated shapes only).
+    pub gate: Option<Linear>,
 }
 
 fn tensor_to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -122,10 +135,19 @@ impl SurrogateNet {
             1,
             Some(vec![w.out_b]),
         );
+        let gate = s.gated.then(|| {
+            lin(
+                w.gate_w.clone(),
+                s.hidden * s.directions(),
+                1,
+                Some(vec![w.gate_b]),
+            )
+        });
         SurrogateNet {
             branches,
             lstm,
             out,
+            gate,
         }
     }
 
@@ -145,6 +167,13 @@ impl SurrogateNet {
                 b: tensor_to_vec(l.wx.bias.as_ref().expect("lstm bias").val()),
             })
             .collect();
+        let (gate_w, gate_b) = match &self.gate {
+            Some(g) => (
+                tensor_to_vec(g.weight.val()),
+                tensor_to_vec(g.bias.as_ref().expect("gate bias").val())[0],
+            ),
+            None => (Vec::new(), 0.0),
+        };
         NetWeights {
             shape,
             branch_w,
@@ -152,6 +181,8 @@ impl SurrogateNet {
             lstm,
             out_w: tensor_to_vec(self.out.weight.val()),
             out_b: tensor_to_vec(self.out.bias.as_ref().expect("out bias").val())[0],
+            gate_w,
+            gate_b,
         }
     }
 
@@ -184,14 +215,15 @@ impl SurrogateNet {
         (h, c)
     }
 
-    /// Stateful shape: [B, T, 4] and the state ([B, H] each) -> outputs [B, T]
-    /// and the state after the last step (for truncated BPTT across chunks).
+    /// Stateful shape: [B, T, 4] and the state ([B, H] each) -> increments
+    /// [B, T], the move gate's logits [B, T] (gated nets), and the state
+    /// after the last step (for truncated BPTT across chunks).
     pub fn forward_seq(
         &self,
         x: Tensor<3>,
         state: (Tensor<2>, Tensor<2>),
         hidden: usize,
-    ) -> (Tensor<2>, (Tensor<2>, Tensor<2>)) {
+    ) -> (Tensor<2>, Option<Tensor<2>>, (Tensor<2>, Tensor<2>)) {
         let [b, t, _] = x.dims();
         let l = &self.lstm[0];
         let proj = l.wx.forward(self.features(x)); // [B, T, 4H]
@@ -203,12 +235,17 @@ impl SurrogateNet {
             hs.push(h.clone());
         }
         let hs: Tensor<3> = Tensor::stack(hs, 1); // [B, T, H]
+        let logits = self
+            .gate
+            .as_ref()
+            .map(|g| g.forward(hs.clone()).reshape([b, t]));
         let y = self.out.forward(hs).reshape([b, t]);
-        (y, (h, c))
+        (y, logits, (h, c))
     }
 
-    /// Windowed shape: [B, W, 4] -> the output at the window's last step, [B].
-    pub fn forward_window(&self, x: Tensor<3>, hidden: usize) -> Tensor<1> {
+    /// Windowed shape: [B, W, 4] -> the increment at the window's last step,
+    /// [B], and the move gate's logit there (gated nets).
+    pub fn forward_window(&self, x: Tensor<3>, hidden: usize) -> (Tensor<1>, Option<Tensor<1>>) {
         let [b, w, _] = x.dims();
         let feat = self.features(x);
         let device = feat.device();
@@ -224,6 +261,11 @@ impl SurrogateNet {
             }
             finals.push(h);
         }
-        self.out.forward(Tensor::cat(finals, 1)).reshape([b])
+        let last = Tensor::cat(finals, 1);
+        let logits = self
+            .gate
+            .as_ref()
+            .map(|g| g.forward(last.clone()).reshape([b]));
+        (self.out.forward(last).reshape([b]), logits)
     }
 }

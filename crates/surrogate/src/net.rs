@@ -21,6 +21,13 @@ pub struct NetShape {
     pub hidden: usize,
     pub bidirectional: bool,
     pub window: usize,
+    /// A second output head: the logit of the probability that the pulse
+    /// moves the crystal at all (more than the training data's dead-zone
+    /// threshold). Where it is not positive the net predicts no move, so the
+    /// closed loop meets the crystal's dead zone instead of a small move for
+    /// every pulse. Models written before format version 2 have none.
+    #[serde(default)]
+    pub gated: bool,
 }
 
 impl NetShape {
@@ -66,6 +73,10 @@ pub struct NetWeights {
     /// [H * directions].
     pub out_w: Vec<f32>,
     pub out_b: f32,
+    /// The move gate's head, [H * directions] (empty when `shape.gated` is
+    /// false).
+    pub gate_w: Vec<f32>,
+    pub gate_b: f32,
 }
 
 impl NetWeights {
@@ -86,6 +97,10 @@ impl NetWeights {
         }
         v.push(("out_w", &self.out_w));
         v.push(("out_b", std::slice::from_ref(&self.out_b)));
+        if self.shape.gated {
+            v.push(("gate_w", &self.gate_w));
+            v.push(("gate_b", std::slice::from_ref(&self.gate_b)));
+        }
         v
     }
 
@@ -99,6 +114,10 @@ impl NetWeights {
         }
         v.push(shape.hidden * shape.directions());
         v.push(1);
+        if shape.gated {
+            v.push(shape.hidden * shape.directions());
+            v.push(1);
+        }
         v
     }
 
@@ -123,6 +142,11 @@ impl NetWeights {
             .collect();
         let out_w = it.next().expect("out_w");
         let out_b = it.next().expect("out_b")[0];
+        let (gate_w, gate_b) = if shape.gated {
+            (it.next().expect("gate_w"), it.next().expect("gate_b")[0])
+        } else {
+            (Vec::new(), 0.0)
+        };
         NetWeights {
             shape,
             branch_w,
@@ -130,6 +154,8 @@ impl NetWeights {
             lstm,
             out_w,
             out_b,
+            gate_w,
+            gate_b,
         }
     }
 }
@@ -233,6 +259,8 @@ pub struct CandidateState {
     ring: Vec<f32>,
     filled: usize,
     head: usize,
+    /// Pulses this candidate has seen: the index into the gate's sequence.
+    pulses: u64,
 }
 
 /// Scratch reused across steps so a step allocates nothing.
@@ -261,6 +289,7 @@ impl NetWeights {
             ring: vec![0.0; s.window * s.directions() * g],
             filled: 0,
             head: 0,
+            pulses: 0,
         }
     }
 
@@ -280,12 +309,27 @@ impl NetWeights {
     }
 
     /// Advances one candidate by one step on normalised inputs and returns the
-    /// normalised output. Depends only on this and earlier inputs (causal).
+    /// normalised output, the gate applied (its `pulses`-th pulse). Depends
+    /// only on this and earlier inputs (causal).
     pub fn step(&self, st: &mut CandidateState, x: &[f32; N_INPUTS], sc: &mut Scratch) -> f32 {
+        let heads = self.step_heads(st, x, sc);
+        let out = heads.output(self.shape.gated, st.pulses);
+        st.pulses += 1;
+        out
+    }
+
+    /// [`Self::step`] without the gate applied: both heads, and the pulse
+    /// count left as it was.
+    pub fn step_heads(
+        &self,
+        st: &mut CandidateState,
+        x: &[f32; N_INPUTS],
+        sc: &mut Scratch,
+    ) -> Heads {
         if self.shape.window == 0 {
             // The same kernel as the batched plant, so a lone candidate and a
             // batch agree bitwise.
-            let mut out = [0.0];
+            let mut out = [Heads::default()];
             self.advance_stateful(
                 &[0],
                 std::slice::from_ref(x),
@@ -319,7 +363,7 @@ impl NetWeights {
         xs: &[[f32; N_INPUTS]],
         h: &mut [f32],
         c: &mut [f32],
-        out: &mut [f32],
+        out: &mut [Heads],
         sc: &mut Scratch,
     ) {
         assert_eq!(self.shape.window, 0, "advance_stateful on a windowed net");
@@ -342,7 +386,7 @@ impl NetWeights {
         xs: &[[f32; N_INPUTS]],
         h: &mut [f32],
         c: &mut [f32],
-        out: &mut [f32],
+        out: &mut [Heads],
         sc: &mut Scratch,
     ) {
         self.advance_impl::<true>(idx, xs, h, c, out, sc)
@@ -355,7 +399,7 @@ impl NetWeights {
         xs: &[[f32; N_INPUTS]],
         h: &mut [f32],
         c: &mut [f32],
-        out: &mut [f32],
+        out: &mut [Heads],
         sc: &mut Scratch,
     ) {
         let mut at = 0;
@@ -378,7 +422,7 @@ impl NetWeights {
         xs: &[[f32; N_INPUTS]],
         h: &mut [f32],
         c: &mut [f32],
-        out: &mut [f32],
+        out: &mut [Heads],
         sc: &mut Scratch,
     ) -> usize {
         let hd = self.shape.hidden;
@@ -405,7 +449,7 @@ impl NetWeights {
             let row = idx[k] as usize * hd;
             let (hk, ck) = (&mut h[row..row + hd], &mut c[row..row + hd]);
             gates(&zb[k * g..(k + 1) * g], hk, ck);
-            out[k] = self.out_b + dot(&self.out_w, hk);
+            out[k] = self.heads_of(hk);
         }
         K
     }
@@ -417,12 +461,17 @@ impl NetWeights {
         st: &mut CandidateState,
         x: &[f32; N_INPUTS],
         sc: &mut Scratch,
-    ) -> f32 {
+    ) -> Heads {
         self.step_windowed(st, x, sc)
     }
 
     #[inline(always)]
-    fn step_windowed(&self, st: &mut CandidateState, x: &[f32; N_INPUTS], sc: &mut Scratch) -> f32 {
+    fn step_windowed(
+        &self,
+        st: &mut CandidateState,
+        x: &[f32; N_INPUTS],
+        sc: &mut Scratch,
+    ) -> Heads {
         let s = self.shape;
         branch_features(self, x, &mut sc.feat);
         let g = 4 * s.hidden;
@@ -453,8 +502,67 @@ impl NetWeights {
             }
             sc.hcat[d * s.hidden..(d + 1) * s.hidden].copy_from_slice(&sc.h);
         }
-        self.out_b + dot(&self.out_w, &sc.hcat)
+        self.heads_of(&sc.hcat)
     }
+
+    /// Both heads from the last hidden vector (the gate's logit 0 for an
+    /// ungated net).
+    #[inline(always)]
+    fn heads_of(&self, h: &[f32]) -> Heads {
+        Heads {
+            increment: self.out_b + dot(&self.out_w, h),
+            logit: if self.shape.gated {
+                self.gate_b + dot(&self.gate_w, h)
+            } else {
+                0.0
+            },
+        }
+    }
+}
+
+/// The two outputs of one step: the normalised increment and the move gate's
+/// logit.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Heads {
+    pub increment: f32,
+    pub logit: f32,
+}
+
+impl Heads {
+    /// What the plant takes from the candidate's `pulse`-th pulse: the
+    /// increment, or 0 (no move: gated nets are trained on an uncentred
+    /// increment) where the gate shuts.
+    ///
+    /// The gate opens where its probability exceeds the pulse's value of a
+    /// golden-ratio (Weyl) sequence, 0.5 for the first pulse: over a run a
+    /// pulse the gate gives p moves in a share p of its firings, as the
+    /// crystal near a threshold does, where a fixed 0.5 would never move it
+    /// below p = 0.5 and always above (the loop on the model then kept firing
+    /// through a dead zone wider than the crystal's). The sequence is indexed
+    /// by the candidate's own pulses, so a result needs no random stream and
+    /// does not depend on its batch or its batch-mates, and every candidate
+    /// meets the same numbers at the same pulse (common random numbers).
+    #[inline(always)]
+    pub fn output(self, gated: bool, pulse: u64) -> f32 {
+        if gated && sigmoid_exact(self.logit) <= gate_threshold(pulse) {
+            return 0.0;
+        }
+        self.increment
+    }
+}
+
+/// The gate's threshold at a candidate's `pulse`-th pulse: frac(0.5 + k phi),
+/// phi the golden ratio's fractional part, in f64 so it stays exact for any
+/// run length.
+#[inline(always)]
+pub fn gate_threshold(pulse: u64) -> f32 {
+    const PHI: f64 = 0.618_033_988_749_894_9;
+    (0.5 + (pulse % (1 << 40)) as f64 * PHI).fract() as f32
+}
+
+#[inline(always)]
+fn sigmoid_exact(z: f32) -> f32 {
+    1.0 / (1.0 + (-z).exp())
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -593,12 +701,14 @@ mod tests {
                 hidden: 4,
                 bidirectional: false,
                 window: 0,
+                gated: false,
             },
             NetShape {
                 dense: 3,
                 hidden: 4,
                 bidirectional: true,
                 window: 3,
+                gated: false,
             },
         ] {
             let w = random_weights(shape, 7);
@@ -623,6 +733,7 @@ mod tests {
                 hidden,
                 bidirectional: false,
                 window: 0,
+                gated: false,
             };
             let w = random_weights(shape, 11);
             // 9 candidates go in blocks of 6, 2 and 1; 11 in blocks of 6, 4 and 1.
@@ -642,12 +753,12 @@ mod tests {
                             ]
                         })
                         .collect();
-                    let mut out = vec![0.0; n];
+                    let mut out = vec![Heads::default(); n];
                     w.advance_stateful(&idx, &xs, &mut h, &mut c, &mut out, &mut sc);
                     for k in 0..n {
                         assert_eq!(
                             out[k],
-                            w.step(&mut lone[k], &xs[k], &mut sc),
+                            w.step_heads(&mut lone[k], &xs[k], &mut sc),
                             "hidden {hidden} candidate {k}"
                         );
                     }
@@ -658,12 +769,54 @@ mod tests {
     }
 
     #[test]
+    fn the_gate_opens_on_a_share_of_pulses_equal_to_its_probability() {
+        // logit ln(p / (1 - p)): over 1000 pulses the Weyl sequence opens the
+        // gate on p of them, within a few pulses.
+        for p in [0.05f32, 0.3, 0.5, 0.8] {
+            let heads = Heads {
+                increment: 1.0,
+                logit: (p / (1.0 - p)).ln(),
+            };
+            let open = (0..1000).filter(|&k| heads.output(true, k) == 1.0).count();
+            assert!((open as f32 - 1000.0 * p).abs() <= 5.0, "p {p}: {open}");
+        }
+        let sure = Heads {
+            increment: 2.0,
+            logit: 30.0,
+        };
+        assert!((0..100).all(|k| sure.output(true, k) == 2.0));
+        assert_eq!(
+            Heads {
+                increment: 2.0,
+                logit: -30.0
+            }
+            .output(true, 7),
+            0.0
+        );
+        assert_eq!(
+            Heads {
+                increment: 2.0,
+                logit: -30.0
+            }
+            .output(false, 7),
+            2.0,
+            "an ungated net ignores the logit"
+        );
+        assert_eq!(
+            gate_threshold(0),
+            0.5,
+            "the first pulse: the likelier outcome"
+        );
+    }
+
+    #[test]
     fn windowed_net_forgets_steps_older_than_its_window() {
         let shape = NetShape {
             dense: 2,
             hidden: 3,
             bidirectional: true,
             window: 2,
+            gated: false,
         };
         let w = random_weights(shape, 3);
         let base: Vec<[f32; 4]> = (0..6).map(|i| [0.1 * i as f32, 0.0, 0.1, -0.1]).collect();

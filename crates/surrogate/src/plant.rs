@@ -15,7 +15,7 @@ use rayon::prelude::*;
 use twintune_control::{BatchPlant, PlantError};
 
 use crate::file::Normalisation;
-use crate::net::{CandidateState, N_INPUTS, NetWeights, Scratch};
+use crate::net::{CandidateState, Heads, N_INPUTS, NetWeights, Scratch};
 use crate::{ModelFile, SurrogateError};
 
 /// Recurrent state of every candidate.
@@ -32,7 +32,7 @@ struct StepScratch {
     /// Indices and inputs of the candidates that fire this step.
     fired: Vec<u32>,
     xs: Vec<[f32; N_INPUTS]>,
-    out: Vec<f32>,
+    out: Vec<Heads>,
     /// Windowed nets: candidates per rayon task, and one scratch per task.
     chunk: usize,
     chunks: Vec<Scratch>,
@@ -43,6 +43,9 @@ pub struct SurrogatePlant {
     norm: Normalisation,
     /// y_{n-1}, y_{n-2}, y_{n-3} in um, per candidate.
     hist: Vec<[f64; 3]>,
+    /// Pulses each stateful candidate has fired (the gate's sequence index;
+    /// a windowed candidate counts its own in its state).
+    pulses: Vec<u64>,
     states: States,
     scratch: StepScratch,
 }
@@ -72,6 +75,7 @@ impl SurrogatePlant {
         let states = Self::fresh_states(&weights, batch);
         Ok(SurrogatePlant {
             hist: vec![[norm.y_initial; 3]; batch],
+            pulses: vec![0; batch],
             weights,
             norm,
             states,
@@ -94,6 +98,7 @@ impl SurrogatePlant {
     /// Back to the initial position and a fresh recurrent state.
     pub fn reset(&mut self) {
         self.hist.fill([self.norm.y_initial; 3]);
+        self.pulses.fill(0);
         self.states = Self::fresh_states(&self.weights, self.hist.len());
     }
 }
@@ -139,6 +144,7 @@ impl BatchPlant for SurrogatePlant {
         }
         let (w, norm, sc) = (&self.weights, &self.norm, &mut self.scratch);
         let hist = &mut self.hist;
+        let pulses = &mut self.pulses;
         // No event: set-and-forget, the crystal holds and the model's state
         // stays where the last pulse left it (data has one row per pulse).
         match &mut self.states {
@@ -152,10 +158,12 @@ impl BatchPlant for SurrogatePlant {
                     }
                 }
                 sc.out.clear();
-                sc.out.resize(sc.fired.len(), 0.0);
+                sc.out.resize(sc.fired.len(), Heads::default());
                 w.advance_stateful(&sc.fired, &sc.xs, h, c, &mut sc.out, &mut sc.net);
                 for (&i, &o) in sc.fired.iter().zip(&sc.out) {
-                    advance_hist(norm, &mut hist[i as usize], o);
+                    let k = &mut pulses[i as usize];
+                    advance_hist(norm, &mut hist[i as usize], o.output(w.shape.gated, *k));
+                    *k += 1;
                 }
             }
             States::Windowed(states) => {

@@ -4,7 +4,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use twintune_control::BatchPlant;
 
 use crate::model::SurrogateNet;
-use crate::net::{N_INPUTS, NetShape, NetWeights};
+use crate::net::{Heads, N_INPUTS, NetShape, NetWeights};
 use crate::*;
 
 fn quick_cfg() -> TrainConfig {
@@ -65,6 +65,70 @@ fn concurrent_trainings_are_each_reproducible_for_their_seed() {
 }
 
 #[test]
+fn the_dead_zone_threshold_is_the_90th_percentile_step_of_the_smallest_fifth_of_pulses() {
+    use twintune_control::{Dataset, Sample};
+    // Ten steps at 10..100 V: the two smallest pulses stepped 0.1 and 0.3 um,
+    // the rest 5 um. The smallest fifth is those two; its 90th percentile 0.3.
+    let mut y = 0.0;
+    let mut samples = vec![Sample {
+        voltage_v: 0.0,
+        position_um: 0.0,
+        t_ms: 0,
+    }];
+    for (i, step) in [0.3, 0.1, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0]
+        .iter()
+        .enumerate()
+    {
+        y += step;
+        samples.push(Sample {
+            // signs alternate: |V| orders the rows, not V
+            voltage_v: if i % 2 == 0 { 20.0 } else { -10.0 } * (1.0 + (i / 2) as f64 * 10.0),
+            position_um: y,
+            t_ms: i as u64 + 1,
+        });
+    }
+    let d = estimate_dead_zone_um(&Dataset { samples });
+    assert!((d - 0.3).abs() < 1e-12, "{d}");
+    // noise-free data whose small pulses never move: exactly 0
+    assert_eq!(estimate_dead_zone_um(&toy::dataset(500, 3)), 0.0);
+}
+
+#[test]
+fn a_gated_model_predicts_no_move_below_the_thresholds_where_an_ungated_one_drifts() {
+    // The toy's thresholds are all above 60 V: 25 V pulses never move it.
+    let data = toy::dataset(3000, 4);
+    let cfg = |gate| TrainConfig {
+        epochs: 80,
+        patience: 80,
+        gate,
+        ..TrainConfig::default()
+    };
+    let still_after = |m: &ModelFile| {
+        let mut p = SurrogatePlant::new(m, 1).unwrap();
+        let mut y = [0.0];
+        p.step(&[Some(300.0)], &mut y).unwrap();
+        let mut still = 0;
+        for _ in 0..10 {
+            let before = y[0];
+            p.step(&[Some(25.0)], &mut y).unwrap();
+            still += usize::from((y[0] - before).abs() < 1e-9);
+        }
+        still
+    };
+    let gated = train(&data, &cfg(true), |_| {}).unwrap();
+    let ungated = train(&data, &cfg(false), |_| {}).unwrap();
+    assert!(gated.shape().gated && !ungated.shape().gated);
+    let (g, u) = (still_after(&gated), still_after(&ungated));
+    // the gate opens on a share of pulses equal to its probability (the
+    // Weyl sequence): most, not all, of them stay
+    assert!(
+        g >= 7,
+        "gated: {g} of 10 sub-threshold pulses predicted still"
+    );
+    assert_eq!(u, 0, "ungated: every pulse moves a little");
+}
+
+#[test]
 fn too_little_data_is_refused() {
     let err = train(&toy::dataset(30, 1), &TrainConfig::default(), |_| {}).unwrap_err();
     assert!(matches!(err, SurrogateError::Data(_)), "{err}");
@@ -83,9 +147,29 @@ fn preset_parses_and_rejects_unknown_names() {
     );
 }
 
+/// burn's two heads, flattened: (increment, logit; 0 for an ungated net).
+fn burn_heads<const D: usize>(y: Tensor<D>, logits: Option<Tensor<D>>) -> Vec<Heads> {
+    let y = y.into_data().try_to_vec::<f32>().unwrap();
+    let z = match logits {
+        Some(z) => z.into_data().try_to_vec::<f32>().unwrap(),
+        None => vec![0.0; y.len()],
+    };
+    y.into_iter()
+        .zip(z)
+        .map(|(increment, logit)| Heads { increment, logit })
+        .collect()
+}
+
+fn worst_gap(a: &Heads, b: &Heads) -> f32 {
+    (a.increment - b.increment)
+        .abs()
+        .max((a.logit - b.logit).abs())
+}
+
 #[test]
 fn burn_forward_matches_the_f32_inference_path() {
     let m = trained();
+    assert!(m.shape().gated, "the default trains the move gate");
     let w = m.weights();
     let device = Device::flex();
     let net = SurrogateNet::from_weights(w, &device);
@@ -95,17 +179,17 @@ fn burn_forward_matches_the_f32_inference_path() {
     let flat: Vec<f32> = xs.iter().flatten().copied().collect();
     let h = w.shape.hidden;
     let zeros = || Tensor::<2>::zeros([1, h], &device);
-    let (y, _) = net.forward_seq(
+    let (y, logits, _) = net.forward_seq(
         Tensor::<3>::from_data(TensorData::new(flat, [1, xs.len(), N_INPUTS]), &device),
         (zeros(), zeros()),
         h,
     );
-    let burn_out: Vec<f32> = y.into_data().try_to_vec::<f32>().unwrap();
+    let burn_out = burn_heads(y, logits);
     let mut st = w.new_state();
     let mut sc = w.new_scratch();
     for (x, b) in xs.iter().zip(&burn_out) {
-        let o = w.step(&mut st, x, &mut sc);
-        assert!((o - b).abs() < 1e-4, "{o} vs {b}");
+        let o = w.step_heads(&mut st, x, &mut sc);
+        assert!(worst_gap(&o, b) < 1e-4, "{o:?} vs {b:?}");
     }
 }
 
@@ -113,75 +197,89 @@ fn burn_forward_matches_the_f32_inference_path() {
 fn batched_fast_path_matches_burn_to_1e_5_on_random_weights_and_inputs() {
     use rand::{Rng, SeedableRng};
     // The compact preset's shape: the blocked kernel (blocks of 6, 4, 2 and
-    // 1 over 13 candidates) against burn's own LSTM, the reference.
-    let shape = NetShape {
-        dense: 16,
-        hidden: 32,
-        bidirectional: false,
-        window: 0,
-    };
-    let w = crate::net::tests_support::random_weights(shape, 21);
-    let device = Device::flex();
-    let net = SurrogateNet::from_weights(&w, &device);
-    let (n, steps, h) = (13usize, 10usize, shape.hidden);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-    let xs: Vec<Vec<[f32; N_INPUTS]>> = (0..steps)
-        .map(|_| {
-            (0..n)
-                .map(|_| std::array::from_fn(|_| rng.random_range(-1.0f32..1.0)))
-                .collect()
-        })
-        .collect();
-    // burn: [n, steps, 4], candidate-major.
-    let flat: Vec<f32> = (0..n)
-        .flat_map(|k| xs.iter().flat_map(move |step| step[k]))
-        .collect();
-    let zeros = || Tensor::<2>::zeros([n, h], &device);
-    let (y, _) = net.forward_seq(
-        Tensor::<3>::from_data(TensorData::new(flat, [n, steps, N_INPUTS]), &device),
-        (zeros(), zeros()),
-        h,
-    );
-    let burn_out: Vec<f32> = y.into_data().try_to_vec::<f32>().unwrap();
-    assert_eq!(burn_out.len(), n * steps);
-    let (mut hs, mut cs) = (vec![0.0; n * h], vec![0.0; n * h]);
-    let mut sc = w.new_scratch();
-    let idx: Vec<u32> = (0..n as u32).collect();
-    let mut worst = 0.0f32;
-    for (t, step) in xs.iter().enumerate() {
-        let mut out = vec![0.0; n];
-        w.advance_stateful(&idx, step, &mut hs, &mut cs, &mut out, &mut sc);
-        for (k, o) in out.iter().enumerate() {
-            worst = worst.max((o - burn_out[k * steps + t]).abs());
+    // 1 over 13 candidates) against burn's own LSTM, the reference; with and
+    // without the move gate.
+    for gate in [false, true] {
+        let shape = NetShape {
+            dense: 16,
+            hidden: 32,
+            bidirectional: false,
+            window: 0,
+            gated: gate,
+        };
+        let w = crate::net::tests_support::random_weights(shape, 21);
+        let device = Device::flex();
+        let net = SurrogateNet::from_weights(&w, &device);
+        let (n, steps, h) = (13usize, 10usize, shape.hidden);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let xs: Vec<Vec<[f32; N_INPUTS]>> = (0..steps)
+            .map(|_| {
+                (0..n)
+                    .map(|_| std::array::from_fn(|_| rng.random_range(-1.0f32..1.0)))
+                    .collect()
+            })
+            .collect();
+        // burn: [n, steps, 4], candidate-major.
+        let flat: Vec<f32> = (0..n)
+            .flat_map(|k| xs.iter().flat_map(move |step| step[k]))
+            .collect();
+        let zeros = || Tensor::<2>::zeros([n, h], &device);
+        let (y, logits, _) = net.forward_seq(
+            Tensor::<3>::from_data(TensorData::new(flat, [n, steps, N_INPUTS]), &device),
+            (zeros(), zeros()),
+            h,
+        );
+        let burn_out = burn_heads(y, logits);
+        assert_eq!(burn_out.len(), n * steps);
+        let (mut hs, mut cs) = (vec![0.0; n * h], vec![0.0; n * h]);
+        let mut sc = w.new_scratch();
+        let idx: Vec<u32> = (0..n as u32).collect();
+        let mut worst = 0.0f32;
+        for (t, step) in xs.iter().enumerate() {
+            let mut out = vec![Heads::default(); n];
+            w.advance_stateful(&idx, step, &mut hs, &mut cs, &mut out, &mut sc);
+            for (k, o) in out.iter().enumerate() {
+                worst = worst.max(worst_gap(o, &burn_out[k * steps + t]));
+            }
         }
+        assert!(worst < 1e-5, "gated {gate}: largest difference {worst}");
     }
-    assert!(worst < 1e-5, "largest difference {worst}");
 }
 
 #[test]
 fn burn_window_forward_matches_the_f32_inference_path() {
-    let shape = NetShape {
-        dense: 3,
-        hidden: 4,
-        bidirectional: true,
-        window: 3,
-    };
-    let w = crate::net::tests_support::random_weights(shape, 9);
-    let device = Device::flex();
-    let net = SurrogateNet::from_weights(&w, &device);
-    let xs: Vec<[f32; N_INPUTS]> = (0..5)
-        .map(|i| [0.3 * i as f32, -0.1, 0.2 * i as f32, 0.5])
-        .collect();
-    let mut st = w.new_state();
-    let mut sc = w.new_scratch();
-    let outs: Vec<f32> = xs.iter().map(|x| w.step(&mut st, x, &mut sc)).collect();
-    let window: Vec<f32> = xs[2..5].iter().flatten().copied().collect();
-    let y = net.forward_window(
-        Tensor::<3>::from_data(TensorData::new(window, [1, 3, N_INPUTS]), &device),
-        4,
-    );
-    let b = y.into_data().try_to_vec::<f32>().unwrap()[0];
-    assert!((outs[4] - b).abs() < 1e-4, "{} vs {b}", outs[4]);
+    for gate in [false, true] {
+        let shape = NetShape {
+            dense: 3,
+            hidden: 4,
+            bidirectional: true,
+            window: 3,
+            gated: gate,
+        };
+        let w = crate::net::tests_support::random_weights(shape, 9);
+        let device = Device::flex();
+        let net = SurrogateNet::from_weights(&w, &device);
+        let xs: Vec<[f32; N_INPUTS]> = (0..5)
+            .map(|i| [0.3 * i as f32, -0.1, 0.2 * i as f32, 0.5])
+            .collect();
+        let mut st = w.new_state();
+        let mut sc = w.new_scratch();
+        let outs: Vec<Heads> = xs
+            .iter()
+            .map(|x| w.step_heads(&mut st, x, &mut sc))
+            .collect();
+        let window: Vec<f32> = xs[2..5].iter().flatten().copied().collect();
+        let (y, logit) = net.forward_window(
+            Tensor::<3>::from_data(TensorData::new(window, [1, 3, N_INPUTS]), &device),
+            4,
+        );
+        let b = burn_heads(y, logit)[0];
+        assert!(
+            worst_gap(&outs[4], &b) < 1e-4,
+            "gated {gate}: {:?} vs {b:?}",
+            outs[4]
+        );
+    }
 }
 
 #[test]
@@ -269,6 +367,7 @@ fn a_windowed_batched_plant_split_over_the_pool_equals_per_candidate_runs() {
         hidden: 4,
         bidirectional: true,
         window: 3,
+        gated: false,
     });
     let b = 7; // an odd count: the last chunk is short
     let volts = |k: usize, i: usize| -> Option<f64> {

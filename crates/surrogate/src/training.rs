@@ -1,5 +1,7 @@
 //! Training with burn: RMSprop on the MSE of the normalised increment, MAE as
-//! the metric, a trailing held-out validation split and early stopping.
+//! the metric, a trailing held-out validation split and early stopping. A
+//! gated net adds the binary cross-entropy of its move gate, and its MSE is
+//! taken over the rows that moved (the increment given a move).
 //!
 //! Compact (stateful) models train by truncated BPTT: the training series is
 //! cut into `batch_size` contiguous streams, each walked in chunks of
@@ -36,6 +38,10 @@ pub struct EpochReport {
 pub(crate) struct Steps {
     pub x: Vec<[f32; N_INPUTS]>,
     pub t: Vec<f32>,
+    /// 1 where the step moved the crystal by more than the dead-zone
+    /// threshold, else 0 (all 1 for an ungated net's threshold of 0 where
+    /// the data moves at all).
+    pub moved: Vec<f32>,
 }
 
 pub(crate) fn history(data: &Dataset, n: usize, k: usize) -> f64 {
@@ -46,6 +52,7 @@ pub(crate) fn steps(data: &Dataset, norm: &Normalisation) -> Steps {
     let n = data.samples.len();
     let mut x = Vec::with_capacity(n);
     let mut t = Vec::with_capacity(n);
+    let mut moved = Vec::with_capacity(n);
     for i in 1..n {
         let s = &data.samples[i];
         x.push(norm.inputs(
@@ -55,8 +62,43 @@ pub(crate) fn steps(data: &Dataset, norm: &Normalisation) -> Steps {
             history(data, i, 3),
         ));
         t.push(norm.target(s.position_um, history(data, i, 1)));
+        let step = (s.position_um - history(data, i, 1)).abs();
+        moved.push(if step > norm.dead_zone_um { 1.0 } else { 0.0 });
     }
-    Steps { x, t }
+    Steps { x, t, moved }
+}
+
+/// The dead-zone threshold of a dataset: the 90th percentile of |y_n -
+/// y_{n-1}| over the fifth of its pulses with the smallest |V|.
+///
+/// Those pulses are the likeliest to be below every threshold, so their
+/// steps are the reading's noise (and its quantisation); the 90th percentile
+/// of a still step's |noise| is 1.6 of its standard deviation, and "moved" is
+/// a step strictly above it, so some 5-10 % of still rows are labelled moved
+/// (a gate trained on them still shuts). Estimated, not fixed, because the
+/// noise differs per rig (0.06 um on one crystal file, 0.1 um on another
+/// with a 0.1 um resolution): a fixed 0.1 um would call most still steps of
+/// the second "moved".
+pub fn estimate_dead_zone_um(data: &Dataset) -> f64 {
+    let s = &data.samples;
+    let mut rows: Vec<(f64, f64)> = s
+        .windows(2)
+        .map(|w| {
+            (
+                w[1].voltage_v.abs(),
+                (w[1].position_um - w[0].position_um).abs(),
+            )
+        })
+        .collect();
+    if rows.is_empty() {
+        return 0.0;
+    }
+    rows.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    let quiet = rows.len().div_ceil(5);
+    let mut steps: Vec<f64> = rows[..quiet].iter().map(|r| r.1).collect();
+    steps.sort_by(f64::total_cmp);
+    let at = ((steps.len() as f64 * 0.9).ceil() as usize).clamp(1, steps.len()) - 1;
+    steps[at]
 }
 
 fn mean_std(v: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
@@ -67,7 +109,9 @@ fn mean_std(v: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
     (mean, var.sqrt().max(1e-6))
 }
 
-pub(crate) fn normalisation(data: &Dataset) -> Normalisation {
+/// `dead_zone_um`: Some for a gated net, whose increment is not centred (a
+/// shut gate outputs 0, which must be the zero step).
+pub(crate) fn normalisation(data: &Dataset, dead_zone_um: Option<f64>) -> Normalisation {
     let s = &data.samples;
     let (v_mean, v_std) = mean_std(s.iter().map(|s| s.voltage_v));
     let (y_mean, y_std) = mean_std(s.iter().map(|s| s.position_um));
@@ -77,9 +121,10 @@ pub(crate) fn normalisation(data: &Dataset) -> Normalisation {
         v_std,
         y_mean,
         y_std,
-        dy_mean,
+        dy_mean: if dead_zone_um.is_some() { 0.0 } else { dy_mean },
         dy_std,
         y_initial: s[0].position_um,
+        dead_zone_um: dead_zone_um.unwrap_or(0.0),
     }
 }
 
@@ -100,6 +145,11 @@ fn check(cfg: &TrainConfig, data: &Dataset) -> Result<(), SurrogateError> {
             format!("must be positive, got {}", cfg.learning_rate),
         );
     }
+    if let Some(d) = cfg.dead_zone_um
+        && !(d.is_finite() && d >= 0.0)
+    {
+        return bad("dead_zone_um", format!("must be finite and >= 0, got {d}"));
+    }
     if !(cfg.validation_fraction > 0.0 && cfg.validation_fraction < 1.0) {
         return bad(
             "validation_fraction",
@@ -118,22 +168,63 @@ fn check(cfg: &TrainConfig, data: &Dataset) -> Result<(), SurrogateError> {
     Ok(())
 }
 
-/// Teacher-forced MSE and MAE of the inference path over `steps[from..]`,
-/// the state warmed up on everything before `from`.
+/// Teacher-forced loss and MAE of the inference path over `steps[from..]`,
+/// the state warmed up on everything before `from`: the training loss (MSE;
+/// gated, the MSE over moved rows plus the gate's cross-entropy) and the MAE
+/// of the output the plant uses (gate applied).
 pub(crate) fn valid_metrics(w: &NetWeights, st: &Steps, from: usize) -> (f64, f64) {
     let mut state = w.new_state();
     let mut sc = w.new_scratch();
     let (mut se, mut ae, mut n) = (0.0, 0.0, 0usize);
+    let (mut bce, mut n_moved) = (0.0, 0.0);
     for (i, x) in st.x.iter().enumerate() {
-        let out = w.step(&mut state, x, &mut sc);
+        let heads = w.step_heads(&mut state, x, &mut sc);
+        let out = heads.output(w.shape.gated, i as u64);
         if i >= from {
-            let e = (out - st.t[i]) as f64;
-            se += e * e;
-            ae += e.abs();
+            ae += (out - st.t[i]).abs() as f64;
             n += 1;
+            if w.shape.gated {
+                let (inc, logit) = (heads.increment, heads.logit);
+                let (z, m) = (logit as f64, st.moved[i] as f64);
+                // softplus(z) - m z, written stably.
+                bce += z.max(0.0) - m * z + (-z.abs()).exp().ln_1p();
+                se += m * ((inc - st.t[i]) as f64).powi(2);
+                n_moved += m;
+            } else {
+                se += ((out - st.t[i]) as f64).powi(2);
+            }
         }
     }
-    (se / n.max(1) as f64, ae / n.max(1) as f64)
+    let n = n.max(1) as f64;
+    let loss = if w.shape.gated {
+        se / n_moved.max(1.0) + bce / n
+    } else {
+        se / n
+    };
+    (loss, ae / n)
+}
+
+/// The training loss of one batch: the MSE of the increment, or for a gated
+/// net the MSE over the rows that moved plus the gate's cross-entropy; and
+/// the MAE of the increment.
+fn batch_loss<const D: usize>(
+    y: Tensor<D>,
+    logits: Option<Tensor<D>>,
+    t: Tensor<D>,
+    moved: Tensor<D>,
+) -> (Tensor<1>, Tensor<1>) {
+    let err = y - t;
+    let mae = err.clone().abs().mean();
+    let loss = match logits {
+        None => err.square().mean(),
+        Some(z) => {
+            let moved_rows = moved.clone().sum().clamp_min(1.0);
+            let mse = (err.square() * moved.clone()).sum() / moved_rows;
+            let bce = (burn::tensor::activation::softplus(z.clone(), 1.0) - z * moved).mean();
+            mse + bce
+        }
+    };
+    (loss, mae)
 }
 
 fn device() -> Device {
@@ -157,8 +248,16 @@ pub fn train(
 ) -> Result<ModelFile, SurrogateError> {
     check(cfg, data)?;
     let started = Instant::now();
-    let shape = cfg.preset.shape();
-    let norm = normalisation(data);
+    let gated = cfg.gate && cfg.preset == crate::Preset::Compact;
+    let shape = NetShape {
+        gated,
+        ..cfg.preset.shape()
+    };
+    let dead_zone = gated.then(|| {
+        cfg.dead_zone_um
+            .unwrap_or_else(|| estimate_dead_zone_um(data))
+    });
+    let norm = normalisation(data, dead_zone);
     let st = steps(data, &norm);
     let n_train = ((st.x.len() as f64) * (1.0 - cfg.validation_fraction)) as usize;
     let device = device();
@@ -178,6 +277,7 @@ pub fn train(
                 &mut optim,
                 &st.x[..n_train],
                 &st.t[..n_train],
+                &st.moved[..n_train],
                 cfg,
                 &shape,
                 &device,
@@ -265,6 +365,7 @@ fn epoch_stateful(
     optim: &mut Optim,
     x: &[[f32; N_INPUTS]],
     t: &[f32],
+    moved: &[f32],
     cfg: &TrainConfig,
     shape: &NetShape,
     device: &Device,
@@ -283,20 +384,22 @@ fn epoch_stateful(
     let (mut loss_sum, mut mae_sum) = (0.0, 0.0);
     let mut xs = vec![0f32; b * l * N_INPUTS];
     let mut ts = vec![0f32; b * l];
+    let mut ms = vec![0f32; b * l];
     for c in 0..chunks {
         for s in 0..b {
             for k in 0..l {
                 let i = shift + s * stream + c * l + k;
                 xs[(s * l + k) * N_INPUTS..(s * l + k + 1) * N_INPUTS].copy_from_slice(&x[i]);
                 ts[s * l + k] = t[i];
+                ms[s * l + k] = moved[i];
             }
         }
         let xt = Tensor::<3>::from_data(TensorData::new(xs.clone(), [b, l, N_INPUTS]), device);
         let tt = Tensor::<2>::from_data(TensorData::new(ts.clone(), [b, l]), device);
-        let (y, (hn, cn)) = model.forward_seq(xt, state, h);
-        let err = y - tt;
-        let loss = err.clone().square().mean();
-        mae_sum += scalar(err.abs().mean().detach());
+        let mt = Tensor::<2>::from_data(TensorData::new(ms.clone(), [b, l]), device);
+        let (y, logits, (hn, cn)) = model.forward_seq(xt, state, h);
+        let (loss, mae) = batch_loss(y, logits, tt, mt);
+        mae_sum += scalar(mae.detach());
         loss_sum += scalar(loss.clone().detach());
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(cfg.learning_rate, model, grads);
@@ -326,17 +429,20 @@ fn epoch_windowed(
         let bs = batch.len();
         let mut xs = Vec::with_capacity(bs * w * N_INPUTS);
         let mut ts = Vec::with_capacity(bs);
+        let mut ms = Vec::with_capacity(bs);
         for &e in batch {
             for i in e + 1 - w..=e {
                 xs.extend_from_slice(&st.x[i]);
             }
             ts.push(st.t[e]);
+            ms.push(st.moved[e]);
         }
         let xt = Tensor::<3>::from_data(TensorData::new(xs, [bs, w, N_INPUTS]), device);
         let tt = Tensor::<1>::from_data(TensorData::new(ts, [bs]), device);
-        let err = model.forward_window(xt, shape.hidden) - tt;
-        let loss = err.clone().square().mean();
-        mae_sum += scalar(err.abs().mean().detach());
+        let mt = Tensor::<1>::from_data(TensorData::new(ms, [bs]), device);
+        let (y, logits) = model.forward_window(xt, shape.hidden);
+        let (loss, mae) = batch_loss(y, logits, tt, mt);
+        mae_sum += scalar(mae.detach());
         loss_sum += scalar(loss.clone().detach());
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(cfg.learning_rate, model, grads);
