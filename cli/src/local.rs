@@ -4,11 +4,10 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use rand::{Rng, SeedableRng};
 use serde::Serialize;
 use twintune_control::{
-    ControllerParams, Dataset, LoopConfig, Reference, ReferenceSpec, RunMetrics, Sample, TraceRow,
-    run_closed_loop_traced,
+    CollectDesign, ControllerParams, Dataset, LoopConfig, Reference, ReferenceSpec, RunMetrics,
+    Sample, TraceRow, run_closed_loop_traced,
 };
 use twintune_crystal::{CONTROL_ITERATION_MS, Crystal, CrystalParams};
 
@@ -215,7 +214,7 @@ pub async fn shutdown_signal() {
 
 #[derive(clap::Subcommand)]
 pub enum DatasetCommand {
-    /// Fire N random voltages in (-400, 400) V and record the positions.
+    /// Fire N pulses of a collection design within (-400, 400) V and record the positions.
     Collect(CollectArgs),
 }
 
@@ -233,6 +232,11 @@ pub struct CollectArgs {
     /// Seed of the random voltages (and of the simulated crystal's noise).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// uniform (independent voltages, the paper's) or ramps (uniform segments
+    /// alternating with runs of one sign growing from small amplitudes through
+    /// the current state's threshold, where the closed loop lives).
+    #[arg(long, default_value = "uniform")]
+    pub design: String,
     /// Output CSV: voltage_v,position_um,t_ms.
     #[arg(long, value_name = "FILE.csv")]
     pub out: PathBuf,
@@ -251,7 +255,7 @@ fn collect(args: CollectArgs) -> anyhow::Result<i32> {
     if args.samples == 0 {
         return Err(input_error("--samples must be at least 1"));
     }
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+    let design: CollectDesign = args.design.parse().input("--design")?;
     let bar = indicatif::ProgressBar::new(args.samples as u64).with_style(
         indicatif::ProgressStyle::with_template(
             "collect {bar:40} {pos}/{len} pulses {per_sec} eta {eta}",
@@ -267,8 +271,7 @@ fn collect(args: CollectArgs) -> anyhow::Result<i32> {
             };
             let mut crystal = Crystal::new(&params, args.seed);
             let vmax = COLLECT_VOLTS.min(crystal.vmax());
-            for _ in 0..args.samples {
-                let v = rng.random_range(-vmax..vmax);
+            for v in design.pulses(args.seed, vmax).take(args.samples) {
                 crystal.fire(v).context("firing the simulated crystal")?;
                 crystal.wait_ms(CONTROL_ITERATION_MS);
                 let position_um = crystal.measure();
@@ -296,8 +299,7 @@ fn collect(args: CollectArgs) -> anyhow::Result<i32> {
             .with_context(|| format!("opening device {text}"))?;
             let started = std::time::Instant::now();
             let mut y = [0.0];
-            for _ in 0..args.samples {
-                let v = rng.random_range(-COLLECT_VOLTS..COLLECT_VOLTS);
+            for v in design.pulses(args.seed, COLLECT_VOLTS).take(args.samples) {
                 twintune_control::BatchPlant::step(&mut plant, &[Some(v)], &mut y)
                     .with_context(|| format!("firing {v} V on {text}"))?;
                 samples.push(Sample {

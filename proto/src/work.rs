@@ -92,6 +92,7 @@ impl TryFrom<&RigJob> for pb::RigJob {
                 samples: c.samples,
                 vmax_volts: c.vmax_volts,
                 seed: c.seed,
+                design: c.design.name().to_string(),
             }),
             RigWork::Trial(t) => Job::Trial(pb::TrialJob {
                 params: t.params.clone(),
@@ -151,6 +152,7 @@ impl TryFrom<&TrainJob> for pb::TrainJob {
             holdout_fraction: j.holdout_fraction,
             compare_samples: j.compare_samples,
             search: j.search.as_ref().map(TryInto::try_into).transpose()?,
+            no_gate: !j.gate,
         })
     }
 }
@@ -336,6 +338,7 @@ mod tests {
                 samples: 5,
                 vmax_volts: 80.0,
                 seed: 2,
+                design: twintune_control::CollectDesign::Ramps,
             }),
             ..trial
         };
@@ -345,7 +348,8 @@ mod tests {
             Some(pb::rig_job::Job::Collect(pb::CollectJob {
                 samples: 5,
                 vmax_volts: 80.0,
-                seed: 2
+                seed: 2,
+                design: "ramps".into(),
             }))
         );
         let search = RefineSearch {
@@ -369,6 +373,7 @@ mod tests {
             seed: 1,
             holdout_fraction: 0.2,
             compare_samples: 0,
+            gate: true,
             search: Some(search),
         };
         let w = pb::TrainJob::try_from(&job).unwrap();

@@ -42,12 +42,11 @@ use std::sync::{Arc, Mutex};
 use std::thread;
 use std::time::{Duration, Instant};
 
-use rand::{Rng, SeedableRng};
 use tokio::sync::{mpsc, oneshot};
 use tracing::{info, warn};
 use twintune_control::{
-    BatchPlant, ControllerParams, LoopConfig, PARAM_NAMES, PlantError, Reference, ReferenceSpec,
-    RunMetrics, TraceRow, run_closed_loop_pruned,
+    BatchPlant, CollectDesign, ControllerParams, LoopConfig, PARAM_NAMES, PlantError, Pulses,
+    Reference, ReferenceSpec, RunMetrics, TraceRow, UnknownDesign, run_closed_loop_pruned,
 };
 use twintune_line_protocol::ErrorCode;
 use twintune_proto::{metrics_to_pb, pb};
@@ -73,6 +72,7 @@ pub enum Job {
         /// Already the tighter of the job's and the rig's vmax.
         vmax_volts: f64,
         seed: u64,
+        design: CollectDesign,
     },
     Trial {
         params: ControllerParams,
@@ -106,10 +106,18 @@ impl Job {
                         c.vmax_volts
                     ));
                 }
+                let design = if c.design.is_empty() {
+                    CollectDesign::Uniform
+                } else {
+                    c.design
+                        .parse()
+                        .map_err(|e: UnknownDesign| format!("collect design: {e}"))?
+                };
                 Ok(Job::Collect {
                     samples: c.samples,
                     vmax_volts: c.vmax_volts.min(limits.vmax_volts),
                     seed: c.seed,
+                    design,
                 })
             }
             Some(pb::rig_job::Job::Trial(t)) => {
@@ -267,20 +275,17 @@ impl BatchPlant for Guarded<'_> {
     }
 }
 
-/// Runs `samples` random pulses, uniform in [-vmax, vmax) from a ChaCha8
-/// stream seeded by `seed` (the stream `twintune dataset collect` draws).
+/// Runs the first `samples` pulses of a collection design's stream (the
+/// stream `twintune dataset collect` draws for the same design and seed).
 pub(crate) fn collect(
     plant: &mut dyn BatchPlant,
     samples: u64,
-    vmax_volts: f64,
-    seed: u64,
+    pulses: Pulses,
     emit: &mut dyn FnMut(pb::Sample),
 ) -> Result<(), PlantError> {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let started = Instant::now();
     let mut y = [0.0];
-    for _ in 0..samples {
-        let v = rng.random_range(-vmax_volts..vmax_volts);
+    for v in pulses.take(usize::try_from(samples).unwrap_or(usize::MAX)) {
         plant.step(&[Some(v)], &mut y)?;
         emit(pb::Sample {
             voltage_v: v,
@@ -653,9 +658,15 @@ impl DeviceThread {
                 samples,
                 vmax_volts,
                 seed,
-            } => collect(&mut guarded, samples, vmax_volts, seed, &mut |s| {
-                let _ = events.send(JobEvent::Sample(s));
-            })
+                design,
+            } => collect(
+                &mut guarded,
+                samples,
+                design.pulses(seed, vmax_volts),
+                &mut |s| {
+                    let _ = events.send(JobEvent::Sample(s));
+                },
+            )
             .map(|()| None),
             Job::Trial {
                 params,

@@ -598,6 +598,7 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
                 samples,
                 vmax_volts: 400.0,
                 seed: 1,
+                design: String::new(),
             })),
         })),
     };

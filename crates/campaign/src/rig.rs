@@ -32,10 +32,13 @@ pub struct CollectPlan {
     /// 0 collects all `samples` at once. Default: 1000 pulses, or all of
     /// `samples` when fewer.
     pub chunk: Option<u64>,
-    /// Voltages uniform in [-vmax_volts, vmax_volts]; must be within the
+    /// Voltages within [-vmax_volts, vmax_volts]; must be within the
     /// rig's own limit.
     pub vmax_volts: f64,
     pub seed: u64,
+    /// How the pulses are drawn: "uniform" (the paper's) or "ramps"
+    /// (`twintune_control::CollectDesign`).
+    pub design: twintune_control::CollectDesign,
 }
 
 impl Default for CollectPlan {
@@ -45,6 +48,7 @@ impl Default for CollectPlan {
             chunk: None,
             vmax_volts: 400.0,
             seed: 0,
+            design: twintune_control::CollectDesign::default(),
         }
     }
 }
@@ -60,6 +64,10 @@ pub struct TrainPlan {
     /// Trailing fraction of the collected data kept out of training, on which
     /// the Table 1 errors are measured.
     pub holdout_fraction: f64,
+    /// Train the surrogate's move gate (whether a pulse moves the crystal at
+    /// all; `twintune_surrogate::TrainConfig::gate`). Default true; false
+    /// trains the increment alone, as models before it were.
+    pub gate: bool,
 }
 
 impl Default for TrainPlan {
@@ -69,6 +77,7 @@ impl Default for TrainPlan {
             epochs: 0,
             seed: 0,
             holdout_fraction: 0.15,
+            gate: true,
         }
     }
 }

@@ -86,9 +86,10 @@ pub struct EvalResult {
 #[derive(Clone, Debug, PartialEq)]
 pub struct CollectJob {
     pub samples: u64,
-    /// Voltages are drawn uniformly in [-vmax_volts, vmax_volts].
+    /// Voltages are drawn by `design` within [-vmax_volts, vmax_volts].
     pub vmax_volts: f64,
     pub seed: u64,
+    pub design: twintune_control::CollectDesign,
 }
 
 /// One closed-loop trial on the rig.
@@ -157,6 +158,8 @@ pub struct TrainJob {
     pub holdout_fraction: f64,
     /// Also train on the first this many samples and compare (0: no).
     pub compare_samples: u64,
+    /// Train the surrogate's move gate (`rig.train.gate`).
+    pub gate: bool,
     pub search: Option<RefineSearch>,
 }
 

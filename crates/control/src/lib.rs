@@ -5,6 +5,7 @@
 
 pub mod check;
 pub mod closed_loop;
+pub mod collection;
 pub mod controller;
 pub mod dataset;
 pub mod label;
@@ -22,6 +23,7 @@ pub use closed_loop::{
     CostWeights, LoopConfig, LoopConfigError, RunMetrics, TraceRow, run_closed_loop,
     run_closed_loop_observed, run_closed_loop_pruned, run_closed_loop_traced,
 };
+pub use collection::{CollectDesign, Pulses, UnknownDesign};
 pub use controller::{
     BatchController, ControlLaw, DeadbandIntegral, IntegralRestart, Overshoot, SettleBand,
 };

@@ -235,6 +235,7 @@ fn collections_are_checked_and_clamped_to_the_rig_vmax() {
             samples,
             vmax_volts,
             seed: 1,
+            design: String::new(),
         })
     };
     check_refused(
@@ -253,9 +254,31 @@ fn collections_are_checked_and_clamped_to_the_rig_vmax() {
         "collect vmax_volts must be finite and > 0, got inf",
     );
     match Job::from_pb(Some(collect(10, 1000.0)), &limits(300.0)) {
-        Ok(Job::Collect { vmax_volts, .. }) => assert_eq!(vmax_volts, 300.0),
+        Ok(Job::Collect {
+            vmax_volts, design, ..
+        }) => {
+            assert_eq!(vmax_volts, 300.0);
+            assert_eq!(design, CollectDesign::Uniform, "no design: the uniform one");
+        }
         other => panic!("{other:?}"),
     }
+    let named = |design: &str| {
+        pb::rig_job::Job::Collect(pb::CollectJob {
+            samples: 10,
+            vmax_volts: 100.0,
+            seed: 1,
+            design: design.into(),
+        })
+    };
+    match Job::from_pb(Some(named("ramps")), &limits(300.0)) {
+        Ok(Job::Collect { design, .. }) => assert_eq!(design, CollectDesign::Ramps),
+        other => panic!("{other:?}"),
+    }
+    check_refused(
+        named("sobol"),
+        400.0,
+        "collect design: unknown collection design \"sobol\", expected \"uniform\" or \"ramps\"",
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -268,11 +291,13 @@ async fn collect_streams_exactly_n_samples_in_order() {
         samples: 137,
         vmax_volts: 250.0,
         seed: 11,
+        design: CollectDesign::Uniform,
     };
     let (samples, rows, result) = run_job(&device, "c1", job).await;
     assert_eq!(result.error, "");
     assert_eq!(result.job_id, "c1");
     assert!(rows.is_empty());
+    use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
     let expected: Vec<f64> = (0..137).map(|_| rng.random_range(-250.0..250.0)).collect();
     let sent: Vec<f64> = samples.iter().map(|s| s.voltage_v).collect();
@@ -401,6 +426,7 @@ async fn abort_mid_trial_stops_before_the_next_pulse_estops_and_resets_before_th
         samples: 3,
         vmax_volts: 100.0,
         seed: 0,
+        design: CollectDesign::Uniform,
     };
     let (samples, _, result) = run_job(&device, "c2", collect).await;
     assert_eq!(result.error, "");
@@ -440,7 +466,12 @@ async fn no_pulse_reaches_the_device_once_the_abort_is_set() {
             snapshot: &snapshot,
             after_step: &mut after,
         };
-        let r = collect(&mut guarded, 10, 100.0, 3, &mut |_| {});
+        let r = collect(
+            &mut guarded,
+            10,
+            CollectDesign::Uniform.pulses(3, 100.0),
+            &mut |_| {},
+        );
         assert!(
             matches!(r, Err(PlantError::Device(ref m)) if m == "job aborted"),
             "{r:?}"
@@ -476,6 +507,7 @@ async fn a_device_estop_the_agent_did_not_set_is_never_cleared() {
         samples: 5,
         vmax_volts: 100.0,
         seed: 0,
+        design: CollectDesign::Uniform,
     };
     let (samples, _, result) = run_job(&device, "c1", collect.clone()).await;
     assert!(samples.is_empty());
@@ -502,6 +534,7 @@ async fn a_device_lost_mid_job_is_opened_again_and_reset_before_the_next_job() {
         samples,
         vmax_volts: 100.0,
         seed: 0,
+        design: CollectDesign::Uniform,
     };
     let (samples, _, result) = run_job(&device, "c1", collect(2)).await;
     assert_eq!((samples.len(), result.error.as_str()), (2, ""));
@@ -539,6 +572,7 @@ async fn a_sim_device_runs_on_the_paced_wall_clock() {
         samples: 5,
         vmax_volts: 100.0,
         seed: 0,
+        design: CollectDesign::Uniform,
     };
     let (samples, _, result) = run_job(&device, "c1", job).await;
     assert_eq!(result.error, "");

@@ -98,6 +98,7 @@ fn collect(samples: u64, vmax_volts: f64, seed: u64) -> pb::rig_job::Job {
         samples,
         vmax_volts,
         seed,
+        design: String::new(),
     })
 }
 

@@ -74,6 +74,7 @@ pub(super) fn next_rig_job(
                 vmax_volts: run.plan.collect.vmax_volts.min(rig.vmax_volts),
                 // A resumed collection draws new voltages, not the same ones again.
                 seed: run.plan.collect.seed.wrapping_add(have),
+                design: run.plan.collect.design,
             })
         }
         Phase::Validate | Phase::Refine | Phase::Confirm | Phase::Check => {

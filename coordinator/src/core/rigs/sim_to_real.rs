@@ -72,13 +72,17 @@ impl SimToReal {
         t.into_iter().map(|t| t.0.clone()).collect()
     }
 
-    /// A finished trial's trace: as dataset rows, each pulse beside the
-    /// position measured after it (the trace holds the position measured
-    /// before each iteration's pulse; the last one has no after).
+    /// A finished trial's trace: as dataset rows, each pulse fired beside
+    /// the position measured after it (the trace holds the position measured
+    /// before each iteration's pulse; the last one has no after). Iterations
+    /// that fired nothing give no row: the surrogate steps only on a pulse
+    /// (set-and-forget), so a row of 0 V would teach it a step the plant
+    /// never takes.
     pub fn add_trace(&mut self, rows: &[TraceRow]) {
         self.pending.extend(
             rows.windows(2)
-                .map(|w| (if w[0].event { w[0].u_volts } else { 0.0 }, w[1].y_um)),
+                .filter(|w| w[0].event)
+                .map(|w| (w[0].u_volts, w[1].y_um)),
         );
     }
 
@@ -218,8 +222,13 @@ mod tests {
             row(1.0, 50.0, true),
             row(2.0, 9.0, false),
             row(3.0, -20.0, true),
+            row(2.5, 0.0, false),
         ]);
-        assert_eq!(s.pending, vec![(50.0, 2.0), (0.0, 3.0)]);
+        assert_eq!(
+            s.pending,
+            vec![(50.0, 2.0), (-20.0, 2.5)],
+            "fired iterations only, each with the reading after it"
+        );
     }
 
     #[test]

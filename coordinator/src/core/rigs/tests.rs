@@ -207,7 +207,13 @@ fn trial_result(core: &mut Core, j: &RigJob, cost: f64) -> Commit {
 }
 
 fn trial_result_pruned(core: &mut Core, j: &RigJob, cost: f64, pruned: bool) -> Commit {
-    core.rig_trial_progress("rig-a", &j.job_id, &[row(); 4]);
+    // Every iteration fires: a sim-to-real round's dataset takes fired rows only.
+    let fired = TraceRow {
+        u_volts: 50.0,
+        event: true,
+        ..row()
+    };
+    core.rig_trial_progress("rig-a", &j.job_id, &[fired; 4]);
     core.rig_result(
         "rig-a",
         &JobResult {

@@ -46,6 +46,7 @@ impl Core {
                 epochs: plan.epochs,
                 seed: plan.seed,
                 holdout_fraction: plan.holdout_fraction,
+                gate: plan.gate,
                 // what the last chunk bought, against the checkpoint before
                 compare_samples: match search {
                     Some(_) => 0,
