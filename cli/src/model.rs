@@ -30,13 +30,16 @@ pub struct TrainArgs {
     pub seq_len: Option<usize>,
     #[arg(long)]
     pub learning_rate: Option<f64>,
-    /// Train without the move gate (the increment head alone, as models
-    /// before format version 2 were).
+    /// Also train the move gate: a second head that learns whether a pulse
+    /// moves the crystal at all, so the model has the crystal's dead zone
+    /// (RESULTS.md, "A twin with a dead zone": nearer the crystal in closed
+    /// loop around a tuned controller, dearer through the whole procedure).
     #[arg(long)]
-    pub no_gate: bool,
+    pub gate: bool,
     /// The move gate's threshold (um): a step below it counts as a pulse that
-    /// moved nothing [default: estimated from the data's reading noise].
-    #[arg(long, value_name = "UM", conflicts_with = "no_gate")]
+    /// moved nothing [default: the data's floor of noise and drift, the 90th
+    /// percentile step of its smallest fifth of pulses].
+    #[arg(long, value_name = "UM", requires = "gate")]
     pub dead_zone_um: Option<f64>,
     /// Output model file.
     #[arg(long, value_name = "MODEL")]
@@ -74,6 +77,15 @@ pub struct ListArgs {
 }
 
 pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
+    // Flags first: a bad one is named before the data is read.
+    let dead_zone = match args.dead_zone_um {
+        Some(v) if !(v.is_finite() && v >= 0.0) => {
+            return Err(input_error(format!(
+                "--dead-zone-um must be finite and >= 0, got {v}"
+            )));
+        }
+        other => other,
+    };
     let data =
         Dataset::read_csv(&args.data).input(format!("training data {}", args.data.display()))?;
     let preset: Preset = args.preset.parse().input("--preset")?;
@@ -96,15 +108,8 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
     if let Some(v) = args.learning_rate {
         cfg.learning_rate = v;
     }
-    cfg.gate = !args.no_gate;
-    if let Some(v) = args.dead_zone_um {
-        if !(v.is_finite() && v >= 0.0) {
-            return Err(input_error(format!(
-                "--dead-zone-um must be finite and >= 0, got {v}"
-            )));
-        }
-        cfg.dead_zone_um = Some(v);
-    }
+    cfg.gate = args.gate;
+    cfg.dead_zone_um = dead_zone;
     let model =
         twintune_surrogate::train_with_progress(&data, &cfg).input("training configuration")?;
     model

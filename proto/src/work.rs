@@ -152,7 +152,7 @@ impl TryFrom<&TrainJob> for pb::TrainJob {
             holdout_fraction: j.holdout_fraction,
             compare_samples: j.compare_samples,
             search: j.search.as_ref().map(TryInto::try_into).transpose()?,
-            no_gate: !j.gate,
+            gate: j.gate,
         })
     }
 }

@@ -265,6 +265,33 @@ fn bad_input_exits_2_naming_the_problem() {
             ],
             "--samples",
         ),
+        (
+            vec![
+                "dataset".into(),
+                "collect".into(),
+                "--samples".into(),
+                "5".into(),
+                "--design".into(),
+                "sobol".into(),
+                "--out".into(),
+                "x.csv".into(),
+            ],
+            "--design",
+        ),
+        (
+            vec![
+                "model".into(),
+                "train".into(),
+                "--data".into(),
+                "x.csv".into(),
+                "--gate".into(),
+                "--dead-zone-um".into(),
+                "-1".into(),
+                "--out".into(),
+                "m.twsm".into(),
+            ],
+            "--dead-zone-um",
+        ),
     ];
     // Bad rig-phase settings of `tune` are refused before anything runs
     // (no device is opened: the in-process crystal is never built).
@@ -291,6 +318,12 @@ fn bad_input_exits_2_naming_the_problem() {
             "separation = 1.0",
             "separation = -1.0",
             "rig.confirm.separation",
+        ),
+        // serde's message quotes the line, which names the field
+        (
+            "design = \"uniform\"",
+            "design = \"sobol\"",
+            "design = \"sobol\"",
         ),
         // the trials alone plan 16,400 rig iterations at most
         (

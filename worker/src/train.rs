@@ -57,7 +57,7 @@ fn train_config(job: &pb::TrainJob, samples: usize, origin: &str) -> Result<Trai
     let mut cfg = TrainConfig {
         preset,
         seed: job.seed,
-        gate: !job.no_gate,
+        gate: job.gate,
         ..TrainConfig::default()
     };
     if job.epochs > 0 {
@@ -250,7 +250,7 @@ mod tests {
             seed: 0,
             holdout_fraction: 0.2,
             compare_samples: 0,
-            no_gate: false,
+            gate: false,
             search: None,
         };
         let r = run_train_job(&job);
@@ -275,7 +275,7 @@ mod tests {
             seed: 0,
             holdout_fraction: 0.2,
             compare_samples: 200,
-            no_gate: false,
+            gate: false,
             search: None,
         };
         let r = run_train_job(&job);
@@ -313,7 +313,7 @@ mod tests {
             seed: 0,
             holdout_fraction: 0.15,
             compare_samples: 0,
-            no_gate: false,
+            gate: false,
             search: Some(pb::RefineSearch {
                 center,
                 lower,

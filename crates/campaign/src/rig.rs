@@ -64,9 +64,9 @@ pub struct TrainPlan {
     /// Trailing fraction of the collected data kept out of training, on which
     /// the Table 1 errors are measured.
     pub holdout_fraction: f64,
-    /// Train the surrogate's move gate (whether a pulse moves the crystal at
-    /// all; `twintune_surrogate::TrainConfig::gate`). Default true; false
-    /// trains the increment alone, as models before it were.
+    /// Train the surrogate's move gate too (whether a pulse moves the
+    /// crystal at all; `twintune_surrogate::TrainConfig::gate`). Default
+    /// false, as measured (RESULTS.md, "A twin with a dead zone").
     pub gate: bool,
 }
 
@@ -77,7 +77,7 @@ impl Default for TrainPlan {
             epochs: 0,
             seed: 0,
             holdout_fraction: 0.15,
-            gate: true,
+            gate: false,
         }
     }
 }

@@ -6,7 +6,7 @@
 //! increment y_n - y_{n-1} in normalised units (predicting y_n itself makes a
 //! free run drift much faster: an error in the level is fed straight back).
 //!
-//! A gated model (the default since format version 2) has a second head, the
+//! A gated model (`TrainConfig::gate`, format version 2) has a second head, the
 //! logit of "this pulse moves the crystal at all", trained with a binary
 //! cross-entropy beside the increment's MSE (which is then taken over the
 //! rows that moved: a hurdle model). Where the logit is not positive the
@@ -123,9 +123,11 @@ pub struct TrainConfig {
     /// Epochs without validation improvement before stopping. Default 20.
     pub patience: usize,
     /// Train the move gate (a second head: does this pulse move the crystal
-    /// at all?) beside the increment. Default true; files written before
-    /// the gate read as false. The compact preset only: the paper preset
-    /// stays the paper's network, for the paper's comparison.
+    /// at all?) beside the increment. Default false: the gate brings the
+    /// model's closed loop nearer the crystal's around a tuned controller,
+    /// but the whole procedure delivered a dearer controller with it
+    /// (RESULTS.md, "A twin with a dead zone"). The compact preset only: the
+    /// paper preset stays the paper's network, for the paper's comparison.
     #[serde(default)]
     pub gate: bool,
     /// The gate's threshold: a training row whose |y_n - y_{n-1}| is below it
@@ -147,7 +149,7 @@ impl Default for TrainConfig {
             seed: 0,
             validation_fraction: 0.1,
             patience: 20,
-            gate: true,
+            gate: false,
             dead_zone_um: None,
         }
     }

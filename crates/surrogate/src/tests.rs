@@ -13,6 +13,8 @@ fn quick_cfg() -> TrainConfig {
         batch_size: 4,
         seq_len: 8,
         patience: 5,
+        // the gate's paths (an ungated net is the same with one head fewer)
+        gate: true,
         ..TrainConfig::default()
     }
 }
@@ -169,7 +171,7 @@ fn worst_gap(a: &Heads, b: &Heads) -> f32 {
 #[test]
 fn burn_forward_matches_the_f32_inference_path() {
     let m = trained();
-    assert!(m.shape().gated, "the default trains the move gate");
+    assert!(m.shape().gated, "quick_cfg trains the move gate");
     let w = m.weights();
     let device = Device::flex();
     let net = SurrogateNet::from_weights(w, &device);
