@@ -562,8 +562,8 @@ fn a_sim_to_real_campaign_trains_on_its_trials_traces_round_by_round() {
         .iter()
         .map(|x| x["samples"].as_u64().unwrap())
         .collect();
-    // the collection, then P[0]'s and the validation's traces (99 pairs
-    // each); then the first round's trial
+    // the collection, then the fired iterations of P[0]'s and the
+    // validation's traces; then the first round's trial's
     assert!(samples[0] > 300 && samples[1] > samples[0], "{samples:?}");
     for x in rounds {
         assert_eq!(x["candidates"], 1, "{x}");
