@@ -6,16 +6,17 @@ use anyhow::Context;
 use std::path::Path;
 use twintune_campaign::CampaignSpec;
 use twintune_control::{
-    ControllerParams, Dataset, LoopConfig, PARAM_NAMES, Reference, run_closed_loop_traced,
+    ControllerParams, Dataset, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec, TraceRow,
+    run_closed_loop_traced,
 };
 use twintune_crystal::{Crystal, CrystalParams};
 use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 use twintune_proto::pb::model_service_client::ModelServiceClient;
 use twintune_proto::{MAX_MESSAGE_BYTES, pb};
 use twintune_report::{
-    Comparison, ConfirmCandidate, ModelResult, ModelValidation, NamedParams, OptimizeResult,
-    OptimizerHistory, OptimizerSummary, PAPER_ITERATION_S, ReportData, ResultJson, RigResult,
-    RigTime, Run, Series, TrialResult, write_report,
+    ClosedLoop, ClosedLoopRun, Comparison, ConfirmCandidate, ModelResult, ModelValidation,
+    NamedParams, OptimizeResult, OptimizerHistory, OptimizerSummary, PAPER_ITERATION_S, ReportData,
+    ResultJson, RigResult, RigTime, Run, Series, TrialResult, write_report,
 };
 use twintune_surrogate::{ModelFile, SurrogatePlant, evaluate};
 
@@ -282,6 +283,7 @@ fn validation(g: &Gathered) -> Option<ModelValidation> {
         training_samples: (n - k) as u64,
         teacher_forced_error_pct: r.teacher_forced_error_pct,
         free_run_error_pct: r.free_run_error_pct,
+        closed_loop: None,
         measured_um: r.measured[..show].to_vec(),
         teacher_forced_um: r.teacher_forced[..show].to_vec(),
         free_run_um: r.free_run[..show].to_vec(),
@@ -303,6 +305,98 @@ fn surrogate_run(g: &Gathered, params: &[f64]) -> Option<Run> {
         position_um: trace.iter().map(|r| r.position_um).collect(),
         u_volts: trace.iter().map(|r| r.u_volts).collect(),
         event: trace.iter().map(|r| r.event).collect(),
+    })
+}
+
+/// A reading that moved less than this after a firing counts the firing
+/// as dead (`twintune_control::dead_zone`), um: the crystal's resolution,
+/// as `twintune model check` uses it.
+const DEAD_ZONE_RESOLUTION_UM: f64 = 0.1;
+
+/// A reference in the CLI's form (`pulse:LOW,HIGH,PERIOD`, ...), which
+/// `ReferenceSpec::from_str` reads back.
+fn reference_text(r: &ReferenceSpec) -> String {
+    let list = |v: &[f64]| v.iter().map(f64::to_string).collect::<Vec<_>>().join(",");
+    match r {
+        ReferenceSpec::PulseTrain {
+            low_um,
+            high_um,
+            period,
+        } => format!("pulse:{low_um},{high_um},{period}"),
+        ReferenceSpec::Steps { levels_um, hold } => format!("steps:{hold}:{}", list(levels_um)),
+        ReferenceSpec::RandomPlateaus {
+            low_um,
+            high_um,
+            min_hold,
+            max_hold,
+            seed,
+            small_step_share,
+        } => {
+            let share = if *small_step_share > 0.0 {
+                format!(",{small_step_share}")
+            } else {
+                String::new()
+            };
+            format!("random:{low_um},{high_um},{min_hold},{max_hold},{seed}{share}")
+        }
+        ReferenceSpec::Csv { path } => format!("csv:{}", path.display()),
+    }
+}
+
+/// `num / den`, `None` over a zero or when not finite.
+fn ratio(num: f64, den: f64) -> Option<f64> {
+    let r = num / den;
+    (den != 0.0 && r.is_finite()).then_some(r)
+}
+
+/// `model.closed_loop`: the finished validation trial (the simulated
+/// optimum on the rig, on the campaign's reference, iterations and loop,
+/// as the coordinator sent it) beside the same controller run on the
+/// model; `None` without either.
+fn closed_loop(g: &Gathered) -> Option<ClosedLoop> {
+    let model = g.model.as_ref()?;
+    let t = g.trials.iter().find(|t| t.phase == "validate" && done(t))?;
+    let tm = t.metrics.as_ref()?;
+    let p = params_of(&t.params)?;
+    let reference = Reference::build(&g.spec.reference, g.spec.iterations).ok()?;
+    let mut plant = SurrogatePlant::new(model, 1).ok()?;
+    let (m, model_trace) =
+        run_closed_loop_traced(&mut plant, &[p], &reference, &g.spec.loop_config, 0).ok()?;
+    let m = m.first()?;
+    let device_trace: Vec<TraceRow> = t
+        .trace
+        .iter()
+        .enumerate()
+        .map(|(i, r)| TraceRow {
+            iteration: i as u64,
+            reference_um: r.r_um,
+            position_um: r.y_um,
+            u_volts: r.u_volts,
+            event: r.event,
+        })
+        .collect();
+    let share =
+        |trace: &[TraceRow]| twintune_control::dead_zone(trace, DEAD_ZONE_RESOLUTION_UM).share();
+    let device = ClosedLoopRun {
+        cost: t.cost?,
+        dead_zone_share: share(&device_trace),
+        events: tm.events,
+        plateau_end_error_um: tm.plateau_end_error_um,
+    };
+    let model = ClosedLoopRun {
+        cost: m.cost,
+        dead_zone_share: share(&model_trace),
+        events: m.events,
+        plateau_end_error_um: m.plateau_end_error_um,
+    };
+    Some(ClosedLoop {
+        cost_ratio: ratio(device.cost, model.cost),
+        event_ratio: ratio(device.events as f64, model.events as f64),
+        iterations: g.spec.iterations as u64,
+        reference: reference_text(&g.spec.reference),
+        trial: t.index,
+        device,
+        model,
     })
 }
 
@@ -463,6 +557,7 @@ pub fn sim_to_real_rounds(rig: &pb::RigProgress) -> Vec<twintune_report::SimToRe
 fn result_json(
     g: &Gathered,
     model_val: Option<&ModelValidation>,
+    closed_loop: Option<ClosedLoop>,
     phase_seconds: &[(String, f64)],
 ) -> ResultJson {
     let rig = g.status.rig.clone().unwrap_or_default();
@@ -483,6 +578,7 @@ fn result_json(
             .to_string(),
         message: g.status.message.clone(),
         model: ModelResult {
+            closed_loop,
             id: rig.model_id.clone(),
             dataset_id: rig.dataset_id.clone(),
             samples: rig.samples_collected,
@@ -552,8 +648,12 @@ pub fn build(
     let initial = g.trials.iter().find(|t| t.phase == "initial" && done(t));
     let check = g.trials.iter().find(|t| t.phase == "check" && done(t));
     let fin = final_trial(&g.trials, &rig.final_params);
-    let model_val = validation(g);
-    let result = result_json(g, model_val.as_ref(), phase_seconds);
+    let loop_figures = closed_loop(g);
+    let model_val = validation(g).map(|m| ModelValidation {
+        closed_loop: loop_figures.clone(),
+        ..m
+    });
+    let result = result_json(g, model_val.as_ref(), loop_figures, phase_seconds);
     let fm = fin.and_then(|t| t.metrics);
 
     let mut rig_runs = Vec::new();

@@ -347,6 +347,21 @@ fn print_summary(r: &twintune_report::ResultJson) {
         num(r.optimize.ga.best_cost, 1),
         r.optimize.ga.evaluations
     );
+    if let Some(c) = &r.model.closed_loop {
+        let ratio = |v: Option<f64>| v.map_or(String::new(), |x| format!(" ({x:.2})"));
+        let share = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.0} %", 100.0 * x));
+        println!(
+            "closed loop validation trial J {} on the rig, {} on the model{}; events {} / {}{}; dead zone {} / {}",
+            num(Some(c.device.cost), 0),
+            num(Some(c.model.cost), 0),
+            ratio(c.cost_ratio),
+            c.device.events,
+            c.model.events,
+            ratio(c.event_ratio),
+            share(c.device.dead_zone_share),
+            share(c.model.dead_zone_share)
+        );
+    }
     let rig = &r.rig;
     println!(
         "rig         J of P[0] {}, of the simulated optimum {} ({} trials, {} pruned)",

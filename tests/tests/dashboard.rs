@@ -442,4 +442,43 @@ fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
     assert_eq!(chosen.len(), 1, "{confirm:?}");
     assert_eq!(chosen[0]["mean"], r["rig"]["final_cost"], "{confirm:?}");
     assert_eq!(chosen[0]["params"], r["rig"]["final_params"]);
+    // the validation trial beside the model's run of the same controller
+    let cl = &r["model"]["closed_loop"];
+    assert!(cl.is_object(), "{}", r["model"]);
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+    for side in ["device", "model"] {
+        let run = &cl[side];
+        assert!(
+            f(&run["cost"]).is_finite() && f(&run["cost"]) >= 0.0,
+            "{cl}"
+        );
+        assert!(f(&run["plateau_end_error_um"]).is_finite(), "{cl}");
+        assert!(run["events"].is_u64(), "{cl}");
+        let share = &run["dead_zone_share"];
+        assert!(
+            share.is_null() || (0.0..=1.0).contains(&f(share)),
+            "{side} dead-zone share in [0, 1]: {cl}"
+        );
+    }
+    assert!(
+        cl["device"]["dead_zone_share"].is_f64(),
+        "the rig fired: {cl}"
+    );
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b.abs().max(1.0);
+    assert!(close(
+        f(&cl["cost_ratio"]),
+        f(&cl["device"]["cost"]) / f(&cl["model"]["cost"])
+    ));
+    assert!(close(
+        f(&cl["event_ratio"]),
+        f(&cl["device"]["events"]) / f(&cl["model"]["events"])
+    ));
+    // the trial is the campaign's validation trial, and its J is the
+    // validated cost
+    assert_eq!(cl["device"]["cost"], r["rig"]["validated_cost"], "{cl}");
+    assert_eq!(
+        cl["iterations"], r["rig"]["validated"]["iterations"],
+        "{cl}"
+    );
+    assert!(cl["reference"].as_str().is_some_and(|s| !s.is_empty()));
 }

@@ -4,7 +4,8 @@
 
 // synthetic.rs names the data types by `crate::` paths.
 use twintune_report::{
-    Comparison, ModelValidation, OptimizerHistory, ReportData, Run, Series, TradeoffPoint,
+    ClosedLoop, ClosedLoopRun, Comparison, ModelValidation, OptimizerHistory, ReportData, Run,
+    Series, TradeoffPoint,
 };
 
 #[path = "../src/render/synthetic.rs"]

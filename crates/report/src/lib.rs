@@ -15,9 +15,9 @@ mod result;
 
 pub use render::{ReportError, live, render_html, write_report};
 pub use result::{
-    ConfirmCandidate, LearningPoint, ModelResult, NamedParams, OptimizeResult, OptimizerSummary,
-    PAPER_ITERATION_S, ResultJson, RigProgressView, RigResult, RigTime, SimToRealRound,
-    TrialResult,
+    ClosedLoop, ClosedLoopRun, ConfirmCandidate, LearningPoint, ModelResult, NamedParams,
+    OptimizeResult, OptimizerSummary, PAPER_ITERATION_S, ResultJson, RigProgressView, RigResult,
+    RigTime, SimToRealRound, TrialResult,
 };
 
 /// One (x, y) series of a figure.
@@ -49,6 +49,9 @@ pub struct ModelValidation {
     pub training_samples: u64,
     pub teacher_forced_error_pct: f64,
     pub free_run_error_pct: f64,
+    /// The validation trial on the rig beside the model's run of it.
+    #[serde(default)]
+    pub closed_loop: Option<ClosedLoop>,
     /// The held-out positions, and the model's teacher-forced and free-run
     /// predictions of them (same length; may be a prefix of the held-out set).
     pub measured_um: Vec<f64>,

@@ -312,6 +312,24 @@ fn crystal(data: &ReportData) -> Result<String, ReportError> {
     Ok(html::figure(&draw("fig. 3", &single(panel, 420))?, &legend))
 }
 
+/// `J 20887 / 19950 (1.05); events 91 / 88 (1.03); dead zone 31 % / 58 %`.
+fn closed_loop(c: &crate::ClosedLoop) -> String {
+    let ratio = |r: Option<f64>| r.map_or_else(String::new, |r| format!(" ({r:.2})"));
+    let share =
+        |s: Option<f64>| s.map_or_else(|| "—".to_owned(), |s| format!("{:.0} %", 100.0 * s));
+    format!(
+        "J {} / {}{}; events {} / {}{}; dead zone {} / {}",
+        format::number(c.device.cost),
+        format::number(c.model.cost),
+        ratio(c.cost_ratio),
+        c.device.events,
+        c.model.events,
+        ratio(c.event_ratio),
+        share(c.device.dead_zone_share),
+        share(c.model.dead_zone_share),
+    )
+}
+
 fn model(model: Option<&ModelValidation>) -> Result<String, ReportError> {
     let dash = || "—".to_owned();
     let mut out = String::new();
@@ -347,6 +365,13 @@ fn model(model: Option<&ModelValidation>) -> Result<String, ReportError> {
                 text("free-run error (the model's own outputs fed back)"),
                 num(model.map_or_else(dash, |m| format::percent(m.free_run_error_pct))),
                 text("5.13 % (Table 1, “% Error prediction”); 5.4 % over Fig. 6's 13 000 random voltages"),
+            ],
+            vec![
+                text("closed loop, validation trial: rig / model (J, events, dead-zone share)"),
+                num(model
+                    .and_then(|m| m.closed_loop.as_ref())
+                    .map_or_else(dash, closed_loop)),
+                text("— (the paper compares the runs in Fig. 9 and 10)"),
             ],
         ],
     ));

@@ -39,6 +39,10 @@ pub struct ResultJson {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct ModelResult {
+    /// The validation trial (the simulated optimum on the rig) beside the
+    /// model's run of the same controller on the same reference; `null`
+    /// without a finished validation trial or a model.
+    pub closed_loop: Option<ClosedLoop>,
     pub dataset_id: String,
     /// Table 1's prediction error (previous positions fed back from the
     /// model), in % of the observed range, on the held-out tail.
@@ -50,6 +54,45 @@ pub struct ModelResult {
     pub samples: u64,
     /// Table 1's training error (measured previous positions fed in), in %.
     pub teacher_forced_error_pct: Option<f64>,
+}
+
+/// One controller in closed loop on the rig and on the model: how far the
+/// model's prediction of a run is from the run (`twintune model check`'s
+/// figures for the one controller the campaign validated).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ClosedLoop {
+    /// device J / model J; `null` when the model's J is 0 or either is not
+    /// finite.
+    pub cost_ratio: Option<f64>,
+    /// The validation trial's run on the rig.
+    pub device: ClosedLoopRun,
+    /// device events / model events; `null` when the model never fired.
+    pub event_ratio: Option<f64>,
+    /// Iterations of both runs.
+    pub iterations: u64,
+    /// The same controller on the model (one run: it has no run noise).
+    pub model: ClosedLoopRun,
+    /// The reference both ran, in the CLI's form (`pulse:40,100,200`, ...).
+    pub reference: String,
+    /// The validation trial's index in the campaign's trials.
+    pub trial: u64,
+}
+
+/// One closed-loop run's figures.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ClosedLoopRun {
+    /// J of eq. 3.
+    pub cost: f64,
+    /// Of the firings with a reading after them, the share after which the
+    /// reading moved less than 0.1 um (`twintune_control::dead_zone`);
+    /// `null` for a run that never fired.
+    pub dead_zone_share: Option<f64>,
+    /// Fired pulses.
+    pub events: u64,
+    /// Largest |r - y| at a plateau's last iteration, um.
+    pub plateau_end_error_um: f64,
 }
 
 /// One checkpoint of the adaptive collection (the domain record itself).

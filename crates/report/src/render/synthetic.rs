@@ -3,7 +3,8 @@
 //! includes this file (hence `crate::` paths that the example re-exports).
 
 use crate::{
-    Comparison, ModelValidation, OptimizerHistory, ReportData, Run, Series, TradeoffPoint,
+    ClosedLoop, ClosedLoopRun, Comparison, ModelValidation, OptimizerHistory, ReportData, Run,
+    Series, TradeoffPoint,
 };
 
 /// A tiny deterministic generator: the report crate needs no `rand`.
@@ -149,6 +150,25 @@ pub(crate) fn campaign(optimizers: usize, evaluations: usize, params: usize) -> 
             training_samples: 14_988,
             teacher_forced_error_pct: 1.61,
             free_run_error_pct: 5.87,
+            closed_loop: Some(ClosedLoop {
+                cost_ratio: Some(20887.0 / 19950.0),
+                device: ClosedLoopRun {
+                    cost: 20887.0,
+                    dead_zone_share: Some(0.31),
+                    events: 91,
+                    plateau_end_error_um: 0.42,
+                },
+                event_ratio: Some(91.0 / 88.0),
+                iterations: 1000,
+                model: ClosedLoopRun {
+                    cost: 19950.0,
+                    dead_zone_share: Some(0.58),
+                    events: 88,
+                    plateau_end_error_um: 0.31,
+                },
+                reference: "pulse:40,100,200".to_owned(),
+                trial: 1,
+            }),
             measured_um: measured,
             teacher_forced_um: teacher,
             free_run_um: free,

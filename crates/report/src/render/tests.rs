@@ -209,3 +209,20 @@ fn many_chains_get_a_log_cost_axis() {
         "the cost axis labels powers of ten"
     );
 }
+
+#[test]
+fn the_model_section_shows_the_validation_trial_beside_the_model() {
+    let mut data = campaign(5, 300, 6);
+    let page = render_html(&data).unwrap();
+    assert!(
+        section(&page, "model")
+            .contains("J 20887 / 19950 (1.05); events 91 / 88 (1.03); dead zone 31 % / 58 %"),
+        "{}",
+        section(&page, "model")
+    );
+    // without the figures the row is there with a dash
+    data.model.as_mut().unwrap().closed_loop = None;
+    let page = render_html(&data).unwrap();
+    assert!(section(&page, "model").contains("closed loop, validation trial"));
+    assert!(!section(&page, "model").contains("dead zone 31 %"));
+}

@@ -26,6 +26,25 @@ fn filled() -> ResultJson {
         campaign_id: "c-1".into(),
         message: "rig campaign done".into(),
         model: ModelResult {
+            closed_loop: Some(ClosedLoop {
+                cost_ratio: Some(1.05),
+                device: ClosedLoopRun {
+                    cost: 20947.5,
+                    dead_zone_share: Some(0.3125),
+                    events: 84,
+                    plateau_end_error_um: 0.45,
+                },
+                event_ratio: Some(1.05),
+                iterations: 1000,
+                model: ClosedLoopRun {
+                    cost: 19950.0,
+                    dead_zone_share: None,
+                    events: 80,
+                    plateau_end_error_um: 0.25,
+                },
+                reference: "pulse:40,100,200".into(),
+                trial: 1,
+            }),
             dataset_id: "d-1".into(),
             free_run_error_pct: Some(2.7),
             id: "m-1".into(),
@@ -139,6 +158,7 @@ fn what_a_campaign_did_not_reach_is_null_never_left_out() {
     let v = serde_json::to_value(ResultJson::default()).unwrap();
     for (path, want) in [
         ("/model/free_run_error_pct", serde_json::Value::Null),
+        ("/model/closed_loop", serde_json::Value::Null),
         ("/optimize/best_params", serde_json::Value::Null),
         ("/optimize/ga/best_cost", serde_json::Value::Null),
         ("/rig/final_params", serde_json::Value::Null),
@@ -160,6 +180,9 @@ fn a_result_json_of_the_current_format_parses_with_every_field() {
     assert_eq!(r.state, "done");
     assert_eq!(r.model.learning_curve.len(), 2);
     assert!(r.model.free_run_error_pct.is_some_and(f64::is_finite));
+    let cl = r.model.closed_loop.as_ref().unwrap();
+    assert_eq!((cl.trial, cl.iterations), (1, 1000));
+    assert_eq!(cl.cost_ratio, Some(cl.device.cost / cl.model.cost));
     assert_eq!(r.rig.confirm.len(), 2);
     assert_eq!(r.rig.confirm.iter().filter(|c| c.chosen).count(), 1);
     assert_eq!(r.rig.final_params.as_ref().map(|p| p.len()), Some(8));
@@ -193,6 +216,7 @@ fn a_result_json_from_before_a_field_existed_parses() {
     .unwrap();
     assert_eq!(r.model.free_run_error_pct, Some(5.1));
     assert!(r.model.learning_curve.is_empty());
+    assert_eq!(r.model.closed_loop, None);
     assert_eq!(r.rig.final_cost, Some(20000.0));
     assert_eq!(r.rig.final_trial.cost, Some(20000.0));
     assert_eq!(r.rig.time, RigTime::default());
