@@ -313,6 +313,36 @@ async fn collect_streams_exactly_n_samples_in_order() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_ramps_collection_fires_its_design_stream_within_the_rig_limit() {
+    let sim = Sim::start().await;
+    let device = DeviceHandle::open(sim.url(), config(400.0, Duration::ZERO), false)
+        .await
+        .unwrap();
+    // The job asks for 1000 V; the rig allows 300 V: the stream is drawn
+    // within the tighter limit.
+    let job = Job::from_pb(
+        Some(pb::rig_job::Job::Collect(pb::CollectJob {
+            samples: 300,
+            vmax_volts: 1000.0,
+            seed: 5,
+            design: "ramps".into(),
+        })),
+        &limits(300.0),
+    )
+    .unwrap();
+    let (samples, _, result) = run_job(&device, "c1", job).await;
+    assert_eq!(result.error, "");
+    let expected: Vec<f64> = CollectDesign::Ramps.pulses(5, 300.0).take(300).collect();
+    assert_eq!(sim.pulses(), expected, "what the device fired, in order");
+    assert_eq!(
+        samples.iter().map(|s| s.voltage_v).collect::<Vec<_>>(),
+        expected
+    );
+    assert!(expected.iter().all(|v| v.abs() <= 300.0));
+    device.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn trial_streams_every_row_and_its_cost() {
     let sim = Sim::start().await;
     let device = DeviceHandle::open(sim.url(), config(400.0, Duration::ZERO), false)
