@@ -79,6 +79,11 @@ impl std::ops::Add for DeadZone {
     }
 }
 
+/// The resolution `model check` and result.json's `model.closed_loop` count
+/// a dead firing at by default (um): a reading that moved less than this
+/// after a firing.
+pub const DEAD_ZONE_RESOLUTION_UM: f64 = 0.1;
+
 /// The dead zone of one run's trace. Row n holds the position read before
 /// the controller acted at n and the pulse it fired then; the position
 /// that pulse produced is the one row n + 1 was read at. So a firing at n
@@ -101,17 +106,8 @@ pub fn dead_zone(trace: &[TraceRow], resolution_um: f64) -> DeadZone {
 /// count); `None` when there is none. A ratio over a zero (a model run that
 /// cost nothing) or a failed run's infinite cost is left out, not ranked.
 pub fn median(values: &[f64]) -> Option<f64> {
-    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    Some(if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    })
+    let v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    (!v.is_empty()).then(|| crate::rerun::median(v))
 }
 
 /// Ranks from 1 (the smallest) with ties given the average of the ranks
@@ -226,7 +222,9 @@ pub struct ControllerCheck {
     pub device_runs: Vec<CheckRun>,
 }
 
-fn ratio(num: f64, den: f64) -> Option<f64> {
+/// `num / den`, `None` over a zero or when not finite (a device/model
+/// figure that cannot be formed).
+pub fn ratio(num: f64, den: f64) -> Option<f64> {
     let r = num / den;
     (den != 0.0 && r.is_finite()).then_some(r)
 }

@@ -16,8 +16,8 @@ pub mod rerun;
 pub mod robust;
 
 pub use check::{
-    CheckRun, CheckSummary, ControllerCheck, DeadZone, controller_check, dead_zone, spearman,
-    summarise,
+    CheckRun, CheckSummary, ControllerCheck, DeadZone, controller_check, dead_zone, ratio,
+    spearman, summarise,
 };
 pub use closed_loop::{
     CostWeights, LoopConfig, LoopConfigError, RunMetrics, TraceRow, run_closed_loop,
