@@ -170,6 +170,39 @@ impl FromStr for ReferenceSpec {
     }
 }
 
+/// The CLI's form (`pulse:LOW,HIGH,PERIOD`, ...), which [`FromStr`] reads
+/// back; a random reference without small steps leaves the share out.
+impl std::fmt::Display for ReferenceSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ReferenceSpec::PulseTrain {
+                low_um,
+                high_um,
+                period,
+            } => write!(f, "pulse:{low_um},{high_um},{period}"),
+            ReferenceSpec::Steps { levels_um, hold } => {
+                let levels: Vec<String> = levels_um.iter().map(f64::to_string).collect();
+                write!(f, "steps:{hold}:{}", levels.join(","))
+            }
+            ReferenceSpec::RandomPlateaus {
+                low_um,
+                high_um,
+                min_hold,
+                max_hold,
+                seed,
+                small_step_share,
+            } => {
+                write!(f, "random:{low_um},{high_um},{min_hold},{max_hold},{seed}")?;
+                if *small_step_share > 0.0 {
+                    write!(f, ",{small_step_share}")?;
+                }
+                Ok(())
+            }
+            ReferenceSpec::Csv { path } => write!(f, "csv:{}", path.display()),
+        }
+    }
+}
+
 impl ReferenceSpec {
     pub fn validate(&self) -> Result<(), ReferenceError> {
         let bad = |m: &str| Err(ReferenceError::Invalid(m.to_string()));
@@ -417,6 +450,21 @@ fn read_reference_csv(path: &std::path::Path) -> Result<Vec<f64>, ReferenceError
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_cli_form_reads_back_as_the_same_reference() {
+        for text in [
+            "pulse:40,100,200",
+            "steps:50:40,60.5,100",
+            "random:30,110,20,80,7",
+            "random:30,110,20,80,7,0.5",
+            "csv:refs/r.csv",
+        ] {
+            let spec: ReferenceSpec = text.parse().unwrap();
+            assert_eq!(spec.to_string(), text);
+            assert_eq!(spec.to_string().parse::<ReferenceSpec>().unwrap(), spec);
+        }
+    }
 
     #[test]
     fn pulse_train_alternates_low_then_high() {
