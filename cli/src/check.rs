@@ -61,7 +61,7 @@ pub struct CheckArgs {
     #[arg(long, default_value_t = 0.25)]
     pub width: f64,
     /// A firing whose next reading moved less than this (um) counts as dead (moved nothing).
-    #[arg(long, default_value_t = 0.1)]
+    #[arg(long, default_value_t = twintune_control::check::DEAD_ZONE_RESOLUTION_UM)]
     pub resolution_um: f64,
     /// Loop settings (TOML: e_min_um, vmax_volts, integral_dt_s, deadband_integral, integral_restart, settle_band, overshoot, [weights] ke, ku, kn).
     #[arg(long, value_name = "FILE")]

@@ -6,7 +6,7 @@ use anyhow::Context;
 use std::path::Path;
 use twintune_campaign::CampaignSpec;
 use twintune_control::{
-    ControllerParams, Dataset, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec, TraceRow,
+    ControllerParams, Dataset, PARAM_NAMES, Reference, RunMetrics, TraceRow, ratio,
     run_closed_loop_traced,
 };
 use twintune_crystal::{Crystal, CrystalParams};
@@ -290,17 +290,25 @@ fn validation(g: &Gathered) -> Option<ModelValidation> {
     })
 }
 
-/// Fig. 9: the simulated optimum run on the surrogate.
-fn surrogate_run(g: &Gathered, params: &[f64]) -> Option<Run> {
+/// `params` run on the campaign's model, on its reference, iterations and
+/// loop (what the coordinator sends the rig's validation trial); `None`
+/// without a model or for parameters it cannot run.
+fn model_run(g: &Gathered, params: &[f64]) -> Option<(RunMetrics, Vec<TraceRow>)> {
     let model = g.model.as_ref()?;
     let p = params_of(params)?;
     let reference = Reference::build(&g.spec.reference, g.spec.iterations).ok()?;
     let mut plant = SurrogatePlant::new(model, 1).ok()?;
-    let cfg: LoopConfig = g.spec.loop_config;
-    let (m, trace) = run_closed_loop_traced(&mut plant, &[p], &reference, &cfg, 0).ok()?;
+    let (m, trace) =
+        run_closed_loop_traced(&mut plant, &[p], &reference, &g.spec.loop_config, 0).ok()?;
+    Some((*m.first()?, trace))
+}
+
+/// Fig. 9: the simulated optimum run on the surrogate.
+fn surrogate_run(g: &Gathered, params: &[f64]) -> Option<Run> {
+    let (m, trace) = model_run(g, params)?;
     Some(Run {
         label: "simulated optimum on the surrogate".into(),
-        cost: Some(m[0].cost),
+        cost: Some(m.cost),
         reference_um: trace.iter().map(|r| r.reference_um).collect(),
         position_um: trace.iter().map(|r| r.position_um).collect(),
         u_volts: trace.iter().map(|r| r.u_volts).collect(),
@@ -308,61 +316,14 @@ fn surrogate_run(g: &Gathered, params: &[f64]) -> Option<Run> {
     })
 }
 
-/// A reading that moved less than this after a firing counts the firing
-/// as dead (`twintune_control::dead_zone`), um: the crystal's resolution,
-/// as `twintune model check` uses it.
-const DEAD_ZONE_RESOLUTION_UM: f64 = 0.1;
-
-/// A reference in the CLI's form (`pulse:LOW,HIGH,PERIOD`, ...), which
-/// `ReferenceSpec::from_str` reads back.
-fn reference_text(r: &ReferenceSpec) -> String {
-    let list = |v: &[f64]| v.iter().map(f64::to_string).collect::<Vec<_>>().join(",");
-    match r {
-        ReferenceSpec::PulseTrain {
-            low_um,
-            high_um,
-            period,
-        } => format!("pulse:{low_um},{high_um},{period}"),
-        ReferenceSpec::Steps { levels_um, hold } => format!("steps:{hold}:{}", list(levels_um)),
-        ReferenceSpec::RandomPlateaus {
-            low_um,
-            high_um,
-            min_hold,
-            max_hold,
-            seed,
-            small_step_share,
-        } => {
-            let share = if *small_step_share > 0.0 {
-                format!(",{small_step_share}")
-            } else {
-                String::new()
-            };
-            format!("random:{low_um},{high_um},{min_hold},{max_hold},{seed}{share}")
-        }
-        ReferenceSpec::Csv { path } => format!("csv:{}", path.display()),
-    }
-}
-
-/// `num / den`, `None` over a zero or when not finite.
-fn ratio(num: f64, den: f64) -> Option<f64> {
-    let r = num / den;
-    (den != 0.0 && r.is_finite()).then_some(r)
-}
-
 /// `model.closed_loop`: the finished validation trial (the simulated
 /// optimum on the rig, on the campaign's reference, iterations and loop,
 /// as the coordinator sent it) beside the same controller run on the
 /// model; `None` without either.
 fn closed_loop(g: &Gathered) -> Option<ClosedLoop> {
-    let model = g.model.as_ref()?;
     let t = g.trials.iter().find(|t| t.phase == "validate" && done(t))?;
     let tm = t.metrics.as_ref()?;
-    let p = params_of(&t.params)?;
-    let reference = Reference::build(&g.spec.reference, g.spec.iterations).ok()?;
-    let mut plant = SurrogatePlant::new(model, 1).ok()?;
-    let (m, model_trace) =
-        run_closed_loop_traced(&mut plant, &[p], &reference, &g.spec.loop_config, 0).ok()?;
-    let m = m.first()?;
+    let (m, model_trace) = model_run(g, &t.params)?;
     let device_trace: Vec<TraceRow> = t
         .trace
         .iter()
@@ -375,8 +336,9 @@ fn closed_loop(g: &Gathered) -> Option<ClosedLoop> {
             event: r.event,
         })
         .collect();
-    let share =
-        |trace: &[TraceRow]| twintune_control::dead_zone(trace, DEAD_ZONE_RESOLUTION_UM).share();
+    let share = |trace: &[TraceRow]| {
+        twintune_control::dead_zone(trace, twintune_control::check::DEAD_ZONE_RESOLUTION_UM).share()
+    };
     let device = ClosedLoopRun {
         cost: t.cost?,
         dead_zone_share: share(&device_trace),
@@ -393,7 +355,7 @@ fn closed_loop(g: &Gathered) -> Option<ClosedLoop> {
         cost_ratio: ratio(device.cost, model.cost),
         event_ratio: ratio(device.events as f64, model.events as f64),
         iterations: g.spec.iterations as u64,
-        reference: reference_text(&g.spec.reference),
+        reference: g.spec.reference.to_string(),
         trial: t.index,
         device,
         model,
