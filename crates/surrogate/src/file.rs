@@ -91,6 +91,23 @@ struct Header {
     tensors: Vec<(String, usize)>,
 }
 
+/// The file's bytes: the module's layout, the hash last.
+fn layout(version: u32, header_json: &[u8], weights: &NetWeights) -> Vec<u8> {
+    let mut bytes = Vec::new();
+    bytes.extend_from_slice(MAGIC);
+    bytes.extend_from_slice(&version.to_le_bytes());
+    bytes.extend_from_slice(&(header_json.len() as u64).to_le_bytes());
+    bytes.extend_from_slice(header_json);
+    for (_, t) in weights.tensors() {
+        for x in t {
+            bytes.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    let hash = Sha256::digest(&bytes);
+    bytes.extend_from_slice(&hash);
+    bytes
+}
+
 #[derive(Clone, Debug)]
 pub struct ModelFile {
     header: Header,
@@ -122,23 +139,13 @@ impl ModelFile {
             tensors,
         };
         let json = serde_json::to_vec(&header).expect("header serialises");
-        let mut bytes = Vec::new();
-        bytes.extend_from_slice(MAGIC);
-        bytes.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-        bytes.extend_from_slice(&(json.len() as u64).to_le_bytes());
-        bytes.extend_from_slice(&json);
-        for (_, t) in weights.tensors() {
-            for x in t {
-                bytes.extend_from_slice(&x.to_le_bytes());
-            }
-        }
-        let hash = Sha256::digest(&bytes);
-        bytes.extend_from_slice(&hash);
+        let bytes = layout(FORMAT_VERSION, &json, &weights);
+        let id = hex::encode(&bytes[bytes.len() - HASH_LEN..]);
         ModelFile {
             header,
             weights,
             bytes,
-            id: hex::encode(hash),
+            id,
         }
     }
 
@@ -407,20 +414,7 @@ pub(crate) mod tests {
         ] {
             header[obj].as_object_mut().unwrap().remove(key).unwrap();
         }
-        let json = serde_json::to_vec(&header).unwrap();
-        let mut b = Vec::new();
-        b.extend_from_slice(MAGIC);
-        b.extend_from_slice(&1u32.to_le_bytes());
-        b.extend_from_slice(&(json.len() as u64).to_le_bytes());
-        b.extend_from_slice(&json);
-        for (_, t) in m.weights.tensors() {
-            for x in t {
-                b.extend_from_slice(&x.to_le_bytes());
-            }
-        }
-        let hash = Sha256::digest(&b);
-        b.extend_from_slice(&hash);
-        b
+        layout(1, &serde_json::to_vec(&header).unwrap(), &m.weights)
     }
 
     #[test]
