@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Robust scoring under test (issue 16): per crystal and tune config,
 `twintune tune --device tcp://...` against a fresh `rig-sim` of the crystal,
-then the delivered controller (`rig.final_params`) re-run on the same device,
+then the delivered controller (`rig.final_params`) re-run on the same device
+under the law it was tuned for (`optimize.law`),
 interleaved, REPEAT times each on the pulse train and on three random-plateau
 references no optimiser saw (seeds 9001-9003, half the steps small).
 
@@ -43,12 +44,12 @@ def start_sim(tt, crystal, seed, log):
     sys.exit(f"robust_compare: rig-sim for {crystal} did not come up; see {log.name}")
 
 
-def simulate(tt, dev, params, ref):
+def simulate(tt, dev, params, ref, law):
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write("".join(f"{k} = {v!r}\n" for k, v in params.items()))
         path = f.name
     out = subprocess.run([tt, "simulate", "--device", dev, "--params", path, "--reference", ref,
-                          "--json"], capture_output=True, text=True)
+                          "--law", law, "--json"], capture_output=True, text=True)
     os.unlink(path)
     if out.returncode != 0:
         print(out.stderr[-400:], file=sys.stderr)
@@ -89,7 +90,8 @@ def main():
             runs = {label: [] for label, _ in REFS}
             for _ in range(a.repeat):
                 for label, ref in REFS:
-                    r = simulate(a.twintune, dev, params, ref)
+                    # the re-runs run the law the controller was tuned for
+                    r = simulate(a.twintune, dev, params, ref, result["optimize"].get("law", "paper"))
                     if r:
                         runs[label].append(r)
             sim.kill()

@@ -8,7 +8,7 @@ use anyhow::Context;
 use serde::Serialize;
 use twintune_control::check::{self, CheckRun, CheckSummary, ControllerCheck};
 use twintune_control::{
-    ControllerParams, DEFAULT_LAMBDA, Reference, TraceRow, run_closed_loop_observed,
+    ControllerParams, DEFAULT_LAMBDA, LawKind, Reference, TraceRow, run_closed_loop_observed,
     run_closed_loop_traced,
 };
 use twintune_surrogate::Normalisation;
@@ -63,9 +63,12 @@ pub struct CheckArgs {
     /// A firing whose next reading moved less than this (um) counts as dead (moved nothing).
     #[arg(long, default_value_t = twintune_control::check::DEAD_ZONE_RESOLUTION_UM)]
     pub resolution_um: f64,
-    /// Loop settings (TOML: e_min_um, vmax_volts, integral_dt_s, deadband_integral, integral_restart, settle_band, overshoot, [weights] ke, ku, kn).
+    /// Loop settings (TOML: law, e_min_um, vmax_volts, integral_dt_s, deadband_integral, integral_restart, settle_band, overshoot, still_um, [weights] ke, ku, kn).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
+    /// The event law, over the config's: paper | threshold (the paper's law with a threshold memory; RESULTS.md).
+    #[arg(long, value_name = "LAW")]
+    pub law: Option<LawKind>,
     /// Seed of the panel's draw (ChaCha8) and of the run noise of --crystal and sim: (a tcp device has its own).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -122,7 +125,7 @@ pub fn check(args: CheckArgs) -> anyhow::Result<i32> {
         Some(path) => read_params(path).input("--start")?,
         None => ControllerParams::PAPER_SIMULATED,
     };
-    let cfg = read_loop_config(args.config.as_deref()).input("--config")?;
+    let cfg = read_loop_config(args.config.as_deref(), args.law).input("--config")?;
     let model_source = PlantArgs {
         model: Some(args.model.clone()),
         ..Default::default()

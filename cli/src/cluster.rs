@@ -251,6 +251,7 @@ fn status_json(s: &pb::CampaignStatus) -> serde_json::Value {
         "updated_unix_ms": s.updated_unix_ms,
         "message": s.message,
         "phase": s.phase,
+        "law": twintune_proto::campaign_law(s),
         "rig": s.rig.as_ref().map(rig_json),
     })
 }

@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::Serialize;
 use twintune_control::{
-    CollectDesign, ControllerParams, Dataset, LoopConfig, Reference, ReferenceSpec, RunMetrics,
-    Sample, TraceRow, run_closed_loop_traced,
+    CollectDesign, ControllerParams, Dataset, LawKind, LoopConfig, Reference, ReferenceSpec,
+    RunMetrics, Sample, TraceRow, run_closed_loop_traced,
 };
 use twintune_crystal::{CONTROL_ITERATION_MS, Crystal, CrystalParams};
 
@@ -30,9 +30,12 @@ pub struct SimulateArgs {
     /// Seed of the simulated crystal's run noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Loop settings (TOML: e_min_um, vmax_volts, integral_dt_s, deadband_integral, integral_restart, settle_band, overshoot, [weights] ke, ku, kn).
+    /// Loop settings (TOML: law, e_min_um, vmax_volts, integral_dt_s, deadband_integral, integral_restart, settle_band, overshoot, still_um, [weights] ke, ku, kn).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
+    /// The event law, over the config's: paper | threshold (the paper's law with a threshold memory; RESULTS.md).
+    #[arg(long, value_name = "LAW")]
+    pub law: Option<LawKind>,
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
@@ -61,14 +64,22 @@ pub fn read_params(path: &Path) -> anyhow::Result<ControllerParams> {
     Ok(params)
 }
 
-pub fn read_loop_config(path: Option<&Path>) -> anyhow::Result<LoopConfig> {
-    let Some(path) = path else {
-        return Ok(LoopConfig::default());
+/// The loop settings of `--config` (the defaults without one), with `--law`
+/// over the file's law.
+pub fn read_loop_config(path: Option<&Path>, law: Option<LawKind>) -> anyhow::Result<LoopConfig> {
+    let mut cfg = match path {
+        None => LoopConfig::default(),
+        Some(path) => {
+            let what = || format!("loop config {}", path.display());
+            let text = std::fs::read_to_string(path).input(what())?;
+            let cfg: LoopConfig = toml::from_str(&text).input(what())?;
+            cfg.validate().input(what())?;
+            cfg
+        }
     };
-    let what = || format!("loop config {}", path.display());
-    let text = std::fs::read_to_string(path).input(what())?;
-    let cfg: LoopConfig = toml::from_str(&text).input(what())?;
-    cfg.validate().input(what())?;
+    if let Some(law) = law {
+        cfg.law.kind = law;
+    }
     Ok(cfg)
 }
 
@@ -89,7 +100,7 @@ pub fn build_reference(
 
 pub fn simulate(args: SimulateArgs) -> anyhow::Result<i32> {
     let params = read_params(&args.params)?;
-    let cfg = read_loop_config(args.config.as_deref())?;
+    let cfg = read_loop_config(args.config.as_deref(), args.law)?;
     let source = args.plant.resolve()?;
     let reference = build_reference(&args.reference, args.iterations, &source)?;
     let mut plant = source.open(1, args.seed)?;

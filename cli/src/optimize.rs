@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use twintune_campaign::ParamBounds;
 use twintune_control::{
     Constraints, ControllerParams, LoopConfig, PARAM_NAMES, Reference, RobustConfig, Scenario,
-    run_scenarios_fused_pruned,
+    evaluate,
 };
 use twintune_optim::{
     Candidate, Evaluation, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig, Score,
@@ -115,11 +115,11 @@ struct OptimizeOutput {
     chains: Vec<ChainResult>,
 }
 
-/// Simulates every candidate in `cands` on `threads` threads, each thread a
-/// batched plant of its share; a failed simulation costs +inf (a failed
-/// evaluation to the optimisers). Candidate `i` stops once it can no longer
-/// rank before `limits[i]` (an empty `limits`: none stops); its cost is
-/// then partial and it comes back marked `true`.
+/// Simulates every candidate in `cands` on up to `threads` threads, each a
+/// batched plant of its share (`twintune_control::evaluate`, the workers'
+/// evaluation too). Candidate `i` stops once it can no longer rank before
+/// `limits[i]` (an empty `limits`: none stops); its cost is then partial and
+/// it comes back marked `true`.
 pub fn evaluate_batch(
     source: &PlantSource,
     cands: &[ControllerParams],
@@ -129,12 +129,6 @@ pub fn evaluate_batch(
     seed: u64,
     threads: usize,
 ) -> anyhow::Result<Vec<(f64, bool)>> {
-    if cands.is_empty() {
-        return Ok(Vec::new());
-    }
-    let limits: Vec<Option<Score>> = (0..cands.len())
-        .map(|i| limits.get(i).copied().flatten())
-        .collect();
     // The reference alone, from the plant's start: one scenario, which on
     // any plant is the plain closed loop.
     let single = [Scenario {
@@ -142,38 +136,17 @@ pub fn evaluate_batch(
         plant_seed: seed,
         preamble_volts: Vec::new(),
     }];
-    let chunk = cands.len().div_ceil(threads.max(1));
-    let results: Vec<anyhow::Result<Vec<(f64, bool)>>> = std::thread::scope(|s| {
-        let handles: Vec<_> = cands
-            .chunks(chunk)
-            .zip(limits.chunks(chunk))
-            .map(|(part, limits)| {
-                let single = &single;
-                s.spawn(move || -> anyhow::Result<Vec<(f64, bool)>> {
-                    let mut plant = source.open(part.len(), seed)?;
-                    let m = run_scenarios_fused_pruned(
-                        plant.as_mut(),
-                        part,
-                        single,
-                        &RobustConfig::single(),
-                        cfg,
-                        &Constraints::none(),
-                        limits,
-                    )?;
-                    Ok(m.iter().map(|(m, pruned)| (m.cost, *pruned)).collect())
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().expect("simulation thread panicked"))
-            .collect()
-    });
-    let mut out = Vec::with_capacity(cands.len());
-    for r in results {
-        out.extend(r?);
-    }
-    Ok(out)
+    let m = evaluate(
+        source,
+        cands,
+        limits,
+        &single,
+        &RobustConfig::single(),
+        cfg,
+        &Constraints::none(),
+        threads,
+    )?;
+    Ok(m.iter().map(|(m, pruned)| (m.cost, *pruned)).collect())
 }
 
 pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {

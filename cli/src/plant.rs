@@ -116,6 +116,24 @@ impl PlantSource {
     }
 }
 
+/// `optimize`'s batches through the evaluation the workers run.
+impl twintune_control::PlantFactory for PlantSource {
+    fn open(
+        &self,
+        seed: u64,
+        lanes: usize,
+    ) -> Result<Box<dyn BatchPlant>, twintune_control::PlantError> {
+        PlantSource::open(self, lanes, seed).map_err(|e| match self {
+            PlantSource::Model { .. } => twintune_control::PlantError::Model(format!("{e:#}")),
+            _ => twintune_control::PlantError::Device(format!("{e:#}")),
+        })
+    }
+
+    fn seedless(&self) -> bool {
+        matches!(self, PlantSource::Model { .. })
+    }
+}
+
 /// Limits for a local command on a device: the device's own (the agent takes
 /// the tighter), the paper's 400 V; no cooling sleep on a fast simulated device.
 pub fn rig_config(seed: u64, max_pulses: u64) -> RigConfig {

@@ -562,6 +562,7 @@ fn result_json(
             best_params: named(&simulated_optimum(g)),
             scenarios: g.spec.robust.scenarios,
             aggregate: g.spec.robust.aggregate.name().to_string(),
+            law: g.spec.loop_config.law.kind.name().to_string(),
             max_event_ratio: g.spec.constraints.max_event_ratio,
             max_plateau_end_error_um: g
                 .spec
@@ -717,6 +718,7 @@ pub fn build(
         title: title.to_string(),
         summary: vec![
             format!("campaign {} ({})", g.status.campaign_id, g.status.name),
+            format!("control law: {}", g.spec.loop_config.law.kind),
             format!("rig {} with crystal {}", rig.rig_id, rig.crystal),
             format!(
                 "model {} trained on {} samples",

@@ -340,7 +340,8 @@ fn print_summary(r: &twintune_report::ResultJson) {
         num(r.model.free_run_error_pct, 2)
     );
     println!(
-        "optimize    random walk best J {} ({} evals, {} stopped early), GA best J {} ({} evals)",
+        "optimize    {} law: random walk best J {} ({} evals, {} stopped early), GA best J {} ({} evals)",
+        r.optimize.law,
         num(r.optimize.random_walk.best_cost, 1),
         r.optimize.random_walk.evaluations,
         r.optimize.random_walk.pruned,

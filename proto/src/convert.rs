@@ -8,7 +8,7 @@ use twintune_campaign::{
 };
 use twintune_control::closed_loop::CostWeights;
 use twintune_control::controller::{
-    ControlLaw, DeadbandIntegral, IntegralRestart, Overshoot, SettleBand,
+    ControlLaw, DeadbandIntegral, IntegralRestart, LawKind, Overshoot, SettleBand,
 };
 use twintune_control::{
     Constraints, ControllerParams, LoopConfig, PARAM_NAMES, ReferenceSpec, RobustConfig, RunMetrics,
@@ -104,14 +104,34 @@ impl From<&LoopConfig> for pb::LoopConfig {
             restart_integral_from_zero: c.law.integral_restart == IntegralRestart::Zero,
             settle_in_half_band: c.law.settle_band == SettleBand::Half,
             no_overshoot_bracket: c.law.overshoot == Overshoot::None,
+            law: c.law.kind.name().to_string(),
+            still_um: c.law.still_um,
         }
     }
 }
 
-impl From<pb::LoopConfig> for LoopConfig {
-    fn from(c: pb::LoopConfig) -> Self {
-        LoopConfig {
+/// A message from a sender that predates laws (no `law`, no `still_um`)
+/// reads as the paper's law with the default resolution.
+impl TryFrom<pb::LoopConfig> for LoopConfig {
+    type Error = SpecError;
+
+    fn try_from(c: pb::LoopConfig) -> Result<Self, SpecError> {
+        let kind = if c.law.is_empty() {
+            LawKind::Paper
+        } else {
+            c.law.parse().map_err(|e: twintune_control::UnknownLaw| {
+                SpecError::new("loop.law", e.to_string())
+            })?
+        };
+        let defaults = ControlLaw::default();
+        Ok(LoopConfig {
             law: ControlLaw {
+                kind,
+                still_um: if c.still_um == 0.0 {
+                    defaults.still_um
+                } else {
+                    c.still_um
+                },
                 e_min_um: c.e_min_um,
                 vmax_volts: c.vmax_volts,
                 integral_dt_s: c.integral_dt_s,
@@ -141,7 +161,7 @@ impl From<pb::LoopConfig> for LoopConfig {
                 ku: c.ku,
                 kn: c.kn,
             },
-        }
+        })
     }
 }
 
@@ -263,7 +283,7 @@ impl TryFrom<pb::CampaignSpec> for CampaignSpec {
             loop_config: s
                 .r#loop
                 .ok_or_else(|| SpecError::new("loop", "missing"))?
-                .into(),
+                .try_into()?,
             start: ControllerParams::from_array(start),
             bounds: ParamBounds::from_array(full),
             chains: s.chains,
@@ -370,6 +390,16 @@ impl From<&ArtifactInfo> for pb::ArtifactInfo {
 
 /// The scenarios of an evaluation context. Empty JSON comes from a
 /// coordinator that predates them: the campaign's run alone, as then.
+/// The law a campaign's status names; a coordinator that predates laws
+/// sends none, and its campaigns ran the paper's.
+pub fn campaign_law(s: &pb::CampaignStatus) -> &str {
+    if s.law.is_empty() {
+        LawKind::Paper.name()
+    } else {
+        &s.law
+    }
+}
+
 pub fn context_robust(ctx: &pb::EvalContext) -> Result<RobustConfig, String> {
     let r: RobustConfig = if ctx.robust_json.is_empty() {
         RobustConfig::single()
@@ -515,19 +545,31 @@ mod tests {
                 integral_restart: IntegralRestart::Zero,
                 settle_band: SettleBand::Half,
                 overshoot: Overshoot::None,
+                kind: LawKind::Threshold,
+                still_um: 0.25,
                 ..ControlLaw::default()
             },
             ..LoopConfig::default()
         };
         for c in [defaults, others] {
             let wire = pb::LoopConfig::from(&c);
-            assert_eq!(LoopConfig::from(wire), c);
+            assert_eq!(LoopConfig::try_from(wire).unwrap(), c);
         }
         // a sender that predates a setting leaves it false: the default law
         let old = pb::LoopConfig::from(&defaults);
         assert!(!old.clear_integral_in_deadband);
         assert!(!old.restart_integral_from_zero);
         assert!(!old.settle_in_half_band);
+        // one that predates laws sends no law and no resolution: the paper's
+        let mut old = pb::LoopConfig::from(&defaults);
+        old.law.clear();
+        old.still_um = 0.0;
+        assert_eq!(LoopConfig::try_from(old.clone()).unwrap(), defaults);
+        // an unknown law is refused naming the field
+        old.law = "pid".into();
+        let err = LoopConfig::try_from(old).unwrap_err();
+        assert_eq!(err.field, "loop.law");
+        assert!(err.message.contains("pid"), "{}", err.message);
     }
 
     #[test]

@@ -11,8 +11,8 @@ pub mod fake_rig;
 mod work;
 
 pub use convert::{
-    context_constraints, context_robust, learning_point_from_pb, learning_point_to_pb,
-    metrics_from_pb, metrics_to_pb, rerun_from_pb, rerun_to_pb, robust_json,
+    campaign_law, context_constraints, context_robust, learning_point_from_pb,
+    learning_point_to_pb, metrics_from_pb, metrics_to_pb, rerun_from_pb, rerun_to_pb, robust_json,
 };
 pub use error::{ServiceError, refused};
 // Decoding fails with the domain's error, naming the field at fault.

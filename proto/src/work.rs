@@ -253,7 +253,10 @@ mod tests {
         assert_eq!(ctx.iterations, spec.iterations as u64);
         let reference = ReferenceSpec::try_from(ctx.reference.clone().unwrap()).unwrap();
         assert_eq!(reference, spec.reference);
-        assert_eq!(LoopConfig::from(ctx.r#loop.unwrap()), spec.loop_config);
+        assert_eq!(
+            LoopConfig::try_from(ctx.r#loop.clone().unwrap()).unwrap(),
+            spec.loop_config
+        );
         assert_eq!(crate::context_robust(ctx).unwrap(), spec.robust);
         assert_eq!(crate::context_constraints(ctx).unwrap(), spec.constraints);
         assert_eq!(w.tasks[0].prune.map(Score::from), batch.tasks[0].prune);

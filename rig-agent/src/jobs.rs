@@ -146,7 +146,11 @@ impl Job {
                     .map_err(|e| format!("trial {e}"))?;
                 let reference =
                     Reference::build(&spec, iterations).map_err(|e| format!("trial {e}"))?;
-                let cfg: LoopConfig = t.r#loop.ok_or("trial loop: missing")?.into();
+                let cfg: LoopConfig = t
+                    .r#loop
+                    .ok_or("trial loop: missing")?
+                    .try_into()
+                    .map_err(|e| format!("trial {e}"))?;
                 cfg.validate().map_err(|e| format!("trial {e}"))?;
                 if cfg.law.vmax_volts > limits.vmax_volts {
                     return Err(format!(

@@ -81,6 +81,9 @@ fn the_dashboard_shows_a_campaign_live_and_its_estop_stops_the_rig() {
 
     // Its page: the first rig trial's trace grows as it runs.
     browser.goto(&format!("{base}/campaigns/{id}"));
+    // the law its controllers run: a campaign file that names none runs
+    // the paper's
+    assert_eq!(browser.text("#law").as_deref(), Some("paper"));
     let rows = |b: &Browser| {
         b.attr("p.trace-info.running", "data-rows")
             .and_then(|r| r.parse::<u64>().ok())

@@ -182,7 +182,9 @@ fn outcome(url: &str, id: &str) -> serde_json::Value {
     serde_json::json!({ "overall": r["overall"], "optimizers": r["optimizers"] })
 }
 
-/// A campaign with chains and a population, for the determinism check.
+/// A campaign with chains and a population, for the determinism check, on
+/// the threshold law (whose controllers keep a memory per lane: the resumed
+/// optimisers must still end where the undisturbed run did).
 fn mixed_campaign(dir: &Path) -> std::path::PathBuf {
     let p = small_campaign(dir, 8, 100);
     let text = std::fs::read_to_string(&p)
@@ -190,7 +192,8 @@ fn mixed_campaign(dir: &Path) -> std::path::PathBuf {
         .replace("populations = 0", "populations = 1")
         // Long closed loops, so the run lasts long enough to be cut into.
         .replace("iterations = 100", "iterations = 2000")
-        + "[ga]\npopulation_size = 10\ngenerations = 20\nbudget = 200\ntournament_size = 2\nelitism = 1\n";
+        + "[ga]\npopulation_size = 10\ngenerations = 20\nbudget = 200\ntournament_size = 2\nelitism = 1\n"
+        + "[loop]\nlaw = \"threshold\"\n";
     std::fs::write(&p, text).unwrap();
     p
 }
@@ -585,6 +588,9 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
                     restart_integral_from_zero: false,
                     settle_in_half_band: false,
                     no_overshoot_bracket: false,
+                    // as a sender that predates laws: the paper's
+                    law: String::new(),
+                    still_um: 0.0,
                 }),
                 prune_above: None,
             })),

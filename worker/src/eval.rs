@@ -1,11 +1,10 @@
 //! One batch, evaluated: the candidates of each campaign run as one batched
 //! closed loop on that campaign's plant.
 
-use rayon::prelude::*;
 use std::sync::Arc;
 use twintune_control::{
-    BatchPlant, Constraints, ControllerParams, LoopConfig, PlantError, Reference, ReferenceSpec,
-    RobustConfig, RunMetrics, Scenario, run_scenarios, run_scenarios_fused_pruned, scenarios,
+    BatchPlant, ControllerParams, LoopConfig, PlantError, PlantFactory, Reference, ReferenceSpec,
+    evaluate, scenarios,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
 use twintune_optim::Score;
@@ -77,7 +76,12 @@ fn run_group(
         .try_into()
         .map_err(|e: twintune_campaign::SpecError| e.to_string())?;
     let reference = Reference::build(&spec, ctx.iterations as usize).map_err(|e| e.to_string())?;
-    let cfg: LoopConfig = ctx.r#loop.ok_or("context has no loop config")?.into();
+    let cfg: LoopConfig = ctx
+        .r#loop
+        .clone()
+        .ok_or("context has no loop config")?
+        .try_into()
+        .map_err(|e: twintune_campaign::SpecError| e.to_string())?;
     let robust = twintune_proto::context_robust(ctx)?;
     let constraints = twintune_proto::context_constraints(ctx)?;
     // Invalid parameter vectors fail alone; the rest run together.
@@ -95,25 +99,21 @@ fn run_group(
     let params: Vec<ControllerParams> = good.iter().map(|g| g.1).collect();
     let limits: Vec<Option<Score>> = good.iter().map(|g| g.2).collect();
     let runs = scenarios(&reference, ctx.seed, &robust, cfg.law.vmax_volts);
-    // The batch is split over rayon's pool, a chunk per thread. A
-    // candidate's metrics do not depend on the others sharing its plant (the
-    // surrogate's kernel sums each element in one order; a crystal batch is
-    // clones of one crystal), so the split changes no result, and a worker
-    // uses its cores even while the coordinator has one batch out at a time
-    // (tune's optimise phase ran on one of two cores before).
-    let chunk = params
-        .len()
-        .div_ceil(rayon::current_num_threads().max(1))
-        .max(MIN_CHUNK);
-    let metrics: Vec<(RunMetrics, bool)> = params
-        .par_chunks(chunk)
-        .zip(limits.par_chunks(chunk))
-        .map(|(p, l)| run_chunk(source, p, l, &runs, &robust, &constraints, &cfg))
-        .collect::<Result<Vec<Vec<(RunMetrics, bool)>>, PlantError>>()
-        .map_err(|e| e.to_string())?
-        .into_iter()
-        .flatten()
-        .collect();
+    // Split over the worker's cores, so it uses them even while the
+    // coordinator has one batch out at a time (tune's optimise phase ran on
+    // one of two cores before).
+    let threads = cores();
+    let metrics = evaluate(
+        source,
+        &params,
+        &limits,
+        &runs,
+        &robust,
+        &cfg,
+        &constraints,
+        threads,
+    )
+    .map_err(|e| e.to_string())?;
     for ((task, _, _), (m, pruned)) in good.iter().zip(metrics) {
         out.push(pb::CandidateResult {
             task: *task,
@@ -126,49 +126,35 @@ fn run_group(
     Ok(out)
 }
 
-/// Candidates below which a chunk is not split further: a candidate is a
-/// thousand iterations per scenario (a tenth of a millisecond and more), the
-/// pool's fork and join a few microseconds.
-const MIN_CHUNK: usize = 4;
+/// The machine's cores, read once: `available_parallelism` reads the
+/// cgroup's quota files, too slow to repeat for every batch.
+fn cores() -> usize {
+    static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
 
-/// Runs the scenarios of `params` on their own plant; a candidate with a
-/// bound may stop once it cannot rank before it (`true` beside its partial
-/// metrics).
-fn run_chunk(
-    source: &PlantSource,
-    params: &[ControllerParams],
-    limits: &[Option<Score>],
-    runs: &[Scenario],
-    robust: &RobustConfig,
-    constraints: &Constraints,
-    cfg: &LoopConfig,
-) -> Result<Vec<(RunMetrics, bool)>, PlantError> {
-    match source {
-        // The surrogate needs no seed and holds a lane without a pulse, so
-        // the scenarios share one plant: S times the candidates per step for
-        // its blocked kernel, the same metrics bitwise. A stopped candidate
-        // fires no more, and a lane without a pulse costs the kernel nothing.
-        PlantSource::Model(m) => {
-            let mut plant = SurrogatePlant::new(m, params.len() * runs.len())
-                .map_err(|e| PlantError::Model(e.to_string()))?;
-            run_scenarios_fused_pruned(&mut plant, params, runs, robust, cfg, constraints, limits)
-        }
-        // Each scenario's crystal has its own noise seed: one plant each,
-        // run whole (a crystal steps every lane, pulse or not, so stopping
-        // one would save little).
-        PlantSource::Crystal(c) => {
-            let mut plant = |seed: u64, n: usize| -> Result<Box<dyn BatchPlant>, PlantError> {
-                Ok(Box::new(CrystalBatch::new(c, seed, n)))
-            };
-            let m = run_scenarios(&mut plant, params, runs, robust, cfg)?;
-            Ok(m.into_iter().map(|m| (m, false)).collect())
-        }
+impl PlantFactory for PlantSource {
+    fn open(&self, seed: u64, lanes: usize) -> Result<Box<dyn BatchPlant>, PlantError> {
+        Ok(match self {
+            PlantSource::Model(m) => Box::new(
+                SurrogatePlant::new(m, lanes).map_err(|e| PlantError::Model(e.to_string()))?,
+            ),
+            PlantSource::Crystal(c) => Box::new(CrystalBatch::new(c, seed, lanes)),
+        })
+    }
+
+    /// The surrogate needs no seed and holds a lane without a pulse, so the
+    /// scenarios share one plant (see `twintune_control::evaluate`).
+    fn seedless(&self) -> bool {
+        matches!(self, PlantSource::Model(_))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use twintune_control::evaluate::MIN_CHUNK;
+    use twintune_control::{RobustConfig, RunMetrics, Scenario};
 
     fn batch(params: Vec<Vec<f64>>) -> pb::Batch {
         let crystal = std::fs::read_to_string(concat!(

@@ -26,7 +26,12 @@ pub fn search(model: &ModelFile, s: &pb::RefineSearch) -> Result<Vec<pb::SearchC
         .try_into()
         .map_err(|e: twintune_campaign::SpecError| e.to_string())?;
     let reference = Reference::build(&spec, s.iterations as usize).map_err(|e| e.to_string())?;
-    let cfg: LoopConfig = s.r#loop.ok_or("search has no loop config")?.into();
+    let cfg: LoopConfig = s
+        .r#loop
+        .clone()
+        .ok_or("search has no loop config")?
+        .try_into()
+        .map_err(|e: twintune_campaign::SpecError| e.to_string())?;
     let center: Vec<f64> = s
         .center
         .iter()

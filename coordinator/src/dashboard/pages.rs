@@ -244,10 +244,11 @@ fn summary(viewer: &Viewer, v: &CampaignView) -> String {
         &s.name
     };
     let mut out = format!(
-        "<h1>{}</h1><dl class=\"facts\"><dt>id</dt><dd><code>{}</code></dd><dt>state</dt><dd class=\"state {st}\" id=\"state\">{st}</dd><dt>phase</dt><dd>{}</dd><dt>progress</dt><dd>{}</dd><dt>best J (simulated)</dt><dd>{}</dd><dt>updated (UTC)</dt><dd>{}</dd>",
+        "<h1>{}</h1><dl class=\"facts\"><dt>id</dt><dd><code>{}</code></dd><dt>state</dt><dd class=\"state {st}\" id=\"state\">{st}</dd><dt>phase</dt><dd>{}</dd><dt>control law</dt><dd id=\"law\">{}</dd><dt>progress</dt><dd>{}</dd><dt>best J (simulated)</dt><dd>{}</dd><dt>updated (UTC)</dt><dd>{}</dd>",
         escape(name),
         escape(&s.campaign_id),
         escape(&s.phase),
+        escape(twintune_proto::campaign_law(s)),
         escape(&progress(s)),
         escape(&opt_number(s.best_cost)),
         utc(s.updated_unix_ms),

@@ -35,6 +35,7 @@ pub fn campaign_status(c: &Campaign) -> pb::CampaignStatus {
         message: r.message.clone(),
         phase: c.phase().label().to_string(),
         rig: c.rig().map(|r| rig_progress(r, c.spec())),
+        law: c.spec().loop_config.law.kind.name().to_string(),
     }
 }
 

@@ -730,6 +730,39 @@ budget = 20
     }
 
     #[test]
+    fn the_law_is_the_papers_unless_loop_names_another() {
+        let dir = tempfile::tempdir().unwrap();
+        let parse = |extra: &str| {
+            CampaignSpec::from_toml_str(
+                &format!("name = \"x\"\nmodel = \"m\"\n{extra}"),
+                "a.toml",
+                dir.path(),
+            )
+        };
+        let s = parse("").unwrap();
+        assert_eq!(s.loop_config.law.kind, twintune_control::LawKind::Paper);
+        let s = parse("[loop]\nlaw = \"threshold\"\n").unwrap();
+        assert_eq!(s.loop_config.law.kind, twintune_control::LawKind::Threshold);
+        // a stored spec from before laws (JSON without `law`) reads as the
+        // paper's
+        let mut v = serde_json::to_value(&s).unwrap();
+        let lc = v["loop_config"].as_object_mut().unwrap();
+        assert!(lc.remove("law").is_some() && lc.remove("still_um").is_some());
+        let old: CampaignSpec = serde_json::from_value(v).unwrap();
+        assert_eq!(old.loop_config.law.kind, twintune_control::LawKind::Paper);
+        assert_eq!(old.loop_config.law.still_um, 0.1);
+        let e = parse("[loop]\nlaw = \"pid\"\n").unwrap_err();
+        assert!(
+            e.message.contains("law") && e.message.contains("pid"),
+            "{e}"
+        );
+        let e = parse("[loop]\nstill_um = 0.0\n")
+            .and_then(|s| s.validate())
+            .unwrap_err();
+        assert!(e.to_string().contains("still_um"), "{e}");
+    }
+
+    #[test]
     fn example_campaign_file_is_valid() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/campaign.toml");
         let s = CampaignSpec::from_toml_file(&path).unwrap();

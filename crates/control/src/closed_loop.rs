@@ -66,6 +66,7 @@ impl LoopConfig {
         check("e_min_um", self.law.e_min_um, true)?;
         check("vmax_volts", self.law.vmax_volts, true)?;
         check("integral_dt_s", self.law.integral_dt_s, true)?;
+        check("still_um", self.law.still_um, true)?;
         check("weights.ke", self.weights.ke, false)?;
         check("weights.ku", self.weights.ku, false)?;
         check("weights.kn", self.weights.kn, false)

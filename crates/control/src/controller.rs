@@ -99,6 +99,38 @@
 //!    The integral's bisection (3) cannot stop it: the proportional term
 //!    alone saturates.
 
+//! 8. **Threshold memory** (`law = "threshold"`; `law = "paper"` leaves
+//!    it out): a pulse's effect on a set-and-forget crystal depends on
+//!    whether it exceeds the thresholds of the crystal's current state, not
+//!    on how often it is repeated (PLANT.md). Each lane and direction keeps,
+//!    judged by the reading after each fired pulse (moved at least
+//!    `still_um` that way or not):
+//!    - a floor: the largest pulse that moved nothing since the crystal
+//!      last moved the other way. Moving one way cannot make a smaller
+//!      pulse of that way move the crystal (it only fills what that pulse
+//!      could move), so the floor survives reference steps, the deadband
+//!      and thermal drift; a move the other way frees domains for it and
+//!      forgets it;
+//!    - a mover: the smallest pulse seen to move the crystal that way.
+//!      Moves the other way only make it move more; it is dropped when it
+//!      (or a larger pulse) is seen to move nothing (that way is full).
+//!
+//!    The direction's threshold lies in (floor, mover]. A pulse below the
+//!    middle of that bracket (or, without a mover, not told apart from the
+//!    floor by the event law: u - floor <= sigma u + eps) is never fired:
+//!    it is raised to that middle, or just past the floor by the integral's
+//!    own step (Ki dt |e|), within the overshoot bracket's cap (7) and
+//!    vmax; and the integral is lifted to the raised pulse, so the PI grows
+//!    on from where the crystal can move instead of ramping up again
+//!    through pulses that do nothing (an event each). The bracket is a
+//!    bisection in volts of the threshold; nothing here is tuned, the
+//!    eight parameters are the paper's.
+//!
+//!    Measured with a perfect model (RESULTS.md, "A law that remembers
+//!    what moved nothing"): on seven crystals, tuned on each crystal
+//!    itself, more re-runs pass on the pulse train and on random plateaus,
+//!    with fewer events and a lower J, than under the paper's law.
+
 use crate::params::ControllerParams;
 
 /// Settings of the control law that are not tuned (the tuned eight live in
@@ -120,6 +152,79 @@ pub struct ControlLaw {
     pub settle_band: SettleBand,
     /// Whether pulses are bisected between an overshoot and an undershoot.
     pub overshoot: Overshoot,
+    /// Which law: the paper's event PI, or with the threshold memory
+    /// (step 8). TOML and JSON: `law`.
+    #[serde(rename = "law")]
+    pub kind: LawKind,
+    /// A fired pulse after which the reading moved less than this (um) in
+    /// its direction moved nothing (the threshold memory's test; unused by
+    /// the paper's law). The dead-zone resolution of `model check`.
+    pub still_um: f64,
+}
+
+/// The event law a controller runs (see the module documentation, step 8).
+/// Read and written through [`LawKind::name`] and its [`FromStr`](std::str::FromStr), so
+/// TOML, JSON and the wire spell a law one way, and an unknown name is
+/// refused with the error that names the law and the choices.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "String", into = "&'static str")]
+pub enum LawKind {
+    /// The paper's event-based asymmetric PI (eq. 1 and 2), with this
+    /// project's refinements of steps 0-7 (the default).
+    #[default]
+    Paper,
+    /// The paper's law with a per-direction threshold memory: never fires
+    /// a pulse the crystal's history already showed cannot move it.
+    Threshold,
+}
+
+impl LawKind {
+    /// Every law, in the order documentation lists them.
+    pub const ALL: [LawKind; 2] = [LawKind::Paper, LawKind::Threshold];
+
+    /// The name in TOML, JSON, on the wire and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            LawKind::Paper => "paper",
+            LawKind::Threshold => "threshold",
+        }
+    }
+}
+
+impl std::fmt::Display for LawKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A law name that is not one of [`LawKind::ALL`].
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("unknown law {0:?} (expected one of: paper, threshold)")]
+pub struct UnknownLaw(pub String);
+
+impl From<LawKind> for &'static str {
+    fn from(k: LawKind) -> Self {
+        k.name()
+    }
+}
+
+impl TryFrom<String> for LawKind {
+    type Error = UnknownLaw;
+
+    fn try_from(s: String) -> Result<Self, Self::Error> {
+        s.parse()
+    }
+}
+
+impl std::str::FromStr for LawKind {
+    type Err = UnknownLaw;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        LawKind::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| UnknownLaw(s.to_string()))
+    }
 }
 
 /// What the controller does with the pulses of a direction that overshot
@@ -201,6 +306,8 @@ impl Default for ControlLaw {
             integral_restart: IntegralRestart::Bisect,
             settle_band: SettleBand::None,
             overshoot: Overshoot::Bisect,
+            kind: LawKind::Paper,
+            still_um: crate::check::DEAD_ZONE_RESOLUTION_UM,
         }
     }
 }
@@ -226,6 +333,14 @@ pub struct BatchController {
     /// The pulse each lane fired on the previous update, to judge by the
     /// reading it produced: (direction, |volts|, |error| it was fired at).
     fired: Vec<Option<(usize, f64, f64)>>,
+    /// Per lane and direction the largest |pulse| that moved nothing since
+    /// the crystal last moved the other way (step 8; 0: none known).
+    floor: Vec<[f64; 2]>,
+    /// Per lane the position (r - e) of the previous update.
+    last_position: Vec<f64>,
+    /// Per lane and direction the smallest |pulse| seen to move the crystal
+    /// that way and not since seen to move nothing (step 8).
+    mover: Vec<[Option<f64>; 2]>,
 }
 
 /// A bracket that knows nothing: no pulse capped.
@@ -249,6 +364,9 @@ impl BatchController {
             active: vec![false; b],
             bracket: vec![[OPEN; 2]; b],
             fired: vec![None; b],
+            floor: vec![[0.0; 2]; b],
+            last_position: vec![f64::NAN; b],
+            mover: vec![[None; 2]; b],
         }
     }
 
@@ -274,10 +392,36 @@ impl BatchController {
             self.bracket.fill([OPEN; 2]);
         }
         let settle_um = law.settle_band.fraction() * law.e_min_um;
+        let threshold = law.kind == LawKind::Threshold;
         for b in 0..self.params.len() {
             let e = errors[b];
             let p = &self.params[b];
-            if let Some((d, v, before)) = self.fired[b].take()
+            let position = reference_um - e;
+            let fired = self.fired[b].take();
+            if threshold
+                && let Some((d, v, _)) = fired
+                && position.is_finite()
+                && self.last_position[b].is_finite()
+            {
+                // contraction (0) raises the reading, expansion lowers it
+                let moved = position - self.last_position[b];
+                let along = if d == 0 { moved } else { -moved };
+                if along >= law.still_um {
+                    // the other direction has domains to move again
+                    self.floor[b][1 - d] = 0.0;
+                    if self.mover[b][d].is_none_or(|mv| v <= mv) {
+                        self.mover[b][d] = Some(v);
+                    }
+                } else {
+                    self.floor[b][d] = self.floor[b][d].max(v);
+                    if self.mover[b][d].is_some_and(|mv| v >= mv) {
+                        // what moved it no longer does: that way is full
+                        self.mover[b][d] = None;
+                    }
+                }
+            }
+            self.last_position[b] = position;
+            if let Some((d, v, before)) = fired
                 && law.overshoot == Overshoot::Bisect
                 && !step
                 && e.is_finite()
@@ -345,6 +489,54 @@ impl BatchController {
                         *br = OPEN;
                     } else if u.abs() > cap {
                         u = cap * u.signum();
+                    }
+                }
+            }
+            if threshold && u != 0.0 {
+                let d = direction(u);
+                let floor = self.floor[b][d];
+                // the smallest pulse the event law tells apart from the
+                // floor: u - floor > sigma u + eps (nudged past equality)
+                let resolved = if sigma < 1.0 {
+                    (floor + eps) / (1.0 - sigma) * (1.0 + 1e-9) + 1e-9
+                } else {
+                    f64::INFINITY
+                };
+                // the direction's threshold lies in (floor, mover]: below
+                // their middle a pulse is a guess the history argues against
+                let mover = self.mover[b][d].filter(|&mv| mv > floor);
+                let target = match mover {
+                    Some(mv) => resolved.max(0.5 * (floor + mv)),
+                    None => resolved,
+                };
+                if (floor > 0.0 || mover.is_some()) && u.abs() < target {
+                    // raised to the bracket's middle, or just past the
+                    // floor by the integral's step or the event law's
+                    // resolution, within the overshoot cap
+                    let (kp, ki) = if d == 0 {
+                        (p.kp_c, p.ki_c)
+                    } else {
+                        (p.kp_e, p.ki_e)
+                    };
+                    let past = target.max(floor + ki * law.integral_dt_s * e.abs());
+                    let mut raised = past.min(law.vmax_volts);
+                    let br = &mut self.bracket[b][d];
+                    if law.overshoot == Overshoot::Bisect && br[1].is_finite() {
+                        let cap = 0.5 * (br[0] + br[1]);
+                        if cap > floor {
+                            raised = raised.min(cap);
+                        } else {
+                            // a cap at or below what moved nothing is stale
+                            *br = OPEN;
+                        }
+                    }
+                    u = raised * u.signum();
+                    if ki > 0.0 {
+                        // the PI grows on from the raised pulse
+                        let lifted = (u - kp * e) / ki + law.integral_dt_s * e;
+                        if lifted.abs() > self.integral[b].abs() && lifted.signum() == e.signum() {
+                            self.integral[b] = lifted;
+                        }
                     }
                 }
             }
@@ -611,5 +803,141 @@ mod tests {
         assert_eq!(one(&mut c, 40.0), Some(200.0));
         assert_eq!(one(&mut c, -40.0), Some(-200.0));
         assert_eq!(one(&mut c, 40.0), Some(200.0));
+    }
+
+    fn threshold() -> ControlLaw {
+        ControlLaw {
+            kind: LawKind::Threshold,
+            ..ControlLaw::default()
+        }
+    }
+
+    /// One update at reference 100 with the crystal at `y`.
+    fn read(ctrl: &mut BatchController, y: f64) -> Option<f64> {
+        one(ctrl, 100.0 - y)
+    }
+
+    /// Three pulses of a ramp that move nothing (y stays 90), then a
+    /// reference step of 1 um, which restarts the integral.
+    fn ramp_then_step(law: ControlLaw) -> Vec<Option<f64>> {
+        let mut c = BatchController::new(&[p(2.0, 100.0, 0.5, 0.0)], law);
+        let mut out = vec![];
+        for _ in 0..3 {
+            out.push(at(&mut c, 100.0, 10.0)); // 20, 30, 40 V
+        }
+        out.push(at(&mut c, 99.0, 9.0));
+        out.push(at(&mut c, 99.0, 9.0));
+        out
+    }
+
+    #[test]
+    fn a_pulse_that_moved_nothing_is_not_repeated() {
+        let u = ramp_then_step(threshold());
+        assert_eq!(&u[..3], &[Some(20.0), Some(30.0), Some(40.0)]);
+        // the step restarts the integral: the PI asks 2 * 9 = 18 V, but
+        // 40 V moved nothing, so 40 V plus the integral's step (9 V)
+        let v = u[3].unwrap();
+        assert!((v - 49.0).abs() < 1e-6, "{v}");
+        // and the integral was lifted to it: the PI grows on from 49 V
+        let v = u[4].unwrap();
+        assert!((v - 58.0).abs() < 1e-6, "{v}");
+    }
+
+    #[test]
+    fn the_paper_law_fires_what_moved_nothing() {
+        let u = ramp_then_step(ControlLaw::default());
+        assert_eq!(&u[..3], &[Some(20.0), Some(30.0), Some(40.0)]);
+        assert_eq!(u[3], Some(18.0));
+    }
+
+    #[test]
+    fn the_floor_survives_the_deadband_and_a_reference_step() {
+        let mut c = BatchController::new(&[p(2.0, 0.0, 0.5, 0.0)], threshold());
+        assert_eq!(at(&mut c, 100.0, 30.0), Some(60.0)); // y = 70
+        // 60 V moved nothing; the deadband, then a step to 80: 2 * 10 =
+        // 20 V would be fired by the paper's law, but 60 V did not move
+        // the crystal, so nothing at or below it will
+        assert_eq!(at(&mut c, 70.2, 0.2), None);
+        let u = at(&mut c, 80.0, 10.0).unwrap();
+        assert!(u > 60.0, "{u}");
+        // no integral (Ki 0): past the floor by the event law's resolution
+        assert!((u - 60.5).abs() < 1e-6, "{u}");
+    }
+
+    #[test]
+    fn a_move_the_other_way_forgets_the_floor() {
+        let law = ControlLaw {
+            overshoot: Overshoot::None,
+            ..threshold()
+        };
+        let mut c = BatchController::new(&[p(2.0, 0.0, 0.5, 0.0)], law);
+        assert_eq!(read(&mut c, 90.0), Some(20.0));
+        assert_eq!(read(&mut c, 110.0), Some(-20.0)); // 20 V moved it 20 um up
+        // -20 V moved it 15 um down; 10 V is half the contraction mover
+        assert_eq!(read(&mut c, 95.0), Some(10.0));
+        // 10 V moved nothing: contraction's threshold is in (10, 20], and
+        // the 10 V asked again is raised to the middle
+        assert_eq!(read(&mut c, 95.0), Some(15.0));
+        // 15 V moved it up 9 um; -8 V asked, raised to half the expansion
+        // mover (20 V)
+        assert_eq!(read(&mut c, 104.0), Some(-10.0));
+        // -10 V moved it down 6 um, which frees contraction's domains: the
+        // floor (15 V) is forgotten, so 4 V asked is raised only to half
+        // the mover (15 V), not past the floor
+        assert_eq!(read(&mut c, 98.0), Some(7.5));
+    }
+
+    #[test]
+    fn a_mover_seen_to_move_nothing_is_dropped() {
+        let law = ControlLaw {
+            overshoot: Overshoot::None,
+            ..threshold()
+        };
+        let mut c = BatchController::new(&[p(2.0, 0.0, 0.5, 0.0)], law);
+        assert_eq!(read(&mut c, 90.0), Some(20.0));
+        // after 20 V the reading fell 10 um: a contraction pulse that
+        // lowered the reading moved nothing its way
+        assert_eq!(read(&mut c, 80.0), Some(40.0));
+        assert_eq!(c.mover[0][0], None);
+        assert_eq!(c.floor[0][0], 20.0);
+        let mut c = BatchController::new(&[p(2.0, 0.0, 0.5, 0.0)], law);
+        assert_eq!(read(&mut c, 90.0), Some(20.0));
+        assert_eq!(read(&mut c, 95.0), Some(10.0)); // 20 V moved it 5 um up
+        assert_eq!(c.mover[0][0], Some(20.0));
+        assert_eq!(read(&mut c, 80.0), Some(40.0)); // 10 V: nothing (drift down)
+        assert_eq!(c.mover[0][0], Some(20.0), "10 V is below the mover");
+        // 40 V, above the mover, moved nothing: that way is full
+        let u = read(&mut c, 80.0).unwrap();
+        assert!((u - 40.5).abs() < 1e-6, "{u}");
+        assert_eq!(c.mover[0][0], None);
+        assert_eq!(c.floor[0][0], 40.0);
+    }
+
+    #[test]
+    fn a_raised_pulse_stays_within_the_safety_limit() {
+        let mut c = BatchController::new(&[p(100.0, 0.0, 0.5, 0.0)], threshold());
+        assert_eq!(read(&mut c, 90.0), Some(400.0)); // clamped
+        // 400 V moved nothing: nothing above the limit is fired
+        assert_eq!(read(&mut c, 90.0), None);
+        let mut out = [None; 1];
+        for _ in 0..20 {
+            c.update(100.0, &[10.0], &mut out);
+            assert!(out[0].is_none_or(|u: f64| u.abs() <= 400.0), "{out:?}");
+        }
+    }
+
+    #[test]
+    fn law_names_round_trip() {
+        for k in LawKind::ALL {
+            assert_eq!(k.name().parse::<LawKind>(), Ok(k));
+            let json = serde_json::to_string(&k).unwrap();
+            assert_eq!(json, format!("\"{}\"", k.name()));
+            assert_eq!(serde_json::from_str::<LawKind>(&json).unwrap(), k);
+        }
+        let err = "pid".parse::<LawKind>().unwrap_err().to_string();
+        assert!(
+            err.contains("\"pid\"") && err.contains("threshold"),
+            "{err}"
+        );
     }
 }

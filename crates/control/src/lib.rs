@@ -8,6 +8,7 @@ pub mod closed_loop;
 pub mod collection;
 pub mod controller;
 pub mod dataset;
+pub mod evaluate;
 pub mod label;
 pub mod params;
 pub mod plant;
@@ -25,9 +26,11 @@ pub use closed_loop::{
 };
 pub use collection::{CollectDesign, Pulses, UnknownDesign};
 pub use controller::{
-    BatchController, ControlLaw, DeadbandIntegral, IntegralRestart, Overshoot, SettleBand,
+    BatchController, ControlLaw, DeadbandIntegral, IntegralRestart, LawKind, Overshoot, SettleBand,
+    UnknownLaw,
 };
 pub use dataset::{Dataset, DatasetError, Sample};
+pub use evaluate::{PlantFactory, evaluate};
 pub use label::{LABEL_MAX, Label, LabelError};
 pub use params::{ControllerParams, DEFAULT_LAMBDA, PARAM_NAMES, ParamsError};
 pub use plant::{BatchPlant, PlantError};

@@ -10,12 +10,12 @@
 //! 0.5 um, at most 15 % of iterations firing), no better surrogate makes
 //! them pass.
 //!
-//! `cargo run --release -p twintune-crystal --example robust_ceiling -- [--no-overshoot-bracket] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ...`
+//! `cargo run --release -p twintune-crystal --example robust_ceiling -- [--no-overshoot-bracket] [--law paper|threshold] [--still-um U] [--settle-half] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ...`
 
 use rayon::prelude::*;
 use twintune_control::robust::{check_seed, random_reference};
 use twintune_control::{
-    Constraints, ControllerParams, LoopConfig, Overshoot, Reference, ReferenceSpec, Rerun,
+    Constraints, ControllerParams, LawKind, LoopConfig, Overshoot, Reference, ReferenceSpec, Rerun,
     RobustConfig, RunMetrics, Scenario, run_closed_loop, run_scenarios, scenarios,
 };
 use twintune_crystal::{CrystalBatch, CrystalParams};
@@ -113,6 +113,22 @@ fn main() {
             cfg.law.overshoot = Overshoot::None;
             continue;
         }
+        if flag == "--settle-half" {
+            cfg.law.settle_band = twintune_control::SettleBand::Half;
+            continue;
+        }
+        if flag == "--law" {
+            let name = if args.is_empty() {
+                String::new()
+            } else {
+                args.remove(0)
+            };
+            cfg.law.kind = name.parse().unwrap_or_else(|e| {
+                eprintln!("error: --law: {e}");
+                std::process::exit(2)
+            });
+            continue;
+        }
         let value: f64 = args
             .first()
             .and_then(|v| v.parse().ok())
@@ -125,6 +141,7 @@ fn main() {
             "--scenarios" => robust.scenarios = value as u32,
             "--max-event-ratio" => constraints.max_event_ratio = value,
             "--seed" => seed = value as u64,
+            "--still-um" => cfg.law.still_um = value,
             _ => {
                 eprintln!("error: unknown flag {flag}");
                 std::process::exit(2)
@@ -133,14 +150,14 @@ fn main() {
     }
     if args.is_empty() {
         eprintln!(
-            "usage: robust_ceiling [--no-overshoot-bracket] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ..."
+            "usage: robust_ceiling [--no-overshoot-bracket] [--law paper|threshold] [--still-um U] [--settle-half] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ..."
         );
         std::process::exit(2);
     }
     let paper = Reference::build(&ReferenceSpec::paper(), 1000).expect("the paper's reference");
     println!(
-        "overshoot = {:?}, S = {}, max_event_ratio = {}; per reference: mean J, mean event ratio, worst plateau end um, passing",
-        cfg.law.overshoot, robust.scenarios, constraints.max_event_ratio
+        "law = {}, overshoot = {:?}, S = {}, max_event_ratio = {}; per reference: mean J, mean event ratio, worst plateau end um, passing",
+        cfg.law.kind, cfg.law.overshoot, robust.scenarios, constraints.max_event_ratio
     );
     println!("crystal | tuned J (viol) | pulse train | random A | random B | random C");
     for file in &args {
@@ -174,14 +191,21 @@ fn main() {
                 .join(" | ")
         };
         println!("{file} | {cost:.0} ({viol:.2}) | {}", cells(&cfg));
-        // the same controller under the other overshoot law, untuned for it
+        // the same controller under the other law (the other overshoot
+        // rule under the paper's law), untuned for it
         let mut other = cfg;
-        other.law.overshoot = match cfg.law.overshoot {
-            Overshoot::None => Overshoot::Bisect,
-            Overshoot::Bisect => Overshoot::None,
-        };
+        match cfg.law.kind {
+            LawKind::Paper => {
+                other.law.overshoot = match cfg.law.overshoot {
+                    Overshoot::None => Overshoot::Bisect,
+                    Overshoot::Bisect => Overshoot::None,
+                }
+            }
+            LawKind::Threshold => other.law.kind = LawKind::Paper,
+        }
         println!(
-            "  same params, overshoot = {:?} | | {}",
+            "  same params, law = {}, overshoot = {:?} | | {}",
+            other.law.kind,
             other.law.overshoot,
             cells(&other)
         );

@@ -98,8 +98,26 @@ pub struct ClosedLoopRun {
 /// One checkpoint of the adaptive collection (the domain record itself).
 pub use twintune_campaign::LearningPoint;
 
+/// Empty but for the law: a file from before laws ran the paper's.
+impl Default for OptimizeResult {
+    fn default() -> Self {
+        OptimizeResult {
+            aggregate: String::new(),
+            best_params: None,
+            feasible: None,
+            ga: OptimizerSummary::default(),
+            law: "paper".to_string(),
+            max_event_ratio: 0.0,
+            max_plateau_end_error_um: 0.0,
+            optimizers: Vec::new(),
+            random_walk: OptimizerSummary::default(),
+            scenarios: 0,
+        }
+    }
+}
+
 /// The simulation phase on the surrogate.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct OptimizeResult {
     /// How the scenarios' costs became one: "mean", "worst" or "cvar".
@@ -110,6 +128,9 @@ pub struct OptimizeResult {
     pub feasible: Option<bool>,
     /// Every GA population together.
     pub ga: OptimizerSummary,
+    /// The event law every candidate ran (`[loop] law`: "paper",
+    /// "threshold"); a file from before laws reads as "paper".
+    pub law: String,
     /// The campaign's outcome constraints.
     pub max_event_ratio: f64,
     pub max_plateau_end_error_um: f64,

@@ -210,6 +210,15 @@ fn trials_beyond_the_limits_or_malformed_are_refused_with_the_reason() {
         "trial loop: missing",
     );
     t.r#loop = Some(pb::LoopConfig {
+        law: "pid".into(),
+        ..pb::LoopConfig::from(&LoopConfig::default())
+    });
+    check_refused(
+        pb::rig_job::Job::Trial(t.clone()),
+        400.0,
+        "trial loop.law: unknown law \"pid\" (expected one of: paper, threshold)",
+    );
+    t.r#loop = Some(pb::LoopConfig {
         e_min_um: f64::NAN,
         ..pb::LoopConfig::from(&LoopConfig::default())
     });

@@ -83,6 +83,7 @@ fn filled() -> ResultJson {
             },
             scenarios: 4,
             aggregate: "mean".into(),
+            law: "threshold".into(),
             max_event_ratio: 0.1,
             max_plateau_end_error_um: 0.5,
             feasible: Some(true),
@@ -178,6 +179,7 @@ fn a_result_json_of_the_current_format_parses_with_every_field() {
     let text = include_str!("fixture.json");
     let r: ResultJson = serde_json::from_str(text).unwrap();
     assert_eq!(r.state, "done");
+    assert_eq!(r.optimize.law, "paper");
     assert_eq!(r.model.learning_curve.len(), 2);
     assert!(r.model.free_run_error_pct.is_some_and(f64::is_finite));
     let cl = r.model.closed_loop.as_ref().unwrap();
@@ -217,6 +219,15 @@ fn a_result_json_from_before_a_field_existed_parses() {
     assert_eq!(r.model.free_run_error_pct, Some(5.1));
     assert!(r.model.learning_curve.is_empty());
     assert_eq!(r.model.closed_loop, None);
+    assert_eq!(
+        r.optimize.law, "paper",
+        "a file from before laws ran the paper's"
+    );
+    let o: ResultJson = serde_json::from_str(r#"{"optimize": {"scenarios": 4}}"#).unwrap();
+    assert_eq!(
+        (o.optimize.law.as_str(), o.optimize.scenarios),
+        ("paper", 4)
+    );
     assert_eq!(r.rig.final_cost, Some(20000.0));
     assert_eq!(r.rig.final_trial.cost, Some(20000.0));
     assert_eq!(r.rig.time, RigTime::default());

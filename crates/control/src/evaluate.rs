@@ -1,0 +1,104 @@
+//! A batch of candidates scored over their scenarios, split over threads:
+//! the one batch evaluation `twintune optimize` and the workers share (each
+//! brings its own plants through [`PlantFactory`]).
+
+use twintune_optim::Score;
+
+use crate::closed_loop::{LoopConfig, RunMetrics};
+use crate::params::ControllerParams;
+use crate::plant::{BatchPlant, PlantError};
+use crate::robust::{
+    Constraints, RobustConfig, Scenario, run_scenarios, run_scenarios_fused_pruned,
+};
+
+/// Where a batch's plants come from.
+pub trait PlantFactory: Sync {
+    /// A plant of `lanes` candidates whose run noise comes from `seed`.
+    fn open(&self, seed: u64, lanes: usize) -> Result<Box<dyn BatchPlant>, PlantError>;
+
+    /// Whether the plant has no run noise (the surrogate): its lanes ignore
+    /// the seed, so all scenarios can share one plant.
+    fn seedless(&self) -> bool;
+}
+
+/// Candidates below which a chunk is not split further: a candidate is a
+/// thousand iterations per scenario (a tenth of a millisecond and more), a
+/// thread's start and join a few microseconds.
+pub const MIN_CHUNK: usize = 4;
+
+/// Every candidate of `params` over `runs`, aggregated by `robust`, on up to
+/// `threads` threads, a plant per chunk. A candidate with a bound in
+/// `limits` (missing entries: none) may stop once it cannot rank before it
+/// (`true` beside its partial metrics). A candidate's metrics do not depend
+/// on the others sharing its plant (the surrogate's kernel sums each element
+/// in one order; a crystal batch is clones of one crystal), so the split
+/// changes no result.
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate(
+    factory: &dyn PlantFactory,
+    params: &[ControllerParams],
+    limits: &[Option<Score>],
+    runs: &[Scenario],
+    robust: &RobustConfig,
+    cfg: &LoopConfig,
+    constraints: &Constraints,
+    threads: usize,
+) -> Result<Vec<(RunMetrics, bool)>, PlantError> {
+    if params.is_empty() {
+        return Ok(Vec::new());
+    }
+    let limits: Vec<Option<Score>> = (0..params.len())
+        .map(|i| limits.get(i).copied().flatten())
+        .collect();
+    let chunk = params.len().div_ceil(threads.max(1)).max(MIN_CHUNK);
+    let parts: Vec<Result<Vec<(RunMetrics, bool)>, PlantError>> = std::thread::scope(|s| {
+        let handles: Vec<_> = params
+            .chunks(chunk)
+            .zip(limits.chunks(chunk))
+            .map(|(p, l)| s.spawn(move || run_chunk(factory, p, l, runs, robust, cfg, constraints)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("simulation thread panicked"))
+            .collect()
+    });
+    let mut out = Vec::with_capacity(params.len());
+    for part in parts {
+        out.extend(part?);
+    }
+    Ok(out)
+}
+
+fn run_chunk(
+    factory: &dyn PlantFactory,
+    params: &[ControllerParams],
+    limits: &[Option<Score>],
+    runs: &[Scenario],
+    robust: &RobustConfig,
+    cfg: &LoopConfig,
+    constraints: &Constraints,
+) -> Result<Vec<(RunMetrics, bool)>, PlantError> {
+    if factory.seedless() || runs.len() == 1 {
+        // One plant for every scenario: S times the candidates per step for
+        // the surrogate's blocked kernel, the same metrics bitwise; a lone
+        // scenario of a noisy plant is its plant with that scenario's seed.
+        // A stopped candidate fires no more.
+        let seed = runs.first().map_or(0, |r| r.plant_seed);
+        let mut plant = factory.open(seed, params.len() * runs.len())?;
+        return run_scenarios_fused_pruned(
+            plant.as_mut(),
+            params,
+            runs,
+            robust,
+            cfg,
+            constraints,
+            limits,
+        );
+    }
+    // Each scenario of a noisy plant has its own seed: one plant each, run
+    // whole (a crystal steps every lane, pulse or not, so stopping one would
+    // save little).
+    let mut plant = |seed: u64, n: usize| factory.open(seed, n);
+    let m = run_scenarios(&mut plant, params, runs, robust, cfg)?;
+    Ok(m.into_iter().map(|m| (m, false)).collect())
+}
