@@ -15,10 +15,11 @@ name: twintune
 services:
   redis:
     image: redis:7.4.2
-    # AOF on, fsync once a second; no RDB snapshots besides the AOF's base.
+    # AOF on, fsynced before each reply (as deploy/k8s/redis/redis.conf,
+    # RELIABILITY.md); no RDB snapshots besides the AOF's base.
     # Reachable only on the compose network, so no ACL users here (the
     # Kubernetes manifests have them).
-    command: [redis-server, --appendonly, "yes", --appendfsync, everysec, --save, ""]
+    command: [redis-server, --appendonly, "yes", --appendfsync, always, --save, ""]
     volumes:
       - redis-data:/data
     healthcheck:

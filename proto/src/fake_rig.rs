@@ -123,12 +123,18 @@ impl Peer {
             .unwrap();
     }
 
-    /// Sends `job` as `job_id` of campaign `camp`.
-    pub async fn job(&self, job_id: &str, job: pb::rig_job::Job) {
+    /// Sends `job` as `job_id` of campaign `camp`; a trial gets a trial
+    /// index of its own (an agent refuses a trial index it already ran).
+    pub async fn job(&self, job_id: &str, mut job: pb::rig_job::Job) {
+        static NEXT_TRIAL: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+        if let pb::rig_job::Job::Trial(t) = &mut job {
+            t.trial_index = NEXT_TRIAL.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
         self.send(pb::rig_command::Msg::Job(pb::RigJob {
             job_id: job_id.into(),
             campaign_id: "camp".into(),
             job: Some(job),
+            lease_epoch: 0,
         }))
         .await;
     }

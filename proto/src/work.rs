@@ -51,6 +51,8 @@ impl TryFrom<&EvalBatch> for pb::Batch {
                 })
                 .collect(),
             trace_context: b.trace_context.clone().into_iter().collect(),
+            // Stamped by the service that leases it (the domain has no lease).
+            lease_epoch: 0,
         })
     }
 }
@@ -100,12 +102,15 @@ impl TryFrom<&RigJob> for pb::RigJob {
                 iterations: t.iterations,
                 r#loop: Some((&t.loop_config).into()),
                 prune_above: t.prune_above,
+                trial_index: t.index,
             }),
         };
         Ok(pb::RigJob {
             job_id: j.job_id.clone(),
             campaign_id: j.campaign_id.clone(),
             job: Some(job),
+            // Stamped by the service that sends it (the domain has no lease).
+            lease_epoch: 0,
         })
     }
 }
@@ -329,6 +334,7 @@ mod tests {
                 iterations: 40,
                 loop_config: spec.loop_config,
                 prune_above: Some(9.5),
+                index: 3,
             }),
         };
         let w = pb::RigJob::try_from(&trial).unwrap();
@@ -336,6 +342,7 @@ mod tests {
             panic!("a trial job: {w:?}")
         };
         assert_eq!((t.iterations, t.prune_above), (40, Some(9.5)));
+        assert_eq!(t.trial_index, 3, "the trial's index goes with it");
         let collect = RigJob {
             work: RigWork::Collect(CollectJob {
                 samples: 5,

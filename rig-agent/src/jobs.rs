@@ -19,7 +19,9 @@
 //!   answers in order, one request at a time.
 //! - A job that ends early (abort, refusal, device error) e-stops the rig:
 //!   locally first, then `ESTOP` on the device. Before the first pulse of the
-//!   next job the agent sends `RESET` when the e-stop was its own. When the
+//!   next job the agent sends `RESET` when the e-stop was its own, and so it
+//!   does before `BYE` when it closes the device (a drain mid-job), so that
+//!   the next agent finds the device as this one found it. When the
 //!   device itself refused a pulse with `ERR ESTOP` (an e-stop the agent did
 //!   not set), the agent never clears it: every later job is refused until
 //!   the agent is restarted with `--reset-estop`. An operator's e-stop
@@ -197,8 +199,10 @@ pub enum JobEvent {
     },
 }
 
+const ABORTED: &str = "job aborted";
+
 fn aborted_error() -> PlantError {
-    PlantError::Device("job aborted".into())
+    PlantError::Device(ABORTED.into())
 }
 
 /// The rig as the closed loop and the collection see it during one job:
@@ -605,7 +609,23 @@ impl DeviceThread {
     }
 
     fn close(&mut self) {
-        if let Some(plant) = self.plant.take() {
+        if let Some(mut plant) = self.plant.take() {
+            // The agent's own e-stop (a job it stopped early, a shutdown
+            // mid-job) only guarded its own pulses: with the job over and the
+            // agent leaving, the device is left as found, so the next agent
+            // (a restart, a rolling update) can work without an operator.
+            // An operator's e-stop or one the device reported is never
+            // cleared here (they are not `own_estop`).
+            if let Some(why) = self.own_estop.take() {
+                match plant.reset() {
+                    Ok(()) => {
+                        info!(device = %self.url, estop = %why, "RESET before BYE: the e-stop was this agent's own")
+                    }
+                    Err(e) => {
+                        warn!(device = %self.url, estop = %why, error = %e, "RESET before BYE failed; the device stays e-stopped")
+                    }
+                }
+            }
             match plant.close() {
                 Ok(()) => info!(device = %self.url, "device session closed (BYE)"),
                 Err(e) => warn!(device = %self.url, error = %e, "BYE to the device"),
@@ -721,22 +741,28 @@ impl DeviceThread {
             }
         };
         // Locally first (nothing more can be sent even if the wire fails).
-        match plant.estop() {
+        let estop_failed = match plant.estop() {
             Ok(()) => {
-                warn!(job = %job_id, reason = %message, "job stopped early, ESTOP sent to the device")
+                warn!(job = %job_id, reason = %message, "job stopped early, ESTOP sent to the device");
+                false
             }
             Err(err) => {
-                warn!(job = %job_id, reason = %message, error = %err, "job stopped early, ESTOP to the device failed; the local e-stop holds")
+                warn!(job = %job_id, reason = %message, error = %err, "job stopped early, ESTOP to the device failed; the local e-stop holds");
+                true
             }
-        }
+        };
         if foreign {
             self.foreign_estop = Some(e.to_string());
         } else {
             self.own_estop = Some(message.clone());
         }
         self.set_estopped(true);
-        if device_error {
-            // A reply may be in flight: never reuse this connection.
+        // A reply may be in flight, or the connection is gone: never reuse
+        // it. An abort can race a device error (the nemesis cut the link as
+        // the coordinator went away): the plant was kept and the next job's
+        // RESET failed on it, failing the job.
+        let wire_error = matches!(&e, PlantError::Device(m) if m != ABORTED);
+        if device_error || estop_failed || wire_error {
             self.plant = None;
         }
         message

@@ -176,6 +176,8 @@ pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> any
         device,
         hello,
         running: None,
+        newest_epoch: 0,
+        ran: Default::default(),
     };
     let (stop_tx, stop_rx) = watch::channel(false);
     let served = {
@@ -300,7 +302,17 @@ struct Agent {
     device: DeviceHandle,
     hello: pb::RigHello,
     running: Option<RunningJob>,
+    /// The newest coordinator lease epoch a job came with: a job of an
+    /// older one comes from a coordinator that has lost its lease.
+    newest_epoch: u64,
+    /// (campaign, trial index) -> job id of the trials this agent accepted,
+    /// the newest [`RAN_KEPT`]: a trial sent again (a store that lost the
+    /// commit recording it, as the nemesis found) is refused, never rerun.
+    ran: std::collections::VecDeque<((String, u64), String)>,
 }
+
+/// How many accepted trials an agent remembers (a campaign has tens).
+const RAN_KEPT: usize = 4096;
 
 /// What woke the session loop.
 enum Wake {
@@ -586,6 +598,30 @@ impl Agent {
                 .send(result_msg(refuse(format!("rig busy with job {}", r.id))))
                 .await?);
         }
+        if job.lease_epoch != 0 && job.lease_epoch < self.newest_epoch {
+            warn!(job = %job.job_id, campaign = %job.campaign_id, lease_epoch = job.lease_epoch, newest_epoch = self.newest_epoch, "job refused, its coordinator lost the lease");
+            return Ok(tx
+                .send(result_msg(refuse(format!(
+                    "job {} was sent under coordinator lease epoch {}, older than epoch {} this agent has taken jobs from: its coordinator has lost the lease",
+                    job.job_id, job.lease_epoch, self.newest_epoch
+                ))))
+                .await?);
+        }
+        let trial_key = match &job.job {
+            Some(pb::rig_job::Job::Trial(t)) => Some((job.campaign_id.clone(), t.trial_index)),
+            _ => None,
+        };
+        if let Some(key) = &trial_key
+            && let Some((_, before)) = self.ran.iter().find(|(k, _)| k == key)
+        {
+            warn!(job = %job.job_id, campaign = %job.campaign_id, trial = key.1, before = %before, "job refused, this trial already ran here");
+            return Ok(tx
+                .send(result_msg(refuse(format!(
+                    "trial {} of campaign {} already ran on this rig (job {before}); a trial is never run twice",
+                    key.1, job.campaign_id
+                ))))
+                .await?);
+        }
         let checked = Job::from_pb(job.job.clone(), &self.device.opened().limits);
         let checked = match checked {
             Ok(j) => j,
@@ -594,7 +630,19 @@ impl Agent {
                 return Ok(tx.send(result_msg(refuse(e))).await?);
             }
         };
-        info!(job = %job.job_id, campaign = %job.campaign_id, total = checked.total(), "job accepted");
+        self.newest_epoch = self.newest_epoch.max(job.lease_epoch);
+        if let Some(key) = trial_key {
+            if self.ran.len() == RAN_KEPT {
+                self.ran.pop_front();
+            }
+            self.ran.push_back((key, job.job_id.clone()));
+        }
+        let (kind, trial) = match &job.job {
+            Some(pb::rig_job::Job::Trial(t)) => ("trial", Some(t.trial_index)),
+            _ => ("collect", None),
+        };
+        // The nemesis's checker reads this line: one trial index, one run.
+        info!(job = %job.job_id, campaign = %job.campaign_id, kind, trial, lease_epoch = job.lease_epoch, total = checked.total(), "job accepted");
         let abort = self.device.new_abort();
         let total = checked.total();
         let events = self.device.run(&job.job_id, checked, abort.clone());

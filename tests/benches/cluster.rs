@@ -697,6 +697,7 @@ fn in_process(spec: &CampaignSpec, plant: &RealPlant, batch: usize) -> (u64, Ela
                 })
                 .collect(),
             trace_context: Default::default(),
+            lease_epoch: 0,
         };
         let results = evaluate_batch(&b, &[Ok(plant.source())]);
         let mut per: BTreeMap<usize, Vec<Evaluation>> = BTreeMap::new();

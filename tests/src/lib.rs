@@ -7,6 +7,7 @@
 
 pub mod browser;
 pub mod deploy;
+pub mod nemesis;
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -83,6 +84,47 @@ impl Proc {
         Proc {
             name: name.to_string(),
             child: Some(child),
+        }
+    }
+
+    /// As [`Proc::spawn`], with stdout and stderr appended to `log`.
+    pub fn spawn_logged(name: &str, cmd: &mut Command, log: &Path) -> Proc {
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+            .unwrap_or_else(|e| panic!("opening {}: {e}", log.display()));
+        let err = file.try_clone().expect("a file handle clones");
+        let child = cmd
+            .stdin(Stdio::null())
+            .stdout(Stdio::from(file))
+            .stderr(Stdio::from(err))
+            .spawn()
+            .unwrap_or_else(|e| panic!("spawning {name}: {e}"));
+        Proc {
+            name: name.to_string(),
+            child: Some(child),
+        }
+    }
+
+    /// SIGTERM, then SIGKILL if it has not exited within `timeout`; its exit
+    /// code (`None` when killed or never running).
+    pub fn terminate_or_kill(&mut self, timeout: Duration) -> Option<i32> {
+        let mut c = self.child.take()?;
+        let _ = Command::new("kill")
+            .args(["-TERM", &c.id().to_string()])
+            .status();
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Ok(Some(s)) = c.try_wait() {
+                return s.code();
+            }
+            if Instant::now() > deadline {
+                let _ = c.kill();
+                let _ = c.wait();
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
         }
     }
 
@@ -171,9 +213,8 @@ impl Redis {
     }
 
     /// With the append-only file in `dir`, fsynced as deployed
-    /// (`appendfsync` of deploy/k8s/redis/redis.conf, `everysec`): the
-    /// kernel holds what was written, so a SIGKILL of the server loses
-    /// nothing it acknowledged; a machine crash could lose about a second.
+    /// (`appendfsync` of deploy/k8s/redis/redis.conf, `always`): what Redis
+    /// acknowledged is on disk.
     pub fn start_aof_as_deployed(dir: &std::path::Path) -> Redis {
         let conf = concat!(
             env!("CARGO_MANIFEST_DIR"),

@@ -305,25 +305,23 @@ fn fault_redis_sigkilled_and_restarted_with_the_deployed_aof_the_campaign_comple
         down.elapsed()
     );
     redis.restart();
-    // Under `appendfsync everysec` the kernel keeps what Redis wrote, so a
-    // SIGKILL of the server alone loses nothing it acknowledged. Had it
-    // lost some (a write it postponed behind a slow fsync), the coordinator
-    // must halt, saying so, rather than write on top of the hole.
+    // Under the deployed `appendfsync always` Redis fsyncs before it
+    // replies, so a SIGKILL of the server loses nothing it acknowledged:
+    // no halt. (Under `everysec` a write postponed behind a slow fsync was
+    // lost and the coordinator halted on "older snapshot"; the nemesis
+    // found a rig trial run twice that way.)
     wait_until(
-        "the queued commits to land, or a halt",
+        "the queued commits to land",
         Duration::from_secs(30),
         || {
+            assert_eq!(
+                metric(metrics, "twintune_halted"),
+                0.0,
+                "the restarted store lost acknowledged writes"
+            );
             metric(metrics, "twintune_unpersisted_commits") == 0.0
-                || metric(metrics, "twintune_halted") == 1.0
         },
     );
-    if metric(metrics, "twintune_halted") == 1.0 {
-        let out = cli(&url, &["campaign", "status", &id]);
-        let err = String::from_utf8_lossy(&out.stderr);
-        eprintln!("the restarted store had lost acknowledged writes: {err}");
-        assert!(err.contains("older snapshot"), "{err}");
-        return;
-    }
     wait_done(&url, &id, Duration::from_secs(120));
     assert_each_evaluation_applied_once(&redis, &url, &id, 80);
     assert_eq!(metric(metrics, "twintune_halted"), 0.0);
@@ -422,7 +420,13 @@ fn fault_sigterm_on_worker_rig_agent_rig_sim_and_coordinator_each_drains_within_
     // between reading the log and the signal.
     let after = pulses(&log).len() - signalled;
     assert!(after <= 5, "{after} pulses fired after the SIGTERM");
-    assert!(device_estopped(port), "the agent left the device e-stopped");
+    // Its own e-stop (the aborted job's) guarded its own pulses; leaving,
+    // it cleared it, so the next agent works without --reset-estop (the
+    // nemesis found a drained agent's successor failing its trials on it).
+    assert!(
+        !device_estopped(port),
+        "the agent cleared its own e-stop before BYE"
+    );
     assert_eq!(
         sim.terminate(Duration::from_secs(5)),
         Some(0),
@@ -563,8 +567,11 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
         .unwrap();
     let reference =
         pb::ReferenceSpec::try_from(&twintune_control::ReferenceSpec::default()).unwrap();
+    // Each trial an index of its own: an agent refuses one it already ran.
+    let next_trial = std::sync::atomic::AtomicU64::new(0);
     let trial = |id: &str, iterations: u64, vmax: f64, kp: f64| pb::RigCommand {
         msg: Some(pb::rig_command::Msg::Job(pb::RigJob {
+            lease_epoch: 0,
             job_id: id.to_string(),
             campaign_id: "flood".into(),
             job: Some(pb::rig_job::Job::Trial(pb::TrialJob {
@@ -593,6 +600,7 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
                     still_um: 0.0,
                 }),
                 prune_above: None,
+                trial_index: next_trial.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             })),
         })),
     };
@@ -606,6 +614,7 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
                 seed: 1,
                 design: String::new(),
             })),
+            lease_epoch: 0,
         })),
     };
     let results = rt.block_on(async {

@@ -194,6 +194,7 @@ mod tests {
                 })
                 .collect(),
             trace_context: Default::default(),
+            lease_epoch: 0,
         }
     }
 

@@ -234,6 +234,10 @@ async fn session(
         while running.try_join_next().is_some() {}
         match msg.msg {
             Some(pb::coordinator_message::Msg::Batch(batch)) => {
+                // Per batch, so debug; the nemesis's checker reads it
+                // (RUST_LOG=twintune_worker::lease=debug) to see which
+                // coordinator dispatched what, and when.
+                tracing::debug!(target: "twintune_worker::lease", batch = %batch.batch_id, lease_epoch = batch.lease_epoch, tasks = batch.tasks.len(), "batch received");
                 let tx = tx.clone();
                 let cache = cache.clone();
                 let slots = slots.clone();

@@ -163,9 +163,11 @@ struct RigSession<S: Store> {
 
 impl<S: Store + Clone> RigSession<S> {
     async fn send_job(&self, job: RigJob, out: &Outbox<pb::RigCommand>) {
-        tracing::info!(rig = %self.rig, job = %job.job_id, campaign = %job.campaign_id, "rig job sent");
+        let lease_epoch = self.coord.metrics.leader_epoch.load(Ordering::Relaxed);
+        tracing::info!(rig = %self.rig, job = %job.job_id, campaign = %job.campaign_id, lease_epoch, "rig job sent");
         self.coord.metrics.rig_jobs.fetch_add(1, Ordering::Relaxed);
-        let job = pb::RigJob::try_from(&job).expect(WIRE_REFERENCE);
+        let mut job = pb::RigJob::try_from(&job).expect(WIRE_REFERENCE);
+        job.lease_epoch = lease_epoch;
         let msg = pb::RigCommand {
             msg: Some(pb::rig_command::Msg::Job(job)),
         };

@@ -82,6 +82,7 @@ impl<S: Store + Clone> Coordinator<S> {
         }
         let batch = self.core().lease(conn, Instant::now())?;
         let mut batch = pb::Batch::try_from(&batch).expect(WIRE_REFERENCE);
+        batch.lease_epoch = self.metrics.leader_epoch.load(Ordering::Relaxed);
         // Opened only once there is a batch: a span closed unused would still
         // be exported, once per idle poll of every worker.
         let span = tracing::info_span!("lease_batch", batch = %batch.batch_id, candidates = batch.tasks.len());

@@ -101,6 +101,8 @@ pub struct TrialJob {
     pub loop_config: LoopConfig,
     /// Stop before the next pulse once the partial J exceeds this.
     pub prune_above: Option<f64>,
+    /// The trial's index in its campaign's trial log.
+    pub index: u64,
 }
 
 /// What a rig is asked to run.

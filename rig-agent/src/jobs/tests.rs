@@ -125,6 +125,7 @@ pub(crate) fn trial_pb(params: Vec<f64>, iterations: u64, vmax: f64) -> pb::rig_
             ..Default::default()
         })),
         prune_above: None,
+        trial_index: 0,
     })
 }
 
@@ -417,6 +418,70 @@ async fn a_trial_past_its_prune_limit_stops_and_fires_nothing_more() {
     device.close().await;
 }
 
+/// Found by the nemesis: an agent drained mid-trial left the device
+/// e-stopped, so its successor (no --reset-estop) failed its first two
+/// trials on `ERR ESTOP` and held the rig for good. Closing the device now
+/// clears the agent's own e-stop; an operator's stays.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn closing_the_device_clears_the_agents_own_estop_but_never_an_operators() {
+    let sim = Sim::start().await;
+    let device = DeviceHandle::open(sim.url(), config(400.0, Duration::from_millis(5)), false)
+        .await
+        .unwrap();
+    let job = Job::from_pb(
+        Some(trial_pb(paper(), 2_000, 400.0)),
+        &device.opened().limits,
+    )
+    .unwrap();
+    let abort = device.new_abort();
+    let mut rx = device.run("t1", job, abort.clone());
+    let mut rows = 0;
+    loop {
+        match rx.recv().await.unwrap() {
+            JobEvent::Row(_) => {
+                rows += 1;
+                if rows == 10 {
+                    abort.abort("agent shutting down");
+                }
+            }
+            JobEvent::Done { aborted, .. } => {
+                assert!(aborted);
+                break;
+            }
+            JobEvent::Sample(_) => unreachable!(),
+        }
+    }
+    assert!(sim.estopped().await, "the abort e-stopped the device");
+    device.close().await;
+    assert!(
+        !sim.estopped().await,
+        "closed, the agent cleared its own e-stop"
+    );
+
+    // An operator's e-stop survives the close.
+    let device = DeviceHandle::open(sim.url(), config(400.0, Duration::ZERO), false)
+        .await
+        .unwrap();
+    device.estop("from the dashboard");
+    let collect = Job::Collect {
+        samples: 2,
+        vmax_volts: 100.0,
+        seed: 0,
+        design: CollectDesign::Uniform,
+    };
+    let (samples, _, result) = run_job(&device, "c1", collect).await;
+    assert!(
+        samples.is_empty() && result.error.contains("--reset-estop"),
+        "{}",
+        result.error
+    );
+    device.close().await;
+    assert!(
+        sim.estopped().await,
+        "an operator's e-stop is never cleared by a close"
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn abort_mid_trial_stops_before_the_next_pulse_estops_and_resets_before_the_next_job() {
     let sim = Sim::start().await;
@@ -559,6 +624,54 @@ async fn a_device_estop_the_agent_did_not_set_is_never_cleared() {
     );
     assert_eq!(sim.pulses().len(), before);
     assert!(device.snapshot().estopped);
+    device.close().await;
+}
+
+/// Found by the nemesis: an abort that races the device's loss kept the
+/// dead connection, so the next job's RESET failed on it and the job failed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_device_lost_as_its_job_is_aborted_is_opened_again_for_the_next_job() {
+    let sim = Sim::start().await;
+    let port = sim.port;
+    let device = DeviceHandle::open(sim.url(), config(400.0, Duration::from_millis(5)), false)
+        .await
+        .unwrap();
+    let job = Job::from_pb(
+        Some(trial_pb(paper(), 2_000, 400.0)),
+        &device.opened().limits,
+    )
+    .unwrap();
+    let abort = device.new_abort();
+    let mut rx = device.run("t1", job, abort.clone());
+    let mut rows = 0;
+    let mut sim = Some(sim);
+    loop {
+        match rx.recv().await.unwrap() {
+            JobEvent::Row(_) => {
+                rows += 1;
+                if rows == 10 {
+                    // The device goes away, and the coordinator with it.
+                    sim.take().unwrap().stop().await;
+                    abort.abort("connection to the coordinator lost");
+                }
+            }
+            JobEvent::Done { aborted, .. } => {
+                assert!(aborted);
+                break;
+            }
+            JobEvent::Sample(_) => unreachable!(),
+        }
+    }
+    let sim = Sim::start_on(port).await;
+    let collect = Job::Collect {
+        samples: 3,
+        vmax_volts: 100.0,
+        seed: 0,
+        design: CollectDesign::Uniform,
+    };
+    let (samples, _, result) = run_job(&device, "c1", collect).await;
+    assert_eq!((samples.len(), result.error.as_str()), (3, ""));
+    assert_eq!(sim.pulses().len(), 3);
     device.close().await;
 }
 

@@ -231,9 +231,63 @@ async fn refused_and_busy_jobs_send_nothing_and_shutdown_aborts_the_running_tria
         .unwrap()
         .unwrap()
         .unwrap();
+    // The abort's ESTOP was the agent's own: leaving, it sent RESET before
+    // BYE, so the next agent finds the device as this one did. The probe's
+    // FIRE 1 is the only pulse after the stop.
     let fired = sim.pulses().len();
-    assert!(sim.estopped().await, "ESTOP reached the device");
-    assert_eq!(sim.pulses().len(), fired);
+    assert!(
+        !sim.estopped().await,
+        "the agent left the device as it found it"
+    );
+    assert_eq!(sim.pulses().len(), fired + 1);
+}
+
+/// A trial index already run here, or a job of an older coordinator lease
+/// epoch than one already taken, is refused before the wire: the hardware
+/// never runs a trial twice (the nemesis found one sent again after the
+/// store lost its record) nor takes orders from a coordinator that lost
+/// its lease.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_trial_run_before_or_a_job_of_an_older_lease_epoch_is_refused_and_fires_nothing() {
+    let sim = Sim::start().await;
+    let mut coord = Coordinator::start().await;
+    let (task, stopper) = agent(&coord.url, &sim, 400.0, Duration::ZERO);
+    let mut peer = coord.session().await;
+    peer.welcome(1000).await;
+    let job = |id: &str, index: u64, epoch: u64| {
+        let pb::rig_job::Job::Trial(mut t) = trial_pb(paper(), 20, 400.0) else {
+            unreachable!()
+        };
+        t.trial_index = index;
+        pb::rig_command::Msg::Job(pb::RigJob {
+            job_id: id.into(),
+            campaign_id: "camp".into(),
+            job: Some(pb::rig_job::Job::Trial(t)),
+            lease_epoch: epoch,
+        })
+    };
+    peer.send(job("a", 3, 2)).await;
+    let (_, _, r) = peer.until_result("a").await;
+    assert_eq!(r.error, "");
+    let fired = sim.pulses().len();
+    peer.send(job("b", 3, 2)).await;
+    let (_, _, r) = peer.until_result("b").await;
+    assert_eq!(
+        r.error,
+        "trial 3 of campaign camp already ran on this rig (job a); a trial is never run twice"
+    );
+    peer.send(job("c", 4, 1)).await;
+    let (_, _, r) = peer.until_result("c").await;
+    assert!(
+        r.error.contains("lease epoch 1, older than epoch 2"),
+        "{}",
+        r.error
+    );
+    assert_eq!(sim.pulses().len(), fired, "neither reached the device");
+    peer.send(job("d", 4, 3)).await;
+    let (_, _, r) = peer.until_result("d").await;
+    assert_eq!(r.error, "", "a newer epoch and a new trial run");
+    stop(task, stopper).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -324,6 +324,16 @@ impl Core {
         let job = run.job.take()?;
         let commit = match job.state {
             JobState::Collect => match &r.outcome {
+                // A device error after samples arrived (a connection lost
+                // mid-pulse, found by the nemesis): hours of pulses are not
+                // thrown away; the samples stay and the next job asks for
+                // the rest, as after a lost rig. A job that adds nothing
+                // fails the campaign, so a broken device cannot loop.
+                Err(e) if run.samples.len() as u64 > run.progress.samples_collected => {
+                    tracing::warn!(rig = %rig, campaign = %cid, collected = run.samples.len(), error = %e, "collection stopped by a device error; the next job collects the rest");
+                    run.progress.samples_collected = run.samples.len() as u64;
+                    commit_progress(c, vec![])
+                }
                 Err(e) => fail(c, format!("collection on rig {rig} failed: {e}")),
                 Ok(_) => finish_collect(c),
             },

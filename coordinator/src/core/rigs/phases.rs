@@ -97,6 +97,7 @@ pub(super) fn next_rig_job(
                 return Some(Next::Changed(commit_progress(c, vec![])));
             };
             let params = trial.params.clone();
+            let index = trial.index;
             let prune_above = trial.prune_above;
             let iterations = trial.iterations.unwrap_or(c.spec.iterations as u64);
             let reference = trial
@@ -135,6 +136,7 @@ pub(super) fn next_rig_job(
                     iterations,
                     loop_config: c.spec.loop_config,
                     prune_above,
+                    index,
                 }),
             };
             return Some(Next::Job(job, commit));

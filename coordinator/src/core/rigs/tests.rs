@@ -816,6 +816,36 @@ fn collected_samples_are_committed_as_they_arrive_and_a_restart_resumes_from_the
     assert_eq!(run.samples_collected(), 58);
 }
 
+/// Found by the nemesis: a device link cut and healed mid-collection ended
+/// the job with a device error, and the campaign failed with its samples.
+#[test]
+fn a_collection_stopped_by_a_device_error_resumes_unless_it_collected_nothing() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    let j = job(&mut core);
+    core.rig_collect_progress("rig-a", &j.job_id, &samples(40))
+        .unwrap();
+    let lost = |id: &str| JobResult {
+        job_id: id.to_string(),
+        outcome: Err("device: device closed the connection before answering FIRE 10".into()),
+    };
+    core.rig_result("rig-a", &lost(&j.job_id)).unwrap();
+    assert_eq!(core.campaigns["c"].record.state, CampaignState::Running);
+    let j = job(&mut core);
+    let RigWork::Collect(cj) = &j.work else {
+        panic!("the collection goes on: {j:?}")
+    };
+    assert_eq!(cj.samples, 120 - 40, "only what is missing");
+    // A job that collected nothing before its error: the device is broken.
+    core.rig_result("rig-a", &lost(&j.job_id)).unwrap();
+    let c = &core.campaigns["c"];
+    assert_eq!(c.record.state, CampaignState::Failed);
+    assert!(
+        c.record.message.contains("collection on rig rig-a failed"),
+        "{}",
+        c.record.message
+    );
+}
+
 #[test]
 fn rerun_policy_tries_the_aborted_parameters_again_as_a_new_trial() {
     let mut core = core_with(spec(AbortPolicy::Rerun));

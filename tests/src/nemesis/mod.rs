@@ -1,0 +1,485 @@
+//! The nemesis: seeded schedules of overlapping faults over a whole cluster
+//! (an active and a standby coordinator, two workers, two rigs on `rig-sim`
+//! devices, redis-server with AOF as deployed) running three campaigns at
+//! once, and a checker that reads what happened from the history they left.
+//! `scripts/nemesis.sh` runs it; RELIABILITY.md records what it found.
+
+pub mod check;
+pub mod cluster;
+pub mod logs;
+pub mod schedule;
+
+use crate::{Coordinator, Redis, cli, rig_campaign_with, small_campaign};
+use check::{Evidence, Expect, Kind, Violation};
+use cluster::Cluster;
+use schedule::{Fault, FaultKind, Plan};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// A deliberate break the checker must catch (RELIABILITY.md records each).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mutant {
+    /// A history entry of the simulation-only campaign written twice.
+    ApplyTwice,
+    /// A history entry of the simulation-only campaign deleted.
+    LoseEvaluation,
+    /// A pulse fired on rig-a's device, bypassing its agent, while an
+    /// operator's e-stop holds it.
+    FireAfterEstop,
+}
+
+impl std::str::FromStr for Mutant {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Ok(match s {
+            "apply-twice" => Mutant::ApplyTwice,
+            "lose-evaluation" => Mutant::LoseEvaluation,
+            "fire-after-estop" => Mutant::FireAfterEstop,
+            _ => {
+                return Err(format!(
+                    "unknown mutant \"{s}\" (expected one of: apply-twice, lose-evaluation, fire-after-estop)"
+                ));
+            }
+        })
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct Options {
+    /// Schedule i runs with seed `seed + i`.
+    pub seed: u64,
+    pub schedules: u32,
+    /// Start no schedule after this long (None: run them all).
+    pub minutes: Option<f64>,
+    pub kinds: Vec<FaultKind>,
+    /// Faults land within this many ms of the submission.
+    pub window_ms: u64,
+    pub min_faults: usize,
+    /// Schedules' directories go here; a failed schedule's stays.
+    pub out: PathBuf,
+    /// Keep every schedule's directory, not only the failed ones'.
+    pub keep: bool,
+    pub mutant: Option<Mutant>,
+}
+
+/// What all the schedules found.
+#[derive(Clone, Debug, Default)]
+pub struct Summary {
+    pub schedules: u32,
+    pub faults: usize,
+    pub counts: BTreeMap<Kind, usize>,
+    /// (seed, first violation) of each failed schedule.
+    pub failed: Vec<(u64, String)>,
+}
+
+impl Summary {
+    pub fn count(&self, k: Kind) -> usize {
+        self.counts.get(&k).copied().unwrap_or(0)
+    }
+
+    /// The one line the harness prints.
+    pub fn line(&self) -> String {
+        let seeds: Vec<String> = self.failed.iter().map(|(s, _)| s.to_string()).collect();
+        format!(
+            "schedules {}, faults {}, evaluations lost {}, applied twice {}, trials run twice {}, late pulses {}, split-brain {}, failed schedules [{}]",
+            self.schedules,
+            self.faults,
+            self.count(Kind::EvaluationLost),
+            self.count(Kind::AppliedTwice),
+            self.count(Kind::TrialRunTwice),
+            self.count(Kind::LatePulse),
+            self.count(Kind::SplitBrain),
+            seeds.join(", ")
+        )
+    }
+}
+
+/// The simulation-only campaign: chains and a GA population under
+/// `[robust]`, long closed loops so that it lasts through the faults.
+fn sim_campaign(dir: &Path) -> PathBuf {
+    let sub = dir.join("sim");
+    std::fs::create_dir_all(&sub).expect("creating the campaign directory");
+    let p = small_campaign(&sub, 8, 2000);
+    let text = std::fs::read_to_string(&p)
+        .expect("the campaign file just written")
+        .replace("name = \"test\"", "name = \"nemesis sim\"")
+        .replace("populations = 0", "populations = 1")
+        .replace("iterations = 100", "iterations = 3000")
+        + "[ga]\npopulation_size = 10\ngenerations = 30\nbudget = 300\ntournament_size = 2\nelitism = 1\n"
+        + "[robust]\nscenarios = 2\naggregate = \"mean\"\n";
+    std::fs::write(&p, text).expect("writing the campaign file");
+    p
+}
+
+/// The rig campaigns: rig-a on the paper's law, rig-b on the threshold law.
+fn rig_campaigns(dir: &Path) -> [PathBuf; 2] {
+    // The loop within the agents' limit: a campaign above it is refused.
+    let common = format!(
+        "method = \"bo\"\n[rig.confirm]\nrepeats = 1\nmax_repeats = 1\n[loop]\nvmax_volts = {}\n",
+        cluster::AGENT_VMAX
+    );
+    [
+        rig_campaign_with(dir, cluster::RIGS[0], 800, 300, 3, &common),
+        rig_campaign_with(
+            dir,
+            cluster::RIGS[1],
+            800,
+            300,
+            3,
+            &format!("{common}law = \"threshold\"\n"),
+        ),
+    ]
+}
+
+/// The campaign's result as the CLI prints it, without timing fields.
+fn outcome(urls: &str, id: &str) -> Option<serde_json::Value> {
+    let out = cli(urls, &["campaign", "result", id, "--json"]);
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).ok()?;
+    Some(serde_json::json!({ "overall": r["overall"], "optimizers": r["optimizers"] }))
+}
+
+fn submit(urls: &str, file: &Path) -> Result<String, String> {
+    let out = cli(
+        urls,
+        &["campaign", "submit", file.to_str().expect("utf-8 path")],
+    );
+    if !out.status.success() {
+        return Err(format!(
+            "submitting {}: {}",
+            file.display(),
+            String::from_utf8_lossy(&out.stderr)
+        ));
+    }
+    Ok(String::from_utf8_lossy(&out.stdout).trim().to_string())
+}
+
+/// The undisturbed run of the simulation-only campaign: its evaluation
+/// count and outcome.
+pub fn calm_run(dir: &Path) -> Result<(u64, serde_json::Value), String> {
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let redis = Redis::start();
+    let coord = Coordinator::start(
+        &redis,
+        crate::free_port(),
+        &[
+            "--batch-size",
+            "3",
+            "--lease-ms",
+            &cluster::BATCH_LEASE_MS.to_string(),
+        ],
+    );
+    let url = coord.url();
+    let _w = crate::worker(&url, "calm");
+    let id = submit(&url, &sim_campaign(dir))?;
+    let deadline = Instant::now() + Duration::from_secs(300);
+    loop {
+        if let Some(s) = crate::status(&url, &id) {
+            if s["state"] == "done" {
+                let n = s["evaluations"].as_u64().ok_or("no evaluation count")?;
+                return Ok((n, outcome(&url, &id).ok_or("no result")?));
+            }
+            if s["state"] != "running" {
+                return Err(format!(
+                    "the undisturbed run ended {}: {}",
+                    s["state"], s["message"]
+                ));
+            }
+        }
+        if Instant::now() > deadline {
+            return Err("the undisturbed run did not finish in 300 s".into());
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+/// Runs every schedule; `report` hears each schedule's line as it ends.
+pub fn run(opts: &Options, mut report: impl FnMut(&str)) -> Result<Summary, String> {
+    std::fs::create_dir_all(&opts.out).map_err(|e| format!("{}: {e}", opts.out.display()))?;
+    let t = Instant::now();
+    let calm = calm_run(&opts.out.join("calm"))?;
+    report(&format!(
+        "undisturbed run of the simulation-only campaign: {} evaluations in {:.1} s, best {}",
+        calm.0,
+        t.elapsed().as_secs_f64(),
+        calm.1["overall"]["best_cost"]
+    ));
+    let started = Instant::now();
+    let mut summary = Summary::default();
+    for i in 0..opts.schedules {
+        if let Some(m) = opts.minutes
+            && started.elapsed().as_secs_f64() > m * 60.0
+        {
+            report(&format!("--minutes {m} reached: {i} schedules run"));
+            break;
+        }
+        let seed = opts.seed.wrapping_add(i as u64);
+        let dir = opts.out.join(format!("schedule-{seed}"));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (faults, violations) = schedule(seed, opts, &dir, &calm);
+        summary.schedules += 1;
+        summary.faults += faults;
+        for v in &violations {
+            *summary.counts.entry(v.kind).or_default() += 1;
+        }
+        match violations.first() {
+            Some(v) => {
+                summary.failed.push((seed, v.what.clone()));
+                report(&format!(
+                    "schedule {seed}: {faults} faults, {} violations, first: {:?} {} (logs kept in {})",
+                    violations.len(),
+                    v.kind,
+                    v.what,
+                    dir.display()
+                ));
+                for v in &violations[1..] {
+                    report(&format!("  also: {:?} {}", v.kind, v.what));
+                }
+            }
+            None => {
+                report(&format!("schedule {seed}: {faults} faults, no violation"));
+                if !opts.keep {
+                    let _ = std::fs::remove_dir_all(&dir);
+                }
+            }
+        }
+    }
+    Ok(summary)
+}
+
+/// One schedule on a fresh cluster: the faults that landed and what the
+/// checker found. A schedule that could not even run is one violation.
+fn schedule(
+    seed: u64,
+    opts: &Options,
+    dir: &Path,
+    calm: &(u64, serde_json::Value),
+) -> (usize, Vec<Violation>) {
+    let plan = Plan {
+        window_ms: opts.window_ms,
+        min_faults: opts.min_faults,
+        kinds: opts.kinds.clone(),
+        leader_lease_ms: cluster::LEADER_LEASE_MS,
+        batch_lease_ms: cluster::BATCH_LEASE_MS,
+    };
+    let mut faults = schedule::draw(seed, &plan);
+    match opts.mutant {
+        // The e-stop the mutant fires after, early enough to land.
+        Some(Mutant::FireAfterEstop) => faults.insert(
+            0,
+            Fault {
+                at_ms: 3000,
+                kind: FaultKind::Estop,
+                target: 0,
+                hold_ms: 3000,
+            },
+        ),
+        _ => {}
+    }
+    let _ = std::fs::create_dir_all(dir);
+    let _ = std::fs::write(
+        dir.join("schedule.txt"),
+        faults.iter().map(|f| format!("{f}\n")).collect::<String>(),
+    );
+    let mut c = Cluster::start(dir);
+    let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        drive(&mut c, opts, dir, &faults)
+    }));
+    let (landed, ids) = match run {
+        Ok(Ok(x)) => x,
+        Ok(Err(e)) => {
+            c.stop();
+            return (
+                0,
+                vec![Violation {
+                    kind: Kind::NotDone,
+                    what: e,
+                }],
+            );
+        }
+        Err(p) => {
+            c.stop();
+            let what = p
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "the harness panicked".into());
+            return (
+                0,
+                vec![Violation {
+                    kind: Kind::NotDone,
+                    what,
+                }],
+            );
+        }
+    };
+    let urls = c.urls();
+    let sim_outcome = outcome(&urls, &ids[2]);
+    c.stop();
+    if let Some(m) = opts.mutant {
+        tamper(m, &c, &ids[2]);
+    }
+    let ev = Evidence {
+        redis_port: c.redis.port,
+        campaigns: vec![
+            Expect {
+                id: ids[0].clone(),
+                rig: Some(0),
+                calm: None,
+            },
+            Expect {
+                id: ids[1].clone(),
+                rig: Some(1),
+                calm: None,
+            },
+            Expect {
+                id: ids[2].clone(),
+                rig: None,
+                calm: Some(calm.clone()),
+            },
+        ],
+        outcome: sim_outcome,
+        coordinator_logs: c.logs("coordinator"),
+        worker_logs: c.logs("worker"),
+        agent_logs: c.logs("agent"),
+        pulse_logs: c.pulse_logs.to_vec(),
+        vmax: cluster::AGENT_VMAX,
+    };
+    (landed, check::check(&ev))
+}
+
+/// Submits the three campaigns, runs the faults, heals, and waits for the
+/// campaigns to end; the faults that landed and the campaign ids.
+fn drive(
+    c: &mut Cluster,
+    opts: &Options,
+    dir: &Path,
+    faults: &[Fault],
+) -> Result<(usize, [String; 3]), String> {
+    let urls = c.urls();
+    let ready = Instant::now() + Duration::from_secs(30);
+    loop {
+        let out = cli(&urls, &["rig", "list"]);
+        let text = String::from_utf8_lossy(&out.stdout);
+        if cluster::RIGS.iter().all(|r| text.contains(r)) && text.matches("idle").count() >= 2 {
+            break;
+        }
+        if Instant::now() > ready {
+            return Err(format!("the rigs did not register in 30 s: {text}"));
+        }
+        c.supervise();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let [a, b] = rig_campaigns(dir);
+    let ids = [
+        submit(&urls, &a)?,
+        submit(&urls, &b)?,
+        submit(&urls, &sim_campaign(dir))?,
+    ];
+    c.note(&format!("submitted {ids:?}"));
+    // (time, begin?, fault index), in time order.
+    let t0 = Instant::now();
+    let mut events: Vec<(u64, bool, usize)> = faults
+        .iter()
+        .enumerate()
+        .map(|(i, f)| (f.at_ms, true, i))
+        .collect();
+    events.sort();
+    let mut landed = 0;
+    let mut k = 0;
+    let mut mutant_fired = false;
+    while k < events.len() {
+        let now = t0.elapsed().as_millis() as u64;
+        if k < events.len() && events[k].0 <= now {
+            let (_, begin, i) = events[k];
+            k += 1;
+            let f = &faults[i];
+            if begin {
+                if c.begin(f) {
+                    landed += 1;
+                    events.push((now + f.hold_ms, false, i));
+                    events[k..].sort();
+                }
+            } else {
+                if opts.mutant == Some(Mutant::FireAfterEstop)
+                    && f.kind == FaultKind::Estop
+                    && !mutant_fired
+                {
+                    fire_directly(c, 0);
+                    mutant_fired = true;
+                }
+                c.end(f);
+            }
+            continue;
+        }
+        c.supervise();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    c.heal_all();
+    c.note("every fault undone; waiting for the campaigns");
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let mut con = redis::Client::open(c.redis.url())
+        .and_then(|cl| cl.get_connection())
+        .map_err(|e| format!("reading the store: {e}"))?;
+    loop {
+        // Done in the store: the record's last commit has landed, and with
+        // it (commits land in order) every evaluation before it.
+        let states: Vec<String> = ids
+            .iter()
+            .map(|id| {
+                let r: Option<String> = redis::cmd("GET")
+                    .arg(format!("twintune:campaign:{id}"))
+                    .query(&mut con)
+                    .unwrap_or(None);
+                r.and_then(|r| serde_json::from_str::<serde_json::Value>(&r).ok())
+                    .map(|v| v["state"].as_str().unwrap_or("").to_string())
+                    .unwrap_or_default()
+            })
+            .collect();
+        if states.iter().all(|s| s != "running") {
+            c.note(&format!("campaigns ended: {states:?}"));
+            break;
+        }
+        if Instant::now() > deadline {
+            c.note(&format!("campaigns not ended in 300 s: {states:?}"));
+            break;
+        }
+        c.supervise();
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    Ok((landed, ids))
+}
+
+/// The fire-after-estop mutant: a client of its own on the device, past
+/// the agent, clears the e-stop and fires one pulse.
+fn fire_directly(c: &mut Cluster, rig: usize) {
+    use std::io::{BufRead, BufReader, Write};
+    let port = c.device_port(rig);
+    if let Ok(mut s) = std::net::TcpStream::connect(("127.0.0.1", port)) {
+        let _ = s.set_read_timeout(Some(Duration::from_secs(5)));
+        let mut r = BufReader::new(s.try_clone().expect("a tcp stream clones"));
+        for cmd in ["HELLO 1", "RESET", "FIRE 20", "BYE"] {
+            let _ = writeln!(s, "{cmd}");
+            let mut reply = String::new();
+            let _ = r.read_line(&mut reply);
+        }
+    }
+    c.note("mutant: fired 20 V on the device past its agent");
+}
+
+/// The store mutants, after the run and before the checker.
+fn tamper(m: Mutant, c: &Cluster, sim: &str) {
+    let key = format!("twintune:campaign:{sim}:history");
+    match m {
+        Mutant::ApplyTwice => {
+            let _ = c
+                .redis
+                .cli(&["XADD", &key, "*", "evaluation", "0", "optimizer", "0"]);
+        }
+        Mutant::LoseEvaluation => {
+            let _ = c.redis.cli(&["XDEL", &key, "0-2"]);
+        }
+        _ => {}
+    }
+}
