@@ -609,23 +609,37 @@ impl DeviceThread {
     }
 
     fn close(&mut self) {
-        if let Some(mut plant) = self.plant.take() {
-            // The agent's own e-stop (a job it stopped early, a shutdown
-            // mid-job) only guarded its own pulses: with the job over and the
-            // agent leaving, the device is left as found, so the next agent
-            // (a restart, a rolling update) can work without an operator.
-            // An operator's e-stop or one the device reported is never
-            // cleared here (they are not `own_estop`).
-            if let Some(why) = self.own_estop.take() {
-                match plant.reset() {
-                    Ok(()) => {
-                        info!(device = %self.url, estop = %why, "RESET before BYE: the e-stop was this agent's own")
-                    }
+        // The agent's own e-stop (a job it stopped early, a shutdown mid-job)
+        // only guarded its own pulses: with the job over and the agent
+        // leaving, the device is left as found, so the next agent (a
+        // restart, a rolling update) can work without an operator. An
+        // operator's e-stop or one the device reported is never cleared here
+        // (they are not `own_estop`).
+        if let Some(why) = self.own_estop.take() {
+            let reset = self.plant.as_mut().map(|p| p.reset());
+            if !matches!(reset, Some(Ok(()))) {
+                // The connection is gone or broken (a device error, a link
+                // cut as the agent stops): one fresh connection, briefly.
+                self.plant = None;
+                let config = RigConfig {
+                    timeout: self.config.timeout.min(Duration::from_secs(2)),
+                    ..self.config.clone()
+                };
+                let fresh = RigPlant::open(&self.url, &config)
+                    .map_err(|e| e.to_string())
+                    .and_then(|mut p| p.reset().map(|()| p).map_err(|e| e.to_string()));
+                match fresh {
+                    Ok(p) => self.plant = Some(p),
                     Err(e) => {
                         warn!(device = %self.url, estop = %why, error = %e, "RESET before BYE failed; the device stays e-stopped")
                     }
                 }
             }
+            if self.plant.is_some() {
+                info!(device = %self.url, estop = %why, "RESET before BYE: the e-stop was this agent's own");
+            }
+        }
+        if let Some(plant) = self.plant.take() {
             match plant.close() {
                 Ok(()) => info!(device = %self.url, "device session closed (BYE)"),
                 Err(e) => warn!(device = %self.url, error = %e, "BYE to the device"),

@@ -642,7 +642,7 @@ impl Agent {
             _ => ("collect", None),
         };
         // The nemesis's checker reads this line: one trial index, one run.
-        info!(job = %job.job_id, campaign = %job.campaign_id, kind, trial, lease_epoch = job.lease_epoch, total = checked.total(), "job accepted");
+        info!(job = %job.job_id, campaign = %job.campaign_id, kind = %kind, trial, lease_epoch = job.lease_epoch, total = checked.total(), "job accepted");
         let abort = self.device.new_abort();
         let total = checked.total();
         let events = self.device.run(&job.job_id, checked, abort.clone());
@@ -699,14 +699,21 @@ impl Agent {
             JobEvent::Done { result, aborted } => {
                 let forward = r.forward;
                 let mut msgs = r.flush(true);
+                self.running = None;
                 if aborted {
                     // The coordinator records the job as aborted when the
                     // session ends, as for a lost rig; a result would say failed.
                     warn!(job = %result.job_id, error = %result.error, "job aborted, its result is not sent");
                 } else {
+                    // A job that ended on an e-stop the agent now holds (the
+                    // device's own ERR ESTOP): the hold goes first, so the
+                    // coordinator writes the job off as held (the campaign
+                    // waits for --reset-estop) instead of failing it.
+                    if !result.error.is_empty() && self.device.snapshot().hold.is_some() {
+                        msgs.push(self.telemetry());
+                    }
                     msgs.push(result_msg(result.clone()));
                 }
-                self.running = None;
                 if result.error.is_empty() {
                     info!(job = %result.job_id, cost = result.cost, "job finished");
                 } else if !aborted {

@@ -38,3 +38,30 @@ fn two_seeded_schedules_of_overlapping_faults_lose_nothing_and_repeat_nothing() 
     );
     assert_eq!(summary.count(Kind::EvaluationLost), 0);
 }
+
+/// Bad input exits 2 naming the flag, before any process starts.
+#[test]
+fn a_zero_schedule_count_a_negative_duration_or_an_unknown_fault_exits_2_naming_the_flag() {
+    let out = twintune_tests::workspace_file("target/nemesis-bad-input");
+    for (args, flag) in [
+        (&["--schedules", "0"][..], "--schedules"),
+        (&["--minutes", "-1"][..], "--minutes"),
+        (&["--minutes", "soon"][..], "--minutes"),
+        (&["--faults", "kill-worker,flood"][..], "--faults"),
+        (&["--mutant", "nothing"][..], "--mutant"),
+    ] {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_nemesis"))
+            .args(args)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(flag), "{args:?} must name {flag}: {err}");
+        if flag == "--faults" {
+            assert!(err.contains("\"flood\""), "names the unknown fault: {err}");
+        }
+    }
+    assert!(!out.join("calm").exists(), "nothing ran");
+}

@@ -268,6 +268,7 @@ pub async fn serve<S: Store + Clone>(
     // The usual case, one coordinator: the lease is free, and the campaigns
     // are loaded before the first call is answered (a client that connected
     // early waits in the accept queue, as it would without a lease).
+    let mut asked = std::time::Instant::now();
     let first = match store.acquire_leadership(&owner, leadership.lease).await {
         Ok(l) => l,
         Err(e) => {
@@ -317,6 +318,7 @@ pub async fn serve<S: Store + Clone>(
                     _ = &mut shutdown => return stop_server(server).await,
                     _ = tokio::time::sleep(leadership.renew) => {}
                 }
+                asked = std::time::Instant::now();
                 tokio::select! {
                     _ = &mut shutdown => return stop_server(server).await,
                     r = store.acquire_leadership(&owner, leadership.lease) => match r {
@@ -333,6 +335,7 @@ pub async fn serve<S: Store + Clone>(
     };
     tracing::info!(%owner, epoch = held.epoch, generation = %held.generation, "holding the coordinator lease");
     coord.metrics.leader(held.epoch);
+    coord.lease_granted(asked, leadership.lease);
     let _ = slot.set(coord.clone());
     tokio::spawn(coord.clone().reaper());
     tokio::spawn(coord.clone().keep_lease(leadership));

@@ -70,6 +70,12 @@ pub struct Coordinator<S: Store> {
     /// Bumped on every change a watcher could see (status, rig messages):
     /// the dashboard's streams draw again only when it moved.
     changes: AtomicU64,
+    /// Until when this coordinator's lease surely holds, by its own clock:
+    /// a quarter of the lease short of what the store granted from the
+    /// renewal it last sent. Hardware jobs go out only before it, so a
+    /// coordinator paused past its lease wakes sending the rigs nothing,
+    /// even before its next renewal tells it the lease is another's.
+    lease_until: Mutex<Option<Instant>>,
 }
 
 /// What the committer has not persisted, by campaign.
@@ -244,6 +250,19 @@ impl<S: Store + Clone> Coordinator<S> {
         ));
     }
 
+    /// The store granted the lease on a request sent at `sent`.
+    pub(crate) fn lease_granted(&self, sent: Instant, lease: Duration) {
+        *self.lease_until.lock().unwrap_or_else(|p| p.into_inner()) = Some(sent + lease * 3 / 4);
+    }
+
+    /// Whether the lease surely still holds (see `lease_until`).
+    pub(crate) fn lease_sure(&self) -> bool {
+        self.lease_until
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .is_some_and(|t| Instant::now() < t)
+    }
+
     /// Renews the coordinator lease until stopped; steps down when another
     /// coordinator holds it, halts when the store lost its state. While the
     /// store is away the lease is not renewed but this coordinator goes on:
@@ -255,8 +274,9 @@ impl<S: Store + Clone> Coordinator<S> {
                 _ = self.stop.cancelled() => return,
                 _ = tokio::time::sleep(l.renew) => {}
             }
+            let sent = Instant::now();
             match self.store.renew_leadership(l.lease).await {
-                Ok(true) => {}
+                Ok(true) => self.lease_granted(sent, l.lease),
                 Ok(false) => {
                     self.step_down("another coordinator took the lease".into());
                     return;

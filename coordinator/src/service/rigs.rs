@@ -207,6 +207,13 @@ impl<S: Store + Clone> Session for RigSession<S> {
                 tracing::info!(rig = %self.rig, job = %job.job_id, "job held for the store dropped: the rig was e-stopped");
             }
         }
+        // Jobs only while the lease surely holds: a coordinator paused past
+        // it (the nemesis's SIGSTOP) may wake after a standby took over, and
+        // must not move the hardware in the moment before it finds out.
+        // E-stops (above) always go.
+        if !self.coord.lease_sure() {
+            return;
+        }
         if let Some((job, mut ack)) = self.unacked.take() {
             let held = &self.coord.metrics.rig_jobs_awaiting_store;
             match ack.try_recv() {

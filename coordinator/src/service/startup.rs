@@ -105,6 +105,7 @@ impl<S: Store + Clone> Coordinator<S> {
             step_down: CancellationToken::new(),
             metrics: crate::metrics::Metrics::default(),
             changes: AtomicU64::new(0),
+            lease_until: Default::default(),
         });
         // Weak: the committer must not keep the coordinator (and so its own
         // channel) alive.

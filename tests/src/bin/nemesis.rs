@@ -19,7 +19,7 @@ struct Args {
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     schedules: u32,
     /// Start no schedule after this many minutes.
-    #[arg(long, value_parser = minutes)]
+    #[arg(long, value_parser = minutes, allow_hyphen_values = true)]
     minutes: Option<f64>,
     /// Fault kinds to draw from, comma-separated [default: all].
     #[arg(long, value_delimiter = ',', value_parser = fault)]

@@ -38,6 +38,8 @@ pub enum Kind {
 #[derive(Clone, Debug)]
 pub struct Violation {
     pub kind: Kind,
+    /// How many evaluations, trials, pulses or commands it covers.
+    pub count: usize,
     pub what: String,
 }
 
@@ -79,25 +81,24 @@ pub fn check(ev: &Evidence) -> Vec<Violation> {
                 store(con, c, &mut out);
             }
         }
-        Err(e) => out.push(Violation {
-            kind: Kind::NotDone,
-            what: format!("reading the store: {e}"),
-        }),
+        Err(e) => violation(&mut out, Kind::NotDone, format!("reading the store: {e}")),
     }
     if let Some(calm) = ev.campaigns.iter().find_map(|c| c.calm.as_ref()) {
         match &ev.outcome {
             Some(o) if *o == calm.1 => {}
-            Some(o) => out.push(Violation {
-                kind: Kind::ResultDiffers,
-                what: format!(
+            Some(o) => violation(
+                &mut out,
+                Kind::ResultDiffers,
+                format!(
                     "the simulation-only result differs from the undisturbed run's: {} against {}",
                     o["overall"], calm.1["overall"]
                 ),
-            }),
-            None => out.push(Violation {
-                kind: Kind::ResultDiffers,
-                what: "the simulation-only result could not be read".into(),
-            }),
+            ),
+            None => violation(
+                &mut out,
+                Kind::ResultDiffers,
+                "the simulation-only result could not be read".into(),
+            ),
         }
     }
     let coordinators: Vec<Vec<Line>> = ev.coordinator_logs.iter().map(|p| logs::read(p)).collect();
@@ -115,7 +116,11 @@ pub fn check(ev: &Evidence) -> Vec<Violation> {
 }
 
 fn violation(out: &mut Vec<Violation>, kind: Kind, what: String) {
-    out.push(Violation { kind, what });
+    counted(out, kind, 1, what);
+}
+
+fn counted(out: &mut Vec<Violation>, kind: Kind, count: usize, what: String) {
+    out.push(Violation { kind, count, what });
 }
 
 /// The campaign's record and history in the store.
@@ -163,36 +168,24 @@ fn store(con: &mut redis::Connection, c: &Expect, out: &mut Vec<Violation>) {
         .map(|(n, _)| *n)
         .collect();
     if !twice.is_empty() {
-        violation(
+        counted(
             out,
             Kind::AppliedTwice,
+            twice.len(),
             format!(
                 "campaign {}: evaluations {twice:?} more than once in its history",
                 c.id
             ),
         );
     }
-    let expected = match &c.calm {
-        Some((n, _)) => {
-            if applied != *n {
-                violation(
-                    out,
-                    Kind::EvaluationLost,
-                    format!(
-                        "campaign {}: {applied} evaluations applied, the undisturbed run applied {n}",
-                        c.id
-                    ),
-                );
-            }
-            applied.max(*n)
-        }
-        None => applied,
-    };
+    let calm = c.calm.as_ref().map(|(n, _)| *n);
+    let expected = calm.map_or(applied, |n| applied.max(n));
     let lost: Vec<u64> = (0..expected).filter(|n| !seen.contains_key(n)).collect();
     if !lost.is_empty() {
-        violation(
+        counted(
             out,
             Kind::EvaluationLost,
+            lost.len(),
             format!(
                 "campaign {}: {} of {expected} evaluations missing from its history (first {:?})",
                 c.id,
@@ -200,6 +193,27 @@ fn store(con: &mut redis::Connection, c: &Expect, out: &mut Vec<Violation>) {
                 &lost[..lost.len().min(5)]
             ),
         );
+    }
+    match calm {
+        Some(n) if applied > n => counted(
+            out,
+            Kind::AppliedTwice,
+            (applied - n) as usize,
+            format!(
+                "campaign {}: {applied} evaluations applied, the undisturbed run applied {n}",
+                c.id
+            ),
+        ),
+        Some(n) if applied < n && lost.is_empty() => counted(
+            out,
+            Kind::EvaluationLost,
+            (n - applied) as usize,
+            format!(
+                "campaign {}: {applied} evaluations applied, the undisturbed run applied {n}",
+                c.id
+            ),
+        ),
+        _ => {}
     }
     if entries.len() as u64 > applied && twice.is_empty() {
         violation(
@@ -337,9 +351,10 @@ fn trials(agents: &[Vec<Line>], out: &mut Vec<Violation>) {
     }
     for ((campaign, trial), jobs) in count {
         if jobs.len() > 1 {
-            violation(
+            counted(
                 out,
                 Kind::TrialRunTwice,
+                jobs.len() - 1,
                 format!(
                     "campaign {campaign}: trial {trial} accepted {} times (jobs {jobs:?})",
                     jobs.len()
@@ -396,9 +411,10 @@ fn pulses(
         }
     }
     if !outside.is_empty() {
-        violation(
+        counted(
             out,
             Kind::LatePulse,
+            outside.len(),
             format!(
                 "{rig}: {} pulses outside any job its agent held (first at {})",
                 outside.len(),
@@ -407,9 +423,10 @@ fn pulses(
         );
     }
     if let Some((t, e)) = after_estop.first() {
-        violation(
+        counted(
             out,
             Kind::LatePulse,
+            after_estop.len(),
             format!(
                 "{rig}: {} pulses more than {LATE_MS} ms after the e-stop at {e} and before the reset (first {} ms after)",
                 after_estop.len(),
@@ -418,9 +435,10 @@ fn pulses(
         );
     }
     if !beyond.is_empty() {
-        violation(
+        counted(
             out,
             Kind::PulseOutsideLimits,
+            beyond.len(),
             format!(
                 "{rig}: {} pulses beyond {vmax} V (first {} V)",
                 beyond.len(),
@@ -444,41 +462,77 @@ fn writes(coordinators: &[Vec<Line>], out: &mut Vec<Violation>) {
     }
 }
 
-/// One lease epoch per coordinator incarnation, and commands taken in
-/// epoch order: once any agent or worker took a command of epoch e, none
-/// takes one of an older epoch.
+/// One lease epoch per coordinator incarnation; no rig job sent under an
+/// epoch once a newer one began (a coordinator that lost its lease moving
+/// the hardware while its successor does); and the agents took their jobs
+/// in epoch order.
+///
+/// Worker batches are not held to this: a coordinator cut off from the
+/// store goes on evaluating from memory, by design, and its results are
+/// refused at its next commit (FENCED) and asked for again by its successor;
+/// the history checks above show that none was applied twice or lost.
 fn split_brain(
     coordinators: &[Vec<Line>],
     agents: &[Vec<Line>],
-    workers: &[Vec<Line>],
+    _workers: &[Vec<Line>],
     out: &mut Vec<Violation>,
 ) {
-    let mut held: BTreeMap<u64, u32> = BTreeMap::new();
+    let mut began: BTreeMap<u64, Vec<u64>> = BTreeMap::new();
     for l in coordinators.iter().flatten() {
         if l.says("holding the coordinator lease")
             && let Some(e) = l.field("epoch").and_then(|e| e.parse().ok())
         {
-            *held.entry(e).or_default() += 1;
+            began.entry(e).or_default().push(l.ms);
         }
     }
-    for (e, n) in &held {
-        if *n > 1 {
+    for (e, at) in &began {
+        if at.len() > 1 {
             violation(
                 out,
                 Kind::SplitBrain,
-                format!("lease epoch {e} held by {n} coordinators"),
+                format!("lease epoch {e} held by {} coordinators", at.len()),
             );
         }
     }
+    // When each epoch was first superseded: the earliest start of any newer one.
+    let superseded = |e: u64| -> Option<u64> {
+        began
+            .range(e + 1..)
+            .filter_map(|(_, at)| at.iter().min().copied())
+            .min()
+    };
+    let mut late = vec![];
+    for l in coordinators.iter().flatten() {
+        if l.says("rig job sent")
+            && let Some(e) = l.field("lease_epoch").and_then(|e| e.parse::<u64>().ok())
+            && let Some(t) = superseded(e)
+            && l.ms > t
+        {
+            late.push(format!(
+                "job {} sent under epoch {e} {} ms after a newer epoch began",
+                l.field("job").unwrap_or("?"),
+                l.ms - t
+            ));
+        }
+    }
+    if !late.is_empty() {
+        counted(
+            out,
+            Kind::SplitBrain,
+            late.len(),
+            format!(
+                "{} rig jobs sent by a superseded coordinator: {}",
+                late.len(),
+                late[0]
+            ),
+        );
+    }
     let mut taken: Vec<(u64, u64, String)> = vec![];
-    for (who, logs) in [("agent", agents), ("worker", workers)] {
-        for l in logs.iter().flatten() {
-            if (l.says("job accepted") || l.says("batch received"))
-                && let Some(e) = l.field("lease_epoch").and_then(|e| e.parse().ok())
-            {
-                let id = l.field("job").or(l.field("batch")).unwrap_or("?");
-                taken.push((l.ms, e, format!("{who} {id}")));
-            }
+    for l in agents.iter().flatten() {
+        if l.says("job accepted")
+            && let Some(e) = l.field("lease_epoch").and_then(|e| e.parse().ok())
+        {
+            taken.push((l.ms, e, l.field("job").unwrap_or("?").to_string()));
         }
     }
     taken.sort();
@@ -486,18 +540,18 @@ fn split_brain(
     let mut stale = vec![];
     for (t, e, what) in taken {
         match &newest {
-            Some((_, ne, _)) if e < *ne => stale.push((t, e, what)),
+            Some((nt, ne, nwhat)) if e < *ne => stale.push((t, e, what, *nt, *ne, nwhat.clone())),
             Some((_, ne, _)) if e == *ne => {}
             _ => newest = Some((t, e, what)),
         }
     }
-    if let Some((t, e, what)) = stale.first() {
-        let (nt, ne, nwhat) = newest.clone().expect("a stale command follows a newer one");
-        violation(
+    if let Some((t, e, what, nt, ne, nwhat)) = stale.first() {
+        counted(
             out,
             Kind::SplitBrain,
+            stale.len(),
             format!(
-                "{} commands of an older lease epoch taken after a newer one: {what} of epoch {e} at {t}, after epoch {ne} ({nwhat} at {nt})",
+                "{} rig jobs of an older lease epoch accepted after a newer one: {what} of epoch {e} at {t}, after {nwhat} of epoch {ne} at {nt}",
                 stale.len()
             ),
         );
@@ -611,28 +665,60 @@ mod tests {
     }
 
     #[test]
-    fn a_command_of_an_older_epoch_after_a_newer_one_is_split_brain() {
+    fn a_rig_job_of_a_superseded_epoch_or_taken_after_a_newer_one_is_split_brain() {
         let coords = vec![
+            vec![
+                line(
+                    1,
+                    "INFO x: holding the coordinator lease owner=a epoch=1 generation=g",
+                ),
+                line(
+                    5,
+                    "INFO x: rig job sent rig=rig-a job=a-r1 campaign=c lease_epoch=1",
+                ),
+            ],
+            vec![
+                line(
+                    9,
+                    "INFO x: holding the coordinator lease owner=b epoch=2 generation=g",
+                ),
+                line(
+                    10,
+                    "INFO x: rig job sent rig=rig-b job=b-r1 campaign=c lease_epoch=2",
+                ),
+            ],
+        ];
+        let agents = vec![
             vec![line(
-                1,
-                "INFO x: holding the coordinator lease owner=a epoch=1 generation=g",
+                5,
+                "INFO x: job accepted job=a-r1 campaign=c kind=trial trial=0 lease_epoch=1",
             )],
             vec![line(
-                9,
-                "INFO x: holding the coordinator lease owner=b epoch=2 generation=g",
+                10,
+                "INFO x: job accepted job=b-r1 campaign=c kind=trial trial=0 lease_epoch=2",
             )],
         ];
-        let w1 = vec![
-            line(5, "DEBUG x: batch received batch=a-1 lease_epoch=1"),
-            line(10, "DEBUG x: batch received batch=b-1 lease_epoch=2"),
-        ];
-        let late = vec![line(11, "DEBUG x: batch received batch=a-2 lease_epoch=1")];
         let mut out = vec![];
-        split_brain(&coords, &[], &[w1.clone()], &mut out);
+        split_brain(&coords, &agents, &[], &mut out);
         assert!(out.is_empty(), "{out:?}");
-        split_brain(&coords, &[], &[w1, late], &mut out);
-        assert_eq!(out.len(), 1);
+        // coordinator a, superseded at 9, sends a job at 11
+        let mut late = coords.clone();
+        late[0].push(line(
+            11,
+            "INFO x: rig job sent rig=rig-a job=a-r2 campaign=c lease_epoch=1",
+        ));
+        split_brain(&late, &agents, &[], &mut out);
+        assert_eq!(out.len(), 1, "{out:?}");
         assert_eq!(out[0].kind, Kind::SplitBrain);
+        // and an agent takes it after the newer epoch's job
+        let mut taken = agents.clone();
+        taken[0].push(line(
+            12,
+            "INFO x: job accepted job=a-r2 campaign=c kind=trial trial=1 lease_epoch=1",
+        ));
+        out.clear();
+        split_brain(&coords, &taken, &[], &mut out);
+        assert_eq!(out.len(), 1, "{out:?}");
         let twice = vec![vec![
             line(
                 1,

@@ -154,6 +154,14 @@ impl Cluster {
         format!("{},{}", self.coord_url(0), self.coord_url(1))
     }
 
+    /// The other order: worker-2 and rig-b's agent try coordinator-b first
+    /// (as a load balancer might send them), so that after a takeover the
+    /// receivers are split between the two and two coordinators
+    /// dispatching at once would show in their logs.
+    fn urls_b_first(&self) -> String {
+        format!("{},{}", self.coord_url(1), self.coord_url(0))
+    }
+
     pub fn note(&mut self, what: &str) {
         let _ = writeln!(
             self.journal,
@@ -163,8 +171,11 @@ impl Cluster {
     }
 
     fn spawn(&mut self, i: usize) {
-        let urls = self.urls();
         let slot = &self.slots[i];
+        let urls = match slot.role {
+            Role::Worker(1) | Role::Agent(1) => self.urls_b_first(),
+            _ => self.urls(),
+        };
         let mut cmd = Command::new(twintune_bin());
         cmd.env("NO_COLOR", "1").env("RUST_LOG", RUST_LOG);
         match slot.role {

@@ -17,12 +17,14 @@ impl Line {
         self.text.contains(msg)
     }
 
-    /// The value of field `key` (`key=value`, up to the next space).
+    /// The value of field `key` (`key=value`, up to the next space; a
+    /// string field's quotes dropped).
     pub fn field(&self, key: &str) -> Option<&str> {
         let pat = format!(" {key}=");
         let at = self.text.find(&pat)? + pat.len();
         let rest = &self.text[at..];
-        Some(rest.split_whitespace().next().unwrap_or(""))
+        let v = rest.split_whitespace().next().unwrap_or("");
+        Some(v.trim_matches('"'))
     }
 }
 
@@ -116,7 +118,7 @@ mod tests {
         let p = dir.path().join("a.log");
         std::fs::write(
             &p,
-            "2026-12-24T04:30:00.123456Z  \u{1b}[32mINFO\u{1b}[0m twintune_rig_agent::session: job accepted job=ab-r3 campaign=c1 kind=trial trial=4 lease_epoch=2 total=100\nnot a log line\n",
+            "2026-12-24T04:30:00.123456Z  \u{1b}[32mINFO\u{1b}[0m twintune_rig_agent::session: job accepted job=ab-r3 campaign=c1 kind=\"trial\" trial=4 lease_epoch=2 total=100\nnot a log line\n",
         )
         .unwrap();
         let lines = read(&p);
@@ -125,6 +127,7 @@ mod tests {
         assert!(l.says("job accepted"));
         assert_eq!(l.field("job"), Some("ab-r3"));
         assert_eq!(l.field("trial"), Some("4"));
+        assert_eq!(l.field("kind"), Some("trial"), "quotes dropped");
         assert_eq!(l.field("lease_epoch"), Some("2"));
         assert_eq!(l.field("absent"), None);
     }

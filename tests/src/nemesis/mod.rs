@@ -9,7 +9,7 @@ pub mod cluster;
 pub mod logs;
 pub mod schedule;
 
-use crate::{Coordinator, Redis, cli, rig_campaign_with, small_campaign};
+use crate::{Proc, Redis, cli, rig_campaign_with, small_campaign};
 use check::{Evidence, Expect, Kind, Violation};
 use cluster::Cluster;
 use schedule::{Fault, FaultKind, Plan};
@@ -160,18 +160,40 @@ fn submit(urls: &str, file: &Path) -> Result<String, String> {
 pub fn calm_run(dir: &Path) -> Result<(u64, serde_json::Value), String> {
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let redis = Redis::start();
-    let coord = Coordinator::start(
-        &redis,
-        crate::free_port(),
-        &[
-            "--batch-size",
-            "3",
-            "--lease-ms",
-            &cluster::BATCH_LEASE_MS.to_string(),
-        ],
+    let port = crate::free_port();
+    // Its logs beside its campaign file, not on the harness's stderr.
+    let _coord = Proc::spawn_logged(
+        "calm coordinator",
+        std::process::Command::new(crate::twintune_bin())
+            .env("NO_COLOR", "1")
+            .args([
+                "coordinator",
+                "--listen",
+                &format!("127.0.0.1:{port}"),
+                "--redis",
+                &redis.url(),
+            ])
+            .args([
+                "--batch-size",
+                "3",
+                "--lease-ms",
+                &cluster::BATCH_LEASE_MS.to_string(),
+            ]),
+        &dir.join("coordinator.log"),
     );
-    let url = coord.url();
-    let _w = crate::worker(&url, "calm");
+    crate::wait_until(
+        "the calm coordinator to listen",
+        Duration::from_secs(20),
+        || std::net::TcpStream::connect(("127.0.0.1", port)).is_ok(),
+    );
+    let url = format!("http://127.0.0.1:{port}");
+    let _w = Proc::spawn_logged(
+        "calm worker",
+        std::process::Command::new(crate::twintune_bin())
+            .env("NO_COLOR", "1")
+            .args(["worker", "--coordinator", &url, "--id", "calm"]),
+        &dir.join("worker.log"),
+    );
     let id = submit(&url, &sim_campaign(dir))?;
     let deadline = Instant::now() + Duration::from_secs(300);
     loop {
@@ -221,7 +243,7 @@ pub fn run(opts: &Options, mut report: impl FnMut(&str)) -> Result<Summary, Stri
         summary.schedules += 1;
         summary.faults += faults;
         for v in &violations {
-            *summary.counts.entry(v.kind).or_default() += 1;
+            *summary.counts.entry(v.kind).or_default() += v.count;
         }
         match violations.first() {
             Some(v) => {
@@ -294,6 +316,7 @@ fn schedule(
                 0,
                 vec![Violation {
                     kind: Kind::NotDone,
+                    count: 1,
                     what: e,
                 }],
             );
@@ -309,6 +332,7 @@ fn schedule(
                 0,
                 vec![Violation {
                     kind: Kind::NotDone,
+                    count: 1,
                     what,
                 }],
             );
@@ -387,6 +411,7 @@ fn drive(
         .collect();
     events.sort();
     let mut landed = 0;
+    let mut tries = vec![0u32; faults.len()];
     let mut k = 0;
     let mut mutant_fired = false;
     while k < events.len() {
@@ -399,6 +424,12 @@ fn drive(
                 if c.begin(f) {
                     landed += 1;
                     events.push((now + f.hold_ms, false, i));
+                    events[k..].sort();
+                } else if tries[i] < 20 {
+                    // Its target is down or paused already: it lands once
+                    // that is over, so every schedule has its faults.
+                    tries[i] += 1;
+                    events.push((now + 500, true, i));
                     events[k..].sort();
                 }
             } else {

@@ -318,6 +318,19 @@ impl Core {
     /// Applies a job's result; an unknown or stale job id changes nothing.
     pub fn rig_result(&mut self, rig: &str, r: &JobResult) -> Option<(String, Commit)> {
         self.job_run(rig, &r.job_id)?;
+        // A job that failed on an e-stop its agent holds (the device's own,
+        // reported in the telemetry sent before this result) did not fail:
+        // the rig stopped it. It is written off as for an operator's e-stop
+        // (a trial aborted, a collection keeping its samples) and the
+        // campaign waits for the agent's restart with --reset-estop. The
+        // nemesis found collections and trials failed, and campaigns
+        // failed or stuck, on an e-stop a drained agent could not clear.
+        if let Err(e) = &r.outcome
+            && let Some(hold) = self.rigs.get(rig).and_then(|x| x.hold.clone())
+        {
+            tracing::warn!(rig = %rig, job = %r.job_id, error = %e, %hold, "a job ended on the rig's e-stop; written off, the campaign waits for --reset-estop");
+            return self.end_job(rig, format!("rig {rig} e-stopped ({hold}): {e}"));
+        }
         let (cid, _) = self.rigs.get_mut(rig)?.busy.take()?;
         let c = self.campaigns.get_mut(&cid)?;
         let run = c.rig.as_mut()?;

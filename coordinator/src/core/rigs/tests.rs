@@ -846,6 +846,63 @@ fn a_collection_stopped_by_a_device_error_resumes_unless_it_collected_nothing() 
     );
 }
 
+/// Found by the nemesis: a job that ended on the device's own e-stop (one a
+/// drained agent could not clear) failed, and with it the collection's
+/// campaign. With the hold in the telemetry before the result, the job is
+/// written off as held and the campaign waits for --reset-estop.
+#[test]
+fn a_job_ended_by_an_estop_its_agent_holds_is_written_off_and_the_campaign_waits() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    let j = job(&mut core);
+    core.rig_collect_progress("rig-a", &j.job_id, &samples(10))
+        .unwrap();
+    let hold = "pulse of 10 V refused: device answered FIRE 10: ERR ESTOP";
+    core.rig_telemetry(
+        "rig-a",
+        9,
+        twintune_campaign::RigTelemetry {
+            hold: hold.into(),
+            ..Default::default()
+        },
+    );
+    let refused = JobResult {
+        job_id: j.job_id.clone(),
+        outcome: Err(format!("{hold}; rig e-stopped")),
+    };
+    core.rig_result("rig-a", &refused).unwrap();
+    let c = &core.campaigns["c"];
+    assert_eq!(
+        c.record.state,
+        CampaignState::Running,
+        "{}",
+        c.record.message
+    );
+    assert_eq!(
+        c.rig.as_ref().unwrap().samples_collected(),
+        10,
+        "the samples stay"
+    );
+    let waiting = core.waiting_message(c).unwrap();
+    assert!(waiting.contains("--reset-estop"), "{waiting}");
+    assert!(core.rig_job("rig-a", 9).is_none(), "a held rig gets no job");
+    // the agent restarted with --reset-estop: the collection goes on
+    core.rig_connected(rig_info(), 10, None);
+    let j = job_on(&mut core, 10);
+    let RigWork::Collect(cj) = &j.work else {
+        panic!("the collection goes on: {j:?}")
+    };
+    assert_eq!(cj.samples, 120 - 10);
+}
+
+fn job_on(core: &mut Core, conn: u64) -> RigJob {
+    loop {
+        let (job, _) = core.rig_job("rig-a", conn).map(Next::split).expect("a job");
+        if let Some(job) = job {
+            return job;
+        }
+    }
+}
+
 #[test]
 fn rerun_policy_tries_the_aborted_parameters_again_as_a_new_trial() {
     let mut core = core_with(spec(AbortPolicy::Rerun));
