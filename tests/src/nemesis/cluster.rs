@@ -353,20 +353,25 @@ impl Cluster {
             FaultKind::CutDevice => self.device_proxies[f.target as usize].heal(),
             FaultKind::CutStore => self.store_proxies[f.target as usize].heal(),
             // The operator restarts the agent with --reset-estop.
-            FaultKind::Estop => {
-                let s = &mut self.slots[slot];
-                s.reset_estop = true;
-                if let Some(mut p) = s.proc.take() {
-                    if s.paused {
-                        p.signal("CONT");
-                    }
-                    let _ = p.terminate_or_kill(Duration::from_secs(15));
-                }
-                s.down_until = None;
-                self.spawn(slot);
-            }
+            FaultKind::Estop => self.reset_agent(f.target as usize),
         }
         self.note(&format!("fault {f} ended"));
+    }
+
+    /// What an operator does for a rig that holds an e-stop: restart its
+    /// agent with --reset-estop.
+    pub fn reset_agent(&mut self, rig: usize) {
+        let slot = 4 + rig;
+        let s = &mut self.slots[slot];
+        s.reset_estop = true;
+        if let Some(mut p) = s.proc.take() {
+            if s.paused {
+                p.signal("CONT");
+            }
+            let _ = p.terminate_or_kill(Duration::from_secs(15));
+        }
+        s.down_until = None;
+        self.spawn(slot);
     }
 
     /// The dashboard's E-STOP on whichever coordinator serves the page.

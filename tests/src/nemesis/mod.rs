@@ -72,6 +72,9 @@ pub struct Summary {
     pub counts: BTreeMap<Kind, usize>,
     /// (seed, first violation) of each failed schedule.
     pub failed: Vec<(u64, String)>,
+    /// Times the harness, as the operator, restarted an agent with
+    /// --reset-estop for a campaign waiting on an e-stop of unknown origin.
+    pub operator_resets: usize,
 }
 
 impl Summary {
@@ -239,9 +242,15 @@ pub fn run(opts: &Options, mut report: impl FnMut(&str)) -> Result<Summary, Stri
         let seed = opts.seed.wrapping_add(i as u64);
         let dir = opts.out.join(format!("schedule-{seed}"));
         let _ = std::fs::remove_dir_all(&dir);
-        let (faults, violations) = schedule(seed, opts, &dir, &calm);
+        let (faults, resets, violations) = schedule(seed, opts, &dir, &calm);
         summary.schedules += 1;
         summary.faults += faults;
+        summary.operator_resets += resets;
+        let resets = if resets > 0 {
+            format!(", {resets} operator resets of a held rig")
+        } else {
+            String::new()
+        };
         for v in &violations {
             *summary.counts.entry(v.kind).or_default() += v.count;
         }
@@ -249,7 +258,7 @@ pub fn run(opts: &Options, mut report: impl FnMut(&str)) -> Result<Summary, Stri
             Some(v) => {
                 summary.failed.push((seed, v.what.clone()));
                 report(&format!(
-                    "schedule {seed}: {faults} faults, {} violations, first: {:?} {} (logs kept in {})",
+                    "schedule {seed}: {faults} faults{resets}, {} violations, first: {:?} {} (logs kept in {})",
                     violations.len(),
                     v.kind,
                     v.what,
@@ -260,7 +269,9 @@ pub fn run(opts: &Options, mut report: impl FnMut(&str)) -> Result<Summary, Stri
                 }
             }
             None => {
-                report(&format!("schedule {seed}: {faults} faults, no violation"));
+                report(&format!(
+                    "schedule {seed}: {faults} faults{resets}, no violation"
+                ));
                 if !opts.keep {
                     let _ = std::fs::remove_dir_all(&dir);
                 }
@@ -277,7 +288,7 @@ fn schedule(
     opts: &Options,
     dir: &Path,
     calm: &(u64, serde_json::Value),
-) -> (usize, Vec<Violation>) {
+) -> (usize, usize, Vec<Violation>) {
     let plan = Plan {
         window_ms: opts.window_ms,
         min_faults: opts.min_faults,
@@ -308,11 +319,12 @@ fn schedule(
     let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
         drive(&mut c, opts, dir, &faults)
     }));
-    let (landed, ids) = match run {
+    let (landed, ids, resets) = match run {
         Ok(Ok(x)) => x,
         Ok(Err(e)) => {
             c.stop();
             return (
+                0,
                 0,
                 vec![Violation {
                     kind: Kind::NotDone,
@@ -329,6 +341,7 @@ fn schedule(
                 .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
                 .unwrap_or_else(|| "the harness panicked".into());
             return (
+                0,
                 0,
                 vec![Violation {
                     kind: Kind::NotDone,
@@ -370,7 +383,7 @@ fn schedule(
         pulse_logs: c.pulse_logs.to_vec(),
         vmax: cluster::AGENT_VMAX,
     };
-    (landed, check::check(&ev))
+    (landed, resets, check::check(&ev))
 }
 
 /// Submits the three campaigns, runs the faults, heals, and waits for the
@@ -380,7 +393,7 @@ fn drive(
     opts: &Options,
     dir: &Path,
     faults: &[Fault],
-) -> Result<(usize, [String; 3]), String> {
+) -> Result<(usize, [String; 3], usize), String> {
     let urls = c.urls();
     let ready = Instant::now() + Duration::from_secs(30);
     loop {
@@ -450,6 +463,8 @@ fn drive(
     c.heal_all();
     c.note("every fault undone; waiting for the campaigns");
     let deadline = Instant::now() + Duration::from_secs(300);
+    let mut last_look = Instant::now();
+    let mut resets = 0usize;
     let mut con = redis::Client::open(c.redis.url())
         .and_then(|cl| cl.get_connection())
         .map_err(|e| format!("reading the store: {e}"))?;
@@ -476,10 +491,29 @@ fn drive(
             c.note(&format!("campaigns not ended in 300 s: {states:?}"));
             break;
         }
+        // A rig campaign waiting on an e-stop its agent holds (one of unknown
+        // origin: the device was found e-stopped, say by an agent killed
+        // after its own abort): the operator restarts the agent with
+        // --reset-estop, as the campaign's message says; counted.
+        if last_look.elapsed() > Duration::from_secs(2) {
+            last_look = Instant::now();
+            for (k, id) in ids[..2].iter().enumerate() {
+                if let Some(s) = crate::status(&urls, id)
+                    && s["state"] == "running"
+                    && s["message"]
+                        .as_str()
+                        .is_some_and(|m| m.contains("--reset-estop"))
+                {
+                    c.note(&format!("operator: {} waits on an e-stop ({}); restarting its agent with --reset-estop", cluster::RIGS[k], s["message"]));
+                    c.reset_agent(k);
+                    resets += 1;
+                }
+            }
+        }
         c.supervise();
         std::thread::sleep(Duration::from_millis(200));
     }
-    Ok((landed, ids))
+    Ok((landed, ids, resets))
 }
 
 /// The fire-after-estop mutant: a client of its own on the device, past
