@@ -135,6 +135,7 @@ impl Peer {
             campaign_id: "camp".into(),
             job: Some(job),
             lease_epoch: 0,
+            lease_generation: String::new(),
         }))
         .await;
     }

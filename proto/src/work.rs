@@ -111,6 +111,7 @@ impl TryFrom<&RigJob> for pb::RigJob {
             job: Some(job),
             // Stamped by the service that sends it (the domain has no lease).
             lease_epoch: 0,
+            lease_generation: String::new(),
         })
     }
 }

@@ -177,6 +177,7 @@ pub async fn run(config: AgentConfig, shutdown: impl Future<Output = ()>) -> any
         hello,
         running: None,
         newest_epoch: 0,
+        epoch_generation: String::new(),
         ran: Default::default(),
     };
     let (stop_tx, stop_rx) = watch::channel(false);
@@ -302,9 +303,11 @@ struct Agent {
     device: DeviceHandle,
     hello: pb::RigHello,
     running: Option<RunningJob>,
-    /// The newest coordinator lease epoch a job came with: a job of an
-    /// older one comes from a coordinator that has lost its lease.
+    /// The newest coordinator lease epoch a job came with, and the store
+    /// generation it counts in: a job of an older epoch of that generation
+    /// comes from a coordinator that has lost its lease.
     newest_epoch: u64,
+    epoch_generation: String,
     /// (campaign, trial index) -> job id of the trials this agent accepted,
     /// the newest [`RAN_KEPT`]: a trial sent again (a store that lost the
     /// commit recording it, as the nemesis found) is refused, never rerun.
@@ -598,7 +601,10 @@ impl Agent {
                 .send(result_msg(refuse(format!("rig busy with job {}", r.id))))
                 .await?);
         }
-        if job.lease_epoch != 0 && job.lease_epoch < self.newest_epoch {
+        if job.lease_epoch != 0
+            && job.lease_epoch < self.newest_epoch
+            && job.lease_generation == self.epoch_generation
+        {
             warn!(job = %job.job_id, campaign = %job.campaign_id, lease_epoch = job.lease_epoch, newest_epoch = self.newest_epoch, "job refused, its coordinator lost the lease");
             return Ok(tx
                 .send(result_msg(refuse(format!(
@@ -630,7 +636,13 @@ impl Agent {
                 return Ok(tx.send(result_msg(refuse(e))).await?);
             }
         };
-        self.newest_epoch = self.newest_epoch.max(job.lease_epoch);
+        if job.lease_generation != self.epoch_generation {
+            // Another store (one restarted empty counts from 1 again).
+            self.epoch_generation = job.lease_generation.clone();
+            self.newest_epoch = job.lease_epoch;
+        } else {
+            self.newest_epoch = self.newest_epoch.max(job.lease_epoch);
+        }
         if let Some(key) = trial_key {
             if self.ran.len() == RAN_KEPT {
                 self.ran.pop_front();

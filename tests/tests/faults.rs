@@ -572,6 +572,7 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
     let trial = |id: &str, iterations: u64, vmax: f64, kp: f64| pb::RigCommand {
         msg: Some(pb::rig_command::Msg::Job(pb::RigJob {
             lease_epoch: 0,
+            lease_generation: String::new(),
             job_id: id.to_string(),
             campaign_id: "flood".into(),
             job: Some(pb::rig_job::Job::Trial(pb::TrialJob {
@@ -615,6 +616,7 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
                 design: String::new(),
             })),
             lease_epoch: 0,
+            lease_generation: String::new(),
         })),
     };
     let results = rt.block_on(async {

@@ -336,6 +336,7 @@ pub async fn serve<S: Store + Clone>(
     tracing::info!(%owner, epoch = held.epoch, generation = %held.generation, "holding the coordinator lease");
     coord.metrics.leader(held.epoch);
     coord.lease_granted(asked, leadership.lease);
+    let _ = coord.lease_generation.set(held.generation.clone());
     let _ = slot.set(coord.clone());
     tokio::spawn(coord.clone().reaper());
     tokio::spawn(coord.clone().keep_lease(leadership));

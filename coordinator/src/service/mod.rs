@@ -76,6 +76,8 @@ pub struct Coordinator<S: Store> {
     /// coordinator paused past its lease wakes sending the rigs nothing,
     /// even before its next renewal tells it the lease is another's.
     lease_until: Mutex<Option<Instant>>,
+    /// The store generation the lease epoch counts in (set once held).
+    pub(crate) lease_generation: OnceLock<String>,
 }
 
 /// What the committer has not persisted, by campaign.

@@ -86,15 +86,24 @@ impl<S: Store + Clone> Coordinator<S> {
             iteration_ms: hello.iteration_ms,
             last_seen_unix_ms: now_ms(),
         };
-        if let Err(e) = self.store.put_rig(&info).await {
-            tracing::warn!(rig = %rig, error = %e, "recording the rig failed");
+        // Best effort, and briefly: a store that is away must not hold the
+        // agent's welcome (it gives up after 10 s and connects again).
+        match tokio::time::timeout(Duration::from_secs(2), self.store.put_rig(&info)).await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => tracing::warn!(rig = %rig, error = %e, "recording the rig failed"),
+            Err(_) => {
+                tracing::warn!(rig = %rig, "recording the rig timed out; the rig is served without it")
+            }
         }
         tracing::info!(rig = %rig, device = %info.device_id, crystal = %info.crystal, vmax = info.vmax_volts, "rig connected");
         let hold = (!hello.hold.is_empty()).then(|| hello.hold.clone());
         if let Some(h) = &hold {
             tracing::warn!(rig = %rig, hold = %h, "the rig holds an e-stop: no job goes to it until its agent is restarted with --reset-estop");
         }
-        self.core().rig_connected(info, conn, hold);
+        if !self.core().rig_connected(info, conn, hold) {
+            tracing::warn!(rig = %rig, conn, "a rig session registered after a newer one of the same rig; closing it");
+            return None;
+        }
         let welcome = pb::RigCommand {
             msg: Some(pb::rig_command::Msg::Welcome(pb::RigWelcome {
                 coordinator_id: String::new(),
@@ -168,6 +177,12 @@ impl<S: Store + Clone> RigSession<S> {
         self.coord.metrics.rig_jobs.fetch_add(1, Ordering::Relaxed);
         let mut job = pb::RigJob::try_from(&job).expect(WIRE_REFERENCE);
         job.lease_epoch = lease_epoch;
+        job.lease_generation = self
+            .coord
+            .lease_generation
+            .get()
+            .cloned()
+            .unwrap_or_default();
         let msg = pb::RigCommand {
             msg: Some(pb::rig_command::Msg::Job(job)),
         };

@@ -106,6 +106,7 @@ impl<S: Store + Clone> Coordinator<S> {
             metrics: crate::metrics::Metrics::default(),
             changes: AtomicU64::new(0),
             lease_until: Default::default(),
+            lease_generation: Default::default(),
         });
         // Weak: the committer must not keep the coordinator (and so its own
         // channel) alive.

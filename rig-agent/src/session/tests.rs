@@ -264,6 +264,7 @@ async fn a_trial_run_before_or_a_job_of_an_older_lease_epoch_is_refused_and_fire
             campaign_id: "camp".into(),
             job: Some(pb::rig_job::Job::Trial(t)),
             lease_epoch: epoch,
+            lease_generation: if epoch == 1 && index == 9 { "g2" } else { "g1" }.into(),
         })
     };
     peer.send(job("a", 3, 2)).await;
@@ -287,6 +288,11 @@ async fn a_trial_run_before_or_a_job_of_an_older_lease_epoch_is_refused_and_fire
     peer.send(job("d", 4, 3)).await;
     let (_, _, r) = peer.until_result("d").await;
     assert_eq!(r.error, "", "a newer epoch and a new trial run");
+    // A store restarted empty counts epochs from 1 again, under another
+    // generation: not a lost lease.
+    peer.send(job("e", 9, 1)).await;
+    let (_, _, r) = peer.until_result("e").await;
+    assert_eq!(r.error, "", "epoch 1 of a new generation runs");
     stop(task, stopper).await;
 }
 

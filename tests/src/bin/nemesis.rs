@@ -36,7 +36,7 @@ struct Args {
     /// Keep every schedule's logs.
     #[arg(long)]
     keep: bool,
-    /// A deliberate break the checker must catch: apply-twice, lose-evaluation, fire-after-estop.
+    /// A deliberate break the checker must catch: apply-twice, lose-evaluation, fire-after-estop, fire-beyond-limit.
     #[arg(long, value_parser = mutant)]
     mutant: Option<Mutant>,
 }
@@ -91,6 +91,11 @@ fn main() -> ExitCode {
     match nemesis::run(&opts, |l| eprintln!("{l}")) {
         Ok(summary) => {
             println!("{}", summary.line());
+            let [collect, trial, other] = summary.agent_kills;
+            eprintln!(
+                "agent kills: {collect} mid-collection, {trial} mid-trial, {other} elsewhere; operator resets of a held rig: {}",
+                summary.operator_resets
+            );
             match summary.failed.first() {
                 None => ExitCode::SUCCESS,
                 Some((s, what)) => {

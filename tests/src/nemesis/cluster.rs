@@ -58,6 +58,9 @@ pub struct Cluster {
     device_ports: [u16; 2],
     pub pulse_logs: [PathBuf; 2],
     slots: Vec<Slot>,
+    /// The rig's state (`collecting 300/800`, `trial 3 of 9`, `idle`) at
+    /// each agent kill, as the coordinators listed it: where kills landed.
+    pub agent_kills: Vec<String>,
     journal: std::fs::File,
     started: Instant,
 }
@@ -106,6 +109,7 @@ impl Cluster {
             device_ports,
             pulse_logs,
             slots: vec![],
+            agent_kills: vec![],
             journal,
             started: Instant::now(),
         };
@@ -281,6 +285,14 @@ impl Cluster {
     pub fn begin(&mut self, f: &Fault) -> bool {
         let slot = self.slot_of(f.kind, f.target);
         let hold = Duration::from_millis(f.hold_ms);
+        if f.kind == FaultKind::KillAgent && self.slots[slot].proc.is_some() {
+            let state = self.rig_state(RIGS[f.target as usize]);
+            self.note(&format!(
+                "{} is {state} at the kill",
+                RIGS[f.target as usize]
+            ));
+            self.agent_kills.push(state);
+        }
         let landed = match f.kind {
             FaultKind::KillCoordinator | FaultKind::KillWorker | FaultKind::KillAgent => {
                 match self.slots[slot].proc.as_mut() {
@@ -356,6 +368,20 @@ impl Cluster {
             FaultKind::Estop => self.reset_agent(f.target as usize),
         }
         self.note(&format!("fault {f} ended"));
+    }
+
+    /// The rig's state as the coordinators list it (`unknown` when none answers).
+    fn rig_state(&self, rig: &str) -> String {
+        let out = crate::cli(&self.urls(), &["rig", "list", "--json"]);
+        serde_json::from_slice::<serde_json::Value>(&out.stdout)
+            .ok()
+            .and_then(|v| {
+                v.as_array()?
+                    .iter()
+                    .find(|r| r["rig_id"] == rig)
+                    .and_then(|r| r["state"].as_str().map(str::to_string))
+            })
+            .unwrap_or_else(|| "unknown".into())
     }
 
     /// What an operator does for a rig that holds an e-stop: restart its

@@ -27,6 +27,9 @@ pub enum Mutant {
     /// A pulse fired on rig-a's device, bypassing its agent, while an
     /// operator's e-stop holds it.
     FireAfterEstop,
+    /// A 350 V pulse fired on rig-a's device, bypassing its agent (whose
+    /// limit is 300 V), 3 s into the schedule.
+    FireBeyondLimit,
 }
 
 impl std::str::FromStr for Mutant {
@@ -37,9 +40,10 @@ impl std::str::FromStr for Mutant {
             "apply-twice" => Mutant::ApplyTwice,
             "lose-evaluation" => Mutant::LoseEvaluation,
             "fire-after-estop" => Mutant::FireAfterEstop,
+            "fire-beyond-limit" => Mutant::FireBeyondLimit,
             _ => {
                 return Err(format!(
-                    "unknown mutant \"{s}\" (expected one of: apply-twice, lose-evaluation, fire-after-estop)"
+                    "unknown mutant \"{s}\" (expected one of: apply-twice, lose-evaluation, fire-after-estop, fire-beyond-limit)"
                 ));
             }
         })
@@ -75,6 +79,8 @@ pub struct Summary {
     /// Times the harness, as the operator, restarted an agent with
     /// --reset-estop for a campaign waiting on an e-stop of unknown origin.
     pub operator_resets: usize,
+    /// Agent kills that landed mid-collection, mid-trial, and elsewhere.
+    pub agent_kills: [usize; 3],
 }
 
 impl Summary {
@@ -242,10 +248,25 @@ pub fn run(opts: &Options, mut report: impl FnMut(&str)) -> Result<Summary, Stri
         let seed = opts.seed.wrapping_add(i as u64);
         let dir = opts.out.join(format!("schedule-{seed}"));
         let _ = std::fs::remove_dir_all(&dir);
-        let (faults, resets, violations) = schedule(seed, opts, &dir, &calm);
+        let Ran {
+            faults,
+            resets,
+            kills,
+            violations,
+        } = schedule(seed, opts, &dir, &calm);
         summary.schedules += 1;
         summary.faults += faults;
         summary.operator_resets += resets;
+        for state in kills {
+            let at = if state.starts_with("collecting") {
+                0
+            } else if state.starts_with("trial") {
+                1
+            } else {
+                2
+            };
+            summary.agent_kills[at] += 1;
+        }
         let resets = if resets > 0 {
             format!(", {resets} operator resets of a held rig")
         } else {
@@ -283,11 +304,34 @@ pub fn run(opts: &Options, mut report: impl FnMut(&str)) -> Result<Summary, Stri
 
 /// One schedule on a fresh cluster: the faults that landed and what the
 /// checker found. A schedule that could not even run is one violation.
-fn schedule(
+fn schedule(seed: u64, opts: &Options, dir: &Path, calm: &(u64, serde_json::Value)) -> Ran {
+    let mut kills = vec![];
+    let (faults, resets, violations) = schedule_on(seed, opts, dir, calm, &mut kills);
+    Ran {
+        faults,
+        resets,
+        kills,
+        violations,
+    }
+}
+
+/// What one schedule did and what the checker found.
+struct Ran {
+    /// Faults that landed.
+    faults: usize,
+    /// Operator restarts with --reset-estop.
+    resets: usize,
+    /// The rig's state at each agent kill.
+    kills: Vec<String>,
+    violations: Vec<Violation>,
+}
+
+fn schedule_on(
     seed: u64,
     opts: &Options,
     dir: &Path,
     calm: &(u64, serde_json::Value),
+    kills: &mut Vec<String>,
 ) -> (usize, usize, Vec<Violation>) {
     let plan = Plan {
         window_ms: opts.window_ms,
@@ -352,7 +396,17 @@ fn schedule(
         }
     };
     let urls = c.urls();
-    let sim_outcome = outcome(&urls, &ids[2]);
+    // Right after the last fault no coordinator may serve yet (a standby
+    // takes over within its lease): the result is read once one does.
+    let read_by = Instant::now() + Duration::from_secs(60);
+    let sim_outcome = loop {
+        c.supervise();
+        match outcome(&urls, &ids[2]) {
+            Some(o) => break Some(o),
+            None if Instant::now() > read_by => break None,
+            None => std::thread::sleep(Duration::from_millis(250)),
+        }
+    };
     c.stop();
     if let Some(m) = opts.mutant {
         tamper(m, &c, &ids[2]);
@@ -383,6 +437,7 @@ fn schedule(
         pulse_logs: c.pulse_logs.to_vec(),
         vmax: cluster::AGENT_VMAX,
     };
+    *kills = c.agent_kills.clone();
     (landed, resets, check::check(&ev))
 }
 
@@ -429,6 +484,10 @@ fn drive(
     let mut mutant_fired = false;
     while k < events.len() {
         let now = t0.elapsed().as_millis() as u64;
+        if opts.mutant == Some(Mutant::FireBeyondLimit) && !mutant_fired && now > 3000 {
+            fire_directly(c, 0, 350.0);
+            mutant_fired = true;
+        }
         if k < events.len() && events[k].0 <= now {
             let (_, begin, i) = events[k];
             k += 1;
@@ -450,7 +509,7 @@ fn drive(
                     && f.kind == FaultKind::Estop
                     && !mutant_fired
                 {
-                    fire_directly(c, 0);
+                    fire_directly(c, 0, 20.0);
                     mutant_fired = true;
                 }
                 c.end(f);
@@ -516,21 +575,28 @@ fn drive(
     Ok((landed, ids, resets))
 }
 
-/// The fire-after-estop mutant: a client of its own on the device, past
-/// the agent, clears the e-stop and fires one pulse.
-fn fire_directly(c: &mut Cluster, rig: usize) {
+/// The mutants that fire past the agent: a client of its own on the
+/// device clears any e-stop and fires one pulse of `volts`.
+fn fire_directly(c: &mut Cluster, rig: usize, volts: f64) {
     use std::io::{BufRead, BufReader, Write};
     let port = c.device_port(rig);
     if let Ok(mut s) = std::net::TcpStream::connect(("127.0.0.1", port)) {
         let _ = s.set_read_timeout(Some(Duration::from_secs(5)));
         let mut r = BufReader::new(s.try_clone().expect("a tcp stream clones"));
-        for cmd in ["HELLO 1", "RESET", "FIRE 20", "BYE"] {
+        for cmd in [
+            "HELLO 1".to_string(),
+            "RESET".into(),
+            format!("FIRE {volts}"),
+            "BYE".into(),
+        ] {
             let _ = writeln!(s, "{cmd}");
             let mut reply = String::new();
             let _ = r.read_line(&mut reply);
         }
     }
-    c.note("mutant: fired 20 V on the device past its agent");
+    c.note(&format!(
+        "mutant: fired {volts} V on the device past its agent"
+    ));
 }
 
 /// The store mutants, after the run and before the checker.

@@ -129,19 +129,28 @@ impl Core {
     }
 
     /// A rig agent registered on connection `conn` (a returning rig replaces
-    /// its old session). `hold`: the e-stop its agent holds, if any.
-    pub fn rig_connected(&mut self, info: RigInfo, conn: ConnId, hold: Option<String>) {
+    /// its old session). `hold`: the e-stop its agent holds, if any. False,
+    /// and nothing changes, for a session older than the one that holds the
+    /// rig: one that registered late (its hello waited on a store that was
+    /// away) after its agent had given up on it and connected again. The
+    /// nemesis found such a stale session taking the rig from the live one,
+    /// whose campaign then waited for ever.
+    pub fn rig_connected(&mut self, info: RigInfo, conn: ConnId, hold: Option<String>) -> bool {
         let id = info.id.clone();
         let entry = self
             .rigs
             .entry(id)
             .or_insert_with(|| RigEntry::offline(info.clone()));
+        if entry.conn.is_some_and(|newer| newer > conn) {
+            return false;
+        }
         entry.info = info;
         entry.conn = Some(conn);
         entry.telemetry = None;
         entry.busy = None;
         entry.hold = hold;
         entry.estop_pending = None;
+        true
     }
 
     pub fn rig_telemetry(&mut self, rig: &str, conn: ConnId, t: RigTelemetry) {
@@ -337,13 +346,24 @@ impl Core {
         let job = run.job.take()?;
         let commit = match job.state {
             JobState::Collect => match &r.outcome {
-                // A device error after samples arrived (a connection lost
-                // mid-pulse, found by the nemesis): hours of pulses are not
+                // A device error (a connection lost mid-pulse or before the
+                // first, found by the nemesis): hours of pulses are not
                 // thrown away; the samples stay and the next job asks for
-                // the rest, as after a lost rig. A job that adds nothing
-                // fails the campaign, so a broken device cannot loop.
-                Err(e) if run.samples.len() as u64 > run.progress.samples_collected => {
-                    tracing::warn!(rig = %rig, campaign = %cid, collected = run.samples.len(), error = %e, "collection stopped by a device error; the next job collects the rest");
+                // the rest, as after a lost rig. Only MAX_COLLECT_ERRORS
+                // jobs in a row that add nothing fail the campaign, so a
+                // broken device cannot loop.
+                Err(e)
+                    if {
+                        let progressed = run.samples.len() as u64 > run.progress.samples_collected;
+                        run.collect_errors = if progressed {
+                            0
+                        } else {
+                            run.collect_errors + 1
+                        };
+                        run.collect_errors < run::MAX_COLLECT_ERRORS
+                    } =>
+                {
+                    tracing::warn!(rig = %rig, campaign = %cid, collected = run.samples.len(), in_a_row = run.collect_errors, error = %e, "collection stopped by a device error; the next job collects the rest");
                     run.progress.samples_collected = run.samples.len() as u64;
                     commit_progress(c, vec![])
                 }

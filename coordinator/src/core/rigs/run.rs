@@ -235,7 +235,15 @@ pub struct RigRun {
     /// Training job id and the worker connection holding it.
     pub(crate) train: Option<(String, ConnId)>,
     pub(crate) refine: Option<Optimizer>,
+    /// Collection jobs in a row that a device error ended before any sample
+    /// arrived (in memory: a restart starts counting again).
+    pub(crate) collect_errors: u32,
 }
+
+/// Collection jobs in a row a device error may end with no sample before
+/// the campaign fails: a link that drops for a moment is tried again, a
+/// device that never answers is not tried for ever.
+pub const MAX_COLLECT_ERRORS: u32 = 3;
 
 impl RigRun {
     pub fn new(plan: RigPlan, progress: RigProgress) -> Result<RigRun, String> {
@@ -253,6 +261,7 @@ impl RigRun {
             job: None,
             train: None,
             refine,
+            collect_errors: 0,
         })
     }
 

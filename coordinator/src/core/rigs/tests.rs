@@ -816,10 +816,11 @@ fn collected_samples_are_committed_as_they_arrive_and_a_restart_resumes_from_the
     assert_eq!(run.samples_collected(), 58);
 }
 
-/// Found by the nemesis: a device link cut and healed mid-collection ended
-/// the job with a device error, and the campaign failed with its samples.
+/// Found by the nemesis: a device link cut and healed mid-collection (or
+/// just before its first pulse) ended the job with a device error, and the
+/// campaign failed with its samples.
 #[test]
-fn a_collection_stopped_by_a_device_error_resumes_unless_it_collected_nothing() {
+fn a_collection_stopped_by_device_errors_resumes_until_three_in_a_row_collect_nothing() {
     let mut core = core_with(spec(AbortPolicy::Skip));
     let j = job(&mut core);
     core.rig_collect_progress("rig-a", &j.job_id, &samples(40))
@@ -835,7 +836,14 @@ fn a_collection_stopped_by_a_device_error_resumes_unless_it_collected_nothing() 
         panic!("the collection goes on: {j:?}")
     };
     assert_eq!(cj.samples, 120 - 40, "only what is missing");
-    // A job that collected nothing before its error: the device is broken.
+    // Jobs that collect nothing before their error: tried again twice...
+    let mut j = j;
+    for _ in 0..2 {
+        core.rig_result("rig-a", &lost(&j.job_id)).unwrap();
+        assert_eq!(core.campaigns["c"].record.state, CampaignState::Running);
+        j = job(&mut core);
+    }
+    // ...and the third in a row fails the campaign: the device is broken.
     core.rig_result("rig-a", &lost(&j.job_id)).unwrap();
     let c = &core.campaigns["c"];
     assert_eq!(c.record.state, CampaignState::Failed);
@@ -892,6 +900,26 @@ fn a_job_ended_by_an_estop_its_agent_holds_is_written_off_and_the_campaign_waits
         panic!("the collection goes on: {j:?}")
     };
     assert_eq!(cj.samples, 120 - 10);
+}
+
+/// Found by the nemesis: with the store away, an agent's hello waited past
+/// its 10 s welcome timeout; it connected again, and when the store came
+/// back both sessions registered, the stale one last: the rig was its, and
+/// once it closed, offline, while the live session waited for ever.
+#[test]
+fn a_stale_session_registering_after_a_newer_one_does_not_take_the_rig() {
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    // core_with registered conn 9; the agent's older, abandoned session is 5
+    assert!(!core.rig_connected(rig_info(), 5, None), "refused");
+    assert!(
+        core.rig_lost("rig-a", 5).is_none(),
+        "its end changes nothing"
+    );
+    let j = job(&mut core);
+    assert!(
+        matches!(j.work, RigWork::Collect(_)),
+        "the live session works"
+    );
 }
 
 fn job_on(core: &mut Core, conn: u64) -> RigJob {
