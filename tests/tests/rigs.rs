@@ -515,13 +515,18 @@ fn a_trial_waits_for_its_record_in_the_store_so_a_stall_and_a_kill_repeat_nothin
     });
     link.blackhole();
     let fired_before = pulses(&log).len();
+    // The coordinator goes on from memory up to the validation trial and
+    // sends it no sooner than its record is in the store: the job waits for
+    // its commit (`twintune_rig_jobs_awaiting_store` 1) or, once the
+    // unreachable store has let the lease lapse by the coordinator's own
+    // clock, is not even made (no hardware job without a sure lease).
     wait_until(
-        "a rig job held back for the store",
+        "the validation trial held back for the store",
         Duration::from_secs(120),
-        || metric_sample(&scrape_metrics(mport), "twintune_rig_jobs_awaiting_store") == 1.0,
+        || status(&url, &id).is_some_and(|s| s["phase"] == "validate"),
     );
-    let s = status(&url, &id).unwrap();
-    assert_eq!(s["phase"], "validate", "{s}");
+    let held = metric_sample(&scrape_metrics(mport), "twintune_rig_jobs_awaiting_store");
+    assert!(held <= 1.0, "at most the one job waits: {held}");
     // What the old coordinator did here: send the trial at once; 100
     // iterations with no pacing fire within milliseconds. Give it ample time.
     let held_since = unix_ms();
