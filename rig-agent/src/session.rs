@@ -643,16 +643,14 @@ impl Agent {
         } else {
             self.newest_epoch = self.newest_epoch.max(job.lease_epoch);
         }
+        let trial = trial_key.as_ref().map(|(_, index)| *index);
+        let kind = if trial.is_some() { "trial" } else { "collect" };
         if let Some(key) = trial_key {
             if self.ran.len() == RAN_KEPT {
                 self.ran.pop_front();
             }
             self.ran.push_back((key, job.job_id.clone()));
         }
-        let (kind, trial) = match &job.job {
-            Some(pb::rig_job::Job::Trial(t)) => ("trial", Some(t.trial_index)),
-            _ => ("collect", None),
-        };
         // The nemesis's checker reads this line: one trial index, one run.
         info!(job = %job.job_id, campaign = %job.campaign_id, kind = %kind, trial, lease_epoch = job.lease_epoch, total = checked.total(), "job accepted");
         let abort = self.device.new_abort();

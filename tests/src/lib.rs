@@ -110,19 +110,27 @@ impl Proc {
     /// SIGTERM, then SIGKILL if it has not exited within `timeout`; its exit
     /// code (`None` when killed or never running).
     pub fn terminate_or_kill(&mut self, timeout: Duration) -> Option<i32> {
-        let mut c = self.child.take()?;
+        self.term_within(timeout).ok().flatten()
+    }
+
+    /// SIGTERM and a wait of up to `timeout`: `Ok` with its exit code (`None`
+    /// when it was not running), `Err` when it had to be SIGKILLed.
+    fn term_within(&mut self, timeout: Duration) -> Result<Option<i32>, ()> {
+        let Some(mut c) = self.child.take() else {
+            return Ok(None);
+        };
         let _ = Command::new("kill")
             .args(["-TERM", &c.id().to_string()])
             .status();
         let deadline = Instant::now() + timeout;
         loop {
             if let Ok(Some(s)) = c.try_wait() {
-                return s.code();
+                return Ok(s.code());
             }
             if Instant::now() > deadline {
                 let _ = c.kill();
                 let _ = c.wait();
-                return None;
+                return Err(());
             }
             std::thread::sleep(Duration::from_millis(20));
         }
@@ -163,22 +171,8 @@ impl Proc {
 
     /// SIGTERM, then waits up to `timeout` for a clean exit; returns its status code.
     pub fn terminate(&mut self, timeout: Duration) -> Option<i32> {
-        let mut c = self.child.take()?;
-        let _ = Command::new("kill")
-            .args(["-TERM", &c.id().to_string()])
-            .status();
-        let deadline = Instant::now() + timeout;
-        loop {
-            if let Ok(Some(s)) = c.try_wait() {
-                return s.code();
-            }
-            if Instant::now() > deadline {
-                let _ = c.kill();
-                let _ = c.wait();
-                panic!("{} did not exit within {timeout:?} of SIGTERM", self.name);
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        self.term_within(timeout)
+            .unwrap_or_else(|()| panic!("{} did not exit within {timeout:?} of SIGTERM", self.name))
     }
 }
 

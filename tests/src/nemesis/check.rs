@@ -111,7 +111,7 @@ pub fn check(ev: &Evidence) -> Vec<Violation> {
         pulses(k, &fired, &agents[k], &coordinators, ev.vmax, &mut out);
     }
     writes(&coordinators, &mut out);
-    split_brain(&coordinators, &agents, &workers, &mut out);
+    split_brain(&coordinators, &agents, &mut out);
     out
 }
 
@@ -471,12 +471,7 @@ fn writes(coordinators: &[Vec<Line>], out: &mut Vec<Violation>) {
 /// store goes on evaluating from memory, by design, and its results are
 /// refused at its next commit (FENCED) and asked for again by its successor;
 /// the history checks above show that none was applied twice or lost.
-fn split_brain(
-    coordinators: &[Vec<Line>],
-    agents: &[Vec<Line>],
-    _workers: &[Vec<Line>],
-    out: &mut Vec<Violation>,
-) {
+fn split_brain(coordinators: &[Vec<Line>], agents: &[Vec<Line>], out: &mut Vec<Violation>) {
     let mut began: BTreeMap<u64, Vec<u64>> = BTreeMap::new();
     for l in coordinators.iter().flatten() {
         if l.says("holding the coordinator lease")
@@ -699,7 +694,7 @@ mod tests {
             )],
         ];
         let mut out = vec![];
-        split_brain(&coords, &agents, &[], &mut out);
+        split_brain(&coords, &agents, &mut out);
         assert!(out.is_empty(), "{out:?}");
         // coordinator a, superseded at 9, sends a job at 11
         let mut late = coords.clone();
@@ -707,7 +702,7 @@ mod tests {
             11,
             "INFO x: rig job sent rig=rig-a job=a-r2 campaign=c lease_epoch=1",
         ));
-        split_brain(&late, &agents, &[], &mut out);
+        split_brain(&late, &agents, &mut out);
         assert_eq!(out.len(), 1, "{out:?}");
         assert_eq!(out[0].kind, Kind::SplitBrain);
         // and an agent takes it after the newer epoch's job
@@ -717,7 +712,7 @@ mod tests {
             "INFO x: job accepted job=a-r2 campaign=c kind=trial trial=1 lease_epoch=1",
         ));
         out.clear();
-        split_brain(&coords, &taken, &[], &mut out);
+        split_brain(&coords, &taken, &mut out);
         assert_eq!(out.len(), 1, "{out:?}");
         let twice = vec![vec![
             line(
@@ -730,7 +725,7 @@ mod tests {
             ),
         ]];
         out.clear();
-        split_brain(&twice, &[], &[], &mut out);
+        split_brain(&twice, &[], &mut out);
         assert_eq!(out.len(), 1);
     }
 }

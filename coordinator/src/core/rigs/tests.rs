@@ -132,12 +132,7 @@ fn rig_info() -> RigInfo {
 }
 
 fn job(core: &mut Core) -> RigJob {
-    loop {
-        let (job, _) = core.rig_job("rig-a", 9).map(Next::split).expect("a job");
-        if let Some(job) = job {
-            return job;
-        }
-    }
+    job_on(core, 9)
 }
 
 fn samples(n: usize) -> Vec<CollectedSample> {
@@ -922,6 +917,7 @@ fn a_stale_session_registering_after_a_newer_one_does_not_take_the_rig() {
     );
 }
 
+/// The next job for rig-a on connection `conn` (phase changes applied).
 fn job_on(core: &mut Core, conn: u64) -> RigJob {
     loop {
         let (job, _) = core.rig_job("rig-a", conn).map(Next::split).expect("a job");
