@@ -243,9 +243,11 @@ pub struct CollectArgs {
     /// Seed of the random voltages (and of the simulated crystal's noise).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// uniform (independent voltages, the paper's) or ramps (uniform segments
+    /// uniform (independent voltages, the paper's), ramps (uniform segments
     /// alternating with runs of one sign growing from small amplitudes through
-    /// the current state's threshold, where the closed loop lives).
+    /// the current state's threshold, where the closed loop lives) or rests
+    /// (uniform with 2-3 iterations that only read after every 16-32 pulses,
+    /// 0 V rows: where `model train` fits the reading's drift).
     #[arg(long, default_value = "uniform")]
     pub design: String,
     /// Output CSV: voltage_v,position_um,t_ms.
@@ -283,7 +285,10 @@ fn collect(args: CollectArgs) -> anyhow::Result<i32> {
             let mut crystal = Crystal::new(&params, args.seed);
             let vmax = COLLECT_VOLTS.min(crystal.vmax());
             for v in design.pulses(args.seed, vmax).take(args.samples) {
-                crystal.fire(v).context("firing the simulated crystal")?;
+                // a 0 V entry is a rest: an iteration that only reads
+                if v != 0.0 {
+                    crystal.fire(v).context("firing the simulated crystal")?;
+                }
                 crystal.wait_ms(CONTROL_ITERATION_MS);
                 let position_um = crystal.measure();
                 samples.push(Sample {
@@ -311,7 +316,7 @@ fn collect(args: CollectArgs) -> anyhow::Result<i32> {
             let started = std::time::Instant::now();
             let mut y = [0.0];
             for v in design.pulses(args.seed, COLLECT_VOLTS).take(args.samples) {
-                twintune_control::BatchPlant::step(&mut plant, &[Some(v)], &mut y)
+                twintune_control::BatchPlant::step(&mut plant, &[(v != 0.0).then_some(v)], &mut y)
                     .with_context(|| format!("firing {v} V on {text}"))?;
                 samples.push(Sample {
                     voltage_v: v,

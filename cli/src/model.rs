@@ -119,7 +119,13 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
     eprintln!("wrote model {} to {}", model.id(), args.out.display());
     println!(
         "{}",
-        serde_json::to_string_pretty(&serde_json::json!({ "id": model.id(), "metrics": m }))?
+        serde_json::to_string_pretty(&serde_json::json!({
+            "id": model.id(),
+            "metrics": m,
+            // the reading's drift between pulses, fitted from the rows that
+            // fired nothing (none: um_per_v2 0)
+            "drift": model.normalisation().drift,
+        }))?
     );
     Ok(0)
 }

@@ -294,7 +294,8 @@ pub(crate) fn collect(
     let started = Instant::now();
     let mut y = [0.0];
     for v in pulses.take(usize::try_from(samples).unwrap_or(usize::MAX)) {
-        plant.step(&[Some(v)], &mut y)?;
+        // a 0 V entry is a rest: an iteration that only reads
+        plant.step(&[(v != 0.0).then_some(v)], &mut y)?;
         emit(pb::Sample {
             voltage_v: v,
             position_um: y[0],

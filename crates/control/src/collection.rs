@@ -11,6 +11,16 @@
 //! every ramp walks through the current state's dead zone up to its
 //! threshold. It needs no reading of the position (it is open loop), so it is
 //! the same stream on every rig and on every resumption from the same seed.
+//!
+//! `rests` is `uniform` with rests: after every 16 to 32 pulses, 2 or 3
+//! iterations that fire nothing and only read the position (a 0 V entry of
+//! the stream, a 0 V row of the dataset). A crystal does not move between
+//! pulses, so what its reading does in a rest is the drift of heating and
+//! cooling (PLANT.md), which the surrogate fits beside its network
+//! (twintune-surrogate's drift.rs); uniform pulses alone cannot tell the
+//! drift from a move. A rest costs an iteration of rig time like a pulse,
+//! so the same sample count is the same rig time, about a tenth fewer
+//! pulses.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -26,19 +36,24 @@ pub enum CollectDesign {
     /// Uniform segments alternating with ramps of one sign growing from a
     /// small amplitude through the current state's threshold.
     Ramps,
+    /// Uniform pulses with a rest (iterations that only read) of 2 or 3
+    /// after every 16 to 32 pulses.
+    Rests,
 }
 
 impl CollectDesign {
-    pub const NAMES: [&'static str; 2] = ["uniform", "ramps"];
+    pub const NAMES: [&'static str; 3] = ["uniform", "ramps", "rests"];
 
     pub fn name(self) -> &'static str {
         match self {
             CollectDesign::Uniform => "uniform",
             CollectDesign::Ramps => "ramps",
+            CollectDesign::Rests => "rests",
         }
     }
 
-    /// The pulse stream of this design; every voltage lies in [-vmax, vmax].
+    /// The pulse stream of this design; every voltage lies in [-vmax, vmax],
+    /// and a 0 V entry (a rest) fires nothing.
     pub fn pulses(self, seed: u64, vmax_volts: f64) -> Pulses {
         Pulses {
             design: self,
@@ -59,7 +74,7 @@ impl std::fmt::Display for CollectDesign {
 
 /// An unknown design name.
 #[derive(Debug, thiserror::Error, PartialEq)]
-#[error("unknown collection design {0:?}, expected \"uniform\" or \"ramps\"")]
+#[error("unknown collection design {0:?}, expected \"uniform\", \"ramps\" or \"rests\"")]
 pub struct UnknownDesign(pub String);
 
 impl std::str::FromStr for CollectDesign {
@@ -68,6 +83,7 @@ impl std::str::FromStr for CollectDesign {
         match s {
             "uniform" => Ok(CollectDesign::Uniform),
             "ramps" => Ok(CollectDesign::Ramps),
+            "rests" => Ok(CollectDesign::Rests),
             other => Err(UnknownDesign(other.to_string())),
         }
     }
@@ -101,6 +117,27 @@ impl Iterator for Pulses {
         if self.design == CollectDesign::Uniform {
             // The stream `dataset collect` and the rig agent always drew.
             return Some(self.rng.random_range(-vmax..vmax));
+        }
+        if self.design == CollectDesign::Rests {
+            // `uniform_left` counts the block's pulses, `ramp.left` its rest
+            if let Some(r) = &mut self.ramp
+                && r.left > 0
+            {
+                r.left -= 1;
+                return Some(0.0);
+            }
+            if self.uniform_left == 0 {
+                self.uniform_left = self.rng.random_range(16..=32);
+            }
+            self.uniform_left -= 1;
+            let v = self.rng.random_range(-vmax..vmax);
+            self.ramp = (self.uniform_left == 0).then(|| Ramp {
+                sign: 0.0,
+                amplitude: 0.0,
+                step: 0.0,
+                left: self.rng.random_range(2..=3),
+            });
+            return Some(v);
         }
         loop {
             if let Some(r) = &mut self.ramp {
@@ -151,7 +188,11 @@ mod tests {
 
     #[test]
     fn every_design_is_deterministic_from_its_seed_and_within_vmax() {
-        for design in [CollectDesign::Uniform, CollectDesign::Ramps] {
+        for design in [
+            CollectDesign::Uniform,
+            CollectDesign::Ramps,
+            CollectDesign::Rests,
+        ] {
             let a: Vec<f64> = design.pulses(3, 250.0).take(5000).collect();
             let b: Vec<f64> = design.pulses(3, 250.0).take(5000).collect();
             let c: Vec<f64> = design.pulses(4, 250.0).take(5000).collect();
@@ -191,6 +232,29 @@ mod tests {
         let uniform: Vec<f64> = CollectDesign::Uniform.pulses(1, 400.0).take(4000).collect();
         assert!(near(&uniform) < 0.15, "{}", near(&uniform));
         assert!(near(&v) > 0.35, "{}", near(&v));
+    }
+
+    #[test]
+    fn rests_are_two_or_three_reads_after_16_to_32_pulses() {
+        let v: Vec<f64> = CollectDesign::Rests.pulses(2, 400.0).take(4000).collect();
+        let mut runs = Vec::new(); // (fired, pulses in the run)
+        for &x in &v {
+            let fired = x != 0.0;
+            match runs.last_mut() {
+                Some((f, n)) if *f == fired => *n += 1,
+                _ => runs.push((fired, 1)),
+            }
+        }
+        // every run but the unfinished last one
+        for &(fired, n) in &runs[..runs.len() - 1] {
+            if fired {
+                assert!((16..=32).contains(&n), "a block of {n} pulses");
+            } else {
+                assert!((2..=3).contains(&n), "a rest of {n}");
+            }
+        }
+        let rests = v.iter().filter(|x| **x == 0.0).count();
+        assert!((200..=500).contains(&rests), "{rests} rests in 4000");
     }
 
     #[test]

@@ -5,6 +5,7 @@ use std::path::Path;
 use plotters::prelude::*;
 use twintune_control::Dataset;
 
+use crate::drift::idle;
 use crate::training::history;
 use crate::{ModelFile, SurrogateError};
 
@@ -32,9 +33,15 @@ pub fn evaluate(model: &ModelFile, data: &Dataset) -> Result<EvalReport, Surroga
     }
     let w = model.weights();
     let norm = model.normalisation();
+    let drift = norm.drift;
+    // The network steps on the pulses, over the hysteretic positions; every
+    // row's reading adds the drift at that row (drift.rs). Rows that fired
+    // nothing keep the position of the pulse before.
+    let theta = drift.loads(data);
+    let pulses = drift.pulse_rows(data);
     let (mut st_tf, mut st_fr) = (w.new_state(), w.new_state());
     let mut sc = w.new_scratch();
-    let y0 = data.samples[0].position_um;
+    let y0 = pulses.samples[0].position_um;
     let mut fr_hist = [y0; 3]; // y_{n-1}, y_{n-2}, y_{n-3} of the free run
     let n = data.len() - 1;
     let (mut measured, mut tf, mut fr) = (
@@ -42,20 +49,30 @@ pub fn evaluate(model: &ModelFile, data: &Dataset) -> Result<EvalReport, Surroga
         Vec::with_capacity(n),
         Vec::with_capacity(n),
     );
+    let mut j = 0; // the pulse row at or before row i, in `pulses`
+    let mut tf_h;
     for i in 1..data.len() {
         let s = &data.samples[i];
-        let (y1, y2, y3) = (
-            history(data, i, 1),
-            history(data, i, 2),
-            history(data, i, 3),
-        );
-        let out = w.step(&mut st_tf, &norm.inputs(s.voltage_v, y1, y2, y3), &mut sc);
-        tf.push(norm.position(y1, out));
-        let x = norm.inputs(s.voltage_v, fr_hist[0], fr_hist[1], fr_hist[2]);
-        let out = w.step(&mut st_fr, &x, &mut sc);
-        let y = norm.position(fr_hist[0], out);
-        fr_hist = [y, fr_hist[0], fr_hist[1]];
-        fr.push(y);
+        if !idle(s) {
+            j += 1;
+            let (y1, y2, y3) = (
+                history(&pulses, j, 1),
+                history(&pulses, j, 2),
+                history(&pulses, j, 3),
+            );
+            let out = w.step(&mut st_tf, &norm.inputs(s.voltage_v, y1, y2, y3), &mut sc);
+            tf_h = norm.position(y1, out);
+            let x = norm.inputs(s.voltage_v, fr_hist[0], fr_hist[1], fr_hist[2]);
+            let out = w.step(&mut st_fr, &x, &mut sc);
+            let y = norm.position(fr_hist[0], out);
+            fr_hist = [y, fr_hist[0], fr_hist[1]];
+        } else {
+            // teacher forced: the measured position of the pulse before
+            tf_h = pulses.samples[j].position_um;
+        }
+        let shift = drift.shift_um(theta[i]);
+        tf.push(tf_h + shift);
+        fr.push(fr_hist[0] + shift);
         measured.push(s.position_um);
     }
     let (lo, hi) = data.position_range();

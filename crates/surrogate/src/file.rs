@@ -9,14 +9,16 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::drift::Drift;
 use crate::net::{N_INPUTS, NetShape, NetWeights};
 use crate::{Preset, SurrogateError, TrainConfig};
 
 pub const MAGIC: &[u8; 8] = b"TWTSURRO";
 /// Version 2 added the move gate (`NetShape::gated`, the `gate_w` and
 /// `gate_b` tensors, `Normalisation::dead_zone_um`); version 1 files still
-/// load, as ungated models.
-pub const FORMAT_VERSION: u32 = 2;
+/// load, as ungated models. Version 3 added the reading's drift
+/// (`Normalisation::drift`); files before it load without one.
+pub const FORMAT_VERSION: u32 = 3;
 /// The oldest format version this build reads.
 pub const OLDEST_FORMAT_VERSION: u32 = 1;
 const HASH_LEN: usize = 32;
@@ -38,6 +40,10 @@ pub struct Normalisation {
     /// nothing" in training; 0 for ungated models (and files before version 2).
     #[serde(default)]
     pub dead_zone_um: f64,
+    /// The reading's drift between pulses, beside the network (none in
+    /// files before version 3, and where the data showed none).
+    #[serde(default)]
+    pub drift: Drift,
 }
 
 impl Normalisation {
@@ -330,6 +336,11 @@ pub(crate) mod tests {
             dy_std: 2.0,
             y_initial: 42.0,
             dead_zone_um: if shape.gated { 0.1 } else { 0.0 },
+            drift: Drift {
+                um_per_v2: -4e-6,
+                decay: 0.85,
+                idle_rows: 40,
+            },
         };
         ModelFile::new(
             preset,
@@ -431,6 +442,23 @@ pub(crate) mod tests {
             "kept byte for byte: the id is its hash"
         );
         assert_ne!(back.id(), m.id());
+    }
+
+    #[test]
+    fn a_version_2_file_loads_without_a_drift() {
+        let m = tiny_model();
+        let mut header = serde_json::to_value(&m.header).unwrap();
+        header["format_version"] = 2.into();
+        header["normalisation"]
+            .as_object_mut()
+            .unwrap()
+            .remove("drift")
+            .unwrap();
+        let old = layout(2, &serde_json::to_vec(&header).unwrap(), &m.weights);
+        let back = ModelFile::from_bytes(&old, "v2.twsm").unwrap();
+        assert!(back.normalisation().drift.is_none());
+        assert_eq!(back.weights(), m.weights());
+        assert_eq!(back.to_bytes(), old, "kept byte for byte");
     }
 
     #[test]

@@ -23,6 +23,7 @@
 //! normalisation, the weights and the training metrics, and its content hash is
 //! the model id.
 
+mod drift;
 mod error;
 mod eval;
 mod file;
@@ -31,6 +32,7 @@ mod net;
 mod plant;
 mod training;
 
+pub use drift::Drift;
 pub use error::SurrogateError;
 pub use eval::{EvalReport, evaluate, plot_validation};
 pub use file::{FORMAT_VERSION, ModelFile, Normalisation, TrainingMetrics};

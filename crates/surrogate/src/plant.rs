@@ -41,8 +41,12 @@ struct StepScratch {
 pub struct SurrogatePlant {
     weights: NetWeights,
     norm: Normalisation,
-    /// y_{n-1}, y_{n-2}, y_{n-3} in um, per candidate.
+    /// y_{n-1}, y_{n-2}, y_{n-3} in um, per candidate: the hysteretic
+    /// positions after its last three pulses (the reading less its drift).
     hist: Vec<[f64; 3]>,
+    /// The thermal load of the reading's drift, per candidate (drift.rs);
+    /// advanced every iteration, fired or not.
+    theta: Vec<f64>,
     /// Pulses each stateful candidate has fired (the gate's sequence index;
     /// a windowed candidate counts its own in its state).
     pulses: Vec<u64>,
@@ -75,6 +79,7 @@ impl SurrogatePlant {
         let states = Self::fresh_states(&weights, batch);
         Ok(SurrogatePlant {
             hist: vec![[norm.y_initial; 3]; batch],
+            theta: vec![0.0; batch],
             pulses: vec![0; batch],
             weights,
             norm,
@@ -98,6 +103,7 @@ impl SurrogatePlant {
     /// Back to the initial position and a fresh recurrent state.
     pub fn reset(&mut self) {
         self.hist.fill([self.norm.y_initial; 3]);
+        self.theta.fill(0.0);
         self.pulses.fill(0);
         self.states = Self::fresh_states(&self.weights, self.hist.len());
     }
@@ -122,8 +128,9 @@ impl BatchPlant for SurrogatePlant {
                 got: positions_um.len(),
             });
         }
-        for (p, h) in positions_um.iter_mut().zip(&self.hist) {
-            *p = h[0];
+        let drift = &self.norm.drift;
+        for ((p, h), th) in positions_um.iter_mut().zip(&self.hist).zip(&self.theta) {
+            *p = h[0] + drift.shift_um(*th);
         }
         Ok(())
     }
@@ -187,8 +194,17 @@ impl BatchPlant for SurrogatePlant {
                     });
             }
         }
-        for (p, hi) in positions_um.iter_mut().zip(hist.iter()) {
-            *p = hi[0];
+        // The drift moves every reading, fired or not; a model without one
+        // reads its hysteretic position as before.
+        let drift = &norm.drift;
+        for (((p, hi), th), v) in positions_um
+            .iter_mut()
+            .zip(hist.iter())
+            .zip(&mut self.theta)
+            .zip(volts)
+        {
+            *th = drift.advance(*th, v.unwrap_or(0.0));
+            *p = hi[0] + drift.shift_um(*th);
         }
         Ok(())
     }

@@ -1,7 +1,7 @@
 //! Behaviour tests across modules: training, evaluation, the plant.
 
 use burn::tensor::{Device, Tensor, TensorData};
-use twintune_control::BatchPlant;
+use twintune_control::{BatchPlant, Dataset, Sample};
 
 use crate::model::SurrogateNet;
 use crate::net::{Heads, N_INPUTS, NetShape, NetWeights};
@@ -68,7 +68,6 @@ fn concurrent_trainings_are_each_reproducible_for_their_seed() {
 
 #[test]
 fn the_dead_zone_threshold_is_the_90th_percentile_step_of_the_smallest_fifth_of_pulses() {
-    use twintune_control::{Dataset, Sample};
     // Ten steps at 10..100 V: the two smallest pulses stepped 0.1 and 0.3 um,
     // the rest 5 um. The smallest fifth is those two; its 90th percentile 0.3.
     let mut y = 0.0;
@@ -329,6 +328,80 @@ fn plant_starts_at_initial_position_and_holds_on_no_event() {
     q.step(&[Some(-250.0)], &mut z).unwrap();
     p.step(&[None, Some(-250.0)], &mut y).unwrap();
     assert_eq!(y[1], z[0]);
+}
+
+/// The toy's pulses with a rest of 2 reads after every 8 pulses, and a
+/// reading that drifts as `truth` says.
+fn with_rests_and_drift(truth: Drift, n: usize) -> Dataset {
+    let pulses = toy::dataset(n, 6);
+    let mut samples = Vec::new();
+    let mut theta = 0.0;
+    let mut push = |v: f64, h: f64, samples: &mut Vec<Sample>| {
+        theta = truth.advance(theta, v);
+        samples.push(Sample {
+            voltage_v: v,
+            position_um: h + truth.shift_um(theta),
+            t_ms: 3000 * (samples.len() as u64 + 1),
+        });
+    };
+    for (i, s) in pulses.samples.iter().enumerate() {
+        push(s.voltage_v, s.position_um, &mut samples);
+        if i % 8 == 7 {
+            push(0.0, s.position_um, &mut samples);
+            push(0.0, s.position_um, &mut samples);
+        }
+    }
+    Dataset { samples }
+}
+
+#[test]
+fn training_fits_the_drift_of_the_rests_and_the_plant_drifts_between_pulses() {
+    let truth = Drift {
+        um_per_v2: -4e-6,
+        decay: 0.85,
+        idle_rows: 0,
+    };
+    let data = with_rests_and_drift(truth, 800);
+    let m = train(&data, &quick_cfg(), |_| {}).unwrap();
+    let d = m.normalisation().drift;
+    assert!((d.um_per_v2 / truth.um_per_v2 - 1.0).abs() < 0.02, "{d:?}");
+    assert!((d.decay - truth.decay).abs() < 0.01, "{d:?}");
+    // the network trained on the pulses alone
+    assert_eq!(
+        m.metrics().train_samples + m.metrics().valid_samples,
+        800 - 1
+    );
+    // Candidate 1 rests while candidate 0 fires: its reading decays back
+    // toward where its pulse left it, by the fitted decay, and its next
+    // pulse's step is the one a plant without the rest takes.
+    let mut p = SurrogatePlant::new(&m, 2).unwrap();
+    let mut y = [0.0; 2];
+    p.step(&[Some(300.0), Some(300.0)], &mut y).unwrap();
+    let shift0 = d.shift_um(300.0 * 300.0);
+    let h = y[1] - shift0;
+    for k in 1..=3 {
+        p.step(&[Some(-250.0), None], &mut y).unwrap();
+        let want = h + shift0 * d.decay.powi(k);
+        assert!(
+            (y[1] - want).abs() < 1e-9,
+            "rest {k}: {} against {want}",
+            y[1]
+        );
+    }
+    let mut q = SurrogatePlant::new(&m, 1).unwrap();
+    let mut z = [0.0];
+    q.step(&[Some(300.0)], &mut z).unwrap();
+    q.step(&[Some(-250.0)], &mut z).unwrap();
+    p.step(&[None, Some(-250.0)], &mut y).unwrap();
+    let theta_p = 300.0f64.powi(2) * d.decay.powi(4) + 250.0f64.powi(2);
+    let theta_q = 300.0f64.powi(2) * d.decay + 250.0f64.powi(2);
+    assert!(
+        ((y[1] - d.shift_um(theta_p)) - (z[0] - d.shift_um(theta_q))).abs() < 1e-9,
+        "the same hysteretic position after the same pulses"
+    );
+    // free run over the data: the rests' readings come from the drift
+    let r = evaluate(&m, &data).unwrap();
+    assert_eq!(r.samples, data.len() - 1);
 }
 
 #[test]

@@ -18,6 +18,7 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use twintune_control::Dataset;
 
+use crate::drift::Drift;
 use crate::file::{ModelFile, Normalisation, TrainingMetrics};
 use crate::model::SurrogateNet;
 use crate::net::{N_INPUTS, NetShape, NetWeights};
@@ -125,6 +126,7 @@ pub(crate) fn normalisation(data: &Dataset, dead_zone_um: Option<f64>) -> Normal
         dy_std,
         y_initial: s[0].position_um,
         dead_zone_um: dead_zone_um.unwrap_or(0.0),
+        drift: Drift::default(),
     }
 }
 
@@ -161,7 +163,7 @@ fn check(cfg: &TrainConfig, data: &Dataset) -> Result<(), SurrogateError> {
     let have = ((data.len().saturating_sub(1)) as f64 * (1.0 - cfg.validation_fraction)) as usize;
     if have < need || data.len() < 20 {
         return Err(SurrogateError::Data(format!(
-            "{} samples leave {have} training steps, batch_size x seq_len needs {need}",
+            "{} samples that fired a pulse leave {have} training steps, batch_size x seq_len needs {need}",
             data.len()
         )));
     }
@@ -246,8 +248,12 @@ pub fn train(
     cfg: &TrainConfig,
     mut on_epoch: impl FnMut(&EpochReport),
 ) -> Result<ModelFile, SurrogateError> {
-    check(cfg, data)?;
     let started = Instant::now();
+    // The network learns the pulses; the drift between them is fitted
+    // apart, from the rows that fired nothing (drift.rs).
+    let drift = Drift::fit(data);
+    let data = &drift.pulse_rows(data);
+    check(cfg, data)?;
     let gated = cfg.gate && cfg.preset == crate::Preset::Compact;
     let shape = NetShape {
         gated,
@@ -257,7 +263,10 @@ pub fn train(
         cfg.dead_zone_um
             .unwrap_or_else(|| estimate_dead_zone_um(data))
     });
-    let norm = normalisation(data, dead_zone);
+    let norm = Normalisation {
+        drift,
+        ..normalisation(data, dead_zone)
+    };
     let st = steps(data, &norm);
     let n_train = ((st.x.len() as f64) * (1.0 - cfg.validation_fraction)) as usize;
     let device = device();

@@ -72,17 +72,19 @@ impl SimToReal {
         t.into_iter().map(|t| t.0.clone()).collect()
     }
 
-    /// A finished trial's trace: as dataset rows, each pulse fired beside
-    /// the position measured after it (the trace holds the position measured
-    /// before each iteration's pulse; the last one has no after). Iterations
-    /// that fired nothing give no row: the surrogate steps only on a pulse
-    /// (set-and-forget), so a row of 0 V would teach it a step the plant
-    /// never takes.
+    /// A finished trial's trace: as dataset rows, one per iteration from
+    /// its first pulse, the pulse fired (0 V for none) beside the position
+    /// measured after it (the trace holds the position measured before each
+    /// iteration's pulse; the last one has no after). The surrogate's
+    /// network steps only on the pulses (set-and-forget); the rows that
+    /// fired nothing are where it fits the reading's drift. Idle iterations
+    /// before the first pulse are left out: the dataset's row before them
+    /// is another trial's, and the jump between the two is no drift.
     pub fn add_trace(&mut self, rows: &[TraceRow]) {
         self.pending.extend(
             rows.windows(2)
-                .filter(|w| w[0].event)
-                .map(|w| (w[0].u_volts, w[1].y_um)),
+                .skip_while(|w| !w[0].event)
+                .map(|w| (if w[0].event { w[0].u_volts } else { 0.0 }, w[1].y_um)),
         );
     }
 
@@ -219,6 +221,7 @@ mod tests {
     fn a_trace_pairs_each_pulse_with_the_position_after_it() {
         let mut s = started(&[1.0], 10.0);
         s.add_trace(&[
+            row(0.5, 0.0, false),
             row(1.0, 50.0, true),
             row(2.0, 9.0, false),
             row(3.0, -20.0, true),
@@ -226,8 +229,8 @@ mod tests {
         ]);
         assert_eq!(
             s.pending,
-            vec![(50.0, 2.0), (-20.0, 2.5)],
-            "fired iterations only, each with the reading after it"
+            vec![(50.0, 2.0), (0.0, 3.0), (-20.0, 2.5)],
+            "every iteration from the first pulse, 0 V where none fired, each with the reading after it"
         );
     }
 
