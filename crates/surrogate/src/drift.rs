@@ -38,6 +38,12 @@ pub struct Drift {
     pub decay: f64,
     /// Idle rows the fit used (0 for none).
     pub idle_rows: usize,
+    /// The reading's noise the idle rows show once the drift is taken out
+    /// (an idle step is the difference of two readings: its variance is
+    /// twice the noise's); 0 without idle rows. A check on the fit: it
+    /// should be the sensor's, not more.
+    #[serde(default)]
+    pub noise_um: f64,
 }
 
 /// Whether a row fired nothing.
@@ -107,7 +113,7 @@ impl Drift {
             let probe = Drift {
                 um_per_v2: 1.0,
                 decay,
-                idle_rows,
+                ..Drift::default()
             };
             let theta = probe.loads(data);
             let (mut xy, mut xx) = (0.0, 0.0);
@@ -152,13 +158,19 @@ impl Drift {
         let decay = decay_of(((lo + hi) / 2.0).exp());
         let (q, sse) = fit_at(decay);
         let evidence = idle_rows as f64 / 2.0 * (sse0.max(1e-300) / sse.max(1e-300)).ln();
+        let noise = |sse: f64| (sse / (2.0 * idle_rows as f64)).sqrt();
         if !q.is_finite() || evidence < MIN_EVIDENCE {
-            return Drift::default();
+            return Drift {
+                idle_rows,
+                noise_um: noise(sse0),
+                ..Drift::default()
+            };
         }
         Drift {
             um_per_v2: q,
             decay,
             idle_rows,
+            noise_um: noise(sse),
         }
     }
 
@@ -197,7 +209,7 @@ mod tests {
         let truth = Drift {
             um_per_v2: q,
             decay,
-            idle_rows: 0,
+            ..Drift::default()
         };
         let (mut h, mut theta) = (0.0, 0.0);
         let samples = (0..n)
@@ -225,6 +237,11 @@ mod tests {
         assert_eq!(d.idle_rows, 400);
         assert!((d.um_per_v2 / -4.5e-6 - 1.0).abs() < 0.1, "{d:?}");
         assert!((d.decay - 0.86).abs() < 0.03, "{d:?}");
+        // uniform in (-0.05, 0.05): a standard deviation of 0.05 / sqrt(3)
+        assert!(
+            (d.noise_um / (0.05 / 3f64.sqrt()) - 1.0).abs() < 0.15,
+            "{d:?}"
+        );
     }
 
     #[test]
@@ -232,7 +249,13 @@ mod tests {
         let mut no_idle = toy(-4.5e-6, 0.86, 0.05, 2000);
         no_idle.samples.retain(|s| !idle(s));
         assert!(Drift::fit(&no_idle).is_none());
-        assert!(Drift::fit(&toy(0.0, 0.86, 0.05, 2000)).is_none());
+        assert_eq!(Drift::fit(&no_idle).idle_rows, 0);
+        let still = Drift::fit(&toy(0.0, 0.86, 0.05, 2000));
+        assert!(still.is_none());
+        assert_eq!(
+            still.idle_rows, 400,
+            "the rows were there, the drift was not"
+        );
     }
 
     #[test]
@@ -240,7 +263,7 @@ mod tests {
         let truth = Drift {
             um_per_v2: -4.5e-6,
             decay: 0.86,
-            idle_rows: 0,
+            ..Drift::default()
         };
         let data = toy(truth.um_per_v2, truth.decay, 0.0, 50);
         let rows = truth.pulse_rows(&data);

@@ -340,6 +340,7 @@ pub(crate) mod tests {
                 um_per_v2: -4e-6,
                 decay: 0.85,
                 idle_rows: 40,
+                noise_um: 0.06,
             },
         };
         ModelFile::new(

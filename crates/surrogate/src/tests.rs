@@ -359,7 +359,7 @@ fn training_fits_the_drift_of_the_rests_and_the_plant_drifts_between_pulses() {
     let truth = Drift {
         um_per_v2: -4e-6,
         decay: 0.85,
-        idle_rows: 0,
+        ..Drift::default()
     };
     let data = with_rests_and_drift(truth, 800);
     let m = train(&data, &quick_cfg(), |_| {}).unwrap();
