@@ -353,6 +353,47 @@ async fn a_ramps_collection_fires_its_design_stream_within_the_rig_limit() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rests_collection_reads_without_firing_in_its_rests() {
+    let sim = Sim::start().await;
+    let device = DeviceHandle::open(sim.url(), config(400.0, Duration::ZERO), false)
+        .await
+        .unwrap();
+    let job = Job::from_pb(
+        Some(pb::rig_job::Job::Collect(pb::CollectJob {
+            samples: 120,
+            vmax_volts: 300.0,
+            seed: 8,
+            design: "rests".into(),
+        })),
+        &limits(300.0),
+    )
+    .unwrap();
+    let (samples, _, result) = run_job(&device, "c1", job).await;
+    assert_eq!(result.error, "");
+    let stream: Vec<f64> = CollectDesign::Rests.pulses(8, 300.0).take(120).collect();
+    let fired: Vec<f64> = stream.iter().copied().filter(|v| *v != 0.0).collect();
+    assert!(fired.len() < stream.len(), "the stream has rests");
+    assert_eq!(
+        sim.pulses(),
+        fired,
+        "the device fired the pulses and nothing in the rests"
+    );
+    assert_eq!(
+        samples.iter().map(|s| s.voltage_v).collect::<Vec<_>>(),
+        stream,
+        "a row per iteration, 0 V for a rest"
+    );
+    // a rest only reads: the crystal holds (its reading moves by drift
+    // and noise alone, well under a pulse's step)
+    for (w, v) in samples.windows(2).zip(&stream[1..]) {
+        if *v == 0.0 {
+            assert!((w[1].position_um - w[0].position_um).abs() < 1.0, "{w:?}");
+        }
+    }
+    device.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn trial_streams_every_row_and_its_cost() {
     let sim = Sim::start().await;
     let device = DeviceHandle::open(sim.url(), config(400.0, Duration::ZERO), false)
