@@ -320,7 +320,7 @@ fn bad_input_exits_2_naming_the_problem() {
         ),
         // serde's message quotes the line, which names the field
         (
-            "design = \"uniform\"",
+            "design = \"rests\"",
             "design = \"sobol\"",
             "design = \"sobol\"",
         ),
