@@ -1,5 +1,8 @@
-//! Measured actuator data (the paper's training data): one row per fired pulse,
-//! `voltage_v,position_um,t_ms`, position measured after the pulse settled.
+//! Measured actuator data (the paper's training data): one row per control
+//! iteration, `voltage_v,position_um,t_ms`, the pulse fired and the position
+//! measured after it settled. A 0 V row fired nothing (a collection's rest,
+//! a trial's idle iteration): the surrogate fits the reading's drift there
+//! and its network skips it.
 
 use std::io::{Read, Write};
 use std::path::Path;
