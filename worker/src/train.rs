@@ -96,7 +96,13 @@ fn fit(
     let test_data = Dataset {
         samples: test_part.to_vec(),
     };
-    let cfg = train_config(job, train_data.len(), origin)?;
+    // sized by the rows the network steps on: a collection's rests and a
+    // trial's idle iterations are rows the network skips
+    let cfg = train_config(
+        job,
+        twintune_surrogate::pulse_row_count(&train_data),
+        origin,
+    )?;
     let span = tracing::info_span!("train", campaign = %job.campaign_id, job = %job.job_id, samples = train_data.len(), preset = %cfg.preset);
     let _g = span.enter();
     let model = train(&train_data, &cfg, |e| {
@@ -194,7 +200,7 @@ fn correct_and_search(
     search: &pb::RefineSearch,
     origin: &str,
 ) -> Result<pb::TrainResult, String> {
-    let cfg = train_config(job, data.len(), origin)?;
+    let cfg = train_config(job, twintune_surrogate::pulse_row_count(data), origin)?;
     let valid = ((data.len() as f64) * cfg.validation_fraction) as usize;
     if valid < 2 {
         return Err(format!(

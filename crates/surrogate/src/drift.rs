@@ -46,6 +46,13 @@ pub struct Drift {
     pub noise_um: f64,
 }
 
+/// Rows of `data` the network steps on: the first (the starting position)
+/// and every one that fired. A dataset's length counts its rests too.
+pub fn pulse_row_count(data: &Dataset) -> usize {
+    let s = &data.samples;
+    usize::from(!s.is_empty()) + s.iter().skip(1).filter(|r| !idle(r)).count()
+}
+
 /// Whether a row fired nothing.
 #[inline]
 pub fn idle(s: &Sample) -> bool {
@@ -268,6 +275,7 @@ mod tests {
         let data = toy(truth.um_per_v2, truth.decay, 0.0, 50);
         let rows = truth.pulse_rows(&data);
         assert_eq!(rows.len(), 40);
+        assert_eq!(pulse_row_count(&data), 40);
         assert!(rows.samples.iter().all(|s| !idle(s)));
         // Without noise what is left is h: a step of V / 100 per pulse.
         for w in rows.samples.windows(2) {

@@ -32,7 +32,7 @@ mod net;
 mod plant;
 mod training;
 
-pub use drift::Drift;
+pub use drift::{Drift, pulse_row_count};
 pub use error::SurrogateError;
 pub use eval::{EvalReport, evaluate, plot_validation};
 pub use file::{FORMAT_VERSION, ModelFile, Normalisation, TrainingMetrics};
