@@ -142,14 +142,12 @@ impl Drift {
         let grid: Vec<f64> = (0..=60)
             .map(|k| (1.0f64 / 3.0).ln() + k as f64 * (900.0f64).ln() / 60.0)
             .collect();
-        let best = grid
+        // one fit per grid point (a comparator calling the fit would refit
+        // both sides of every comparison)
+        let (best, _) = grid
             .iter()
-            .copied()
-            .min_by(|a, b| {
-                fit_at(decay_of(a.exp()))
-                    .1
-                    .total_cmp(&fit_at(decay_of(b.exp())).1)
-            })
+            .map(|&x| (x, fit_at(decay_of(x.exp())).1))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
             .expect("a non-empty grid");
         let step = (900.0f64).ln() / 60.0;
         let (mut lo, mut hi) = (best - step, best + step);
