@@ -41,6 +41,14 @@ pub struct TrainArgs {
     /// percentile step of its smallest fifth of pulses].
     #[arg(long, value_name = "UM", requires = "gate")]
     pub dead_zone_um: Option<f64>,
+    /// Thresholds per direction of a Preisach relay operator fitted to the
+    /// data, whose move under each pulse the network reads beside V and the
+    /// positions: the memory of which thresholds the pulses since the last
+    /// reversal already passed (0: none, the default; 16 is the size
+    /// RESULTS.md measured, "A Preisach memory"; at most 32; the compact
+    /// preset only, and not with --gate).
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub relays: usize,
     /// Output model file.
     #[arg(long, value_name = "MODEL")]
     pub out: PathBuf,
@@ -86,6 +94,18 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
         }
         other => other,
     };
+    if args.relays > twintune_surrogate::MAX_RELAYS {
+        return Err(input_error(format!(
+            "--relays must be at most {}, got {}",
+            twintune_surrogate::MAX_RELAYS,
+            args.relays
+        )));
+    }
+    if args.relays > 0 && args.gate {
+        return Err(input_error(
+            "--relays and --gate do not go together: the gate's shut output is no move, whatever the operator says".to_string(),
+        ));
+    }
     let data =
         Dataset::read_csv(&args.data).input(format!("training data {}", args.data.display()))?;
     let preset: Preset = args.preset.parse().input("--preset")?;
@@ -110,6 +130,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
     }
     cfg.gate = args.gate;
     cfg.dead_zone_um = dead_zone;
+    cfg.relays = args.relays;
     let model =
         twintune_surrogate::train_with_progress(&data, &cfg).input("training configuration")?;
     model
@@ -125,6 +146,8 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
             // the reading's drift between pulses, fitted from the rows that
             // fired nothing (none: um_per_v2 0)
             "drift": model.normalisation().drift,
+            // the relay grid (memory.rs); null: none
+            "relays": model.normalisation().relays,
         }))?
     );
     Ok(0)

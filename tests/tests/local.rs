@@ -291,6 +291,19 @@ fn bad_input_exits_2_naming_the_problem() {
             ],
             "--dead-zone-um",
         ),
+        (
+            vec![
+                "model".into(),
+                "train".into(),
+                "--data".into(),
+                "x.csv".into(),
+                "--relays".into(),
+                "33".into(),
+                "--out".into(),
+                "m.twsm".into(),
+            ],
+            "--relays",
+        ),
     ];
     // Bad rig-phase settings of `tune` are refused before anything runs
     // (no device is opened: the in-process crystal is never built).

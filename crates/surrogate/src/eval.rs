@@ -39,6 +39,9 @@ pub fn evaluate(model: &ModelFile, data: &Dataset) -> Result<EvalReport, Surroga
     // nothing keep the position of the pulse before.
     let theta = drift.loads(data);
     let pulses = drift.pulse_rows(data);
+    // the relay memory depends on the pulses alone, so teacher-forced and
+    // free run share it
+    let relay = crate::training::relay_moves(&pulses, norm.relays.as_ref());
     let (mut st_tf, mut st_fr) = (w.new_state(), w.new_state());
     let mut sc = w.new_scratch();
     let y0 = pulses.samples[0].position_um;
@@ -60,9 +63,13 @@ pub fn evaluate(model: &ModelFile, data: &Dataset) -> Result<EvalReport, Surroga
                 history(&pulses, j, 2),
                 history(&pulses, j, 3),
             );
-            let out = w.step(&mut st_tf, &norm.inputs(s.voltage_v, y1, y2, y3), &mut sc);
+            let out = w.step(
+                &mut st_tf,
+                &norm.inputs(s.voltage_v, y1, y2, y3, relay[j]),
+                &mut sc,
+            );
             tf_h = norm.position(y1, out);
-            let x = norm.inputs(s.voltage_v, fr_hist[0], fr_hist[1], fr_hist[2]);
+            let x = norm.inputs(s.voltage_v, fr_hist[0], fr_hist[1], fr_hist[2], relay[j]);
             let out = w.step(&mut st_fr, &x, &mut sc);
             let y = norm.position(fr_hist[0], out);
             fr_hist = [y, fr_hist[0], fr_hist[1]];

@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::drift::Drift;
+use crate::memory::RelayGrid;
 use crate::net::{N_INPUTS, NetShape, NetWeights};
 use crate::{Preset, SurrogateError, TrainConfig};
 
@@ -17,14 +18,16 @@ pub const MAGIC: &[u8; 8] = b"TWTSURRO";
 /// Version 2 added the move gate (`NetShape::gated`, the `gate_w` and
 /// `gate_b` tensors, `Normalisation::dead_zone_um`); version 1 files still
 /// load, as ungated models. Version 3 added the reading's drift
-/// (`Normalisation::drift`); files before it load without one.
-pub const FORMAT_VERSION: u32 = 3;
+/// (`Normalisation::drift`); files before it load without one. Version 4
+/// added the relay memory (`NetShape::memory`, `Normalisation::relays`);
+/// files before it load without one.
+pub const FORMAT_VERSION: u32 = 4;
 /// The oldest format version this build reads.
 pub const OLDEST_FORMAT_VERSION: u32 = 1;
 const HASH_LEN: usize = 32;
 
 /// Affine normalisation of inputs and output; travels with the model.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Normalisation {
     pub v_mean: f64,
     pub v_std: f64,
@@ -44,18 +47,28 @@ pub struct Normalisation {
     /// files before version 3, and where the data showed none).
     #[serde(default)]
     pub drift: Drift,
+    /// The Preisach operator whose move under the pulse is the network's
+    /// fifth input (memory.rs); none in files before version 4 and for
+    /// models trained without one.
+    #[serde(default)]
+    pub relays: Option<RelayGrid>,
 }
 
 impl Normalisation {
-    /// Normalised inputs of one step.
+    /// Normalised inputs of one step; `relay_um` is the relay operator's
+    /// move under the pulse (`RelayGrid::step`), ignored by a model without
+    /// one.
     #[inline]
-    pub fn inputs(&self, v: f64, y1: f64, y2: f64, y3: f64) -> [f32; N_INPUTS] {
+    pub fn inputs(&self, v: f64, y1: f64, y2: f64, y3: f64, relay_um: f64) -> [f32; N_INPUTS] {
         let ny = |y: f64| ((y - self.y_mean) / self.y_std) as f32;
         [
             ((v - self.v_mean) / self.v_std) as f32,
             ny(y1),
             ny(y2),
             ny(y3),
+            self.relays
+                .as_ref()
+                .map_or(0.0, |g| (relay_um / g.scale_um) as f32),
         ]
     }
 
@@ -279,6 +292,16 @@ impl ModelFile {
                 )));
             }
         }
+        match (header.shape.memory, &n.relays) {
+            (false, None) => {}
+            (true, Some(g)) => g.validate().map_err(bad)?,
+            (memory, _) => {
+                return Err(bad(format!(
+                    "shape memory {memory} does not match normalisation relays {:?}",
+                    n.relays
+                )));
+            }
+        }
         let weights = NetWeights::from_flat(header.shape, &flat);
         Ok(ModelFile {
             header,
@@ -317,6 +340,7 @@ pub(crate) mod tests {
             bidirectional: false,
             window: 0,
             gated: false,
+            memory: false,
         })
     }
 
@@ -342,6 +366,7 @@ pub(crate) mod tests {
                 idle_rows: 40,
                 noise_um: 0.06,
             },
+            relays: None,
         };
         ModelFile::new(
             preset,
@@ -423,6 +448,9 @@ pub(crate) mod tests {
             ("train_config", "gate"),
             ("train_config", "dead_zone_um"),
             ("normalisation", "dead_zone_um"),
+            ("shape", "memory"),
+            ("train_config", "relays"),
+            ("normalisation", "relays"),
         ] {
             header[obj].as_object_mut().unwrap().remove(key).unwrap();
         }
@@ -462,6 +490,57 @@ pub(crate) mod tests {
         assert_eq!(back.to_bytes(), old, "kept byte for byte");
     }
 
+    /// A version 3 file as that build wrote it: no relay grid anywhere.
+    #[test]
+    fn a_version_3_file_loads_without_a_relay_grid() {
+        let m = tiny_model();
+        let mut header = serde_json::to_value(&m.header).unwrap();
+        header["format_version"] = 3.into();
+        for (obj, key) in [
+            ("shape", "memory"),
+            ("train_config", "relays"),
+            ("normalisation", "relays"),
+        ] {
+            header[obj].as_object_mut().unwrap().remove(key).unwrap();
+        }
+        let old = layout(3, &serde_json::to_vec(&header).unwrap(), &m.weights);
+        let back = ModelFile::from_bytes(&old, "v3.twsm").unwrap();
+        assert!(!back.shape().memory && back.normalisation().relays.is_none());
+        assert_eq!(
+            back.train_config().relays,
+            0,
+            "stored before the grid: none"
+        );
+        assert_eq!(back.weights(), m.weights());
+        assert_eq!(back.to_bytes(), old, "kept byte for byte");
+    }
+
+    #[test]
+    fn a_shape_with_memory_but_no_relay_grid_is_refused() {
+        let m = tiny_model();
+        let mut header = serde_json::to_value(&m.header).unwrap();
+        header["shape"]["memory"] = true.into();
+        // the branch weights of a fifth input, so only the grid is missing
+        let shape: NetShape = serde_json::from_value(header["shape"].clone()).unwrap();
+        let lens = NetWeights::expected_lengths(&shape);
+        header["tensors"] = serde_json::to_value(
+            m.weights
+                .tensors()
+                .iter()
+                .zip(&lens)
+                .map(|((n, _), l)| (n.to_string(), *l))
+                .collect::<Vec<_>>(),
+        )
+        .unwrap();
+        let flat: Vec<f32> = vec![0.1; lens.iter().sum()];
+        let w = NetWeights::from_flat(shape, &flat);
+        let bytes = layout(FORMAT_VERSION, &serde_json::to_vec(&header).unwrap(), &w);
+        let err = ModelFile::from_bytes(&bytes, "odd.twsm")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("odd.twsm") && err.contains("relays"), "{err}");
+    }
+
     #[test]
     fn a_gated_model_round_trips_with_its_gate() {
         let m = model_of(NetShape {
@@ -470,6 +549,7 @@ pub(crate) mod tests {
             bidirectional: false,
             window: 0,
             gated: true,
+            memory: false,
         });
         let back = ModelFile::from_bytes(&m.to_bytes(), "g.twsm").unwrap();
         assert!(back.shape().gated);

@@ -27,6 +27,7 @@ mod drift;
 mod error;
 mod eval;
 mod file;
+mod memory;
 mod model;
 mod net;
 mod plant;
@@ -36,9 +37,10 @@ pub use drift::{Drift, pulse_row_count};
 pub use error::SurrogateError;
 pub use eval::{EvalReport, evaluate, plot_validation};
 pub use file::{FORMAT_VERSION, ModelFile, Normalisation, TrainingMetrics};
+pub use memory::{RelayGrid, RelayMemory};
 pub use net::NetShape;
 pub use plant::SurrogatePlant;
-pub use training::{EpochReport, estimate_dead_zone_um, train, train_with_progress};
+pub use training::{EpochReport, MAX_RELAYS, estimate_dead_zone_um, train, train_with_progress};
 
 use serde::{Deserialize, Serialize};
 
@@ -63,6 +65,7 @@ impl Preset {
                 bidirectional: false,
                 window: 0,
                 gated: false,
+                memory: false,
             },
             Preset::Paper => NetShape {
                 dense: 1000,
@@ -70,6 +73,7 @@ impl Preset {
                 bidirectional: true,
                 window: 8,
                 gated: false,
+                memory: false,
             },
         }
     }
@@ -138,6 +142,14 @@ pub struct TrainConfig {
     /// ([`estimate_dead_zone_um`]).
     #[serde(default)]
     pub dead_zone_um: Option<f64>,
+    /// Thresholds per direction of the Preisach relay operator whose move is
+    /// the network's fifth input (memory.rs); 0 for none, the default: on
+    /// five crystals it brought the model's dead zone and events nearer the
+    /// crystal's but its free-run error up on three (RESULTS.md, "A
+    /// Preisach memory"). 16 is the size measured. The compact preset only,
+    /// and not with the gate. A configuration stored before it reads 0.
+    #[serde(default)]
+    pub relays: usize,
 }
 
 impl Default for TrainConfig {
@@ -153,6 +165,7 @@ impl Default for TrainConfig {
             patience: 20,
             gate: false,
             dead_zone_um: None,
+            relays: 0,
         }
     }
 }

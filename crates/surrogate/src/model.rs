@@ -11,7 +11,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use rand::Rng;
 
-use crate::net::{LstmWeights, N_INPUTS, NetShape, NetWeights};
+use crate::net::{LstmWeights, NetShape, NetWeights};
 
 /// Uniform in +-1/sqrt(fan_in): burn's `KaimingUniform { gain: 1/sqrt(3) }`,
 /// the default of `LinearConfig`.
@@ -27,9 +27,9 @@ fn initial_weights(shape: NetShape, rng: &mut impl Rng) -> NetWeights {
         shape.dense,
         shape.hidden,
     );
-    let mut branch_w = Vec::with_capacity(N_INPUTS * d);
-    let mut branch_b = Vec::with_capacity(N_INPUTS * d);
-    for _ in 0..N_INPUTS {
+    let mut branch_w = Vec::with_capacity(shape.inputs() * d);
+    let mut branch_b = Vec::with_capacity(shape.inputs() * d);
+    for _ in 0..shape.inputs() {
         branch_w.extend(uniform(rng, 1, d));
         branch_b.extend(uniform(rng, 1, d));
     }
@@ -111,7 +111,7 @@ impl SurrogateNet {
             weight: Param::from_data(TensorData::new(wv, [din, dout]), device),
             bias: b.map(|b| Param::from_data(TensorData::new(b, [dout]), device)),
         };
-        let branches = (0..N_INPUTS)
+        let branches = (0..s.inputs())
             .map(|k| {
                 lin(
                     w.branch_w[k * d..(k + 1) * d].to_vec(),
@@ -186,7 +186,8 @@ impl SurrogateNet {
         }
     }
 
-    /// Branch features of a sequence: [B, T, 4] -> [B, T, 4 * dense].
+    /// Branch features of a sequence: [B, T, N_INPUTS] -> [B, T, inputs *
+    /// dense] (a net without the memory leaves the last column unread).
     fn features(&self, x: Tensor<3>) -> Tensor<3> {
         let parts = self
             .branches

@@ -6,8 +6,10 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Number of model inputs per step: V_n, y_{n-1}, y_{n-2}, y_{n-3}.
-pub const N_INPUTS: usize = 4;
+/// Model inputs per step, at most: V_n, y_{n-1}, y_{n-2}, y_{n-3} and the
+/// relay memory's switchable share (memory.rs). A net without the memory
+/// has four branches and ignores the fifth.
+pub const N_INPUTS: usize = 5;
 
 /// Shape of the network. `window == 0`: one stateful LSTM whose state is carried
 /// from step to step (the compact preset). `window > 0`: the LSTM(s) run from a
@@ -28,11 +30,19 @@ pub struct NetShape {
     /// every pulse. Models written before format version 2 have none.
     #[serde(default)]
     pub gated: bool,
+    /// A fifth input: the share of the Preisach relay grid the pulse would
+    /// switch (memory.rs). Models written before format version 4 have none.
+    #[serde(default)]
+    pub memory: bool,
 }
 
 impl NetShape {
+    /// Inputs with a branch each.
+    pub fn inputs(&self) -> usize {
+        if self.memory { N_INPUTS } else { N_INPUTS - 1 }
+    }
     pub fn features(&self) -> usize {
-        N_INPUTS * self.dense
+        self.inputs() * self.dense
     }
     pub fn directions(&self) -> usize {
         if self.bidirectional { 2 } else { 1 }
@@ -65,7 +75,7 @@ pub struct LstmWeights {
 #[derive(Clone, Debug, PartialEq)]
 pub struct NetWeights {
     pub shape: NetShape,
-    /// [N_INPUTS, dense]: branch k is `tanh(w[k] * x_k + b[k])`.
+    /// [inputs, dense]: branch k is `tanh(w[k] * x_k + b[k])`.
     pub branch_w: Vec<f32>,
     pub branch_b: Vec<f32>,
     /// One per direction (forward first).
@@ -677,7 +687,7 @@ mod tests {
     use super::tests_support::random_weights;
     use super::*;
 
-    fn run(w: &NetWeights, xs: &[[f32; 4]]) -> Vec<f32> {
+    fn run(w: &NetWeights, xs: &[[f32; N_INPUTS]]) -> Vec<f32> {
         let mut st = w.new_state();
         let mut sc = w.new_scratch();
         xs.iter().map(|x| w.step(&mut st, x, &mut sc)).collect()
@@ -702,6 +712,7 @@ mod tests {
                 bidirectional: false,
                 window: 0,
                 gated: false,
+                memory: false,
             },
             NetShape {
                 dense: 3,
@@ -709,14 +720,15 @@ mod tests {
                 bidirectional: true,
                 window: 3,
                 gated: false,
+                memory: false,
             },
         ] {
             let w = random_weights(shape, 7);
-            let mut xs: Vec<[f32; 4]> = (0..10)
-                .map(|i| [i as f32 * 0.1, 0.2, -0.3, 0.05 * i as f32])
+            let mut xs: Vec<[f32; N_INPUTS]> = (0..10)
+                .map(|i| [i as f32 * 0.1, 0.2, -0.3, 0.05 * i as f32, 0.0])
                 .collect();
             let a = run(&w, &xs);
-            xs[6] = [5.0, -5.0, 5.0, -5.0];
+            xs[6] = [5.0, -5.0, 5.0, -5.0, 0.0];
             let b = run(&w, &xs);
             assert_eq!(a[..6], b[..6], "{shape:?}");
             assert_ne!(a[6], b[6], "{shape:?}");
@@ -734,6 +746,7 @@ mod tests {
                 bidirectional: false,
                 window: 0,
                 gated: false,
+                memory: false,
             };
             let w = random_weights(shape, 11);
             // 9 candidates go in blocks of 6, 2 and 1; 11 in blocks of 6, 4 and 1.
@@ -743,13 +756,14 @@ mod tests {
                 let mut lone: Vec<_> = (0..n).map(|_| w.new_state()).collect();
                 let idx: Vec<u32> = (0..n as u32).collect();
                 for step in 0..4 {
-                    let xs: Vec<[f32; 4]> = (0..n)
+                    let xs: Vec<[f32; N_INPUTS]> = (0..n)
                         .map(|k| {
                             [
                                 0.3 * k as f32 - 0.5,
                                 0.1 * step as f32,
                                 -0.2,
                                 0.05 * k as f32,
+                                0.0,
                             ]
                         })
                         .collect();
@@ -817,11 +831,14 @@ mod tests {
             bidirectional: true,
             window: 2,
             gated: false,
+            memory: false,
         };
         let w = random_weights(shape, 3);
-        let base: Vec<[f32; 4]> = (0..6).map(|i| [0.1 * i as f32, 0.0, 0.1, -0.1]).collect();
+        let base: Vec<[f32; N_INPUTS]> = (0..6)
+            .map(|i| [0.1 * i as f32, 0.0, 0.1, -0.1, 0.0])
+            .collect();
         let mut other = base.clone();
-        other[1] = [3.0, 3.0, 3.0, 3.0];
+        other[1] = [3.0, 3.0, 3.0, 3.0, 0.0];
         let (a, b) = (run(&w, &base), run(&w, &other));
         assert_ne!(a[2], b[2]);
         assert_eq!(a[3..], b[3..]);

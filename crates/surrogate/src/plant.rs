@@ -15,6 +15,7 @@ use rayon::prelude::*;
 use twintune_control::{BatchPlant, PlantError};
 
 use crate::file::Normalisation;
+use crate::memory::RelayMemory;
 use crate::net::{CandidateState, Heads, N_INPUTS, NetWeights, Scratch};
 use crate::{ModelFile, SurrogateError};
 
@@ -33,6 +34,9 @@ struct StepScratch {
     fired: Vec<u32>,
     xs: Vec<[f32; N_INPUTS]>,
     out: Vec<Heads>,
+    /// Windowed nets: the relay operator's move under each candidate's
+    /// pulse.
+    moves: Vec<f64>,
     /// Windowed nets: candidates per rayon task, and one scratch per task.
     chunk: usize,
     chunks: Vec<Scratch>,
@@ -50,6 +54,9 @@ pub struct SurrogatePlant {
     /// Pulses each stateful candidate has fired (the gate's sequence index;
     /// a windowed candidate counts its own in its state).
     pulses: Vec<u64>,
+    /// The relay memory of every candidate's pulses (memory.rs); empty for
+    /// a model without one.
+    memory: Vec<RelayMemory>,
     states: States,
     scratch: StepScratch,
 }
@@ -63,7 +70,7 @@ impl SurrogatePlant {
             });
         }
         let weights = model.weights().clone();
-        let norm = *model.normalisation();
+        let norm = model.normalisation().clone();
         let chunk = batch.div_ceil(rayon::current_num_threads().max(1));
         let windowed = weights.shape.window > 0;
         let scratch = StepScratch {
@@ -75,9 +82,15 @@ impl SurrogatePlant {
             fired: Vec::with_capacity(batch),
             xs: Vec::with_capacity(batch),
             out: Vec::with_capacity(batch),
+            moves: Vec::with_capacity(if windowed { batch } else { 0 }),
         };
         let states = Self::fresh_states(&weights, batch);
+        let memory = norm
+            .relays
+            .as_ref()
+            .map_or(Vec::new(), |g| vec![g.fresh(); batch]);
         Ok(SurrogatePlant {
+            memory,
             hist: vec![[norm.y_initial; 3]; batch],
             theta: vec![0.0; batch],
             pulses: vec![0; batch],
@@ -105,6 +118,9 @@ impl SurrogatePlant {
         self.hist.fill([self.norm.y_initial; 3]);
         self.theta.fill(0.0);
         self.pulses.fill(0);
+        if let Some(g) = &self.norm.relays {
+            self.memory.fill(g.fresh());
+        }
         self.states = Self::fresh_states(&self.weights, self.hist.len());
     }
 }
@@ -152,6 +168,13 @@ impl BatchPlant for SurrogatePlant {
         let (w, norm, sc) = (&self.weights, &self.norm, &mut self.scratch);
         let hist = &mut self.hist;
         let pulses = &mut self.pulses;
+        // The relay operator's move under each fired pulse, its states
+        // updated: it depends on the pulses alone, not on the net.
+        let relay = |memory: &mut [RelayMemory], i: usize, v: f64| match &norm.relays {
+            Some(g) => g.step(&mut memory[i], v),
+            None => 0.0,
+        };
+        let memory = &mut self.memory;
         // No event: set-and-forget, the crystal holds and the model's state
         // stays where the last pulse left it (data has one row per pulse).
         match &mut self.states {
@@ -161,7 +184,8 @@ impl BatchPlant for SurrogatePlant {
                 for (i, (hi, v)) in hist.iter().zip(volts).enumerate() {
                     if let Some(v) = *v {
                         sc.fired.push(i as u32);
-                        sc.xs.push(norm.inputs(v, hi[0], hi[1], hi[2]));
+                        let m = relay(memory, i, v);
+                        sc.xs.push(norm.inputs(v, hi[0], hi[1], hi[2], m));
                     }
                 }
                 sc.out.clear();
@@ -179,14 +203,24 @@ impl BatchPlant for SurrogatePlant {
                 // candidates are spread over rayon's pool, each chunk with
                 // its own scratch.
                 let chunk = sc.chunk;
+                sc.moves.clear();
+                sc.moves.extend(
+                    volts
+                        .iter()
+                        .enumerate()
+                        .map(|(i, v)| v.map_or(0.0, |v| relay(memory, i, v))),
+                );
+                let shares = &sc.moves;
                 hist.par_chunks_mut(chunk)
                     .zip(volts.par_chunks(chunk))
+                    .zip(shares.par_chunks(chunk))
                     .zip(states.par_chunks_mut(chunk))
                     .zip(sc.chunks.par_iter_mut())
-                    .for_each(|(((hist, volts), states), net)| {
-                        for ((hi, v), st) in hist.iter_mut().zip(volts).zip(states) {
+                    .for_each(|((((hist, volts), shares), states), net)| {
+                        for (((hi, v), m), st) in hist.iter_mut().zip(volts).zip(shares).zip(states)
+                        {
                             if let Some(v) = *v {
-                                let x = norm.inputs(v, hi[0], hi[1], hi[2]);
+                                let x = norm.inputs(v, hi[0], hi[1], hi[2], *m);
                                 let out = w.step(st, &x, net);
                                 advance_hist(norm, hi, out);
                             }

@@ -175,7 +175,7 @@ fn burn_forward_matches_the_f32_inference_path() {
     let device = Device::flex();
     let net = SurrogateNet::from_weights(w, &device);
     let xs: Vec<[f32; N_INPUTS]> = (0..12)
-        .map(|i| [(i as f32 * 0.7).sin(), 0.1 * i as f32, -0.2, 0.3])
+        .map(|i| [(i as f32 * 0.7).sin(), 0.1 * i as f32, -0.2, 0.3, 0.0])
         .collect();
     let flat: Vec<f32> = xs.iter().flatten().copied().collect();
     let h = w.shape.hidden;
@@ -200,13 +200,14 @@ fn batched_fast_path_matches_burn_to_1e_5_on_random_weights_and_inputs() {
     // The compact preset's shape: the blocked kernel (blocks of 6, 4, 2 and
     // 1 over 13 candidates) against burn's own LSTM, the reference; with and
     // without the move gate.
-    for gate in [false, true] {
+    for (gate, memory) in [(false, false), (true, false), (false, true)] {
         let shape = NetShape {
             dense: 16,
             hidden: 32,
             bidirectional: false,
             window: 0,
             gated: gate,
+            memory,
         };
         let w = crate::net::tests_support::random_weights(shape, 21);
         let device = Device::flex();
@@ -256,12 +257,13 @@ fn burn_window_forward_matches_the_f32_inference_path() {
             bidirectional: true,
             window: 3,
             gated: gate,
+            memory: false,
         };
         let w = crate::net::tests_support::random_weights(shape, 9);
         let device = Device::flex();
         let net = SurrogateNet::from_weights(&w, &device);
         let xs: Vec<[f32; N_INPUTS]> = (0..5)
-            .map(|i| [0.3 * i as f32, -0.1, 0.2 * i as f32, 0.5])
+            .map(|i| [0.3 * i as f32, -0.1, 0.2 * i as f32, 0.5, 0.0])
             .collect();
         let mut st = w.new_state();
         let mut sc = w.new_scratch();
@@ -435,6 +437,100 @@ fn batched_plant_equals_per_candidate_runs() {
     }
 }
 
+/// An ungated net with a relay operator of 16 thresholds a direction.
+fn trained_with_relays() -> ModelFile {
+    let cfg = TrainConfig {
+        gate: false,
+        relays: 16,
+        ..quick_cfg()
+    };
+    train(&toy::dataset(300, 1), &cfg, |_| {}).unwrap()
+}
+
+#[test]
+fn a_model_with_relays_reads_a_fitted_operator_and_keeps_it_in_its_file() {
+    let m = trained_with_relays();
+    assert!(m.shape().memory && !m.shape().gated);
+    let g = m.normalisation().relays.as_ref().expect("a relay grid");
+    assert_eq!(g.cells, 16);
+    assert!(g.weights_um.iter().all(|w| *w >= 0.0));
+    // the toy is a Preisach ensemble: the operator alone explains most of
+    // its pulses
+    assert!(
+        g.holdout_rmse_um < 0.5 * g.holdout_rms_um,
+        "{} of {}",
+        g.holdout_rmse_um,
+        g.holdout_rms_um
+    );
+    let back = ModelFile::from_bytes(&m.to_bytes(), "r.twsm").unwrap();
+    assert_eq!(back.normalisation(), m.normalisation());
+    assert_eq!(back.id(), m.id());
+    // none asked for (the default), none fitted; nor beside the gate
+    for cfg in [
+        TrainConfig {
+            gate: false,
+            ..quick_cfg()
+        },
+        TrainConfig {
+            relays: 16,
+            ..quick_cfg()
+        },
+    ] {
+        let none = train(&toy::dataset(300, 1), &cfg, |_| {}).unwrap();
+        assert!(!none.shape().memory && none.normalisation().relays.is_none());
+    }
+    let e = train(
+        &toy::dataset(300, 1),
+        &TrainConfig {
+            relays: crate::training::MAX_RELAYS + 1,
+            ..quick_cfg()
+        },
+        |_| {},
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("relays"), "{e}");
+}
+
+#[test]
+fn a_batched_plant_with_the_relay_operator_equals_per_candidate_runs() {
+    let m = trained_with_relays();
+    let b = 9;
+    // lanes fire different pulses, some lanes skip iterations: each lane's
+    // relay memory is its own
+    let volts = |k: usize, i: usize| -> Option<f64> {
+        if (k * 3 + i) % 4 == 0 {
+            None
+        } else {
+            Some(((k * 53 + i * 97) % 800) as f64 - 400.0)
+        }
+    };
+    let mut batch = SurrogatePlant::new(&m, b).unwrap();
+    let mut y = vec![0.0; b];
+    let mut hist = vec![Vec::new(); b];
+    for k in 0..30 {
+        let v: Vec<_> = (0..b).map(|i| volts(k, i)).collect();
+        batch.step(&v, &mut y).unwrap();
+        for i in 0..b {
+            hist[i].push(y[i]);
+        }
+    }
+    for i in 0..b {
+        let mut single = SurrogatePlant::new(&m, 1).unwrap();
+        let mut z = [0.0];
+        for k in 0..30 {
+            single.step(&[volts(k, i)], &mut z).unwrap();
+            assert_eq!(z[0], hist[i][k], "candidate {i} iteration {k}");
+        }
+    }
+    // a reset forgets the pulses: the same run again, bit for bit
+    batch.reset();
+    for k in 0..30 {
+        let v: Vec<_> = (0..b).map(|i| volts(k, i)).collect();
+        batch.step(&v, &mut y).unwrap();
+        assert_eq!(y[0], hist[0][k], "after reset, iteration {k}");
+    }
+}
+
 #[test]
 fn a_windowed_batched_plant_split_over_the_pool_equals_per_candidate_runs() {
     let m = crate::file::tests::model_of(NetShape {
@@ -443,6 +539,7 @@ fn a_windowed_batched_plant_split_over_the_pool_equals_per_candidate_runs() {
         bidirectional: true,
         window: 3,
         gated: false,
+        memory: false,
     });
     let b = 7; // an odd count: the last chunk is short
     let volts = |k: usize, i: usize| -> Option<f64> {

@@ -20,9 +20,13 @@ use twintune_control::Dataset;
 
 use crate::drift::Drift;
 use crate::file::{ModelFile, Normalisation, TrainingMetrics};
+use crate::memory::RelayGrid;
 use crate::model::SurrogateNet;
 use crate::net::{N_INPUTS, NetShape, NetWeights};
 use crate::{SurrogateError, TrainConfig};
+
+/// The largest relay grid `TrainConfig::relays` may ask for.
+pub const MAX_RELAYS: usize = 32;
 
 /// One epoch's numbers, on the normalised increment.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
@@ -49,11 +53,29 @@ pub(crate) fn history(data: &Dataset, n: usize, k: usize) -> f64 {
     data.samples[n.saturating_sub(k)].position_um
 }
 
+/// The relay operator's move under every row of `data` (row 0 none), as
+/// the plant computes it: from a fresh memory, in order.
+pub(crate) fn relay_moves(data: &Dataset, relays: Option<&RelayGrid>) -> Vec<f64> {
+    let Some(g) = relays else {
+        return vec![0.0; data.samples.len()];
+    };
+    let mut mem = g.fresh();
+    let mut out = vec![0.0];
+    out.extend(
+        data.samples
+            .iter()
+            .skip(1)
+            .map(|s| g.step(&mut mem, s.voltage_v)),
+    );
+    out
+}
+
 pub(crate) fn steps(data: &Dataset, norm: &Normalisation) -> Steps {
     let n = data.samples.len();
     let mut x = Vec::with_capacity(n);
     let mut t = Vec::with_capacity(n);
     let mut moved = Vec::with_capacity(n);
+    let relay = relay_moves(data, norm.relays.as_ref());
     for i in 1..n {
         let s = &data.samples[i];
         x.push(norm.inputs(
@@ -61,6 +83,7 @@ pub(crate) fn steps(data: &Dataset, norm: &Normalisation) -> Steps {
             history(data, i, 1),
             history(data, i, 2),
             history(data, i, 3),
+            relay[i],
         ));
         t.push(norm.target(s.position_um, history(data, i, 1)));
         let step = (s.position_um - history(data, i, 1)).abs();
@@ -112,7 +135,12 @@ fn mean_std(v: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
 
 /// `dead_zone_um`: Some for a gated net, whose increment is not centred (a
 /// shut gate outputs 0, which must be the zero step).
-pub(crate) fn normalisation(data: &Dataset, dead_zone_um: Option<f64>) -> Normalisation {
+/// `relays`: the operator beside the network.
+pub(crate) fn normalisation(
+    data: &Dataset,
+    dead_zone_um: Option<f64>,
+    relays: Option<RelayGrid>,
+) -> Normalisation {
     let s = &data.samples;
     let (v_mean, v_std) = mean_std(s.iter().map(|s| s.voltage_v));
     let (y_mean, y_std) = mean_std(s.iter().map(|s| s.position_um));
@@ -127,6 +155,7 @@ pub(crate) fn normalisation(data: &Dataset, dead_zone_um: Option<f64>) -> Normal
         y_initial: s[0].position_um,
         dead_zone_um: dead_zone_um.unwrap_or(0.0),
         drift: Drift::default(),
+        relays,
     }
 }
 
@@ -140,6 +169,13 @@ fn check(cfg: &TrainConfig, data: &Dataset) -> Result<(), SurrogateError> {
     }
     if cfg.seq_len == 0 {
         return bad("seq_len", "must be at least 1".into());
+    }
+    if cfg.relays > MAX_RELAYS {
+        // the fit solves for relays^2 weights (a Gram matrix of relays^4)
+        return bad(
+            "relays",
+            format!("must be at most {MAX_RELAYS}, got {}", cfg.relays),
+        );
     }
     if !(cfg.learning_rate.is_finite() && cfg.learning_rate > 0.0) {
         return bad(
@@ -254,9 +290,18 @@ pub fn train(
     let drift = Drift::fit(data);
     let data = &drift.pulse_rows(data);
     check(cfg, data)?;
-    let gated = cfg.gate && cfg.preset == crate::Preset::Compact;
+    let compact = cfg.preset == crate::Preset::Compact;
+    let gated = cfg.gate && compact;
+    // The gate's shut output is no move at all, which an operator's move
+    // beside it would contradict: a gated net has none.
+    let relays = if compact && !gated {
+        RelayGrid::fit(data, cfg.relays, cfg.validation_fraction)
+    } else {
+        None
+    };
     let shape = NetShape {
         gated,
+        memory: relays.is_some(),
         ..cfg.preset.shape()
     };
     let dead_zone = gated.then(|| {
@@ -265,7 +310,7 @@ pub fn train(
     });
     let norm = Normalisation {
         drift,
-        ..normalisation(data, dead_zone)
+        ..normalisation(data, dead_zone, relays)
     };
     let st = steps(data, &norm);
     let n_train = ((st.x.len() as f64) * (1.0 - cfg.validation_fraction)) as usize;
