@@ -406,35 +406,48 @@ fn training_fits_the_drift_of_the_rests_and_the_plant_drifts_between_pulses() {
     assert_eq!(r.samples, data.len() - 1);
 }
 
-#[test]
-fn batched_plant_equals_per_candidate_runs() {
-    let m = trained();
-    let b = 70; // blocks of 6 and a tail, fired or not by lane
-    let volts = |k: usize, i: usize| -> Option<f64> {
-        if (k + i) % 5 == 0 {
-            None
-        } else {
-            Some(((k * 37 + i * 101) % 800) as f64 - 400.0)
-        }
-    };
-    let mut batch = SurrogatePlant::new(&m, b).unwrap();
+/// Runs `b` lanes of `m` for `steps` iterations in one batch, each lane
+/// firing `volts(iteration, lane)`, and checks every lane in `lanes` bit for
+/// bit against a lone plant fed the same pulses; returns the batch and its
+/// positions per lane.
+fn assert_lanes_run_alone(
+    m: &ModelFile,
+    b: usize,
+    steps: usize,
+    lanes: &[usize],
+    volts: impl Fn(usize, usize) -> Option<f64>,
+) -> (SurrogatePlant, Vec<Vec<f64>>) {
+    let mut batch = SurrogatePlant::new(m, b).unwrap();
     let mut y = vec![0.0; b];
     let mut hist = vec![Vec::new(); b];
-    for k in 0..20 {
+    for k in 0..steps {
         let v: Vec<_> = (0..b).map(|i| volts(k, i)).collect();
         batch.step(&v, &mut y).unwrap();
         for i in 0..b {
             hist[i].push(y[i]);
         }
     }
-    for i in [0, 33, 69] {
-        let mut single = SurrogatePlant::new(&m, 1).unwrap();
+    for &i in lanes {
+        let mut single = SurrogatePlant::new(m, 1).unwrap();
         let mut z = [0.0];
-        for k in 0..20 {
+        for k in 0..steps {
             single.step(&[volts(k, i)], &mut z).unwrap();
             assert_eq!(z[0], hist[i][k], "candidate {i} iteration {k}");
         }
     }
+    (batch, hist)
+}
+
+#[test]
+fn batched_plant_equals_per_candidate_runs() {
+    // blocks of 6 and a tail, fired or not by lane
+    assert_lanes_run_alone(&trained(), 70, 20, &[0, 33, 69], |k, i| {
+        if (k + i) % 5 == 0 {
+            None
+        } else {
+            Some(((k * 37 + i * 101) % 800) as f64 - 400.0)
+        }
+    });
 }
 
 /// An ungated net with a relay operator of 16 thresholds a direction.
@@ -504,26 +517,11 @@ fn a_batched_plant_with_the_relay_operator_equals_per_candidate_runs() {
             Some(((k * 53 + i * 97) % 800) as f64 - 400.0)
         }
     };
-    let mut batch = SurrogatePlant::new(&m, b).unwrap();
-    let mut y = vec![0.0; b];
-    let mut hist = vec![Vec::new(); b];
-    for k in 0..30 {
-        let v: Vec<_> = (0..b).map(|i| volts(k, i)).collect();
-        batch.step(&v, &mut y).unwrap();
-        for i in 0..b {
-            hist[i].push(y[i]);
-        }
-    }
-    for i in 0..b {
-        let mut single = SurrogatePlant::new(&m, 1).unwrap();
-        let mut z = [0.0];
-        for k in 0..30 {
-            single.step(&[volts(k, i)], &mut z).unwrap();
-            assert_eq!(z[0], hist[i][k], "candidate {i} iteration {k}");
-        }
-    }
+    let lanes: Vec<usize> = (0..b).collect();
+    let (mut batch, hist) = assert_lanes_run_alone(&m, b, 30, &lanes, volts);
     // a reset forgets the pulses: the same run again, bit for bit
     batch.reset();
+    let mut y = vec![0.0; b];
     for k in 0..30 {
         let v: Vec<_> = (0..b).map(|i| volts(k, i)).collect();
         batch.step(&v, &mut y).unwrap();
