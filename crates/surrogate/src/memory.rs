@@ -15,8 +15,8 @@
 //! expansion threshold `b_l`, spread evenly over the data's own contraction
 //! and expansion ranges (the rig's limits, not a crystal's thresholds), and
 //! a state `r` in [0, 1]. A pulse `V > a_j` moves it up by `(1 - r) (1 -
-//! exp(-(V - a_j) / kappa_c))`, an expansion pulse `|V| > b_l` down by `r (1
-//! - exp(-(|V| - b_l) / kappa_e))`: one pulse is too short to switch a
+//! exp(-(V - a_j) / kappa_c))`, an expansion pulse `|V| > b_l` down by
+//! `r (1 - exp(-(|V| - b_l) / kappa_e))`: one pulse is too short to switch a
 //! relay whole, so a repeated pulse moves less each time (the paper's Fig.
 //! 3), and a pulse below every open threshold moves nothing. The operator's
 //! move under a pulse is the weighted sum of its relays' changes; the
@@ -95,17 +95,17 @@ fn switched(thresholds: &[f64], volts: f64, kappa: f64, out: &mut [f64]) {
     }
 }
 
-/// The change of every relay under a pulse, and the states updated.
-fn apply(
+/// A grid's thresholds and rates, as the fit walks it.
+struct Axes<'a> {
     cells: usize,
-    a: &[f64],
-    b: &[f64],
+    a: &'a [f64],
+    b: &'a [f64],
     kappa: (f64, f64),
-    r: &mut [f64],
-    volts: f64,
-    frac: &mut [f64],
-    delta: &mut [f64],
-) {
+}
+
+/// The change of every relay under a pulse, and the states updated.
+fn apply(ax: &Axes, r: &mut [f64], volts: f64, frac: &mut [f64], delta: &mut [f64]) {
+    let (cells, a, b, kappa) = (ax.cells, ax.a, ax.b, ax.kappa);
     delta.fill(0.0);
     if volts > 0.0 {
         switched(a, volts, kappa.0, frac);
@@ -205,13 +205,17 @@ impl RelayGrid {
             let mut c = vec![0.0; nn];
             let mut r = vec![0.0; nn];
             let (mut frac, mut delta) = (vec![0.0; cells], vec![0.0; nn]);
-            apply(
-                cells, &a, &b, kappa, &mut r, initial_v, &mut frac, &mut delta,
-            );
+            let ax = Axes {
+                cells,
+                a: &a,
+                b: &b,
+                kappa,
+            };
+            apply(&ax, &mut r, initial_v, &mut frac, &mut delta);
             let mut all = Vec::with_capacity(n * nn);
             let mut nz = Vec::with_capacity(nn);
             for (i, (&v, &y)) in volts.iter().zip(&dy).enumerate() {
-                apply(cells, &a, &b, kappa, &mut r, v, &mut frac, &mut delta);
+                apply(&ax, &mut r, v, &mut frac, &mut delta);
                 all.extend_from_slice(&delta);
                 if i >= rows {
                     continue;

@@ -76,14 +76,13 @@ pub(crate) fn steps(data: &Dataset, norm: &Normalisation) -> Steps {
     let mut t = Vec::with_capacity(n);
     let mut moved = Vec::with_capacity(n);
     let relay = relay_moves(data, norm.relays.as_ref());
-    for i in 1..n {
-        let s = &data.samples[i];
+    for (i, (s, &m)) in data.samples.iter().zip(&relay).enumerate().skip(1) {
         x.push(norm.inputs(
             s.voltage_v,
             history(data, i, 1),
             history(data, i, 2),
             history(data, i, 3),
-            relay[i],
+            m,
         ));
         t.push(norm.target(s.position_um, history(data, i, 1)));
         let step = (s.position_um - history(data, i, 1)).abs();
