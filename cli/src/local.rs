@@ -247,7 +247,8 @@ pub struct CollectArgs {
     /// alternating with runs of one sign growing from small amplitudes through
     /// the current state's threshold, where the closed loop lives) or rests
     /// (uniform with 2-3 iterations that only read after every 16-32 pulses,
-    /// 0 V rows: where `model train` fits the reading's drift).
+    /// 0 V rows: where `model train` fits the reading's drift) or
+    /// ramps_rests (ramps with those rests).
     #[arg(long, default_value = "uniform")]
     pub design: String,
     /// Output CSV: voltage_v,position_um,t_ms.

@@ -36,9 +36,8 @@ pub struct CollectPlan {
     /// rig's own limit.
     pub vmax_volts: f64,
     pub seed: u64,
-    /// How the pulses are drawn: "uniform" (the paper's), "ramps" or
-    /// "rests"
-    /// (`twintune_control::CollectDesign`).
+    /// How the pulses are drawn: "uniform" (the paper's), "ramps", "rests"
+    /// or "ramps_rests" (`twintune_control::CollectDesign`).
     pub design: twintune_control::CollectDesign,
 }
 

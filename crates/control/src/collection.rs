@@ -21,6 +21,11 @@
 //! drift from a move. A rest costs an iteration of rig time like a pulse,
 //! so the same sample count is the same rig time, about a tenth fewer
 //! pulses.
+//!
+//! `ramps_rests` is `ramps` with the rests of `rests`: the ramps' threshold
+//! crossings and the rests' drift in one collection (RESULTS.md, "A
+//! Preisach memory": ramps rank controllers better around a tuned optimum,
+//! but without rests no drift is fitted).
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -39,16 +44,19 @@ pub enum CollectDesign {
     /// Uniform pulses with a rest (iterations that only read) of 2 or 3
     /// after every 16 to 32 pulses.
     Rests,
+    /// `Ramps` with the rests of `Rests`.
+    RampsRests,
 }
 
 impl CollectDesign {
-    pub const NAMES: [&'static str; 3] = ["uniform", "ramps", "rests"];
+    pub const NAMES: [&'static str; 4] = ["uniform", "ramps", "rests", "ramps_rests"];
 
     pub fn name(self) -> &'static str {
         match self {
             CollectDesign::Uniform => "uniform",
             CollectDesign::Ramps => "ramps",
             CollectDesign::Rests => "rests",
+            CollectDesign::RampsRests => "ramps_rests",
         }
     }
 
@@ -62,6 +70,10 @@ impl CollectDesign {
             ramp: None,
             uniform_left: 0,
             next_is_ramp: false,
+            block_left: 0,
+            rest_left: 0,
+            // its own stream, so the pulses are the `ramps` stream's
+            rests_rng: ChaCha8Rng::seed_from_u64(seed ^ 0x7e57_0000_0000_0001),
         }
     }
 }
@@ -74,7 +86,9 @@ impl std::fmt::Display for CollectDesign {
 
 /// An unknown design name.
 #[derive(Debug, thiserror::Error, PartialEq)]
-#[error("unknown collection design {0:?}, expected \"uniform\", \"ramps\" or \"rests\"")]
+#[error(
+    "unknown collection design {0:?}, expected \"uniform\", \"ramps\", \"rests\" or \"ramps_rests\""
+)]
 pub struct UnknownDesign(pub String);
 
 impl std::str::FromStr for CollectDesign {
@@ -84,6 +98,7 @@ impl std::str::FromStr for CollectDesign {
             "uniform" => Ok(CollectDesign::Uniform),
             "ramps" => Ok(CollectDesign::Ramps),
             "rests" => Ok(CollectDesign::Rests),
+            "ramps_rests" => Ok(CollectDesign::RampsRests),
             other => Err(UnknownDesign(other.to_string())),
         }
     }
@@ -107,6 +122,10 @@ pub struct Pulses {
     ramp: Option<Ramp>,
     uniform_left: u32,
     next_is_ramp: bool,
+    /// `RampsRests`: pulses left before the next rest, and reads left in it.
+    block_left: u32,
+    rest_left: u32,
+    rests_rng: ChaCha8Rng,
 }
 
 impl Iterator for Pulses {
@@ -138,6 +157,19 @@ impl Iterator for Pulses {
                 left: self.rng.random_range(2..=3),
             });
             return Some(v);
+        }
+        if self.design == CollectDesign::RampsRests {
+            if self.rest_left > 0 {
+                self.rest_left -= 1;
+                return Some(0.0);
+            }
+            if self.block_left == 0 {
+                self.block_left = self.rests_rng.random_range(16..=32);
+            }
+            self.block_left -= 1;
+            if self.block_left == 0 {
+                self.rest_left = self.rests_rng.random_range(2..=3);
+            }
         }
         loop {
             if let Some(r) = &mut self.ramp {
@@ -192,6 +224,7 @@ mod tests {
             CollectDesign::Uniform,
             CollectDesign::Ramps,
             CollectDesign::Rests,
+            CollectDesign::RampsRests,
         ] {
             let a: Vec<f64> = design.pulses(3, 250.0).take(5000).collect();
             let b: Vec<f64> = design.pulses(3, 250.0).take(5000).collect();
@@ -232,6 +265,36 @@ mod tests {
         let uniform: Vec<f64> = CollectDesign::Uniform.pulses(1, 400.0).take(4000).collect();
         assert!(near(&uniform) < 0.15, "{}", near(&uniform));
         assert!(near(&v) > 0.35, "{}", near(&v));
+    }
+
+    #[test]
+    fn ramps_rests_is_ramps_with_the_rests_of_rests() {
+        let v: Vec<f64> = CollectDesign::RampsRests
+            .pulses(5, 400.0)
+            .take(4000)
+            .collect();
+        let mut runs = Vec::new(); // (fired, pulses in the run)
+        for &x in &v {
+            let fired = x != 0.0;
+            match runs.last_mut() {
+                Some((f, n)) if *f == fired => *n += 1,
+                _ => runs.push((fired, 1)),
+            }
+        }
+        for &(fired, n) in &runs[..runs.len() - 1] {
+            if fired {
+                assert!((16..=32).contains(&n), "a block of {n} pulses");
+            } else {
+                assert!((2..=3).contains(&n), "a rest of {n}");
+            }
+        }
+        // the pulses between the rests are a ramps stream: growing runs
+        let fired: Vec<f64> = v.iter().copied().filter(|x| *x != 0.0).collect();
+        let ramps: Vec<f64> = CollectDesign::Ramps
+            .pulses(5, 400.0)
+            .take(fired.len())
+            .collect();
+        assert_eq!(fired, ramps, "the same draws, rests aside");
     }
 
     #[test]

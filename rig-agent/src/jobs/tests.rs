@@ -287,7 +287,7 @@ fn collections_are_checked_and_clamped_to_the_rig_vmax() {
     check_refused(
         named("sobol"),
         400.0,
-        "collect design: unknown collection design \"sobol\", expected \"uniform\", \"ramps\" or \"rests\"",
+        "collect design: unknown collection design \"sobol\", expected \"uniform\", \"ramps\", \"rests\" or \"ramps_rests\"",
     );
 }
 
