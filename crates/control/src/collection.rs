@@ -267,14 +267,11 @@ mod tests {
         assert!(near(&v) > 0.35, "{}", near(&v));
     }
 
-    #[test]
-    fn ramps_rests_is_ramps_with_the_rests_of_rests() {
-        let v: Vec<f64> = CollectDesign::RampsRests
-            .pulses(5, 400.0)
-            .take(4000)
-            .collect();
+    /// Every run of pulses (but the unfinished last one) is 16 to 32 long
+    /// and every run of rests (0 V) 2 or 3.
+    fn assert_blocks_of_16_to_32_and_rests_of_2_or_3(v: &[f64]) {
         let mut runs = Vec::new(); // (fired, pulses in the run)
-        for &x in &v {
+        for &x in v {
             let fired = x != 0.0;
             match runs.last_mut() {
                 Some((f, n)) if *f == fired => *n += 1,
@@ -288,6 +285,15 @@ mod tests {
                 assert!((2..=3).contains(&n), "a rest of {n}");
             }
         }
+    }
+
+    #[test]
+    fn ramps_rests_is_ramps_with_the_rests_of_rests() {
+        let v: Vec<f64> = CollectDesign::RampsRests
+            .pulses(5, 400.0)
+            .take(4000)
+            .collect();
+        assert_blocks_of_16_to_32_and_rests_of_2_or_3(&v);
         // the pulses between the rests are a ramps stream: growing runs
         let fired: Vec<f64> = v.iter().copied().filter(|x| *x != 0.0).collect();
         let ramps: Vec<f64> = CollectDesign::Ramps
@@ -300,22 +306,7 @@ mod tests {
     #[test]
     fn rests_are_two_or_three_reads_after_16_to_32_pulses() {
         let v: Vec<f64> = CollectDesign::Rests.pulses(2, 400.0).take(4000).collect();
-        let mut runs = Vec::new(); // (fired, pulses in the run)
-        for &x in &v {
-            let fired = x != 0.0;
-            match runs.last_mut() {
-                Some((f, n)) if *f == fired => *n += 1,
-                _ => runs.push((fired, 1)),
-            }
-        }
-        // every run but the unfinished last one
-        for &(fired, n) in &runs[..runs.len() - 1] {
-            if fired {
-                assert!((16..=32).contains(&n), "a block of {n} pulses");
-            } else {
-                assert!((2..=3).contains(&n), "a rest of {n}");
-            }
-        }
+        assert_blocks_of_16_to_32_and_rests_of_2_or_3(&v);
         let rests = v.iter().filter(|x| **x == 0.0).count();
         assert!((200..=500).contains(&rests), "{rests} rests in 4000");
     }

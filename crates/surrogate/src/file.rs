@@ -441,20 +441,30 @@ pub(crate) mod tests {
 
     /// A version 1 file as that build wrote it: no gate fields anywhere.
     fn version_1_bytes(m: &ModelFile) -> Vec<u8> {
+        older_bytes(
+            m,
+            1,
+            &[
+                ("shape", "gated"),
+                ("train_config", "gate"),
+                ("train_config", "dead_zone_um"),
+                ("normalisation", "dead_zone_um"),
+                ("shape", "memory"),
+                ("train_config", "relays"),
+                ("normalisation", "relays"),
+            ],
+        )
+    }
+
+    /// `m` as a file of format `version`, its header without `keys`
+    /// (object, key): the fields that version did not have.
+    fn older_bytes(m: &ModelFile, version: u32, keys: &[(&str, &str)]) -> Vec<u8> {
         let mut header = serde_json::to_value(&m.header).unwrap();
-        header["format_version"] = 1.into();
-        for (obj, key) in [
-            ("shape", "gated"),
-            ("train_config", "gate"),
-            ("train_config", "dead_zone_um"),
-            ("normalisation", "dead_zone_um"),
-            ("shape", "memory"),
-            ("train_config", "relays"),
-            ("normalisation", "relays"),
-        ] {
-            header[obj].as_object_mut().unwrap().remove(key).unwrap();
+        header["format_version"] = version.into();
+        for (obj, key) in keys {
+            header[obj].as_object_mut().unwrap().remove(*key).unwrap();
         }
-        layout(1, &serde_json::to_vec(&header).unwrap(), &m.weights)
+        layout(version, &serde_json::to_vec(&header).unwrap(), &m.weights)
     }
 
     #[test]
@@ -476,14 +486,7 @@ pub(crate) mod tests {
     #[test]
     fn a_version_2_file_loads_without_a_drift() {
         let m = tiny_model();
-        let mut header = serde_json::to_value(&m.header).unwrap();
-        header["format_version"] = 2.into();
-        header["normalisation"]
-            .as_object_mut()
-            .unwrap()
-            .remove("drift")
-            .unwrap();
-        let old = layout(2, &serde_json::to_vec(&header).unwrap(), &m.weights);
+        let old = older_bytes(&m, 2, &[("normalisation", "drift")]);
         let back = ModelFile::from_bytes(&old, "v2.twsm").unwrap();
         assert!(back.normalisation().drift.is_none());
         assert_eq!(back.weights(), m.weights());
@@ -494,16 +497,15 @@ pub(crate) mod tests {
     #[test]
     fn a_version_3_file_loads_without_a_relay_grid() {
         let m = tiny_model();
-        let mut header = serde_json::to_value(&m.header).unwrap();
-        header["format_version"] = 3.into();
-        for (obj, key) in [
-            ("shape", "memory"),
-            ("train_config", "relays"),
-            ("normalisation", "relays"),
-        ] {
-            header[obj].as_object_mut().unwrap().remove(key).unwrap();
-        }
-        let old = layout(3, &serde_json::to_vec(&header).unwrap(), &m.weights);
+        let old = older_bytes(
+            &m,
+            3,
+            &[
+                ("shape", "memory"),
+                ("train_config", "relays"),
+                ("normalisation", "relays"),
+            ],
+        );
         let back = ModelFile::from_bytes(&old, "v3.twsm").unwrap();
         assert!(!back.shape().memory && back.normalisation().relays.is_none());
         assert_eq!(
