@@ -15,8 +15,8 @@ use twintune_proto::pb::model_service_client::ModelServiceClient;
 use twintune_proto::{MAX_MESSAGE_BYTES, pb};
 use twintune_report::{
     ClosedLoop, ClosedLoopRun, Comparison, ConfirmCandidate, ModelResult, ModelValidation,
-    NamedParams, OptimizeResult, OptimizerHistory, OptimizerSummary, PAPER_ITERATION_S, ReportData,
-    ResultJson, RigResult, RigTime, Run, Series, TrialResult, write_report,
+    NamedParams, OptimizeResult, OptimizerHistory, OptimizerSummary, PAPER_ITERATION_S, PanelCheck,
+    ReportData, ResultJson, RigResult, RigTime, Run, Series, TrialResult, write_report,
 };
 use twintune_surrogate::{ModelFile, SurrogatePlant, evaluate};
 
@@ -284,6 +284,7 @@ fn validation(g: &Gathered) -> Option<ModelValidation> {
         teacher_forced_error_pct: r.teacher_forced_error_pct,
         free_run_error_pct: r.free_run_error_pct,
         closed_loop: None,
+        check: None,
         measured_um: r.measured[..show].to_vec(),
         teacher_forced_um: r.teacher_forced[..show].to_vec(),
         free_run_um: r.free_run[..show].to_vec(),
@@ -316,16 +317,9 @@ fn surrogate_run(g: &Gathered, params: &[f64]) -> Option<Run> {
     })
 }
 
-/// `model.closed_loop`: the finished validation trial (the simulated
-/// optimum on the rig, on the campaign's reference, iterations and loop,
-/// as the coordinator sent it) beside the same controller run on the
-/// model; `None` without either.
-fn closed_loop(g: &Gathered) -> Option<ClosedLoop> {
-    let t = g.trials.iter().find(|t| t.phase == "validate" && done(t))?;
-    let tm = t.metrics.as_ref()?;
-    let (m, model_trace) = model_run(g, &t.params)?;
-    let device_trace: Vec<TraceRow> = t
-        .trace
+/// A rig trial's trace as the closed loop writes one.
+fn device_trace(t: &pb::Trial) -> Vec<TraceRow> {
+    t.trace
         .iter()
         .enumerate()
         .map(|(i, r)| TraceRow {
@@ -335,7 +329,80 @@ fn closed_loop(g: &Gathered) -> Option<ClosedLoop> {
             u_volts: r.u_volts,
             event: r.event,
         })
-        .collect();
+        .collect()
+}
+
+/// `model.check`: `[rig.model_check]`'s panel, each controller's finished
+/// rig runs beside its run on the campaign's model (the one the campaign
+/// trained, as the coordinator sent the runs: its reference, iterations
+/// and loop); `None` without a drawn panel or a model.
+fn panel_check(g: &Gathered) -> Option<PanelCheck> {
+    use twintune_control::check::{self, CheckRun, DEAD_ZONE_RESOLUTION_UM};
+    let rig = g.status.rig.as_ref()?;
+    let plan = &g.spec.rig.as_ref()?.model_check;
+    if rig.model_check.is_empty() || g.model.is_none() {
+        return None;
+    }
+    let mut controllers = Vec::new();
+    for (i, c) in rig.model_check.iter().enumerate() {
+        let device: Vec<CheckRun> = g
+            .trials
+            .iter()
+            .filter(|t| t.phase == "model_check" && done(t) && t.params == c.params)
+            .filter_map(|t| {
+                let m = t.metrics.as_ref()?;
+                Some(CheckRun {
+                    cost: t.cost?,
+                    events: m.events,
+                    iterations: m.iterations,
+                    plateau_end_error_um: m.plateau_end_error_um,
+                    dead_zone: twintune_control::dead_zone(
+                        &device_trace(t),
+                        DEAD_ZONE_RESOLUTION_UM,
+                    ),
+                })
+            })
+            .collect();
+        if device.is_empty() {
+            continue;
+        }
+        let params = params_of(&c.params)?;
+        let (m, trace) = model_run(g, &c.params)?;
+        controllers.push(check::controller_check(
+            i,
+            params,
+            CheckRun::new(&m, &trace, DEAD_ZONE_RESOLUTION_UM),
+            device,
+            g.spec.loop_config.law.e_min_um,
+        ));
+    }
+    Some(PanelCheck {
+        center: match plan.center {
+            twintune_campaign::PanelCenter::Optimum => "optimum",
+            twintune_campaign::PanelCenter::Start => "start",
+        }
+        .to_string(),
+        summary: (!controllers.is_empty()).then(|| check::summarise(&controllers)),
+        controllers,
+        iterations: g.spec.iterations as u64,
+        reference: g.spec.reference.to_string(),
+        repeats: plan.repeats,
+        resolution_um: DEAD_ZONE_RESOLUTION_UM,
+        runs_finished: rig.model_check_finished,
+        runs_planned: rig.model_check_runs,
+        width: plan.width,
+    })
+}
+
+/// `model.closed_loop`: the finished validation trial (the simulated
+/// optimum on the rig, on the campaign's reference, iterations and loop,
+/// as the coordinator sent it) beside the same controller run on the
+/// model; `None` without either.
+fn closed_loop(g: &Gathered) -> Option<ClosedLoop> {
+    let t = g.trials.iter().find(|t| t.phase == "validate" && done(t))?;
+    let tm = t.metrics.as_ref()?;
+    let (m, model_trace) = model_run(g, &t.params)?;
+    let device_trace = device_trace(t);
     let share = |trace: &[TraceRow]| {
         twintune_control::dead_zone(trace, twintune_control::check::DEAD_ZONE_RESOLUTION_UM).share()
     };
@@ -520,6 +587,7 @@ fn result_json(
     g: &Gathered,
     model_val: Option<&ModelValidation>,
     closed_loop: Option<ClosedLoop>,
+    check: Option<PanelCheck>,
     phase_seconds: &[(String, f64)],
 ) -> ResultJson {
     let rig = g.status.rig.clone().unwrap_or_default();
@@ -540,6 +608,7 @@ fn result_json(
             .to_string(),
         message: g.status.message.clone(),
         model: ModelResult {
+            check,
             closed_loop,
             id: rig.model_id.clone(),
             dataset_id: rig.dataset_id.clone(),
@@ -612,11 +681,13 @@ pub fn build(
     let check = g.trials.iter().find(|t| t.phase == "check" && done(t));
     let fin = final_trial(&g.trials, &rig.final_params);
     let loop_figures = closed_loop(g);
+    let panel = panel_check(g);
     let model_val = validation(g).map(|m| ModelValidation {
         closed_loop: loop_figures.clone(),
+        check: panel.clone(),
         ..m
     });
-    let result = result_json(g, model_val.as_ref(), loop_figures, phase_seconds);
+    let result = result_json(g, model_val.as_ref(), loop_figures, panel, phase_seconds);
     let fm = fin.and_then(|t| t.metrics);
 
     let mut rig_runs = Vec::new();

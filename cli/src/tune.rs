@@ -363,6 +363,9 @@ fn print_summary(r: &twintune_report::ResultJson) {
             share(c.model.dead_zone_share)
         );
     }
+    if let Some(c) = &r.model.check {
+        println!("model check {}", twintune_report::panel_check_line(c));
+    }
     let rig = &r.rig;
     println!(
         "rig         J of P[0] {}, of the simulated optimum {} ({} trials, {} pruned)",

@@ -122,6 +122,14 @@ pub fn rig_progress(run: &RigRun, spec: &CampaignSpec) -> pb::RigProgress {
                 })
                 .collect()
         }),
+        model_check: p.model_check.as_ref().map_or_else(Vec::new, |m| {
+            m.controllers
+                .iter()
+                .map(|c| pb::PanelController { params: c.clone() })
+                .collect()
+        }),
+        model_check_runs: p.model_check.as_ref().map_or(0, |m| m.runs()),
+        model_check_finished: p.model_check.as_ref().map_or(0, |m| m.finished),
         confirm: p.confirm.as_ref().map_or_else(Vec::new, |c| {
             c.candidates
                 .iter()

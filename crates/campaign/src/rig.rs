@@ -216,6 +216,87 @@ impl ConfirmPlan {
     }
 }
 
+/// Where the panel of `[rig.model_check]` is drawn around.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PanelCenter {
+    /// The simulated optimum, once the simulated phase found it: the
+    /// panel runs after it, before the validation trial. The model is
+    /// judged where the campaign's controller will live (a panel around
+    /// the start can agree with the rig while the optimum does not,
+    /// RESULTS.md "A twin with a dead zone").
+    #[default]
+    Optimum,
+    /// P[0], the campaign's start: the panel runs on the rig while the
+    /// workers search the model (rig time, but no wall time).
+    Start,
+}
+
+/// `[rig.model_check]`: `twintune model check` inside the campaign, on the
+/// model it trained: a seeded panel of controllers, each run `repeats`
+/// times on the rig (interleaved) and once on the model, compared in
+/// `result.json`'s `model.check`. Its trials count in `rig.time`. Off
+/// (`panel = 0`) by default.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelCheckPlan {
+    /// Controllers in the panel: 0 (no check), or 3 to 100 (the centre
+    /// and N - 1 drawn around it).
+    pub panel: u64,
+    /// Rig runs per controller, 1 to 20.
+    pub repeats: u64,
+    /// The others draw each parameter uniformly within +- width of its
+    /// span in the campaign's bounds around the centre; in (0, 1].
+    pub width: f64,
+    pub center: PanelCenter,
+    /// Seed of the panel's draw.
+    pub seed: u64,
+}
+
+impl Default for ModelCheckPlan {
+    fn default() -> Self {
+        ModelCheckPlan {
+            panel: 0,
+            repeats: 3,
+            width: 0.25,
+            center: PanelCenter::Optimum,
+            seed: 0,
+        }
+    }
+}
+
+impl ModelCheckPlan {
+    /// Rig trials the check runs (panel x repeats; 0 when off).
+    pub fn trials(&self) -> u64 {
+        self.panel * self.repeats
+    }
+
+    fn validate(&self) -> Result<(), SpecError> {
+        if self.panel != 0 && !(3..=100).contains(&self.panel) {
+            return Err(SpecError::new(
+                "rig.model_check.panel",
+                format!(
+                    "must be 0 (no check) or 3..=100 (a rank correlation needs three), got {}",
+                    self.panel
+                ),
+            ));
+        }
+        if !(1..=20).contains(&self.repeats) {
+            return Err(SpecError::new(
+                "rig.model_check.repeats",
+                format!("must be in 1..=20, got {}", self.repeats),
+            ));
+        }
+        if !(self.width > 0.0 && self.width <= 1.0) {
+            return Err(SpecError::new(
+                "rig.model_check.width",
+                format!("must be in (0, 1], got {}", self.width),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// `[rig]`: the campaign's hardware phases.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -244,6 +325,7 @@ pub struct RigPlan {
     pub train: TrainPlan,
     pub refine: RefinePlan,
     pub confirm: ConfirmPlan,
+    pub model_check: ModelCheckPlan,
 }
 
 impl Default for RigPlan {
@@ -259,6 +341,7 @@ impl Default for RigPlan {
             train: TrainPlan::default(),
             refine: RefinePlan::default(),
             confirm: ConfirmPlan::default(),
+            model_check: ModelCheckPlan::default(),
         }
     }
 }
@@ -448,18 +531,20 @@ impl RigPlan {
                 format!("must be in (0, 1], got {r}"),
             ));
         }
-        Ok(())
+        self.model_check.validate()
     }
 
     /// Trials the campaign plans on the rig: P[0] (if asked), the simulated
     /// optimum, the refinement, the confirmations (at most; fewer when
-    /// refinement found fewer distinct candidates), then the check.
+    /// refinement found fewer distinct candidates), the check, and the
+    /// model check's panel runs.
     pub fn trials_planned(&self) -> u64 {
         u64::from(self.initial_trial)
             + 1
             + self.refine.trials
             + self.confirm.candidates * self.confirm.max_repeats()
             + u64::from(self.check_trial)
+            + self.model_check.trials()
     }
 
     /// The rig iterations those trials run, at most: P[0] and the
@@ -472,6 +557,7 @@ impl RigPlan {
             + self.refine.trials * short
             + self.confirm.candidates * self.confirm.max_repeats() * whole
             + u64::from(self.check_trial) * whole
+            + self.model_check.trials() * whole
     }
 
     /// Collection pulses `max_iterations` leaves after the trials' planned
@@ -577,6 +663,22 @@ mod tests {
         let mut p = ok.clone();
         p.refine.width = 0.0;
         assert_eq!(p.validate().unwrap_err().field, "rig.refine.width");
+        let mut p = ok.clone();
+        p.model_check.panel = 2;
+        assert_eq!(p.validate().unwrap_err().field, "rig.model_check.panel");
+        p.model_check.panel = 101;
+        assert_eq!(p.validate().unwrap_err().field, "rig.model_check.panel");
+        p.model_check.panel = 3;
+        p.model_check.repeats = 0;
+        assert_eq!(p.validate().unwrap_err().field, "rig.model_check.repeats");
+        p.model_check.repeats = 2;
+        p.model_check.width = f64::NAN;
+        assert_eq!(p.validate().unwrap_err().field, "rig.model_check.width");
+        p.model_check.width = 0.25;
+        p.validate().unwrap();
+        // the panel's 3 x 2 whole-reference runs are planned rig time
+        assert_eq!(p.trials_planned(), 29 + 6);
+        assert_eq!(p.trial_iterations_planned(1000, 400), 21 * 400 + 14 * 1000);
         let mut p = ok;
         p.id = "a b".into();
         assert_eq!(p.validate().unwrap_err().field, "rig.id");

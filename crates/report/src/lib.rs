@@ -13,11 +13,11 @@ use serde::{Deserialize, Serialize};
 mod render;
 mod result;
 
-pub use render::{ReportError, live, render_html, write_report};
+pub use render::{ReportError, live, panel_check_line, render_html, write_report};
 pub use result::{
     ClosedLoop, ClosedLoopRun, ConfirmCandidate, LearningPoint, ModelResult, NamedParams,
-    OptimizeResult, OptimizerSummary, PAPER_ITERATION_S, ResultJson, RigProgressView, RigResult,
-    RigTime, SimToRealRound, TrialResult,
+    OptimizeResult, OptimizerSummary, PAPER_ITERATION_S, PanelCheck, ResultJson, RigProgressView,
+    RigResult, RigTime, SimToRealRound, TrialResult,
 };
 
 /// One (x, y) series of a figure.
@@ -52,6 +52,9 @@ pub struct ModelValidation {
     /// The validation trial on the rig beside the model's run of it.
     #[serde(default)]
     pub closed_loop: Option<ClosedLoop>,
+    /// `[rig.model_check]`'s panel on the rig and on the model.
+    #[serde(default)]
+    pub check: Option<PanelCheck>,
     /// The held-out positions, and the model's teacher-forced and free-run
     /// predictions of them (same length; may be a prefix of the held-out set).
     pub measured_um: Vec<f64>,

@@ -330,6 +330,29 @@ fn closed_loop(c: &crate::ClosedLoop) -> String {
     )
 }
 
+/// The model check's summary: medians over its panel, rig / model.
+pub fn panel_check_line(c: &crate::PanelCheck) -> String {
+    let Some(s) = &c.summary else {
+        return format!("no finished rig run of the {} planned", c.runs_planned);
+    };
+    let opt = |r: Option<f64>| r.map_or_else(|| "—".to_owned(), |r| format!("{r:.2}"));
+    let share =
+        |s: Option<f64>| s.map_or_else(|| "—".to_owned(), |s| format!("{:.0} %", 100.0 * s));
+    format!(
+        "{} controllers around the {}, {} rig runs: J {}, events {}; dead zone {} / {}; Spearman ρ of J {}; {}/{} runs pass",
+        s.controllers,
+        c.center,
+        s.device_runs,
+        opt(s.median_cost_ratio),
+        opt(s.median_event_ratio),
+        share(s.median_device_dead_zone_share),
+        share(s.median_model_dead_zone_share),
+        opt(s.cost_rank_correlation),
+        s.device_passes,
+        s.device_runs,
+    )
+}
+
 fn model(model: Option<&ModelValidation>) -> Result<String, ReportError> {
     let dash = || "—".to_owned();
     let mut out = String::new();
@@ -372,6 +395,13 @@ fn model(model: Option<&ModelValidation>) -> Result<String, ReportError> {
                     .and_then(|m| m.closed_loop.as_ref())
                     .map_or_else(dash, closed_loop)),
                 text("— (the paper compares the runs in Fig. 9 and 10)"),
+            ],
+            vec![
+                text("model check: medians of rig / model (J, events), dead-zone share rig / model, rank agreement"),
+                num(model
+                    .and_then(|m| m.check.as_ref())
+                    .map_or_else(dash, panel_check_line)),
+                text("—"),
             ],
         ],
     ));

@@ -39,6 +39,9 @@ pub struct ResultJson {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct ModelResult {
+    /// `[rig.model_check]`'s panel on the rig beside each controller's run
+    /// on the model; `null` without the check or a model.
+    pub check: Option<PanelCheck>,
     /// The validation trial (the simulated optimum on the rig) beside the
     /// model's run of the same controller on the same reference; `null`
     /// without a finished validation trial or a model.
@@ -54,6 +57,36 @@ pub struct ModelResult {
     pub samples: u64,
     /// Table 1's training error (measured previous positions fed in), in %.
     pub teacher_forced_error_pct: Option<f64>,
+}
+
+/// `model.check`: `twintune model check`'s figures inside a campaign, on
+/// the model it trained and the rig it ran on.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PanelCheck {
+    /// "optimum" (the simulated optimum) or "start" (P[0]).
+    pub center: String,
+    /// Per controller with at least one finished rig run, in panel order
+    /// (`index` 0: the centre): the model's run, the rig's runs, and
+    /// their ratios.
+    pub controllers: Vec<twintune_control::check::ControllerCheck>,
+    /// Iterations of every run.
+    pub iterations: u64,
+    /// The reference every run followed, in the CLI's form.
+    pub reference: String,
+    /// Rig runs per controller asked for.
+    pub repeats: u64,
+    /// A firing whose next reading moved less than this (um) moved nothing.
+    pub resolution_um: f64,
+    /// Rig runs planned (controllers x repeats) and finished so far (done,
+    /// failed or aborted; only done ones enter the figures).
+    pub runs_finished: u64,
+    pub runs_planned: u64,
+    /// Medians over `controllers` and the Spearman correlation of J;
+    /// `null` until a controller has a finished run.
+    pub summary: Option<twintune_control::check::CheckSummary>,
+    /// The panel's spread around the centre, a fraction of each bound.
+    pub width: f64,
 }
 
 /// One controller in closed loop on the rig and on the model: how far the

@@ -112,14 +112,14 @@ impl Core {
                 c.record.state == CampaignState::Running
                     && c.rig.as_ref().is_some_and(|r| {
                         r.plan.id == rig
-                            && matches!(
+                            && (matches!(
                                 r.progress.phase,
                                 Phase::Collect
                                     | Phase::Validate
                                     | Phase::Refine
                                     | Phase::Confirm
                                     | Phase::Check
-                            )
+                            ) || r.panel_runs_now())
                     })
             })
             .map(|c| (&c.record.created_unix_ms, &c.record.id))

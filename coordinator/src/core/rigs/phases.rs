@@ -9,7 +9,7 @@ use twintune_store::{
 };
 
 use super::refine::{ConfirmProgress, pruned_estimate, start_refiner};
-use super::run::{InFlight, JobState, PendingTrial, Phase, RigRun, Step, TrialKind};
+use super::run::{InFlight, JobState, PanelProgress, PendingTrial, Phase, RigRun, Step, TrialKind};
 use super::{dataset_artifact, dataset_csv};
 use crate::core::campaign::{Campaign, commit_progress};
 use crate::core::now_ms;
@@ -77,7 +77,7 @@ pub(super) fn next_rig_job(
                 design: run.plan.collect.design,
             })
         }
-        Phase::Validate | Phase::Refine | Phase::Confirm | Phase::Check => {
+        Phase::Optimize | Phase::Validate | Phase::Refine | Phase::Confirm | Phase::Check => {
             if c.spec.loop_config.law.vmax_volts > rig.vmax_volts + 1e-9 {
                 let msg = format!(
                     "loop.vmax_volts {} V is above rig {}'s limit of {} V",
@@ -87,6 +87,11 @@ pub(super) fn next_rig_job(
             }
             let run = c.rig.as_mut().expect("checked");
             let Some(trial) = next_trial(run, &c.spec, c.spec.seed) else {
+                if run.progress.phase == Phase::Optimize {
+                    // the model check's runs (centre: the start) are over;
+                    // the simulated phase goes on without the rig
+                    return None;
+                }
                 if run.progress.phase == Phase::Train {
                     // A sim-to-real round: a worker trains and searches first.
                     return Some(Next::Changed(begin_round(c)));
@@ -192,7 +197,14 @@ fn next_trial(
         confirm: None,
         prune_above: None,
         iterations: None,
+        panel: None,
     };
+    if let Some((i, params)) = panel_run(run, spec) {
+        return Some(PendingTrial {
+            panel: Some(i),
+            ..trial(TrialKind::ModelCheck, params)
+        });
+    }
     if run.progress.phase == Phase::Validate {
         if run.plan.initial_trial && !run.progress.initial_done {
             // P[0] is run for the figure of what tuning gained, not to
@@ -280,6 +292,53 @@ fn next_trial(
         });
     }
     None
+}
+
+/// The model check's next run (its controller's panel index and
+/// parameters), drawing the panel at its first run: around the start, from
+/// the simulated phase on; around the simulated optimum, once validation
+/// begins. None when no run of it is left to send now.
+fn panel_run(
+    run: &mut RigRun,
+    spec: &twintune_campaign::CampaignSpec,
+) -> Option<(usize, Vec<f64>)> {
+    use twintune_campaign::PanelCenter;
+    let plan = &run.plan.model_check;
+    if plan.panel == 0 {
+        return None;
+    }
+    if run.progress.model_check.is_none() {
+        let center = match (plan.center, run.progress.phase) {
+            (PanelCenter::Start, Phase::Optimize | Phase::Validate) => spec.start,
+            (PanelCenter::Optimum, Phase::Validate) => {
+                twintune_control::ControllerParams::from_slice(&run.progress.validated_params)
+                    .ok()?
+            }
+            _ => return None,
+        };
+        let controllers = twintune_control::check::panel(
+            &center,
+            &spec.bounds.to_array(),
+            plan.width,
+            plan.panel as usize,
+            plan.seed,
+        );
+        tracing::info!(
+            rig = %run.plan.id,
+            controllers = controllers.len(),
+            repeats = plan.repeats,
+            center = ?plan.center,
+            "model check: its panel on the rig"
+        );
+        run.progress.model_check = Some(PanelProgress {
+            controllers: controllers.iter().map(|p| p.to_array().to_vec()).collect(),
+            repeats: plan.repeats,
+            ..PanelProgress::default()
+        });
+    }
+    let mc = run.progress.model_check.as_mut().expect("drawn above");
+    let i = mc.next()?;
+    Some((i, mc.controllers[i].clone()))
 }
 
 /// The confirm stage's candidates, once refinement is over.
@@ -450,6 +509,11 @@ pub(super) fn finish_trial(
             TrialKind::Check => {
                 run.progress.check_done = true;
                 run.progress.check_cost = cost;
+            }
+            TrialKind::ModelCheck => {
+                if let Some(mc) = run.progress.model_check.as_mut() {
+                    mc.finished += 1;
+                }
             }
             TrialKind::Confirm => {
                 let rerun = match (state, cost, &metrics) {

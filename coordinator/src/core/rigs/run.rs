@@ -102,6 +102,8 @@ pub enum TrialKind {
     Confirm,
     /// The winner on random plateaus.
     Check,
+    /// A run of a controller of `[rig.model_check]`'s panel.
+    ModelCheck,
 }
 
 impl TrialKind {
@@ -112,6 +114,7 @@ impl TrialKind {
             TrialKind::Refine => "refine",
             TrialKind::Confirm => "confirm",
             TrialKind::Check => "check",
+            TrialKind::ModelCheck => "model_check",
         }
     }
 }
@@ -138,6 +141,9 @@ pub struct PendingTrial {
     /// Iterations when shorter than the campaign's (refinement trials).
     #[serde(default)]
     pub iterations: Option<u64>,
+    /// The model check's controller this trial runs.
+    #[serde(default)]
+    pub panel: Option<usize>,
 }
 
 impl PendingTrial {
@@ -184,6 +190,8 @@ pub struct RigProgress {
     pub rerun: Option<PendingTrial>,
     /// The confirm stage, once refinement is over.
     pub confirm: Option<ConfirmProgress>,
+    /// `[rig.model_check]`: its panel, once drawn, and its runs.
+    pub model_check: Option<PanelProgress>,
     /// Parameters of pruned trials: their cost is partial, they are never
     /// a candidate for confirmation.
     pub pruned_params: Vec<Vec<f64>>,
@@ -193,6 +201,45 @@ pub struct RigProgress {
     pub collection_pulses: u64,
     pub trial_iterations: u64,
     pub iteration_ms: u64,
+}
+
+/// The model check's panel on the rig: the controllers (in panel order,
+/// 0 the centre) and its runs so far. The runs themselves are trial
+/// records of phase `model_check`; what the model predicts for the same
+/// controllers, and the comparison, are the report's (the coordinator
+/// does not link the model).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PanelProgress {
+    pub controllers: Vec<Vec<f64>>,
+    pub repeats: u64,
+    /// Runs sent to the rig; run k is controller k mod N, so the repeats
+    /// interleave (the rig meets each controller in several states).
+    pub started: u64,
+    /// Runs that ended, any way (done, failed, aborted).
+    pub finished: u64,
+}
+
+impl PanelProgress {
+    pub fn runs(&self) -> u64 {
+        self.controllers.len() as u64 * self.repeats
+    }
+
+    /// The controller of the next run, counted as started; None when every
+    /// run was sent.
+    pub fn next(&mut self) -> Option<usize> {
+        let n = self.controllers.len() as u64;
+        if n == 0 || self.started >= self.runs() {
+            return None;
+        }
+        let i = (self.started % n) as usize;
+        self.started += 1;
+        Some(i)
+    }
+
+    pub fn finished(&self) -> bool {
+        self.finished >= self.runs()
+    }
 }
 
 impl RigProgress {
@@ -263,6 +310,21 @@ impl RigRun {
             refine,
             collect_errors: 0,
         })
+    }
+
+    /// Whether the model check runs on the rig during the simulated phase
+    /// (its panel around the start) and has runs left to send.
+    pub fn panel_runs_now(&self) -> bool {
+        let plan = &self.plan.model_check;
+        self.progress.phase == Phase::Optimize
+            && plan.panel > 0
+            && plan.center == twintune_campaign::PanelCenter::Start
+            && (self.progress.rerun.is_some()
+                || self
+                    .progress
+                    .model_check
+                    .as_ref()
+                    .is_none_or(|m| m.started < m.runs()))
     }
 
     /// Samples collected, those stored and those still in memory.

@@ -150,6 +150,7 @@ pub(crate) fn campaign(optimizers: usize, evaluations: usize, params: usize) -> 
             training_samples: 14_988,
             teacher_forced_error_pct: 1.61,
             free_run_error_pct: 5.87,
+            check: None,
             closed_loop: Some(ClosedLoop {
                 cost_ratio: Some(20887.0 / 19950.0),
                 device: ClosedLoopRun {
