@@ -375,7 +375,16 @@ fn with_tokens_the_dashboard_needs_the_operator_token_and_a_csrf_value() {
 #[test]
 fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
     let dir = tempfile::tempdir().unwrap();
-    let config = rig_campaign(dir.path(), "local", 300, 200, 1);
+    // with the model check's panel, run on the rig while the workers search
+    let config = twintune_tests::rig_campaign_with(
+        dir.path(),
+        "local",
+        300,
+        200,
+        1,
+        "method = \"bo\"\n[rig.confirm]\nrepeats = 1\nmax_repeats = 1\n\
+         [rig.model_check]\npanel = 3\nrepeats = 2\ncenter = \"start\"\n",
+    );
     let out = dir.path().join("out");
     let public = std::process::Command::new(twintune_bin())
         .args(["tune", "--config", config.to_str().unwrap()])
@@ -484,4 +493,64 @@ fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
         "{cl}"
     );
     assert!(cl["reference"].as_str().is_some_and(|s| !s.is_empty()));
+
+    // the model check: each of the 3 controllers twice on the rig, once on
+    // the model, the figures formed from those runs, the runs in rig.time
+    let mc = &r["model"]["check"];
+    assert_eq!(mc["center"], "start", "{mc}");
+    assert_eq!(
+        (mc["runs_planned"].as_u64(), mc["runs_finished"].as_u64()),
+        (Some(6), Some(6)),
+        "{mc}"
+    );
+    let controllers = mc["controllers"].as_array().unwrap();
+    assert_eq!(controllers.len(), 3, "{mc}");
+    let params = |v: &serde_json::Value| -> Vec<f64> {
+        [
+            "kp_c", "ki_c", "kp_e", "ki_e", "eps_c", "eps_e", "sigma_c", "sigma_e",
+        ]
+        .iter()
+        .map(|k| f(&v[k]))
+        .collect()
+    };
+    let start = twintune_control::ControllerParams::PAPER_SIMULATED.to_array();
+    for (i, c) in controllers.iter().enumerate() {
+        assert_eq!(c["index"], i, "{c}");
+        let runs = c["device_runs"].as_array().unwrap();
+        assert_eq!(runs.len(), 2, "{c}");
+        let mean = runs.iter().map(|r| f(&r["cost"])).sum::<f64>() / 2.0;
+        assert!(close(f(&c["device_cost"]), mean), "{c}");
+        assert!(
+            close(f(&c["cost_ratio"]), mean / f(&c["model_cost"])),
+            "{c}"
+        );
+        assert_eq!(c["model_run"]["iterations"], 200, "{c}");
+    }
+    let p0 = params(&controllers[0]["params"]);
+    assert!(
+        p0.iter().zip(start).all(|(a, b)| close(*a, b)),
+        "controller 0 is P[0]: {p0:?}"
+    );
+    assert_ne!(controllers[1]["params"], controllers[2]["params"]);
+    let s = &mc["summary"];
+    assert_eq!(
+        (s["controllers"].as_u64(), s["device_runs"].as_u64()),
+        (Some(3), Some(6)),
+        "{s}"
+    );
+    assert!(
+        (-1.0..=1.0).contains(&f(&s["cost_rank_correlation"])),
+        "{s}"
+    );
+    let panel_iterations: u64 = controllers
+        .iter()
+        .flat_map(|c| c["device_runs"].as_array().unwrap())
+        .map(|r| r["iterations"].as_u64().unwrap())
+        .sum();
+    assert_eq!(panel_iterations, 6 * 200);
+    assert!(
+        r["rig"]["time"]["trial_iterations"].as_u64().unwrap() >= panel_iterations + 200,
+        "the panel's runs are rig time: {}",
+        r["rig"]["time"]
+    );
 }

@@ -1260,3 +1260,135 @@ fn recover_stores_a_trial_left_running_as_aborted_and_never_resends_it_under_ski
         }
     }
 }
+
+fn model_check_spec(center: twintune_campaign::PanelCenter, repeats: u64) -> CampaignSpec {
+    let mut s = spec(AbortPolicy::Skip);
+    s.rig.as_mut().unwrap().model_check = twintune_campaign::ModelCheckPlan {
+        panel: 3,
+        repeats,
+        center,
+        ..Default::default()
+    };
+    s
+}
+
+/// The phases of the trials that follow, to the end, with their parameters.
+fn trials_to_the_end(core: &mut Core) -> Vec<(String, Vec<f64>)> {
+    let mut out = Vec::new();
+    while let Some(j) = next_trial_job(core) {
+        let params = trial_of(&j).unwrap().params.clone();
+        let commit = trial_result(core, &j, 300.0);
+        out.push((commit.campaigns[0].trials[0].phase.clone(), params));
+    }
+    out
+}
+
+#[test]
+fn a_model_check_around_the_optimum_runs_its_interleaved_panel_before_validation() {
+    let mut core = core_with(model_check_spec(twintune_campaign::PanelCenter::Optimum, 2));
+    let planned = core.campaigns["c"].rig.as_ref().unwrap().trials_planned();
+    assert_eq!(
+        planned,
+        1 + 1 + 3 + 2 * 3 + 1 + 6,
+        "the panel's runs are planned"
+    );
+    collect_and_train(&mut core);
+    assert!(
+        core.rig_job("rig-a", 9).is_none(),
+        "no optimum to check around before the simulated phase ends"
+    );
+    optimize(&mut core);
+    let run = core.campaigns["c"].rig.as_ref().unwrap();
+    let optimum = run.progress.validated_params.clone();
+    let iterations_before = run.progress.trial_iterations;
+    let trials = trials_to_the_end(&mut core);
+    let phases: Vec<&str> = trials.iter().map(|t| t.0.as_str()).collect();
+    assert_eq!(
+        &phases[..8],
+        ["model_check"; 6]
+            .iter()
+            .chain(&["initial", "validate"])
+            .copied()
+            .collect::<Vec<_>>()
+    );
+    let run = core.campaigns["c"].rig.as_ref().unwrap();
+    let panel = &run.progress.model_check.as_ref().unwrap().controllers;
+    assert_eq!(panel.len(), 3);
+    assert_eq!(panel[0], optimum, "controller 0 is the simulated optimum");
+    assert_ne!(panel[1], panel[2], "the others are drawn around it");
+    let sent: Vec<&Vec<f64>> = trials[..6].iter().map(|t| &t.1).collect();
+    assert_eq!(
+        sent,
+        [
+            &panel[0], &panel[1], &panel[2], &panel[0], &panel[1], &panel[2]
+        ],
+        "the repeats interleave"
+    );
+    assert_eq!(trials[7].1, optimum, "the validation trial runs as before");
+    let mc = run.progress.model_check.as_ref().unwrap();
+    assert_eq!((mc.started, mc.finished, mc.runs()), (6, 6, 6));
+    assert_eq!(
+        run.progress.trial_iterations - iterations_before,
+        40 * trials.len() as u64,
+        "the panel's runs count in the rig time"
+    );
+    assert_eq!(core.campaigns["c"].record.state, CampaignState::Done);
+}
+
+#[test]
+fn a_model_check_around_the_start_runs_on_the_rig_while_the_workers_search() {
+    let mut core = core_with(model_check_spec(twintune_campaign::PanelCenter::Start, 1));
+    collect_and_train(&mut core);
+    let start = core.campaigns["c"].spec.start.to_array().to_vec();
+    let first = next_trial_job(&mut core).expect("a panel run during the simulated phase");
+    assert_eq!(core.campaigns["c"].phase(), Phase::Optimize);
+    assert_eq!(running_phase(&core), "model_check");
+    assert_eq!(
+        trial_of(&first).unwrap().params,
+        start,
+        "controller 0 is P[0]"
+    );
+    trial_result(&mut core, &first, 300.0);
+    let second = next_trial_job(&mut core).unwrap();
+    assert_eq!(running_phase(&core), "model_check");
+    // the simulated phase ends while a panel run is out: it finishes first
+    optimize(&mut core);
+    trial_result(&mut core, &second, 300.0);
+    // stored and restored, the panel goes on where it was
+    let run = core.campaigns["c"].rig.as_ref().unwrap();
+    let json = serde_json::to_value(&run.progress).unwrap();
+    let back: super::run::RigProgress = serde_json::from_value(json).unwrap();
+    assert_eq!(back, run.progress);
+    let trials = trials_to_the_end(&mut core);
+    let phases: Vec<&str> = trials.iter().map(|t| t.0.as_str()).collect();
+    assert_eq!(&phases[..3], ["model_check", "initial", "validate"]);
+    let mc = core.campaigns["c"]
+        .rig
+        .as_ref()
+        .unwrap()
+        .progress
+        .model_check
+        .clone()
+        .unwrap();
+    assert_eq!((mc.started, mc.finished), (3, 3));
+    assert_eq!(trials[0].1, mc.controllers[2]);
+    assert_eq!(core.campaigns["c"].record.state, CampaignState::Done);
+}
+
+#[test]
+fn with_its_panel_done_a_campaign_in_the_simulated_phase_waits_and_is_not_finished() {
+    let mut core = core_with(model_check_spec(twintune_campaign::PanelCenter::Start, 1));
+    collect_and_train(&mut core);
+    for _ in 0..3 {
+        let j = next_trial_job(&mut core).unwrap();
+        trial_result(&mut core, &j, 300.0);
+    }
+    assert!(
+        core.rig_job("rig-a", 9).is_none(),
+        "nothing more for the rig"
+    );
+    assert_eq!(core.campaigns["c"].phase(), Phase::Optimize);
+    assert_eq!(core.campaigns["c"].record.state, CampaignState::Running);
+    optimize(&mut core);
+    assert_eq!(trials_to_the_end(&mut core)[0].0, "initial");
+}
