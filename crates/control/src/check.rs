@@ -54,12 +54,12 @@ pub fn panel(
 /// The firings of one run and how many of them moved nothing.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct DeadZone {
+    /// Of `firings`, the ones after which the reading moved less than the
+    /// resolution.
+    pub dead: u64,
     /// Iterations that fired and have a reading after them (every firing
     /// but one at the run's last iteration, whose reading the trace lacks).
     pub firings: u64,
-    /// Of those, the ones after which the reading moved less than the
-    /// resolution.
-    pub dead: u64,
 }
 
 impl DeadZone {
@@ -163,18 +163,22 @@ pub fn spearman(a: &[f64], b: &[f64]) -> Option<f64> {
     Some(sab / (saa * sbb).sqrt())
 }
 
+// The check's records write their fields in alphabetical order (and the
+// parameters as a sorted map), as result.json, which holds them in
+// `model.check`, has always written every key.
+
 /// One closed-loop run of one controller, as the check keeps it.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CheckRun {
     /// J of eq. 3 over the run.
     pub cost: f64,
+    /// Firings that moved the reading less than the resolution.
+    pub dead_zone: DeadZone,
     /// Fired pulses.
     pub events: u64,
     pub iterations: u64,
     /// Largest |r - y| at a plateau's last iteration, um.
     pub plateau_end_error_um: f64,
-    /// Firings that moved the reading less than the resolution.
-    pub dead_zone: DeadZone,
 }
 
 impl CheckRun {
@@ -192,34 +196,63 @@ impl CheckRun {
 /// One controller of the panel on the model and on the device.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ControllerCheck {
-    /// Its place in the panel (0: the start).
-    pub index: usize,
-    pub params: ControllerParams,
-    /// J on the model (one run: the model has no run noise).
-    pub model_cost: f64,
-    /// Mean J of the device runs.
-    pub device_cost: f64,
     /// device_cost / model_cost; `None` when the model's J is 0 or either
     /// is not finite.
     pub cost_ratio: Option<f64>,
-    pub model_events: u64,
+    /// Mean J of the device runs.
+    pub device_cost: f64,
+    /// Share of the device's firings that moved nothing, over all its runs
+    /// pooled (dead firings / firings); `None` when it never fired.
+    pub device_dead_zone_share: Option<f64>,
     /// Mean events of the device runs.
     pub device_events: f64,
+    /// Device runs whose every plateau ended within e_min.
+    pub device_passes: u64,
+    /// Mean over the device runs.
+    pub device_plateau_end_error_um: f64,
+    /// The device runs in the order they ran (repeat 0 first).
+    pub device_runs: Vec<CheckRun>,
     /// device_events / model_events; `None` when the model never fired.
     pub event_ratio: Option<f64>,
+    /// Its place in the panel (0: the start).
+    pub index: usize,
+    /// J on the model (one run: the model has no run noise).
+    pub model_cost: f64,
     /// Share of the model's firings that moved nothing; `None` when it
     /// never fired.
     pub model_dead_zone_share: Option<f64>,
-    /// The same over all device runs pooled (dead firings / firings).
-    pub device_dead_zone_share: Option<f64>,
+    pub model_events: u64,
     pub model_plateau_end_error_um: f64,
-    /// Mean over the device runs.
-    pub device_plateau_end_error_um: f64,
-    /// Device runs whose every plateau ended within e_min.
-    pub device_passes: u64,
     pub model_run: CheckRun,
-    /// The device runs in the order they ran (repeat 0 first).
-    pub device_runs: Vec<CheckRun>,
+    /// Its parameters (written as a map by name).
+    #[serde(with = "sorted_params")]
+    pub params: ControllerParams,
+}
+
+/// Parameters as a map by name: sorted, as result.json writes keys.
+mod sorted_params {
+    use std::collections::BTreeMap;
+
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    use crate::PARAM_NAMES;
+    use crate::params::ControllerParams;
+
+    pub fn serialize<S: Serializer>(p: &ControllerParams, s: S) -> Result<S::Ok, S::Error> {
+        let map: BTreeMap<&str, f64> = PARAM_NAMES.iter().copied().zip(p.to_array()).collect();
+        map.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<ControllerParams, D::Error> {
+        let map = BTreeMap::<String, f64>::deserialize(d)?;
+        let mut a = [0.0; 8];
+        for (slot, name) in a.iter_mut().zip(PARAM_NAMES) {
+            *slot = *map
+                .get(name)
+                .ok_or_else(|| serde::de::Error::custom(format!("missing parameter {name}")))?;
+        }
+        Ok(ControllerParams::from_array(a))
+    }
 }
 
 /// `num / den`, `None` over a zero or when not finite (a device/model
@@ -273,14 +306,6 @@ pub fn controller_check(
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CheckSummary {
     pub controllers: usize,
-    /// Device runs in all (controllers x repeats).
-    pub device_runs: usize,
-    /// Median of device J / model J.
-    pub median_cost_ratio: Option<f64>,
-    /// Median of device events / model events.
-    pub median_event_ratio: Option<f64>,
-    pub median_model_dead_zone_share: Option<f64>,
-    pub median_device_dead_zone_share: Option<f64>,
     /// Spearman's rank correlation of model J and device J (mean of the
     /// repeats), ties at average ranks: 1 when the model orders the panel
     /// as the device does.
@@ -288,6 +313,14 @@ pub struct CheckSummary {
     /// Device runs that passed (plateau-end error below e_min), all
     /// controllers together.
     pub device_passes: u64,
+    /// Device runs in all (controllers x repeats).
+    pub device_runs: usize,
+    /// Median of device J / model J.
+    pub median_cost_ratio: Option<f64>,
+    pub median_device_dead_zone_share: Option<f64>,
+    /// Median of device events / model events.
+    pub median_event_ratio: Option<f64>,
+    pub median_model_dead_zone_share: Option<f64>,
 }
 
 pub fn summarise(controllers: &[ControllerCheck]) -> CheckSummary {

@@ -226,3 +226,48 @@ fn the_model_section_shows_the_validation_trial_beside_the_model() {
     assert!(section(&page, "model").contains("closed loop, validation trial"));
     assert!(!section(&page, "model").contains("dead zone 31 %"));
 }
+
+#[test]
+fn the_model_section_shows_the_model_checks_medians() {
+    use twintune_control::ControllerParams;
+    use twintune_control::check::{CheckRun, DeadZone, controller_check, summarise};
+    let run = |cost: f64, dead: u64| CheckRun {
+        cost,
+        dead_zone: DeadZone { dead, firings: 10 },
+        events: 10,
+        iterations: 1000,
+        plateau_end_error_um: 0.25,
+    };
+    let p = ControllerParams::PAPER_SIMULATED;
+    // rig / model J 1.1, 1.2, 1.3 (median 1.2); events 1; dead zone 40 % on
+    // the rig, 10 % on the model; the rig orders the panel as the model
+    let controllers: Vec<_> = [1.1, 1.2, 1.3]
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let m = 1000.0 * (i + 1) as f64;
+            controller_check(i, p, run(m, 1), vec![run(m * r, 4)], 0.5)
+        })
+        .collect();
+    let mut data = campaign(5, 300, 6);
+    let mut check = crate::PanelCheck {
+        center: "optimum".into(),
+        summary: Some(summarise(&controllers)),
+        controllers,
+        runs_planned: 3,
+        ..Default::default()
+    };
+    data.model.as_mut().unwrap().check = Some(check.clone());
+    let page = render_html(&data).unwrap();
+    let want = "3 controllers around the optimum, 3 rig runs: J 1.20, events 1.00; dead zone 40 % / 10 %; Spearman ρ of J 1.00; 3/3 runs pass";
+    assert!(
+        section(&page, "model").contains(want),
+        "{}",
+        section(&page, "model")
+    );
+    check.summary = None;
+    assert_eq!(
+        crate::panel_check_line(&check),
+        "no finished rig run of the 3 planned"
+    );
+}

@@ -13,6 +13,48 @@ fn params(base: f64) -> NamedParams {
     .collect()
 }
 
+/// A model check of two controllers, one rig run each (the figures are
+/// control's own, as the CLI forms them).
+fn panel_check() -> PanelCheck {
+    use twintune_control::ControllerParams;
+    use twintune_control::check::{CheckRun, DeadZone, controller_check, summarise};
+    let run = |cost: f64, dead: u64| CheckRun {
+        cost,
+        dead_zone: DeadZone { dead, firings: 8 },
+        events: 9,
+        iterations: 1000,
+        plateau_end_error_um: 0.25,
+    };
+    let controllers = vec![
+        controller_check(
+            0,
+            ControllerParams::PAPER_SIMULATED,
+            run(20000.0, 1),
+            vec![run(21000.0, 3)],
+            0.5,
+        ),
+        controller_check(
+            1,
+            ControllerParams::PAPER_SIMULATED,
+            run(25000.0, 0),
+            vec![run(24000.0, 4)],
+            0.5,
+        ),
+    ];
+    PanelCheck {
+        center: "optimum".into(),
+        summary: Some(summarise(&controllers)),
+        controllers,
+        iterations: 1000,
+        reference: "pulse:40,100,200".into(),
+        repeats: 1,
+        resolution_um: 0.1,
+        runs_finished: 2,
+        runs_planned: 3,
+        width: 0.25,
+    }
+}
+
 /// Every field set, every list non-empty, every option both ways somewhere.
 fn filled() -> ResultJson {
     let trial = |cost: f64| TrialResult {
@@ -26,6 +68,7 @@ fn filled() -> ResultJson {
         campaign_id: "c-1".into(),
         message: "rig campaign done".into(),
         model: ModelResult {
+            check: Some(panel_check()),
             closed_loop: Some(ClosedLoop {
                 cost_ratio: Some(1.05),
                 device: ClosedLoopRun {
@@ -160,6 +203,7 @@ fn what_a_campaign_did_not_reach_is_null_never_left_out() {
     for (path, want) in [
         ("/model/free_run_error_pct", serde_json::Value::Null),
         ("/model/closed_loop", serde_json::Value::Null),
+        ("/model/check", serde_json::Value::Null),
         ("/optimize/best_params", serde_json::Value::Null),
         ("/optimize/ga/best_cost", serde_json::Value::Null),
         ("/rig/final_params", serde_json::Value::Null),
@@ -184,6 +228,9 @@ fn a_result_json_of_the_current_format_parses_with_every_field() {
     assert!(r.model.free_run_error_pct.is_some_and(f64::is_finite));
     let cl = r.model.closed_loop.as_ref().unwrap();
     assert_eq!((cl.trial, cl.iterations), (1, 1000));
+    let mc = r.model.check.as_ref().unwrap();
+    assert_eq!(mc.controllers.len(), 2);
+    assert_eq!(mc.summary.map(|s| s.device_runs), Some(2));
     assert_eq!(cl.cost_ratio, Some(cl.device.cost / cl.model.cost));
     assert_eq!(r.rig.confirm.len(), 2);
     assert_eq!(r.rig.confirm.iter().filter(|c| c.chosen).count(), 1);
@@ -219,6 +266,7 @@ fn a_result_json_from_before_a_field_existed_parses() {
     assert_eq!(r.model.free_run_error_pct, Some(5.1));
     assert!(r.model.learning_curve.is_empty());
     assert_eq!(r.model.closed_loop, None);
+    assert_eq!(r.model.check, None);
     assert_eq!(
         r.optimize.law, "paper",
         "a file from before laws ran the paper's"
