@@ -159,6 +159,9 @@ impl TryFrom<&TrainJob> for pb::TrainJob {
             compare_samples: j.compare_samples,
             search: j.search.as_ref().map(TryInto::try_into).transpose()?,
             gate: j.gate,
+            relays: u32::try_from(j.relays).map_err(|_| {
+                SpecError::new("rig.train.relays", format!("{} is too large", j.relays))
+            })?,
         })
     }
 }
@@ -385,12 +388,14 @@ mod tests {
             holdout_fraction: 0.2,
             compare_samples: 0,
             gate: true,
+            relays: 8,
             search: Some(search),
         };
         let w = pb::TrainJob::try_from(&job).unwrap();
         let s = w.search.unwrap();
         assert_eq!((s.chains, s.budget, s.step_scale), (4, 50, 0.25));
         assert_eq!((w.epochs, w.preset.as_str()), (2, "compact"));
+        assert_eq!((w.gate, w.relays), (true, 8));
     }
 
     #[test]

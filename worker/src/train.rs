@@ -58,6 +58,7 @@ fn train_config(job: &pb::TrainJob, samples: usize, origin: &str) -> Result<Trai
         preset,
         seed: job.seed,
         gate: job.gate,
+        relays: job.relays as usize,
         ..TrainConfig::default()
     };
     if job.epochs > 0 {
@@ -257,6 +258,7 @@ mod tests {
             holdout_fraction: 0.2,
             compare_samples: 0,
             gate: false,
+            relays: 0,
             search: None,
         };
         let r = run_train_job(&job);
@@ -282,6 +284,7 @@ mod tests {
             holdout_fraction: 0.2,
             compare_samples: 200,
             gate: false,
+            relays: 0,
             search: None,
         };
         let r = run_train_job(&job);
@@ -295,6 +298,47 @@ mod tests {
         let model = twintune_surrogate::ModelFile::from_bytes(&r.model, "result").unwrap();
         assert_eq!(model.id(), r.model_id);
         assert!(r.free_run_error_pct.is_finite() && r.free_run_error_pct > 0.0);
+    }
+
+    #[test]
+    fn a_job_asking_for_relays_trains_the_operator_beside_the_network() {
+        assert_eq!(
+            twintune_campaign::MAX_RELAYS,
+            twintune_surrogate::MAX_RELAYS as u64,
+            "rig.train.relays is bounded as the trainer bounds it"
+        );
+        let job = pb::TrainJob {
+            job_id: "j".into(),
+            campaign_id: "c".into(),
+            dataset_csv: twintune_surrogate::toy::dataset(400, 1).to_csv_bytes(),
+            preset: "compact".into(),
+            epochs: 1,
+            seed: 0,
+            holdout_fraction: 0.2,
+            compare_samples: 0,
+            gate: false,
+            relays: 4,
+            search: None,
+        };
+        let r = run_train_job(&job);
+        assert!(r.error.is_empty(), "{}", r.error);
+        let model = twintune_surrogate::ModelFile::from_bytes(&r.model, "result").unwrap();
+        assert!(
+            model.normalisation().relays.is_some(),
+            "the model has its operator"
+        );
+        let r = run_train_job(&pb::TrainJob {
+            relays: 0,
+            ..job.clone()
+        });
+        let model = twintune_surrogate::ModelFile::from_bytes(&r.model, "result").unwrap();
+        assert!(model.normalisation().relays.is_none());
+        let r = run_train_job(&pb::TrainJob { relays: 33, ..job });
+        assert!(
+            r.model.is_empty() && r.error.contains("relays"),
+            "{}",
+            r.error
+        );
     }
 
     fn search_job(chains: u32) -> pb::TrainJob {
@@ -320,6 +364,7 @@ mod tests {
             holdout_fraction: 0.15,
             compare_samples: 0,
             gate: false,
+            relays: 0,
             search: Some(pb::RefineSearch {
                 center,
                 lower,

@@ -17,8 +17,8 @@ pub use bounds::ParamBounds;
 pub use error::SpecError;
 pub use records::{ArtifactInfo, ArtifactKind, CampaignState, CollectedSample, LearningPoint};
 pub use rig::{
-    AbortPolicy, CollectPlan, ConfirmPlan, ModelCheckPlan, PanelCenter, REFINE_METHODS, RefinePlan,
-    RigPlan, TrainPlan,
+    AbortPolicy, CollectPlan, ConfirmPlan, MAX_RELAYS, ModelCheckPlan, PanelCenter, REFINE_METHODS,
+    RefinePlan, RigPlan, TrainPlan,
 };
 pub use spec::{CampaignSpec, PlantSpec};
 pub use work::{

@@ -68,7 +68,17 @@ pub struct TrainPlan {
     /// crystal at all; `twintune_surrogate::TrainConfig::gate`). Default
     /// false, as measured (RESULTS.md, "A twin with a dead zone").
     pub gate: bool,
+    /// A Preisach relay operator beside the network, `relays` x `relays`
+    /// relays whose move under each pulse is the network's fifth input
+    /// (`twintune_surrogate::TrainConfig::relays`); 0 (the default, as
+    /// measured: RESULTS.md "A Preisach memory") for none, at most
+    /// [`MAX_RELAYS`]; not with `gate`.
+    pub relays: u64,
 }
+
+/// The largest relay grid `rig.train.relays` may ask for: the surrogate's
+/// own `MAX_RELAYS` (a worker test holds the two equal).
+pub const MAX_RELAYS: u64 = 32;
 
 impl Default for TrainPlan {
     fn default() -> Self {
@@ -78,6 +88,7 @@ impl Default for TrainPlan {
             seed: 0,
             holdout_fraction: 0.15,
             gate: false,
+            relays: 0,
         }
     }
 }
@@ -434,6 +445,18 @@ impl RigPlan {
                 format!("must be in (0, 0.5), got {}", self.train.holdout_fraction),
             ));
         }
+        if self.train.relays > MAX_RELAYS {
+            return Err(SpecError::new(
+                "rig.train.relays",
+                format!("must be at most {MAX_RELAYS}, got {}", self.train.relays),
+            ));
+        }
+        if self.train.relays > 0 && self.train.gate {
+            return Err(SpecError::new(
+                "rig.train.relays",
+                "does not go with rig.train.gate: the gate's shut output is no move, whatever the operator says",
+            ));
+        }
         if self.refine.trials > 10_000 {
             return Err(SpecError::new(
                 "rig.refine.trials",
@@ -663,6 +686,13 @@ mod tests {
         let mut p = ok.clone();
         p.refine.width = 0.0;
         assert_eq!(p.validate().unwrap_err().field, "rig.refine.width");
+        let mut p = ok.clone();
+        p.train.relays = MAX_RELAYS + 1;
+        assert_eq!(p.validate().unwrap_err().field, "rig.train.relays");
+        p.train.relays = 8;
+        p.validate().unwrap();
+        p.train.gate = true;
+        assert_eq!(p.validate().unwrap_err().field, "rig.train.relays");
         let mut p = ok.clone();
         p.model_check.panel = 2;
         assert_eq!(p.validate().unwrap_err().field, "rig.model_check.panel");

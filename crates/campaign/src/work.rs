@@ -162,6 +162,8 @@ pub struct TrainJob {
     pub compare_samples: u64,
     /// Train the surrogate's move gate (`rig.train.gate`).
     pub gate: bool,
+    /// The Preisach operator's grid (`rig.train.relays`; 0: none).
+    pub relays: u64,
     pub search: Option<RefineSearch>,
 }
 

@@ -47,6 +47,7 @@ impl Core {
                 seed: plan.seed,
                 holdout_fraction: plan.holdout_fraction,
                 gate: plan.gate,
+                relays: plan.relays,
                 // what the last chunk bought, against the checkpoint before
                 compare_samples: match search {
                     Some(_) => 0,
