@@ -106,6 +106,12 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
             "--relays and --gate do not go together: the gate's shut output is no move, whatever the operator says".to_string(),
         ));
     }
+    if args.relays > 0 && args.preset != "compact" {
+        return Err(input_error(format!(
+            "--relays needs --preset compact: the {:?} preset is the paper's network, without the operator",
+            args.preset
+        )));
+    }
     let data =
         Dataset::read_csv(&args.data).input(format!("training data {}", args.data.display()))?;
     let preset: Preset = args.preset.parse().input("--preset")?;

@@ -345,6 +345,10 @@ fn panel_check(g: &Gathered) -> Option<PanelCheck> {
     }
     let mut controllers = Vec::new();
     for (i, c) in rig.model_check.iter().enumerate() {
+        if rig.model_check[..i].iter().any(|d| d.params == c.params) {
+            // drawn twice (degenerate bounds): its runs are the first's
+            continue;
+        }
         let device: Vec<CheckRun> = g
             .trials
             .iter()

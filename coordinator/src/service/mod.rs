@@ -298,26 +298,37 @@ impl<S: Store + Clone> Coordinator<S> {
         self.step_down.cancel();
     }
 
-    /// Persists a phase change and tells watchers.
-    fn changed(&self, cid: &str, commit: Commit) {
-        let status = {
-            let core = self.core();
+    /// Runs `f` on the core and persists the change it makes (its value,
+    /// the campaign and the commit), then tells watchers. The commit is
+    /// queued under the same lock as it was made: a campaign's commits
+    /// (each carries its whole record and counts) must reach the store in
+    /// the order the core made them, or an older one (a rig trial's, made
+    /// while a batch's was being applied) would overwrite a newer one.
+    fn change<T>(&self, f: impl FnOnce(&mut Core) -> Option<(T, String, Commit)>) -> Option<T> {
+        let (value, status) = {
+            let mut core = self.core();
+            let (value, cid, commit) = f(&mut core)?;
             self.queue_commit(commit);
-            views::status(&core, cid)
+            (value, views::status(&core, &cid))
         };
         self.after_change(status);
+        Some(value)
     }
 
-    /// [`Self::changed`] for a change whose effect must wait for the store
+    /// [`Self::change`] for a change whose effect must wait for the store
     /// (a job for hardware): the receiver hears once it has landed.
-    fn changed_acked(&self, cid: &str, commit: Commit) -> oneshot::Receiver<()> {
-        let (status, ack) = {
-            let core = self.core();
+    fn change_acked<T>(
+        &self,
+        f: impl FnOnce(&mut Core) -> Option<(T, String, Commit)>,
+    ) -> Option<(T, oneshot::Receiver<()>)> {
+        let (value, ack, status) = {
+            let mut core = self.core();
+            let (value, cid, commit) = f(&mut core)?;
             let ack = self.queue_commit_acked(commit);
-            (views::status(&core, cid), ack)
+            (value, ack, views::status(&core, &cid))
         };
         self.after_change(status);
-        ack
+        Some((value, ack))
     }
 
     fn after_change(&self, status: Option<pb::CampaignStatus>) {

@@ -119,13 +119,15 @@ impl<S: Store + Clone> Coordinator<S> {
     }
 
     fn rig_gone(&self, rig: &str, conn: ConnId) {
-        let out = self.core().rig_lost(rig, conn);
-        if let Some((cid, commit)) = out {
+        let lost = self.change(|core| {
+            let (cid, commit) = core.rig_lost(rig, conn)?;
+            Some((cid.clone(), cid, commit))
+        });
+        if let Some(cid) = lost {
             tracing::warn!(rig = %rig, campaign = %cid, "rig lost mid-job; the job is aborted");
             self.metrics
                 .rig_trials_aborted
                 .fetch_add(1, Ordering::Relaxed);
-            self.changed(&cid, commit);
         }
         tracing::info!(rig = %rig, "rig session ended");
     }
@@ -134,17 +136,30 @@ impl<S: Store + Clone> Coordinator<S> {
     /// gets no job from now on, its running job is written off and its
     /// session is woken to send the agent `RigEstop` at once.
     pub fn estop(&self, rig: &str, reason: &str) -> Result<(), ServiceError> {
-        let ended = self.core().rig_estop(rig, reason).map_err(|e| match e {
-            crate::core::EstopError::UnknownRig(id) => ServiceError::NotFound { what: "rig", id },
-            crate::core::EstopError::Offline(_) => ServiceError::FailedPrecondition(e.to_string()),
-        })?;
+        let mut refused = None;
+        let ended = self.change(|core| match core.rig_estop(rig, reason) {
+            Ok(ended) => ended.map(|(cid, commit)| ((), cid, commit)),
+            Err(e) => {
+                refused = Some(e);
+                None
+            }
+        });
+        if let Some(e) = refused {
+            return Err(match e {
+                crate::core::EstopError::UnknownRig(id) => {
+                    ServiceError::NotFound { what: "rig", id }
+                }
+                crate::core::EstopError::Offline(_) => {
+                    ServiceError::FailedPrecondition(e.to_string())
+                }
+            });
+        }
         tracing::warn!(rig = %rig, %reason, "operator e-stop");
         match ended {
-            Some((cid, commit)) => {
+            Some(()) => {
                 self.metrics
                     .rig_trials_aborted
                     .fetch_add(1, Ordering::Relaxed);
-                self.changed(&cid, commit);
             }
             None => self.work.notify_waiters(),
         }
@@ -251,18 +266,24 @@ impl<S: Store + Clone> Session for RigSession<S> {
             return;
         }
         let (me, rig) = (&self.coord, &self.rig);
+        let conn = self.conn;
         loop {
-            let next = me.core().rig_job(rig, self.conn);
-            let (job, commit) = match next {
-                None => break,
-                Some(RigNext::Changed(commit)) => {
+            let next = me.change_acked(|core| match core.rig_job(rig, conn)? {
+                RigNext::Changed(commit) => {
                     let cid = commit.campaigns.first().map(|c| c.id.clone());
-                    me.changed(&cid.unwrap_or_default(), commit);
-                    continue;
+                    Some((None, cid.unwrap_or_default(), commit))
                 }
-                Some(RigNext::Job(job, commit)) => (job, commit),
+                RigNext::Job(job, commit) => {
+                    let cid = job.campaign_id.clone();
+                    Some((Some(job), cid, commit))
+                }
+            });
+            let (job, mut ack) = match next {
+                None => break,
+                // a phase moved on: ask again
+                Some((None, _)) => continue,
+                Some((Some(job), ack)) => (job, ack),
             };
-            let mut ack = me.changed_acked(&job.campaign_id, commit);
             if ack.try_recv().is_ok() {
                 self.send_job(job, out).await;
             } else {
@@ -332,11 +353,13 @@ impl<S: Store + Clone> Session for RigSession<S> {
                 me.core().rig_trial_progress(rig, &p.job_id, &rows)
             }
             Some(Msg::Result(r)) => {
-                let out = me.core().rig_result(rig, &JobResult::from(&r));
-                match out {
-                    Some((cid, commit)) => {
+                let finished = me.change(|core| {
+                    let (cid, commit) = core.rig_result(rig, &JobResult::from(&r))?;
+                    Some(((), cid, commit))
+                });
+                match finished {
+                    Some(()) => {
                         tracing::info!(rig = %rig, job = %r.job_id, error = %r.error, "rig job finished");
-                        me.changed(&cid, commit);
                     }
                     None => {
                         tracing::debug!(rig = %rig, job = %r.job_id, "ignored a stale rig result")

@@ -72,7 +72,10 @@ pub struct TrainPlan {
     /// relays whose move under each pulse is the network's fifth input
     /// (`twintune_surrogate::TrainConfig::relays`); 0 (the default, as
     /// measured: RESULTS.md "A Preisach memory") for none, at most
-    /// [`MAX_RELAYS`]; not with `gate`.
+    /// [`MAX_RELAYS`]; only with the compact preset, not with `gate`.
+    /// Written only when set, so a spec without it still reads where the
+    /// field is unknown (an older CLI or coordinator).
+    #[serde(skip_serializing_if = "is_zero")]
     pub relays: u64,
 }
 
@@ -232,14 +235,16 @@ impl ConfirmPlan {
 #[serde(rename_all = "snake_case")]
 pub enum PanelCenter {
     /// The simulated optimum, once the simulated phase found it: the
-    /// panel runs after it, before the validation trial. The model is
+    /// panel runs after it, before the rig's other trials (P[0] and the
+    /// validation). The model is
     /// judged where the campaign's controller will live (a panel around
     /// the start can agree with the rig while the optimum does not,
     /// RESULTS.md "A twin with a dead zone").
     #[default]
     Optimum,
     /// P[0], the campaign's start: the panel runs on the rig while the
-    /// workers search the model (rig time, but no wall time).
+    /// workers search the model (rig time that overlaps the simulated
+    /// phase; what the search leaves of it runs first in validation).
     Start,
 }
 
@@ -277,6 +282,10 @@ impl Default for ModelCheckPlan {
 }
 
 impl ModelCheckPlan {
+    pub fn is_off(&self) -> bool {
+        self.panel == 0
+    }
+
     /// Rig trials the check runs (panel x repeats; 0 when off).
     pub fn trials(&self) -> u64 {
         self.panel * self.repeats
@@ -336,7 +345,13 @@ pub struct RigPlan {
     pub train: TrainPlan,
     pub refine: RefinePlan,
     pub confirm: ConfirmPlan,
+    /// Written only when on, as `train.relays`.
+    #[serde(skip_serializing_if = "ModelCheckPlan::is_off")]
     pub model_check: ModelCheckPlan,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 impl Default for RigPlan {
@@ -449,6 +464,15 @@ impl RigPlan {
             return Err(SpecError::new(
                 "rig.train.relays",
                 format!("must be at most {MAX_RELAYS}, got {}", self.train.relays),
+            ));
+        }
+        if self.train.relays > 0 && self.train.preset != "compact" {
+            return Err(SpecError::new(
+                "rig.train.relays",
+                format!(
+                    "needs rig.train.preset = \"compact\" (the {:?} preset is the paper's network, without the operator)",
+                    self.train.preset
+                ),
             ));
         }
         if self.train.relays > 0 && self.train.gate {
@@ -692,6 +716,9 @@ mod tests {
         p.train.relays = 8;
         p.validate().unwrap();
         p.train.gate = true;
+        assert_eq!(p.validate().unwrap_err().field, "rig.train.relays");
+        p.train.gate = false;
+        p.train.preset = "paper".into();
         assert_eq!(p.validate().unwrap_err().field, "rig.train.relays");
         let mut p = ok.clone();
         p.model_check.panel = 2;

@@ -214,7 +214,7 @@ pub struct ControllerCheck {
     pub device_runs: Vec<CheckRun>,
     /// device_events / model_events; `None` when the model never fired.
     pub event_ratio: Option<f64>,
-    /// Its place in the panel (0: the start).
+    /// Its place in the panel (0: the centre the others are drawn around).
     pub index: usize,
     /// J on the model (one run: the model has no run noise).
     pub model_cost: f64,

@@ -68,7 +68,8 @@ pub struct PanelCheck {
     pub center: String,
     /// Per controller with at least one finished rig run, in panel order
     /// (`index` 0: the centre): the model's run, the rig's runs, and
-    /// their ratios.
+    /// their ratios. Runs are matched to controllers by their parameters;
+    /// a controller drawn twice (degenerate bounds) is listed once.
     pub controllers: Vec<twintune_control::check::ControllerCheck>,
     /// Iterations of every run.
     pub iterations: u64,
@@ -79,7 +80,8 @@ pub struct PanelCheck {
     /// A firing whose next reading moved less than this (um) moved nothing.
     pub resolution_um: f64,
     /// Rig runs planned (controllers x repeats) and finished so far (done,
-    /// failed or aborted; only done ones enter the figures).
+    /// failed, or aborted under `abort_policy = "skip"`; under `"rerun"`
+    /// an aborted run runs again; only done ones enter the figures).
     pub runs_finished: u64,
     pub runs_planned: u64,
     /// Medians over `controllers` and the Spearman correlation of J;

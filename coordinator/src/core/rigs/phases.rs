@@ -483,8 +483,10 @@ pub(super) fn finish_trial(
             TrialKind::Initial | TrialKind::Validate | TrialKind::Refine
         )
     {
-        // Every run on the rig before confirmation is data for the next
-        // round's model, aborted and pruned ones too.
+        // Every run of P[0], the validation and refinement is data for the
+        // next round's model, aborted and pruned ones too (the model
+        // check's runs measure the model and are left out: not measured
+        // whether they would help).
         run.progress
             .sim_to_real
             .get_or_insert_with(Default::default)

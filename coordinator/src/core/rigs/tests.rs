@@ -1392,3 +1392,59 @@ fn with_its_panel_done_a_campaign_in_the_simulated_phase_waits_and_is_not_finish
     optimize(&mut core);
     assert_eq!(trials_to_the_end(&mut core)[0].0, "initial");
 }
+
+#[test]
+fn an_aborted_panel_run_is_written_off_under_skip_and_run_again_under_rerun() {
+    for policy in [AbortPolicy::Skip, AbortPolicy::Rerun] {
+        let mut s = model_check_spec(twintune_campaign::PanelCenter::Start, 1);
+        s.rig.as_mut().unwrap().abort_policy = policy;
+        let mut core = core_with(s);
+        collect_and_train(&mut core);
+        let first = next_trial_job(&mut core).unwrap();
+        core.rig_lost("rig-a", 9).unwrap();
+        core.rig_connected(rig_info(), 10, None);
+        let (again, commit) = core.rig_job("rig-a", 10).map(Next::split).unwrap();
+        let sent = trial_of(again.as_ref().unwrap()).unwrap().params.clone();
+        let t = &commit.campaigns[0].trials[0];
+        assert_eq!((t.index, t.phase.as_str()), (1, "model_check"));
+        let mc = core.campaigns["c"]
+            .rig
+            .as_ref()
+            .unwrap()
+            .progress
+            .model_check
+            .clone()
+            .unwrap();
+        match policy {
+            AbortPolicy::Skip => {
+                assert_eq!(sent, mc.controllers[1], "the next controller");
+                assert_eq!((mc.started, mc.finished), (2, 1));
+            }
+            AbortPolicy::Rerun => {
+                assert_eq!(sent, trial_of(&first).unwrap().params, "the same run again");
+                assert_eq!((mc.started, mc.finished), (1, 0));
+            }
+        }
+        let mut j = again.unwrap();
+        loop {
+            trial_result(&mut core, &j, 300.0);
+            if core.campaigns["c"].phase() != Phase::Optimize {
+                break;
+            }
+            match core.rig_job("rig-a", 10).map(Next::split) {
+                Some((Some(next), _)) => j = next,
+                _ => break,
+            }
+        }
+        let mc = core.campaigns["c"]
+            .rig
+            .as_ref()
+            .unwrap()
+            .progress
+            .model_check
+            .clone()
+            .unwrap();
+        assert!(mc.finished(), "{policy:?}: {mc:?}");
+        assert_eq!(core.campaigns["c"].phase(), Phase::Optimize, "{policy:?}");
+    }
+}
