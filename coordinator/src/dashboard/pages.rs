@@ -518,10 +518,26 @@ fn results(v: &CampaignView) -> String {
         };
         out.push_str(&row("final (confirmed)", final_cost));
         out.push_str(&row("check (random plateaus)", opt_number(rig.check_cost)));
+        if let Some(runs) = model_check_runs(rig) {
+            out.push_str(&row("model check", runs));
+        }
         out.push_str("</tbody></table>");
         out.push_str(&params_table(&r.param_names, &rig.final_params));
     }
     out
+}
+
+/// `[rig.model_check]`'s progress on the rig; the comparison with the model
+/// is the report's (the coordinator runs no model).
+fn model_check_runs(rig: &pb::RigProgress) -> Option<String> {
+    (rig.model_check_runs > 0).then(|| {
+        format!(
+            "{}/{} runs of {} controllers (the model's side: in the report)",
+            rig.model_check_finished,
+            rig.model_check_runs,
+            rig.model_check.len()
+        )
+    })
 }
 
 /// The fragments of a campaign's page; the cost figure and the results
@@ -658,6 +674,19 @@ mod tests {
         // 2026-12-16 21:04:05 UTC
         assert_eq!(utc(1_797_455_045_000), "2026-12-16 21:04:05");
         assert_eq!(utc(951_782_400_000), "2000-02-29 00:00:00");
+    }
+
+    #[test]
+    fn the_model_checks_runs_show_once_it_has_a_panel() {
+        let mut rig = pb::RigProgress::default();
+        assert_eq!(model_check_runs(&rig), None);
+        rig.model_check = vec![pb::PanelController::default(); 3];
+        rig.model_check_runs = 6;
+        rig.model_check_finished = 2;
+        assert_eq!(
+            model_check_runs(&rig).unwrap(),
+            "2/6 runs of 3 controllers (the model's side: in the report)"
+        );
     }
 
     #[test]
