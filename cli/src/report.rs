@@ -332,6 +332,22 @@ fn device_trace(t: &pb::Trial) -> Vec<TraceRow> {
         .collect()
 }
 
+/// A finished rig trial's figures as the check keeps a run; `None` for
+/// one without a cost or metrics.
+fn trial_check_run(t: &pb::Trial) -> Option<twintune_control::check::CheckRun> {
+    let m = t.metrics.as_ref()?;
+    Some(twintune_control::check::CheckRun {
+        cost: t.cost?,
+        events: m.events,
+        iterations: m.iterations,
+        plateau_end_error_um: m.plateau_end_error_um,
+        dead_zone: twintune_control::dead_zone(
+            &device_trace(t),
+            twintune_control::check::DEAD_ZONE_RESOLUTION_UM,
+        ),
+    })
+}
+
 /// `model.check`: `[rig.model_check]`'s panel, each controller's finished
 /// rig runs beside its run on the campaign's model (the one the campaign
 /// trained, as the coordinator sent the runs: its reference, iterations
@@ -353,19 +369,7 @@ fn panel_check(g: &Gathered) -> Option<PanelCheck> {
             .trials
             .iter()
             .filter(|t| t.phase == "model_check" && done(t) && t.params == c.params)
-            .filter_map(|t| {
-                let m = t.metrics.as_ref()?;
-                Some(CheckRun {
-                    cost: t.cost?,
-                    events: m.events,
-                    iterations: m.iterations,
-                    plateau_end_error_um: m.plateau_end_error_um,
-                    dead_zone: twintune_control::dead_zone(
-                        &device_trace(t),
-                        DEAD_ZONE_RESOLUTION_UM,
-                    ),
-                })
-            })
+            .filter_map(trial_check_run)
             .collect();
         if device.is_empty() {
             continue;
@@ -404,24 +408,13 @@ fn panel_check(g: &Gathered) -> Option<PanelCheck> {
 /// model; `None` without either.
 fn closed_loop(g: &Gathered) -> Option<ClosedLoop> {
     let t = g.trials.iter().find(|t| t.phase == "validate" && done(t))?;
-    let tm = t.metrics.as_ref()?;
+    let device = ClosedLoopRun::from(&trial_check_run(t)?);
     let (m, model_trace) = model_run(g, &t.params)?;
-    let device_trace = device_trace(t);
-    let share = |trace: &[TraceRow]| {
-        twintune_control::dead_zone(trace, twintune_control::check::DEAD_ZONE_RESOLUTION_UM).share()
-    };
-    let device = ClosedLoopRun {
-        cost: t.cost?,
-        dead_zone_share: share(&device_trace),
-        events: tm.events,
-        plateau_end_error_um: tm.plateau_end_error_um,
-    };
-    let model = ClosedLoopRun {
-        cost: m.cost,
-        dead_zone_share: share(&model_trace),
-        events: m.events,
-        plateau_end_error_um: m.plateau_end_error_um,
-    };
+    let model = ClosedLoopRun::from(&twintune_control::check::CheckRun::new(
+        &m,
+        &model_trace,
+        twintune_control::check::DEAD_ZONE_RESOLUTION_UM,
+    ));
     Some(ClosedLoop {
         cost_ratio: ratio(device.cost, model.cost),
         event_ratio: ratio(device.events as f64, model.events as f64),

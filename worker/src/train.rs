@@ -272,20 +272,28 @@ mod tests {
         assert!(r.error.contains("huge"), "{}", r.error);
     }
 
-    #[test]
-    fn trains_and_reports_holdout_errors() {
-        let job = pb::TrainJob {
+    /// A job training on 400 samples of the toy series, `epochs` long.
+    fn toy_job(epochs: u64) -> pb::TrainJob {
+        pb::TrainJob {
             job_id: "j".into(),
             campaign_id: "c".into(),
             dataset_csv: twintune_surrogate::toy::dataset(400, 1).to_csv_bytes(),
             preset: "compact".into(),
-            epochs: 2,
+            epochs,
             seed: 0,
             holdout_fraction: 0.2,
-            compare_samples: 200,
+            compare_samples: 0,
             gate: false,
             relays: 0,
             search: None,
+        }
+    }
+
+    #[test]
+    fn trains_and_reports_holdout_errors() {
+        let job = pb::TrainJob {
+            compare_samples: 200,
+            ..toy_job(2)
         };
         let r = run_train_job(&job);
         assert!(r.error.is_empty(), "{}", r.error);
@@ -308,17 +316,8 @@ mod tests {
             "rig.train.relays is bounded as the trainer bounds it"
         );
         let job = pb::TrainJob {
-            job_id: "j".into(),
-            campaign_id: "c".into(),
-            dataset_csv: twintune_surrogate::toy::dataset(400, 1).to_csv_bytes(),
-            preset: "compact".into(),
-            epochs: 1,
-            seed: 0,
-            holdout_fraction: 0.2,
-            compare_samples: 0,
-            gate: false,
             relays: 4,
-            search: None,
+            ..toy_job(1)
         };
         let r = run_train_job(&job);
         assert!(r.error.is_empty(), "{}", r.error);

@@ -191,3 +191,16 @@ mod tests {
         assert_eq!(h[1].best_cost, vec![7.0]);
     }
 }
+
+/// A run as the check keeps one, for the tests of result.json and the
+/// report: `dead` of `firings` firings moved nothing.
+#[cfg(test)]
+pub(crate) fn check_run(cost: f64, dead: u64, firings: u64) -> twintune_control::check::CheckRun {
+    twintune_control::check::CheckRun {
+        cost,
+        dead_zone: twintune_control::check::DeadZone { dead, firings },
+        events: 9,
+        iterations: 1000,
+        plateau_end_error_um: 0.25,
+    }
+}

@@ -114,6 +114,17 @@ pub struct ClosedLoop {
     pub trial: u64,
 }
 
+impl From<&twintune_control::check::CheckRun> for ClosedLoopRun {
+    fn from(r: &twintune_control::check::CheckRun) -> Self {
+        ClosedLoopRun {
+            cost: r.cost,
+            dead_zone_share: r.dead_zone.share(),
+            events: r.events,
+            plateau_end_error_um: r.plateau_end_error_um,
+        }
+    }
+}
+
 /// One closed-loop run's figures.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]

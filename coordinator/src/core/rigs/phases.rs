@@ -197,13 +197,9 @@ fn next_trial(
         confirm: None,
         prune_above: None,
         iterations: None,
-        panel: None,
     };
-    if let Some((i, params)) = panel_run(run, spec) {
-        return Some(PendingTrial {
-            panel: Some(i),
-            ..trial(TrialKind::ModelCheck, params)
-        });
+    if let Some(params) = panel_run(run, spec) {
+        return Some(trial(TrialKind::ModelCheck, params));
     }
     if run.progress.phase == Phase::Validate {
         if run.plan.initial_trial && !run.progress.initial_done {
@@ -294,14 +290,11 @@ fn next_trial(
     None
 }
 
-/// The model check's next run (its controller's panel index and
-/// parameters), drawing the panel at its first run: around the start, from
+/// The parameters of the model check's next run, drawing the panel at its
+/// first run: around the start, from
 /// the simulated phase on; around the simulated optimum, once validation
 /// begins. None when no run of it is left to send now.
-fn panel_run(
-    run: &mut RigRun,
-    spec: &twintune_campaign::CampaignSpec,
-) -> Option<(usize, Vec<f64>)> {
+fn panel_run(run: &mut RigRun, spec: &twintune_campaign::CampaignSpec) -> Option<Vec<f64>> {
     use twintune_campaign::PanelCenter;
     let plan = &run.plan.model_check;
     if plan.panel == 0 {
@@ -338,7 +331,7 @@ fn panel_run(
     }
     let mc = run.progress.model_check.as_mut().expect("drawn above");
     let i = mc.next()?;
-    Some((i, mc.controllers[i].clone()))
+    Some(mc.controllers[i].clone())
 }
 
 /// The confirm stage's candidates, once refinement is over.

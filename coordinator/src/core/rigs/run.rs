@@ -141,9 +141,6 @@ pub struct PendingTrial {
     /// Iterations when shorter than the campaign's (refinement trials).
     #[serde(default)]
     pub iterations: Option<u64>,
-    /// The model check's controller this trial runs.
-    #[serde(default)]
-    pub panel: Option<usize>,
 }
 
 impl PendingTrial {

@@ -1272,6 +1272,12 @@ fn model_check_spec(center: twintune_campaign::PanelCenter, repeats: u64) -> Cam
     s
 }
 
+/// Campaign "c"'s model check as it stands.
+fn panel_progress(core: &Core) -> super::run::PanelProgress {
+    let run = core.campaigns["c"].rig.as_ref().unwrap();
+    run.progress.model_check.clone().expect("a drawn panel")
+}
+
 /// The phases of the trials that follow, to the end, with their parameters.
 fn trials_to_the_end(core: &mut Core) -> Vec<(String, Vec<f64>)> {
     let mut out = Vec::new();
@@ -1362,14 +1368,7 @@ fn a_model_check_around_the_start_runs_on_the_rig_while_the_workers_search() {
     let trials = trials_to_the_end(&mut core);
     let phases: Vec<&str> = trials.iter().map(|t| t.0.as_str()).collect();
     assert_eq!(&phases[..3], ["model_check", "initial", "validate"]);
-    let mc = core.campaigns["c"]
-        .rig
-        .as_ref()
-        .unwrap()
-        .progress
-        .model_check
-        .clone()
-        .unwrap();
+    let mc = panel_progress(&core);
     assert_eq!((mc.started, mc.finished), (3, 3));
     assert_eq!(trials[0].1, mc.controllers[2]);
     assert_eq!(core.campaigns["c"].record.state, CampaignState::Done);
@@ -1407,14 +1406,7 @@ fn an_aborted_panel_run_is_written_off_under_skip_and_run_again_under_rerun() {
         let sent = trial_of(again.as_ref().unwrap()).unwrap().params.clone();
         let t = &commit.campaigns[0].trials[0];
         assert_eq!((t.index, t.phase.as_str()), (1, "model_check"));
-        let mc = core.campaigns["c"]
-            .rig
-            .as_ref()
-            .unwrap()
-            .progress
-            .model_check
-            .clone()
-            .unwrap();
+        let mc = panel_progress(&core);
         match policy {
             AbortPolicy::Skip => {
                 assert_eq!(sent, mc.controllers[1], "the next controller");
@@ -1436,14 +1428,7 @@ fn an_aborted_panel_run_is_written_off_under_skip_and_run_again_under_rerun() {
                 _ => break,
             }
         }
-        let mc = core.campaigns["c"]
-            .rig
-            .as_ref()
-            .unwrap()
-            .progress
-            .model_check
-            .clone()
-            .unwrap();
+        let mc = panel_progress(&core);
         assert!(mc.finished(), "{policy:?}: {mc:?}");
         assert_eq!(core.campaigns["c"].phase(), Phase::Optimize, "{policy:?}");
     }

@@ -230,14 +230,8 @@ fn the_model_section_shows_the_validation_trial_beside_the_model() {
 #[test]
 fn the_model_section_shows_the_model_checks_medians() {
     use twintune_control::ControllerParams;
-    use twintune_control::check::{CheckRun, DeadZone, controller_check, summarise};
-    let run = |cost: f64, dead: u64| CheckRun {
-        cost,
-        dead_zone: DeadZone { dead, firings: 10 },
-        events: 10,
-        iterations: 1000,
-        plateau_end_error_um: 0.25,
-    };
+    use twintune_control::check::{controller_check, summarise};
+    let run = |cost: f64, dead: u64| crate::check_run(cost, dead, 10);
     let p = ControllerParams::PAPER_SIMULATED;
     // rig / model J 1.1, 1.2, 1.3 (median 1.2); events 1; dead zone 40 % on
     // the rig, 10 % on the model; the rig orders the panel as the model

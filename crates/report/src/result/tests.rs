@@ -17,14 +17,8 @@ fn params(base: f64) -> NamedParams {
 /// control's own, as the CLI forms them).
 fn panel_check() -> PanelCheck {
     use twintune_control::ControllerParams;
-    use twintune_control::check::{CheckRun, DeadZone, controller_check, summarise};
-    let run = |cost: f64, dead: u64| CheckRun {
-        cost,
-        dead_zone: DeadZone { dead, firings: 8 },
-        events: 9,
-        iterations: 1000,
-        plateau_end_error_um: 0.25,
-    };
+    use twintune_control::check::{controller_check, summarise};
+    let run = |cost: f64, dead: u64| crate::check_run(cost, dead, 8);
     let controllers = vec![
         controller_check(
             0,
