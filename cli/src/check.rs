@@ -147,7 +147,7 @@ pub fn check(args: CheckArgs) -> anyhow::Result<i32> {
         None => device_source?,
     };
     let reference = build_reference(&args.reference, args.iterations, &device_source)?;
-    let seen = model_range(model.normalisation());
+    let seen = model_range(model.first().normalisation());
     if let Some((n, r)) = reference
         .values_um()
         .iter()
@@ -241,7 +241,8 @@ pub fn check(args: CheckArgs) -> anyhow::Result<i32> {
 }
 
 /// Every controller once on the model, in one batch (a lane's result does
-/// not depend on its batch mates), with every lane's trace.
+/// not depend on its batch mates), with every lane's trace; on an ensemble,
+/// once on each member, and the members' mean (`CheckRun::members_mean`).
 fn run_model(
     source: &PlantSource,
     params: &[ControllerParams],
@@ -249,16 +250,30 @@ fn run_model(
     args: &CheckArgs,
     cfg: &twintune_control::LoopConfig,
 ) -> anyhow::Result<Vec<CheckRun>> {
-    let mut plant = source.open(params.len(), args.seed)?;
-    let mut traces: Vec<Vec<TraceRow>> = vec![Vec::with_capacity(reference.len()); params.len()];
-    let metrics = run_closed_loop_observed(plant.as_mut(), params, reference, cfg, &mut |b, r| {
-        traces[b].push(r)
-    })
-    .with_context(|| format!("closed loop on {}", source.describe()))?;
-    Ok(metrics
-        .iter()
-        .zip(&traces)
-        .map(|(m, t)| CheckRun::new(m, t, args.resolution_um))
+    use twintune_control::PlantFactory;
+    let mut per_member: Vec<Vec<CheckRun>> = Vec::new();
+    for k in 0..source.members() {
+        let mut plant = source.open_member(k, args.seed, params.len())?;
+        let mut traces: Vec<Vec<TraceRow>> =
+            vec![Vec::with_capacity(reference.len()); params.len()];
+        let metrics =
+            run_closed_loop_observed(plant.as_mut(), params, reference, cfg, &mut |b, r| {
+                traces[b].push(r)
+            })
+            .with_context(|| format!("closed loop on {}", source.describe()))?;
+        per_member.push(
+            metrics
+                .iter()
+                .zip(&traces)
+                .map(|(m, t)| CheckRun::new(m, t, args.resolution_um))
+                .collect(),
+        );
+    }
+    Ok((0..params.len())
+        .map(|i| {
+            let runs: Vec<CheckRun> = per_member.iter().map(|m| m[i]).collect();
+            CheckRun::members_mean(&runs)
+        })
         .collect())
 }
 

@@ -84,6 +84,9 @@ impl Command {
 enum ModelCommand {
     /// Train a surrogate on measured data and write one model file.
     Train(model::TrainArgs),
+    /// Join model files trained on the same data (other seeds) into one
+    /// ensemble file, scored by the mean over its members.
+    Ensemble(model::EnsembleArgs),
     /// Teacher-forced and free-run errors of a model on held-out data (Table 1).
     Eval(model::EvalArgs),
     /// Upload a model file to a coordinator (stored by its content hash).
@@ -107,6 +110,9 @@ fn main() {
         Command::Model {
             command: ModelCommand::Train(args),
         } => model::train(args),
+        Command::Model {
+            command: ModelCommand::Ensemble(args),
+        } => model::ensemble(args),
         Command::Model {
             command: ModelCommand::Eval(args),
         } => model::eval(args),

@@ -7,7 +7,7 @@ use anyhow::Context;
 use twintune_control::Dataset;
 use twintune_proto::pb::model_service_client::ModelServiceClient;
 use twintune_proto::{MAX_MESSAGE_BYTES, pb};
-use twintune_surrogate::{ModelFile, Preset, TrainConfig};
+use twintune_surrogate::{ModelSet, Preset, TrainConfig};
 
 use crate::cluster::{CoordinatorAddr, refused};
 use crate::exit::{InputContext, input_error};
@@ -49,7 +49,24 @@ pub struct TrainArgs {
     /// preset only, and not with --gate).
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub relays: usize,
+    /// Train K models with seeds SEED..SEED+K on the same data and write
+    /// them as one ensemble: `optimize` scores a candidate by the mean over
+    /// the members, so it no longer profits from one network's own error
+    /// (RESULTS.md, "An ensemble objective"); 1 (the default): one model.
+    #[arg(long, value_name = "K", default_value_t = 1)]
+    pub ensemble: usize,
     /// Output model file.
+    #[arg(long, value_name = "MODEL")]
+    pub out: PathBuf,
+}
+
+#[derive(clap::Args)]
+pub struct EnsembleArgs {
+    /// Model files, each from `twintune model train` (the first is the
+    /// ensemble's first member: its errors and traces are the ensemble's).
+    #[arg(required = true, num_args = 2.., value_name = "MODEL")]
+    pub models: Vec<PathBuf>,
+    /// Output ensemble file.
     #[arg(long, value_name = "MODEL")]
     pub out: PathBuf,
 }
@@ -112,6 +129,13 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
             args.preset
         )));
     }
+    if args.ensemble == 0 || args.ensemble > twintune_surrogate::MAX_MEMBERS {
+        return Err(input_error(format!(
+            "--ensemble must be in 1..={}, got {}",
+            twintune_surrogate::MAX_MEMBERS,
+            args.ensemble
+        )));
+    }
     let data =
         Dataset::read_csv(&args.data).input(format!("training data {}", args.data.display()))?;
     let preset: Preset = args.preset.parse().input("--preset")?;
@@ -137,34 +161,80 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
     cfg.gate = args.gate;
     cfg.dead_zone_um = dead_zone;
     cfg.relays = args.relays;
-    let model =
-        twintune_surrogate::train_with_progress(&data, &cfg).input("training configuration")?;
-    model
-        .save(&args.out)
+    let mut members = Vec::with_capacity(args.ensemble);
+    for k in 0..args.ensemble {
+        let cfg = TrainConfig {
+            seed: cfg.seed.wrapping_add(k as u64),
+            ..cfg.clone()
+        };
+        if args.ensemble > 1 {
+            eprintln!("member {} of {} (seed {})", k + 1, args.ensemble, cfg.seed);
+        }
+        members.push(
+            twintune_surrogate::train_with_progress(&data, &cfg).input("training configuration")?,
+        );
+    }
+    let set = ModelSet::ensemble(members).context("assembling the ensemble")?;
+    set.save(&args.out)
         .with_context(|| format!("writing model {}", args.out.display()))?;
+    let model = set.first();
     let m = model.metrics();
-    eprintln!("wrote model {} to {}", model.id(), args.out.display());
-    println!(
-        "{}",
-        serde_json::to_string_pretty(&serde_json::json!({
-            "id": model.id(),
-            "metrics": m,
-            // the reading's drift between pulses, fitted from the rows that
-            // fired nothing (none: um_per_v2 0)
-            "drift": model.normalisation().drift,
-            // the relay grid (memory.rs); null: none
-            "relays": model.normalisation().relays,
-        }))?
-    );
+    eprintln!("wrote model {} to {}", set.id(), args.out.display());
+    let mut out = serde_json::json!({
+        "id": set.id(),
+        "metrics": m,
+        // the reading's drift between pulses, fitted from the rows that
+        // fired nothing (none: um_per_v2 0)
+        "drift": model.normalisation().drift,
+        // the relay grid (memory.rs); null: none
+        "relays": model.normalisation().relays,
+    });
+    if set.is_ensemble() {
+        // the first member's figures above; each member's here
+        out["members"] = set
+            .members()
+            .iter()
+            .map(|m| serde_json::json!({"id": m.id(), "seed": m.train_config().seed, "metrics": m.metrics()}))
+            .collect();
+    }
+    println!("{}", serde_json::to_string_pretty(&out)?);
+    Ok(0)
+}
+
+pub fn ensemble(args: EnsembleArgs) -> anyhow::Result<i32> {
+    if args.models.len() > twintune_surrogate::MAX_MEMBERS {
+        return Err(input_error(format!(
+            "an ensemble holds at most {} models, got {}",
+            twintune_surrogate::MAX_MEMBERS,
+            args.models.len()
+        )));
+    }
+    let mut members = Vec::with_capacity(args.models.len());
+    for path in &args.models {
+        let set = ModelSet::load(path).input(format!("model file {}", path.display()))?;
+        if set.is_ensemble() {
+            return Err(input_error(format!(
+                "model file {} is already an ensemble: join its members' files",
+                path.display()
+            )));
+        }
+        members.push(set.first().clone());
+    }
+    let set = ModelSet::ensemble(members).context("assembling the ensemble")?;
+    set.save(&args.out)
+        .with_context(|| format!("writing ensemble {}", args.out.display()))?;
+    println!("{}", set.id());
     Ok(0)
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<i32> {
-    let model =
-        ModelFile::load(&args.model).input(format!("model file {}", args.model.display()))?;
+    let set = ModelSet::load(&args.model).input(format!("model file {}", args.model.display()))?;
     let data =
         Dataset::read_csv(&args.data).input(format!("evaluation data {}", args.data.display()))?;
-    let report = twintune_surrogate::evaluate(&model, &data).context("evaluating the model")?;
+    // An ensemble's errors are its first member's (the one its figures and
+    // traces run on); `model train` prints each member's.
+    let model = set.first();
+    let report = twintune_surrogate::evaluate(model, &data).context("evaluating the model")?;
     if let Some(path) = &args.plot {
         twintune_surrogate::plot_validation(&report, path, 2000)
             .with_context(|| format!("drawing {}", path.display()))?;
@@ -173,14 +243,21 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<i32> {
         println!(
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({
-                "model": model.id(),
+                "model": set.id(),
+                "members": set.members().len(),
                 "samples": report.samples,
                 "teacher_forced_error_pct": report.teacher_forced_error_pct,
                 "free_run_error_pct": report.free_run_error_pct,
             }))?
         );
     } else {
-        println!("model                      {}", model.id());
+        println!("model                      {}", set.id());
+        if set.is_ensemble() {
+            println!(
+                "members                    {} (errors of the first)",
+                set.members().len()
+            );
+        }
         println!("samples                    {}", report.samples);
         println!(
             "teacher-forced error       {:.2} %",
@@ -200,7 +277,7 @@ pub async fn upload(args: UploadArgs) -> anyhow::Result<i32> {
     let bytes = std::fs::read(&args.file)
         .with_context(|| format!("reading model file {}", args.file.display()))?;
     let model =
-        ModelFile::from_bytes(&bytes, &args.file.display().to_string()).map_err(input_error)?;
+        ModelSet::from_bytes(&bytes, &args.file.display().to_string()).map_err(input_error)?;
     let mut c = ModelServiceClient::new(args.addr.channel().await?)
         .max_encoding_message_size(MAX_MESSAGE_BYTES)
         .max_decoding_message_size(MAX_MESSAGE_BYTES);

@@ -35,7 +35,7 @@ pub enum PlantSource {
     /// candidates, thousands of times.
     Model {
         path: PathBuf,
-        model: std::sync::Arc<twintune_surrogate::ModelFile>,
+        model: std::sync::Arc<twintune_surrogate::ModelSet>,
     },
     Device {
         url: DeviceUrl,
@@ -46,7 +46,7 @@ pub enum PlantSource {
 impl PlantArgs {
     pub fn resolve(&self) -> anyhow::Result<PlantSource> {
         if let Some(path) = &self.model {
-            let model = twintune_surrogate::ModelFile::load(path)
+            let model = twintune_surrogate::ModelSet::load(path)
                 .input(format!("model file {}", path.display()))?;
             return Ok(PlantSource::Model {
                 path: path.clone(),
@@ -81,6 +81,11 @@ impl PlantSource {
     pub fn describe(&self) -> String {
         match self {
             PlantSource::Crystal { origin, .. } => format!("crystal ({origin})"),
+            PlantSource::Model { path, model } if model.is_ensemble() => format!(
+                "ensemble {} of {} models",
+                path.display(),
+                model.members().len()
+            ),
             PlantSource::Model { path, .. } => format!("model {}", path.display()),
             PlantSource::Device { text, .. } => format!("device {text}"),
         }
@@ -95,13 +100,15 @@ impl PlantSource {
     }
 
     /// A plant of `batch` candidates; `seed` drives the simulated run noise.
+    /// Of an ensemble, its first member: one run is one model's (the
+    /// ensemble's score is [`twintune_control::evaluate`]'s, over all).
     pub fn open(&self, batch: usize, seed: u64) -> anyhow::Result<Box<dyn BatchPlant>> {
         match self {
             PlantSource::Crystal { params, .. } => {
                 Ok(Box::new(CrystalBatch::new(params, seed, batch)))
             }
             PlantSource::Model { model, .. } => Ok(Box::new(
-                twintune_surrogate::SurrogatePlant::new(model, batch)?,
+                twintune_surrogate::SurrogatePlant::new(model.first(), batch)?,
             )),
             PlantSource::Device { url, text } => {
                 anyhow::ensure!(
@@ -131,6 +138,28 @@ impl twintune_control::PlantFactory for PlantSource {
 
     fn seedless(&self) -> bool {
         matches!(self, PlantSource::Model { .. })
+    }
+
+    fn members(&self) -> usize {
+        match self {
+            PlantSource::Model { model, .. } => model.members().len(),
+            _ => 1,
+        }
+    }
+
+    fn open_member(
+        &self,
+        member: usize,
+        seed: u64,
+        lanes: usize,
+    ) -> Result<Box<dyn BatchPlant>, twintune_control::PlantError> {
+        match self {
+            PlantSource::Model { model, .. } => Ok(Box::new(
+                twintune_surrogate::SurrogatePlant::new(&model.members()[member], lanes)
+                    .map_err(|e| twintune_control::PlantError::Model(e.to_string()))?,
+            )),
+            _ => twintune_control::PlantFactory::open(self, seed, lanes),
+        }
     }
 }
 

@@ -191,6 +191,23 @@ impl CheckRun {
             dead_zone: dead_zone(trace, resolution_um),
         }
     }
+
+    /// An ensemble's prediction from its members' runs of one controller:
+    /// J, events (rounded) and the plateau-end error are the members' mean,
+    /// the dead zone pooled over them.
+    pub fn members_mean(runs: &[CheckRun]) -> CheckRun {
+        let k = runs.len().max(1) as f64;
+        let mean = |f: fn(&CheckRun) -> f64| runs.iter().map(f).sum::<f64>() / k;
+        CheckRun {
+            cost: mean(|r| r.cost),
+            dead_zone: runs
+                .iter()
+                .fold(DeadZone::default(), |a, r| a + r.dead_zone),
+            events: mean(|r| r.events as f64).round() as u64,
+            iterations: runs.first().map_or(0, |r| r.iterations),
+            plateau_end_error_um: mean(|r| r.plateau_end_error_um),
+        }
+    }
 }
 
 /// One controller of the panel on the model and on the device.

@@ -6,7 +6,7 @@ use twintune_optim::Score;
 
 use crate::closed_loop::{LoopConfig, RunMetrics};
 use crate::params::ControllerParams;
-use crate::plant::{BatchPlant, PlantError};
+use crate::plant::{BatchPlant, PlantError, SplitPlant};
 use crate::robust::{
     Constraints, RobustConfig, Scenario, run_scenarios, run_scenarios_fused_pruned,
 };
@@ -19,6 +19,24 @@ pub trait PlantFactory: Sync {
     /// Whether the plant has no run noise (the surrogate): its lanes ignore
     /// the seed, so all scenarios can share one plant.
     fn seedless(&self) -> bool;
+
+    /// Plants a candidate is scored on beside each other (an ensemble of
+    /// models; 1: the plant alone). Only a seedless factory has more than
+    /// one.
+    fn members(&self) -> usize {
+        1
+    }
+
+    /// As [`PlantFactory::open`], of member `member` (< `members()`).
+    fn open_member(
+        &self,
+        member: usize,
+        seed: u64,
+        lanes: usize,
+    ) -> Result<Box<dyn BatchPlant>, PlantError> {
+        debug_assert_eq!(member, 0, "a factory of one member");
+        self.open(seed, lanes)
+    }
 }
 
 /// Candidates below which a chunk is not split further: a candidate is a
@@ -78,6 +96,28 @@ fn run_chunk(
     cfg: &LoopConfig,
     constraints: &Constraints,
 ) -> Result<Vec<(RunMetrics, bool)>, PlantError> {
+    let members = factory.members();
+    if members > 1 {
+        // An ensemble: every scenario on every member, member-major, so
+        // member k's lanes are one block of a split plant; the aggregate
+        // runs over all of them, a member being one more scenario.
+        let lanes = params.len() * runs.len();
+        let seed = runs.first().map_or(0, |r| r.plant_seed);
+        let plants = (0..members)
+            .map(|k| factory.open_member(k, seed, lanes))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut plant = SplitPlant::new(plants);
+        let all: Vec<Scenario> = (0..members).flat_map(|_| runs.iter().cloned()).collect();
+        return run_scenarios_fused_pruned(
+            &mut plant,
+            params,
+            &all,
+            robust,
+            cfg,
+            constraints,
+            limits,
+        );
+    }
     if factory.seedless() || runs.len() == 1 {
         // One plant for every scenario: S times the candidates per step for
         // the surrogate's blocked kernel, the same metrics bitwise; a lone

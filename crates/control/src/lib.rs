@@ -33,7 +33,7 @@ pub use dataset::{Dataset, DatasetError, Sample};
 pub use evaluate::{PlantFactory, evaluate};
 pub use label::{LABEL_MAX, Label, LabelError};
 pub use params::{ControllerParams, DEFAULT_LAMBDA, PARAM_NAMES, ParamsError};
-pub use plant::{BatchPlant, PlantError};
+pub use plant::{BatchPlant, PlantError, SplitPlant};
 pub use reference::{Reference, ReferenceError, ReferenceSpec};
 pub use rerun::{Rerun, RerunStats, rerun_stats};
 pub use robust::{

@@ -346,6 +346,15 @@ pub(crate) mod tests {
 
     /// A model of `shape` with random weights.
     pub(crate) fn model_of(shape: NetShape) -> ModelFile {
+        model_of_seeded(shape, 1)
+    }
+
+    /// The tiny model with the weights of `seed`.
+    pub(crate) fn tiny_model_seeded(seed: u64) -> ModelFile {
+        model_of_seeded(tiny_model().shape(), seed)
+    }
+
+    fn model_of_seeded(shape: NetShape, seed: u64) -> ModelFile {
         let preset = if shape.window > 0 {
             Preset::Paper
         } else {
@@ -373,7 +382,7 @@ pub(crate) mod tests {
             TrainConfig::default(),
             norm,
             TrainingMetrics::default(),
-            random_weights(shape, 1),
+            random_weights(shape, seed),
         )
     }
 

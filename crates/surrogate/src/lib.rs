@@ -24,6 +24,7 @@
 //! the model id.
 
 mod drift;
+mod ensemble;
 mod error;
 mod eval;
 mod file;
@@ -34,6 +35,7 @@ mod plant;
 mod training;
 
 pub use drift::{Drift, pulse_row_count};
+pub use ensemble::{ENSEMBLE_MAGIC, MAX_MEMBERS, ModelSet};
 pub use error::SurrogateError;
 pub use eval::{EvalReport, evaluate, plot_validation};
 pub use file::{FORMAT_VERSION, ModelFile, Normalisation, TrainingMetrics};

@@ -138,13 +138,19 @@ fn bad_sections_name_their_field() {
 struct Toy {
     pos: Vec<f64>,
     pulses: Vec<f64>,
+    gain: f64,
 }
 
 impl Toy {
     fn new(n: usize) -> Toy {
+        Toy::with_gain(n, 8.0)
+    }
+
+    fn with_gain(n: usize, gain: f64) -> Toy {
         Toy {
             pos: vec![50.0; n],
             pulses: vec![0.0; n],
+            gain,
         }
     }
 }
@@ -160,7 +166,7 @@ impl BatchPlant for Toy {
     fn step(&mut self, volts: &[Option<f64>], out: &mut [f64]) -> Result<(), PlantError> {
         for ((p, k), v) in self.pos.iter_mut().zip(&mut self.pulses).zip(volts) {
             if let Some(v) = v {
-                *p += 8.0 * (v / 200.0).tanh() / (1.0 + 0.01 * *k);
+                *p += self.gain * (v / 200.0).tanh() / (1.0 + 0.01 * *k);
                 *k += 1.0;
             }
         }
@@ -393,4 +399,55 @@ fn a_score_is_unbeatable_as_the_optimisers_rank() {
         !unbeatable(&feasible, &s(f64::NAN, 1.0)),
         "nothing known: run on"
     );
+}
+
+/// Toys of the given gains, as the members of an ensemble.
+struct Members(Vec<f64>);
+
+impl crate::PlantFactory for Members {
+    fn open(&self, seed: u64, lanes: usize) -> Result<Box<dyn BatchPlant>, PlantError> {
+        self.open_member(0, seed, lanes)
+    }
+    fn seedless(&self) -> bool {
+        true
+    }
+    fn members(&self) -> usize {
+        self.0.len()
+    }
+    fn open_member(
+        &self,
+        k: usize,
+        _: u64,
+        lanes: usize,
+    ) -> Result<Box<dyn BatchPlant>, PlantError> {
+        Ok(Box::new(Toy::with_gain(lanes, self.0[k])))
+    }
+}
+
+#[test]
+fn an_ensemble_scores_a_candidate_by_the_mean_over_its_members() {
+    let params = candidates();
+    let reference = Reference::build(&ReferenceSpec::paper(), 300).unwrap();
+    let cfg = RobustConfig {
+        scenarios: 3,
+        ..RobustConfig::default()
+    };
+    let runs = scenarios(&reference, 5, &cfg, 400.0);
+    let (loop_cfg, none) = (LoopConfig::default(), Constraints::none());
+    let eval = |f: &Members, threads| {
+        crate::evaluate(f, &params, &[], &runs, &cfg, &loop_cfg, &none, threads).unwrap()
+    };
+    let both = eval(&Members(vec![8.0, 3.0]), 1);
+    let (a, b) = (eval(&Members(vec![8.0]), 1), eval(&Members(vec![3.0]), 1));
+    for ((e, a), b) in both.iter().zip(&a).zip(&b) {
+        let (e, a, b) = (e.0, a.0, b.0);
+        assert_ne!(
+            a.cost, b.cost,
+            "the members must disagree for the test to mean anything"
+        );
+        let mean = (a.cost + b.cost) / 2.0;
+        assert!((e.cost - mean).abs() <= 1e-9 * mean, "{} vs {mean}", e.cost);
+        assert_eq!(e.events, a.events + b.events);
+        assert_eq!(e.iterations, a.iterations + b.iterations);
+    }
 }
