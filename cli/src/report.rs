@@ -18,7 +18,7 @@ use twintune_report::{
     NamedParams, OptimizeResult, OptimizerHistory, OptimizerSummary, PAPER_ITERATION_S, PanelCheck,
     ReportData, ResultJson, RigResult, RigTime, Run, Series, TrialResult, write_report,
 };
-use twintune_surrogate::{ModelFile, SurrogatePlant, evaluate};
+use twintune_surrogate::{ModelSet, SurrogatePlant, evaluate};
 
 /// Everything the coordinator holds about one campaign.
 pub struct Gathered {
@@ -27,7 +27,8 @@ pub struct Gathered {
     pub spec: CampaignSpec,
     pub trials: Vec<pb::Trial>,
     pub history: Vec<pb::HistoryEntry>,
-    pub model: Option<ModelFile>,
+    /// Of an ensemble the set; its figures are its first member's.
+    pub model: Option<ModelSet>,
     pub dataset: Option<Dataset>,
 }
 
@@ -99,7 +100,7 @@ pub async fn gather(channel: twintune_security::AuthChannel, id: &str) -> anyhow
         None
     } else {
         let bytes = download(pb::ArtifactKind::Model, &model_id).await?;
-        Some(ModelFile::from_bytes(&bytes, &format!("model {model_id}"))?)
+        Some(ModelSet::from_bytes(&bytes, &format!("model {model_id}"))?)
     };
     let dataset = if rig.dataset_id.is_empty() {
         None
@@ -275,11 +276,11 @@ fn validation(g: &Gathered) -> Option<ModelValidation> {
     let test = Dataset {
         samples: data.samples[n - k..].to_vec(),
     };
-    let r = evaluate(model, &test).ok()?;
+    let r = evaluate(model.first(), &test).ok()?;
     let show = r.measured.len().min(600);
     Some(ModelValidation {
         model_id: model.id().to_string(),
-        preset: model.preset().to_string(),
+        preset: model.first().preset().to_string(),
         training_samples: (n - k) as u64,
         teacher_forced_error_pct: r.teacher_forced_error_pct,
         free_run_error_pct: r.free_run_error_pct,
@@ -298,7 +299,8 @@ fn model_run(g: &Gathered, params: &[f64]) -> Option<(RunMetrics, Vec<TraceRow>)
     let model = g.model.as_ref()?;
     let p = params_of(params)?;
     let reference = Reference::build(&g.spec.reference, g.spec.iterations).ok()?;
-    let mut plant = SurrogatePlant::new(model, 1).ok()?;
+    // of an ensemble, its first member: one trace is one model's
+    let mut plant = SurrogatePlant::new(model.first(), 1).ok()?;
     let (m, trace) =
         run_closed_loop_traced(&mut plant, &[p], &reference, &g.spec.loop_config, 0).ok()?;
     Some((*m.first()?, trace))

@@ -9,12 +9,12 @@ use twintune_control::{
 use twintune_crystal::{CrystalBatch, CrystalParams};
 use twintune_optim::Score;
 use twintune_proto::{metrics_to_pb, pb};
-use twintune_surrogate::{ModelFile, SurrogatePlant};
+use twintune_surrogate::{ModelSet, SurrogatePlant};
 
 /// The plant of one campaign, ready to instantiate at any batch size.
 pub enum PlantSource {
     Crystal(CrystalParams),
-    Model(Arc<ModelFile>),
+    Model(Arc<ModelSet>),
 }
 
 fn failed(task: u64, error: String) -> pb::CandidateResult {
@@ -137,7 +137,8 @@ impl PlantFactory for PlantSource {
     fn open(&self, seed: u64, lanes: usize) -> Result<Box<dyn BatchPlant>, PlantError> {
         Ok(match self {
             PlantSource::Model(m) => Box::new(
-                SurrogatePlant::new(m, lanes).map_err(|e| PlantError::Model(e.to_string()))?,
+                SurrogatePlant::new(m.first(), lanes)
+                    .map_err(|e| PlantError::Model(e.to_string()))?,
             ),
             PlantSource::Crystal(c) => Box::new(CrystalBatch::new(c, seed, lanes)),
         })
@@ -147,6 +148,28 @@ impl PlantFactory for PlantSource {
     /// scenarios share one plant (see `twintune_control::evaluate`).
     fn seedless(&self) -> bool {
         matches!(self, PlantSource::Model(_))
+    }
+
+    fn members(&self) -> usize {
+        match self {
+            PlantSource::Model(m) => m.members().len(),
+            PlantSource::Crystal(_) => 1,
+        }
+    }
+
+    fn open_member(
+        &self,
+        member: usize,
+        seed: u64,
+        lanes: usize,
+    ) -> Result<Box<dyn BatchPlant>, PlantError> {
+        match self {
+            PlantSource::Model(m) => Ok(Box::new(
+                SurrogatePlant::new(&m.members()[member], lanes)
+                    .map_err(|e| PlantError::Model(e.to_string()))?,
+            )),
+            PlantSource::Crystal(_) => self.open(seed, lanes),
+        }
     }
 }
 
@@ -346,7 +369,10 @@ mod tests {
             patience: 5,
             ..TrainConfig::default()
         };
-        let model = Arc::new(train(&toy::dataset(300, 1), &cfg, |_| {}).unwrap());
+        let set = Arc::new(ModelSet::single(
+            train(&toy::dataset(300, 1), &cfg, |_| {}).unwrap(),
+        ));
+        let model = set.members()[0].clone();
         // Ten candidates: more than MIN_CHUNK per thread, so the batch is
         // split over the pool (where it has more than one thread).
         let candidates: Vec<ControllerParams> = (0..10)
@@ -359,7 +385,7 @@ mod tests {
         let mut b = batch(candidates.iter().map(|p| p.to_array().to_vec()).collect());
         let robust = robust(4);
         b.contexts[0].robust_json = twintune_proto::robust_json(&robust);
-        let r = evaluate_batch(&b, &[Ok(PlantSource::Model(model.clone()))]);
+        let r = evaluate_batch(&b, &[Ok(PlantSource::Model(set.clone()))]);
         let (_, reference) = plant_and_reference(&b);
         let runs = scenarios(&reference, 1, &robust, LoopConfig::default().law.vmax_volts);
         for (lane, params) in candidates.into_iter().enumerate() {
@@ -388,7 +414,7 @@ mod tests {
                 violation: 0.0,
             });
         }
-        let pruned = evaluate_batch(&b, &[Ok(PlantSource::Model(model.clone()))]);
+        let pruned = evaluate_batch(&b, &[Ok(PlantSource::Model(set.clone()))]);
         for t in &b.tasks {
             let got = pruned.iter().find(|x| x.task == t.task).unwrap();
             let want = whole.iter().find(|x| x.task == t.task).unwrap();
@@ -405,6 +431,66 @@ mod tests {
                 }
                 None => assert_eq!(got, want, "task {}", t.task),
             }
+        }
+    }
+
+    #[test]
+    fn an_ensemble_scores_each_candidate_over_every_member_and_scenario() {
+        use twintune_surrogate::{TrainConfig, toy, train};
+        let members: Vec<_> = (0..2)
+            .map(|seed| {
+                let cfg = TrainConfig {
+                    epochs: 2,
+                    batch_size: 4,
+                    seq_len: 8,
+                    seed,
+                    ..TrainConfig::default()
+                };
+                train(&toy::dataset(300, 1), &cfg, |_| {}).unwrap()
+            })
+            .collect();
+        let set = Arc::new(ModelSet::ensemble(members).unwrap());
+        let candidates: Vec<ControllerParams> = (0..6)
+            .map(|k| {
+                let g = 0.5 + 0.8 * k as f64;
+                ControllerParams::from_slice(&[g, 10.0 * g, g, 4.0, 0.2, 0.2, 0.0, 0.0]).unwrap()
+            })
+            .collect();
+        let mut b = batch(candidates.iter().map(|p| p.to_array().to_vec()).collect());
+        let robust = robust(2);
+        b.contexts[0].robust_json = twintune_proto::robust_json(&robust);
+        let r = evaluate_batch(&b, &[Ok(PlantSource::Model(set.clone()))]);
+        let (_, reference) = plant_and_reference(&b);
+        let runs = scenarios(&reference, 1, &robust, LoopConfig::default().law.vmax_volts);
+        for (lane, params) in candidates.into_iter().enumerate() {
+            // by hand: every scenario on each member, alone; the members
+            // are more scenarios of one aggregate
+            let per: Vec<RunMetrics> = set
+                .members()
+                .iter()
+                .flat_map(|m| {
+                    by_hand(&runs, params, &mut |_| {
+                        Box::new(SurrogatePlant::new(m, 1).unwrap())
+                    })
+                })
+                .collect();
+            let want = twintune_control::robust::combine(&per, &robust);
+            let got = r.iter().find(|x| x.task == lane as u64).unwrap();
+            assert!(got.error.is_empty(), "{}", got.error);
+            assert!(
+                (got.cost - want.cost).abs() <= 1e-9 * want.cost.abs().max(1.0),
+                "lane {lane}: {} vs {}",
+                got.cost,
+                want.cost
+            );
+            // the members disagree, or the test could not tell them apart
+            assert!(
+                per[..runs.len()]
+                    .iter()
+                    .zip(&per[runs.len()..])
+                    .any(|(a, b)| a.cost != b.cost),
+                "lane {lane}: members alike"
+            );
         }
     }
 

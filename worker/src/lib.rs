@@ -21,7 +21,7 @@ use tokio_stream::StreamExt;
 use twintune_proto::pb::model_service_client::ModelServiceClient;
 use twintune_proto::pb::worker_service_client::WorkerServiceClient;
 use twintune_proto::{MAX_MESSAGE_BYTES, pb};
-use twintune_surrogate::ModelFile;
+use twintune_surrogate::ModelSet;
 
 #[derive(Clone, Debug)]
 pub struct WorkerConfig {
@@ -55,11 +55,11 @@ pub enum WorkerError {
 #[derive(Clone)]
 struct ModelCache {
     channel: twintune_security::AuthChannel,
-    models: Arc<Mutex<HashMap<String, Arc<ModelFile>>>>,
+    models: Arc<Mutex<HashMap<String, Arc<ModelSet>>>>,
 }
 
 impl ModelCache {
-    async fn get(&self, id: &str) -> Result<Arc<ModelFile>, WorkerError> {
+    async fn get(&self, id: &str) -> Result<Arc<ModelSet>, WorkerError> {
         if let Some(m) = self
             .models
             .lock()
@@ -82,7 +82,7 @@ impl ModelCache {
             .await
             .map_err(|s| err(format!("download: {}", s.message())))?
             .into_inner();
-        let model = ModelFile::from_bytes(&a.data, &format!("model {id}"))
+        let model = ModelSet::from_bytes(&a.data, &format!("model {id}"))
             .map_err(|e| err(e.to_string()))?;
         // The id is a content hash: a mismatch means corruption, never use it.
         if model.id() != id {
@@ -109,7 +109,7 @@ pub async fn run(
     for url in coordinators.urls() {
         config.security.endpoint(url)?;
     }
-    let models: Arc<Mutex<HashMap<String, Arc<ModelFile>>>> = Arc::default();
+    let models: Arc<Mutex<HashMap<String, Arc<ModelSet>>>> = Arc::default();
     let mut backoff =
         twintune_security::Backoff::new(Duration::from_millis(50), Duration::from_secs(2));
     tokio::pin!(shutdown);
@@ -184,7 +184,7 @@ pub const DRAIN_TIMEOUT: Duration = Duration::from_secs(30);
 async fn session(
     config: &WorkerConfig,
     channel: twintune_security::AuthChannel,
-    models: Arc<Mutex<HashMap<String, Arc<ModelFile>>>>,
+    models: Arc<Mutex<HashMap<String, Arc<ModelSet>>>>,
     stop: &tokio_util::sync::CancellationToken,
 ) -> anyhow::Result<()> {
     let cache = ModelCache {

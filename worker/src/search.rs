@@ -4,16 +4,18 @@
 //! loop, so a round costs `budget` batches of `chains` runs; a run stops
 //! once it can no longer beat its chain's incumbent (the same walk).
 
+use twintune_control::{BatchPlant, SplitPlant};
 use twintune_control::{
     Constraints, ControllerParams, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec, RobustConfig,
     Scenario, run_scenarios_fused_pruned,
 };
 use twintune_optim::{Bounds, Evaluation, RandomWalk, RandomWalkConfig, Shrink};
 use twintune_proto::pb;
-use twintune_surrogate::{ModelFile, SurrogatePlant};
+use twintune_surrogate::{ModelSet, SurrogatePlant};
 
-/// Each chain's best on `model`, cheapest first.
-pub fn search(model: &ModelFile, s: &pb::RefineSearch) -> Result<Vec<pb::SearchCandidate>, String> {
+/// Each chain's best on `model` (of an ensemble, by the mean over its
+/// members, as the simulated phase scores), cheapest first.
+pub fn search(model: &ModelSet, s: &pb::RefineSearch) -> Result<Vec<pb::SearchCandidate>, String> {
     let bounds = Bounds::new(s.lower.clone(), s.upper.clone(), &PARAM_NAMES)
         .map_err(|e| format!("search box: {e}"))?;
     if s.chains == 0 || s.budget == 0 {
@@ -51,11 +53,14 @@ pub fn search(model: &ModelFile, s: &pb::RefineSearch) -> Result<Vec<pb::SearchC
         prune: true,
     };
     // the reference alone: one scenario from the model's start state
-    let single = [Scenario {
-        reference,
-        plant_seed: 0,
-        preamble_volts: Vec::new(),
-    }];
+    // (once per member of an ensemble, member k's lanes the k-th block)
+    let single: Vec<Scenario> = (0..model.members().len())
+        .map(|_| Scenario {
+            reference: reference.clone(),
+            plant_seed: 0,
+            preamble_volts: Vec::new(),
+        })
+        .collect();
     let mut chains = RandomWalk::chains(&rw, &bounds, Some(center), s.seed, s.chains)
         .map_err(|e| format!("search chains: {e}"))?;
     loop {
@@ -73,7 +78,16 @@ pub fn search(model: &ModelFile, s: &pb::RefineSearch) -> Result<Vec<pb::SearchC
             .map(|(_, a)| ControllerParams::from_slice(&a.params).map_err(|e| e.to_string()))
             .collect::<Result<Vec<_>, _>>()?;
         // a fresh plant per step: every run starts from the model's start state
-        let mut plant = SurrogatePlant::new(model, params.len()).map_err(|e| e.to_string())?;
+        let mut plant = SplitPlant::new(
+            model
+                .members()
+                .iter()
+                .map(|m| {
+                    SurrogatePlant::new(m, params.len()).map(|p| Box::new(p) as Box<dyn BatchPlant>)
+                })
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| e.to_string())?,
+        );
         let limits: Vec<_> = asks.iter().map(|(i, _)| chains[*i].prune_bound()).collect();
         // unconstrained: the chains rank by cost alone
         let metrics = run_scenarios_fused_pruned(

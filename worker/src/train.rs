@@ -219,6 +219,7 @@ fn correct_and_search(
     };
     let report = evaluate(&model, &tail).map_err(|e| format!("evaluating on {origin}: {e}"))?;
     let se = block_errors(&model, &tail).map_or(0.0, |b| mean_se(&b).1);
+    let model = twintune_surrogate::ModelSet::single(model);
     let candidates = {
         let span = tracing::info_span!("search", campaign = %job.campaign_id, job = %job.job_id, chains = search.chains, budget = search.budget);
         let _g = span.enter();
@@ -233,7 +234,7 @@ fn correct_and_search(
     Ok(pb::TrainResult {
         job_id: job.job_id.clone(),
         model_id: model.id().to_string(),
-        model: model.to_bytes(),
+        model: model.as_bytes().to_vec(),
         teacher_forced_error_pct: report.teacher_forced_error_pct,
         free_run_error_pct: report.free_run_error_pct,
         free_run_error_se_pct: se,
