@@ -53,6 +53,10 @@ struct SimulateOutput<'a> {
     mean_abs_error_um: f64,
     plateau_end_error_um: f64,
     sum_abs_u_volts: f64,
+    /// Of an ensemble, each member's J (the figures above are their
+    /// means, the trace the first member's).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    member_costs: Option<Vec<f64>>,
     params: &'a ControllerParams,
 }
 
@@ -106,7 +110,31 @@ pub fn simulate(args: SimulateArgs) -> anyhow::Result<i32> {
     let mut plant = source.open(1, args.seed)?;
     let (metrics, trace) = run_closed_loop_traced(plant.as_mut(), &[params], &reference, &cfg, 0)
         .with_context(|| format!("closed loop on {}", source.describe()))?;
-    let m: RunMetrics = metrics[0];
+    let mut m: RunMetrics = metrics[0];
+    // An ensemble predicts by the mean over its members, as `optimize`
+    // scores: the figures are the means, the trace the first member's.
+    let members = twintune_control::PlantFactory::members(&source);
+    let mut member_costs = None;
+    if members > 1 {
+        let mut all = vec![m];
+        for k in 1..members {
+            let mut p = twintune_control::PlantFactory::open_member(&source, k, args.seed, 1)?;
+            let r = twintune_control::run_closed_loop(p.as_mut(), &[params], &reference, &cfg)
+                .with_context(|| format!("closed loop on member {k} of {}", source.describe()))?;
+            all.push(r[0]);
+        }
+        let n = all.len() as f64;
+        let mean = |f: fn(&RunMetrics) -> f64| all.iter().map(f).sum::<f64>() / n;
+        member_costs = Some(all.iter().map(|r| r.cost).collect());
+        m = RunMetrics {
+            cost: mean(|r| r.cost),
+            events: mean(|r| r.events as f64).round() as u64,
+            iterations: m.iterations,
+            mean_abs_error_um: mean(|r| r.mean_abs_error_um),
+            plateau_end_error_um: mean(|r| r.plateau_end_error_um),
+            sum_abs_u: mean(|r| r.sum_abs_u),
+        };
+    }
     if let Some(path) = &args.trace {
         write_trace(path, &trace).with_context(|| format!("writing trace {}", path.display()))?;
     }
@@ -118,6 +146,7 @@ pub fn simulate(args: SimulateArgs) -> anyhow::Result<i32> {
         mean_abs_error_um: m.mean_abs_error_um,
         plateau_end_error_um: m.plateau_end_error_um,
         sum_abs_u_volts: m.sum_abs_u,
+        member_costs,
         params: &params,
     };
     if args.json {
@@ -125,6 +154,13 @@ pub fn simulate(args: SimulateArgs) -> anyhow::Result<i32> {
     } else {
         println!("plant                 {}", out.plant);
         println!("cost J                {:.1}", out.cost);
+        if let Some(c) = &out.member_costs {
+            let each: Vec<String> = c.iter().map(|j| format!("{j:.1}")).collect();
+            println!(
+                "  of the members      {} (J and the figures below: their means)",
+                each.join(", ")
+            );
+        }
         println!(
             "events                {} of {} iterations ({:.1} %)",
             out.events,

@@ -346,3 +346,140 @@ fn bad_input_exits_2_naming_the_flag_before_any_pulse() {
     assert!(err.contains("--model") && err.contains("reads"), "{err}");
     assert!(pulses(&log).is_empty(), "no pulse before the refusal");
 }
+
+/// `model train --ensemble 2` is the ensemble `model ensemble` joins from
+/// the two seeds' models; `simulate` and `model eval` read it and report
+/// the members' mean; bad counts and an ensemble of ensembles exit 2.
+#[test]
+fn an_ensemble_is_its_members_trained_alone_and_predicts_their_mean() {
+    let dir = scratch().join("ensemble");
+    std::fs::create_dir_all(&dir).unwrap();
+    let data = dir.join("d.csv");
+    ok(&run(&[
+        "dataset",
+        "collect",
+        "--crystal",
+        "examples/crystal.toml",
+        "--samples",
+        "600",
+        "--out",
+        data.to_str().unwrap(),
+    ]));
+    let train = |extra: &[&str], out: &Path| {
+        ok(&run(&[
+            &[
+                "model",
+                "train",
+                "--data",
+                data.to_str().unwrap(),
+                "--epochs",
+                "2",
+                "--out",
+                out.to_str().unwrap(),
+            ][..],
+            extra,
+        ]
+        .concat()));
+    };
+    let (m5, m6, both, joined) = (
+        dir.join("m5.json"),
+        dir.join("m6.json"),
+        dir.join("both.model"),
+        dir.join("joined.model"),
+    );
+    train(&["--seed", "5"], &m5);
+    train(&["--seed", "6"], &m6);
+    train(&["--seed", "5", "--ensemble", "2"], &both);
+    let id = String::from_utf8(
+        ok(&run(&[
+            "model",
+            "ensemble",
+            m5.to_str().unwrap(),
+            m6.to_str().unwrap(),
+            "--out",
+            joined.to_str().unwrap(),
+        ]))
+        .stdout
+        .clone(),
+    )
+    .unwrap();
+    let eval: Value = serde_json::from_slice(
+        &ok(&run(&[
+            "model",
+            "eval",
+            "--model",
+            both.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--json",
+        ]))
+        .stdout,
+    )
+    .unwrap();
+    assert_eq!(eval["members"], 2);
+    let sim = |m: &Path| -> Value {
+        serde_json::from_slice(
+            &ok(&run(&[
+                "simulate",
+                "--params",
+                "examples/params.toml",
+                "--model",
+                m.to_str().unwrap(),
+                "--iterations",
+                "200",
+                "--json",
+            ]))
+            .stdout,
+        )
+        .unwrap()
+    };
+    let (a, b, e) = (sim(&m5), sim(&m6), sim(&both));
+    let want = (a["cost"].as_f64().unwrap() + b["cost"].as_f64().unwrap()) / 2.0;
+    let got = e["cost"].as_f64().unwrap();
+    assert!(
+        (got - want).abs() <= 1e-9 * want,
+        "{got} vs the members' mean {want}"
+    );
+    assert_eq!(e["member_costs"][0], a["cost"]);
+    assert_eq!(e["member_costs"][1], b["cost"]);
+    assert!(
+        a.get("member_costs").is_none(),
+        "a lone model has no members"
+    );
+    for (args, needle) in [
+        (vec!["--ensemble", "0"], "--ensemble"),
+        (vec!["--ensemble", "17"], "--ensemble"),
+    ] {
+        let o = run(&[
+            &[
+                "model",
+                "train",
+                "--data",
+                data.to_str().unwrap(),
+                "--out",
+                "x.model",
+            ][..],
+            &args,
+        ]
+        .concat());
+        assert_eq!(o.status.code(), Some(2), "{args:?}");
+        assert!(
+            String::from_utf8_lossy(&o.stderr).contains(needle),
+            "{args:?}"
+        );
+    }
+    let o = run(&[
+        "model",
+        "ensemble",
+        both.to_str().unwrap(),
+        m5.to_str().unwrap(),
+        "--out",
+        "x.model",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("already an ensemble"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
