@@ -49,10 +49,11 @@ pub struct TrainArgs {
     /// preset only, and not with --gate).
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub relays: usize,
-    /// Train K models with seeds SEED..SEED+K on the same data and write
-    /// them as one ensemble: `optimize` scores a candidate by the mean over
-    /// the members, so it no longer profits from one network's own error
-    /// (RESULTS.md, "An ensemble objective"); 1 (the default): one model.
+    /// Train K models with seeds SEED..SEED+K-1 on the same data and write
+    /// them as one ensemble: `optimize`, `simulate` and `model check` score
+    /// a candidate by the mean over the members. Measured: less optimistic
+    /// than one model, but its optimum no cheaper on the crystal (RESULTS.md,
+    /// "An ensemble objective"). 1 (the default): one model.
     #[arg(long, value_name = "K", default_value_t = 1)]
     pub ensemble: usize,
     /// Output model file.
