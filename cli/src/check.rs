@@ -132,9 +132,7 @@ pub fn check(args: CheckArgs) -> anyhow::Result<i32> {
     }
     .resolve()
     .input("--model")?;
-    let PlantSource::Model { model, .. } = &model_source else {
-        unreachable!("resolve of --model")
-    };
+    let model = model_source.model().expect("resolve of --model is a model");
     let device_source = PlantArgs {
         device: args.device.clone(),
         crystal: args.crystal.clone(),

@@ -5,8 +5,9 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use twintune_control::BatchPlant;
-use twintune_crystal::{CrystalBatch, CrystalParams};
+use twintune_control::{BatchPlant, PlantError, PlantFactory};
+use twintune_crystal::CrystalParams;
+use twintune_plants::SimPlant;
 use twintune_rig_client::{DeviceUrl, RigConfig, RigPlant, SafetyLimits};
 
 use crate::exit::InputContext;
@@ -27,15 +28,14 @@ pub struct PlantArgs {
 
 /// A plant resolved from the flags, able to make batches of any size.
 pub enum PlantSource {
-    Crystal {
-        params: CrystalParams,
-        origin: String,
-    },
-    /// Loaded once here: `optimize` opens a plant per batch of a few
-    /// candidates, thousands of times.
-    Model {
-        path: PathBuf,
-        model: std::sync::Arc<twintune_surrogate::ModelSet>,
+    /// The crystal in process or a surrogate: the source the cluster's
+    /// workers score on too (`twintune_plants`). A model is loaded once
+    /// here: `optimize` opens a plant per batch of a few candidates,
+    /// thousands of times.
+    Sim {
+        plant: SimPlant,
+        /// How `describe` names it: the crystal's origin, the model's path.
+        label: String,
     },
     Device {
         url: DeviceUrl,
@@ -48,9 +48,18 @@ impl PlantArgs {
         if let Some(path) = &self.model {
             let model = twintune_surrogate::ModelSet::load(path)
                 .input(format!("model file {}", path.display()))?;
-            return Ok(PlantSource::Model {
-                path: path.clone(),
-                model: std::sync::Arc::new(model),
+            let label = if model.is_ensemble() {
+                format!(
+                    "ensemble {} of {} models",
+                    path.display(),
+                    model.members().len()
+                )
+            } else {
+                format!("model {}", path.display())
+            };
+            return Ok(PlantSource::Sim {
+                plant: SimPlant::Model(std::sync::Arc::new(model)),
+                label,
             });
         }
         if let Some(text) = &self.device {
@@ -60,41 +69,46 @@ impl PlantArgs {
                 text: text.clone(),
             });
         }
-        match &self.crystal {
-            Some(path) => {
-                let params =
-                    CrystalParams::load(path).input(format!("crystal file {}", path.display()))?;
-                Ok(PlantSource::Crystal {
-                    params,
-                    origin: path.display().to_string(),
-                })
-            }
-            None => Ok(PlantSource::Crystal {
-                params: CrystalParams::default_crystal(),
-                origin: "default crystal".into(),
-            }),
-        }
+        let (params, origin) = match &self.crystal {
+            Some(path) => (
+                CrystalParams::load(path).input(format!("crystal file {}", path.display()))?,
+                path.display().to_string(),
+            ),
+            None => (CrystalParams::default_crystal(), "default crystal".into()),
+        };
+        Ok(PlantSource::Sim {
+            plant: SimPlant::Crystal(params),
+            label: format!("crystal ({origin})"),
+        })
     }
 }
 
 impl PlantSource {
     pub fn describe(&self) -> String {
         match self {
-            PlantSource::Crystal { origin, .. } => format!("crystal ({origin})"),
-            PlantSource::Model { path, model } if model.is_ensemble() => format!(
-                "ensemble {} of {} models",
-                path.display(),
-                model.members().len()
-            ),
-            PlantSource::Model { path, .. } => format!("model {}", path.display()),
+            PlantSource::Sim { label, .. } => label.clone(),
             PlantSource::Device { text, .. } => format!("device {text}"),
+        }
+    }
+
+    /// The surrogate, where the plant is one.
+    pub fn model(&self) -> Option<&std::sync::Arc<twintune_surrogate::ModelSet>> {
+        match self {
+            PlantSource::Sim {
+                plant: SimPlant::Model(m),
+                ..
+            } => Some(m),
+            _ => None,
         }
     }
 
     /// The range a reference must stay within, where the plant knows one.
     pub fn stroke_um(&self) -> Option<(f64, f64)> {
         match self {
-            PlantSource::Crystal { params, .. } => Some((0.0, params.stroke_um())),
+            PlantSource::Sim {
+                plant: SimPlant::Crystal(params),
+                ..
+            } => Some((0.0, params.stroke_um())),
             _ => None,
         }
     }
@@ -104,12 +118,9 @@ impl PlantSource {
     /// ensemble's score is [`twintune_control::evaluate`]'s, over all).
     pub fn open(&self, batch: usize, seed: u64) -> anyhow::Result<Box<dyn BatchPlant>> {
         match self {
-            PlantSource::Crystal { params, .. } => {
-                Ok(Box::new(CrystalBatch::new(params, seed, batch)))
-            }
-            PlantSource::Model { model, .. } => Ok(Box::new(
-                twintune_surrogate::SurrogatePlant::new(model.first(), batch)?,
-            )),
+            PlantSource::Sim { plant, label } => plant
+                .open(seed, batch)
+                .with_context(|| format!("opening {label}")),
             PlantSource::Device { url, text } => {
                 anyhow::ensure!(
                     batch == 1,
@@ -123,27 +134,28 @@ impl PlantSource {
     }
 }
 
-/// `optimize`'s batches through the evaluation the workers run.
-impl twintune_control::PlantFactory for PlantSource {
-    fn open(
-        &self,
-        seed: u64,
-        lanes: usize,
-    ) -> Result<Box<dyn BatchPlant>, twintune_control::PlantError> {
-        PlantSource::open(self, lanes, seed).map_err(|e| match self {
-            PlantSource::Model { .. } => twintune_control::PlantError::Model(format!("{e:#}")),
-            _ => twintune_control::PlantError::Device(format!("{e:#}")),
-        })
+/// `optimize`'s batches through the evaluation the workers run, on the
+/// workers' plant source.
+impl PlantFactory for PlantSource {
+    fn open(&self, seed: u64, lanes: usize) -> Result<Box<dyn BatchPlant>, PlantError> {
+        match self {
+            PlantSource::Sim { plant, .. } => PlantFactory::open(plant, seed, lanes),
+            PlantSource::Device { .. } => PlantSource::open(self, lanes, seed)
+                .map_err(|e| PlantError::Device(format!("{e:#}"))),
+        }
     }
 
     fn seedless(&self) -> bool {
-        matches!(self, PlantSource::Model { .. })
+        match self {
+            PlantSource::Sim { plant, .. } => plant.seedless(),
+            PlantSource::Device { .. } => false,
+        }
     }
 
     fn members(&self) -> usize {
         match self {
-            PlantSource::Model { model, .. } => model.members().len(),
-            _ => 1,
+            PlantSource::Sim { plant, .. } => plant.members(),
+            PlantSource::Device { .. } => 1,
         }
     }
 
@@ -152,13 +164,10 @@ impl twintune_control::PlantFactory for PlantSource {
         member: usize,
         seed: u64,
         lanes: usize,
-    ) -> Result<Box<dyn BatchPlant>, twintune_control::PlantError> {
+    ) -> Result<Box<dyn BatchPlant>, PlantError> {
         match self {
-            PlantSource::Model { model, .. } => Ok(Box::new(
-                twintune_surrogate::SurrogatePlant::new(&model.members()[member], lanes)
-                    .map_err(|e| twintune_control::PlantError::Model(e.to_string()))?,
-            )),
-            _ => twintune_control::PlantFactory::open(self, seed, lanes),
+            PlantSource::Sim { plant, .. } => plant.open_member(member, seed, lanes),
+            PlantSource::Device { .. } => PlantFactory::open(self, seed, lanes),
         }
     }
 }

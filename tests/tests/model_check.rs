@@ -446,6 +446,27 @@ fn an_ensemble_is_its_members_trained_alone_and_predicts_their_mean() {
         a.get("member_costs").is_none(),
         "a lone model has no members"
     );
+    // the file holds its training time, so compare what the members do:
+    // training seeds 5 and 6 together is joining them
+    assert_eq!(sim(&joined)["member_costs"], e["member_costs"]);
+    let joined_eval: Value = serde_json::from_slice(
+        &ok(&run(&[
+            "model",
+            "eval",
+            "--model",
+            joined.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--json",
+        ]))
+        .stdout,
+    )
+    .unwrap();
+    assert_eq!(
+        joined_eval["model"].as_str().unwrap(),
+        id.trim(),
+        "model ensemble prints the id"
+    );
     for (args, needle) in [
         (vec!["--ensemble", "0"], "--ensemble"),
         (vec!["--ensemble", "17"], "--ensemble"),

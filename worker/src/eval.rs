@@ -1,21 +1,15 @@
 //! One batch, evaluated: the candidates of each campaign run as one batched
 //! closed loop on that campaign's plant.
 
-use std::sync::Arc;
 use twintune_control::{
-    BatchPlant, ControllerParams, LoopConfig, PlantError, PlantFactory, Reference, ReferenceSpec,
-    evaluate, scenarios,
+    ControllerParams, LoopConfig, Reference, ReferenceSpec, evaluate, scenarios,
 };
-use twintune_crystal::{CrystalBatch, CrystalParams};
 use twintune_optim::Score;
 use twintune_proto::{metrics_to_pb, pb};
-use twintune_surrogate::{ModelSet, SurrogatePlant};
 
-/// The plant of one campaign, ready to instantiate at any batch size.
-pub enum PlantSource {
-    Crystal(CrystalParams),
-    Model(Arc<ModelSet>),
-}
+/// The plant of one campaign (the one source `twintune optimize` scores on
+/// too), ready to instantiate at any batch size.
+pub use twintune_plants::SimPlant as PlantSource;
 
 fn failed(task: u64, error: String) -> pb::CandidateResult {
     pb::CandidateResult {
@@ -133,51 +127,15 @@ fn cores() -> usize {
     *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
 
-impl PlantFactory for PlantSource {
-    fn open(&self, seed: u64, lanes: usize) -> Result<Box<dyn BatchPlant>, PlantError> {
-        Ok(match self {
-            PlantSource::Model(m) => Box::new(
-                SurrogatePlant::new(m.first(), lanes)
-                    .map_err(|e| PlantError::Model(e.to_string()))?,
-            ),
-            PlantSource::Crystal(c) => Box::new(CrystalBatch::new(c, seed, lanes)),
-        })
-    }
-
-    /// The surrogate needs no seed and holds a lane without a pulse, so the
-    /// scenarios share one plant (see `twintune_control::evaluate`).
-    fn seedless(&self) -> bool {
-        matches!(self, PlantSource::Model(_))
-    }
-
-    fn members(&self) -> usize {
-        match self {
-            PlantSource::Model(m) => m.members().len(),
-            PlantSource::Crystal(_) => 1,
-        }
-    }
-
-    fn open_member(
-        &self,
-        member: usize,
-        seed: u64,
-        lanes: usize,
-    ) -> Result<Box<dyn BatchPlant>, PlantError> {
-        match self {
-            PlantSource::Model(m) => Ok(Box::new(
-                SurrogatePlant::new(&m.members()[member], lanes)
-                    .map_err(|e| PlantError::Model(e.to_string()))?,
-            )),
-            PlantSource::Crystal(_) => self.open(seed, lanes),
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::Arc;
+    use twintune_control::BatchPlant;
     use twintune_control::evaluate::MIN_CHUNK;
     use twintune_control::{RobustConfig, RunMetrics, Scenario};
+    use twintune_crystal::{CrystalBatch, CrystalParams};
+    use twintune_surrogate::{ModelSet, SurrogatePlant};
 
     fn batch(params: Vec<Vec<f64>>) -> pb::Batch {
         let crystal = std::fs::read_to_string(concat!(
