@@ -5,7 +5,8 @@ seeds), each model's GA optimum and the ensemble's GA optima, every optimum
 re-run on the crystal (noise seeds). RESULTS.md, "An ensemble objective".
 
   scripts/ensemble_objective.py --crystal examples/crystal.toml \
-      [--members 3] [--ga-seeds 0 1 2] [--device-seeds 1 2 3] [--out DIR]
+      [--members 3 | --member-args plain gate 'relays 16'] \
+      [--ga-seeds 0 1 2] [--device-seeds 1 2 3] [--out DIR]
 """
 import argparse
 import json
@@ -37,6 +38,10 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--crystal", required=True)
     ap.add_argument("--members", type=int, default=3)
+    ap.add_argument("--member-args", nargs="+", default=None,
+                    help="per member, extra `model train` flags without their dashes (one quoted "
+                         "string each, 'plain' for none): members built differently, e.g. "
+                         "plain gate 'relays 16'")
     ap.add_argument("--samples", type=int, default=4000)
     ap.add_argument("--ga-seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--device-seeds", nargs="+", type=int, default=[1, 2, 3])
@@ -49,12 +54,17 @@ def main():
     if not data.exists():
         run(["dataset", "collect", "--crystal", a.crystal, "--samples", str(a.samples),
              "--seed", "1", "--design", "rests", "--out", str(data)], parse=False)
+    def flags_of(text):
+        words = [] if text == "plain" else text.split()
+        return " ".join(w if w.replace(".", "").isdigit() else "--" + w for w in words)
+
+    extra = [flags_of(t) for t in a.member_args] if a.member_args else [""] * a.members
     models = []
-    for k in range(a.members):
+    for k, flags in enumerate(extra):
         m = out / f"m{k}.model"
         if not m.exists():
             run(["model", "train", "--data", str(data), "--seed", str(k + 1),
-                 "--out", str(m)], parse=False)
+                 "--out", str(m), *flags.split()], parse=False)
         models.append(str(m))
     ens = out / "ens.model"
     if not ens.exists():
