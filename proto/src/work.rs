@@ -58,11 +58,17 @@ impl TryFrom<&EvalBatch> for pb::Batch {
 }
 
 /// A cost and its metrics as a sender reports them.
-fn measured(cost: f64, metrics: Option<&pb::CandidateMetrics>, pruned: bool) -> Measured {
+fn measured(
+    cost: f64,
+    metrics: Option<&pb::CandidateMetrics>,
+    pruned: bool,
+    members: u32,
+) -> Measured {
     Measured {
         cost,
         metrics: metrics.map(|m| metrics_from_pb(cost, m)),
         pruned,
+        members: members.max(1),
     }
 }
 
@@ -79,7 +85,9 @@ impl From<&pb::CandidateResult> for EvalResult {
     fn from(r: &pb::CandidateResult) -> Self {
         EvalResult {
             task: r.task,
-            outcome: outcome(&r.error, || measured(r.cost, r.metrics.as_ref(), r.pruned)),
+            outcome: outcome(&r.error, || {
+                measured(r.cost, r.metrics.as_ref(), r.pruned, r.members)
+            }),
         }
     }
 }
@@ -120,7 +128,10 @@ impl From<&pb::JobResult> for JobResult {
     fn from(r: &pb::JobResult) -> Self {
         JobResult {
             job_id: r.job_id.clone(),
-            outcome: outcome(&r.error, || measured(r.cost, r.metrics.as_ref(), r.pruned)),
+            // a rig trial runs one plant
+            outcome: outcome(&r.error, || {
+                measured(r.cost, r.metrics.as_ref(), r.pruned, 1)
+            }),
         }
     }
 }
@@ -297,11 +308,18 @@ mod tests {
             }),
             error: String::new(),
             pruned: true,
+            members: 0,
         };
         let r = EvalResult::from(&ok);
         assert_eq!(r.task, 3);
         let m = r.outcome.unwrap();
-        assert_eq!((m.cost, m.pruned), (12.0, true));
+        // an older worker's 0: one model
+        assert_eq!((m.cost, m.pruned, m.members), (12.0, true, 1));
+        let three = EvalResult::from(&pb::CandidateResult {
+            members: 3,
+            ..ok.clone()
+        });
+        assert_eq!(three.outcome.unwrap().members, 3);
         let metrics = m.metrics.unwrap();
         assert_eq!(
             (metrics.cost, metrics.events, metrics.iterations),

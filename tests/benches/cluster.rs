@@ -374,6 +374,7 @@ async fn fake_worker(
                         metrics: None,
                         error: String::new(),
                         pruned: false,
+                        members: 1,
                     })
                     .collect();
                 let result = pb::BatchResult {

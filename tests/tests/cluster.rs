@@ -125,3 +125,57 @@ fn sigterm_drains_and_exits_cleanly() {
         .unwrap();
     assert_eq!(history_len(&redis, &id), applied);
 }
+
+/// A campaign on an uploaded ensemble: every candidate is scored on both
+/// members by the workers and the coordinator takes their costs (it checks
+/// a cost against metrics pooled over every member's runs).
+#[test]
+fn a_campaign_on_an_uploaded_ensemble_scores_every_candidate() {
+    let redis = Redis::start();
+    let coord = Coordinator::start(&redis, free_port(), &["--batch-size", "4"]);
+    let _w = worker(&coord.url(), "w1");
+    let dir = tempfile::tempdir().unwrap();
+    let (data, model) = (dir.path().join("d.csv"), dir.path().join("e.model"));
+    let ok = |o: std::process::Output| {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).unwrap()
+    };
+    let (d, m) = (data.to_str().unwrap(), model.to_str().unwrap());
+    ok(cli(
+        &coord.url(),
+        &["dataset", "collect", "--samples", "600", "--out", d],
+    ));
+    ok(cli(
+        &coord.url(),
+        &[
+            "model",
+            "train",
+            "--data",
+            d,
+            "--epochs",
+            "2",
+            "--ensemble",
+            "2",
+            "--out",
+            m,
+        ],
+    ));
+    let id = ok(cli(&coord.url(), &["model", "upload", m]));
+    let campaign = small_campaign(dir.path(), 2, 5);
+    let text = std::fs::read_to_string(&campaign).unwrap();
+    let crystal_line = text.lines().find(|l| l.starts_with("crystal = ")).unwrap();
+    std::fs::write(
+        &campaign,
+        text.replace(crystal_line, &format!("model = \"{}\"", id.trim())),
+    )
+    .unwrap();
+    let cid = submit(&coord.url(), &campaign);
+    let s = wait_done(&coord.url(), &cid, Duration::from_secs(60));
+    assert_eq!(field(&s, "evaluations"), 10);
+    let out = cli(&coord.url(), &["campaign", "result", &cid, "--json"]);
+    let r: serde_json::Value = serde_json::from_slice(&ok(out).into_bytes()).unwrap();
+    assert!(
+        r["overall"]["best_cost"].as_f64().unwrap().is_finite(),
+        "every cost was refused: {r}"
+    );
+}

@@ -18,6 +18,7 @@ fn failed(task: u64, error: String) -> pb::CandidateResult {
         metrics: None,
         error,
         pruned: false,
+        members: 0,
     }
 }
 
@@ -115,6 +116,9 @@ fn run_group(
             metrics: Some(metrics_to_pb(&m)),
             error: String::new(),
             pruned,
+            // the metrics pool every member's runs: the coordinator's
+            // check of the cost against them must know how many
+            members: twintune_control::PlantFactory::members(source) as u32,
         });
     }
     Ok(out)
@@ -435,6 +439,10 @@ mod tests {
             let want = twintune_control::robust::combine(&per, &robust);
             let got = r.iter().find(|x| x.task == lane as u64).unwrap();
             assert!(got.error.is_empty(), "{}", got.error);
+            assert_eq!(
+                got.members, 2,
+                "the coordinator checks the cost over 2 x 2 runs"
+            );
             assert!(
                 (got.cost - want.cost).abs() <= 1e-9 * want.cost.abs().max(1.0),
                 "lane {lane}: {} vs {}",

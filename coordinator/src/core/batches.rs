@@ -363,9 +363,9 @@ impl Core {
 /// a failed evaluation, so a broken or hostile worker cannot make a bogus
 /// point the best one (and the one the rig trials start from).
 /// Whether a worker's cost agrees with its own metrics. Over S scenarios
-/// the metrics pool every run, so their J is the sum of the S costs: the
-/// mean aggregate is that over S, and the worst or a CVaR lies between the
-/// mean and the sum.
+/// (on each of an ensemble's K members) the metrics pool every run, so their
+/// J is the sum of the S x K costs: the mean aggregate is that over S x K,
+/// and the worst or a CVaR lies between the mean and the sum.
 fn plausible_cost(r: &Measured, spec: &twintune_campaign::CampaignSpec) -> bool {
     if !(r.cost.is_finite() && r.cost >= 0.0) {
         return false;
@@ -378,7 +378,10 @@ fn plausible_cost(r: &Measured, spec: &twintune_campaign::CampaignSpec) -> bool 
     if !sum.is_finite() {
         return false;
     }
-    let s = spec.robust.scenarios.max(1) as f64;
+    if r.members > twintune_campaign::MAX_MEMBERS {
+        return false;
+    }
+    let s = (spec.robust.scenarios.max(1) * r.members.max(1)) as f64;
     let tol = |x: f64| 1e-6 * x.abs().max(r.cost.abs()) + 1e-6;
     let mean = sum / s;
     match spec.robust.aggregate {

@@ -22,6 +22,7 @@ pub use rig::{
 };
 pub use spec::{CampaignSpec, PlantSpec};
 pub use work::{
-    CollectJob, EvalBatch, EvalContext, EvalResult, EvalTask, JobResult, Measured, RefineSearch,
-    RigJob, RigTelemetry, RigWork, SearchCandidate, TrainJob, TrainResult, TrainedModel, TrialJob,
+    CollectJob, EvalBatch, EvalContext, EvalResult, EvalTask, JobResult, MAX_MEMBERS, Measured,
+    RefineSearch, RigJob, RigTelemetry, RigWork, SearchCandidate, TrainJob, TrainResult,
+    TrainedModel, TrialJob,
 };

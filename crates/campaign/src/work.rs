@@ -73,7 +73,15 @@ pub struct Measured {
     pub metrics: Option<RunMetrics>,
     /// Stopped at its prune bound or limit: cost and metrics are partial.
     pub pruned: bool,
+    /// Models the metrics pool runs over (an ensemble's members, each
+    /// running every scenario; 1: one model, a crystal, a rig).
+    pub members: u32,
 }
+
+/// The most members an ensemble model holds (`twintune_surrogate`'s bound,
+/// restated here because the coordinator links no model): a sender claiming
+/// more is not believed.
+pub const MAX_MEMBERS: u32 = 16;
 
 /// What a worker sent back for one task: the measurement, or why it failed.
 #[derive(Clone, Debug, PartialEq)]

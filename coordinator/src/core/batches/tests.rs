@@ -51,6 +51,7 @@ fn result(task: u64, cost: f64, metrics: Option<RunMetrics>) -> EvalResult {
             cost,
             metrics: metrics.map(|m| RunMetrics { cost, ..m }),
             pruned: false,
+            members: 1,
         }),
     }
 }
@@ -254,6 +255,35 @@ fn over_scenarios_a_cost_must_agree_with_its_aggregate() {
     assert!(ok(Aggregate::Worst, 2000.0));
     assert!(!ok(Aggregate::Worst, 1000.0));
     assert!(!ok(Aggregate::Cvar, 5000.0));
+}
+
+#[test]
+fn over_an_ensembles_members_a_cost_is_the_mean_of_every_members_runs() {
+    // metrics pooled over 2 scenarios on each of 3 members: J 4070 in all
+    let m = RunMetrics {
+        cost: 0.0,
+        events: 10,
+        iterations: 100,
+        mean_abs_error_um: 2.0,
+        plateau_end_error_um: 0.1,
+        sum_abs_u: 500.0,
+    };
+    let mut s = spec(1, 5);
+    s.robust = twintune_control::RobustConfig {
+        scenarios: 2,
+        ..Default::default()
+    };
+    let ok = |cost: f64, members: u32| {
+        let mut r = result(0, cost, Some(m));
+        r.outcome.as_mut().unwrap().members = members;
+        plausible_cost(r.outcome.as_ref().unwrap(), &s)
+    };
+    assert!(ok(4070.0 / 6.0, 3));
+    // the same cost from one model would hide runs
+    assert!(!ok(4070.0 / 6.0, 1));
+    assert!(ok(4070.0 / 2.0, 1));
+    // more members than a model holds is not believed
+    assert!(!ok(4070.0 / 34.0, 17));
 }
 
 #[test]

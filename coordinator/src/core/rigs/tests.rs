@@ -42,6 +42,7 @@ fn done(job_id: &str, cost: f64) -> JobResult {
             cost,
             metrics: None,
             pruned: false,
+            members: 1,
         }),
     }
 }
@@ -189,6 +190,7 @@ fn optimize(core: &mut Core) {
                     cost: 100.0 + t.params[0],
                     metrics: None,
                     pruned: false,
+                    members: 1,
                 }),
             })
             .collect();
@@ -223,6 +225,7 @@ fn trial_result_pruned(core: &mut Core, j: &RigJob, cost: f64, pruned: bool) -> 
                     ..Default::default()
                 }),
                 pruned,
+                members: 1,
             }),
         },
     )
