@@ -123,17 +123,8 @@ pub fn simulate(args: SimulateArgs) -> anyhow::Result<i32> {
                 .with_context(|| format!("closed loop on member {k} of {}", source.describe()))?;
             all.push(r[0]);
         }
-        let n = all.len() as f64;
-        let mean = |f: fn(&RunMetrics) -> f64| all.iter().map(f).sum::<f64>() / n;
         member_costs = Some(all.iter().map(|r| r.cost).collect());
-        m = RunMetrics {
-            cost: mean(|r| r.cost),
-            events: mean(|r| r.events as f64).round() as u64,
-            iterations: m.iterations,
-            mean_abs_error_um: mean(|r| r.mean_abs_error_um),
-            plateau_end_error_um: mean(|r| r.plateau_end_error_um),
-            sum_abs_u: mean(|r| r.sum_abs_u),
-        };
+        m = RunMetrics::members_mean(&all);
     }
     if let Some(path) = &args.trace {
         write_trace(path, &trace).with_context(|| format!("writing trace {}", path.display()))?;

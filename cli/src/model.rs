@@ -51,7 +51,9 @@ pub struct TrainArgs {
     pub relays: usize,
     /// Train K models with seeds SEED..SEED+K-1 on the same data and write
     /// them as one ensemble: `optimize`, `simulate` and `model check` score
-    /// a candidate by the mean over the members. Measured: less optimistic
+    /// a candidate by the mean over the members (each member's runs are
+    /// more scenarios of the robust aggregate, so `worst` and `cvar` take
+    /// them pooled with the scenarios). Measured: less optimistic
     /// than one model, but its optimum no cheaper on the crystal (RESULTS.md,
     /// "An ensemble objective"). 1 (the default): one model.
     #[arg(long, value_name = "K", default_value_t = 1)]

@@ -294,16 +294,27 @@ fn validation(g: &Gathered) -> Option<ModelValidation> {
 
 /// `params` run on the campaign's model, on its reference, iterations and
 /// loop (what the coordinator sends the rig's validation trial); `None`
-/// without a model or for parameters it cannot run.
+/// without a model or for parameters it cannot run. Of an ensemble: the
+/// members' mean figures and the first member's trace (so a dead-zone share
+/// read from the trace is that member's).
 fn model_run(g: &Gathered, params: &[f64]) -> Option<(RunMetrics, Vec<TraceRow>)> {
     let model = g.model.as_ref()?;
     let p = params_of(params)?;
     let reference = Reference::build(&g.spec.reference, g.spec.iterations).ok()?;
-    // of an ensemble, its first member: one trace is one model's
+    // of an ensemble, the members' mean (its prediction, as `simulate`
+    // gives it) and the first member's trace: one trace is one model's
     let mut plant = SurrogatePlant::new(model.first(), 1).ok()?;
     let (m, trace) =
         run_closed_loop_traced(&mut plant, &[p], &reference, &g.spec.loop_config, 0).ok()?;
-    Some((*m.first()?, trace))
+    let mut runs = vec![*m.first()?];
+    for member in &model.members()[1..] {
+        let mut plant = SurrogatePlant::new(member, 1).ok()?;
+        let m =
+            twintune_control::run_closed_loop(&mut plant, &[p], &reference, &g.spec.loop_config)
+                .ok()?;
+        runs.push(*m.first()?);
+    }
+    Some((RunMetrics::members_mean(&runs), trace))
 }
 
 /// Fig. 9: the simulated optimum run on the surrogate.

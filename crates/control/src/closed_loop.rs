@@ -88,6 +88,25 @@ pub struct RunMetrics {
     pub sum_abs_u: f64,
 }
 
+impl RunMetrics {
+    /// An ensemble's prediction from its members' runs of one controller:
+    /// the mean of each figure (events rounded), as the ensemble scores a
+    /// candidate with the default mean aggregate. One run is itself.
+    pub fn members_mean(runs: &[RunMetrics]) -> RunMetrics {
+        assert!(!runs.is_empty(), "an ensemble has at least one member");
+        let n = runs.len() as f64;
+        let mean = |f: fn(&RunMetrics) -> f64| runs.iter().map(f).sum::<f64>() / n;
+        RunMetrics {
+            cost: mean(|r| r.cost),
+            events: mean(|r| r.events as f64).round() as u64,
+            iterations: runs[0].iterations,
+            mean_abs_error_um: mean(|r| r.mean_abs_error_um),
+            plateau_end_error_um: mean(|r| r.plateau_end_error_um),
+            sum_abs_u: mean(|r| r.sum_abs_u),
+        }
+    }
+}
+
 /// One iteration of one candidate, for `--trace` and the report figures.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TraceRow {
@@ -304,6 +323,22 @@ fn finish(mut metrics: Vec<RunMetrics>, sum_abs_e: Vec<f64>, ran: &[u64]) -> Vec
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_ensembles_prediction_is_the_mean_of_its_members_runs() {
+        let run = |cost, events, e| RunMetrics {
+            cost,
+            events,
+            iterations: 100,
+            mean_abs_error_um: e,
+            plateau_end_error_um: 2.0 * e,
+            sum_abs_u: 10.0 * cost,
+        };
+        let m = RunMetrics::members_mean(&[run(10.0, 3, 1.0), run(20.0, 4, 3.0)]);
+        assert_eq!(m, run(15.0, 4, 2.0));
+        let one = run(7.0, 1, 0.5);
+        assert_eq!(RunMetrics::members_mean(&[one]), one);
+    }
     use crate::reference::ReferenceSpec;
 
     /// A toy plant: each pulse moves the position by volts / 10, exactly.
