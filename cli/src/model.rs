@@ -221,6 +221,17 @@ pub fn ensemble(args: EnsembleArgs) -> anyhow::Result<i32> {
                 path.display()
             )));
         }
+        if let Some(k) = members
+            .iter()
+            .position(|m: &twintune_surrogate::ModelFile| m.id() == set.id())
+        {
+            return Err(input_error(format!(
+                "model file {} is the same model as {} (id {}): an ensemble's members must differ",
+                path.display(),
+                args.models[k].display(),
+                set.id()
+            )));
+        }
         members.push(set.first().clone());
     }
     let set = ModelSet::ensemble(members).context("assembling the ensemble")?;

@@ -492,6 +492,20 @@ fn an_ensemble_is_its_members_trained_alone_and_predicts_their_mean() {
     let o = run(&[
         "model",
         "ensemble",
+        m5.to_str().unwrap(),
+        m5.to_str().unwrap(),
+        "--out",
+        "x.model",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("the same model"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = run(&[
+        "model",
+        "ensemble",
         both.to_str().unwrap(),
         m5.to_str().unwrap(),
         "--out",

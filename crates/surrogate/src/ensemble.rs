@@ -105,6 +105,15 @@ impl ModelSet {
         }
         let count = u32::from_le_bytes(bytes[12..16].try_into().expect("4 bytes")) as usize;
         check_count(count, origin)?;
+        // one model is its own file (and id): an ensemble file of one would
+        // give that model a second id
+        if count == 1 {
+            return Err(SurrogateError::Header {
+                origin: origin.to_string(),
+                message: "an ensemble file of 1 member: a lone model is written as its own file"
+                    .into(),
+            });
+        }
         let mut at = fixed;
         let mut members = Vec::with_capacity(count);
         for k in 0..count {
@@ -257,14 +266,33 @@ mod tests {
         let mut bytes = Vec::new();
         bytes.extend_from_slice(ENSEMBLE_MAGIC);
         bytes.extend_from_slice(&ENSEMBLE_VERSION.to_le_bytes());
-        bytes.extend_from_slice(&1u32.to_le_bytes());
-        bytes.extend_from_slice(&4u64.to_le_bytes());
-        bytes.extend_from_slice(b"nope");
+        bytes.extend_from_slice(&2u32.to_le_bytes());
+        for _ in 0..2 {
+            bytes.extend_from_slice(&4u64.to_le_bytes());
+            bytes.extend_from_slice(b"nope");
+        }
         let hash = Sha256::digest(&bytes);
         bytes.extend_from_slice(&hash);
         let e = ModelSet::from_bytes(&bytes, "e.twsm")
             .unwrap_err()
             .to_string();
         assert!(e.contains("e.twsm member 0"), "{e}");
+    }
+
+    #[test]
+    fn an_ensemble_file_of_one_member_is_refused() {
+        let m = tiny_model();
+        let mut bytes = Vec::new();
+        bytes.extend_from_slice(ENSEMBLE_MAGIC);
+        bytes.extend_from_slice(&ENSEMBLE_VERSION.to_le_bytes());
+        bytes.extend_from_slice(&1u32.to_le_bytes());
+        bytes.extend_from_slice(&(m.as_bytes().len() as u64).to_le_bytes());
+        bytes.extend_from_slice(m.as_bytes());
+        let hash = Sha256::digest(&bytes);
+        bytes.extend_from_slice(&hash);
+        let e = ModelSet::from_bytes(&bytes, "e.twsm")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("e.twsm") && e.contains("1 member"), "{e}");
     }
 }
