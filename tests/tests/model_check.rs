@@ -403,19 +403,22 @@ fn an_ensemble_is_its_members_trained_alone_and_predicts_their_mean() {
         .clone(),
     )
     .unwrap();
-    let eval: Value = serde_json::from_slice(
-        &ok(&run(&[
-            "model",
-            "eval",
-            "--model",
-            both.to_str().unwrap(),
-            "--data",
-            data.to_str().unwrap(),
-            "--json",
-        ]))
-        .stdout,
-    )
-    .unwrap();
+    let eval_json = |m: &Path| -> Value {
+        serde_json::from_slice(
+            &ok(&run(&[
+                "model",
+                "eval",
+                "--model",
+                m.to_str().unwrap(),
+                "--data",
+                data.to_str().unwrap(),
+                "--json",
+            ]))
+            .stdout,
+        )
+        .unwrap()
+    };
+    let eval = eval_json(&both);
     assert_eq!(eval["members"], 2);
     let sim = |m: &Path| -> Value {
         serde_json::from_slice(
@@ -449,19 +452,7 @@ fn an_ensemble_is_its_members_trained_alone_and_predicts_their_mean() {
     // the file holds its training time, so compare what the members do:
     // training seeds 5 and 6 together is joining them
     assert_eq!(sim(&joined)["member_costs"], e["member_costs"]);
-    let joined_eval: Value = serde_json::from_slice(
-        &ok(&run(&[
-            "model",
-            "eval",
-            "--model",
-            joined.to_str().unwrap(),
-            "--data",
-            data.to_str().unwrap(),
-            "--json",
-        ]))
-        .stdout,
-    )
-    .unwrap();
+    let joined_eval = eval_json(&joined);
     assert_eq!(
         joined_eval["model"].as_str().unwrap(),
         id.trim(),

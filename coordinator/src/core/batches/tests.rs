@@ -229,17 +229,22 @@ fn draining_core_leases_nothing_and_cancelled_results_are_ignored() {
     assert!(core.lease(1, Instant::now()).is_none());
 }
 
-#[test]
-fn over_scenarios_a_cost_must_agree_with_its_aggregate() {
-    // metrics pooled over 4 scenarios: their J is 4070, the sum
-    let m = RunMetrics {
+/// Metrics of runs pooled together whose J (eq. 3) is 4070 in all.
+fn pooled_metrics() -> RunMetrics {
+    RunMetrics {
         cost: 0.0,
         events: 10,
         iterations: 100,
         mean_abs_error_um: 2.0,
         plateau_end_error_um: 0.1,
         sum_abs_u: 500.0,
-    };
+    }
+}
+
+#[test]
+fn over_scenarios_a_cost_must_agree_with_its_aggregate() {
+    // metrics pooled over 4 scenarios: their J is 4070, the sum
+    let m = pooled_metrics();
     let ok = |aggregate, cost: f64| {
         let mut s = spec(1, 5);
         s.robust = twintune_control::RobustConfig {
@@ -260,14 +265,7 @@ fn over_scenarios_a_cost_must_agree_with_its_aggregate() {
 #[test]
 fn over_an_ensembles_members_a_cost_is_the_mean_of_every_members_runs() {
     // metrics pooled over 2 scenarios on each of 3 members: J 4070 in all
-    let m = RunMetrics {
-        cost: 0.0,
-        events: 10,
-        iterations: 100,
-        mean_abs_error_um: 2.0,
-        plateau_end_error_um: 0.1,
-        sum_abs_u: 500.0,
-    };
+    let m = pooled_metrics();
     let mut s = spec(1, 5);
     s.robust = twintune_control::RobustConfig {
         scenarios: 2,
@@ -428,14 +426,7 @@ fn a_negative_or_inconsistent_cost_is_a_failed_evaluation_never_the_best() {
     let ok = |cost: f64, metrics: Option<RunMetrics>| {
         plausible_cost(result(0, cost, metrics).outcome.as_ref().unwrap(), &one)
     };
-    let m = RunMetrics {
-        cost: 0.0,
-        events: 10,
-        iterations: 100,
-        mean_abs_error_um: 2.0,
-        plateau_end_error_um: 0.1,
-        sum_abs_u: 500.0,
-    };
+    let m = pooled_metrics();
     // 20 * 2 * 100 + 0.1 * 500 + 2 * 10 = 4070
     assert!(ok(4070.0, Some(m)));
     assert!(!ok(4000.0, Some(m)), "disagrees with its own metrics");
