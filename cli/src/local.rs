@@ -113,16 +113,10 @@ pub fn simulate(args: SimulateArgs) -> anyhow::Result<i32> {
     let mut m: RunMetrics = metrics[0];
     // An ensemble predicts by the mean over its members, as `optimize`
     // scores: the figures are the means, the trace the first member's.
-    let members = twintune_control::PlantFactory::members(&source);
     let mut member_costs = None;
-    if members > 1 {
-        let mut all = vec![m];
-        for k in 1..members {
-            let mut p = twintune_control::PlantFactory::open_member(&source, k, args.seed, 1)?;
-            let r = twintune_control::run_closed_loop(p.as_mut(), &[params], &reference, &cfg)
-                .with_context(|| format!("closed loop on member {k} of {}", source.describe()))?;
-            all.push(r[0]);
-        }
+    if twintune_control::PlantFactory::members(&source) > 1 {
+        let all = twintune_control::member_runs(&source, m, params, &reference, &cfg, args.seed)
+            .with_context(|| format!("closed loop on the members of {}", source.describe()))?;
         member_costs = Some(all.iter().map(|r| r.cost).collect());
         m = RunMetrics::members_mean(&all);
     }

@@ -28,7 +28,7 @@ pub struct Gathered {
     pub trials: Vec<pb::Trial>,
     pub history: Vec<pb::HistoryEntry>,
     /// Of an ensemble the set; its figures are its first member's.
-    pub model: Option<ModelSet>,
+    pub model: Option<std::sync::Arc<ModelSet>>,
     pub dataset: Option<Dataset>,
 }
 
@@ -100,7 +100,10 @@ pub async fn gather(channel: twintune_security::AuthChannel, id: &str) -> anyhow
         None
     } else {
         let bytes = download(pb::ArtifactKind::Model, &model_id).await?;
-        Some(ModelSet::from_bytes(&bytes, &format!("model {model_id}"))?)
+        Some(std::sync::Arc::new(ModelSet::from_bytes(
+            &bytes,
+            &format!("model {model_id}"),
+        )?))
     };
     let dataset = if rig.dataset_id.is_empty() {
         None
@@ -306,14 +309,10 @@ fn model_run(g: &Gathered, params: &[f64]) -> Option<(RunMetrics, Vec<TraceRow>)
     let mut plant = SurrogatePlant::new(model.first(), 1).ok()?;
     let (m, trace) =
         run_closed_loop_traced(&mut plant, &[p], &reference, &g.spec.loop_config, 0).ok()?;
-    let mut runs = vec![*m.first()?];
-    for member in &model.members()[1..] {
-        let mut plant = SurrogatePlant::new(member, 1).ok()?;
-        let m =
-            twintune_control::run_closed_loop(&mut plant, &[p], &reference, &g.spec.loop_config)
-                .ok()?;
-        runs.push(*m.first()?);
-    }
+    let source = twintune_plants::SimPlant::Model(model.clone());
+    let runs =
+        twintune_control::member_runs(&source, *m.first()?, p, &reference, &g.spec.loop_config, 0)
+            .ok()?;
     Some((RunMetrics::members_mean(&runs), trace))
 }
 

@@ -458,54 +458,33 @@ fn an_ensemble_is_its_members_trained_alone_and_predicts_their_mean() {
         id.trim(),
         "model ensemble prints the id"
     );
-    for (args, needle) in [
-        (vec!["--ensemble", "0"], "--ensemble"),
-        (vec!["--ensemble", "17"], "--ensemble"),
-    ] {
-        let o = run(&[
-            &[
-                "model",
-                "train",
-                "--data",
-                data.to_str().unwrap(),
-                "--out",
-                "x.model",
-            ][..],
-            &args,
-        ]
-        .concat());
-        assert_eq!(o.status.code(), Some(2), "{args:?}");
-        assert!(
-            String::from_utf8_lossy(&o.stderr).contains(needle),
-            "{args:?}"
-        );
-    }
-    let o = run(&[
-        "model",
-        "ensemble",
+    let (d, m5s, bs) = (
+        data.to_str().unwrap(),
         m5.to_str().unwrap(),
-        m5.to_str().unwrap(),
-        "--out",
-        "x.model",
-    ]);
-    assert_eq!(o.status.code(), Some(2));
-    assert!(
-        String::from_utf8_lossy(&o.stderr).contains("the same model"),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let o = run(&[
-        "model",
-        "ensemble",
         both.to_str().unwrap(),
-        m5.to_str().unwrap(),
-        "--out",
-        "x.model",
-    ]);
-    assert_eq!(o.status.code(), Some(2));
-    assert!(
-        String::from_utf8_lossy(&o.stderr).contains("already an ensemble"),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
     );
+    let train_with = |k| {
+        vec![
+            "model",
+            "train",
+            "--data",
+            d,
+            "--out",
+            "x.model",
+            "--ensemble",
+            k,
+        ]
+    };
+    let join = |a, b| vec!["model", "ensemble", a, b, "--out", "x.model"];
+    for (args, needle) in [
+        (train_with("0"), "--ensemble"),
+        (train_with("17"), "--ensemble"),
+        (join(m5s, m5s), "the same model"),
+        (join(bs, m5s), "already an ensemble"),
+    ] {
+        let o = run(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(needle), "{args:?}: {err}");
+    }
 }

@@ -4,18 +4,21 @@
 //! loop, so a round costs `budget` batches of `chains` runs; a run stops
 //! once it can no longer beat its chain's incumbent (the same walk).
 
-use twintune_control::{BatchPlant, SplitPlant};
 use twintune_control::{
     Constraints, ControllerParams, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec, RobustConfig,
-    Scenario, run_scenarios_fused_pruned,
+    Scenario, evaluate,
 };
 use twintune_optim::{Bounds, Evaluation, RandomWalk, RandomWalkConfig, Shrink};
 use twintune_proto::pb;
-use twintune_surrogate::{ModelSet, SurrogatePlant};
 
-/// Each chain's best on `model` (of an ensemble, by the mean over its
-/// members, as the simulated phase scores), cheapest first.
-pub fn search(model: &ModelSet, s: &pb::RefineSearch) -> Result<Vec<pb::SearchCandidate>, String> {
+use crate::eval::PlantSource;
+
+/// Each chain's best on `model` (scored as the simulated phase scores, by
+/// `twintune_control::evaluate`), cheapest first.
+pub fn search(
+    model: &PlantSource,
+    s: &pb::RefineSearch,
+) -> Result<Vec<pb::SearchCandidate>, String> {
     let bounds = Bounds::new(s.lower.clone(), s.upper.clone(), &PARAM_NAMES)
         .map_err(|e| format!("search box: {e}"))?;
     if s.chains == 0 || s.budget == 0 {
@@ -53,14 +56,11 @@ pub fn search(model: &ModelSet, s: &pb::RefineSearch) -> Result<Vec<pb::SearchCa
         prune: true,
     };
     // the reference alone: one scenario from the model's start state
-    // (once per member of an ensemble, member k's lanes the k-th block)
-    let single: Vec<Scenario> = (0..model.members().len())
-        .map(|_| Scenario {
-            reference: reference.clone(),
-            plant_seed: 0,
-            preamble_volts: Vec::new(),
-        })
-        .collect();
+    let single = [Scenario {
+        reference,
+        plant_seed: 0,
+        preamble_volts: Vec::new(),
+    }];
     let mut chains = RandomWalk::chains(&rw, &bounds, Some(center), s.seed, s.chains)
         .map_err(|e| format!("search chains: {e}"))?;
     loop {
@@ -77,27 +77,19 @@ pub fn search(model: &ModelSet, s: &pb::RefineSearch) -> Result<Vec<pb::SearchCa
             .iter()
             .map(|(_, a)| ControllerParams::from_slice(&a.params).map_err(|e| e.to_string()))
             .collect::<Result<Vec<_>, _>>()?;
-        // a fresh plant per step: every run starts from the model's start state
-        let mut plant = SplitPlant::new(
-            model
-                .members()
-                .iter()
-                .map(|m| {
-                    SurrogatePlant::new(m, params.len()).map(|p| Box::new(p) as Box<dyn BatchPlant>)
-                })
-                .collect::<Result<Vec<_>, _>>()
-                .map_err(|e| e.to_string())?,
-        );
+        // a fresh plant per step (every run starts from the model's start
+        // state), on one thread: the worker runs a search per job
         let limits: Vec<_> = asks.iter().map(|(i, _)| chains[*i].prune_bound()).collect();
         // unconstrained: the chains rank by cost alone
-        let metrics = run_scenarios_fused_pruned(
-            &mut plant,
+        let metrics = evaluate(
+            model,
             &params,
+            &limits,
             &single,
             &RobustConfig::single(),
             &cfg,
             &Constraints::none(),
-            &limits,
+            1,
         )
         .map_err(|e| e.to_string())?;
         for ((i, a), (m, _)) in asks.iter().zip(metrics) {

@@ -219,11 +219,11 @@ fn correct_and_search(
     };
     let report = evaluate(&model, &tail).map_err(|e| format!("evaluating on {origin}: {e}"))?;
     let se = block_errors(&model, &tail).map_or(0.0, |b| mean_se(&b).1);
-    let model = twintune_surrogate::ModelSet::single(model);
+    let model = std::sync::Arc::new(twintune_surrogate::ModelSet::single(model));
     let candidates = {
         let span = tracing::info_span!("search", campaign = %job.campaign_id, job = %job.job_id, chains = search.chains, budget = search.budget);
         let _g = span.enter();
-        crate::search::search(&model, search)?
+        crate::search::search(&crate::eval::PlantSource::Model(model.clone()), search)?
     };
     tracing::info!(
         model = %model.id(),

@@ -4,9 +4,10 @@
 
 use twintune_optim::Score;
 
-use crate::closed_loop::{LoopConfig, RunMetrics};
+use crate::closed_loop::{LoopConfig, RunMetrics, run_closed_loop};
 use crate::params::ControllerParams;
 use crate::plant::{BatchPlant, PlantError, SplitPlant};
+use crate::reference::Reference;
 use crate::robust::{
     Constraints, RobustConfig, Scenario, run_scenarios, run_scenarios_fused_pruned,
 };
@@ -37,6 +38,26 @@ pub trait PlantFactory: Sync {
         debug_assert_eq!(member, 0, "a factory of one member");
         self.open(seed, lanes)
     }
+}
+
+/// One controller's runs on every member of `factory`: `first`, its run on
+/// member 0 (which the caller ran, traced), then each other member's run
+/// (`[first]` for a plant of one member). An ensemble predicts by their
+/// mean ([`RunMetrics::members_mean`]).
+pub fn member_runs(
+    factory: &dyn PlantFactory,
+    first: RunMetrics,
+    params: ControllerParams,
+    reference: &Reference,
+    cfg: &LoopConfig,
+    seed: u64,
+) -> Result<Vec<RunMetrics>, PlantError> {
+    let mut runs = vec![first];
+    for k in 1..factory.members() {
+        let mut plant = factory.open_member(k, seed, 1)?;
+        runs.push(run_closed_loop(plant.as_mut(), &[params], reference, cfg)?[0]);
+    }
+    Ok(runs)
 }
 
 /// Candidates below which a chunk is not split further: a candidate is a

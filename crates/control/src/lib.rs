@@ -30,7 +30,7 @@ pub use controller::{
     UnknownLaw,
 };
 pub use dataset::{Dataset, DatasetError, Sample};
-pub use evaluate::{PlantFactory, evaluate};
+pub use evaluate::{PlantFactory, evaluate, member_runs};
 pub use label::{LABEL_MAX, Label, LabelError};
 pub use params::{ControllerParams, DEFAULT_LAMBDA, PARAM_NAMES, ParamsError};
 pub use plant::{BatchPlant, PlantError, SplitPlant};
