@@ -20,9 +20,10 @@ fn closed_loop(c: &mut Criterion) {
         // Spread the candidates a little so lanes do different work.
         let cands: Vec<ControllerParams> = (0..batch)
             .map(|i| {
-                let mut p = ControllerParams::PAPER_SIMULATED;
-                p.kp_c *= 1.0 + 0.001 * i as f64;
-                p
+                let p = ControllerParams::paper_simulated();
+                let kp = p.get("kp_c").expect("a parameter of the paper's law");
+                p.with("kp_c", kp * (1.0 + 0.001 * i as f64))
+                    .expect("a positive gain")
             })
             .collect();
         g.throughput(Throughput::Elements(batch as u64));

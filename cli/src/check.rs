@@ -8,7 +8,7 @@ use anyhow::Context;
 use serde::Serialize;
 use twintune_control::check::{self, CheckRun, CheckSummary, ControllerCheck};
 use twintune_control::{
-    ControllerParams, DEFAULT_LAMBDA, LawKind, Reference, TraceRow, run_closed_loop_observed,
+    ControllerParams, LawKind, Reference, TraceRow, run_closed_loop_observed,
     run_closed_loop_traced,
 };
 use twintune_surrogate::Normalisation;
@@ -52,8 +52,8 @@ pub struct CheckArgs {
     /// Control iterations per run (about 3 s each on a real rig).
     #[arg(long, default_value_t = 1000)]
     pub iterations: usize,
-    /// Controller 0 of the panel (TOML with kp_c, ki_c, kp_e, ki_e, eps_c, eps_e, sigma_c,
-    /// sigma_e) [default: the paper's simulated optimum, as in examples/params.toml].
+    /// Controller 0 of the panel (TOML with every parameter of the law by name, as
+    /// examples/params.toml) [default: the law's P[0], the paper's simulated optimum].
     #[arg(long, value_name = "PARAMS.toml")]
     pub start: Option<PathBuf>,
     /// The others draw each parameter uniformly within +- WIDTH of its span in the default
@@ -121,11 +121,12 @@ pub fn check(args: CheckArgs) -> anyhow::Result<i32> {
             args.width
         )));
     }
-    let start = match &args.start {
-        Some(path) => read_params(path).input("--start")?,
-        None => ControllerParams::PAPER_SIMULATED,
-    };
     let cfg = read_loop_config(args.config.as_deref(), args.law).input("--config")?;
+    let law = cfg.law.kind;
+    let start = match &args.start {
+        Some(path) => read_params(path, law).input("--start")?,
+        None => law.start(),
+    };
     let model_source = PlantArgs {
         model: Some(args.model.clone()),
         ..Default::default()
@@ -157,7 +158,7 @@ pub fn check(args: CheckArgs) -> anyhow::Result<i32> {
             show(seen)
         )));
     }
-    let params = check::panel(&start, &DEFAULT_LAMBDA, args.width, args.panel, args.seed);
+    let params = check::panel(&start, &law.lambda(), args.width, args.panel, args.seed);
 
     // One device plant for the whole check: a real crystal's state carries
     // over from run to run, and the repeats are interleaved so each
@@ -195,15 +196,19 @@ pub fn check(args: CheckArgs) -> anyhow::Result<i32> {
     let mut device: Vec<Vec<CheckRun>> = vec![Vec::with_capacity(args.repeats); args.panel];
     for repeat in 0..args.repeats {
         for (i, p) in params.iter().enumerate() {
-            let (metrics, trace) =
-                run_closed_loop_traced(plant.as_mut(), &[*p], &reference, &cfg, 0).with_context(
-                    || {
-                        format!(
-                            "controller {i}, repeat {repeat} on {}",
-                            device_source.describe()
-                        )
-                    },
-                )?;
+            let (metrics, trace) = run_closed_loop_traced(
+                plant.as_mut(),
+                std::slice::from_ref(p),
+                &reference,
+                &cfg,
+                0,
+            )
+            .with_context(|| {
+                format!(
+                    "controller {i}, repeat {repeat} on {}",
+                    device_source.describe()
+                )
+            })?;
             device[i].push(CheckRun::new(&metrics[0], &trace, args.resolution_um));
             bar.inc(1);
         }
@@ -215,7 +220,7 @@ pub fn check(args: CheckArgs) -> anyhow::Result<i32> {
         .zip(model_runs)
         .zip(device)
         .enumerate()
-        .map(|(i, ((p, m), d))| check::controller_check(i, *p, m, d, cfg.law.e_min_um))
+        .map(|(i, ((p, m), d))| check::controller_check(i, p.clone(), m, d, cfg.law.e_min_um))
         .collect();
     let summary = check::summarise(&controllers);
     if args.json {

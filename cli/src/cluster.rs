@@ -9,6 +9,7 @@ use clap::{Args, Subcommand};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use twintune_campaign::CampaignSpec;
+use twintune_control::LawKind;
 use twintune_proto::pb;
 use twintune_proto::pb::campaign_service_client::CampaignServiceClient;
 
@@ -252,12 +253,18 @@ fn status_json(s: &pb::CampaignStatus) -> serde_json::Value {
         "message": s.message,
         "phase": s.phase,
         "law": twintune_proto::campaign_law(s),
-        "rig": s.rig.as_ref().map(rig_json),
+        "rig": s.rig.as_ref().map(|r| rig_json(r, status_law(s))),
     })
 }
 
-fn rig_json(r: &pb::RigProgress) -> serde_json::Value {
-    serde_json::to_value(crate::report::rig_progress_view(r)).expect("plain data serialises")
+fn rig_json(r: &pb::RigProgress, law: LawKind) -> serde_json::Value {
+    serde_json::to_value(crate::report::rig_progress_view(r, law)).expect("plain data serialises")
+}
+
+/// The campaign's law; one this CLI does not know names its parameters as
+/// the paper's (their values are shown only where the counts agree).
+fn status_law(s: &pb::CampaignStatus) -> LawKind {
+    twintune_proto::campaign_law(s).parse().unwrap_or_default()
 }
 
 fn trial_state(t: &pb::Trial) -> &'static str {
@@ -271,14 +278,14 @@ fn trial_state(t: &pb::Trial) -> &'static str {
     }
 }
 
-fn trial_json(t: &pb::Trial) -> serde_json::Value {
+fn trial_json(t: &pb::Trial, law: LawKind) -> serde_json::Value {
     serde_json::json!({
         "index": t.index,
         "phase": t.phase,
         "rig_id": t.rig_id,
         "state": trial_state(t),
         "cost": t.cost,
-        "params": crate::report::named(&t.params),
+        "params": crate::report::named(law, &t.params),
         "events": t.metrics.as_ref().map(|m| m.events),
         "iterations": t.metrics.as_ref().map(|m| m.iterations),
         "plateau_end_error_um": t.metrics.as_ref().map(|m| m.plateau_end_error_um),
@@ -562,15 +569,16 @@ fn best_json(r: &pb::CampaignResult, b: &pb::OptimizerBest) -> serde_json::Value
 /// `campaign result --json`: the status, every optimiser's best and the
 /// rig's progress with the trial log.
 fn result_json(r: &pb::CampaignResult, trials: &[pb::Trial]) -> serde_json::Value {
+    let law = r.status.as_ref().map(status_law).unwrap_or_default();
     let rig = r.status.as_ref().and_then(|s| s.rig.as_ref()).map(|p| {
-        let mut v = rig_json(p);
+        let mut v = rig_json(p, law);
         let fin = crate::report::final_trial(trials, &p.final_params);
         let m = fin.and_then(|t| t.metrics);
         v["trials"] = serde_json::json!(trials.len());
         v["plateau_end_error_um"] = serde_json::json!(m.as_ref().map(|m| m.plateau_end_error_um));
         v["events"] = serde_json::json!(m.as_ref().map(|m| m.events));
         v["iterations"] = serde_json::json!(m.as_ref().map(|m| m.iterations));
-        v["trial_log"] = trials.iter().map(trial_json).collect();
+        v["trial_log"] = trials.iter().map(|t| trial_json(t, law)).collect();
         v
     });
     serde_json::json!({

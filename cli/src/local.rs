@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::Serialize;
 use twintune_control::{
-    CollectDesign, ControllerParams, Dataset, LawKind, LoopConfig, Reference, ReferenceSpec,
-    RunMetrics, Sample, TraceRow, run_closed_loop_traced,
+    CollectDesign, ControllerParams, Dataset, LawKind, LoopConfig, ParamTable, Reference,
+    ReferenceSpec, RunMetrics, Sample, TraceRow, run_closed_loop_traced,
 };
 use twintune_crystal::{CONTROL_ITERATION_MS, Crystal, CrystalParams};
 
@@ -18,7 +18,8 @@ use crate::plant::{PlantArgs, PlantSource, rig_config};
 pub struct SimulateArgs {
     #[command(flatten)]
     pub plant: PlantArgs,
-    /// Controller parameters (TOML with kp_c, ki_c, kp_e, ki_e, eps_c, eps_e, sigma_c, sigma_e).
+    /// Controller parameters (TOML with every parameter of the law by name, as
+    /// examples/params.toml).
     #[arg(long, value_name = "FILE")]
     pub params: PathBuf,
     /// Reference: pulse:LOW,HIGH,PERIOD | steps:HOLD:L1,L2,.. | random:LOW,HIGH,MIN_HOLD,MAX_HOLD,SEED[,SMALL_STEP_SHARE] | csv:PATH.
@@ -60,12 +61,12 @@ struct SimulateOutput<'a> {
     params: &'a ControllerParams,
 }
 
-pub fn read_params(path: &Path) -> anyhow::Result<ControllerParams> {
+/// A params file: a table with every parameter of `law` by name.
+pub fn read_params(path: &Path, law: LawKind) -> anyhow::Result<ControllerParams> {
     let what = || format!("params file {}", path.display());
     let text = std::fs::read_to_string(path).input(what())?;
-    let params: ControllerParams = toml::from_str(&text).input(what())?;
-    params.validate().input(what())?;
-    Ok(params)
+    let table: ParamTable = toml::from_str(&text).input(what())?;
+    ControllerParams::from_table(law, &table).input(what())
 }
 
 /// The loop settings of `--config` (the defaults without one), with `--law`
@@ -103,20 +104,27 @@ pub fn build_reference(
 }
 
 pub fn simulate(args: SimulateArgs) -> anyhow::Result<i32> {
-    let params = read_params(&args.params)?;
     let cfg = read_loop_config(args.config.as_deref(), args.law)?;
+    let params = read_params(&args.params, cfg.law.kind)?;
     let source = args.plant.resolve()?;
     let reference = build_reference(&args.reference, args.iterations, &source)?;
     let mut plant = source.open(1, args.seed)?;
-    let (metrics, trace) = run_closed_loop_traced(plant.as_mut(), &[params], &reference, &cfg, 0)
-        .with_context(|| format!("closed loop on {}", source.describe()))?;
+    let (metrics, trace) = run_closed_loop_traced(
+        plant.as_mut(),
+        std::slice::from_ref(&params),
+        &reference,
+        &cfg,
+        0,
+    )
+    .with_context(|| format!("closed loop on {}", source.describe()))?;
     let mut m: RunMetrics = metrics[0];
     // An ensemble predicts by the mean over its members, as `optimize`
     // scores: the figures are the means, the trace the first member's.
     let mut member_costs = None;
     if twintune_control::PlantFactory::members(&source) > 1 {
-        let all = twintune_control::member_runs(&source, m, params, &reference, &cfg, args.seed)
-            .with_context(|| format!("closed loop on the members of {}", source.describe()))?;
+        let all =
+            twintune_control::member_runs(&source, m, &params, &reference, &cfg, args.seed)
+                .with_context(|| format!("closed loop on the members of {}", source.describe()))?;
         member_costs = Some(all.iter().map(|r| r.cost).collect());
         m = RunMetrics::members_mean(&all);
     }

@@ -6,9 +6,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
-use twintune_campaign::ParamBounds;
+use twintune_campaign::{BoundsTable, ParamBounds};
 use twintune_control::{
-    Constraints, ControllerParams, LoopConfig, PARAM_NAMES, Reference, RobustConfig, Scenario,
+    Constraints, ControllerParams, LoopConfig, ParamTable, Reference, RobustConfig, Scenario,
     evaluate,
 };
 use twintune_optim::{
@@ -48,16 +48,16 @@ pub struct OptimizeArgs {
     pub history: Option<PathBuf>,
 }
 
-/// The optimisation settings; every field has the paper's default.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+/// The optimisation settings; every field has the paper's default, and
+/// P[0] and Lambda the law's.
+#[derive(Clone, Debug, Serialize)]
 pub struct OptimizeConfig {
     pub iterations: usize,
     pub reference: String,
     pub chains: u32,
     /// The manual P[0]: chain 0 starts here, the others spread over Lambda.
     pub start: ControllerParams,
-    /// Lambda: [min, max] per parameter.
+    /// Lambda: [min, max] per parameter of the law.
     pub bounds: ParamBounds,
     #[serde(rename = "loop")]
     pub loop_config: LoopConfig,
@@ -65,18 +65,64 @@ pub struct OptimizeConfig {
     pub ga: GaConfig,
 }
 
-impl Default for OptimizeConfig {
+/// [`OptimizeConfig`] as written: P[0] and Lambda are tables by name,
+/// checked against the law of `[loop]`.
+#[derive(Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct OptimizeFile {
+    iterations: usize,
+    reference: String,
+    chains: u32,
+    start: Option<ParamTable>,
+    bounds: Option<BoundsTable>,
+    #[serde(rename = "loop")]
+    loop_config: LoopConfig,
+    random_walk: RandomWalkConfig,
+    ga: GaConfig,
+}
+
+impl Default for OptimizeFile {
     fn default() -> Self {
-        OptimizeConfig {
+        OptimizeFile {
             iterations: 1000,
             reference: "pulse:40,100,200".into(),
             chains: 4,
-            start: ControllerParams::PAPER_SIMULATED,
-            bounds: ParamBounds::default(),
+            start: None,
+            bounds: None,
             loop_config: LoopConfig::default(),
             random_walk: RandomWalkConfig::default(),
             ga: GaConfig::default(),
         }
+    }
+}
+
+impl OptimizeFile {
+    fn resolve(self) -> Result<OptimizeConfig, twintune_campaign::SpecError> {
+        let law = self.loop_config.law.kind;
+        Ok(OptimizeConfig {
+            iterations: self.iterations,
+            reference: self.reference,
+            chains: self.chains,
+            start: match &self.start {
+                Some(t) => twintune_campaign::start_of(law, t)?,
+                None => law.start(),
+            },
+            bounds: match &self.bounds {
+                Some(t) => ParamBounds::from_table(law, t)?,
+                None => ParamBounds::default_for(law),
+            },
+            loop_config: self.loop_config,
+            random_walk: self.random_walk,
+            ga: self.ga,
+        })
+    }
+}
+
+impl Default for OptimizeConfig {
+    fn default() -> Self {
+        OptimizeFile::default()
+            .resolve()
+            .expect("the law's own P[0] and Lambda")
     }
 }
 
@@ -86,8 +132,8 @@ pub fn read_config(path: Option<&Path>) -> anyhow::Result<OptimizeConfig> {
     };
     let what = || format!("optimize config {}", path.display());
     let text = std::fs::read_to_string(path).input(what())?;
-    let cfg: OptimizeConfig = toml::from_str(&text).input(what())?;
-    Ok(cfg)
+    let file: OptimizeFile = toml::from_str(&text).input(what())?;
+    file.resolve().input(what())
 }
 
 #[derive(Serialize)]
@@ -162,14 +208,15 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
         return Err(input_error("chains must be at least 1"));
     }
     cfg.loop_config.validate().input("optimize config [loop]")?;
-    cfg.start.validate().input("optimize config start")?;
+    cfg.bounds.validate().input("optimize config")?;
     let bounds = cfg.bounds.to_bounds().input("optimize config")?;
+    let law = cfg.loop_config.law.kind;
     let source = args.plant.resolve()?;
     let reference = build_reference(&cfg.reference, cfg.iterations, &source)?;
     let threads = args
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let start = cfg.start.to_array().to_vec();
+    let start = cfg.start.values().to_vec();
     let mut opts: Vec<Optimizer> = (0..cfg.chains)
         .map(|c| -> anyhow::Result<Optimizer> {
             Ok(match args.algo.as_str() {
@@ -199,7 +246,7 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
     let started = std::time::Instant::now();
     let initial_cost = evaluate_batch(
         &source,
-        &[cfg.start],
+        std::slice::from_ref(&cfg.start),
         &[],
         &reference,
         &cfg.loop_config,
@@ -220,7 +267,7 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
     let mut history = String::new();
     if args.history.is_some() {
         history.push_str("evaluation,chain,cost,best_cost,pruned");
-        for n in PARAM_NAMES {
+        for n in law.param_names() {
             history.push(',');
             history.push_str(n);
         }
@@ -245,10 +292,9 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
         }
         let params: Vec<ControllerParams> = flat
             .iter()
-            .map(|(_, c)| {
-                ControllerParams::from_array(c.params.as_slice().try_into().expect("8 parameters"))
-            })
-            .collect();
+            .map(|(_, c)| ControllerParams::new(law, c.params.clone()))
+            .collect::<Result<_, _>>()
+            .context("an optimiser proposed parameters outside the law's limits")?;
         // a walk's proposal that reaches its incumbent's cost is rejected
         // whatever it goes on to cost (these chains rank by cost alone)
         let limits: Vec<Option<Score>> = flat.iter().map(|(i, _)| opts[*i].prune_bound()).collect();
@@ -298,8 +344,7 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
                 evaluations: o.evaluations(),
                 failed_evaluations: o.failed_evaluations(),
                 pruned_evaluations: pruned_count[c],
-                best_params: best
-                    .map(|b| ControllerParams::from_array(b.0.as_slice().try_into().expect("8"))),
+                best_params: best.and_then(|b| ControllerParams::new(law, b.0).ok()),
             }
         })
         .collect();
@@ -312,7 +357,7 @@ pub fn optimize(args: OptimizeArgs) -> anyhow::Result<i32> {
         algo: args.algo.clone(),
         plant: source.describe(),
         best_cost: best.best_cost,
-        best_params: best.best_params.expect("filtered"),
+        best_params: best.best_params.clone().expect("filtered"),
         initial_cost,
         evaluations: chains.iter().map(|c| c.evaluations).sum(),
         failed_evaluations: chains.iter().map(|c| c.failed_evaluations).sum(),

@@ -6,7 +6,7 @@ use anyhow::Context;
 use std::path::Path;
 use twintune_campaign::CampaignSpec;
 use twintune_control::{
-    ControllerParams, Dataset, PARAM_NAMES, Reference, RunMetrics, TraceRow, ratio,
+    ControllerParams, Dataset, LawKind, Reference, RunMetrics, TraceRow, ratio,
     run_closed_loop_traced,
 };
 use twintune_crystal::{Crystal, CrystalParams};
@@ -125,15 +125,14 @@ pub async fn gather(channel: twintune_security::AuthChannel, id: &str) -> anyhow
     })
 }
 
-fn params_of(v: &[f64]) -> Option<ControllerParams> {
-    let a: [f64; 8] = v.try_into().ok()?;
-    Some(ControllerParams::from_array(a))
+fn params_of(g: &Gathered, v: &[f64]) -> Option<ControllerParams> {
+    ControllerParams::new(g.spec.loop_config.law.kind, v.to_vec()).ok()
 }
 
-/// Parameters by name; None (null) unless there are all eight.
-pub fn named(v: &[f64]) -> Option<NamedParams> {
-    (v.len() == PARAM_NAMES.len()).then(|| {
-        PARAM_NAMES
+/// Parameters of `law` by name; None (null) unless there are all it has.
+pub fn named(law: LawKind, v: &[f64]) -> Option<NamedParams> {
+    (v.len() == law.params().len()).then(|| {
+        law.param_names()
             .iter()
             .zip(v)
             .map(|(n, x)| (n.to_string(), *x))
@@ -207,7 +206,7 @@ fn confirm_candidates(
             let stats = twintune_control::rerun_stats(&reruns, e_min, ratio);
             let candidate = ConfirmCandidate {
                 source: c.source.clone(),
-                params: named(&c.params),
+                params: named(g.spec.loop_config.law.kind, &c.params),
                 costs: runs.iter().map(|r| r.map(|r| r.cost)).collect(),
                 events: runs.iter().map(|r| r.map(|r| r.events)).collect(),
                 plateau_end_error_um: runs
@@ -226,14 +225,14 @@ fn confirm_candidates(
 }
 
 /// The rig phase's progress from the wire, as every JSON output shows it.
-pub fn rig_progress_view(r: &pb::RigProgress) -> twintune_report::RigProgressView {
+pub fn rig_progress_view(r: &pb::RigProgress, law: LawKind) -> twintune_report::RigProgressView {
     twintune_report::RigProgressView {
         check_cost: r.check_cost,
         crystal: r.crystal.clone(),
         dataset_id: r.dataset_id.clone(),
         final_cost: r.final_cost,
         final_cost_sd: r.final_cost_sd,
-        final_params: named(&r.final_params),
+        final_params: named(law, &r.final_params),
         final_runs: r.final_runs,
         free_run_error_pct: r.free_run_error_pct,
         initial_cost: r.initial_cost,
@@ -302,16 +301,22 @@ fn validation(g: &Gathered) -> Option<ModelValidation> {
 /// read from the trace is that member's).
 fn model_run(g: &Gathered, params: &[f64]) -> Option<(RunMetrics, Vec<TraceRow>)> {
     let model = g.model.as_ref()?;
-    let p = params_of(params)?;
+    let p = params_of(g, params)?;
     let reference = Reference::build(&g.spec.reference, g.spec.iterations).ok()?;
     // of an ensemble, the members' mean (its prediction, as `simulate`
     // gives it) and the first member's trace: one trace is one model's
     let mut plant = SurrogatePlant::new(model.first(), 1).ok()?;
-    let (m, trace) =
-        run_closed_loop_traced(&mut plant, &[p], &reference, &g.spec.loop_config, 0).ok()?;
+    let (m, trace) = run_closed_loop_traced(
+        &mut plant,
+        std::slice::from_ref(&p),
+        &reference,
+        &g.spec.loop_config,
+        0,
+    )
+    .ok()?;
     let source = twintune_plants::SimPlant::Model(model.clone());
     let runs =
-        twintune_control::member_runs(&source, *m.first()?, p, &reference, &g.spec.loop_config, 0)
+        twintune_control::member_runs(&source, *m.first()?, &p, &reference, &g.spec.loop_config, 0)
             .ok()?;
     Some((RunMetrics::members_mean(&runs), trace))
 }
@@ -386,7 +391,7 @@ fn panel_check(g: &Gathered) -> Option<PanelCheck> {
         if device.is_empty() {
             continue;
         }
-        let params = params_of(&c.params)?;
+        let params = params_of(g, &c.params)?;
         let (m, trace) = model_run(g, &c.params)?;
         controllers.push(check::controller_check(
             i,
@@ -637,7 +642,7 @@ fn result_json(
         optimize: OptimizeResult {
             random_walk: optimizer_summary(g, "chain-"),
             ga: optimizer_summary(g, "population-"),
-            best_params: named(&simulated_optimum(g)),
+            best_params: named(g.spec.loop_config.law.kind, &simulated_optimum(g)),
             scenarios: g.spec.robust.scenarios,
             aggregate: g.spec.robust.aggregate.name().to_string(),
             law: g.spec.loop_config.law.kind.name().to_string(),
@@ -669,7 +674,7 @@ fn result_json(
             validated: trial("validate"),
             final_trial: trial_result(fin),
             check: trial("check"),
-            ..RigResult::from_progress(rig_progress_view(&rig))
+            ..RigResult::from_progress(rig_progress_view(&rig, g.spec.loop_config.law.kind))
         },
         // a phase entered twice (adaptive collection) keeps its last time
         seconds: phase_seconds.iter().cloned().collect(),
@@ -813,7 +818,7 @@ pub fn build(
         ],
         crystal_curves: crystal.map(crystal_curves).unwrap_or_default(),
         model: model_val,
-        param_names: PARAM_NAMES.iter().map(|s| s.to_string()).collect(),
+        param_names: g.spec.param_names(),
         optimizers: histories(g),
         tradeoff: tradeoff_points(g),
         max_event_ratio: Some(g.spec.constraints.max_event_ratio),

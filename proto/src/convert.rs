@@ -3,15 +3,15 @@
 
 use crate::pb;
 use twintune_campaign::{
-    ArtifactInfo, ArtifactKind, CampaignSpec, CampaignState, CollectedSample, ParamBounds,
-    PlantSpec, SpecError,
+    ArtifactInfo, ArtifactKind, BoundsTable, CampaignSpec, CampaignState, CollectedSample,
+    ParamBounds, PlantSpec, SpecError,
 };
 use twintune_control::closed_loop::CostWeights;
 use twintune_control::controller::{
     ControlLaw, DeadbandIntegral, IntegralRestart, LawKind, Overshoot, SettleBand,
 };
 use twintune_control::{
-    Constraints, ControllerParams, LoopConfig, PARAM_NAMES, ReferenceSpec, RobustConfig, RunMetrics,
+    Constraints, ControllerParams, LoopConfig, ReferenceSpec, RobustConfig, RunMetrics,
 };
 
 fn usize_field(field: &str, v: u64) -> Result<usize, SpecError> {
@@ -204,7 +204,7 @@ impl TryFrom<&CampaignSpec> for pb::CampaignSpec {
             reference: Some((&s.reference).try_into()?),
             iterations: s.iterations as u64,
             r#loop: Some((&s.loop_config).into()),
-            start: s.start.to_array().to_vec(),
+            start: s.start.values().to_vec(),
             bounds: s
                 .bounds
                 .iter()
@@ -246,33 +246,21 @@ impl TryFrom<pb::CampaignSpec> for CampaignSpec {
     type Error = SpecError;
 
     fn try_from(s: pb::CampaignSpec) -> Result<Self, SpecError> {
-        let start: [f64; 8] = s.start.as_slice().try_into().map_err(|_| {
-            SpecError::new(
-                "start",
-                format!(
-                    "expected 8 values ({}), got {}",
-                    PARAM_NAMES.join(", "),
-                    s.start.len()
-                ),
-            )
-        })?;
-        let mut bounds: [Option<[f64; 2]>; 8] = [None; 8];
+        let loop_config: LoopConfig = s
+            .r#loop
+            .ok_or_else(|| SpecError::new("loop", "missing"))?
+            .try_into()?;
+        // P[0] in the order of the law's parameters, Lambda by name
+        let law = loop_config.law.kind;
+        let start =
+            ControllerParams::new(law, s.start).map_err(|e| twintune_campaign::start_error(&e))?;
+        let mut table = BoundsTable::new();
         for b in &s.bounds {
-            let Some(i) = PARAM_NAMES.iter().position(|n| *n == b.name) else {
-                return Err(SpecError::new(
-                    format!("bounds.{}", b.name),
-                    "unknown parameter",
-                ));
-            };
-            if bounds[i].replace([b.low, b.high]).is_some() {
+            if table.insert(b.name.clone(), [b.low, b.high]).is_some() {
                 return Err(SpecError::new(format!("bounds.{}", b.name), "given twice"));
             }
         }
-        let mut full = [[0.0; 2]; 8];
-        for (i, b) in bounds.iter().enumerate() {
-            full[i] =
-                b.ok_or_else(|| SpecError::new(format!("bounds.{}", PARAM_NAMES[i]), "missing"))?;
-        }
+        let bounds = ParamBounds::from_table(law, &table)?;
         Ok(CampaignSpec {
             name: s.name,
             reference: s
@@ -280,12 +268,9 @@ impl TryFrom<pb::CampaignSpec> for CampaignSpec {
                 .ok_or_else(|| SpecError::new("reference", "missing"))?
                 .try_into()?,
             iterations: usize_field("iterations", s.iterations)?,
-            loop_config: s
-                .r#loop
-                .ok_or_else(|| SpecError::new("loop", "missing"))?
-                .try_into()?,
-            start: ControllerParams::from_array(start),
-            bounds: ParamBounds::from_array(full),
+            loop_config,
+            start,
+            bounds,
             chains: s.chains,
             populations: s.populations,
             random_walk: serde_json::from_str(&s.random_walk_json)
@@ -576,8 +561,30 @@ mod tests {
     fn wire_spec_with_missing_bound_names_it() {
         let mut wire: pb::CampaignSpec = (&CampaignSpec::example()).try_into().unwrap();
         wire.bounds.retain(|b| b.name != "sigma_e");
-        let e = CampaignSpec::try_from(wire).unwrap_err();
+        let e = CampaignSpec::try_from(wire.clone()).unwrap_err();
         assert_eq!(e.field, "bounds.sigma_e");
+        wire.bounds.push(pb::Bound {
+            name: "gain".into(),
+            low: 0.0,
+            high: 1.0,
+        });
+        let e = CampaignSpec::try_from(wire).unwrap_err();
+        assert_eq!(e.field, "bounds.gain");
+        assert!(e.message.contains("paper law has no parameter"), "{e}");
+    }
+
+    #[test]
+    fn a_spec_of_another_law_round_trips_its_parameters() {
+        let mut s = CampaignSpec::example();
+        s.loop_config.law.kind = LawKind::Threshold;
+        s.start = LawKind::Threshold.start().with("ki_e", 30.0).unwrap();
+        s.bounds = twintune_campaign::ParamBounds::default_for(LawKind::Threshold);
+        s.bounds["kp_c"] = [0.5, 4.0];
+        let wire = pb::CampaignSpec::try_from(&s).unwrap();
+        assert_eq!(wire.start, s.start.values());
+        let back = CampaignSpec::try_from(wire).unwrap();
+        assert_eq!(back, s);
+        assert_eq!(back.start.law(), LawKind::Threshold);
     }
 
     #[test]

@@ -47,8 +47,8 @@ use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, oneshot};
 use tracing::{info, warn};
 use twintune_control::{
-    BatchPlant, CollectDesign, ControllerParams, LoopConfig, PARAM_NAMES, PlantError, Pulses,
-    Reference, ReferenceSpec, RunMetrics, TraceRow, UnknownDesign, run_closed_loop_pruned,
+    BatchPlant, CollectDesign, ControllerParams, LoopConfig, PlantError, Pulses, Reference,
+    ReferenceSpec, RunMetrics, TraceRow, UnknownDesign, run_closed_loop_pruned,
 };
 use twintune_line_protocol::ErrorCode;
 use twintune_proto::{metrics_to_pb, pb};
@@ -123,16 +123,6 @@ impl Job {
                 })
             }
             Some(pb::rig_job::Job::Trial(t)) => {
-                if t.params.len() != PARAM_NAMES.len() {
-                    return Err(format!(
-                        "trial params: expected {} values ({}), got {}",
-                        PARAM_NAMES.len(),
-                        PARAM_NAMES.join(", "),
-                        t.params.len()
-                    ));
-                }
-                let params = ControllerParams::from_slice(&t.params)
-                    .map_err(|e| format!("trial params: {e}"))?;
                 if t.iterations > max {
                     return Err(format!(
                         "trial asks for {} iterations, the rig allows at most {max} pulses per trial",
@@ -154,6 +144,9 @@ impl Job {
                     .try_into()
                     .map_err(|e| format!("trial {e}"))?;
                 cfg.validate().map_err(|e| format!("trial {e}"))?;
+                // the values are the parameters of the law the trial runs
+                let params = ControllerParams::new(cfg.law.kind, t.params)
+                    .map_err(|e| format!("trial params: {e}"))?;
                 if cfg.law.vmax_volts > limits.vmax_volts {
                     return Err(format!(
                         "trial asks for vmax {} V, rig limit is {} V",

@@ -48,7 +48,7 @@ use twintune_proto::pb::model_service_client::ModelServiceClient;
 use twintune_proto::pb::worker_service_client::WorkerServiceClient;
 use twintune_proto::{MAX_MESSAGE_BYTES, pb};
 use twintune_store::{MemoryStore, Store};
-use twintune_surrogate::{ModelFile, Preset, TrainConfig};
+use twintune_surrogate::{ModelSet, Preset, TrainConfig};
 use twintune_tests::{Proc, twintune_bin_of};
 use twintune_worker::{PlantSource, WorkerConfig, evaluate_batch};
 
@@ -628,7 +628,7 @@ async fn dispatch_part() {
 /// The plant of a real-plant run, as the worker would hold it.
 #[derive(Clone)]
 enum RealPlant {
-    Surrogate(Arc<ModelFile>),
+    Surrogate(Arc<ModelSet>),
     Crystal {
         toml: String,
         params: Arc<CrystalParams>,
@@ -847,7 +847,7 @@ async fn through_cluster(
                 kind: pb::ArtifactKind::Model as i32,
                 id: model.id().to_string(),
                 name: "bench-compact".into(),
-                data: model.to_bytes(),
+                data: model.as_bytes().to_vec(),
                 labels: Default::default(),
             })
             .await
@@ -932,7 +932,7 @@ fn surrogate() -> RealPlant {
          surrogate ({epochs} epochs) in {:.1} s",
         started.elapsed().as_secs_f64()
     );
-    RealPlant::Surrogate(Arc::new(model))
+    RealPlant::Surrogate(Arc::new(ModelSet::single(model)))
 }
 
 /// The simulated crystal of `examples/crystal.toml`.

@@ -513,7 +513,9 @@ fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
         .map(|k| f(&v[k]))
         .collect()
     };
-    let start = twintune_control::ControllerParams::PAPER_SIMULATED.to_array();
+    let start = twintune_control::ControllerParams::paper_simulated()
+        .values()
+        .to_vec();
     for (i, c) in controllers.iter().enumerate() {
         assert_eq!(c["index"], i, "{c}");
         let runs = c["device_runs"].as_array().unwrap();

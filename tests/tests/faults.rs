@@ -577,8 +577,8 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
             campaign_id: "flood".into(),
             job: Some(pb::rig_job::Job::Trial(pb::TrialJob {
                 params: {
-                    let mut p = twintune_control::ControllerParams::PAPER_SIMULATED
-                        .to_array()
+                    let mut p = twintune_control::ControllerParams::paper_simulated()
+                        .values()
                         .to_vec();
                     p[0] = kp;
                     p

@@ -199,6 +199,48 @@ fn bad_input_exits_2_naming_the_problem() {
     std::fs::write(&bad_params, "kp_c = 1.0\nki_c = nan\nkp_e = 1\nki_e = 1\neps_c = 1\neps_e = 1\nsigma_c = 0\nsigma_e = 0\n").unwrap();
     let unknown = dir.path().join("u.toml");
     std::fs::write(&unknown, "kp_c = 1.0\nki_c = 1\nkp_e = 1\nki_e = 1\neps_c = 1\neps_e = 1\nsigma_c = 0\nsigma_e = 0\nkd = 3\n").unwrap();
+    // [start] and [bounds] of `optimize --config` are the law's parameters
+    let all_bounds = "kp_c = [0.0, 10.0]\nki_c = [0.0, 600.0]\nkp_e = [0.0, 10.0]\n\
+        ki_e = [0.0, 400.0]\neps_c = [0.0, 5.0]\neps_e = [0.0, 5.0]\n\
+        sigma_c = [0.0, 0.5]\nsigma_e = [0.0, 0.5]\n";
+    let optimize_config = |name: &str, text: &str| {
+        let path = dir.path().join(name);
+        std::fs::write(&path, text).unwrap();
+        vec![
+            "optimize".to_string(),
+            "--algo".into(),
+            "rw".into(),
+            "--config".into(),
+            path.display().to_string(),
+            "--budget".into(),
+            "2".into(),
+        ]
+    };
+    let start_unknown = optimize_config(
+        "start-unknown.toml",
+        "[loop]\nlaw = \"threshold\"\n[start]\nkp_c = 1.0\nkd = 3.0\n",
+    );
+    let bounds_missing = optimize_config(
+        "bounds-missing.toml",
+        &format!(
+            "[bounds]\n{}",
+            all_bounds.replace("eps_e = [0.0, 5.0]\n", "")
+        ),
+    );
+    let bounds_inverted = optimize_config(
+        "bounds-inverted.toml",
+        &format!(
+            "[bounds]\n{}",
+            all_bounds.replace("ki_e = [0.0, 400.0]", "ki_e = [400.0, 0.0]")
+        ),
+    );
+    let bounds_outside = optimize_config(
+        "bounds-outside.toml",
+        &format!(
+            "[bounds]\n{}",
+            all_bounds.replace("sigma_c = [0.0, 0.5]", "sigma_c = [-0.5, 0.5]")
+        ),
+    );
     let bad_crystal = dir.path().join("c.toml");
     std::fs::write(
         &bad_crystal,
@@ -208,6 +250,13 @@ fn bad_input_exits_2_naming_the_problem() {
     )
     .unwrap();
     let cases: Vec<(Vec<String>, &str)> = vec![
+        (
+            start_unknown,
+            "start.kd: the threshold law has no parameter \"kd\"",
+        ),
+        (bounds_missing, "bounds.eps_e: missing"),
+        (bounds_inverted, "bounds.ki_e: min 400 must be below max 0"),
+        (bounds_outside, "bounds.sigma_c: min -0.5 must be >= 0"),
         (
             vec![
                 "simulate".into(),

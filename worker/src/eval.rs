@@ -83,7 +83,7 @@ fn run_group(
     let mut out = Vec::new();
     let mut good: Vec<(u64, ControllerParams, Option<Score>)> = Vec::new();
     for t in tasks {
-        match ControllerParams::from_slice(&t.params) {
+        match ControllerParams::new(cfg.law.kind, t.params.clone()) {
             Ok(p) => good.push((t.task, p, t.prune.map(Score::from))),
             Err(e) => out.push(failed(t.task, e.to_string())),
         }
@@ -91,7 +91,7 @@ fn run_group(
     if good.is_empty() {
         return Ok(out);
     }
-    let params: Vec<ControllerParams> = good.iter().map(|g| g.1).collect();
+    let params: Vec<ControllerParams> = good.iter().map(|g| g.1.clone()).collect();
     let limits: Vec<Option<Score>> = good.iter().map(|g| g.2).collect();
     let runs = scenarios(&reference, ctx.seed, &robust, cfg.law.vmax_volts);
     // Split over the worker's cores, so it uses them even while the
@@ -199,7 +199,7 @@ mod tests {
 
     #[test]
     fn every_task_gets_a_finite_cost_and_metrics() {
-        let p = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
+        let p = ControllerParams::paper_simulated().values().to_vec();
         let b = batch(vec![p.clone(), p]);
         let r = evaluate_batch(&b, &sources(&b));
         assert_eq!(r.len(), 2);
@@ -212,7 +212,7 @@ mod tests {
 
     #[test]
     fn bad_parameter_vector_fails_alone() {
-        let p = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
+        let p = ControllerParams::paper_simulated().values().to_vec();
         let b = batch(vec![p, vec![1.0; 3]]);
         let r = evaluate_batch(&b, &sources(&b));
         let bad = r.iter().find(|x| x.task == 1).unwrap();
@@ -222,7 +222,7 @@ mod tests {
 
     #[test]
     fn missing_plant_fails_every_task_of_its_context() {
-        let p = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
+        let p = ControllerParams::paper_simulated().values().to_vec();
         let b = batch(vec![p.clone(), p]);
         let r = evaluate_batch(&b, &[Err("model m: download: not found".into())]);
         assert_eq!(r.len(), 2);
@@ -253,8 +253,8 @@ mod tests {
 
     #[test]
     fn an_empty_robust_section_scores_the_campaign_run_alone() {
-        let p = ControllerParams::PAPER_SIMULATED;
-        let b = batch(vec![p.to_array().to_vec()]);
+        let p = ControllerParams::paper_simulated();
+        let b = batch(vec![p.values().to_vec()]);
         let r = evaluate_batch(&b, &sources(&b));
         let (crystal, reference) = plant_and_reference(&b);
         let mut plant = CrystalBatch::new(&crystal, 1, 1);
@@ -268,7 +268,7 @@ mod tests {
     /// closed loop for the one candidate `params`.
     fn by_hand(
         runs: &[Scenario],
-        params: ControllerParams,
+        params: &ControllerParams,
         plant: &mut dyn FnMut(&Scenario) -> Box<dyn BatchPlant>,
     ) -> Vec<RunMetrics> {
         runs.iter()
@@ -280,7 +280,7 @@ mod tests {
                 }
                 twintune_control::run_closed_loop(
                     plant.as_mut(),
-                    &[params],
+                    std::slice::from_ref(params),
                     &sc.reference,
                     &LoopConfig::default(),
                 )
@@ -291,10 +291,13 @@ mod tests {
 
     #[test]
     fn a_robust_context_aggregates_its_scenarios() {
-        let p = ControllerParams::PAPER_SIMULATED;
-        let other =
-            ControllerParams::from_slice(&[40.0, 40.0, 4.0, 4.0, 40.0, 40.0, 1.0, 1.0]).unwrap();
-        let mut b = batch(vec![p.to_array().to_vec(), other.to_array().to_vec()]);
+        let p = ControllerParams::paper_simulated();
+        let other = ControllerParams::new(
+            twintune_control::LawKind::Paper,
+            vec![40.0, 40.0, 4.0, 4.0, 40.0, 40.0, 1.0, 1.0],
+        )
+        .unwrap();
+        let mut b = batch(vec![p.values().to_vec(), other.values().to_vec()]);
         let cfg = RobustConfig {
             aggregate: twintune_control::Aggregate::Worst,
             ..robust(3)
@@ -306,7 +309,7 @@ mod tests {
         let runs = scenarios(&reference, 1, &cfg, LoopConfig::default().law.vmax_volts);
         assert_eq!(runs.len(), 3);
         for (lane, params) in [p, other].into_iter().enumerate() {
-            let costs: Vec<f64> = by_hand(&runs, params, &mut |sc| {
+            let costs: Vec<f64> = by_hand(&runs, &params, &mut |sc| {
                 Box::new(CrystalBatch::new(&crystal, sc.plant_seed, 1))
             })
             .iter()
@@ -340,11 +343,15 @@ mod tests {
         let candidates: Vec<ControllerParams> = (0..10)
             .map(|k| {
                 let g = 0.5 + 0.6 * k as f64;
-                ControllerParams::from_slice(&[g, 10.0 * g, g, 4.0, 0.2, 0.2, 0.0, 0.0]).unwrap()
+                ControllerParams::new(
+                    twintune_control::LawKind::Paper,
+                    vec![g, 10.0 * g, g, 4.0, 0.2, 0.2, 0.0, 0.0],
+                )
+                .unwrap()
             })
             .collect();
         assert!(candidates.len() > 2 * MIN_CHUNK);
-        let mut b = batch(candidates.iter().map(|p| p.to_array().to_vec()).collect());
+        let mut b = batch(candidates.iter().map(|p| p.values().to_vec()).collect());
         let robust = robust(4);
         b.contexts[0].robust_json = twintune_proto::robust_json(&robust);
         let r = evaluate_batch(&b, &[Ok(PlantSource::Model(set.clone()))]);
@@ -352,7 +359,7 @@ mod tests {
         let runs = scenarios(&reference, 1, &robust, LoopConfig::default().law.vmax_volts);
         for (lane, params) in candidates.into_iter().enumerate() {
             // by hand: each scenario on its own plant, one candidate at a time
-            let per = by_hand(&runs, params, &mut |_| {
+            let per = by_hand(&runs, &params, &mut |_| {
                 Box::new(SurrogatePlant::new(&model, 1).unwrap())
             });
             let want = twintune_control::robust::combine(&per, &robust);
@@ -415,10 +422,14 @@ mod tests {
         let candidates: Vec<ControllerParams> = (0..6)
             .map(|k| {
                 let g = 0.5 + 0.8 * k as f64;
-                ControllerParams::from_slice(&[g, 10.0 * g, g, 4.0, 0.2, 0.2, 0.0, 0.0]).unwrap()
+                ControllerParams::new(
+                    twintune_control::LawKind::Paper,
+                    vec![g, 10.0 * g, g, 4.0, 0.2, 0.2, 0.0, 0.0],
+                )
+                .unwrap()
             })
             .collect();
-        let mut b = batch(candidates.iter().map(|p| p.to_array().to_vec()).collect());
+        let mut b = batch(candidates.iter().map(|p| p.values().to_vec()).collect());
         let robust = robust(2);
         b.contexts[0].robust_json = twintune_proto::robust_json(&robust);
         let r = evaluate_batch(&b, &[Ok(PlantSource::Model(set.clone()))]);
@@ -431,7 +442,7 @@ mod tests {
                 .members()
                 .iter()
                 .flat_map(|m| {
-                    by_hand(&runs, params, &mut |_| {
+                    by_hand(&runs, &params, &mut |_| {
                         Box::new(SurrogatePlant::new(m, 1).unwrap())
                     })
                 })
@@ -462,7 +473,7 @@ mod tests {
 
     #[test]
     fn a_bad_robust_section_fails_its_tasks_naming_the_field() {
-        let p = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
+        let p = ControllerParams::paper_simulated().values().to_vec();
         let mut b = batch(vec![p]);
         b.contexts[0].robust_json = twintune_proto::robust_json(&robust(0));
         let r = evaluate_batch(&b, &sources(&b));

@@ -5,8 +5,8 @@
 //! once it can no longer beat its chain's incumbent (the same walk).
 
 use twintune_control::{
-    Constraints, ControllerParams, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec, RobustConfig,
-    Scenario, evaluate,
+    Constraints, ControllerParams, LoopConfig, Reference, ReferenceSpec, RobustConfig, Scenario,
+    evaluate,
 };
 use twintune_optim::{Bounds, Evaluation, RandomWalk, RandomWalkConfig, Shrink};
 use twintune_proto::pb;
@@ -19,8 +19,6 @@ pub fn search(
     model: &PlantSource,
     s: &pb::RefineSearch,
 ) -> Result<Vec<pb::SearchCandidate>, String> {
-    let bounds = Bounds::new(s.lower.clone(), s.upper.clone(), &PARAM_NAMES)
-        .map_err(|e| format!("search box: {e}"))?;
     if s.chains == 0 || s.budget == 0 {
         return Err("search needs at least one chain and one evaluation".into());
     }
@@ -37,6 +35,10 @@ pub fn search(
         .ok_or("search has no loop config")?
         .try_into()
         .map_err(|e: twintune_campaign::SpecError| e.to_string())?;
+    // the box is over the parameters of the law the search runs
+    let law = cfg.law.kind;
+    let bounds = Bounds::new(s.lower.clone(), s.upper.clone(), &law.param_names())
+        .map_err(|e| format!("search box: {e}"))?;
     let center: Vec<f64> = s
         .center
         .iter()
@@ -75,7 +77,7 @@ pub fn search(
         }
         let params = asks
             .iter()
-            .map(|(_, a)| ControllerParams::from_slice(&a.params).map_err(|e| e.to_string()))
+            .map(|(_, a)| ControllerParams::new(law, a.params.clone()).map_err(|e| e.to_string()))
             .collect::<Result<Vec<_>, _>>()?;
         // a fresh plant per step (every run starts from the model's start
         // state), on one thread: the worker runs a search per job

@@ -342,8 +342,8 @@ mod tests {
     }
 
     fn search_job(chains: u32) -> pb::TrainJob {
-        let center = twintune_control::ControllerParams::PAPER_SIMULATED
-            .to_array()
+        let center = twintune_control::ControllerParams::paper_simulated()
+            .values()
             .to_vec();
         let (lower, upper): (Vec<f64>, Vec<f64>) = center
             .iter()

@@ -65,10 +65,7 @@ pub fn campaign_result(c: &Campaign) -> pb::CampaignResult {
         .collect();
     pb::CampaignResult {
         status: Some(campaign_status(c)),
-        param_names: twintune_control::PARAM_NAMES
-            .iter()
-            .map(|s| s.to_string())
-            .collect(),
+        param_names: c.spec().param_names(),
         optimizers,
         overall: Some(overall),
         spec: pb::CampaignSpec::try_from(c.spec()).ok(),

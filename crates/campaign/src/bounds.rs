@@ -1,52 +1,131 @@
-//! Lambda, the box the optimisers search: `[min, max]` for each parameter of
-//! the controller's list ([`PARAM_NAMES`]), in that order. In TOML and JSON a
-//! table keyed by those names, exactly as a struct with one field per name
-//! would be, but derived from the list itself so the two cannot drift apart.
+//! Lambda, the box the optimisers search: `[min, max]` for each parameter
+//! the campaign's law declares ([`LawKind::params`]), in that order. In TOML
+//! and JSON a table keyed by those names; read as a [`BoundsTable`] and
+//! checked against the law ([`ParamBounds::from_table`]), because which
+//! names a table may hold depends on the law named beside it.
 
-use crate::SpecError;
-use serde::de::{self, Deserializer, MapAccess, SeqAccess, Visitor};
-use serde::ser::{SerializeStruct, Serializer};
-use serde::{Deserialize, Serialize};
-use std::fmt;
+use std::collections::BTreeMap;
 use std::ops::{Index, IndexMut};
-use twintune_control::{DEFAULT_LAMBDA, PARAM_NAMES};
+
+use serde::Serialize;
+use serde::ser::{SerializeMap, Serializer};
+use twintune_control::LawKind;
 use twintune_optim::Bounds;
 
-const N: usize = PARAM_NAMES.len();
+use crate::SpecError;
 
-/// Lambda: `[min, max]` per parameter, in [`PARAM_NAMES`] order.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct ParamBounds([[f64; 2]; N]);
+/// Bounds as written: a table by name, not yet checked against a law.
+pub type BoundsTable = BTreeMap<String, [f64; 2]>;
+
+/// Lambda: `[min, max]` per parameter of one law, in its declared order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ParamBounds {
+    law: LawKind,
+    b: Vec<[f64; 2]>,
+}
 
 impl ParamBounds {
-    /// In [`PARAM_NAMES`] order.
-    pub fn to_array(&self) -> [[f64; 2]; N] {
-        self.0
+    /// The law's default Lambda.
+    pub fn default_for(law: LawKind) -> Self {
+        ParamBounds {
+            law,
+            b: law.lambda(),
+        }
     }
 
-    pub fn from_array(a: [[f64; 2]; N]) -> Self {
-        ParamBounds(a)
+    /// A table with every parameter of `law` and nothing else; errors name
+    /// `bounds.<parameter>`. The values are checked by [`Self::validate`].
+    pub fn from_table(law: LawKind, table: &BoundsTable) -> Result<Self, SpecError> {
+        if let Some(name) = table.keys().find(|n| law.param_index(n).is_none()) {
+            return Err(SpecError::new(
+                format!("bounds.{name}"),
+                format!(
+                    "the {law} law has no parameter {name:?} (its parameters: {})",
+                    law.param_names().join(", ")
+                ),
+            ));
+        }
+        let b = law
+            .params()
+            .iter()
+            .map(|d| {
+                table.get(d.name).copied().ok_or_else(|| {
+                    SpecError::new(
+                        format!("bounds.{}", d.name),
+                        format!("missing (the {law} law's bounds name every parameter)"),
+                    )
+                })
+            })
+            .collect::<Result<_, _>>()?;
+        Ok(ParamBounds { law, b })
     }
 
-    /// `(name, [min, max])` in [`PARAM_NAMES`] order.
+    pub fn to_table(&self) -> BoundsTable {
+        self.iter().map(|(n, b)| (n.to_string(), b)).collect()
+    }
+
+    pub fn law(&self) -> LawKind {
+        self.law
+    }
+
+    /// In the law's order.
+    pub fn as_slice(&self) -> &[[f64; 2]] {
+        &self.b
+    }
+
+    /// `(name, [min, max])` in the law's order.
     pub fn iter(&self) -> impl Iterator<Item = (&'static str, [f64; 2])> + '_ {
-        PARAM_NAMES.iter().copied().zip(self.0)
+        self.law
+            .params()
+            .iter()
+            .map(|d| d.name)
+            .zip(self.b.iter().copied())
     }
 
-    /// The bound of parameter `name`; `None` for a name not in [`PARAM_NAMES`].
+    /// The bound of parameter `name`; `None` for a name the law lacks.
     pub fn get(&self, name: &str) -> Option<&[f64; 2]> {
-        index_of(name).map(|i| &self.0[i])
+        self.law.param_index(name).map(|i| &self.b[i])
     }
 
     pub fn get_mut(&mut self, name: &str) -> Option<&mut [f64; 2]> {
-        index_of(name).map(|i| &mut self.0[i])
+        self.law.param_index(name).map(|i| &mut self.b[i])
+    }
+
+    /// Every bound finite, `min < max`, and `min` at least what the law
+    /// allows; errors name `bounds.<parameter>`.
+    pub fn validate(&self) -> Result<(), SpecError> {
+        for (d, &[lo, hi]) in self.law.params().iter().zip(&self.b) {
+            let field = || format!("bounds.{}", d.name);
+            if !(lo.is_finite() && hi.is_finite()) {
+                return Err(SpecError::new(
+                    field(),
+                    format!("[{lo}, {hi}] is not finite"),
+                ));
+            }
+            if lo >= hi {
+                return Err(SpecError::new(
+                    field(),
+                    format!("min {lo} must be below max {hi}"),
+                ));
+            }
+            if lo < d.min {
+                return Err(SpecError::new(
+                    field(),
+                    format!(
+                        "min {lo} must be >= {} (the {} law's limit)",
+                        d.min, self.law
+                    ),
+                ));
+            }
+        }
+        Ok(())
     }
 
     pub fn to_bounds(&self) -> Result<Bounds, SpecError> {
         Bounds::new(
-            self.0.iter().map(|b| b[0]).collect(),
-            self.0.iter().map(|b| b[1]).collect(),
-            &PARAM_NAMES,
+            self.b.iter().map(|b| b[0]).collect(),
+            self.b.iter().map(|b| b[1]).collect(),
+            &self.law.param_names(),
         )
         .map_err(|e| SpecError::new("bounds", e.to_string()))
     }
@@ -54,138 +133,50 @@ impl ParamBounds {
 
 impl Default for ParamBounds {
     fn default() -> Self {
-        ParamBounds::from_array(DEFAULT_LAMBDA)
+        ParamBounds::default_for(LawKind::default())
     }
 }
 
-fn index_of(name: &str) -> Option<usize> {
-    PARAM_NAMES.iter().position(|n| *n == name)
-}
-
-/// Panics on a name not in [`PARAM_NAMES`], like a map's index; use
+/// Panics on a name the law lacks, like a map's index; use
 /// [`ParamBounds::get`] for names from outside.
 impl Index<&str> for ParamBounds {
     type Output = [f64; 2];
 
     fn index(&self, name: &str) -> &[f64; 2] {
+        let law = self.law;
         self.get(name)
-            .unwrap_or_else(|| panic!("no parameter {name:?} in {PARAM_NAMES:?}"))
+            .unwrap_or_else(|| panic!("the {law} law has no parameter {name:?}"))
     }
 }
 
 impl IndexMut<&str> for ParamBounds {
     fn index_mut(&mut self, name: &str) -> &mut [f64; 2] {
+        let law = self.law;
         self.get_mut(name)
-            .unwrap_or_else(|| panic!("no parameter {name:?} in {PARAM_NAMES:?}"))
+            .unwrap_or_else(|| panic!("the {law} law has no parameter {name:?}"))
     }
 }
 
-// Serialised and parsed as serde's derive does a struct with
-// `deny_unknown_fields` and one `[f64; 2]` field per name, so files and stored
-// specs read as before and every error reads the same.
-
+/// A table by name in the law's order: what a struct with one `[f64; 2]`
+/// field per name wrote, so files and stored specs read as before.
 impl Serialize for ParamBounds {
     fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        let mut st = s.serialize_struct("ParamBounds", N)?;
+        let mut m = s.serialize_map(Some(self.b.len()))?;
         for (name, b) in self.iter() {
-            st.serialize_field(name, &b)?;
+            m.serialize_entry(name, &b)?;
         }
-        st.end()
-    }
-}
-
-impl<'de> Deserialize<'de> for ParamBounds {
-    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        d.deserialize_struct("ParamBounds", &PARAM_NAMES, BoundsVisitor)
-    }
-}
-
-/// A key of the table: the index of its name in [`PARAM_NAMES`].
-struct Field(usize);
-
-impl<'de> Deserialize<'de> for Field {
-    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        d.deserialize_identifier(FieldVisitor)
-    }
-}
-
-struct FieldVisitor;
-
-impl Visitor<'_> for FieldVisitor {
-    type Value = Field;
-
-    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
-        f.write_str("field identifier")
-    }
-
-    fn visit_u64<E: de::Error>(self, v: u64) -> Result<Field, E> {
-        usize::try_from(v)
-            .ok()
-            .filter(|i| *i < N)
-            .map(Field)
-            .ok_or_else(|| {
-                E::invalid_value(
-                    de::Unexpected::Unsigned(v),
-                    &format!("field index 0 <= i < {N}").as_str(),
-                )
-            })
-    }
-
-    fn visit_str<E: de::Error>(self, v: &str) -> Result<Field, E> {
-        index_of(v)
-            .map(Field)
-            .ok_or_else(|| E::unknown_field(v, &PARAM_NAMES))
-    }
-
-    fn visit_bytes<E: de::Error>(self, v: &[u8]) -> Result<Field, E> {
-        self.visit_str(&String::from_utf8_lossy(v))
-    }
-}
-
-struct BoundsVisitor;
-
-impl<'de> Visitor<'de> for BoundsVisitor {
-    type Value = ParamBounds;
-
-    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
-        f.write_str("struct ParamBounds")
-    }
-
-    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<ParamBounds, A::Error> {
-        let mut out = [[0.0; 2]; N];
-        for (i, b) in out.iter_mut().enumerate() {
-            *b = seq.next_element()?.ok_or_else(|| {
-                de::Error::invalid_length(
-                    i,
-                    &format!("struct ParamBounds with {N} elements").as_str(),
-                )
-            })?;
-        }
-        Ok(ParamBounds(out))
-    }
-
-    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<ParamBounds, A::Error> {
-        let mut got: [Option<[f64; 2]>; N] = [None; N];
-        while let Some(Field(i)) = map.next_key()? {
-            if got[i].is_some() {
-                return Err(de::Error::duplicate_field(PARAM_NAMES[i]));
-            }
-            got[i] = Some(map.next_value()?);
-        }
-        let mut out = [[0.0; 2]; N];
-        for (i, b) in got.into_iter().enumerate() {
-            out[i] = b.ok_or_else(|| de::Error::missing_field(PARAM_NAMES[i]))?;
-        }
-        Ok(ParamBounds(out))
+        m.end()
     }
 }
 
 #[cfg(test)]
 mod tests {
+    use serde::Deserialize;
+
     use super::*;
 
-    /// The struct the bounds were before they were derived from the list:
-    /// the format must not change.
+    /// The struct the bounds were before they came from the law: the
+    /// format must not change.
     #[derive(Debug, PartialEq, Serialize, Deserialize)]
     #[serde(deny_unknown_fields)]
     struct Fields {
@@ -203,9 +194,13 @@ mod tests {
         ki_e = [0.0, 400.0]\neps_c = [0.0, 5.0]\neps_e = [0.0, 5.0]\n\
         sigma_c = [0.0, 0.5]\nsigma_e = [0.0, 0.5]\n";
 
+    fn read(text: &str, law: LawKind) -> Result<ParamBounds, SpecError> {
+        ParamBounds::from_table(law, &toml::from_str(text).unwrap())
+    }
+
     #[test]
     fn reads_and_writes_as_one_field_per_parameter() {
-        let b: ParamBounds = toml::from_str(TOML).unwrap();
+        let b = read(TOML, LawKind::Paper).unwrap();
         assert_eq!(b, ParamBounds::default());
         assert_eq!(b["ki_e"], [0.0, 400.0]);
         let f: Fields = toml::from_str(TOML).unwrap();
@@ -214,37 +209,52 @@ mod tests {
             serde_json::to_string(&f).unwrap()
         );
         assert_eq!(toml::to_string(&b).unwrap(), toml::to_string(&f).unwrap());
-        let json = serde_json::to_string(&f).unwrap();
-        assert_eq!(serde_json::from_str::<ParamBounds>(&json).unwrap(), b);
-    }
-
-    #[test]
-    fn bad_tables_fail_as_the_struct_did() {
-        let missing = TOML.replace("sigma_e = [0.0, 0.5]\n", "");
-        let unknown = format!("{TOML}kp_x = [0.0, 1.0]\n");
-        let twice = r#"{"kp_c": [0.0, 1.0], "kp_c": [0.0, 2.0]}"#;
-        for text in [missing.as_str(), unknown.as_str()] {
-            let ours = toml::from_str::<ParamBounds>(text).unwrap_err().to_string();
-            let theirs = toml::from_str::<Fields>(text).unwrap_err().to_string();
-            assert_eq!(ours.replace("ParamBounds", "Fields"), theirs);
-        }
+        let t = read(TOML, LawKind::Threshold).unwrap();
+        assert_eq!((t.law(), t.as_slice()), (LawKind::Threshold, b.as_slice()));
         assert_eq!(
-            serde_json::from_str::<ParamBounds>(twice)
-                .unwrap_err()
-                .to_string(),
-            serde_json::from_str::<Fields>(twice)
-                .unwrap_err()
-                .to_string()
+            ParamBounds::from_table(LawKind::Paper, &b.to_table()),
+            Ok(b)
         );
     }
 
     #[test]
-    fn names_index_in_list_order() {
+    fn bad_tables_name_the_parameter() {
+        let missing = TOML.replace("sigma_e = [0.0, 0.5]\n", "");
+        let err = read(&missing, LawKind::Paper).unwrap_err();
+        assert_eq!(err.field, "bounds.sigma_e");
+        assert!(err.message.contains("missing"), "{err}");
+        let unknown = format!("{TOML}kp_x = [0.0, 1.0]\n");
+        let err = read(&unknown, LawKind::Threshold).unwrap_err();
+        assert_eq!(err.field, "bounds.kp_x");
+        assert!(
+            err.message.contains("threshold law has no parameter"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn values_outside_what_the_law_allows_are_refused() {
+        for (b, want) in [
+            ([1.0, f64::NAN], "not finite"),
+            ([2.0, 1.0], "below max"),
+            ([-1.0, 1.0], ">= 0"),
+        ] {
+            let mut p = ParamBounds::default();
+            p["eps_e"] = b;
+            let err = p.validate().unwrap_err();
+            assert_eq!(err.field, "bounds.eps_e", "{b:?}");
+            assert!(err.message.contains(want), "{err}");
+        }
+        assert!(ParamBounds::default().validate().is_ok());
+    }
+
+    #[test]
+    fn names_index_in_the_law_order() {
         let mut b = ParamBounds::default();
         b["eps_e"] = [1.0, 2.0];
-        assert_eq!(b.to_array()[5], [1.0, 2.0]);
+        assert_eq!(b.as_slice()[5], [1.0, 2.0]);
         assert_eq!(b.get("nope"), None);
         let names: Vec<_> = b.iter().map(|(n, _)| n).collect();
-        assert_eq!(names, PARAM_NAMES);
+        assert_eq!(names, LawKind::Paper.param_names());
     }
 }

@@ -13,14 +13,14 @@ pub mod rig;
 mod spec;
 mod work;
 
-pub use bounds::ParamBounds;
+pub use bounds::{BoundsTable, ParamBounds};
 pub use error::SpecError;
 pub use records::{ArtifactInfo, ArtifactKind, CampaignState, CollectedSample, LearningPoint};
 pub use rig::{
     AbortPolicy, CollectPlan, ConfirmPlan, MAX_RELAYS, ModelCheckPlan, PanelCenter, REFINE_METHODS,
     RefinePlan, RigPlan, TrainPlan,
 };
-pub use spec::{CampaignSpec, PlantSpec};
+pub use spec::{CampaignSpec, PlantSpec, start_error, start_of};
 pub use work::{
     CollectJob, EvalBatch, EvalContext, EvalResult, EvalTask, JobResult, MAX_MEMBERS, Measured,
     RefineSearch, RigJob, RigTelemetry, RigWork, SearchCandidate, TrainJob, TrainResult,

@@ -4,12 +4,13 @@
 //! full by the coordinator before anything is stored.
 
 use crate::SpecError;
-use crate::bounds::ParamBounds;
+use crate::bounds::{BoundsTable, ParamBounds};
 use crate::rig::{MIN_COLLECTION, RigPlan};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use twintune_control::{
-    Constraints, ControllerParams, LoopConfig, PARAM_NAMES, Reference, ReferenceSpec, RobustConfig,
+    Constraints, ControllerParams, LawKind, LoopConfig, ParamTable, ParamsError, Reference,
+    ReferenceSpec, RobustConfig,
 };
 use twintune_optim::{Ga, GaConfig, OptimError, Optimizer, RandomWalk, RandomWalkConfig};
 
@@ -26,15 +27,22 @@ pub enum PlantSpec {
     FromRig,
 }
 
+/// Stored and sent as JSON with P[0] and Lambda as tables by name; read
+/// back through [`SpecRecord`], which checks those tables against the law of
+/// `loop_config` (a spec written before laws had parameters of their own
+/// names no law, so it reads as the paper's).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "SpecRecord")]
 pub struct CampaignSpec {
     pub name: String,
     pub reference: ReferenceSpec,
     /// Control iterations per evaluation run.
     pub iterations: usize,
     pub loop_config: LoopConfig,
-    /// P[0]: chain 0 and every GA population start from it.
+    /// P[0], parameters of the law of `loop_config`: chain 0 and every GA
+    /// population start from it.
     pub start: ControllerParams,
+    /// Lambda, over the parameters of the law of `loop_config`.
     pub bounds: ParamBounds,
     pub chains: u32,
     pub populations: u32,
@@ -56,6 +64,68 @@ pub struct CampaignSpec {
     pub rig: Option<RigPlan>,
 }
 
+/// [`CampaignSpec`] as stored, with P[0] and Lambda not yet checked
+/// against the law.
+#[derive(Deserialize)]
+struct SpecRecord {
+    name: String,
+    reference: ReferenceSpec,
+    iterations: usize,
+    loop_config: LoopConfig,
+    start: ParamTable,
+    bounds: BoundsTable,
+    chains: u32,
+    populations: u32,
+    random_walk: RandomWalkConfig,
+    ga: GaConfig,
+    plant: PlantSpec,
+    seed: u64,
+    #[serde(default)]
+    robust: RobustConfig,
+    #[serde(default)]
+    constraints: Constraints,
+    #[serde(default)]
+    rig: Option<RigPlan>,
+}
+
+impl TryFrom<SpecRecord> for CampaignSpec {
+    type Error = SpecError;
+
+    fn try_from(r: SpecRecord) -> Result<Self, SpecError> {
+        let law = r.loop_config.law.kind;
+        Ok(CampaignSpec {
+            name: r.name,
+            reference: r.reference,
+            iterations: r.iterations,
+            loop_config: r.loop_config,
+            start: start_of(law, &r.start)?,
+            bounds: ParamBounds::from_table(law, &r.bounds)?,
+            chains: r.chains,
+            populations: r.populations,
+            random_walk: r.random_walk,
+            ga: r.ga,
+            plant: r.plant,
+            seed: r.seed,
+            robust: r.robust,
+            constraints: r.constraints,
+            rig: r.rig,
+        })
+    }
+}
+
+/// P[0] from a table, errors naming `start.<parameter>`.
+pub fn start_of(law: LawKind, table: &ParamTable) -> Result<ControllerParams, SpecError> {
+    ControllerParams::from_table(law, table).map_err(|e| start_error(&e))
+}
+
+/// A bad P[0], naming `start.<parameter>` where it is about one.
+pub fn start_error(e: &ParamsError) -> SpecError {
+    match e.param() {
+        Some(name) => SpecError::new(format!("start.{name}"), e.to_string()),
+        None => SpecError::new("start", e.to_string()),
+    }
+}
+
 /// The TOML file as written by a user; [`CampaignSpec::from_toml_file`] turns
 /// it into a spec (reading the crystal file and a CSV reference).
 #[derive(Deserialize)]
@@ -68,10 +138,10 @@ struct CampaignFile {
     iterations: usize,
     #[serde(default, rename = "loop")]
     loop_config: LoopConfig,
-    #[serde(default = "default_start")]
-    start: ControllerParams,
-    #[serde(default)]
-    bounds: ParamBounds,
+    /// Default: the law's P[0].
+    start: Option<ParamTable>,
+    /// Default: the law's Lambda.
+    bounds: Option<BoundsTable>,
     #[serde(default = "default_chains")]
     chains: u32,
     #[serde(default)]
@@ -93,10 +163,6 @@ struct CampaignFile {
 
 fn default_iterations() -> usize {
     1000
-}
-
-fn default_start() -> ControllerParams {
-    ControllerParams::PAPER_SIMULATED
 }
 
 fn default_chains() -> u32 {
@@ -169,13 +235,22 @@ impl CampaignSpec {
             }
             other => other,
         };
+        let law = f.loop_config.law.kind;
+        let start = match &f.start {
+            Some(t) => start_of(law, t)?,
+            None => law.start(),
+        };
+        let bounds = match &f.bounds {
+            Some(t) => ParamBounds::from_table(law, t)?,
+            None => ParamBounds::default_for(law),
+        };
         Ok(CampaignSpec {
             name: f.name,
             reference,
             iterations: f.iterations,
             loop_config: f.loop_config,
-            start: f.start,
-            bounds: f.bounds,
+            start,
+            bounds,
             chains: f.chains,
             populations: f.populations,
             random_walk: f.random_walk,
@@ -245,36 +320,31 @@ impl CampaignSpec {
         self.constraints
             .validate()
             .map_err(|(field, m)| SpecError::new(field, m))?;
-        for (name, [lo, hi]) in PARAM_NAMES.iter().zip(self.bounds.to_array()) {
-            if !(lo.is_finite() && hi.is_finite()) {
-                return Err(SpecError::new(
-                    format!("bounds.{name}"),
-                    format!("[{lo}, {hi}] is not finite"),
-                ));
-            }
-            if lo >= hi {
-                return Err(SpecError::new(
-                    format!("bounds.{name}"),
-                    format!("min {lo} must be below max {hi}"),
-                ));
-            }
-            if lo < 0.0 {
-                return Err(SpecError::new(
-                    format!("bounds.{name}"),
-                    format!("min {lo} must be >= 0"),
-                ));
-            }
+        let law = self.loop_config.law.kind;
+        // P[0] and Lambda are the loop's law's (a spec built in code that
+        // changes the law converts them: `ControllerParams::under`)
+        if self.start.law() != law {
+            return Err(SpecError::new(
+                "start",
+                format!(
+                    "parameters of the {} law, the loop runs the {law} law",
+                    self.start.law()
+                ),
+            ));
         }
+        if self.bounds.law() != law {
+            return Err(SpecError::new(
+                "bounds",
+                format!(
+                    "bounds of the {} law, the loop runs the {law} law",
+                    self.bounds.law()
+                ),
+            ));
+        }
+        self.bounds.validate()?;
         let bounds = self.bounds.to_bounds()?;
-        self.start
-            .validate()
-            .map_err(|e| SpecError::new("start", e.to_string()))?;
-        for ((name, v), [lo, hi]) in PARAM_NAMES
-            .iter()
-            .zip(self.start.to_array())
-            .zip(self.bounds.to_array())
-        {
-            if v < lo || v > hi {
+        for ((name, v), [lo, hi]) in self.start.iter().zip(self.bounds.as_slice()) {
+            if v < *lo || v > *hi {
                 return Err(SpecError::new(
                     format!("start.{name}"),
                     format!("{v} is outside its bounds [{lo}, {hi}]"),
@@ -407,7 +477,7 @@ impl CampaignSpec {
     /// the others spread over Lambda), then GA populations seeded with P[0].
     pub fn optimizers(&self) -> Result<Vec<Optimizer>, SpecError> {
         let bounds = self.bounds.to_bounds()?;
-        let start = self.start.to_array().to_vec();
+        let start = self.start.values().to_vec();
         let mut out: Vec<Optimizer> = Vec::new();
         if self.chains > 0 {
             let chains = RandomWalk::chains(
@@ -432,6 +502,13 @@ impl CampaignSpec {
             out.push(ga.into());
         }
         Ok(out)
+    }
+
+    /// The names of the parameters the campaign tunes, in the order of its
+    /// parameter vectors (its law's).
+    pub fn param_names(&self) -> Vec<String> {
+        let names = self.loop_config.law.kind.param_names();
+        names.into_iter().map(str::to_string).collect()
     }
 
     /// Name of optimiser `index` as [`Self::optimizers`] orders them.
@@ -460,7 +537,7 @@ impl CampaignSpec {
             },
             iterations: 50,
             loop_config: LoopConfig::default(),
-            start: ControllerParams::PAPER_SIMULATED,
+            start: ControllerParams::paper_simulated(),
             bounds: ParamBounds::default(),
             chains: 3,
             populations: 1,
@@ -524,6 +601,12 @@ mod tests {
 
     fn field_of(s: &CampaignSpec) -> String {
         s.validate().unwrap_err().field
+    }
+
+    /// A campaign on model `m` with `extra` TOML after its name.
+    fn parse_model_campaign(extra: &str) -> Result<CampaignSpec, SpecError> {
+        let text = format!("name = \"x\"\nmodel = \"m\"\n{extra}");
+        CampaignSpec::from_toml_str(&text, "a.toml", Path::new("."))
     }
 
     #[test]
@@ -656,8 +739,14 @@ mod tests {
         s.bounds["ki_e"] = [5.0, 1.0];
         assert_eq!(field_of(&s), "bounds.ki_e");
         let mut s = CampaignSpec::example();
-        s.start.kp_c = 50.0;
+        s.start = s.start.with("kp_c", 50.0).unwrap();
         assert_eq!(field_of(&s), "start.kp_c");
+        // P[0] and Lambda of another law than the loop's
+        let mut s = CampaignSpec::example();
+        s.loop_config.law.kind = twintune_control::LawKind::Threshold;
+        assert_eq!(field_of(&s), "start");
+        s.start = s.start.under(twintune_control::LawKind::Threshold).unwrap();
+        assert_eq!(field_of(&s), "bounds");
         let mut s = CampaignSpec::example();
         s.random_walk.budget = 0;
         assert_eq!(field_of(&s), "random_walk.budget");
@@ -710,7 +799,7 @@ budget = 20
             }
         );
         assert_eq!(s.random_walk.budget, 20);
-        assert_eq!(s.start, ControllerParams::PAPER_SIMULATED);
+        assert_eq!(s.start, ControllerParams::paper_simulated());
         assert_eq!(s.chains, 2);
     }
 
@@ -731,14 +820,7 @@ budget = 20
 
     #[test]
     fn the_law_is_the_papers_unless_loop_names_another() {
-        let dir = tempfile::tempdir().unwrap();
-        let parse = |extra: &str| {
-            CampaignSpec::from_toml_str(
-                &format!("name = \"x\"\nmodel = \"m\"\n{extra}"),
-                "a.toml",
-                dir.path(),
-            )
-        };
+        let parse = parse_model_campaign;
         let s = parse("").unwrap();
         assert_eq!(s.loop_config.law.kind, twintune_control::LawKind::Paper);
         let s = parse("[loop]\nlaw = \"threshold\"\n").unwrap();
@@ -760,6 +842,58 @@ budget = 20
             .and_then(|s| s.validate())
             .unwrap_err();
         assert!(e.to_string().contains("still_um"), "{e}");
+    }
+
+    #[test]
+    fn start_and_bounds_are_the_laws_parameters() {
+        let parse = parse_model_campaign;
+        // no [start] or [bounds]: the law's P[0] and Lambda
+        let s = parse("[loop]\nlaw = \"threshold\"\n").unwrap();
+        assert_eq!(s.start, LawKind::Threshold.start());
+        assert_eq!(s.bounds, ParamBounds::default_for(LawKind::Threshold));
+        s.validate().unwrap();
+        // a table names every parameter of the law and no other
+        let start: String = LawKind::Paper
+            .start()
+            .iter()
+            .map(|(n, v)| format!("{n} = {v}\n"))
+            .collect();
+        let s = parse(&format!("[start]\n{start}")).unwrap();
+        assert_eq!(s.start, ControllerParams::paper_simulated());
+        let e = parse(&format!("[start]\n{start}gain = 1.0\n")).unwrap_err();
+        assert_eq!(e.field, "start.gain");
+        assert!(e.message.contains("paper law has no parameter"), "{e}");
+        let e = parse(&format!("[start]\n{}", start.replace("kp_e = 2.075\n", ""))).unwrap_err();
+        assert_eq!(e.field, "start.kp_e");
+        assert!(e.message.contains("missing"), "{e}");
+        let e = parse(&format!("[start]\n{}", start.replace("1.8", "-1.0"))).unwrap_err();
+        assert_eq!(e.field, "start.kp_c");
+        let e = parse("[bounds]\nkp_c = [0.0, 1.0]\n").unwrap_err();
+        assert_eq!(e.field, "bounds.ki_c");
+        assert!(e.message.contains("missing"), "{e}");
+        let e = parse("[start]\nkp_c = \"fast\"\n").unwrap_err();
+        assert!(
+            e.message.contains("kp_c") || e.message.contains("invalid type"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_stored_spec_round_trips_and_its_tables_are_checked_against_the_law() {
+        let mut s = CampaignSpec::example();
+        s.loop_config.law.kind = LawKind::Threshold;
+        s.start = s.start.under(LawKind::Threshold).unwrap();
+        s.bounds = ParamBounds::default_for(LawKind::Threshold);
+        let json = serde_json::to_value(&s).unwrap();
+        // tables by name, as before laws declared them
+        assert_eq!(json["start"]["ki_c"], 266.78);
+        assert_eq!(json["bounds"]["ki_e"][1], 400.0);
+        let back: CampaignSpec = serde_json::from_value(json.clone()).unwrap();
+        assert_eq!(back, s);
+        let mut bad = json;
+        bad["start"]["gain"] = 1.0.into();
+        let e = serde_json::from_value::<CampaignSpec>(bad).unwrap_err();
+        assert!(e.to_string().contains("start.gain"), "{e}");
     }
 
     #[test]

@@ -13,40 +13,51 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::closed_loop::{RunMetrics, TraceRow};
-use crate::params::ControllerParams;
+use crate::params::{ControllerParams, ParamTable};
 
 /// The panel: controller 0 is `start`; controller i > 0 draws each
 /// parameter uniformly within +-`width` of that parameter's span in
 /// `lambda` around its start value, clamped into `lambda`. The draws come
 /// from one ChaCha8 stream seeded by `seed`, controller by controller in
-/// [`crate::PARAM_NAMES`] order, so a smaller panel of the same seed is a
+/// the law's parameter order, so a smaller panel of the same seed is a
 /// prefix of a larger one.
 pub fn panel(
     start: &ControllerParams,
-    lambda: &[[f64; 2]; 8],
+    lambda: &[[f64; 2]],
     width: f64,
     n: usize,
     seed: u64,
 ) -> Vec<ControllerParams> {
+    assert_eq!(
+        lambda.len(),
+        start.values().len(),
+        "one bound per parameter"
+    );
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let p0 = start.to_array();
+    let p0 = start.values();
     let mut out = Vec::with_capacity(n);
     if n > 0 {
-        out.push(*start);
+        out.push(start.clone());
     }
     for _ in 1..n {
-        let mut p = [0.0; 8];
-        for (j, [lo, hi]) in lambda.iter().enumerate() {
-            let half = width * (hi - lo);
-            // a zero-width span (a fixed parameter) draws nothing random
-            let x = if half > 0.0 {
-                p0[j] + rng.random_range(-half..=half)
-            } else {
-                p0[j]
-            };
-            p[j] = x.clamp(*lo, *hi);
-        }
-        out.push(ControllerParams::from_array(p));
+        let p = lambda
+            .iter()
+            .zip(p0)
+            .map(|([lo, hi], &x0)| {
+                let half = width * (hi - lo);
+                // a zero-width span (a fixed parameter) draws nothing random
+                let x = if half > 0.0 {
+                    x0 + rng.random_range(-half..=half)
+                } else {
+                    x0
+                };
+                x.clamp(*lo, *hi)
+            })
+            .collect();
+        out.push(
+            ControllerParams::new(start.law(), p)
+                .expect("a draw inside Lambda is within the law's limits"),
+        );
     }
     out
 }
@@ -241,35 +252,8 @@ pub struct ControllerCheck {
     pub model_events: u64,
     pub model_plateau_end_error_um: f64,
     pub model_run: CheckRun,
-    /// Its parameters (written as a map by name).
-    #[serde(with = "sorted_params")]
-    pub params: ControllerParams,
-}
-
-/// Parameters as a map by name: sorted, as result.json writes keys.
-mod sorted_params {
-    use std::collections::BTreeMap;
-
-    use serde::{Deserialize, Deserializer, Serialize, Serializer};
-
-    use crate::PARAM_NAMES;
-    use crate::params::ControllerParams;
-
-    pub fn serialize<S: Serializer>(p: &ControllerParams, s: S) -> Result<S::Ok, S::Error> {
-        let map: BTreeMap<&str, f64> = PARAM_NAMES.iter().copied().zip(p.to_array()).collect();
-        map.serialize(s)
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<ControllerParams, D::Error> {
-        let map = BTreeMap::<String, f64>::deserialize(d)?;
-        let mut a = [0.0; 8];
-        for (slot, name) in a.iter_mut().zip(PARAM_NAMES) {
-            *slot = *map
-                .get(name)
-                .ok_or_else(|| serde::de::Error::custom(format!("missing parameter {name}")))?;
-        }
-        Ok(ControllerParams::from_array(a))
-    }
+    /// Its parameters, a map by name (sorted, as result.json writes keys).
+    pub params: ParamTable,
 }
 
 /// `num / den`, `None` over a zero or when not finite (a device/model
@@ -298,7 +282,7 @@ pub fn controller_check(
         .fold(DeadZone::default(), |a, r| a + r.dead_zone);
     ControllerCheck {
         index,
-        params,
+        params: params.to_table(),
         model_cost: model.cost,
         device_cost,
         cost_ratio: ratio(device_cost, model.cost),
@@ -361,7 +345,7 @@ pub fn summarise(controllers: &[ControllerCheck]) -> CheckSummary {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::DEFAULT_LAMBDA;
+    use crate::LawKind;
 
     fn close(a: f64, b: f64) -> bool {
         (a - b).abs() < 1e-12
@@ -468,14 +452,14 @@ mod tests {
 
     #[test]
     fn a_controller_check_averages_the_repeats_and_pools_the_dead_zone() {
-        let p = ControllerParams::PAPER_SIMULATED;
+        let p = ControllerParams::paper_simulated();
         let model = check_run(100.0, 10, 0.1, 10, 1);
         let device = vec![
             check_run(150.0, 20, 0.2, 20, 8),
             check_run(250.0, 40, 0.8, 40, 12),
         ];
-        let c = controller_check(3, p, model, device, 0.5);
-        assert_eq!((c.index, c.params), (3, p));
+        let c = controller_check(3, p.clone(), model, device, 0.5);
+        assert_eq!((c.index, &c.params), (3, &p.to_table()));
         assert!(close(c.device_cost, 200.0));
         assert!(close(c.cost_ratio.unwrap(), 2.0));
         assert!(close(c.device_events, 30.0));
@@ -500,11 +484,11 @@ mod tests {
 
     #[test]
     fn the_summary_takes_medians_over_the_panel_and_ranks_the_costs() {
-        let p = ControllerParams::PAPER_SIMULATED;
+        let p = ControllerParams::paper_simulated();
         let one = |i, model_cost, device_cost, dead| {
             controller_check(
                 i,
-                p,
+                p.clone(),
                 check_run(model_cost, 10, 0.1, 10, 0),
                 vec![check_run(device_cost, 20, 0.1, 10, dead)],
                 0.5,
@@ -538,23 +522,24 @@ mod tests {
 
     #[test]
     fn the_panel_starts_at_the_start_and_stays_within_lambda_around_it() {
-        let start = ControllerParams::PAPER_SIMULATED;
-        let a = panel(&start, &DEFAULT_LAMBDA, 0.25, 20, 7);
+        let start = ControllerParams::paper_simulated();
+        let lambda = LawKind::Paper.lambda();
+        let a = panel(&start, &lambda, 0.25, 20, 7);
         assert_eq!(a.len(), 20);
         assert_eq!(a[0], start);
-        let p0 = start.to_array();
+        let p0 = start.values();
         for p in &a[1..] {
             assert_ne!(*p, start);
-            for (j, (x, [lo, hi])) in p.to_array().iter().zip(DEFAULT_LAMBDA).enumerate() {
+            for (j, (x, &[lo, hi])) in p.values().iter().zip(&lambda).enumerate() {
                 assert!(*x >= lo && *x <= hi, "{j}: {x} outside [{lo}, {hi}]");
                 assert!((x - p0[j]).abs() <= 0.25 * (hi - lo) + 1e-12, "{j}: {x}");
             }
         }
         // seeded, and a smaller panel is a prefix of a larger one
-        assert_eq!(panel(&start, &DEFAULT_LAMBDA, 0.25, 20, 7), a);
-        assert_eq!(panel(&start, &DEFAULT_LAMBDA, 0.25, 3, 7), a[..3]);
-        assert_ne!(panel(&start, &DEFAULT_LAMBDA, 0.25, 3, 8), a[..3]);
+        assert_eq!(panel(&start, &lambda, 0.25, 20, 7), a);
+        assert_eq!(panel(&start, &lambda, 0.25, 3, 7), a[..3]);
+        assert_ne!(panel(&start, &lambda, 0.25, 3, 8), a[..3]);
         // sigma_c = 0 is Lambda's lower end: clamped, never below it
-        assert!(a.iter().any(|p| p.sigma_c == 0.0));
+        assert!(a.iter().any(|p| p.get("sigma_c") == Some(0.0)));
     }
 }

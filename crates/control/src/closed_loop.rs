@@ -364,7 +364,7 @@ mod tests {
     }
 
     fn p_only(kp: f64) -> ControllerParams {
-        ControllerParams {
+        crate::PiEvent {
             kp_c: kp,
             ki_c: 0.0,
             kp_e: kp,
@@ -374,6 +374,8 @@ mod tests {
             sigma_c: 0.0,
             sigma_e: 0.0,
         }
+        .params(crate::LawKind::Paper)
+        .unwrap()
     }
 
     #[test]
@@ -404,8 +406,13 @@ mod tests {
         let all = run_closed_loop(&mut batch, &params, &reference, &LoopConfig::default()).unwrap();
         for (i, p) in params.iter().enumerate() {
             let mut one = Integrator { pos: vec![0.0] };
-            let single =
-                run_closed_loop(&mut one, &[*p], &reference, &LoopConfig::default()).unwrap();
+            let single = run_closed_loop(
+                &mut one,
+                std::slice::from_ref(p),
+                &reference,
+                &LoopConfig::default(),
+            )
+            .unwrap();
             assert_eq!(single[0], all[i]);
         }
         assert_ne!(all[0], all[1]);

@@ -131,10 +131,10 @@
 //!    itself, more re-runs pass on the pulse train and on random plateaus,
 //!    with fewer events and a lower J, than under the paper's law.
 
-use crate::params::ControllerParams;
+use crate::params::{ControllerParams, PiEvent};
 
-/// Settings of the control law that are not tuned (the tuned eight live in
-/// [`ControllerParams`]).
+/// Settings of the control law that are not tuned (the tuned ones are a
+/// [`ControllerParams`] of the parameters the law declares).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ControlLaw {
@@ -316,7 +316,7 @@ impl Default for ControlLaw {
 /// update is a straight loop over lanes.
 #[derive(Clone, Debug)]
 pub struct BatchController {
-    params: Vec<ControllerParams>,
+    params: Vec<PiEvent>,
     law: ControlLaw,
     integral: Vec<f64>,
     last_applied: Vec<f64>,
@@ -355,7 +355,7 @@ impl BatchController {
     pub fn new(params: &[ControllerParams], law: ControlLaw) -> Self {
         let b = params.len();
         BatchController {
-            params: params.to_vec(),
+            params: params.iter().map(PiEvent::of).collect(),
             law,
             integral: vec![0.0; b],
             last_applied: vec![0.0; b],
@@ -557,7 +557,7 @@ mod tests {
     use super::*;
 
     fn p(kp: f64, ki: f64, eps: f64, sigma: f64) -> ControllerParams {
-        ControllerParams {
+        pi(PiEvent {
             kp_c: kp,
             ki_c: ki,
             kp_e: kp,
@@ -566,7 +566,11 @@ mod tests {
             eps_e: eps,
             sigma_c: sigma,
             sigma_e: sigma,
-        }
+        })
+    }
+
+    fn pi(g: PiEvent) -> ControllerParams {
+        g.params(LawKind::Paper).unwrap()
     }
 
     /// One update at a constant reference.
@@ -619,7 +623,7 @@ mod tests {
 
     #[test]
     fn asymmetric_gains_follow_the_sign_of_the_action() {
-        let params = ControllerParams {
+        let params = pi(PiEvent {
             kp_c: 1.0,
             ki_c: 0.0,
             kp_e: 3.0,
@@ -628,7 +632,7 @@ mod tests {
             eps_e: 0.0,
             sigma_c: 0.0,
             sigma_e: 0.0,
-        };
+        });
         let mut c = BatchController::new(&[params], ControlLaw::default());
         assert_eq!(one(&mut c, 10.0), Some(10.0));
         assert_eq!(one(&mut c, -10.0), Some(-30.0));
@@ -637,7 +641,7 @@ mod tests {
     #[test]
     fn event_law_suppresses_small_changes_per_mode() {
         // eps_c = 5: a change of 4 V in contraction is not an event
-        let params = ControllerParams {
+        let params = pi(PiEvent {
             kp_c: 1.0,
             ki_c: 0.0,
             kp_e: 1.0,
@@ -646,7 +650,7 @@ mod tests {
             eps_e: 0.0,
             sigma_c: 0.0,
             sigma_e: 0.0,
-        };
+        });
         let mut c = BatchController::new(&[params], ControlLaw::default());
         assert_eq!(one(&mut c, 10.0), Some(10.0));
         assert_eq!(one(&mut c, 14.0), None);

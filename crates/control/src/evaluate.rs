@@ -47,7 +47,7 @@ pub trait PlantFactory: Sync {
 pub fn member_runs(
     factory: &dyn PlantFactory,
     first: RunMetrics,
-    params: ControllerParams,
+    params: &ControllerParams,
     reference: &Reference,
     cfg: &LoopConfig,
     seed: u64,
@@ -55,7 +55,9 @@ pub fn member_runs(
     let mut runs = vec![first];
     for k in 1..factory.members() {
         let mut plant = factory.open_member(k, seed, 1)?;
-        runs.push(run_closed_loop(plant.as_mut(), &[params], reference, cfg)?[0]);
+        runs.push(
+            run_closed_loop(plant.as_mut(), std::slice::from_ref(params), reference, cfg)?[0],
+        );
     }
     Ok(runs)
 }

@@ -32,7 +32,7 @@ pub use controller::{
 pub use dataset::{Dataset, DatasetError, Sample};
 pub use evaluate::{PlantFactory, evaluate, member_runs};
 pub use label::{LABEL_MAX, Label, LabelError};
-pub use params::{ControllerParams, DEFAULT_LAMBDA, PARAM_NAMES, ParamsError};
+pub use params::{ControllerParams, ParamDef, ParamTable, ParamsError, PiEvent};
 pub use plant::{BatchPlant, PlantError, SplitPlant};
 pub use reference::{Reference, ReferenceError, ReferenceSpec};
 pub use rerun::{Rerun, RerunStats, rerun_stats};

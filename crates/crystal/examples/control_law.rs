@@ -46,7 +46,7 @@ fn drive(opt: &mut Optimizer, cp: &CrystalParams, seed: u64, r: &Reference, cfg:
         let cands = opt.ask();
         let params: Vec<ControllerParams> = cands
             .iter()
-            .map(|c| ControllerParams::from_slice(&c.params).expect("inside Lambda"))
+            .map(|c| ControllerParams::new(cfg.law.kind, c.params.clone()).expect("inside Lambda"))
             .collect();
         let metrics: Vec<RunMetrics> = params
             .par_chunks(16)
@@ -121,10 +121,12 @@ fn main() {
                 ..LoopConfig::default()
             };
             for seed in 1..=3u64 {
-                let (p, cost) = support::ga_then_walk(seed, |opt| drive(opt, &cp, seed, &r, &cfg));
+                let (p, cost) = support::ga_then_walk(cfg.law.kind, seed, |opt| {
+                    drive(opt, &cp, seed, &r, &cfg)
+                });
                 let fresh: Vec<RunMetrics> = FRESH_SEEDS
                     .into_par_iter()
-                    .map(|s| run(&cp, s, &[p], &r, &cfg)[0])
+                    .map(|s| run(&cp, s, std::slice::from_ref(&p), &r, &cfg)[0])
                     .collect();
                 let pass = fresh
                     .iter()

@@ -48,7 +48,10 @@ impl Setup<'_> {
             let cands = opt.ask();
             let params: Vec<ControllerParams> = cands
                 .iter()
-                .map(|c| ControllerParams::from_slice(&c.params).expect("inside Lambda"))
+                .map(|c| {
+                    ControllerParams::new(self.cfg.law.kind, c.params.clone())
+                        .expect("inside Lambda")
+                })
                 .collect();
             let metrics: Vec<RunMetrics> = params
                 .par_chunks(8)
@@ -69,7 +72,7 @@ impl Setup<'_> {
 
 fn fresh(
     cp: &CrystalParams,
-    p: ControllerParams,
+    p: &ControllerParams,
     r: &Reference,
     cfg: &LoopConfig,
 ) -> Vec<RunMetrics> {
@@ -77,7 +80,7 @@ fn fresh(
         .into_par_iter()
         .map(|s| {
             let mut plant = CrystalBatch::new(cp, s, 1);
-            run_closed_loop(&mut plant, &[p], r, cfg).expect("clamped pulses")[0]
+            run_closed_loop(&mut plant, std::slice::from_ref(p), r, cfg).expect("clamped pulses")[0]
         })
         .collect()
 }
@@ -172,8 +175,8 @@ fn main() {
             constraints,
             cfg,
         };
-        let (p, cost) = support::ga_then_walk(seed, |opt| setup.drive(opt));
-        let m = setup.score(&[p])[0];
+        let (p, cost) = support::ga_then_walk(setup.cfg.law.kind, seed, |opt| setup.drive(opt));
+        let m = setup.score(std::slice::from_ref(&p))[0];
         let viol = constraints.violation(&m, cfg.law.e_min_um);
         // the check references: the check trial's generator, seeds no
         // scenario uses
@@ -186,7 +189,7 @@ fn main() {
         let cells = |cfg: &LoopConfig| -> String {
             std::iter::once(&paper)
                 .chain(&checks)
-                .map(|r| summary(&fresh(&cp, p, r, cfg)))
+                .map(|r| summary(&fresh(&cp, &p, r, cfg)))
                 .collect::<Vec<_>>()
                 .join(" | ")
         };
@@ -209,6 +212,6 @@ fn main() {
             other.law.overshoot,
             cells(&other)
         );
-        println!("  params {:?}", p.to_array());
+        println!("  params {:?}", p.values());
     }
 }

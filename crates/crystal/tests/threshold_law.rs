@@ -55,7 +55,7 @@ fn repeats_of_what_moved_nothing(trace: &[TraceRow], still_um: f64, vmax: f64) -
 fn the_threshold_law_never_repeats_a_pulse_that_moved_nothing() {
     let paper = Reference::build(&ReferenceSpec::paper(), 600).unwrap();
     let random = Reference::build(&random_reference(&paper, check_seed(7)), 600).unwrap();
-    let p = ControllerParams::PAPER_SIMULATED;
+    let p = ControllerParams::paper_simulated();
     let (mut paper_repeats, mut paper_dead, mut threshold_dead) = (0, 0.0, 0.0);
     for cp in crystals() {
         for r in [&paper, &random] {
@@ -63,7 +63,9 @@ fn the_threshold_law_never_repeats_a_pulse_that_moved_nothing() {
                 let mut cfg = LoopConfig::default();
                 cfg.law.kind = kind;
                 let mut plant = CrystalBatch::new(&cp, 3, 1);
-                let (_, trace) = run_closed_loop_traced(&mut plant, &[p], r, &cfg, 0).unwrap();
+                let (_, trace) =
+                    run_closed_loop_traced(&mut plant, std::slice::from_ref(&p), r, &cfg, 0)
+                        .unwrap();
                 let repeats =
                     repeats_of_what_moved_nothing(&trace, cfg.law.still_um, cfg.law.vmax_volts);
                 let share = dead_zone(&trace, cfg.law.still_um).share().unwrap_or(0.0);

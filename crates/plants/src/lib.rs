@@ -89,7 +89,7 @@ mod tests {
     }
 
     fn cost(plant: &mut dyn BatchPlant) -> f64 {
-        let p = [ControllerParams::PAPER_SIMULATED];
+        let p = [ControllerParams::paper_simulated()];
         run_closed_loop(plant, &p, &reference(), &LoopConfig::default()).unwrap()[0].cost
     }
 

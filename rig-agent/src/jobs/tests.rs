@@ -130,7 +130,7 @@ pub(crate) fn trial_pb(params: Vec<f64>, iterations: u64, vmax: f64) -> pb::rig_
 }
 
 pub(crate) fn paper() -> Vec<f64> {
-    ControllerParams::PAPER_SIMULATED.to_array().to_vec()
+    ControllerParams::paper_simulated().values().to_vec()
 }
 
 /// Runs one job to its end; its samples or rows and its result.
@@ -174,7 +174,7 @@ fn trials_beyond_the_limits_or_malformed_are_refused_with_the_reason() {
     check_refused(
         trial_pb(paper()[..7].to_vec(), 100, 300.0),
         400.0,
-        "trial params: expected 8 values (kp_c, ki_c, kp_e, ki_e, eps_c, eps_e, sigma_c, sigma_e), got 7",
+        "trial params: the paper law has 8 parameters (kp_c, ki_c, kp_e, ki_e, eps_c, eps_e, sigma_c, sigma_e), got 7 values",
     );
     check_refused(
         trial_pb(paper(), 5_001, 300.0),

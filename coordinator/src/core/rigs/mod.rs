@@ -465,8 +465,7 @@ impl Core {
         };
         if run.progress.phase == Phase::Optimize {
             run.progress.step(Step::Optimized);
-            run.progress.validated_params =
-                best.unwrap_or_else(|| c.spec.start.to_array().to_vec());
+            run.progress.validated_params = best.unwrap_or_else(|| c.spec.start.values().to_vec());
             c.record.rig = Some(serde_json::to_value(&run.progress).expect("progress serialises"));
         }
         true

@@ -208,7 +208,7 @@ fn next_trial(
             // are, gives it at a fraction of the rig time.
             return Some(PendingTrial {
                 iterations: short_iterations,
-                ..trial(TrialKind::Initial, spec.start.to_array().to_vec())
+                ..trial(TrialKind::Initial, spec.start.values().to_vec())
             });
         }
         if !run.progress.validate_done {
@@ -302,16 +302,17 @@ fn panel_run(run: &mut RigRun, spec: &twintune_campaign::CampaignSpec) -> Option
     }
     if run.progress.model_check.is_none() {
         let center = match (plan.center, run.progress.phase) {
-            (PanelCenter::Start, Phase::Optimize | Phase::Validate) => spec.start,
-            (PanelCenter::Optimum, Phase::Validate) => {
-                twintune_control::ControllerParams::from_slice(&run.progress.validated_params)
-                    .ok()?
-            }
+            (PanelCenter::Start, Phase::Optimize | Phase::Validate) => spec.start.clone(),
+            (PanelCenter::Optimum, Phase::Validate) => twintune_control::ControllerParams::new(
+                spec.loop_config.law.kind,
+                run.progress.validated_params.clone(),
+            )
+            .ok()?,
             _ => return None,
         };
         let controllers = twintune_control::check::panel(
             &center,
-            &spec.bounds.to_array(),
+            spec.bounds.as_slice(),
             plan.width,
             plan.panel as usize,
             plan.seed,
@@ -324,7 +325,7 @@ fn panel_run(run: &mut RigRun, spec: &twintune_campaign::CampaignSpec) -> Option
             "model check: its panel on the rig"
         );
         run.progress.model_check = Some(PanelProgress {
-            controllers: controllers.iter().map(|p| p.to_array().to_vec()).collect(),
+            controllers: controllers.iter().map(|p| p.values().to_vec()).collect(),
             repeats: plan.repeats,
             ..PanelProgress::default()
         });

@@ -1348,7 +1348,7 @@ fn a_model_check_around_the_optimum_runs_its_interleaved_panel_before_validation
 fn a_model_check_around_the_start_runs_on_the_rig_while_the_workers_search() {
     let mut core = core_with(model_check_spec(twintune_campaign::PanelCenter::Start, 1));
     collect_and_train(&mut core);
-    let start = core.campaigns["c"].spec.start.to_array().to_vec();
+    let start = core.campaigns["c"].spec.start.values().to_vec();
     let first = next_trial_job(&mut core).expect("a panel run during the simulated phase");
     assert_eq!(core.campaigns["c"].phase(), Phase::Optimize);
     assert_eq!(running_phase(&core), "model_check");

@@ -178,15 +178,19 @@ impl BatchPlant for Toy {
 fn candidates() -> Vec<ControllerParams> {
     [0.5, 2.0, 6.0]
         .iter()
-        .map(|&kp| ControllerParams {
-            kp_c: kp,
-            ki_c: 10.0 * kp,
-            kp_e: kp,
-            ki_e: 5.0 * kp,
-            eps_c: 0.3,
-            eps_e: 0.3,
-            sigma_c: 0.0,
-            sigma_e: 0.0,
+        .map(|&kp| {
+            crate::PiEvent {
+                kp_c: kp,
+                ki_c: 10.0 * kp,
+                kp_e: kp,
+                ki_e: 5.0 * kp,
+                eps_c: 0.3,
+                eps_e: 0.3,
+                sigma_c: 0.0,
+                sigma_e: 0.0,
+            }
+            .params(crate::LawKind::Paper)
+            .unwrap()
         })
         .collect()
 }

@@ -1,26 +1,32 @@
-//! What the examples that tune on the crystal itself share: the default
-//! Lambda and the tuning they run (a BLX-alpha GA of 60 x 40 seeded with
+//! What the examples that tune on the crystal itself share: the law's
+//! default Lambda and the tuning they run (a BLX-alpha GA of 60 x 40 seeded with
 //! P[0], then a random walk of 600 from its best), each evaluation done by
 //! the example's own `drive`.
 
-use twintune_control::{ControllerParams, DEFAULT_LAMBDA, PARAM_NAMES};
+use twintune_control::{ControllerParams, LawKind};
 use twintune_optim::{Bounds, Ga, GaConfig, Optimizer, RandomWalk, RandomWalkConfig};
 
-/// The default Lambda (examples/tune.toml's too).
-pub fn lambda() -> Bounds {
+/// The law's default Lambda (examples/tune.toml's too).
+pub fn lambda(law: LawKind) -> Bounds {
+    let b = law.lambda();
     Bounds::new(
-        DEFAULT_LAMBDA.iter().map(|b| b[0]).collect(),
-        DEFAULT_LAMBDA.iter().map(|b| b[1]).collect(),
-        &PARAM_NAMES,
+        b.iter().map(|b| b[0]).collect(),
+        b.iter().map(|b| b[1]).collect(),
+        &law.param_names(),
     )
     .expect("valid bounds")
 }
 
 /// The GA then the walk with optimiser seed `seed`; `drive` runs an
-/// optimiser to its end. Returns the walk's best and its cost.
-pub fn ga_then_walk(seed: u64, mut drive: impl FnMut(&mut Optimizer)) -> (ControllerParams, f64) {
-    let bounds = lambda();
-    let p0 = ControllerParams::PAPER_SIMULATED.to_array().to_vec();
+/// optimiser to its end. Returns the walk's best and its cost, from the
+/// law's P[0] in its Lambda.
+pub fn ga_then_walk(
+    law: LawKind,
+    seed: u64,
+    mut drive: impl FnMut(&mut Optimizer),
+) -> (ControllerParams, f64) {
+    let bounds = lambda(law);
+    let p0 = law.start().values().to_vec();
     let ga = GaConfig {
         population_size: 60,
         generations: 40,
@@ -40,7 +46,7 @@ pub fn ga_then_walk(seed: u64, mut drive: impl FnMut(&mut Optimizer)) -> (Contro
     drive(&mut opt);
     let (best, cost) = opt.best().expect("a best after the budget");
     (
-        ControllerParams::from_slice(&best).expect("inside Lambda"),
+        ControllerParams::new(law, best).expect("inside Lambda"),
         cost,
     )
 }

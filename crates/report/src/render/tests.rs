@@ -232,7 +232,7 @@ fn the_model_section_shows_the_model_checks_medians() {
     use twintune_control::ControllerParams;
     use twintune_control::check::{controller_check, summarise};
     let run = |cost: f64, dead: u64| crate::check_run(cost, dead, 10);
-    let p = ControllerParams::PAPER_SIMULATED;
+    let p = ControllerParams::paper_simulated();
     // rig / model J 1.1, 1.2, 1.3 (median 1.2); events 1; dead zone 40 % on
     // the rig, 10 % on the model; the rig orders the panel as the model
     let controllers: Vec<_> = [1.1, 1.2, 1.3]
@@ -240,7 +240,7 @@ fn the_model_section_shows_the_model_checks_medians() {
         .enumerate()
         .map(|(i, r)| {
             let m = 1000.0 * (i + 1) as f64;
-            controller_check(i, p, run(m, 1), vec![run(m * r, 4)], 0.5)
+            controller_check(i, p.clone(), run(m, 1), vec![run(m * r, 4)], 0.5)
         })
         .collect();
     let mut data = campaign(5, 300, 6);

@@ -22,14 +22,14 @@ fn panel_check() -> PanelCheck {
     let controllers = vec![
         controller_check(
             0,
-            ControllerParams::PAPER_SIMULATED,
+            ControllerParams::paper_simulated(),
             run(20000.0, 1),
             vec![run(21000.0, 3)],
             0.5,
         ),
         controller_check(
             1,
-            ControllerParams::PAPER_SIMULATED,
+            ControllerParams::paper_simulated(),
             run(25000.0, 0),
             vec![run(24000.0, 4)],
             0.5,
