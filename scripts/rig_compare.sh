@@ -2,7 +2,8 @@
 # The rig phase under the peer protocol (../shared/peers/README.md), per crystal:
 #   1. `twintune rig-sim` on a free port (the crystal file, --seed S);
 #   2. `twintune tune --device tcp://...` against it (wall time recorded);
-#   3. "continue": refine_peer.py on the SAME device, in the state the tuning left;
+#   3. "continue": refine_peer.py on the SAME device, in the state the tuning left
+#      (every simulate under the law the tuning ran, through a wrapper);
 #   4. "fresh": refine_peer.py on a second, freshly started rig-sim (same crystal, seed);
 # then scripts/rig_compare.py summarises everything (markdown to stdout,
 # OUT/summary.json and OUT/summary.md).
@@ -129,9 +130,21 @@ start_sim() {
 stop_sim() { kill "$1" 2>/dev/null; wait "$1" 2>/dev/null; }
 
 # peer COND CRYSTAL_NAME PORT DIR
+# The peer script runs `twintune simulate --params` with no law, which is
+# the paper's: its trials and re-runs go through a wrapper that adds the law
+# the controller was tuned under (result.json optimize.law), so every
+# controller is judged, and the samplers search, under that one law.
 peer() {
-  local t0 rc; t0=$(now)
-  python3 "$peer" "$tt" "tcp://127.0.0.1:$3" "$4/tune/result.json" "$trials" "$width" "$repeat" \
+  local t0 rc law wrap; t0=$(now)
+  law=$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["optimize"]["law"])' "$4/tune/result.json") || return 1
+  wrap="$4/twintune-$law"
+  cat > "$wrap" <<SH
+#!/bin/sh
+if [ "\$1" = simulate ]; then exec "$tt" "\$@" --law "$law"; fi
+exec "$tt" "\$@"
+SH
+  chmod +x "$wrap"
+  python3 "$peer" "$wrap" "tcp://127.0.0.1:$3" "$4/tune/result.json" "$trials" "$width" "$repeat" \
     > "$4/$1.jsonl" 2> "$4/$1.err"
   rc=$?
   step "$1" "$2" "$(since "$t0")" $rc

@@ -257,14 +257,19 @@ fn status_json(s: &pb::CampaignStatus) -> serde_json::Value {
     })
 }
 
-fn rig_json(r: &pb::RigProgress, law: LawKind) -> serde_json::Value {
-    serde_json::to_value(crate::report::rig_progress_view(r, law)).expect("plain data serialises")
+fn rig_json(r: &pb::RigProgress, law: Option<LawKind>) -> serde_json::Value {
+    let view = crate::report::rig_progress_view(r, law.unwrap_or_default());
+    let mut v = serde_json::to_value(view).expect("plain data serialises");
+    if law.is_none() {
+        v["final_params"] = serde_json::Value::Null;
+    }
+    v
 }
 
-/// The campaign's law; one this CLI does not know names its parameters as
-/// the paper's (their values are shown only where the counts agree).
-fn status_law(s: &pb::CampaignStatus) -> LawKind {
-    twintune_proto::campaign_law(s).parse().unwrap_or_default()
+/// The campaign's law; `None` for one this CLI does not know (a newer
+/// coordinator's), whose parameters it cannot name: they show as null.
+fn status_law(s: &pb::CampaignStatus) -> Option<LawKind> {
+    twintune_proto::campaign_law(s).parse().ok()
 }
 
 fn trial_state(t: &pb::Trial) -> &'static str {
@@ -278,14 +283,14 @@ fn trial_state(t: &pb::Trial) -> &'static str {
     }
 }
 
-fn trial_json(t: &pb::Trial, law: LawKind) -> serde_json::Value {
+fn trial_json(t: &pb::Trial, law: Option<LawKind>) -> serde_json::Value {
     serde_json::json!({
         "index": t.index,
         "phase": t.phase,
         "rig_id": t.rig_id,
         "state": trial_state(t),
         "cost": t.cost,
-        "params": crate::report::named(law, &t.params),
+        "params": law.and_then(|law| crate::report::named(law, &t.params)),
         "events": t.metrics.as_ref().map(|m| m.events),
         "iterations": t.metrics.as_ref().map(|m| m.iterations),
         "plateau_end_error_um": t.metrics.as_ref().map(|m| m.plateau_end_error_um),
@@ -569,7 +574,7 @@ fn best_json(r: &pb::CampaignResult, b: &pb::OptimizerBest) -> serde_json::Value
 /// `campaign result --json`: the status, every optimiser's best and the
 /// rig's progress with the trial log.
 fn result_json(r: &pb::CampaignResult, trials: &[pb::Trial]) -> serde_json::Value {
-    let law = r.status.as_ref().map(status_law).unwrap_or_default();
+    let law = r.status.as_ref().and_then(status_law);
     let rig = r.status.as_ref().and_then(|s| s.rig.as_ref()).map(|p| {
         let mut v = rig_json(p, law);
         let fin = crate::report::final_trial(trials, &p.final_params);

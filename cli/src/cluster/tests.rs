@@ -74,3 +74,32 @@ fn rig_phases_say_how_long_they_take_at_the_rigs_and_the_papers_pace() {
     };
     assert_eq!(rig_time_estimate("check", &finished, 1000), None);
 }
+
+#[test]
+fn parameters_are_named_by_the_campaigns_law_and_null_under_an_unknown_one() {
+    let p = twintune_control::ControllerParams::paper_simulated();
+    let t = pb::Trial {
+        params: p.values().to_vec(),
+        ..Default::default()
+    };
+    let r = pb::RigProgress {
+        final_params: p.values().to_vec(),
+        ..Default::default()
+    };
+    let status = |law: &str| pb::CampaignStatus {
+        law: law.into(),
+        ..Default::default()
+    };
+    // a status without a law is the paper's
+    for law in ["", "threshold"] {
+        let law = status_law(&status(law));
+        assert!(law.is_some());
+        assert_eq!(trial_json(&t, law)["params"]["ki_c"], 266.78);
+        assert_eq!(rig_json(&r, law)["final_params"]["kp_e"], 2.075);
+    }
+    // a newer coordinator's law: its parameters cannot be named here
+    let law = status_law(&status("adaptive"));
+    assert_eq!(law, None);
+    assert!(trial_json(&t, law)["params"].is_null());
+    assert!(rig_json(&r, law)["final_params"].is_null());
+}
