@@ -9,7 +9,7 @@ use std::ops::{Index, IndexMut};
 
 use serde::Serialize;
 use serde::ser::{SerializeMap, Serializer};
-use twintune_control::LawKind;
+use twintune_control::{LawKind, ParamsError};
 use twintune_optim::Bounds;
 
 use crate::SpecError;
@@ -36,27 +36,16 @@ impl ParamBounds {
     /// A table with every parameter of `law` and nothing else; errors name
     /// `bounds.<parameter>`. The values are checked by [`Self::validate`].
     pub fn from_table(law: LawKind, table: &BoundsTable) -> Result<Self, SpecError> {
-        if let Some(name) = table.keys().find(|n| law.param_index(n).is_none()) {
-            return Err(SpecError::new(
-                format!("bounds.{name}"),
-                format!(
-                    "the {law} law has no parameter {name:?} (its parameters: {})",
-                    law.param_names().join(", ")
+        let b = law.values_of(table).map_err(|e| {
+            let field = format!("bounds.{}", e.param().unwrap_or_default());
+            match e {
+                ParamsError::Missing { .. } => SpecError::new(
+                    field,
+                    format!("missing (the {law} law's bounds name every parameter)"),
                 ),
-            ));
-        }
-        let b = law
-            .params()
-            .iter()
-            .map(|d| {
-                table.get(d.name).copied().ok_or_else(|| {
-                    SpecError::new(
-                        format!("bounds.{}", d.name),
-                        format!("missing (the {law} law's bounds name every parameter)"),
-                    )
-                })
-            })
-            .collect::<Result<_, _>>()?;
+                other => SpecError::new(field, other.to_string()),
+            }
+        })?;
         Ok(ParamBounds { law, b })
     }
 

@@ -323,23 +323,13 @@ impl CampaignSpec {
         let law = self.loop_config.law.kind;
         // P[0] and Lambda are the loop's law's (a spec built in code that
         // changes the law converts them: `ControllerParams::under`)
-        if self.start.law() != law {
-            return Err(SpecError::new(
-                "start",
-                format!(
-                    "parameters of the {} law, the loop runs the {law} law",
-                    self.start.law()
-                ),
-            ));
-        }
-        if self.bounds.law() != law {
-            return Err(SpecError::new(
-                "bounds",
-                format!(
-                    "bounds of the {} law, the loop runs the {law} law",
-                    self.bounds.law()
-                ),
-            ));
+        for (field, of) in [("start", self.start.law()), ("bounds", self.bounds.law())] {
+            if of != law {
+                return Err(SpecError::new(
+                    field,
+                    format!("{field} of the {of} law, the loop runs the {law} law"),
+                ));
+            }
         }
         self.bounds.validate()?;
         let bounds = self.bounds.to_bounds()?;

@@ -78,6 +78,26 @@ impl LawKind {
         self.params().iter().map(|d| d.lambda).collect()
     }
 
+    /// The values of a table by name in this law's order: every parameter
+    /// of the law and nothing else (the values themselves unchecked).
+    pub fn values_of<T: Copy>(self, table: &BTreeMap<String, T>) -> Result<Vec<T>, ParamsError> {
+        if let Some(name) = table.keys().find(|n| self.param_index(n).is_none()) {
+            return Err(ParamsError::Unknown {
+                law: self,
+                name: name.clone(),
+            });
+        }
+        self.params()
+            .iter()
+            .map(|d| {
+                table.get(d.name).copied().ok_or(ParamsError::Missing {
+                    law: self,
+                    name: d.name,
+                })
+            })
+            .collect()
+    }
+
     /// The paper-style default P[0].
     pub fn start(self) -> ControllerParams {
         ControllerParams {
@@ -175,23 +195,7 @@ impl ControllerParams {
 
     /// A table by name with every parameter of `law` and nothing else.
     pub fn from_table(law: LawKind, table: &ParamTable) -> Result<Self, ParamsError> {
-        if let Some(name) = table.keys().find(|n| law.param_index(n).is_none()) {
-            return Err(ParamsError::Unknown {
-                law,
-                name: name.clone(),
-            });
-        }
-        let values = law
-            .params()
-            .iter()
-            .map(|d| {
-                table
-                    .get(d.name)
-                    .copied()
-                    .ok_or(ParamsError::Missing { law, name: d.name })
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        Self::new(law, values)
+        Self::new(law, law.values_of(table)?)
     }
 
     pub fn to_table(&self) -> ParamTable {
