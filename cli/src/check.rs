@@ -14,7 +14,8 @@ use twintune_control::{
 use twintune_surrogate::Normalisation;
 
 use crate::exit::{InputContext, input_error};
-use crate::local::{build_reference, read_loop_config, read_params};
+use crate::local::{build_reference, read_loop_config};
+use crate::params_file::read_params;
 use crate::plant::{PlantArgs, PlantSource};
 
 /// How many training-data standard deviations around the mean the model is
@@ -53,7 +54,8 @@ pub struct CheckArgs {
     #[arg(long, default_value_t = 1000)]
     pub iterations: usize,
     /// Controller 0 of the panel (TOML with every parameter of the law by name, as
-    /// examples/params.toml) [default: the law's P[0], the paper's simulated optimum].
+    /// examples/params.toml; a `law` line, as in tune's controller.toml, sets the
+    /// law unless --law or --config names one) [default: the law's P[0]].
     #[arg(long, value_name = "PARAMS.toml")]
     pub start: Option<PathBuf>,
     /// The others draw each parameter uniformly within +- WIDTH of its span in the default
@@ -121,12 +123,12 @@ pub fn check(args: CheckArgs) -> anyhow::Result<i32> {
             args.width
         )));
     }
-    let cfg = read_loop_config(args.config.as_deref(), args.law).input("--config")?;
-    let law = cfg.law.kind;
+    let (mut cfg, asked) = read_loop_config(args.config.as_deref(), args.law).input("--config")?;
     let start = match &args.start {
-        Some(path) => read_params(path, law).input("--start")?,
-        None => law.start(),
+        Some(path) => read_params(path, &mut cfg, asked.as_deref()).input("--start")?,
+        None => cfg.law.kind.start(),
     };
+    let law = cfg.law.kind;
     let model_source = PlantArgs {
         model: Some(args.model.clone()),
         ..Default::default()

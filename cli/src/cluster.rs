@@ -467,12 +467,7 @@ async fn report(
         &[],
         &format!("twintune campaign {}", g.status.name),
     );
-    crate::report::write(out, &result, &report)?;
-    println!(
-        "wrote {} and {}",
-        out.join("result.json").display(),
-        out.join("report.html").display()
-    );
+    println!("{}", crate::report::write(out, &result, &report)?);
     Ok(0)
 }
 

@@ -6,12 +6,13 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::Serialize;
 use twintune_control::{
-    CollectDesign, ControllerParams, Dataset, LawKind, LoopConfig, ParamTable, Reference,
-    ReferenceSpec, RunMetrics, Sample, TraceRow, run_closed_loop_traced,
+    CollectDesign, ControllerParams, Dataset, LawKind, LoopConfig, Reference, ReferenceSpec,
+    RunMetrics, Sample, TraceRow, run_closed_loop_traced,
 };
 use twintune_crystal::{CONTROL_ITERATION_MS, Crystal, CrystalParams};
 
 use crate::exit::{InputContext, input_error};
+use crate::params_file::read_params;
 use crate::plant::{PlantArgs, PlantSource, rig_config};
 
 #[derive(clap::Args)]
@@ -19,7 +20,8 @@ pub struct SimulateArgs {
     #[command(flatten)]
     pub plant: PlantArgs,
     /// Controller parameters (TOML with every parameter of the law by name, as
-    /// examples/params.toml).
+    /// examples/params.toml; a `law = ".."` line, as in the controller.toml
+    /// `tune` writes, runs that law unless --law or the config asks for one).
     #[arg(long, value_name = "FILE")]
     pub params: PathBuf,
     /// Reference: pulse:LOW,HIGH,PERIOD | steps:HOLD:L1,L2,.. | random:LOW,HIGH,MIN_HOLD,MAX_HOLD,SEED[,SMALL_STEP_SHARE] | csv:PATH.
@@ -34,7 +36,7 @@ pub struct SimulateArgs {
     /// Loop settings (TOML: law, e_min_um, vmax_volts, integral_dt_s, deadband_integral, integral_restart, settle_band, overshoot, still_um, [weights] ke, ku, kn).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// The event law, over the config's: paper | threshold (the paper's law with a threshold memory; RESULTS.md).
+    /// The event law, over the config's and the params file's: paper | threshold (the paper's law with a threshold memory; RESULTS.md).
     #[arg(long, value_name = "LAW")]
     pub law: Option<LawKind>,
     /// Print one JSON object instead of text.
@@ -48,6 +50,8 @@ pub struct SimulateArgs {
 #[derive(Serialize)]
 struct SimulateOutput<'a> {
     plant: String,
+    /// The law the loop ran.
+    law: LawKind,
     cost: f64,
     events: u64,
     iterations: u64,
@@ -61,17 +65,14 @@ struct SimulateOutput<'a> {
     params: &'a ControllerParams,
 }
 
-/// A params file: a table with every parameter of `law` by name.
-pub fn read_params(path: &Path, law: LawKind) -> anyhow::Result<ControllerParams> {
-    let what = || format!("params file {}", path.display());
-    let text = std::fs::read_to_string(path).input(what())?;
-    let table: ParamTable = toml::from_str(&text).input(what())?;
-    ControllerParams::from_table(law, &table).input(what())
-}
-
 /// The loop settings of `--config` (the defaults without one), with `--law`
-/// over the file's law.
-pub fn read_loop_config(path: Option<&Path>, law: Option<LawKind>) -> anyhow::Result<LoopConfig> {
+/// over the file's law, and what asked for a law (`--law`, or the config
+/// file where it names one): a params file's own law must agree with it.
+pub fn read_loop_config(
+    path: Option<&Path>,
+    law: Option<LawKind>,
+) -> anyhow::Result<(LoopConfig, Option<String>)> {
+    let mut asked = None;
     let mut cfg = match path {
         None => LoopConfig::default(),
         Some(path) => {
@@ -79,13 +80,20 @@ pub fn read_loop_config(path: Option<&Path>, law: Option<LawKind>) -> anyhow::Re
             let text = std::fs::read_to_string(path).input(what())?;
             let cfg: LoopConfig = toml::from_str(&text).input(what())?;
             cfg.validate().input(what())?;
+            let names_law = text
+                .parse::<toml::Table>()
+                .is_ok_and(|t| t.contains_key("law"));
+            if names_law {
+                asked = Some(format!("`law` of {}", what()));
+            }
             cfg
         }
     };
     if let Some(law) = law {
         cfg.law.kind = law;
+        asked = Some("--law".to_string());
     }
-    Ok(cfg)
+    Ok((cfg, asked))
 }
 
 pub fn build_reference(
@@ -104,8 +112,8 @@ pub fn build_reference(
 }
 
 pub fn simulate(args: SimulateArgs) -> anyhow::Result<i32> {
-    let cfg = read_loop_config(args.config.as_deref(), args.law)?;
-    let params = read_params(&args.params, cfg.law.kind)?;
+    let (mut cfg, asked) = read_loop_config(args.config.as_deref(), args.law)?;
+    let params = read_params(&args.params, &mut cfg, asked.as_deref())?;
     let source = args.plant.resolve()?;
     let reference = build_reference(&args.reference, args.iterations, &source)?;
     let mut plant = source.open(1, args.seed)?;
@@ -133,6 +141,7 @@ pub fn simulate(args: SimulateArgs) -> anyhow::Result<i32> {
     }
     let out = SimulateOutput {
         plant: source.describe(),
+        law: cfg.law.kind,
         cost: m.cost,
         events: m.events,
         iterations: m.iterations,
@@ -146,6 +155,7 @@ pub fn simulate(args: SimulateArgs) -> anyhow::Result<i32> {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!("plant                 {}", out.plant);
+        println!("law                   {}", out.law);
         println!("cost J                {:.1}", out.cost);
         if let Some(c) = &out.member_costs {
             let each: Vec<String> = c.iter().map(|j| format!("{j:.1}")).collect();

@@ -8,6 +8,7 @@ mod exit;
 mod local;
 mod model;
 mod optimize;
+mod params_file;
 mod plant;
 mod report;
 mod rig;

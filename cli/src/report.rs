@@ -843,15 +843,68 @@ fn simulated_optimum(g: &Gathered) -> Vec<f64> {
         .unwrap_or_default()
 }
 
-/// Writes `DIR/result.json` and `DIR/report.html`.
-pub fn write(dir: &Path, result: &ResultJson, report: &ReportData) -> anyhow::Result<()> {
+/// Writes `DIR/result.json`, `DIR/report.html` and, once the campaign has
+/// delivered a controller, `DIR/controller.toml` (a stale one is removed
+/// where it has not: it would be taken for this campaign's). Says what it
+/// wrote, for the command's last line.
+pub fn write(dir: &Path, result: &ResultJson, report: &ReportData) -> anyhow::Result<String> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let json = dir.join("result.json");
     twintune_control::write_atomic(&json, serde_json::to_string_pretty(result)?.as_bytes())
         .with_context(|| format!("writing {}", json.display()))?;
     let html = dir.join("report.html");
     write_report(report, &html).with_context(|| format!("writing {}", html.display()))?;
-    Ok(())
+    let controller = dir.join(CONTROLLER_FILE);
+    let mut wrote = vec![json.display().to_string(), html.display().to_string()];
+    match delivered_controller(result) {
+        Some(text) => {
+            twintune_control::write_atomic(&controller, text.as_bytes())
+                .with_context(|| format!("writing {}", controller.display()))?;
+            wrote.push(format!(
+                "{} (the delivered controller)",
+                controller.display()
+            ));
+        }
+        None => match std::fs::remove_file(&controller) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => {
+                return Err(e).with_context(|| format!("removing stale {}", controller.display()));
+            }
+        },
+    }
+    Ok(format!("wrote {}", wrote.join(", ")))
+}
+
+/// The delivered controller's file in a result directory.
+pub const CONTROLLER_FILE: &str = "controller.toml";
+
+/// `rig.final_params` as a params file naming the law it was tuned and
+/// confirmed under, headed by what its re-runs measured; `None` before the
+/// campaign delivered one, or for a law this build does not know.
+pub fn delivered_controller(result: &ResultJson) -> Option<String> {
+    let table = result.rig.final_params.as_ref()?;
+    let law: twintune_control::LawKind = result.optimize.law.parse().ok()?;
+    let params = ControllerParams::from_table(law, table).ok()?;
+    let rig = &result.rig;
+    let measured = match (rig.final_cost, rig.final_cost_sd) {
+        (Some(j), Some(sd)) => format!(
+            "confirmed on rig {} ({}): J {j:.0} +- {sd:.0} over {} re-runs, {} passing",
+            rig.rig_id,
+            rig.crystal,
+            rig.final_runs,
+            rig.final_passes.map_or("?".to_string(), |p| p.to_string())
+        ),
+        (Some(j), None) => format!("J {j:.0} on rig {} ({})", rig.rig_id, rig.crystal),
+        _ => format!("from rig {} ({})", rig.rig_id, rig.crystal),
+    };
+    let header = format!(
+        "The controller campaign {} delivered, under the {law} law (result.json rig.final_params);\n\
+         {measured}.\n\
+         Re-run it: twintune simulate --params THIS_FILE --device URL",
+        result.campaign_id
+    );
+    Some(crate::params_file::controller_toml(&header, &params))
 }
 
 #[cfg(test)]

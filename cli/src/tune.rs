@@ -282,13 +282,9 @@ async fn run(
             &phases,
             "twintune: tuning an FSMA actuator controller by numerical optimisation",
         );
-        crate::report::write(&args.out, &result, &report)?;
+        let wrote = crate::report::write(&args.out, &result, &report)?;
         print_summary(&result);
-        println!(
-            "wrote {} and {}",
-            args.out.join("result.json").display(),
-            args.out.join("report.html").display()
-        );
+        println!("{wrote}");
         anyhow::Ok(code)
     }
     .await;

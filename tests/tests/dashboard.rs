@@ -383,7 +383,8 @@ fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
         200,
         1,
         "method = \"bo\"\n[rig.confirm]\nrepeats = 1\nmax_repeats = 1\n\
-         [rig.model_check]\npanel = 3\nrepeats = 2\ncenter = \"start\"\n",
+         [rig.model_check]\npanel = 3\nrepeats = 2\ncenter = \"start\"\n\
+         [loop]\nlaw = \"threshold\"\n",
     );
     let out = dir.path().join("out");
     let public = std::process::Command::new(twintune_bin())
@@ -554,5 +555,45 @@ fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
         r["rig"]["time"]["trial_iterations"].as_u64().unwrap() >= panel_iterations + 200,
         "the panel's runs are rig time: {}",
         r["rig"]["time"]
+    );
+
+    // the delivered controller, as a params file that names its law: a
+    // re-run with `simulate --params` and no --law runs that law
+    assert_eq!(r["optimize"]["law"], "threshold");
+    let controller = out.join("controller.toml");
+    let text = std::fs::read_to_string(&controller).unwrap();
+    let file: toml::Table = text.parse().unwrap();
+    assert_eq!(file["law"].as_str(), Some("threshold"), "{text}");
+    for (k, v) in r["rig"]["final_params"].as_object().unwrap() {
+        assert_eq!(file[k].as_float(), v.as_f64(), "{k} in {text}");
+    }
+    assert_eq!(file.len(), 9, "the law and its 8 parameters: {text}");
+    let sim = std::process::Command::new(twintune_bin())
+        .args(["simulate", "--params", controller.to_str().unwrap()])
+        .args(["--iterations", "50", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        sim.status.success(),
+        "{}",
+        String::from_utf8_lossy(&sim.stderr)
+    );
+    let sim: serde_json::Value = serde_json::from_slice(&sim.stdout).unwrap();
+    assert_eq!(sim["law"], "threshold", "{sim}");
+    assert_eq!(sim["params"], r["rig"]["final_params"], "{sim}");
+    let other = std::process::Command::new(twintune_bin())
+        .args(["simulate", "--params", controller.to_str().unwrap()])
+        .args(["--law", "paper", "--iterations", "50"])
+        .output()
+        .unwrap();
+    assert_eq!(
+        other.status.code(),
+        Some(2),
+        "a contradicting --law is refused"
+    );
+    assert!(
+        String::from_utf8_lossy(&other.stderr).contains("tuned under the threshold law"),
+        "{}",
+        String::from_utf8_lossy(&other.stderr)
     );
 }
