@@ -68,7 +68,7 @@ pub struct CheckArgs {
     /// Loop settings (TOML: law, e_min_um, vmax_volts, integral_dt_s, deadband_integral, integral_restart, settle_band, overshoot, still_um, [weights] ke, ku, kn).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// The event law, over the config's: paper | threshold (the paper's law with a threshold memory; RESULTS.md).
+    /// The event law, over the config's: paper | threshold (the paper's law with a threshold memory) | thermal (the threshold law on the reading less its learned thermal drift); RESULTS.md.
     #[arg(long, value_name = "LAW")]
     pub law: Option<LawKind>,
     /// Seed of the panel's draw (ChaCha8) and of the run noise of --crystal and sim: (a tcp device has its own).

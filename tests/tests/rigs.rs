@@ -81,8 +81,9 @@ fn two_rigs_each_collect_train_optimise_and_refine_their_own_campaign() {
     });
     let samples = 600;
     let a = submit(&url, &rig_campaign(dir.path(), "rig-a", samples, 100, 2));
-    // rig-b's campaign runs the threshold law: the workers' evaluations
-    // and the rig agent's trials take it from the campaign's [loop]
+    // rig-b's campaign runs the thermal law (the threshold law on the
+    // reading less its learned drift): the workers' evaluations and the rig
+    // agent's trials take it from the campaign's [loop]
     let b = submit(
         &url,
         &rig_campaign_with(
@@ -91,13 +92,13 @@ fn two_rigs_each_collect_train_optimise_and_refine_their_own_campaign() {
             samples,
             100,
             2,
-            "method = \"bo\"\n[rig.confirm]\nrepeats = 1\nmax_repeats = 1\n[loop]\nlaw = \"threshold\"\n",
+            "method = \"bo\"\n[rig.confirm]\nrepeats = 1\nmax_repeats = 1\n[loop]\nlaw = \"thermal\"\n",
         ),
     );
     let sa = wait_state(&url, &a, "done", Duration::from_secs(300));
     let sb = wait_state(&url, &b, "done", Duration::from_secs(300));
     assert_eq!(sa["law"], "paper", "a campaign without [loop] law: {sa}");
-    assert_eq!(sb["law"], "threshold", "{sb}");
+    assert_eq!(sb["law"], "thermal", "{sb}");
     let (ra, rb) = (&sa["rig"], &sb["rig"]);
     for (r, id) in [(ra, "rig-a"), (rb, "rig-b")] {
         assert_eq!(r["rig_id"], id);

@@ -130,8 +130,26 @@
 //!    what moved nothing"): on seven crystals, tuned on each crystal
 //!    itself, more re-runs pass on the pulse train and on random plateaus,
 //!    with fewer events and a lower J, than under the paper's law.
+//!
+//! 9. **The reading's thermal drift** (`law = "thermal"`: the threshold law
+//!    of 8 acting on the crystal's position instead of its reading). Every
+//!    pulse heats the crystal and the fan cools it, so the reading moves
+//!    between pulses while the crystal holds still (PLANT.md). On the
+//!    reading, the cooling after a move wakes the controller, a pulse's heat
+//!    passes for a move in the threshold memory's test, and a move stops
+//!    where the warm reading, not the crystal, is inside the band. The law
+//!    learns the drift from its own run ([`crate::thermal`]): the readings
+//!    between two pulses are one position plus `q * theta`, `theta` the
+//!    thermal load of the pulses it fired, fitted over a grid of time
+//!    constants; it takes the reading less that shift as the position, and
+//!    nothing until the readings show a drift beyond their noise.
+//!
+//!    Measured with a perfect model (RESULTS.md, "The reading's drift in
+//!    the law"): on seven crystals crystal-b's and c5's tunings became
+//!    feasible, with more passes and fewer events than the threshold law.
 
 use crate::params::{ControllerParams, PiEvent};
+use crate::thermal::LearnedDrift;
 
 /// Settings of the control law that are not tuned (the tuned ones are a
 /// [`ControllerParams`] of the parameters the law declares).
@@ -176,17 +194,21 @@ pub enum LawKind {
     /// The paper's law with a per-direction threshold memory: never fires
     /// a pulse the crystal's history already showed cannot move it.
     Threshold,
+    /// The threshold law on the reading less its thermal drift, which the
+    /// law learns from its own run (step 9).
+    Thermal,
 }
 
 impl LawKind {
     /// Every law, in the order documentation lists them.
-    pub const ALL: [LawKind; 2] = [LawKind::Paper, LawKind::Threshold];
+    pub const ALL: [LawKind; 3] = [LawKind::Paper, LawKind::Threshold, LawKind::Thermal];
 
     /// The name in TOML, JSON, on the wire and on the command line.
     pub fn name(self) -> &'static str {
         match self {
             LawKind::Paper => "paper",
             LawKind::Threshold => "threshold",
+            LawKind::Thermal => "thermal",
         }
     }
 }
@@ -199,7 +221,7 @@ impl std::fmt::Display for LawKind {
 
 /// A law name that is not one of [`LawKind::ALL`].
 #[derive(Debug, thiserror::Error, PartialEq)]
-#[error("unknown law {0:?} (expected one of: paper, threshold)")]
+#[error("unknown law {0:?} (expected one of: paper, threshold, thermal)")]
 pub struct UnknownLaw(pub String);
 
 impl From<LawKind> for &'static str {
@@ -341,6 +363,9 @@ pub struct BatchController {
     /// Per lane and direction the smallest |pulse| seen to move the crystal
     /// that way and not since seen to move nothing (step 8).
     mover: Vec<[Option<f64>; 2]>,
+    /// Per lane the reading's drift it learned (step 9; empty under the
+    /// other laws).
+    learned: Vec<LearnedDrift>,
 }
 
 /// A bracket that knows nothing: no pulse capped.
@@ -367,11 +392,22 @@ impl BatchController {
             floor: vec![[0.0; 2]; b],
             last_position: vec![f64::NAN; b],
             mover: vec![[None; 2]; b],
+            learned: if law.kind == LawKind::Thermal {
+                vec![LearnedDrift::default(); b]
+            } else {
+                Vec::new()
+            },
         }
     }
 
     pub fn batch_size(&self) -> usize {
         self.params.len()
+    }
+
+    /// Lane `b`'s learned drift (step 9): (decay per iteration, um per
+    /// V^2), none before the evidence or under another law.
+    pub fn learned_drift(&self, b: usize) -> Option<(f64, f64)> {
+        self.learned.get(b).and_then(LearnedDrift::estimate)
     }
 
     /// One iteration for every lane: `reference_um` = r, shared by all lanes,
@@ -392,9 +428,13 @@ impl BatchController {
             self.bracket.fill([OPEN; 2]);
         }
         let settle_um = law.settle_band.fraction() * law.e_min_um;
-        let threshold = law.kind == LawKind::Threshold;
+        let threshold = matches!(law.kind, LawKind::Threshold | LawKind::Thermal);
         for b in 0..self.params.len() {
-            let e = errors[b];
+            let mut e = errors[b];
+            if let Some(l) = self.learned.get_mut(b) {
+                // the reading less its shift is the crystal's position
+                e += l.observe(reference_um - errors[b]);
+            }
             let p = &self.params[b];
             let position = reference_um - e;
             let fired = self.fired[b].take();
@@ -548,6 +588,9 @@ impl BatchController {
             } else {
                 out[b] = None;
             }
+        }
+        for (l, u) in self.learned.iter_mut().zip(out.iter()) {
+            l.fired(*u);
         }
     }
 }
@@ -928,6 +971,58 @@ mod tests {
             c.update(100.0, &[10.0], &mut out);
             assert!(out[0].is_none_or(|u: f64| u.abs() <= 400.0), "{out:?}");
         }
+    }
+
+    /// A toy crystal: pulses beyond 100 V move it 0.05 um per volt past
+    /// that, and each pulse's heat shifts the reading by `q * theta`, the
+    /// load decaying by 0.9 an iteration. Runs `law` over plateaus of 60
+    /// iterations; returns the controller, the events and the plateau ends'
+    /// errors of the crystal's position (not the reading).
+    fn warm_toy(law: ControlLaw) -> (BatchController, usize, Vec<f64>) {
+        let (q, d) = (-1e-5, 0.9);
+        let mut c = BatchController::new(&[p(3.0, 50.0, 0.5, 0.0)], law);
+        let (mut position, mut theta) = (50.0, 0.0);
+        let (mut events, mut ends) = (0, vec![]);
+        let mut out = [None];
+        for (k, r) in [60.0, 45.0, 70.0, 52.0, 64.0, 40.0, 58.0, 66.0, 48.0, 55.0]
+            .into_iter()
+            .enumerate()
+        {
+            for n in 0..60 {
+                // a deterministic wobble of the sensor, +-0.05 um
+                let noise = 0.05 * ((7 * (60 * k + n)) % 5) as f64 / 2.0 - 0.05;
+                c.update(r, &[r - (position + q * theta + noise)], &mut out);
+                let v = out[0].unwrap_or(0.0);
+                if v != 0.0 {
+                    events += 1;
+                }
+                position += 0.05 * v.signum() * (v.abs() - 100.0).max(0.0);
+                theta = d * theta + v * v;
+            }
+            ends.push(r - position);
+        }
+        (c, events, ends)
+    }
+
+    #[test]
+    fn the_thermal_law_learns_the_drift_and_holds_the_crystal_not_the_reading() {
+        let thermal = ControlLaw {
+            kind: LawKind::Thermal,
+            ..ControlLaw::default()
+        };
+        let (c, events, ends) = warm_toy(thermal);
+        let (decay, q) = c.learned_drift(0).expect("the drift is learned");
+        assert!((0.85..0.94).contains(&decay), "decay {decay}");
+        assert!((q / -1e-5 - 1.0).abs() < 0.3, "gain {q}");
+        let (t, t_events, t_ends) = warm_toy(threshold());
+        assert_eq!(t.learned_drift(0), None, "the threshold law learns nothing");
+        // the crystal, not its reading, ends the later plateaus in the band
+        let in_band = |e: &[f64]| e[3..].iter().filter(|e| e.abs() < 0.5).count();
+        assert!(
+            in_band(&ends) > in_band(&t_ends),
+            "thermal {ends:?} against threshold {t_ends:?}"
+        );
+        assert!(events <= t_events, "events {events} against {t_events}");
     }
 
     #[test]

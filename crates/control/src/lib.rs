@@ -15,6 +15,7 @@ pub mod plant;
 pub mod reference;
 pub mod rerun;
 pub mod robust;
+pub mod thermal;
 
 pub use check::{
     CheckRun, CheckSummary, ControllerCheck, DeadZone, controller_check, dead_zone, ratio,

@@ -60,7 +60,7 @@ impl LawKind {
     /// The parameters this law tunes, in the order of every vector form.
     pub fn params(self) -> &'static [ParamDef] {
         match self {
-            LawKind::Paper | LawKind::Threshold => &PI_EVENT,
+            LawKind::Paper | LawKind::Threshold | LawKind::Thermal => &PI_EVENT,
         }
     }
 

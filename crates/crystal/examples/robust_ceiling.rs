@@ -10,7 +10,7 @@
 //! 0.5 um, at most 15 % of iterations firing), no better surrogate makes
 //! them pass.
 //!
-//! `cargo run --release -p twintune-crystal --example robust_ceiling -- [--no-overshoot-bracket] [--law paper|threshold] [--still-um U] [--settle-half] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ...`
+//! `cargo run --release -p twintune-crystal --example robust_ceiling -- [--no-overshoot-bracket] [--law paper|threshold|thermal] [--still-um U] [--settle-half] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ...`
 
 use rayon::prelude::*;
 use twintune_control::robust::{check_seed, random_reference};
@@ -153,7 +153,7 @@ fn main() {
     }
     if args.is_empty() {
         eprintln!(
-            "usage: robust_ceiling [--no-overshoot-bracket] [--law paper|threshold] [--still-um U] [--settle-half] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ..."
+            "usage: robust_ceiling [--no-overshoot-bracket] [--law paper|threshold|thermal] [--still-um U] [--settle-half] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ..."
         );
         std::process::exit(2);
     }
@@ -205,6 +205,7 @@ fn main() {
                 }
             }
             LawKind::Threshold => other.law.kind = LawKind::Paper,
+            LawKind::Thermal => other.law.kind = LawKind::Threshold,
         }
         println!(
             "  same params, law = {}, overshoot = {:?} | | {}",

@@ -217,7 +217,7 @@ fn trials_beyond_the_limits_or_malformed_are_refused_with_the_reason() {
     check_refused(
         pb::rig_job::Job::Trial(t.clone()),
         400.0,
-        "trial loop.law: unknown law \"pid\" (expected one of: paper, threshold)",
+        "trial loop.law: unknown law \"pid\" (expected one of: paper, threshold, thermal)",
     );
     t.r#loop = Some(pb::LoopConfig {
         e_min_um: f64::NAN,
