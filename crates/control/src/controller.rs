@@ -145,8 +145,11 @@
 //!    nothing until the readings show a drift beyond their noise.
 //!
 //!    Measured with a perfect model (RESULTS.md, "The reading's drift in
-//!    the law"): on seven crystals crystal-b's and c5's tunings became
-//!    feasible, with more passes and fewer events than the threshold law.
+//!    the law"): on seven crystals, more re-runs pass with fewer events and
+//!    a lower J than under the threshold law, and the tunings of crystal-b
+//!    and c5, the crystals that heat the most per pulse and cool the
+//!    slowest, meet their constraints (violation at most 0.01, against
+//!    0.10-0.27).
 
 use crate::params::{ControllerParams, PiEvent};
 use crate::thermal::LearnedDrift;

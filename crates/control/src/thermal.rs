@@ -60,7 +60,8 @@ pub struct LearnedDrift {
     fit: Option<(usize, f64)>,
 }
 
-fn decays() -> [f64; TAUS] {
+/// The decay per iteration of each time constant of the grid.
+static DECAYS: std::sync::LazyLock<[f64; TAUS]> = std::sync::LazyLock::new(|| {
     let mut d = [0.0; TAUS];
     let mut tau = 1.0f64;
     for x in &mut d {
@@ -68,7 +69,7 @@ fn decays() -> [f64; TAUS] {
         tau *= TAU_RATIO;
     }
     d
-}
+});
 
 impl Default for LearnedDrift {
     fn default() -> Self {
@@ -115,7 +116,7 @@ impl LearnedDrift {
     /// After this iteration: the pulse it fired (none: `None`). A pulse
     /// moves the crystal, so it closes the stretch.
     pub fn fired(&mut self, volts: Option<f64>) {
-        let d = decays();
+        let d = &*DECAYS;
         let heat = volts.map_or(0.0, |v| v * v);
         for k in 0..TAUS {
             self.theta[k] = d[k] * self.theta[k] + heat;
@@ -143,7 +144,7 @@ impl LearnedDrift {
 
     /// The fit in use: (decay per iteration, um per V^2).
     pub fn estimate(&self) -> Option<(f64, f64)> {
-        self.fit.map(|(k, q)| (decays()[k], q))
+        self.fit.map(|(k, q)| (DECAYS[k], q))
     }
 
     /// The fit the law acts on: of the decays the readings do not argue
@@ -177,10 +178,12 @@ impl LearnedDrift {
         }
         // the residual variance of the best fit, two numbers fitted
         let sigma2 = best / (dof - 1.0).max(1.0);
+        // within PLAUSIBLE of the best log-likelihood: 0.5 dof ln(sse / best)
+        let plausible = best * (2.0 * PLAUSIBLE / dof).exp();
         let mut chosen: Option<(usize, f64, f64)> = None;
         let (mut lo, mut hi) = (0.0f64, 0.0f64);
         for (k, &(sse, q, sxx)) in fits.iter().enumerate() {
-            if !sse.is_finite() || 0.5 * dof * (sse / best).ln() > PLAUSIBLE {
+            if !sse.is_finite() || sse > plausible {
                 continue;
             }
             let q = q.signum() * (q.abs() - 2.0 * (sigma2 / sxx).sqrt()).max(0.0);
