@@ -2,7 +2,7 @@
 //! the law they were tuned under (`law = "threshold"`). `tune` and
 //! `campaign report` write the delivered controller this way
 //! (`DIR/controller.toml`), so a lab that re-runs it with `simulate --params`
-//! runs the law it was tuned under: the parameters of both laws have the
+//! runs the law it was tuned under: the parameters of every law have the
 //! same names, and without the law a threshold-tuned controller ran under
 //! the paper's law and cost 1.01-1.30x what the report said (RESULTS.md,
 //! "Under the peer protocol, with the threshold law").
