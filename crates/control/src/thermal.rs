@@ -12,14 +12,15 @@
 //! stretch's position and `theta_n = d * theta_{n-1} + V_n^2` the thermal
 //! load of the pulses the law itself fired. `q` (um per V^2) is fitted by
 //! least squares within the stretches (one intercept each) for every decay
-//! `d` of a grid of time constants, and the decay that fits best is taken.
-//! Until the fit beats no drift by a wide margin (the likelihood gain of
-//! the surrogate's drift fit) the shift is taken as none. Nothing here is
+//! `d` of a grid of time constants. Until the best fit beats no drift by a
+//! wide margin (the likelihood gain of the surrogate's drift fit) the shift
+//! is taken as none; then the law acts on the smallest shift among the
+//! decays the readings allow (see `refit`). Nothing here is
 //! tuned to a crystal: the grid spans time constants from one iteration to
-//! fifty, and everything else comes from the readings.
+//! sixty, and everything else comes from the readings.
 
-/// Time constants of the grid, in control iterations: 1 to about 50 in
-/// steps of 1.3.
+/// Time constants of the grid, in control iterations: 1 to about 60 in
+/// steps of 1.1 (the crystals here cool in 7-12 iterations).
 const TAUS: usize = 44;
 const TAU_RATIO: f64 = 1.1;
 
@@ -234,6 +235,40 @@ mod tests {
         let tau = -1.0 / dd.ln();
         assert!((5.0..10.0).contains(&tau), "time constant {tau}");
         assert!((qq / q - 1.0).abs() < 0.25, "gain {qq} against {q}");
+    }
+
+    #[test]
+    fn nothing_is_taken_out_before_the_readings_show_it() {
+        // a clear drift, but fewer readings than the fit asks
+        let (d, q) = ((-1.0f64 / 7.0).exp(), -4e-6);
+        let mut learned = LearnedDrift::default();
+        learned.observe(50.0);
+        learned.fired(Some(300.0));
+        let mut theta = 300.0 * 300.0;
+        for n in 0..9 {
+            let wobble = if n % 2 == 0 { 0.02 } else { -0.02 };
+            assert_eq!(
+                learned.observe(51.0 + q * theta + wobble),
+                0.0,
+                "reading {n}"
+            );
+            learned.fired(None);
+            theta *= d;
+        }
+        assert!(learned.estimate().is_none());
+        // a few more readings of the same stretch and it is taken out
+        let mut shift = 0.0;
+        for _ in 0..6 {
+            shift = learned.observe(51.0 + q * theta);
+            learned.fired(None);
+            theta *= d;
+        }
+        assert!(shift < 0.0, "the heat lowers the reading: {shift}");
+        assert!(
+            (shift / (q * theta / d) - 1.0).abs() < 0.5,
+            "{shift} against {}",
+            q * theta / d
+        );
     }
 
     #[test]
