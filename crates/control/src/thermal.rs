@@ -25,13 +25,15 @@ const TAUS: usize = 44;
 const TAU_RATIO: f64 = 1.1;
 
 /// The log-likelihood gain (`n/2 ln(SSE0/SSE)`) a fitted drift must bring
-/// over none before the law uses it: two fitted numbers, so a wide margin
-/// above chance (the surrogate's drift fit uses the same).
-const MIN_EVIDENCE: f64 = 10.0;
+/// over none before it is used: two fitted numbers, so a wide margin above
+/// chance. The law's fit and the surrogate's (`twintune_surrogate::drift`)
+/// both ask it.
+pub const MIN_EVIDENCE: f64 = 10.0;
 
-/// Degrees of freedom (readings less the stretches' intercepts) below which
-/// no drift is fitted (the surrogate's drift fit asks as many idle rows).
-const MIN_DOF: f64 = 10.0;
+/// Readings without a move between them (here: readings less the
+/// stretches' intercepts; the surrogate's fit: idle rows) below which no
+/// drift is fitted, by the law and by the surrogate.
+pub const MIN_IDLE_READINGS: usize = 10;
 
 /// How far below the best fit's log-likelihood another decay may fit and
 /// still be one the readings allow (a likelihood ratio of e^2).
@@ -159,7 +161,7 @@ impl LearnedDrift {
         self.fit = None;
         let syy = self.tyy + self.cyy;
         let dof = self.dof + (self.m - 1.0).max(0.0);
-        if dof < MIN_DOF || syy <= 0.0 {
+        if dof < MIN_IDLE_READINGS as f64 || syy <= 0.0 {
             return;
         }
         let mut fits = [(f64::INFINITY, 0.0, 0.0); TAUS];

@@ -22,12 +22,13 @@
 use serde::{Deserialize, Serialize};
 use twintune_control::{Dataset, Sample};
 
-/// Idle rows below which no drift is fitted.
-pub const MIN_IDLE_ROWS: usize = 10;
+/// Idle rows below which no drift is fitted (the thermal law's own fit asks
+/// as many readings).
+pub const MIN_IDLE_ROWS: usize = twintune_control::thermal::MIN_IDLE_READINGS;
 
 /// The log-likelihood gain (in units of `n/2 ln(SSE0/SSE)`) a fitted drift
-/// must bring over none: two fitted numbers, so a wide margin above chance.
-const MIN_EVIDENCE: f64 = 10.0;
+/// must bring over none, as the thermal law's fit asks.
+const MIN_EVIDENCE: f64 = twintune_control::thermal::MIN_EVIDENCE;
 
 /// `reading = h + um_per_v2 * theta`, `theta` decaying by `decay` per
 /// iteration; `um_per_v2 == 0` is no drift.
