@@ -67,6 +67,17 @@ impl LoopConfig {
         check("vmax_volts", self.law.vmax_volts, true)?;
         check("integral_dt_s", self.law.integral_dt_s, true)?;
         check("still_um", self.law.still_um, true)?;
+        if let Some(d) = &self.law.drift {
+            if self.law.kind != crate::LawKind::Thermal {
+                return Err(LoopConfigError {
+                    field: "drift",
+                    message: format!("is the thermal law's, but the law is {}", self.law.kind),
+                });
+            }
+            if let Some((field, message)) = d.invalid() {
+                return Err(LoopConfigError { field, message });
+            }
+        }
         check("weights.ke", self.weights.ke, false)?;
         check("weights.ku", self.weights.ku, false)?;
         check("weights.kn", self.weights.kn, false)

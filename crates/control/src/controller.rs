@@ -142,7 +142,11 @@
 //!    between two pulses are one position plus `q * theta`, `theta` the
 //!    thermal load of the pulses it fired, fitted over a grid of time
 //!    constants; it takes the reading less that shift as the position, and
-//!    nothing until the readings show a drift beyond their noise.
+//!    nothing until the readings show a drift beyond their noise. Given the
+//!    rig's measured drift (`drift`: a campaign hands it the one its model
+//!    fitted on the collection's rests), it takes that from the first
+//!    reading instead, so a run's first plateaus, which pass before its
+//!    own readings show the drift, act on the position too.
 //!
 //!    Measured with a perfect model (RESULTS.md, "The reading's drift in
 //!    the law"): on seven crystals, more re-runs pass with fewer events and
@@ -152,7 +156,7 @@
 //!    0.10-0.27).
 
 use crate::params::{ControllerParams, PiEvent};
-use crate::thermal::LearnedDrift;
+use crate::thermal::{LaneDrift, ThermalDrift};
 
 /// Settings of the control law that are not tuned (the tuned ones are a
 /// [`ControllerParams`] of the parameters the law declares).
@@ -181,6 +185,11 @@ pub struct ControlLaw {
     /// its direction moved nothing (the threshold memory's test; unused by
     /// the paper's law). The dead-zone resolution of `model check`.
     pub still_um: f64,
+    /// The rig's measured drift, which the thermal law takes instead of
+    /// learning it (step 9; unused by the other laws). TOML and JSON:
+    /// `drift = { decay, um_per_v2 }`, absent for none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub drift: Option<ThermalDrift>,
 }
 
 /// The event law a controller runs (see the module documentation, step 8).
@@ -333,6 +342,7 @@ impl Default for ControlLaw {
             overshoot: Overshoot::Bisect,
             kind: LawKind::Paper,
             still_um: crate::check::DEAD_ZONE_RESOLUTION_UM,
+            drift: None,
         }
     }
 }
@@ -368,7 +378,7 @@ pub struct BatchController {
     mover: Vec<[Option<f64>; 2]>,
     /// Per lane the reading's drift it learned (step 9; empty under the
     /// other laws).
-    learned: Vec<LearnedDrift>,
+    learned: Vec<LaneDrift>,
 }
 
 /// A bracket that knows nothing: no pulse capped.
@@ -396,7 +406,7 @@ impl BatchController {
             last_position: vec![f64::NAN; b],
             mover: vec![[None; 2]; b],
             learned: if law.kind == LawKind::Thermal {
-                vec![LearnedDrift::default(); b]
+                vec![LaneDrift::new(law.drift); b]
             } else {
                 Vec::new()
             },
@@ -407,10 +417,11 @@ impl BatchController {
         self.params.len()
     }
 
-    /// Lane `b`'s learned drift (step 9): (decay per iteration, um per
-    /// V^2), none before the evidence or under another law.
+    /// Lane `b`'s drift (step 9): (decay per iteration, um per V^2), the
+    /// measured one or the learned one; none before the evidence or under
+    /// another law.
     pub fn learned_drift(&self, b: usize) -> Option<(f64, f64)> {
-        self.learned.get(b).and_then(LearnedDrift::estimate)
+        self.learned.get(b).and_then(LaneDrift::estimate)
     }
 
     /// One iteration for every lane: `reference_um` = r, shared by all lanes,
@@ -1026,6 +1037,74 @@ mod tests {
             "thermal {ends:?} against threshold {t_ends:?}"
         );
         assert!(events <= t_events, "events {events} against {t_events}");
+    }
+
+    #[test]
+    fn a_measured_drift_is_taken_from_the_first_reading() {
+        let measured = ControlLaw {
+            kind: LawKind::Thermal,
+            drift: Some(ThermalDrift {
+                decay: 0.9,
+                um_per_v2: -1e-5,
+            }),
+            ..ControlLaw::default()
+        };
+        let (c, events, ends) = warm_toy(measured);
+        assert_eq!(c.learned_drift(0), Some((0.9, -1e-5)), "kept as measured");
+        let (_, l_events, l_ends) = warm_toy(ControlLaw {
+            kind: LawKind::Thermal,
+            ..ControlLaw::default()
+        });
+        // every plateau, the first ones too, ends with the crystal in the band
+        assert!(ends.iter().all(|e| e.abs() < 0.5), "{ends:?}");
+        let in_band = |e: &[f64]| e.iter().filter(|e| e.abs() < 0.5).count();
+        assert!(
+            in_band(&ends) >= in_band(&l_ends),
+            "{ends:?} against {l_ends:?}"
+        );
+        assert!(events <= l_events + 2, "events {events} against {l_events}");
+        // the other laws ignore it
+        let (t, _, _) = warm_toy(ControlLaw {
+            kind: LawKind::Threshold,
+            ..measured
+        });
+        assert_eq!(t.learned_drift(0), None);
+    }
+
+    #[test]
+    fn a_measured_drift_out_of_range_is_refused_naming_its_field() {
+        let mut cfg = crate::LoopConfig::default();
+        cfg.law.drift = Some(ThermalDrift {
+            decay: 0.5,
+            um_per_v2: -1e-6,
+        });
+        let e = cfg.validate().unwrap_err();
+        assert_eq!(e.field, "drift", "under the paper's law: {e}");
+        cfg.law.kind = LawKind::Thermal;
+        assert_eq!(cfg.validate(), Ok(()));
+        cfg.law.drift = Some(ThermalDrift {
+            decay: 1.0,
+            um_per_v2: -1e-6,
+        });
+        let e = cfg.validate().unwrap_err();
+        assert_eq!(e.field, "drift.decay", "{e}");
+        cfg.law.drift = Some(ThermalDrift {
+            decay: 0.5,
+            um_per_v2: f64::NAN,
+        });
+        assert_eq!(cfg.validate().unwrap_err().field, "drift.um_per_v2");
+        // it reads as stored records spell it, an unknown key is refused,
+        // and a law without one reads as none
+        let law: ControlLaw = serde_json::from_str(
+            r#"{"law": "thermal", "drift": {"decay": 0.86, "um_per_v2": -3.8e-6}}"#,
+        )
+        .unwrap();
+        assert_eq!(law.drift.map(|d| d.decay), Some(0.86));
+        let bad = r#"{"drift": {"decay": 0.86, "gain": 1.0}}"#;
+        assert!(serde_json::from_str::<ControlLaw>(bad).is_err());
+        let none: ControlLaw = serde_json::from_str(r#"{"law": "thermal"}"#).unwrap();
+        assert_eq!(none.drift, None);
+        assert!(!serde_json::to_string(&none).unwrap().contains("drift"));
     }
 
     #[test]

@@ -41,6 +41,7 @@ pub use robust::{
     Aggregate, Constraints, RobustConfig, Scenario, run_scenarios, run_scenarios_fused,
     run_scenarios_fused_pruned, scenarios, unbeatable,
 };
+pub use thermal::ThermalDrift;
 
 /// Writes `bytes` to `path` through a sibling temporary file and a rename, so
 /// readers never see a half-written file.

@@ -39,6 +39,90 @@ pub const MIN_IDLE_READINGS: usize = 10;
 /// still be one the readings allow (a likelihood ratio of e^2).
 const PLAUSIBLE: f64 = 2.0;
 
+/// A drift measured before the run, on the same rig: `reading = position +
+/// um_per_v2 * theta`, `theta_n = decay * theta_{n-1} + V_n^2` over the
+/// pulses fired (the convention of the surrogate's drift fit, whose fit
+/// of a campaign's collection is what a campaign hands the law).
+///
+/// A calibration of the rig, not a tuned parameter: the thermal law takes
+/// it from its first reading instead of learning the drift from its own
+/// run, where a run's first plateaus pass before the readings show the
+/// drift (RESULTS.md, "A measured drift in the law").
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ThermalDrift {
+    /// Of the thermal load, per control iteration, in [0, 1).
+    pub decay: f64,
+    /// The reading's shift per unit of load (um per V^2), finite.
+    pub um_per_v2: f64,
+}
+
+impl ThermalDrift {
+    /// Why this drift cannot be run: the field and what is wrong with it.
+    pub fn invalid(&self) -> Option<(&'static str, String)> {
+        if !(self.decay.is_finite() && (0.0..1.0).contains(&self.decay)) {
+            return Some((
+                "drift.decay",
+                format!("must be in [0, 1), got {}", self.decay),
+            ));
+        }
+        if !self.um_per_v2.is_finite() {
+            return Some((
+                "drift.um_per_v2",
+                format!("must be finite, got {}", self.um_per_v2),
+            ));
+        }
+        None
+    }
+}
+
+/// One lane's drift under the thermal law: learned from the run, or the
+/// rig's measured one.
+#[derive(Clone, Debug)]
+pub enum LaneDrift {
+    Learned(LearnedDrift),
+    Known { drift: ThermalDrift, theta: f64 },
+}
+
+impl LaneDrift {
+    /// A fresh lane: the measured drift where there is one.
+    pub fn new(measured: Option<ThermalDrift>) -> Self {
+        match measured {
+            Some(drift) => LaneDrift::Known { drift, theta: 0.0 },
+            None => LaneDrift::Learned(LearnedDrift::default()),
+        }
+    }
+
+    /// See [`LearnedDrift::observe`].
+    #[inline]
+    pub fn observe(&mut self, y: f64) -> f64 {
+        match self {
+            LaneDrift::Learned(l) => l.observe(y),
+            LaneDrift::Known { drift, theta } => drift.um_per_v2 * *theta,
+        }
+    }
+
+    /// See [`LearnedDrift::fired`].
+    #[inline]
+    pub fn fired(&mut self, volts: Option<f64>) {
+        match self {
+            LaneDrift::Learned(l) => l.fired(volts),
+            LaneDrift::Known { drift, theta } => {
+                let heat = volts.map_or(0.0, |v| v * v);
+                *theta = drift.decay * *theta + heat;
+            }
+        }
+    }
+
+    /// The drift in use: (decay per iteration, um per V^2).
+    pub fn estimate(&self) -> Option<(f64, f64)> {
+        match self {
+            LaneDrift::Learned(l) => l.estimate(),
+            LaneDrift::Known { drift, .. } => Some((drift.decay, drift.um_per_v2)),
+        }
+    }
+}
+
 /// One lane's drift: the loads under every decay of the grid, and the
 /// within-stretch sums of the fit.
 #[derive(Clone, Debug)]
