@@ -12,6 +12,7 @@ use twintune_control::controller::{
 };
 use twintune_control::{
     Constraints, ControllerParams, LoopConfig, ReferenceSpec, RobustConfig, RunMetrics,
+    ThermalDrift,
 };
 
 fn usize_field(field: &str, v: u64) -> Result<usize, SpecError> {
@@ -106,6 +107,8 @@ impl From<&LoopConfig> for pb::LoopConfig {
             no_overshoot_bracket: c.law.overshoot == Overshoot::None,
             law: c.law.kind.name().to_string(),
             still_um: c.law.still_um,
+            drift_decay: c.law.drift.map_or(0.0, |d| d.decay),
+            drift_um_per_v2: c.law.drift.map_or(0.0, |d| d.um_per_v2),
         }
     }
 }
@@ -155,6 +158,11 @@ impl TryFrom<pb::LoopConfig> for LoopConfig {
                 } else {
                     Overshoot::Bisect
                 },
+                // a gain of 0 is no drift
+                drift: (c.drift_um_per_v2 != 0.0).then_some(ThermalDrift {
+                    decay: c.drift_decay,
+                    um_per_v2: c.drift_um_per_v2,
+                }),
             },
             weights: CostWeights {
                 ke: c.ke,
@@ -536,7 +544,18 @@ mod tests {
             },
             ..LoopConfig::default()
         };
-        for c in [defaults, others] {
+        let measured = LoopConfig {
+            law: ControlLaw {
+                kind: LawKind::Thermal,
+                drift: Some(ThermalDrift {
+                    decay: 0.856,
+                    um_per_v2: -3.84e-6,
+                }),
+                ..ControlLaw::default()
+            },
+            ..LoopConfig::default()
+        };
+        for c in [defaults, others, measured] {
             let wire = pb::LoopConfig::from(&c);
             assert_eq!(LoopConfig::try_from(wire).unwrap(), c);
         }

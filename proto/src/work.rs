@@ -10,6 +10,7 @@ use twintune_campaign::{
     EvalBatch, EvalContext, EvalResult, JobResult, Measured, RefineSearch, RigJob, RigTelemetry,
     RigWork, SearchCandidate, SpecError, TrainJob, TrainResult, TrainedModel,
 };
+use twintune_control::ThermalDrift;
 
 impl TryFrom<&EvalContext> for pb::EvalContext {
     type Error = SpecError;
@@ -197,6 +198,11 @@ impl From<&pb::TrainResult> for TrainResult {
                         cost: c.cost,
                     })
                     .collect(),
+                // a gain of 0 is none fitted
+                drift: (r.drift_um_per_v2 != 0.0).then_some(ThermalDrift {
+                    decay: r.drift_decay,
+                    um_per_v2: r.drift_um_per_v2,
+                }),
             }),
         }
     }
@@ -450,6 +456,7 @@ mod tests {
         let m = TrainResult::from(&r).outcome.unwrap();
         assert_eq!(m.gain, None);
         assert_eq!(m.candidates[0].cost, 3.0);
+        assert_eq!(m.drift, None, "a gain of 0 is none fitted");
         let m = TrainResult::from(&pb::TrainResult {
             compared: true,
             ..r.clone()
@@ -457,6 +464,18 @@ mod tests {
         .outcome
         .unwrap();
         assert_eq!(m.gain, Some((0.4, 0.1)));
+        let m = TrainResult::from(&pb::TrainResult {
+            drift_decay: 0.86,
+            drift_um_per_v2: -3.8e-6,
+            ..r.clone()
+        })
+        .outcome
+        .unwrap();
+        let drift = ThermalDrift {
+            decay: 0.86,
+            um_per_v2: -3.8e-6,
+        };
+        assert_eq!(m.drift, Some(drift));
         let e = TrainResult::from(&pb::TrainResult {
             error: "out of memory".into(),
             ..r

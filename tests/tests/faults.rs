@@ -599,6 +599,8 @@ fn fault_a_flood_of_jobs_at_a_rig_is_refused_by_the_agents_own_limits() {
                     // as a sender that predates laws: the paper's
                     law: String::new(),
                     still_um: 0.0,
+                    drift_decay: 0.0,
+                    drift_um_per_v2: 0.0,
                 }),
                 prune_above: None,
                 trial_index: next_trial.fetch_add(1, std::sync::atomic::Ordering::Relaxed),

@@ -188,6 +188,8 @@ fn train_job(job: &pb::TrainJob) -> Result<pb::TrainResult, String> {
         gain_se_pct: gain_se,
         kept_earlier,
         candidates: Vec::new(),
+        drift_decay: model.normalisation().drift.decay,
+        drift_um_per_v2: model.normalisation().drift.um_per_v2,
     })
 }
 
@@ -219,6 +221,7 @@ fn correct_and_search(
     };
     let report = evaluate(&model, &tail).map_err(|e| format!("evaluating on {origin}: {e}"))?;
     let se = block_errors(&model, &tail).map_or(0.0, |b| mean_se(&b).1);
+    let drift = model.normalisation().drift;
     let model = std::sync::Arc::new(twintune_surrogate::ModelSet::single(model));
     let candidates = {
         let span = tracing::info_span!("search", campaign = %job.campaign_id, job = %job.job_id, chains = search.chains, budget = search.budget);
@@ -239,6 +242,8 @@ fn correct_and_search(
         free_run_error_pct: report.free_run_error_pct,
         free_run_error_se_pct: se,
         candidates,
+        drift_decay: drift.decay,
+        drift_um_per_v2: drift.um_per_v2,
         ..Default::default()
     })
 }
@@ -307,6 +312,12 @@ mod tests {
         let model = twintune_surrogate::ModelFile::from_bytes(&r.model, "result").unwrap();
         assert_eq!(model.id(), r.model_id);
         assert!(r.free_run_error_pct.is_finite() && r.free_run_error_pct > 0.0);
+        // the drift the coordinator hands the thermal law is the model's
+        let drift = model.normalisation().drift;
+        assert_eq!(
+            (r.drift_decay, r.drift_um_per_v2),
+            (drift.decay, drift.um_per_v2)
+        );
     }
 
     #[test]

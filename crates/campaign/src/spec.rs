@@ -834,6 +834,35 @@ budget = 20
         assert!(e.to_string().contains("still_um"), "{e}");
     }
 
+    /// What must hold: a spec pins the thermal law's drift as `[loop.drift]`,
+    /// a drift under another law or with an unknown key is refused naming
+    /// it, and a spec without one has none (the campaign's model gives it).
+    #[test]
+    fn a_spec_pins_the_thermal_laws_drift_in_loop_drift() {
+        let parse = parse_model_campaign;
+        let s = parse("[loop]\nlaw = \"thermal\"\n[loop.drift]\ndecay = 0.86\num_per_v2 = -4e-6\n")
+            .unwrap();
+        s.validate().unwrap();
+        let d = s.loop_config.law.drift.expect("the pinned drift");
+        assert_eq!((d.decay, d.um_per_v2), (0.86, -4e-6));
+        assert_eq!(
+            parse("[loop]\nlaw = \"thermal\"\n")
+                .unwrap()
+                .loop_config
+                .law
+                .drift,
+            None
+        );
+        let e =
+            parse("[loop]\nlaw = \"threshold\"\n[loop.drift]\ndecay = 0.86\num_per_v2 = -4e-6\n")
+                .and_then(|s| s.validate())
+                .unwrap_err();
+        assert!(e.to_string().contains("drift"), "{e}");
+        let e = parse("[loop]\nlaw = \"thermal\"\n[loop.drift]\ndecay = 0.86\ngain = 1.0\n")
+            .unwrap_err();
+        assert!(e.message.contains("gain"), "{e}");
+    }
+
     #[test]
     fn start_and_bounds_are_the_laws_parameters() {
         let parse = parse_model_campaign;

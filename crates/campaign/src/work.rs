@@ -5,7 +5,9 @@
 //! field of a job is added here, in its conversion and where it is used.
 
 use std::collections::BTreeMap;
-use twintune_control::{Constraints, LoopConfig, ReferenceSpec, RobustConfig, RunMetrics};
+use twintune_control::{
+    Constraints, LoopConfig, ReferenceSpec, RobustConfig, RunMetrics, ThermalDrift,
+};
 use twintune_optim::Score;
 
 use crate::{CampaignSpec, LearningPoint, PlantSpec};
@@ -199,6 +201,10 @@ pub struct TrainedModel {
     pub kept_earlier: bool,
     /// With a search: each chain's best, cheapest first.
     pub candidates: Vec<SearchCandidate>,
+    /// The reading's drift the model fitted on its data's rests, which the
+    /// thermal law takes instead of learning it; none where the rests show
+    /// none (or the data has too few).
+    pub drift: Option<ThermalDrift>,
 }
 
 impl TrainedModel {
@@ -264,6 +270,7 @@ mod tests {
             gain: None,
             kept_earlier: false,
             candidates: vec![],
+            drift: None,
         };
         let p = m.learning_point(4000);
         assert_eq!((p.samples, p.free_run_error_pct), (4000, 2.0));

@@ -450,6 +450,7 @@ pub(crate) mod contract {
             trained_unix_ms: 10,
             teacher_forced_error_pct: 0.5,
             free_run_error_pct: 1.5,
+            drift: None,
         };
         s.put_crystal_model(&m).await.unwrap();
         s.put_crystal_model(&CrystalModel {

@@ -164,6 +164,10 @@ pub struct CrystalModel {
     pub trained_unix_ms: u64,
     pub teacher_forced_error_pct: f64,
     pub free_run_error_pct: f64,
+    /// The reading's drift the model fitted on the dataset's rests (the
+    /// thermal law's, step 9); none fitted, or stored before it was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drift: Option<twintune_control::ThermalDrift>,
 }
 
 /// The unit of atomicity: every campaign touched by one batch, and the
