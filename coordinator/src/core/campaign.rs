@@ -4,6 +4,7 @@
 
 use std::collections::HashSet;
 use twintune_campaign::{CampaignSpec, EvalContext, PlantSpec};
+use twintune_control::{LawKind, LoopConfig, ThermalDrift};
 use twintune_optim::{CandidateId, Optimizer, Score};
 use twintune_store::{CampaignCommit, CampaignRecord, CampaignState, Commit, TrialRecord};
 
@@ -53,13 +54,13 @@ impl Campaign {
             inflight: HashSet::new(),
             rig,
         };
-        if let Some(id) = c
+        if let Some((id, drift)) = c
             .rig
             .as_ref()
-            .map(|r| r.progress.model_id.clone())
-            .filter(|id| !id.is_empty())
+            .map(|r| (r.progress.model_id.clone(), r.progress.model_drift))
+            .filter(|(id, _)| !id.is_empty())
         {
-            c.set_model(&id);
+            c.set_model(&id, drift);
         }
         Ok(c)
     }
@@ -77,11 +78,24 @@ impl Campaign {
         self.rig.as_mut()
     }
 
-    /// Optimise on model `id` (the rig crystal's surrogate).
-    pub fn set_model(&mut self, id: &str) {
+    /// Optimise on model `id` (the rig crystal's surrogate), and run the
+    /// thermal law with the drift it fitted on the collection's rests (a
+    /// calibration of the rig: the law takes it from its first reading,
+    /// RESULTS.md "A measured drift in the law"), unless the spec gave one.
+    pub fn set_model(&mut self, id: &str, drift: Option<ThermalDrift>) {
         if matches!(self.spec.plant, PlantSpec::FromRig) {
             self.context.plant = PlantSpec::Model { id: id.to_string() };
         }
+        let law = &mut self.context.loop_config.law;
+        if law.kind == LawKind::Thermal && self.spec.loop_config.law.drift.is_none() {
+            law.drift = drift;
+        }
+    }
+
+    /// The loop every evaluation and rig trial of the campaign runs: the
+    /// spec's, with the model's drift where [`Self::set_model`] set one.
+    pub fn loop_config(&self) -> &LoopConfig {
+        &self.context.loop_config
     }
 
     pub fn phase(&self) -> Phase {

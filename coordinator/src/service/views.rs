@@ -69,6 +69,7 @@ pub fn campaign_result(c: &Campaign) -> pb::CampaignResult {
         optimizers,
         overall: Some(overall),
         spec: pb::CampaignSpec::try_from(c.spec()).ok(),
+        run_loop: Some(pb::LoopConfig::from(c.loop_config())),
     }
 }
 

@@ -58,8 +58,9 @@ pub(super) fn next_rig_job(
                 run.progress.dataset_id = m.dataset_id.clone();
                 run.progress.teacher_forced_error_pct = Some(m.teacher_forced_error_pct);
                 run.progress.free_run_error_pct = Some(m.free_run_error_pct);
+                run.progress.model_drift = m.drift;
                 run.progress.step(Step::FreshModel);
-                c.set_model(&m.model_id);
+                c.set_model(&m.model_id, m.drift);
                 return Some(Next::Changed(commit_progress(c, vec![])));
             }
             let have = run.samples.len() as u64;
@@ -139,7 +140,7 @@ pub(super) fn next_rig_job(
                     params,
                     reference,
                     iterations,
-                    loop_config: c.spec.loop_config,
+                    loop_config: *c.loop_config(),
                     prune_above,
                     index,
                 }),

@@ -159,6 +159,10 @@ pub struct RigProgress {
     pub crystal: String,
     pub dataset_id: String,
     pub model_id: String,
+    /// The drift `model_id` fitted on the collection's rests, which the
+    /// thermal law's trials take (a spec's own `drift` wins); none fitted.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_drift: Option<twintune_control::ThermalDrift>,
     pub samples_collected: u64,
     /// The collection's current checkpoint (adaptive collection); 0 until
     /// the first one is set.

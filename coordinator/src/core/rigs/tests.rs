@@ -10,7 +10,7 @@ use twintune_campaign::{CampaignSpec, CollectPlan, PlantSpec, RefinePlan};
 use twintune_campaign::{
     EvalResult, Measured, RigJob, RigWork, SearchCandidate, TrainResult, TrainedModel, TrialJob,
 };
-use twintune_control::RunMetrics;
+use twintune_control::{LawKind, RunMetrics, ThermalDrift};
 use twintune_store::CampaignRecord;
 use twintune_store::{ArtifactKind, CollectedSample, SampleChunk, TraceRow, TrialState};
 
@@ -60,6 +60,7 @@ fn trained(job_id: &str, model_id: &str, model: Vec<u8>, free_run: (f64, f64)) -
             gain: None,
             kept_earlier: false,
             candidates: vec![],
+            drift: None,
         }),
     }
 }
@@ -148,6 +149,11 @@ fn samples(n: usize) -> Vec<CollectedSample> {
 
 /// Collect and train, ending in the optimize phase.
 fn collect_and_train(core: &mut Core) {
+    collect_and_train_drifting(core, None)
+}
+
+/// Collect and train a model that fitted `drift` on the collection's rests.
+fn collect_and_train_drifting(core: &mut Core, drift: Option<ThermalDrift>) {
     let j = job(core);
     let RigWork::Collect(cj) = &j.work else {
         panic!("first job is the collection: {j:?}")
@@ -171,16 +177,22 @@ fn collect_and_train(core: &mut Core) {
     );
     let t = core.train_job(1).expect("training job");
     assert!(core.train_job(2).is_none(), "one training job per campaign");
-    let (_, commit) = core
-        .train_result(&trained(&t.job_id, "m1", vec![1, 2, 3], (1.5, 0.1)))
-        .unwrap();
+    let mut r = trained(&t.job_id, "m1", vec![1, 2, 3], (1.5, 0.1));
+    r.outcome.as_mut().unwrap().drift = drift;
+    let (_, commit) = core.train_result(&r).unwrap();
     assert_eq!(commit.crystal_models[0].crystal, "xtal-a");
+    assert_eq!(commit.crystal_models[0].drift, drift);
     assert_eq!(core.campaigns["c"].phase(), Phase::Optimize);
 }
 
 fn optimize(core: &mut Core) {
     while let Some(b) = core.lease(1, Instant::now()) {
         assert_eq!(b.contexts[0].plant, PlantSpec::Model { id: "m1".into() });
+        assert_eq!(
+            b.contexts[0].loop_config,
+            *core.campaigns["c"].loop_config(),
+            "the model runs the loop the rig runs"
+        );
         let r: Vec<EvalResult> = b
             .tasks
             .iter()
@@ -961,6 +973,7 @@ fn a_fresh_model_of_the_crystal_skips_collection_and_training() {
             trained_unix_ms: now_ms() - 1000,
             teacher_forced_error_pct: 1.0,
             free_run_error_pct: 2.0,
+            drift: None,
         },
     );
     let (j, _) = core.rig_job("rig-a", 9).map(Next::split).unwrap();
@@ -1435,4 +1448,51 @@ fn an_aborted_panel_run_is_written_off_under_skip_and_run_again_under_rerun() {
         assert!(mc.finished(), "{policy:?}: {mc:?}");
         assert_eq!(core.campaigns["c"].phase(), Phase::Optimize, "{policy:?}");
     }
+}
+
+#[test]
+fn a_thermal_campaign_runs_the_drift_its_model_fitted_on_the_model_and_the_rig() {
+    let fitted = ThermalDrift {
+        decay: 0.86,
+        um_per_v2: -3.8e-6,
+    };
+    let mut thermal = spec(AbortPolicy::Skip);
+    thermal.loop_config.law.kind = LawKind::Thermal;
+    let mut core = core_with(thermal.clone());
+    assert_eq!(core.campaigns["c"].loop_config().law.drift, None);
+    collect_and_train_drifting(&mut core, Some(fitted));
+    assert_eq!(core.campaigns["c"].loop_config().law.drift, Some(fitted));
+    optimize(&mut core);
+    let j = next_trial_job(&mut core).unwrap();
+    assert_eq!(trial_of(&j).unwrap().loop_config.law.drift, Some(fitted));
+    // a restarted coordinator runs it too (the stored progress keeps it)
+    let old = &core.campaigns["c"];
+    let c = Campaign::new(
+        old.record.clone(),
+        old.spec.clone(),
+        old.optimizers.clone(),
+        old.applied,
+        old.failed,
+    )
+    .unwrap();
+    assert_eq!(c.loop_config().law.drift, Some(fitted));
+
+    // a spec's own drift wins over the model's
+    let own = ThermalDrift {
+        decay: 0.5,
+        um_per_v2: -1e-6,
+    };
+    let mut pinned = thermal.clone();
+    pinned.loop_config.law.drift = Some(own);
+    let mut core = core_with(pinned);
+    collect_and_train_drifting(&mut core, Some(fitted));
+    assert_eq!(core.campaigns["c"].loop_config().law.drift, Some(own));
+
+    // the other laws take none
+    let mut core = core_with(spec(AbortPolicy::Skip));
+    collect_and_train_drifting(&mut core, Some(fitted));
+    assert_eq!(core.campaigns["c"].loop_config().law.drift, None);
+    optimize(&mut core);
+    let j = next_trial_job(&mut core).unwrap();
+    assert_eq!(trial_of(&j).unwrap().loop_config.law.drift, None);
 }

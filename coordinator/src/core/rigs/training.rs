@@ -125,6 +125,7 @@ impl Core {
         let adaptive_samples = !run.samples.is_empty();
         run.samples = Vec::new();
         run.progress.model_id = id.clone();
+        run.progress.model_drift = r.drift;
         run.progress.teacher_forced_error_pct = Some(r.teacher_forced_error_pct);
         run.progress.free_run_error_pct = Some(r.free_run_error_pct);
         run.progress.step(Step::Trained);
@@ -147,9 +148,10 @@ impl Core {
             trained_unix_ms: now,
             teacher_forced_error_pct: r.teacher_forced_error_pct,
             free_run_error_pct: r.free_run_error_pct,
+            drift: r.drift,
         };
         self.crystal_models.insert(crystal.clone(), model.clone());
-        c.set_model(&id);
+        c.set_model(&id, r.drift);
         let mut commit = commit_progress(c, vec![]);
         if adaptive_samples {
             for cc in &mut commit.campaigns {
