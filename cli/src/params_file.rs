@@ -5,20 +5,25 @@
 //! runs the law it was tuned under: the parameters of every law have the
 //! same names, and without the law a threshold-tuned controller ran under
 //! the paper's law and cost 1.01-1.30x what the report said (RESULTS.md,
-//! "Under the peer protocol, with the threshold law").
+//! "Under the peer protocol, with the threshold law"). A thermal-law
+//! controller tuned on a rig also carries the drift the rig's model fitted
+//! (`drift = { decay = .., um_per_v2 = .. }`): its confirmed re-runs ran
+//! with it, and a re-run reproduces them only with it.
 
 use std::path::Path;
 
 use anyhow::Context;
-use twintune_control::{ControllerParams, LawKind, LoopConfig, ParamTable};
+use twintune_control::{ControllerParams, LawKind, LoopConfig, ParamTable, ThermalDrift};
 
 use crate::exit::InputContext;
 
 /// A params file, read: the law it names (none in a file written by hand
-/// or before laws) and its values by name.
+/// or before laws), the rig's drift it was confirmed with (thermal law
+/// only) and its values by name.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ParamsFile {
     pub law: Option<LawKind>,
+    pub drift: Option<ThermalDrift>,
     pub table: ParamTable,
 }
 
@@ -27,8 +32,19 @@ impl ParamsFile {
     pub fn parse(text: &str) -> anyhow::Result<ParamsFile> {
         let doc: toml::Table = text.parse()?;
         let mut law = None;
+        let mut drift = None;
         let mut table = ParamTable::new();
         for (key, value) in doc {
+            if key == "drift" {
+                let d: ThermalDrift = value.try_into().context(
+                    "drift must be a table { decay = .., um_per_v2 = .. } (the rig's measured drift)",
+                )?;
+                if let Some((field, message)) = d.invalid() {
+                    anyhow::bail!("{field} {message}");
+                }
+                drift = Some(d);
+                continue;
+            }
             if key == "law" {
                 let name = value
                     .as_str()
@@ -43,13 +59,17 @@ impl ParamsFile {
             };
             table.insert(key, v);
         }
-        Ok(ParamsFile { law, table })
+        if drift.is_some() && law != Some(LawKind::Thermal) {
+            anyhow::bail!("drift is the thermal law's: the file must say law = \"thermal\"");
+        }
+        Ok(ParamsFile { law, drift, table })
     }
 
     /// The parameters under the law of `cfg`, after settling that law with
     /// the file's: a file's law is taken where the command was given none
     /// (`asked` is `None`), and one that contradicts the law asked for is
-    /// refused rather than silently run under the other law.
+    /// refused rather than silently run under the other law. The file's
+    /// drift is taken where the command's loop has none.
     pub fn params_for(
         &self,
         cfg: &mut LoopConfig,
@@ -66,6 +86,9 @@ impl ParamsFile {
                 ),
                 _ => cfg.law.kind = law,
             }
+        }
+        if cfg.law.kind == LawKind::Thermal && cfg.law.drift.is_none() {
+            cfg.law.drift = self.drift;
         }
         Ok(ControllerParams::from_table(cfg.law.kind, &self.table)?)
     }
@@ -86,9 +109,14 @@ pub fn read_params(
 }
 
 /// The TOML of a params file that names its law: `header` as comment lines,
-/// then `law` and the values in the law's order (`{:?}` keeps every digit,
-/// so the file reads back to the same values).
-pub fn controller_toml(header: &str, params: &ControllerParams) -> String {
+/// then `law`, the drift the controller ran with (if any), and the values
+/// in the law's order (`{:?}` keeps every digit, so the file reads back to
+/// the same values).
+pub fn controller_toml(
+    header: &str,
+    params: &ControllerParams,
+    drift: Option<ThermalDrift>,
+) -> String {
     let mut s = String::new();
     for line in header.lines() {
         s.push_str("# ");
@@ -96,6 +124,12 @@ pub fn controller_toml(header: &str, params: &ControllerParams) -> String {
         s.push('\n');
     }
     s.push_str(&format!("law = \"{}\"\n", params.law()));
+    if let Some(d) = drift.filter(|_| params.law() == LawKind::Thermal) {
+        s.push_str(&format!(
+            "drift = {{ decay = {:?}, um_per_v2 = {:?} }}\n",
+            d.decay, d.um_per_v2
+        ));
+    }
     for (name, v) in params.iter() {
         s.push_str(&format!("{name} = {v:?}\n"));
     }
@@ -188,7 +222,7 @@ mod tests {
     fn a_written_controller_reads_back_exactly() {
         let values = vec![1.0 / 3.0, 266.78, 2.075, 22.165, 0.66, 0.43, 1e-17, 0.0];
         let p = ControllerParams::new(LawKind::Threshold, values).unwrap();
-        let text = controller_toml("campaign c1\nJ 20000", &p);
+        let text = controller_toml("campaign c1\nJ 20000", &p, None);
         assert!(
             text.starts_with("# campaign c1\n# J 20000\nlaw = \"threshold\"\n"),
             "{text}"
@@ -197,5 +231,59 @@ mod tests {
         assert_eq!(back.law, Some(LawKind::Threshold));
         let q = back.params_for(&mut LoopConfig::default(), None).unwrap();
         assert_eq!(q, p);
+    }
+
+    /// What must hold: a thermal controller's drift is written, read back
+    /// bit for bit and run; the command's own drift wins; a drift under
+    /// another law, or out of range, is refused naming it.
+    #[test]
+    fn a_thermal_controllers_drift_travels_with_it() {
+        let p = ControllerParams::new(
+            LawKind::Thermal,
+            vec![1.8, 266.78, 2.075, 22.165, 0.66, 0.43, 0.0, 0.0],
+        )
+        .unwrap();
+        let d = ThermalDrift {
+            decay: 0.8561,
+            um_per_v2: -1.0 / 3.0 * 1e-5,
+        };
+        let text = controller_toml("c", &p, Some(d));
+        let back = file(&text);
+        assert_eq!(back.drift, Some(d), "{text}");
+        let mut cfg = LoopConfig::default();
+        assert_eq!(back.params_for(&mut cfg, None).unwrap(), p);
+        assert_eq!(cfg.law.drift, Some(d), "the file's drift is run");
+        let own = ThermalDrift {
+            decay: 0.5,
+            um_per_v2: -1e-6,
+        };
+        let mut cfg = LoopConfig::default();
+        cfg.law.drift = Some(own);
+        back.params_for(&mut cfg, None).unwrap();
+        assert_eq!(cfg.law.drift, Some(own), "the command's drift wins");
+        // a paper-law controller has none to write
+        let paper = ControllerParams::new(LawKind::Paper, p.values().to_vec()).unwrap();
+        assert!(!controller_toml("c", &paper, Some(d)).contains("drift"));
+        let e = format!(
+            "{:#}",
+            ParamsFile::parse(&format!(
+                "drift = {{ decay = 0.5, um_per_v2 = 1e-6 }}\n{PAPER}"
+            ))
+            .unwrap_err()
+        );
+        assert!(e.contains("drift is the thermal law's"), "{e}");
+        let e = format!(
+            "{:#}",
+            ParamsFile::parse(&format!(
+                "law = \"thermal\"\ndrift = {{ decay = 1.5, um_per_v2 = 1e-6 }}\n{PAPER}"
+            ))
+            .unwrap_err()
+        );
+        assert!(e.contains("drift.decay"), "{e}");
+        let e = format!(
+            "{:#}",
+            ParamsFile::parse(&format!("law = \"thermal\"\ndrift = 3\n{PAPER}")).unwrap_err()
+        );
+        assert!(e.contains("drift must be a table"), "{e}");
     }
 }

@@ -6,7 +6,7 @@ use anyhow::Context;
 use std::path::Path;
 use twintune_campaign::CampaignSpec;
 use twintune_control::{
-    ControllerParams, Dataset, LawKind, Reference, RunMetrics, TraceRow, ratio,
+    ControllerParams, Dataset, LawKind, LoopConfig, Reference, RunMetrics, TraceRow, ratio,
     run_closed_loop_traced,
 };
 use twintune_crystal::{Crystal, CrystalParams};
@@ -44,13 +44,18 @@ pub async fn gather(channel: twintune_security::AuthChannel, id: &str) -> anyhow
         .with_context(|| format!("campaign {id}: result"))?
         .into_inner();
     let status = result.status.clone().unwrap_or_default();
-    let spec = CampaignSpec::try_from(
+    let mut spec = CampaignSpec::try_from(
         result
             .spec
             .clone()
             .with_context(|| format!("campaign {id}: the coordinator sent no spec"))?,
     )
     .with_context(|| format!("campaign {id}: stored spec"))?;
+    // the report re-runs what the rig ran: the loop with the model's drift
+    if let Some(l) = result.run_loop.clone() {
+        spec.loop_config =
+            LoopConfig::try_from(l).with_context(|| format!("campaign {id}: the loop it runs"))?;
+    }
     let trials = c
         .trials(pb::CampaignTrialsRequest {
             campaign_id: id.to_string(),
@@ -646,6 +651,7 @@ fn result_json(
             scenarios: g.spec.robust.scenarios,
             aggregate: g.spec.robust.aggregate.name().to_string(),
             law: g.spec.loop_config.law.kind.name().to_string(),
+            drift: g.spec.loop_config.law.drift,
             max_event_ratio: g.spec.constraints.max_event_ratio,
             max_plateau_end_error_um: g
                 .spec
@@ -904,7 +910,11 @@ pub fn delivered_controller(result: &ResultJson) -> Option<String> {
          Re-run it: twintune simulate --params THIS_FILE --device URL",
         result.campaign_id
     );
-    Some(crate::params_file::controller_toml(&header, &params))
+    Some(crate::params_file::controller_toml(
+        &header,
+        &params,
+        result.optimize.drift,
+    ))
 }
 
 #[cfg(test)]

@@ -153,6 +153,7 @@ impl Default for OptimizeResult {
             feasible: None,
             ga: OptimizerSummary::default(),
             law: "paper".to_string(),
+            drift: None,
             max_event_ratio: 0.0,
             max_plateau_end_error_um: 0.0,
             optimizers: Vec::new(),
@@ -177,6 +178,11 @@ pub struct OptimizeResult {
     /// The event law every candidate ran (`[loop] law`: "paper",
     /// "threshold"); a file from before laws reads as "paper".
     pub law: String,
+    /// The rig's drift the thermal law ran with (its model's fit of the
+    /// collection's rests, or the spec's); none for the other laws or
+    /// where none was measured.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub drift: Option<twintune_control::ThermalDrift>,
     /// The campaign's outcome constraints.
     pub max_event_ratio: f64,
     pub max_plateau_end_error_um: f64,

@@ -121,6 +121,7 @@ fn filled() -> ResultJson {
             scenarios: 4,
             aggregate: "mean".into(),
             law: "threshold".into(),
+            drift: None,
             max_event_ratio: 0.1,
             max_plateau_end_error_um: 0.5,
             feasible: Some(true),
