@@ -10,7 +10,10 @@
 //! 0.5 um, at most 15 % of iterations firing), no better surrogate makes
 //! them pass.
 //!
-//! `cargo run --release -p twintune-crystal --example robust_ceiling -- [--no-overshoot-bracket] [--law paper|threshold|thermal] [--still-um U] [--settle-half] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ...`
+//! `--drift DECAY,UM_PER_V2` hands the thermal law a measured drift (a
+//! model's fit, `twintune model info`'s `drift`) instead of learning it.
+//!
+//! `cargo run --release -p twintune-crystal --example robust_ceiling -- [--no-overshoot-bracket] [--law paper|threshold|thermal] [--drift DECAY,UM_PER_V2] [--still-um U] [--settle-half] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ...`
 
 use rayon::prelude::*;
 use twintune_control::robust::{check_seed, random_reference};
@@ -120,6 +123,22 @@ fn main() {
             cfg.law.settle_band = twintune_control::SettleBand::Half;
             continue;
         }
+        if flag == "--drift" {
+            let pair: Option<Vec<f64>> = args
+                .first()
+                .and_then(|v| v.split(',').map(|x| x.trim().parse().ok()).collect());
+            let Some([decay, um_per_v2]) = pair
+                .as_deref()
+                .map(|p| <[f64; 2]>::try_from(p).ok())
+                .flatten()
+            else {
+                eprintln!("error: --drift needs DECAY,UM_PER_V2");
+                std::process::exit(2)
+            };
+            args.remove(0);
+            cfg.law.drift = Some(twintune_control::ThermalDrift { decay, um_per_v2 });
+            continue;
+        }
         if flag == "--law" {
             let name = if args.is_empty() {
                 String::new()
@@ -153,14 +172,18 @@ fn main() {
     }
     if args.is_empty() {
         eprintln!(
-            "usage: robust_ceiling [--no-overshoot-bracket] [--law paper|threshold|thermal] [--still-um U] [--settle-half] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ..."
+            "usage: robust_ceiling [--no-overshoot-bracket] [--law paper|threshold|thermal] [--drift DECAY,UM_PER_V2] [--still-um U] [--settle-half] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ..."
         );
         std::process::exit(2);
     }
     let paper = Reference::build(&ReferenceSpec::paper(), 1000).expect("the paper's reference");
     println!(
-        "law = {}, overshoot = {:?}, S = {}, max_event_ratio = {}; per reference: mean J, mean event ratio, worst plateau end um, passing",
-        cfg.law.kind, cfg.law.overshoot, robust.scenarios, constraints.max_event_ratio
+        "law = {}, drift = {:?}, overshoot = {:?}, S = {}, max_event_ratio = {}; per reference: mean J, mean event ratio, worst plateau end um, passing",
+        cfg.law.kind,
+        cfg.law.drift,
+        cfg.law.overshoot,
+        robust.scenarios,
+        constraints.max_event_ratio
     );
     println!("crystal | tuned J (viol) | pulse train | random A | random B | random C");
     for file in &args {
@@ -205,11 +228,14 @@ fn main() {
                 }
             }
             LawKind::Threshold => other.law.kind = LawKind::Paper,
+            // with a measured drift: the same law learning it
+            LawKind::Thermal if cfg.law.drift.is_some() => other.law.drift = None,
             LawKind::Thermal => other.law.kind = LawKind::Threshold,
         }
         println!(
-            "  same params, law = {}, overshoot = {:?} | | {}",
+            "  same params, law = {}, drift = {:?}, overshoot = {:?} | | {}",
             other.law.kind,
+            other.law.drift,
             other.law.overshoot,
             cells(&other)
         );
