@@ -585,6 +585,13 @@ fn result_json(r: &pb::CampaignResult, trials: &[pb::Trial]) -> serde_json::Valu
         "status": r.status.as_ref().map(status_json),
         "optimizers": r.optimizers.iter().map(|b| best_json(r, b)).collect::<Vec<_>>(),
         "overall": r.overall.as_ref().map(|b| best_json(r, b)),
+        // the thermal law's drift every evaluation and trial ran (the
+        // model's fit or the spec's), null where the law learns it
+        "drift": r
+            .run_loop
+            .as_ref()
+            .filter(|l| l.drift_um_per_v2 != 0.0)
+            .map(|l| serde_json::json!({"decay": l.drift_decay, "um_per_v2": l.drift_um_per_v2})),
         "rig": rig,
     })
 }

@@ -306,7 +306,10 @@ pub async fn upload(args: UploadArgs) -> anyhow::Result<i32> {
             id: model.id().to_string(),
             name,
             data: bytes,
-            labels: Default::default(),
+            // a campaign on it runs the thermal law with this drift
+            labels: twintune_campaign::drift_labels(model.drift())
+                .into_iter()
+                .collect(),
         })
         .await
         .map_err(|s| refused(s, &format!("model {}", args.file.display())))?

@@ -179,3 +179,75 @@ fn a_campaign_on_an_uploaded_ensemble_scores_every_candidate() {
         "every cost was refused: {r}"
     );
 }
+
+/// A thermal campaign on an uploaded model runs the drift the model fitted
+/// on its data's rests (`model train` prints it; `model upload` labels the
+/// model with it), recorded in the campaign's spec; one without the thermal
+/// law runs none.
+#[test]
+fn a_thermal_campaign_on_an_uploaded_model_runs_the_drift_it_fitted() {
+    let redis = Redis::start();
+    let coord = Coordinator::start(&redis, free_port(), &["--batch-size", "4"]);
+    let _w = worker(&coord.url(), "w1");
+    let dir = tempfile::tempdir().unwrap();
+    let (data, model) = (dir.path().join("d.csv"), dir.path().join("m.twsm"));
+    let ok = |o: std::process::Output| {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).unwrap()
+    };
+    let (d, m) = (data.to_str().unwrap(), model.to_str().unwrap());
+    ok(cli(
+        &coord.url(),
+        &[
+            "dataset",
+            "collect",
+            "--samples",
+            "800",
+            "--design",
+            "rests",
+            "--out",
+            d,
+        ],
+    ));
+    let trained = ok(cli(
+        &coord.url(),
+        &["model", "train", "--data", d, "--epochs", "1", "--out", m],
+    ));
+    let info: serde_json::Value =
+        serde_json::from_str(&trained[trained.find('{').expect("train prints JSON")..]).unwrap();
+    let fitted = &info["drift"];
+    assert!(
+        fitted["um_per_v2"].as_f64().unwrap() != 0.0,
+        "the rests show a drift: {info}"
+    );
+    let id = ok(cli(&coord.url(), &["model", "upload", m]));
+    let run = |law: &str| {
+        let campaign = small_campaign(dir.path(), 1, 4);
+        let text = std::fs::read_to_string(&campaign).unwrap();
+        let crystal_line = text.lines().find(|l| l.starts_with("crystal = ")).unwrap();
+        let text = text.replace(crystal_line, &format!("model = \"{}\"", id.trim()));
+        std::fs::write(&campaign, format!("{text}[loop]\nlaw = \"{law}\"\n")).unwrap();
+        let cid = submit(&coord.url(), &campaign);
+        wait_done(&coord.url(), &cid, Duration::from_secs(60));
+        let out = cli(&coord.url(), &["campaign", "result", &cid, "--json"]);
+        let r: serde_json::Value = serde_json::from_slice(&ok(out).into_bytes()).unwrap();
+        assert!(
+            r["overall"]["best_cost"].as_f64().unwrap().is_finite(),
+            "{r}"
+        );
+        r["drift"].clone()
+    };
+    let ran = run("thermal");
+    assert_eq!(
+        ran["decay"], fitted["decay"],
+        "{ran} against the fit {fitted}"
+    );
+    assert_eq!(
+        ran["um_per_v2"], fitted["um_per_v2"],
+        "{ran} against the fit {fitted}"
+    );
+    assert!(
+        run("threshold").is_null(),
+        "only the thermal law takes a drift"
+    );
+}

@@ -8,6 +8,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 use tracing::Instrument;
 use twintune_campaign::{CampaignSpec, PlantSpec};
+use twintune_control::LawKind;
 use twintune_optim::Optimizer;
 use twintune_proto::pb::campaign_service_server::CampaignService;
 use twintune_proto::{ServiceError, pb};
@@ -39,11 +40,19 @@ impl<S: Store + Clone> Coordinator<S> {
                     .artifact(ArtifactKind::Model, id)
                     .await
                     .map_err(store_unavailable)?;
-                if found.is_none() {
+                let Some((info, _)) = found else {
                     return Err(ServiceError::invalid(
                         "model",
                         format!("no model {id}; upload it with `twintune model upload`"),
                     ));
+                };
+                // the thermal law runs the drift the model fitted on its
+                // data, recorded in the stored spec, unless the spec pins one
+                let law = &mut spec.loop_config.law;
+                if law.kind == LawKind::Thermal && law.drift.is_none() {
+                    law.drift = info
+                        .drift()
+                        .map_err(|e| ServiceError::invalid("model", format!("model {id}: {e}")))?;
                 }
             }
             // The rig's crystal is known once the rig registers.

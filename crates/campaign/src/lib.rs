@@ -15,7 +15,10 @@ mod work;
 
 pub use bounds::{BoundsTable, ParamBounds};
 pub use error::SpecError;
-pub use records::{ArtifactInfo, ArtifactKind, CampaignState, CollectedSample, LearningPoint};
+pub use records::{
+    ArtifactInfo, ArtifactKind, CampaignState, CollectedSample, DRIFT_DECAY, DRIFT_UM_PER_V2,
+    LearningPoint, drift_labels,
+};
 pub use rig::{
     AbortPolicy, CollectPlan, ConfirmPlan, MAX_RELAYS, ModelCheckPlan, PanelCenter, REFINE_METHODS,
     RefinePlan, RigPlan, TrainPlan,

@@ -4,6 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use twintune_control::ThermalDrift;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -73,7 +74,88 @@ pub struct ArtifactInfo {
     pub size: u64,
     pub name: String,
     pub created_unix_ms: u64,
-    /// Provenance (`rig`, `crystal`, `campaign`, `dataset`).
+    /// Provenance (`rig`, `crystal`, `campaign`, `dataset`) and, of a
+    /// model, the reading's drift it fitted ([`DRIFT_DECAY`],
+    /// [`DRIFT_UM_PER_V2`]).
     #[serde(default)]
     pub labels: BTreeMap<String, String>,
+}
+
+/// The label of a model's fitted drift decay (per control iteration).
+pub const DRIFT_DECAY: &str = "drift.decay";
+/// The label of a model's fitted drift gain (um per V^2).
+pub const DRIFT_UM_PER_V2: &str = "drift.um_per_v2";
+
+/// The labels that record a model's fitted drift (none for none); `{:?}`
+/// keeps every digit.
+pub fn drift_labels(drift: Option<ThermalDrift>) -> Vec<(String, String)> {
+    drift.map_or_else(Vec::new, |d| {
+        vec![
+            (DRIFT_DECAY.to_string(), format!("{:?}", d.decay)),
+            (DRIFT_UM_PER_V2.to_string(), format!("{:?}", d.um_per_v2)),
+        ]
+    })
+}
+
+impl ArtifactInfo {
+    /// The drift a model's labels record: none without them, an error
+    /// naming the label where one is missing, unreadable or out of range.
+    pub fn drift(&self) -> Result<Option<ThermalDrift>, String> {
+        let get = |k: &str| self.labels.get(k);
+        let (decay, gain) = match (get(DRIFT_DECAY), get(DRIFT_UM_PER_V2)) {
+            (None, None) => return Ok(None),
+            (Some(d), Some(g)) => (d, g),
+            (Some(_), None) => return Err(format!("label {DRIFT_UM_PER_V2} is missing")),
+            (None, Some(_)) => return Err(format!("label {DRIFT_DECAY} is missing")),
+        };
+        let num = |k: &str, v: &str| {
+            v.parse::<f64>()
+                .map_err(|e| format!("label {k} = {v:?}: {e}"))
+        };
+        let d = ThermalDrift {
+            decay: num(DRIFT_DECAY, decay)?,
+            um_per_v2: num(DRIFT_UM_PER_V2, gain)?,
+        };
+        match d.invalid() {
+            Some((field, message)) => Err(format!("label {field} {message}")),
+            None => Ok(Some(d)),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn model(labels: Vec<(String, String)>) -> ArtifactInfo {
+        ArtifactInfo {
+            kind: ArtifactKind::Model,
+            id: "m".into(),
+            size: 1,
+            name: "m.twsm".into(),
+            created_unix_ms: 0,
+            labels: labels.into_iter().collect(),
+        }
+    }
+
+    /// What must hold: a drift written as labels reads back bit for bit,
+    /// no labels read as none, and a broken label is refused naming it.
+    #[test]
+    fn a_models_drift_round_trips_through_its_labels() {
+        let d = ThermalDrift {
+            decay: 0.8560201579673418,
+            um_per_v2: -3.842651062808165e-6,
+        };
+        assert_eq!(model(drift_labels(Some(d))).drift(), Ok(Some(d)));
+        assert_eq!(model(drift_labels(None)).drift(), Ok(None));
+        let mut half = drift_labels(Some(d));
+        half.pop();
+        assert!(model(half).drift().unwrap_err().contains(DRIFT_UM_PER_V2));
+        let mut bad = drift_labels(Some(d));
+        bad[0].1 = "fast".into();
+        assert!(model(bad).drift().unwrap_err().contains(DRIFT_DECAY));
+        let mut out = drift_labels(Some(d));
+        out[0].1 = "1.5".into();
+        assert!(model(out).drift().unwrap_err().contains("drift.decay"));
+    }
 }

@@ -65,6 +65,14 @@ impl Drift {
         self.um_per_v2 == 0.0
     }
 
+    /// As the thermal law takes a measured drift (none for none).
+    pub fn measured(&self) -> Option<twintune_control::ThermalDrift> {
+        (!self.is_none()).then_some(twintune_control::ThermalDrift {
+            decay: self.decay,
+            um_per_v2: self.um_per_v2,
+        })
+    }
+
     /// The thermal load after one iteration that fired `volts` (0 for none).
     #[inline]
     pub fn advance(&self, theta: f64, volts: f64) -> f64 {

@@ -188,6 +188,18 @@ impl ModelSet {
         &self.members[0]
     }
 
+    /// The reading's drift the model fitted, which the thermal law takes
+    /// as measured: an ensemble's where all its members fitted the same
+    /// (members trained on one dataset do), none otherwise.
+    pub fn drift(&self) -> Option<twintune_control::ThermalDrift> {
+        let d = self.first().normalisation().drift.measured();
+        self.members
+            .iter()
+            .all(|m| m.normalisation().drift.measured() == d)
+            .then_some(d)
+            .flatten()
+    }
+
     pub fn is_ensemble(&self) -> bool {
         self.members.len() > 1
     }

@@ -134,12 +134,15 @@ impl Core {
             run.dataset_csv = None;
         }
         let crystal = run.progress.crystal.clone();
-        let labels = BTreeMap::from([
+        let labels: BTreeMap<String, String> = BTreeMap::from([
             ("crystal".to_string(), crystal.clone()),
             ("rig".to_string(), run.plan.id.clone()),
             ("campaign".to_string(), cid.clone()),
             ("dataset".to_string(), run.progress.dataset_id.clone()),
-        ]);
+        ])
+        .into_iter()
+        .chain(twintune_campaign::drift_labels(r.drift))
+        .collect();
         let model = CrystalModel {
             crystal: crystal.clone(),
             model_id: id.clone(),
