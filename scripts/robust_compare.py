@@ -2,7 +2,7 @@
 """Robust scoring under test (issue 16): per crystal and tune config,
 `twintune tune --device tcp://...` against a fresh `rig-sim` of the crystal,
 then the delivered controller (`rig.final_params`) re-run on the same device
-under the law it was tuned for (`optimize.law`),
+under the law it was tuned for (`optimize.law`, with `optimize.drift`),
 interleaved, REPEAT times each on the pulse train and on three random-plateau
 references no optimiser saw (seeds 9001-9003, half the steps small).
 
@@ -44,8 +44,13 @@ def start_sim(tt, crystal, seed, log):
     sys.exit(f"robust_compare: rig-sim for {crystal} did not come up; see {log.name}")
 
 
-def simulate(tt, dev, params, ref, law):
+def simulate(tt, dev, params, ref, law, drift=None):
+    """One closed loop of `params` under `law`; `drift` (result.json's
+    `optimize.drift`: the rig's drift the campaign ran the thermal law with)
+    goes in the params file, as in the controller.toml `tune` writes."""
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
+        if drift:
+            f.write(f'law = "{law}"\ndrift = {{ decay = {drift["decay"]!r}, um_per_v2 = {drift["um_per_v2"]!r} }}\n')
         f.write("".join(f"{k} = {v!r}\n" for k, v in params.items()))
         path = f.name
     out = subprocess.run([tt, "simulate", "--device", dev, "--params", path, "--reference", ref,
@@ -91,7 +96,8 @@ def main():
             for _ in range(a.repeat):
                 for label, ref in REFS:
                     # the re-runs run the law the controller was tuned for
-                    r = simulate(a.twintune, dev, params, ref, result["optimize"].get("law", "paper"))
+                    r = simulate(a.twintune, dev, params, ref, result["optimize"].get("law", "paper"),
+                                 result["optimize"].get("drift"))
                     if r:
                         runs[label].append(r)
             sim.kill()
