@@ -132,15 +132,26 @@ stop_sim() { kill "$1" 2>/dev/null; wait "$1" 2>/dev/null; }
 # peer COND CRYSTAL_NAME PORT DIR
 # The peer script runs `twintune simulate --params` with no law, which is
 # the paper's: its trials and re-runs go through a wrapper that adds the law
-# the controller was tuned under (result.json optimize.law), so every
-# controller is judged, and the samplers search, under that one law.
+# the controller was tuned under (result.json optimize.law) and the rig's
+# drift the campaign ran it with (optimize.drift, as a loop config), so every
+# controller is judged, and the samplers search, under that one loop.
 peer() {
-  local t0 rc law wrap; t0=$(now)
+  local t0 rc law wrap loop; t0=$(now)
   law=$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["optimize"]["law"])' "$4/tune/result.json") || return 1
+  loop="$4/loop.toml"
+  python3 - "$4/tune/result.json" "$loop" <<'PY' || return 1
+import json, sys
+o = json.load(open(sys.argv[1]))["optimize"]
+d = o.get("drift")
+with open(sys.argv[2], "w") as f:
+    f.write(f'law = "{o["law"]}"\n')
+    if d:
+        f.write(f'drift = {{ decay = {d["decay"]!r}, um_per_v2 = {d["um_per_v2"]!r} }}\n')
+PY
   wrap="$4/twintune-$law"
   cat > "$wrap" <<SH
 #!/bin/sh
-if [ "\$1" = simulate ]; then exec "$tt" "\$@" --law "$law"; fi
+if [ "\$1" = simulate ]; then exec "$tt" "\$@" --law "$law" --config "$loop"; fi
 exec "$tt" "\$@"
 SH
   chmod +x "$wrap"
