@@ -78,6 +78,9 @@ impl ThermalDrift {
 
 /// One lane's drift under the thermal law: learned from the run, or the
 /// rig's measured one.
+// One per lane, stepped every iteration: kept inline (a box would be a
+// pointer chase in the closed loop's inner step for 2 KB saved per lane).
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug)]
 pub enum LaneDrift {
     Learned(LearnedDrift),
