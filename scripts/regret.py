@@ -4,7 +4,8 @@ against the best controller of the same law and objective found on the
 crystal itself (`robust_ceiling`, the simulated phase run on fresh crystals,
 a few thousand trials per seed; the best of its seeds by its own objective).
 
-Both are re-run interleaved on a freshly started `rig-sim` of the crystal
+Both are re-run interleaved, under the law and the rig's drift the tune ran
+(`optimize.law`, `optimize.drift`), on a freshly started `rig-sim` of the crystal
 (restarted after every round, so wear does not leak in), on the pulse train
 and on three random-plateau references no optimiser saw, ROUNDS rounds.
 Prints per crystal the mean J of each over all runs, their ratio (1.0 is the
@@ -72,6 +73,8 @@ def main():
             continue
         result = json.load(open(res_path))
         law = result["optimize"].get("law", "paper")
+        # the rig's drift the campaign measured: both controllers run with it
+        drift = result["optimize"].get("drift")
         pair = {"delivered": result["rig"]["final_params"], "best on the crystal": bests[cname][1]}
         runs = {k: [] for k in pair}
         for rnd in range(a.rounds):
@@ -80,7 +83,7 @@ def main():
             dev = f"tcp://127.0.0.1:{port}"
             for _, ref in REFS:
                 for k, params in pair.items():  # interleaved
-                    r = simulate(a.twintune, dev, params, ref, law)
+                    r = simulate(a.twintune, dev, params, ref, law, drift)
                     if r:
                         runs[k].append(r)
             sim.kill()
