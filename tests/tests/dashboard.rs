@@ -384,8 +384,16 @@ fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
         1,
         "method = \"bo\"\n[rig.confirm]\nrepeats = 1\nmax_repeats = 1\n\
          [rig.model_check]\npanel = 3\nrepeats = 2\ncenter = \"start\"\n\
-         [loop]\nlaw = \"threshold\"\n",
+         [loop]\nlaw = \"thermal\"\n",
     );
+    // a collection with rests, on which the model fits the reading's drift
+    // that the thermal law then runs
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(
+        &config,
+        text.replace("[rig.collect]\n", "[rig.collect]\ndesign = \"rests\"\n"),
+    )
+    .unwrap();
     let out = dir.path().join("out");
     let public = std::process::Command::new(twintune_bin())
         .args(["tune", "--config", config.to_str().unwrap()])
@@ -557,17 +565,35 @@ fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
         r["rig"]["time"]
     );
 
-    // the delivered controller, as a params file that names its law: a
-    // re-run with `simulate --params` and no --law runs that law
-    assert_eq!(r["optimize"]["law"], "threshold");
+    // the delivered controller, as a params file that names its law and
+    // the drift the campaign measured: a re-run with `simulate --params`
+    // and no --law runs that law with that drift
+    assert_eq!(r["optimize"]["law"], "thermal");
+    let drift = &r["optimize"]["drift"];
+    assert!(
+        drift["um_per_v2"].as_f64().is_some_and(|q| q != 0.0),
+        "the model fitted the rests' drift and the campaign ran it: {}",
+        r["optimize"]
+    );
     let controller = out.join("controller.toml");
     let text = std::fs::read_to_string(&controller).unwrap();
     let file: toml::Table = text.parse().unwrap();
-    assert_eq!(file["law"].as_str(), Some("threshold"), "{text}");
+    assert_eq!(file["law"].as_str(), Some("thermal"), "{text}");
+    for k in ["decay", "um_per_v2"] {
+        assert_eq!(
+            file["drift"][k].as_float(),
+            drift[k].as_f64(),
+            "{k} in {text}"
+        );
+    }
     for (k, v) in r["rig"]["final_params"].as_object().unwrap() {
         assert_eq!(file[k].as_float(), v.as_f64(), "{k} in {text}");
     }
-    assert_eq!(file.len(), 9, "the law and its 8 parameters: {text}");
+    assert_eq!(
+        file.len(),
+        10,
+        "the law, its drift and its 8 parameters: {text}"
+    );
     let sim = std::process::Command::new(twintune_bin())
         .args(["simulate", "--params", controller.to_str().unwrap()])
         .args(["--iterations", "50", "--json"])
@@ -579,7 +605,7 @@ fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
         String::from_utf8_lossy(&sim.stderr)
     );
     let sim: serde_json::Value = serde_json::from_slice(&sim.stdout).unwrap();
-    assert_eq!(sim["law"], "threshold", "{sim}");
+    assert_eq!(sim["law"], "thermal", "{sim}");
     assert_eq!(sim["params"], r["rig"]["final_params"], "{sim}");
     let other = std::process::Command::new(twintune_bin())
         .args(["simulate", "--params", controller.to_str().unwrap()])
@@ -592,7 +618,7 @@ fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
         "a contradicting --law is refused"
     );
     assert!(
-        String::from_utf8_lossy(&other.stderr).contains("tuned under the threshold law"),
+        String::from_utf8_lossy(&other.stderr).contains("tuned under the thermal law"),
         "{}",
         String::from_utf8_lossy(&other.stderr)
     );
