@@ -33,10 +33,10 @@ pub struct SimulateArgs {
     /// Seed of the simulated crystal's run noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Loop settings (TOML: law, e_min_um, vmax_volts, integral_dt_s, deadband_integral, integral_restart, settle_band, overshoot, still_um, [weights] ke, ku, kn).
+    /// Loop settings (TOML: law, e_min_um, vmax_volts, integral_dt_s, deadband_integral, integral_restart, settle_band, overshoot, still_um, [drift] decay, um_per_v2 (the thermal law's measured drift), [weights] ke, ku, kn).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// The event law, over the config's and the params file's: paper | threshold (the paper's law with a threshold memory) | thermal (the threshold law on the reading less its learned thermal drift); RESULTS.md.
+    /// The event law, over the config's and the params file's: paper | threshold (the paper's law with a threshold memory) | thermal (the threshold law on the reading less its thermal drift, measured or learned from its run); RESULTS.md.
     #[arg(long, value_name = "LAW")]
     pub law: Option<LawKind>,
     /// Print one JSON object instead of text.
