@@ -182,6 +182,10 @@ fn collect_and_train_drifting(core: &mut Core, drift: Option<ThermalDrift>) {
     let (_, commit) = core.train_result(&r).unwrap();
     assert_eq!(commit.crystal_models[0].crystal, "xtal-a");
     assert_eq!(commit.crystal_models[0].drift, drift);
+    // the stored model records its fit, for a campaign on it later
+    let (info, _) = &commit.artifacts[0];
+    assert_eq!(info.kind, ArtifactKind::Model);
+    assert_eq!(info.drift(), Ok(drift), "{:?}", info.labels);
     assert_eq!(core.campaigns["c"].phase(), Phase::Optimize);
 }
 

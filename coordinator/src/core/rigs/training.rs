@@ -226,12 +226,17 @@ fn round_result(c: &mut Campaign, r: &TrainedModel) -> Commit {
             size: r.model.len() as u64,
             name: format!("{crystal} (rig {rig_id}), corrected by campaign {cid}'s trials"),
             created_unix_ms: now,
+            // its own fit, for a campaign on it later; this campaign keeps
+            // running the collection's drift (one loop for all its trials)
             labels: BTreeMap::from([
                 ("crystal".to_string(), crystal),
                 ("rig".to_string(), rig_id),
                 ("campaign".to_string(), cid),
                 ("dataset".to_string(), dataset),
-            ]),
+            ])
+            .into_iter()
+            .chain(twintune_campaign::drift_labels(r.drift))
+            .collect(),
         },
         r.model.clone(),
     ));
