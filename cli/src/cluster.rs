@@ -590,8 +590,7 @@ fn result_json(r: &pb::CampaignResult, trials: &[pb::Trial]) -> serde_json::Valu
         "drift": r
             .run_loop
             .as_ref()
-            .filter(|l| l.drift_um_per_v2 != 0.0)
-            .map(|l| serde_json::json!({"decay": l.drift_decay, "um_per_v2": l.drift_um_per_v2})),
+            .and_then(|l| twintune_proto::drift_from_pb(l.drift_decay, l.drift_um_per_v2)),
         "rig": rig,
     })
 }

@@ -15,6 +15,12 @@ use twintune_control::{
     ThermalDrift,
 };
 
+/// A drift as the wire carries it (a `LoopConfig`'s, a `TrainResult`'s): a
+/// gain of 0 is none.
+pub fn drift_from_pb(decay: f64, um_per_v2: f64) -> Option<ThermalDrift> {
+    (um_per_v2 != 0.0).then_some(ThermalDrift { decay, um_per_v2 })
+}
+
 fn usize_field(field: &str, v: u64) -> Result<usize, SpecError> {
     usize::try_from(v).map_err(|_| SpecError::new(field, format!("{v} is too large")))
 }
@@ -158,11 +164,7 @@ impl TryFrom<pb::LoopConfig> for LoopConfig {
                 } else {
                     Overshoot::Bisect
                 },
-                // a gain of 0 is no drift
-                drift: (c.drift_um_per_v2 != 0.0).then_some(ThermalDrift {
-                    decay: c.drift_decay,
-                    um_per_v2: c.drift_um_per_v2,
-                }),
+                drift: drift_from_pb(c.drift_decay, c.drift_um_per_v2),
             },
             weights: CostWeights {
                 ke: c.ke,

@@ -11,7 +11,7 @@ pub mod fake_rig;
 mod work;
 
 pub use convert::{
-    campaign_law, context_constraints, context_robust, learning_point_from_pb,
+    campaign_law, context_constraints, context_robust, drift_from_pb, learning_point_from_pb,
     learning_point_to_pb, metrics_from_pb, metrics_to_pb, rerun_from_pb, rerun_to_pb, robust_json,
 };
 pub use error::{ServiceError, refused};

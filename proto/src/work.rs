@@ -10,7 +10,6 @@ use twintune_campaign::{
     EvalBatch, EvalContext, EvalResult, JobResult, Measured, RefineSearch, RigJob, RigTelemetry,
     RigWork, SearchCandidate, SpecError, TrainJob, TrainResult, TrainedModel,
 };
-use twintune_control::ThermalDrift;
 
 impl TryFrom<&EvalContext> for pb::EvalContext {
     type Error = SpecError;
@@ -198,11 +197,7 @@ impl From<&pb::TrainResult> for TrainResult {
                         cost: c.cost,
                     })
                     .collect(),
-                // a gain of 0 is none fitted
-                drift: (r.drift_um_per_v2 != 0.0).then_some(ThermalDrift {
-                    decay: r.drift_decay,
-                    um_per_v2: r.drift_um_per_v2,
-                }),
+                drift: crate::drift_from_pb(r.drift_decay, r.drift_um_per_v2),
             }),
         }
     }
@@ -471,7 +466,7 @@ mod tests {
         })
         .outcome
         .unwrap();
-        let drift = ThermalDrift {
+        let drift = twintune_control::ThermalDrift {
             decay: 0.86,
             um_per_v2: -3.8e-6,
         };
