@@ -264,26 +264,16 @@ mod tests {
         // a paper-law controller has none to write
         let paper = ControllerParams::new(LawKind::Paper, p.values().to_vec()).unwrap();
         assert!(!controller_toml("c", &paper, Some(d)).contains("drift"));
-        let e = format!(
-            "{:#}",
-            ParamsFile::parse(&format!(
-                "drift = {{ decay = 0.5, um_per_v2 = 1e-6 }}\n{PAPER}"
-            ))
-            .unwrap_err()
-        );
+        let refused = |text: &str| format!("{:#}", ParamsFile::parse(text).unwrap_err());
+        let e = refused(&format!(
+            "drift = {{ decay = 0.5, um_per_v2 = 1e-6 }}\n{PAPER}"
+        ));
         assert!(e.contains("drift is the thermal law's"), "{e}");
-        let e = format!(
-            "{:#}",
-            ParamsFile::parse(&format!(
-                "law = \"thermal\"\ndrift = {{ decay = 1.5, um_per_v2 = 1e-6 }}\n{PAPER}"
-            ))
-            .unwrap_err()
-        );
+        let e = refused(&format!(
+            "law = \"thermal\"\ndrift = {{ decay = 1.5, um_per_v2 = 1e-6 }}\n{PAPER}"
+        ));
         assert!(e.contains("drift.decay"), "{e}");
-        let e = format!(
-            "{:#}",
-            ParamsFile::parse(&format!("law = \"thermal\"\ndrift = 3\n{PAPER}")).unwrap_err()
-        );
+        let e = refused(&format!("law = \"thermal\"\ndrift = 3\n{PAPER}"));
         assert!(e.contains("drift must be a table"), "{e}");
     }
 }

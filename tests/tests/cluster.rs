@@ -4,6 +4,34 @@
 use std::time::Duration;
 use twintune_tests::*;
 
+/// A CLI call's stdout, after asserting it succeeded.
+fn ok(o: std::process::Output) -> String {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8(o.stdout).unwrap()
+}
+
+/// A small campaign on stored model `id` instead of a crystal, `extra`
+/// appended (tables of its own).
+fn model_campaign(
+    dir: &std::path::Path,
+    chains: u32,
+    budget: u64,
+    id: &str,
+    extra: &str,
+) -> std::path::PathBuf {
+    let campaign = small_campaign(dir, chains, budget);
+    let text = std::fs::read_to_string(&campaign).unwrap();
+    let crystal_line = text.lines().find(|l| l.starts_with("crystal = ")).unwrap();
+    let text = text.replace(crystal_line, &format!("model = \"{}\"", id.trim()));
+    std::fs::write(&campaign, format!("{text}{extra}")).unwrap();
+    campaign
+}
+
+/// `campaign result --json` of `cid`.
+fn campaign_result(url: &str, cid: &str) -> serde_json::Value {
+    serde_json::from_str(&ok(cli(url, &["campaign", "result", cid, "--json"]))).unwrap()
+}
+
 fn field(v: &serde_json::Value, name: &str) -> u64 {
     v[name]
         .as_u64()
@@ -136,10 +164,6 @@ fn a_campaign_on_an_uploaded_ensemble_scores_every_candidate() {
     let _w = worker(&coord.url(), "w1");
     let dir = tempfile::tempdir().unwrap();
     let (data, model) = (dir.path().join("d.csv"), dir.path().join("e.model"));
-    let ok = |o: std::process::Output| {
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        String::from_utf8(o.stdout).unwrap()
-    };
     let (d, m) = (data.to_str().unwrap(), model.to_str().unwrap());
     ok(cli(
         &coord.url(),
@@ -161,19 +185,11 @@ fn a_campaign_on_an_uploaded_ensemble_scores_every_candidate() {
         ],
     ));
     let id = ok(cli(&coord.url(), &["model", "upload", m]));
-    let campaign = small_campaign(dir.path(), 2, 5);
-    let text = std::fs::read_to_string(&campaign).unwrap();
-    let crystal_line = text.lines().find(|l| l.starts_with("crystal = ")).unwrap();
-    std::fs::write(
-        &campaign,
-        text.replace(crystal_line, &format!("model = \"{}\"", id.trim())),
-    )
-    .unwrap();
+    let campaign = model_campaign(dir.path(), 2, 5, &id, "");
     let cid = submit(&coord.url(), &campaign);
     let s = wait_done(&coord.url(), &cid, Duration::from_secs(60));
     assert_eq!(field(&s, "evaluations"), 10);
-    let out = cli(&coord.url(), &["campaign", "result", &cid, "--json"]);
-    let r: serde_json::Value = serde_json::from_slice(&ok(out).into_bytes()).unwrap();
+    let r = campaign_result(&coord.url(), &cid);
     assert!(
         r["overall"]["best_cost"].as_f64().unwrap().is_finite(),
         "every cost was refused: {r}"
@@ -191,10 +207,6 @@ fn a_thermal_campaign_on_an_uploaded_model_runs_the_drift_it_fitted() {
     let _w = worker(&coord.url(), "w1");
     let dir = tempfile::tempdir().unwrap();
     let (data, model) = (dir.path().join("d.csv"), dir.path().join("m.twsm"));
-    let ok = |o: std::process::Output| {
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        String::from_utf8(o.stdout).unwrap()
-    };
     let (d, m) = (data.to_str().unwrap(), model.to_str().unwrap());
     ok(cli(
         &coord.url(),
@@ -222,15 +234,11 @@ fn a_thermal_campaign_on_an_uploaded_model_runs_the_drift_it_fitted() {
     );
     let id = ok(cli(&coord.url(), &["model", "upload", m]));
     let run = |law: &str| {
-        let campaign = small_campaign(dir.path(), 1, 4);
-        let text = std::fs::read_to_string(&campaign).unwrap();
-        let crystal_line = text.lines().find(|l| l.starts_with("crystal = ")).unwrap();
-        let text = text.replace(crystal_line, &format!("model = \"{}\"", id.trim()));
-        std::fs::write(&campaign, format!("{text}[loop]\nlaw = \"{law}\"\n")).unwrap();
+        let extra = format!("[loop]\nlaw = \"{law}\"\n");
+        let campaign = model_campaign(dir.path(), 1, 4, &id, &extra);
         let cid = submit(&coord.url(), &campaign);
         wait_done(&coord.url(), &cid, Duration::from_secs(60));
-        let out = cli(&coord.url(), &["campaign", "result", &cid, "--json"]);
-        let r: serde_json::Value = serde_json::from_slice(&ok(out).into_bytes()).unwrap();
+        let r = campaign_result(&coord.url(), &cid);
         assert!(
             r["overall"]["best_cost"].as_f64().unwrap().is_finite(),
             "{r}"
