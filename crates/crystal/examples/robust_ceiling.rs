@@ -11,7 +11,8 @@
 //! them pass.
 //!
 //! `--drift DECAY,UM_PER_V2` hands the thermal law a measured drift (a
-//! model's fit, `twintune model info`'s `drift`) instead of learning it.
+//! model's fit, the `drift` that `twintune model train` prints) instead of
+//! learning it.
 //!
 //! `cargo run --release -p twintune-crystal --example robust_ceiling -- [--no-overshoot-bracket] [--law paper|threshold|thermal] [--drift DECAY,UM_PER_V2] [--still-um U] [--settle-half] [--scenarios S] [--max-event-ratio R] [--seed N] CRYSTAL.toml ...`
 
@@ -127,10 +128,8 @@ fn main() {
             let pair: Option<Vec<f64>> = args
                 .first()
                 .and_then(|v| v.split(',').map(|x| x.trim().parse().ok()).collect());
-            let Some([decay, um_per_v2]) = pair
-                .as_deref()
-                .map(|p| <[f64; 2]>::try_from(p).ok())
-                .flatten()
+            let Some([decay, um_per_v2]) =
+                pair.as_deref().and_then(|p| <[f64; 2]>::try_from(p).ok())
             else {
                 eprintln!("error: --drift needs DECAY,UM_PER_V2");
                 std::process::exit(2)

@@ -134,15 +134,13 @@ impl Core {
             run.dataset_csv = None;
         }
         let crystal = run.progress.crystal.clone();
-        let labels: BTreeMap<String, String> = BTreeMap::from([
+        let mut labels = BTreeMap::from([
             ("crystal".to_string(), crystal.clone()),
             ("rig".to_string(), run.plan.id.clone()),
             ("campaign".to_string(), cid.clone()),
             ("dataset".to_string(), run.progress.dataset_id.clone()),
-        ])
-        .into_iter()
-        .chain(twintune_campaign::drift_labels(r.drift))
-        .collect();
+        ]);
+        labels.extend(twintune_campaign::drift_labels(r.drift));
         let model = CrystalModel {
             crystal: crystal.clone(),
             model_id: id.clone(),
@@ -218,25 +216,25 @@ fn round_result(c: &mut Campaign, r: &TrainedModel) -> Commit {
     );
     run.progress.step(Step::RoundSearched);
     let now = now_ms();
+    // its own fit, for a campaign on it later; this campaign keeps running
+    // the collection's drift (one loop for all its trials)
+    let name = format!("{crystal} (rig {rig_id}), corrected by campaign {cid}'s trials");
+    let mut labels = BTreeMap::from([
+        ("crystal".to_string(), crystal),
+        ("rig".to_string(), rig_id),
+        ("campaign".to_string(), cid),
+        ("dataset".to_string(), dataset),
+    ]);
+    labels.extend(twintune_campaign::drift_labels(r.drift));
     let mut commit = commit_progress(c, vec![]);
     commit.artifacts.push((
         ArtifactInfo {
             kind: ArtifactKind::Model,
             id: r.model_id.clone(),
             size: r.model.len() as u64,
-            name: format!("{crystal} (rig {rig_id}), corrected by campaign {cid}'s trials"),
+            name,
             created_unix_ms: now,
-            // its own fit, for a campaign on it later; this campaign keeps
-            // running the collection's drift (one loop for all its trials)
-            labels: BTreeMap::from([
-                ("crystal".to_string(), crystal),
-                ("rig".to_string(), rig_id),
-                ("campaign".to_string(), cid),
-                ("dataset".to_string(), dataset),
-            ])
-            .into_iter()
-            .chain(twintune_campaign::drift_labels(r.drift))
-            .collect(),
+            labels,
         },
         r.model.clone(),
     ));
