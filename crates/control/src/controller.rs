@@ -376,9 +376,9 @@ pub struct BatchController {
     /// Per lane and direction the smallest |pulse| seen to move the crystal
     /// that way and not since seen to move nothing (step 8).
     mover: Vec<[Option<f64>; 2]>,
-    /// Per lane the reading's drift it learned (step 9; empty under the
-    /// other laws).
-    learned: Vec<LaneDrift>,
+    /// Per lane the reading's drift, measured or learned (step 9; empty
+    /// under the other laws).
+    drift: Vec<LaneDrift>,
 }
 
 /// A bracket that knows nothing: no pulse capped.
@@ -405,7 +405,7 @@ impl BatchController {
             floor: vec![[0.0; 2]; b],
             last_position: vec![f64::NAN; b],
             mover: vec![[None; 2]; b],
-            learned: if law.kind == LawKind::Thermal {
+            drift: if law.kind == LawKind::Thermal {
                 vec![LaneDrift::new(law.drift); b]
             } else {
                 Vec::new()
@@ -420,8 +420,8 @@ impl BatchController {
     /// Lane `b`'s drift (step 9): (decay per iteration, um per V^2), the
     /// measured one or the learned one; none before the evidence or under
     /// another law.
-    pub fn learned_drift(&self, b: usize) -> Option<(f64, f64)> {
-        self.learned.get(b).and_then(LaneDrift::estimate)
+    pub fn lane_drift(&self, b: usize) -> Option<(f64, f64)> {
+        self.drift.get(b).and_then(LaneDrift::estimate)
     }
 
     /// One iteration for every lane: `reference_um` = r, shared by all lanes,
@@ -445,7 +445,7 @@ impl BatchController {
         let threshold = matches!(law.kind, LawKind::Threshold | LawKind::Thermal);
         for b in 0..self.params.len() {
             let mut e = errors[b];
-            if let Some(l) = self.learned.get_mut(b) {
+            if let Some(l) = self.drift.get_mut(b) {
                 // the reading less its shift is the crystal's position
                 e += l.observe(reference_um - errors[b]);
             }
@@ -603,7 +603,7 @@ impl BatchController {
                 out[b] = None;
             }
         }
-        for (l, u) in self.learned.iter_mut().zip(out.iter()) {
+        for (l, u) in self.drift.iter_mut().zip(out.iter()) {
             l.fired(*u);
         }
     }
@@ -1025,11 +1025,11 @@ mod tests {
             ..ControlLaw::default()
         };
         let (c, events, ends) = warm_toy(thermal);
-        let (decay, q) = c.learned_drift(0).expect("the drift is learned");
+        let (decay, q) = c.lane_drift(0).expect("the drift is learned");
         assert!((0.85..0.94).contains(&decay), "decay {decay}");
         assert!((q / -1e-5 - 1.0).abs() < 0.3, "gain {q}");
         let (t, t_events, t_ends) = warm_toy(threshold());
-        assert_eq!(t.learned_drift(0), None, "the threshold law learns nothing");
+        assert_eq!(t.lane_drift(0), None, "the threshold law learns nothing");
         // the crystal, not its reading, ends the later plateaus in the band
         let in_band = |e: &[f64]| e[3..].iter().filter(|e| e.abs() < 0.5).count();
         assert!(
@@ -1050,7 +1050,7 @@ mod tests {
             ..ControlLaw::default()
         };
         let (c, events, ends) = warm_toy(measured);
-        assert_eq!(c.learned_drift(0), Some((0.9, -1e-5)), "kept as measured");
+        assert_eq!(c.lane_drift(0), Some((0.9, -1e-5)), "kept as measured");
         let (_, l_events, l_ends) = warm_toy(ControlLaw {
             kind: LawKind::Thermal,
             ..ControlLaw::default()
@@ -1068,7 +1068,7 @@ mod tests {
             kind: LawKind::Threshold,
             ..measured
         });
-        assert_eq!(t.learned_drift(0), None);
+        assert_eq!(t.lane_drift(0), None);
     }
 
     #[test]
