@@ -334,10 +334,13 @@ mod tests {
             patience: 5,
             ..TrainConfig::default()
         };
+        // rests in the data: the model reads through a sensor, whose noise
+        // each scenario's lanes draw from that scenario's seed
         let set = Arc::new(ModelSet::single(
-            train(&toy::dataset(300, 1), &cfg, |_| {}).unwrap(),
+            train(&toy::dataset_with_rests(300, 1, 0.06), &cfg, |_| {}).unwrap(),
         ));
         let model = set.members()[0].clone();
+        assert!(model.normalisation().reading.is_some());
         // Ten candidates: more than MIN_CHUNK per thread, so the batch is
         // split over the pool (where it has more than one thread).
         let candidates: Vec<ControllerParams> = (0..10)
@@ -359,8 +362,8 @@ mod tests {
         let runs = scenarios(&reference, 1, &robust, LoopConfig::default().law.vmax_volts);
         for (lane, params) in candidates.into_iter().enumerate() {
             // by hand: each scenario on its own plant, one candidate at a time
-            let per = by_hand(&runs, &params, &mut |_| {
-                Box::new(SurrogatePlant::new(&model, 1).unwrap())
+            let per = by_hand(&runs, &params, &mut |sc| {
+                Box::new(SurrogatePlant::with_seed(&model, 1, sc.plant_seed).unwrap())
             });
             let want = twintune_control::robust::combine(&per, &robust);
             let got = r.iter().find(|x| x.task == lane as u64).unwrap();
@@ -415,7 +418,7 @@ mod tests {
                     seed,
                     ..TrainConfig::default()
                 };
-                train(&toy::dataset(300, 1), &cfg, |_| {}).unwrap()
+                train(&toy::dataset_with_rests(300, 1, 0.06), &cfg, |_| {}).unwrap()
             })
             .collect();
         let set = Arc::new(ModelSet::ensemble(members).unwrap());
@@ -442,8 +445,8 @@ mod tests {
                 .members()
                 .iter()
                 .flat_map(|m| {
-                    by_hand(&runs, &params, &mut |_| {
-                        Box::new(SurrogatePlant::new(m, 1).unwrap())
+                    by_hand(&runs, &params, &mut |sc| {
+                        Box::new(SurrogatePlant::with_seed(m, 1, sc.plant_seed).unwrap())
                     })
                 })
                 .collect();

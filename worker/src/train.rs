@@ -59,6 +59,7 @@ fn train_config(job: &pb::TrainJob, samples: usize, origin: &str) -> Result<Trai
         seed: job.seed,
         gate: job.gate,
         relays: job.relays as usize,
+        reading_noise: !job.exact_readings,
         ..TrainConfig::default()
     };
     if job.epochs > 0 {
@@ -265,6 +266,7 @@ mod tests {
             compare_samples: 0,
             gate: false,
             relays: 0,
+            exact_readings: false,
             search: None,
         };
         let r = run_train_job(&job);
@@ -291,6 +293,7 @@ mod tests {
             compare_samples: 0,
             gate: false,
             relays: 0,
+            exact_readings: false,
             search: None,
         }
     }
@@ -352,6 +355,29 @@ mod tests {
         );
     }
 
+    #[test]
+    fn a_job_asking_for_exact_readings_trains_a_model_without_its_sensor() {
+        let rests = twintune_surrogate::toy::dataset_with_rests(400, 2, 0.06).to_csv_bytes();
+        let job = pb::TrainJob {
+            dataset_csv: rests,
+            ..toy_job(1)
+        };
+        let sensor = |job: &pb::TrainJob| {
+            let r = run_train_job(job);
+            assert!(r.error.is_empty(), "{}", r.error);
+            twintune_surrogate::ModelFile::from_bytes(&r.model, "result")
+                .unwrap()
+                .normalisation()
+                .reading
+        };
+        assert!(sensor(&job).is_some(), "by default the model reads through its sensor");
+        let exact = pb::TrainJob {
+            exact_readings: true,
+            ..job
+        };
+        assert_eq!(sensor(&exact), None);
+    }
+
     fn search_job(chains: u32) -> pb::TrainJob {
         let center = twintune_control::ControllerParams::paper_simulated()
             .values()
@@ -376,6 +402,7 @@ mod tests {
             compare_samples: 0,
             gate: false,
             relays: 0,
+            exact_readings: false,
             search: Some(pb::RefineSearch {
                 center,
                 lower,

@@ -17,6 +17,15 @@ pub trait BatchPlant {
     /// pulse of `v` volts (+ contraction, - expansion) and `None` when its
     /// controller fired no event. Writes the positions measured afterwards.
     fn step(&mut self, volts: &[Option<f64>], positions_um: &mut [f64]) -> Result<(), PlantError>;
+
+    /// Gives lane b the run-noise seed `seeds[b]`, before its first
+    /// reading: scenarios sharing one plant each keep their own noise. A
+    /// plant whose noise is its own (a device, a crystal batch opened with
+    /// its seed) ignores it.
+    fn seed_lanes(&mut self, seeds: &[u64]) -> Result<(), PlantError> {
+        let _ = seeds;
+        Ok(())
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -81,6 +90,22 @@ impl BatchPlant for SplitPlant {
             let (mine_y, tail_y) = y.split_at_mut(n);
             p.step(mine_v, mine_y)?;
             (v, y) = (tail_v, tail_y);
+        }
+        Ok(())
+    }
+
+    fn seed_lanes(&mut self, seeds: &[u64]) -> Result<(), PlantError> {
+        if seeds.len() != self.lanes {
+            return Err(PlantError::BatchMismatch {
+                plant: self.lanes,
+                got: seeds.len(),
+            });
+        }
+        let mut rest = seeds;
+        for p in &mut self.parts {
+            let (mine, tail) = rest.split_at(p.batch_size());
+            p.seed_lanes(mine)?;
+            rest = tail;
         }
         Ok(())
     }

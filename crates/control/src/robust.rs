@@ -429,6 +429,12 @@ pub fn run_scenarios_fused_pruned(
             scenarios[k].reference.len()
         )));
     }
+    // Scenario-major lanes: each scenario's block reads with its own seed.
+    let seeds: Vec<u64> = scenarios
+        .iter()
+        .flat_map(|sc| std::iter::repeat_n(sc.plant_seed, b))
+        .collect();
+    plant.seed_lanes(&seeds)?;
     let mut volts = vec![None; b * s];
     let mut y = vec![0.0; b * s];
     let preamble = scenarios

@@ -64,7 +64,7 @@ impl PlantFactory for SimPlant {
                         m.members().len()
                     ))
                 })?;
-                Ok(Box::new(SurrogatePlant::new(model, lanes).map_err(
+                Ok(Box::new(SurrogatePlant::with_seed(model, lanes, seed).map_err(
                     |e| PlantError::Model(format!("model {}: {e}", m.id())),
                 )?))
             }

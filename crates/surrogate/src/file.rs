@@ -11,6 +11,7 @@ use sha2::{Digest, Sha256};
 
 use crate::drift::Drift;
 use crate::memory::RelayGrid;
+use crate::reading::ReadingNoise;
 use crate::net::{N_INPUTS, NetShape, NetWeights};
 use crate::{Preset, SurrogateError, TrainConfig};
 
@@ -20,8 +21,9 @@ pub const MAGIC: &[u8; 8] = b"TWTSURRO";
 /// load, as ungated models. Version 3 added the reading's drift
 /// (`Normalisation::drift`); files before it load without one. Version 4
 /// added the relay memory (`NetShape::memory`, `Normalisation::relays`);
-/// files before it load without one.
-pub const FORMAT_VERSION: u32 = 4;
+/// files before it load without one. Version 5 added the sensor
+/// (`Normalisation::reading`); files before it read exactly.
+pub const FORMAT_VERSION: u32 = 5;
 /// The oldest format version this build reads.
 pub const OLDEST_FORMAT_VERSION: u32 = 1;
 const HASH_LEN: usize = 32;
@@ -52,6 +54,11 @@ pub struct Normalisation {
     /// models trained without one.
     #[serde(default)]
     pub relays: Option<RelayGrid>,
+    /// The sensor on the model's readings (reading.rs); none in files
+    /// before version 5, for data without idle rows and for models trained
+    /// without it.
+    #[serde(default)]
+    pub reading: Option<ReadingNoise>,
 }
 
 impl Normalisation {
@@ -350,6 +357,44 @@ pub(crate) mod tests {
     }
 
     /// The tiny model with the weights of `seed`.
+    /// The tiny model reading through a sensor of the default crystal's
+    /// size.
+    pub(crate) fn tiny_model_with_sensor() -> ModelFile {
+        let m = tiny_model();
+        let norm = Normalisation {
+            reading: Some(ReadingNoise {
+                noise_sd_um: 0.06,
+                resolution_um: Some(0.05),
+            }),
+            ..m.normalisation().clone()
+        };
+        ModelFile::new(
+            m.preset(),
+            m.train_config().clone(),
+            norm,
+            m.metrics().clone(),
+            m.weights().clone(),
+        )
+    }
+
+    #[test]
+    fn a_version_4_file_loads_reading_exactly() {
+        let m = tiny_model_with_sensor();
+        let old = older_bytes(
+            &m,
+            4,
+            &[("normalisation", "reading"), ("train_config", "reading_noise")],
+        );
+        let back = ModelFile::from_bytes(&old, "v4.twsm").unwrap();
+        assert_eq!(back.normalisation().reading, None);
+        assert!(back.train_config().reading_noise, "a stored configuration reads the default");
+        assert_eq!(back.weights(), m.weights());
+        assert_eq!(back.to_bytes(), old, "kept byte for byte");
+        // and the new file keeps its sensor through a save and load
+        let again = ModelFile::from_bytes(&m.to_bytes(), "v5.twsm").unwrap();
+        assert_eq!(again.normalisation().reading, m.normalisation().reading);
+    }
+
     pub(crate) fn tiny_model_seeded(seed: u64) -> ModelFile {
         model_of_seeded(tiny_model().shape(), seed)
     }
@@ -376,6 +421,7 @@ pub(crate) mod tests {
                 noise_um: 0.06,
             },
             relays: None,
+            reading: None,
         };
         ModelFile::new(
             preset,
@@ -461,6 +507,8 @@ pub(crate) mod tests {
                 ("shape", "memory"),
                 ("train_config", "relays"),
                 ("normalisation", "relays"),
+                ("train_config", "reading_noise"),
+                ("normalisation", "reading"),
             ],
         )
     }

@@ -32,6 +32,7 @@ mod memory;
 mod model;
 mod net;
 mod plant;
+mod reading;
 mod training;
 
 pub use drift::{Drift, pulse_row_count};
@@ -42,6 +43,7 @@ pub use file::{FORMAT_VERSION, ModelFile, Normalisation, TrainingMetrics};
 pub use memory::{RelayGrid, RelayMemory};
 pub use net::NetShape;
 pub use plant::SurrogatePlant;
+pub use reading::{ReadingNoise, grid_step};
 pub use training::{EpochReport, MAX_RELAYS, estimate_dead_zone_um, train, train_with_progress};
 
 use serde::{Deserialize, Serialize};
@@ -152,6 +154,16 @@ pub struct TrainConfig {
     /// and not with the gate. A configuration stored before it reads 0.
     #[serde(default)]
     pub relays: usize,
+    /// Give the model the sensor the data shows (reading.rs): the drift
+    /// fit's noise and the readings' resolution on every reading. A
+    /// configuration stored before it reads true; a model file before
+    /// format version 5 has no sensor, whatever its configuration says.
+    #[serde(default = "yes")]
+    pub reading_noise: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl Default for TrainConfig {
@@ -168,6 +180,7 @@ impl Default for TrainConfig {
             gate: false,
             dead_zone_um: None,
             relays: 0,
+            reading_noise: true,
         }
     }
 }
@@ -209,6 +222,11 @@ pub mod toy {
                     self.s[i] *= (-(-v - self.b[i]) / 110.0).exp();
                 }
             }
+            self.position()
+        }
+
+        /// The position now (um).
+        pub fn position(&self) -> f64 {
             self.stroke * self.s.iter().sum::<f64>() / self.s.len() as f64
         }
     }
@@ -223,6 +241,30 @@ pub mod toy {
                 Sample {
                     voltage_v: v,
                     position_um: toy.fire(v),
+                    t_ms: 3000 * (i as u64 + 1),
+                }
+            })
+            .collect();
+        Dataset { samples }
+    }
+
+    /// As [`dataset`], every fourth row a rest (no pulse), each reading
+    /// with a Gaussian noise of `noise_um` rounded to 0.05 um: a sensor
+    /// training can measure.
+    pub fn dataset_with_rests(n: usize, seed: u64, noise_um: f64) -> Dataset {
+        let mut toy = ToyActuator::new(seed);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+        let mut y = toy.position();
+        let samples = (0..n)
+            .map(|i| {
+                let v = if i % 4 == 3 { 0.0 } else { rng.random_range(-400.0..400.0) };
+                if v != 0.0 {
+                    y = toy.fire(v);
+                }
+                let z = crate::reading::standard_normal(seed, i as u64);
+                Sample {
+                    voltage_v: v,
+                    position_um: ((y + noise_um * z) / 0.05).round() * 0.05,
                     t_ms: 3000 * (i as u64 + 1),
                 }
             })

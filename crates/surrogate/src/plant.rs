@@ -59,10 +59,23 @@ pub struct SurrogatePlant {
     memory: Vec<RelayMemory>,
     states: States,
     scratch: StepScratch,
+    /// Each lane's seed of its reading noise (reading.rs), and the index of
+    /// the next reading in the run (0 is the run's first measurement), which
+    /// every lane takes at once.
+    seeds: Vec<u64>,
+    readings: u64,
 }
 
 impl SurrogatePlant {
+    /// A plant of `batch` lanes whose reading noise, if the model has a
+    /// sensor, comes from seed 0.
     pub fn new(model: &ModelFile, batch: usize) -> Result<Self, SurrogateError> {
+        Self::with_seed(model, batch, 0)
+    }
+
+    /// A plant of `batch` lanes whose reading noise comes from `seed`
+    /// (every lane: [`BatchPlant::seed_lanes`] gives each its own).
+    pub fn with_seed(model: &ModelFile, batch: usize, seed: u64) -> Result<Self, SurrogateError> {
         if batch == 0 {
             return Err(SurrogateError::Config {
                 field: "batch",
@@ -98,6 +111,8 @@ impl SurrogatePlant {
             norm,
             states,
             scratch,
+            seeds: vec![seed; batch],
+            readings: 0,
         })
     }
 
@@ -118,10 +133,33 @@ impl SurrogatePlant {
         self.hist.fill([self.norm.y_initial; 3]);
         self.theta.fill(0.0);
         self.pulses.fill(0);
+        self.readings = 0;
         if let Some(g) = &self.norm.relays {
             self.memory.fill(g.fresh());
         }
         self.states = Self::fresh_states(&self.weights, self.hist.len());
+    }
+}
+
+/// Writes every lane's reading of the hysteretic positions `hist` plus the
+/// drift of loads `theta`, through the model's sensor if it has one.
+fn read(
+    norm: &Normalisation,
+    seeds: &[u64],
+    index: u64,
+    hist: &[[f64; 3]],
+    theta: &[f64],
+    positions_um: &mut [f64],
+) {
+    let drift = &norm.drift;
+    let exact = hist.iter().zip(theta).map(|(h, th)| h[0] + drift.shift_um(*th));
+    match &norm.reading {
+        None => positions_um.iter_mut().zip(exact).for_each(|(p, y)| *p = y),
+        Some(sensor) => {
+            for ((p, y), &seed) in positions_um.iter_mut().zip(exact).zip(seeds) {
+                *p = sensor.read(y, seed, index);
+            }
+        }
     }
 }
 
@@ -144,10 +182,11 @@ impl BatchPlant for SurrogatePlant {
                 got: positions_um.len(),
             });
         }
-        let drift = &self.norm.drift;
-        for ((p, h), th) in positions_um.iter_mut().zip(&self.hist).zip(&self.theta) {
-            *p = h[0] + drift.shift_um(*th);
-        }
+        // A run starts with its measurement: reading 0, whatever a preamble
+        // stepped before it (a fused run pulses its scenarios' preambles on
+        // shared steps; a lone plant pulses only its own).
+        read(&self.norm, &self.seeds, 0, &self.hist, &self.theta, positions_um);
+        self.readings = 1;
         Ok(())
     }
 
@@ -231,15 +270,22 @@ impl BatchPlant for SurrogatePlant {
         // The drift moves every reading, fired or not; a model without one
         // reads its hysteretic position as before.
         let drift = &norm.drift;
-        for (((p, hi), th), v) in positions_um
-            .iter_mut()
-            .zip(hist.iter())
-            .zip(&mut self.theta)
-            .zip(volts)
-        {
+        for (th, v) in self.theta.iter_mut().zip(volts) {
             *th = drift.advance(*th, v.unwrap_or(0.0));
-            *p = hi[0] + drift.shift_um(*th);
         }
+        read(norm, &self.seeds, self.readings, hist, &self.theta, positions_um);
+        self.readings += 1;
+        Ok(())
+    }
+
+    fn seed_lanes(&mut self, seeds: &[u64]) -> Result<(), PlantError> {
+        if seeds.len() != self.seeds.len() {
+            return Err(PlantError::BatchMismatch {
+                plant: self.seeds.len(),
+                got: seeds.len(),
+            });
+        }
+        self.seeds.copy_from_slice(seeds);
         Ok(())
     }
 }

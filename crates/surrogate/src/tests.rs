@@ -571,3 +571,107 @@ fn plant_refuses_wrong_batch_length() {
     let err = p.step(&[Some(1.0)], &mut [0.0; 3]).unwrap_err();
     assert!(err.to_string().contains("3"), "{err}");
 }
+
+/// A model with a sensor reads noisy positions, each lane from its own seed
+/// and reading index alone: a lane in a batch of mixed seeds reads what a
+/// lone plant of its seed reads, two seeds read differently, and the reading
+/// is on the sensor's grid.
+#[test]
+fn a_sensor_reads_by_seed_whatever_the_batch() {
+    let m = crate::file::tests::tiny_model_with_sensor();
+    let seeds = [5u64, 5, 9, 5, 9, 12, 5];
+    let b = seeds.len();
+    let volts = |k: usize, i: usize| (k % 3 != 0).then(|| (((k * 53 + i * 17) % 600) as f64) - 300.0);
+    let mut batch = SurrogatePlant::new(&m, b).unwrap();
+    batch.seed_lanes(&seeds).unwrap();
+    let mut y = vec![0.0; b];
+    let mut runs = vec![Vec::new(); b];
+    batch.measure(&mut y).unwrap();
+    runs.iter_mut().zip(&y).for_each(|(r, y)| r.push(*y));
+    for k in 0..40 {
+        let v: Vec<_> = (0..b).map(|i| volts(k, i)).collect();
+        batch.step(&v, &mut y).unwrap();
+        runs.iter_mut().zip(&y).for_each(|(r, y)| r.push(*y));
+    }
+    for (i, &seed) in seeds.iter().enumerate() {
+        let mut lone = SurrogatePlant::with_seed(&m, 1, seed).unwrap();
+        let mut z = [0.0];
+        lone.measure(&mut z).unwrap();
+        let mut got = vec![z[0]];
+        for k in 0..40 {
+            lone.step(&[volts(k, i)], &mut z).unwrap();
+            got.push(z[0]);
+        }
+        assert_eq!(got, runs[i], "lane {i} of seed {seed}");
+    }
+    assert!(runs.iter().flatten().all(|y| ((y / 0.05) - (y / 0.05).round()).abs() < 1e-6));
+    // lanes 0 and 3 fire the same pulses only where volts agree; compare a
+    // lone plant of another seed on lane 0's pulses instead
+    let mut other = SurrogatePlant::with_seed(&m, 1, 6).unwrap();
+    let mut z = [0.0];
+    other.measure(&mut z).unwrap();
+    let mut differs = z[0] != runs[0][0];
+    for k in 0..40 {
+        other.step(&[volts(k, 0)], &mut z).unwrap();
+        differs |= z[0] != runs[0][k + 1];
+    }
+    assert!(differs, "another seed reads other noise");
+    // reset starts the readings over
+    batch.reset();
+    batch.measure(&mut y).unwrap();
+    assert_eq!(y[0], runs[0][0]);
+}
+
+/// Without a sensor the readings are the positions exactly, whatever the
+/// seeds: a model trained with `reading_noise = false`, and every file
+/// before format version 5.
+#[test]
+fn a_model_without_a_sensor_ignores_the_seeds() {
+    let m = crate::file::tests::tiny_model();
+    assert_eq!(m.normalisation().reading, None);
+    let mut a = SurrogatePlant::with_seed(&m, 2, 1).unwrap();
+    let mut b = SurrogatePlant::with_seed(&m, 2, 2).unwrap();
+    b.seed_lanes(&[7, 8]).unwrap();
+    let (mut ya, mut yb) = ([0.0; 2], [0.0; 2]);
+    for k in 0..20 {
+        let v = [Some(k as f64 * 20.0 - 200.0), None];
+        a.step(&v, &mut ya).unwrap();
+        b.step(&v, &mut yb).unwrap();
+        assert_eq!(ya, yb);
+    }
+    assert!(b.seed_lanes(&[1]).is_err(), "one seed per lane");
+}
+
+/// Training measures the sensor from the data's rests: the noise it was
+/// given (less the rounding's share) and the step its readings are on; a
+/// configuration that asks for exact readings, or data without rests, gets
+/// none.
+#[test]
+fn training_gives_the_model_the_sensor_its_data_shows() {
+    let data = toy::dataset_with_rests(400, 3, 0.08);
+    let cfg = TrainConfig {
+        gate: false,
+        ..quick_cfg()
+    };
+    let m = train(&data, &cfg, |_| {}).unwrap();
+    let sensor = m.normalisation().reading.expect("a sensor from the rests");
+    assert_eq!(sensor.resolution_um.map(|r| (r * 1e6).round()), Some(50_000.0));
+    assert!(
+        (sensor.noise_sd_um - 0.08).abs() < 0.02,
+        "noise {} against 0.08",
+        sensor.noise_sd_um
+    );
+    let exact = train(
+        &data,
+        &TrainConfig {
+            reading_noise: false,
+            ..cfg.clone()
+        },
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(exact.normalisation().reading, None);
+    assert_eq!(exact.weights(), m.weights(), "the sensor is beside the net, not in it");
+    let no_rests = train(&toy::dataset(300, 1), &cfg, |_| {}).unwrap();
+    assert_eq!(no_rests.normalisation().reading, None, "no rests, no measured noise");
+}

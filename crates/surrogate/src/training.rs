@@ -19,6 +19,7 @@ use rand_chacha::ChaCha8Rng;
 use twintune_control::Dataset;
 
 use crate::drift::Drift;
+use crate::reading::ReadingNoise;
 use crate::file::{ModelFile, Normalisation, TrainingMetrics};
 use crate::memory::RelayGrid;
 use crate::model::SurrogateNet;
@@ -155,6 +156,7 @@ pub(crate) fn normalisation(
         dead_zone_um: dead_zone_um.unwrap_or(0.0),
         drift: Drift::default(),
         relays,
+        reading: None,
     }
 }
 
@@ -287,6 +289,11 @@ pub fn train(
     // The network learns the pulses; the drift between them is fitted
     // apart, from the rows that fired nothing (drift.rs).
     let drift = Drift::fit(data);
+    let positions: Vec<f64> = data.samples.iter().map(|r| r.position_um).collect();
+    let reading = cfg
+        .reading_noise
+        .then(|| ReadingNoise::measured(&drift, &positions))
+        .flatten();
     let data = &drift.pulse_rows(data);
     check(cfg, data)?;
     let compact = cfg.preset == crate::Preset::Compact;
@@ -309,6 +316,7 @@ pub fn train(
     });
     let norm = Normalisation {
         drift,
+        reading,
         ..normalisation(data, dead_zone, relays)
     };
     let st = steps(data, &norm);
