@@ -49,13 +49,14 @@ pub struct TrainArgs {
     /// preset only, and not with --gate).
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub relays: usize,
-    /// Leave the sensor off the model: its readings are its position and
-    /// drift exactly. By default the model reads through the sensor the
-    /// data shows (the noise of its rests, the step its readings are
-    /// multiples of), so a controller that wakes on noise wakes on the model
-    /// too; data without rests has no measured noise and gets none.
+    /// Give the model the sensor the data shows: the noise of its rests and
+    /// the step its readings are multiples of, on every reading, so a
+    /// controller that wakes on noise wakes on the model too (data without
+    /// rests has no measured noise and gets none). Off by default: nearer
+    /// the crystal at the validation trial, but through `tune` it delivered
+    /// dearer controllers (RESULTS.md, "The sensor on the model").
     #[arg(long)]
-    pub exact_readings: bool,
+    pub sensor: bool,
     /// Train K models with seeds SEED..SEED+K-1 on the same data and write
     /// them as one ensemble: `optimize`, `simulate` and `model check` score
     /// a candidate by the mean over the members (each member's runs are
@@ -171,7 +172,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
     cfg.gate = args.gate;
     cfg.dead_zone_um = dead_zone;
     cfg.relays = args.relays;
-    cfg.reading_noise = !args.exact_readings;
+    cfg.sensor = args.sensor;
     let mut members = Vec::with_capacity(args.ensemble);
     for k in 0..args.ensemble {
         let cfg = TrainConfig {

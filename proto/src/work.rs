@@ -170,7 +170,7 @@ impl TryFrom<&TrainJob> for pb::TrainJob {
             compare_samples: j.compare_samples,
             search: j.search.as_ref().map(TryInto::try_into).transpose()?,
             gate: j.gate,
-            exact_readings: j.exact_readings,
+            sensor: j.sensor,
             relays: u32::try_from(j.relays).map_err(|_| {
                 SpecError::new("rig.train.relays", format!("{} is too large", j.relays))
             })?,
@@ -409,14 +409,14 @@ mod tests {
             compare_samples: 0,
             gate: true,
             relays: 8,
-            exact_readings: true,
+            sensor: true,
             search: Some(search),
         };
         let w = pb::TrainJob::try_from(&job).unwrap();
         let s = w.search.unwrap();
         assert_eq!((s.chains, s.budget, s.step_scale), (4, 50, 0.25));
         assert_eq!((w.epochs, w.preset.as_str()), (2, "compact"));
-        assert_eq!((w.gate, w.relays, w.exact_readings), (true, 8, true));
+        assert_eq!((w.gate, w.relays, w.sensor), (true, 8, true));
     }
 
     #[test]

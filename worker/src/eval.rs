@@ -332,6 +332,7 @@ mod tests {
             batch_size: 4,
             seq_len: 8,
             patience: 5,
+            sensor: true,
             ..TrainConfig::default()
         };
         // rests in the data: the model reads through a sensor, whose noise
@@ -416,6 +417,7 @@ mod tests {
                     batch_size: 4,
                     seq_len: 8,
                     seed,
+                    sensor: true,
                     ..TrainConfig::default()
                 };
                 train(&toy::dataset_with_rests(300, 1, 0.06), &cfg, |_| {}).unwrap()

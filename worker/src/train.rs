@@ -59,7 +59,7 @@ fn train_config(job: &pb::TrainJob, samples: usize, origin: &str) -> Result<Trai
         seed: job.seed,
         gate: job.gate,
         relays: job.relays as usize,
-        reading_noise: !job.exact_readings,
+        sensor: job.sensor,
         ..TrainConfig::default()
     };
     if job.epochs > 0 {
@@ -266,7 +266,7 @@ mod tests {
             compare_samples: 0,
             gate: false,
             relays: 0,
-            exact_readings: false,
+            sensor: false,
             search: None,
         };
         let r = run_train_job(&job);
@@ -293,7 +293,7 @@ mod tests {
             compare_samples: 0,
             gate: false,
             relays: 0,
-            exact_readings: false,
+            sensor: false,
             search: None,
         }
     }
@@ -356,7 +356,7 @@ mod tests {
     }
 
     #[test]
-    fn a_job_asking_for_exact_readings_trains_a_model_without_its_sensor() {
+    fn a_job_asking_for_the_sensor_trains_a_model_that_reads_through_it() {
         let rests = twintune_surrogate::toy::dataset_with_rests(400, 2, 0.06).to_csv_bytes();
         let job = pb::TrainJob {
             dataset_csv: rests,
@@ -370,12 +370,12 @@ mod tests {
                 .normalisation()
                 .reading
         };
-        assert!(sensor(&job).is_some(), "by default the model reads through its sensor");
-        let exact = pb::TrainJob {
-            exact_readings: true,
+        assert_eq!(sensor(&job), None, "by default the model reads exactly");
+        let on = pb::TrainJob {
+            sensor: true,
             ..job
         };
-        assert_eq!(sensor(&exact), None);
+        assert!(sensor(&on).is_some());
     }
 
     fn search_job(chains: u32) -> pb::TrainJob {
@@ -402,7 +402,7 @@ mod tests {
             compare_samples: 0,
             gate: false,
             relays: 0,
-            exact_readings: false,
+            sensor: false,
             search: Some(pb::RefineSearch {
                 center,
                 lower,

@@ -77,13 +77,13 @@ pub struct TrainPlan {
     /// field is unknown (an older CLI or coordinator).
     #[serde(skip_serializing_if = "is_zero")]
     pub relays: u64,
-    /// Leave the sensor off the model (`twintune_surrogate::TrainConfig::
-    /// reading_noise` false): its readings are its position and drift
-    /// exactly. Default false: the model reads through the noise and
-    /// resolution its data shows (RESULTS.md, "The sensor on the model").
+    /// Give the model the sensor its data shows, the rests' noise and the
+    /// readings' step (`twintune_surrogate::TrainConfig::sensor`). Default
+    /// false, as measured (RESULTS.md, "The sensor on the model": nearer the
+    /// crystal at the validation trial, dearer delivered controllers).
     /// Written only when on, so a spec without it reads as before.
     #[serde(skip_serializing_if = "is_false")]
-    pub exact_readings: bool,
+    pub sensor: bool,
 }
 
 fn is_false(b: &bool) -> bool {
@@ -103,7 +103,7 @@ impl Default for TrainPlan {
             holdout_fraction: 0.15,
             gate: false,
             relays: 0,
-            exact_readings: false,
+            sensor: false,
         }
     }
 }
@@ -631,23 +631,23 @@ impl RigPlan {
 #[cfg(test)]
 mod tests {
 
-    /// `exact_readings` is written only when on, so a stored plan without
+    /// `sensor` is written only when on, so a stored plan without
     /// it (or an older reader) sees the sensor default, and it reads back.
     #[test]
-    fn exact_readings_is_written_only_when_on_and_reads_back() {
+    fn sensor_is_written_only_when_on_and_reads_back() {
         let plain = TrainPlan::default();
         let text = toml::to_string(&plain).unwrap();
-        assert!(!text.contains("exact_readings"), "{text}");
-        assert!(!toml::from_str::<TrainPlan>(&text).unwrap().exact_readings);
-        let exact = TrainPlan {
-            exact_readings: true,
+        assert!(!text.contains("sensor"), "{text}");
+        assert!(!toml::from_str::<TrainPlan>(&text).unwrap().sensor);
+        let on = TrainPlan {
+            sensor: true,
             ..TrainPlan::default()
         };
-        let text = toml::to_string(&exact).unwrap();
-        assert!(text.contains("exact_readings = true"), "{text}");
-        assert_eq!(toml::from_str::<TrainPlan>(&text).unwrap(), exact);
+        let text = toml::to_string(&on).unwrap();
+        assert!(text.contains("sensor = true"), "{text}");
+        assert_eq!(toml::from_str::<TrainPlan>(&text).unwrap(), on);
         let old = "preset = \"compact\"\nseed = 1\n";
-        assert!(!toml::from_str::<TrainPlan>(old).unwrap().exact_readings);
+        assert!(!toml::from_str::<TrainPlan>(old).unwrap().sensor);
     }
     use super::*;
 

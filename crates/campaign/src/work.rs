@@ -174,8 +174,8 @@ pub struct TrainJob {
     pub gate: bool,
     /// The Preisach operator's grid (`rig.train.relays`; 0: none).
     pub relays: u64,
-    /// The model without its sensor (`rig.train.exact_readings`).
-    pub exact_readings: bool,
+    /// The model reads through its data's sensor (`rig.train.sensor`).
+    pub sensor: bool,
     pub search: Option<RefineSearch>,
 }
 

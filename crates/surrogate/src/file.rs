@@ -370,7 +370,10 @@ pub(crate) mod tests {
         };
         ModelFile::new(
             m.preset(),
-            m.train_config().clone(),
+            TrainConfig {
+                sensor: true,
+                ..m.train_config().clone()
+            },
             norm,
             m.metrics().clone(),
             m.weights().clone(),
@@ -383,11 +386,11 @@ pub(crate) mod tests {
         let old = older_bytes(
             &m,
             4,
-            &[("normalisation", "reading"), ("train_config", "reading_noise")],
+            &[("normalisation", "reading"), ("train_config", "sensor")],
         );
         let back = ModelFile::from_bytes(&old, "v4.twsm").unwrap();
         assert_eq!(back.normalisation().reading, None);
-        assert!(back.train_config().reading_noise, "a stored configuration reads the default");
+        assert!(!back.train_config().sensor, "a stored configuration reads the default");
         assert_eq!(back.weights(), m.weights());
         assert_eq!(back.to_bytes(), old, "kept byte for byte");
         // and the new file keeps its sensor through a save and load
@@ -507,7 +510,7 @@ pub(crate) mod tests {
                 ("shape", "memory"),
                 ("train_config", "relays"),
                 ("normalisation", "relays"),
-                ("train_config", "reading_noise"),
+                ("train_config", "sensor"),
                 ("normalisation", "reading"),
             ],
         )

@@ -155,15 +155,12 @@ pub struct TrainConfig {
     #[serde(default)]
     pub relays: usize,
     /// Give the model the sensor the data shows (reading.rs): the drift
-    /// fit's noise and the readings' resolution on every reading. A
-    /// configuration stored before it reads true; a model file before
-    /// format version 5 has no sensor, whatever its configuration says.
-    #[serde(default = "yes")]
-    pub reading_noise: bool,
-}
-
-fn yes() -> bool {
-    true
+    /// fit's noise and the readings' resolution on every reading. Default
+    /// false: it brought the model's closed loop nearer the crystal's, but
+    /// through `tune` the delivered controllers cost more (RESULTS.md, "The
+    /// sensor on the model"). A configuration stored before it reads false.
+    #[serde(default)]
+    pub sensor: bool,
 }
 
 impl Default for TrainConfig {
@@ -180,7 +177,7 @@ impl Default for TrainConfig {
             gate: false,
             dead_zone_um: None,
             relays: 0,
-            reading_noise: true,
+            sensor: false,
         }
     }
 }

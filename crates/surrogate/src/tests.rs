@@ -623,7 +623,7 @@ fn a_sensor_reads_by_seed_whatever_the_batch() {
 }
 
 /// Without a sensor the readings are the positions exactly, whatever the
-/// seeds: a model trained with `reading_noise = false`, and every file
+/// seeds: a model trained without `sensor` (the default), and every file
 /// before format version 5.
 #[test]
 fn a_model_without_a_sensor_ignores_the_seeds() {
@@ -642,15 +642,15 @@ fn a_model_without_a_sensor_ignores_the_seeds() {
     assert!(b.seed_lanes(&[1]).is_err(), "one seed per lane");
 }
 
-/// Training measures the sensor from the data's rests: the noise it was
-/// given (less the rounding's share) and the step its readings are on; a
-/// configuration that asks for exact readings, or data without rests, gets
-/// none.
+/// Training with `sensor` measures the sensor from the data's rests: the
+/// noise it was given (less the rounding's share) and the step its readings
+/// are on; the default configuration, or data without rests, gets none.
 #[test]
 fn training_gives_the_model_the_sensor_its_data_shows() {
     let data = toy::dataset_with_rests(400, 3, 0.08);
     let cfg = TrainConfig {
         gate: false,
+        sensor: true,
         ..quick_cfg()
     };
     let m = train(&data, &cfg, |_| {}).unwrap();
@@ -664,7 +664,7 @@ fn training_gives_the_model_the_sensor_its_data_shows() {
     let exact = train(
         &data,
         &TrainConfig {
-            reading_noise: false,
+            sensor: false,
             ..cfg.clone()
         },
         |_| {},

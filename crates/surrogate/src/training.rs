@@ -291,7 +291,7 @@ pub fn train(
     let drift = Drift::fit(data);
     let positions: Vec<f64> = data.samples.iter().map(|r| r.position_um).collect();
     let reading = cfg
-        .reading_noise
+        .sensor
         .then(|| ReadingNoise::measured(&drift, &positions))
         .flatten();
     let data = &drift.pulse_rows(data);

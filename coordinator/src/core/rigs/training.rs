@@ -48,7 +48,7 @@ impl Core {
                 holdout_fraction: plan.holdout_fraction,
                 gate: plan.gate,
                 relays: plan.relays,
-                exact_readings: plan.exact_readings,
+                sensor: plan.sensor,
                 // what the last chunk bought, against the checkpoint before
                 compare_samples: match search {
                     Some(_) => 0,
