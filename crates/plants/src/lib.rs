@@ -64,9 +64,10 @@ impl PlantFactory for SimPlant {
                         m.members().len()
                     ))
                 })?;
-                Ok(Box::new(SurrogatePlant::with_seed(model, lanes, seed).map_err(
-                    |e| PlantError::Model(format!("model {}: {e}", m.id())),
-                )?))
+                Ok(Box::new(
+                    SurrogatePlant::with_seed(model, lanes, seed)
+                        .map_err(|e| PlantError::Model(format!("model {}: {e}", m.id())))?,
+                ))
             }
         }
     }

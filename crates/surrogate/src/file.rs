@@ -11,8 +11,8 @@ use sha2::{Digest, Sha256};
 
 use crate::drift::Drift;
 use crate::memory::RelayGrid;
-use crate::reading::ReadingNoise;
 use crate::net::{N_INPUTS, NetShape, NetWeights};
+use crate::reading::ReadingNoise;
 use crate::{Preset, SurrogateError, TrainConfig};
 
 pub const MAGIC: &[u8; 8] = b"TWTSURRO";
@@ -390,7 +390,10 @@ pub(crate) mod tests {
         );
         let back = ModelFile::from_bytes(&old, "v4.twsm").unwrap();
         assert_eq!(back.normalisation().reading, None);
-        assert!(!back.train_config().sensor, "a stored configuration reads the default");
+        assert!(
+            !back.train_config().sensor,
+            "a stored configuration reads the default"
+        );
         assert_eq!(back.weights(), m.weights());
         assert_eq!(back.to_bytes(), old, "kept byte for byte");
         // and the new file keeps its sensor through a save and load

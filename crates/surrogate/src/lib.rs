@@ -254,7 +254,11 @@ pub mod toy {
         let mut y = toy.position();
         let samples = (0..n)
             .map(|i| {
-                let v = if i % 4 == 3 { 0.0 } else { rng.random_range(-400.0..400.0) };
+                let v = if i % 4 == 3 {
+                    0.0
+                } else {
+                    rng.random_range(-400.0..400.0)
+                };
                 if v != 0.0 {
                     y = toy.fire(v);
                 }

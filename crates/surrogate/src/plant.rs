@@ -152,7 +152,10 @@ fn read(
     positions_um: &mut [f64],
 ) {
     let drift = &norm.drift;
-    let exact = hist.iter().zip(theta).map(|(h, th)| h[0] + drift.shift_um(*th));
+    let exact = hist
+        .iter()
+        .zip(theta)
+        .map(|(h, th)| h[0] + drift.shift_um(*th));
     match &norm.reading {
         None => positions_um.iter_mut().zip(exact).for_each(|(p, y)| *p = y),
         Some(sensor) => {
@@ -185,7 +188,14 @@ impl BatchPlant for SurrogatePlant {
         // A run starts with its measurement: reading 0, whatever a preamble
         // stepped before it (a fused run pulses its scenarios' preambles on
         // shared steps; a lone plant pulses only its own).
-        read(&self.norm, &self.seeds, 0, &self.hist, &self.theta, positions_um);
+        read(
+            &self.norm,
+            &self.seeds,
+            0,
+            &self.hist,
+            &self.theta,
+            positions_um,
+        );
         self.readings = 1;
         Ok(())
     }
@@ -273,7 +283,14 @@ impl BatchPlant for SurrogatePlant {
         for (th, v) in self.theta.iter_mut().zip(volts) {
             *th = drift.advance(*th, v.unwrap_or(0.0));
         }
-        read(norm, &self.seeds, self.readings, hist, &self.theta, positions_um);
+        read(
+            norm,
+            &self.seeds,
+            self.readings,
+            hist,
+            &self.theta,
+            positions_um,
+        );
         self.readings += 1;
         Ok(())
     }

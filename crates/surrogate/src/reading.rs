@@ -46,7 +46,7 @@ impl ReadingNoise {
     /// The sensor the data shows: the drift fit's noise (none where it had
     /// no idle rows: no noise was measured) and the readings' grid.
     pub fn measured(drift: &Drift, positions_um: &[f64]) -> Option<ReadingNoise> {
-        if drift.idle_rows == 0 || !(drift.noise_um > 0.0) {
+        if drift.idle_rows == 0 || drift.noise_um.is_nan() || drift.noise_um <= 0.0 {
             return None;
         }
         let resolution_um = grid_step(positions_um);
@@ -114,7 +114,8 @@ fn unit(h: u64) -> f64 {
 /// (Box-Muller over two hashed uniforms).
 #[inline]
 pub fn standard_normal(seed: u64, index: u64) -> f64 {
-    let base = mix(seed ^ 0x9e37_79b9_7f4a_7c15).wrapping_add(index.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+    let base =
+        mix(seed ^ 0x9e37_79b9_7f4a_7c15).wrapping_add(index.wrapping_mul(0x9e37_79b9_7f4a_7c15));
     let (u1, u2) = (unit(mix(base)), unit(mix(base ^ 0xd1b5_4a32_d192_ed03)));
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
@@ -138,12 +139,18 @@ mod tests {
 
     #[test]
     fn a_quantised_sensor_shows_its_step_and_a_continuous_one_none() {
-        let quantised: Vec<f64> = (0..500).map(|i| ((i * 37) % 400) as f64 * 0.05 + 40.0).collect();
+        let quantised: Vec<f64> = (0..500)
+            .map(|i| ((i * 37) % 400) as f64 * 0.05 + 40.0)
+            .collect();
         let step = grid_step(&quantised).expect("a grid");
         assert!((step - 0.05).abs() < 1e-9, "step {step}");
         let continuous: Vec<f64> = (0..500).map(|i| 40.0 + standard_normal(1, i)).collect();
         assert_eq!(grid_step(&continuous), None);
-        assert_eq!(grid_step(&quantised[..50]), None, "too few readings to tell");
+        assert_eq!(
+            grid_step(&quantised[..50]),
+            None,
+            "too few readings to tell"
+        );
     }
 
     #[test]
@@ -172,10 +179,16 @@ mod tests {
             resolution_um: Some(0.05),
         };
         let r: Vec<f64> = (0..4000).map(|i| s.read(50.0, 3, i)).collect();
-        assert!(r.iter().all(|y| ((y / 0.05) - (y / 0.05).round()).abs() < 1e-9));
+        assert!(
+            r.iter()
+                .all(|y| ((y / 0.05) - (y / 0.05).round()).abs() < 1e-9)
+        );
         let mean = r.iter().sum::<f64>() / r.len() as f64;
         let sd = (r.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / r.len() as f64).sqrt();
         assert!((mean - 50.0).abs() < 0.01, "mean {mean}");
-        assert!((sd - (0.06f64.powi(2) + 0.05f64.powi(2) / 12.0).sqrt()).abs() < 0.005, "sd {sd}");
+        assert!(
+            (sd - (0.06f64.powi(2) + 0.05f64.powi(2) / 12.0).sqrt()).abs() < 0.005,
+            "sd {sd}"
+        );
     }
 }

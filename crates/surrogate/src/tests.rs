@@ -581,7 +581,9 @@ fn a_sensor_reads_by_seed_whatever_the_batch() {
     let m = crate::file::tests::tiny_model_with_sensor();
     let seeds = [5u64, 5, 9, 5, 9, 12, 5];
     let b = seeds.len();
-    let volts = |k: usize, i: usize| (k % 3 != 0).then(|| (((k * 53 + i * 17) % 600) as f64) - 300.0);
+    let volts = |k: usize, i: usize| {
+        (!k.is_multiple_of(3)).then(|| (((k * 53 + i * 17) % 600) as f64) - 300.0)
+    };
     let mut batch = SurrogatePlant::new(&m, b).unwrap();
     batch.seed_lanes(&seeds).unwrap();
     let mut y = vec![0.0; b];
@@ -604,7 +606,11 @@ fn a_sensor_reads_by_seed_whatever_the_batch() {
         }
         assert_eq!(got, runs[i], "lane {i} of seed {seed}");
     }
-    assert!(runs.iter().flatten().all(|y| ((y / 0.05) - (y / 0.05).round()).abs() < 1e-6));
+    assert!(
+        runs.iter()
+            .flatten()
+            .all(|y| ((y / 0.05) - (y / 0.05).round()).abs() < 1e-6)
+    );
     // lanes 0 and 3 fire the same pulses only where volts agree; compare a
     // lone plant of another seed on lane 0's pulses instead
     let mut other = SurrogatePlant::with_seed(&m, 1, 6).unwrap();
@@ -655,7 +661,10 @@ fn training_gives_the_model_the_sensor_its_data_shows() {
     };
     let m = train(&data, &cfg, |_| {}).unwrap();
     let sensor = m.normalisation().reading.expect("a sensor from the rests");
-    assert_eq!(sensor.resolution_um.map(|r| (r * 1e6).round()), Some(50_000.0));
+    assert_eq!(
+        sensor.resolution_um.map(|r| (r * 1e6).round()),
+        Some(50_000.0)
+    );
     assert!(
         (sensor.noise_sd_um - 0.08).abs() < 0.02,
         "noise {} against 0.08",
@@ -671,7 +680,15 @@ fn training_gives_the_model_the_sensor_its_data_shows() {
     )
     .unwrap();
     assert_eq!(exact.normalisation().reading, None);
-    assert_eq!(exact.weights(), m.weights(), "the sensor is beside the net, not in it");
+    assert_eq!(
+        exact.weights(),
+        m.weights(),
+        "the sensor is beside the net, not in it"
+    );
     let no_rests = train(&toy::dataset(300, 1), &cfg, |_| {}).unwrap();
-    assert_eq!(no_rests.normalisation().reading, None, "no rests, no measured noise");
+    assert_eq!(
+        no_rests.normalisation().reading,
+        None,
+        "no rests, no measured noise"
+    );
 }

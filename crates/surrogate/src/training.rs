@@ -19,11 +19,11 @@ use rand_chacha::ChaCha8Rng;
 use twintune_control::Dataset;
 
 use crate::drift::Drift;
-use crate::reading::ReadingNoise;
 use crate::file::{ModelFile, Normalisation, TrainingMetrics};
 use crate::memory::RelayGrid;
 use crate::model::SurrogateNet;
 use crate::net::{N_INPUTS, NetShape, NetWeights};
+use crate::reading::ReadingNoise;
 use crate::{SurrogateError, TrainConfig};
 
 /// The largest relay grid `TrainConfig::relays` may ask for.
