@@ -630,6 +630,7 @@ impl RigPlan {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
 
     /// `sensor` is written only when on, so a stored plan without
     /// it (or an older reader) sees the sensor default, and it reads back.
@@ -649,7 +650,6 @@ mod tests {
         let old = "preset = \"compact\"\nseed = 1\n";
         assert!(!toml::from_str::<TrainPlan>(old).unwrap().sensor);
     }
-    use super::*;
 
     #[test]
     fn defaults_are_the_papers_and_need_only_an_id() {

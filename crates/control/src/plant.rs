@@ -53,6 +53,17 @@ impl SplitPlant {
         let lanes = parts.iter().map(|p| p.batch_size()).sum();
         SplitPlant { parts, lanes }
     }
+
+    /// Refuses a call for `got` lanes where the parts hold another number.
+    fn check_lanes(&self, got: usize) -> Result<(), PlantError> {
+        if got != self.lanes {
+            return Err(PlantError::BatchMismatch {
+                plant: self.lanes,
+                got,
+            });
+        }
+        Ok(())
+    }
 }
 
 impl BatchPlant for SplitPlant {
@@ -61,12 +72,7 @@ impl BatchPlant for SplitPlant {
     }
 
     fn measure(&mut self, positions_um: &mut [f64]) -> Result<(), PlantError> {
-        if positions_um.len() != self.lanes {
-            return Err(PlantError::BatchMismatch {
-                plant: self.lanes,
-                got: positions_um.len(),
-            });
-        }
+        self.check_lanes(positions_um.len())?;
         let mut rest = positions_um;
         for p in &mut self.parts {
             let (mine, tail) = rest.split_at_mut(p.batch_size());
@@ -95,12 +101,7 @@ impl BatchPlant for SplitPlant {
     }
 
     fn seed_lanes(&mut self, seeds: &[u64]) -> Result<(), PlantError> {
-        if seeds.len() != self.lanes {
-            return Err(PlantError::BatchMismatch {
-                plant: self.lanes,
-                got: seeds.len(),
-            });
-        }
+        self.check_lanes(seeds.len())?;
         let mut rest = seeds;
         for p in &mut self.parts {
             let (mine, tail) = rest.split_at(p.batch_size());

@@ -356,7 +356,6 @@ pub(crate) mod tests {
         model_of_seeded(shape, 1)
     }
 
-    /// The tiny model with the weights of `seed`.
     /// The tiny model reading through a sensor of the default crystal's
     /// size.
     pub(crate) fn tiny_model_with_sensor() -> ModelFile {
@@ -380,27 +379,7 @@ pub(crate) mod tests {
         )
     }
 
-    #[test]
-    fn a_version_4_file_loads_reading_exactly() {
-        let m = tiny_model_with_sensor();
-        let old = older_bytes(
-            &m,
-            4,
-            &[("normalisation", "reading"), ("train_config", "sensor")],
-        );
-        let back = ModelFile::from_bytes(&old, "v4.twsm").unwrap();
-        assert_eq!(back.normalisation().reading, None);
-        assert!(
-            !back.train_config().sensor,
-            "a stored configuration reads the default"
-        );
-        assert_eq!(back.weights(), m.weights());
-        assert_eq!(back.to_bytes(), old, "kept byte for byte");
-        // and the new file keeps its sensor through a save and load
-        let again = ModelFile::from_bytes(&m.to_bytes(), "v5.twsm").unwrap();
-        assert_eq!(again.normalisation().reading, m.normalisation().reading);
-    }
-
+    /// The tiny model with the weights of `seed`.
     pub(crate) fn tiny_model_seeded(seed: u64) -> ModelFile {
         model_of_seeded(tiny_model().shape(), seed)
     }
@@ -554,6 +533,27 @@ pub(crate) mod tests {
         assert!(back.normalisation().drift.is_none());
         assert_eq!(back.weights(), m.weights());
         assert_eq!(back.to_bytes(), old, "kept byte for byte");
+    }
+
+    #[test]
+    fn a_version_4_file_loads_reading_exactly() {
+        let m = tiny_model_with_sensor();
+        let old = older_bytes(
+            &m,
+            4,
+            &[("normalisation", "reading"), ("train_config", "sensor")],
+        );
+        let back = ModelFile::from_bytes(&old, "v4.twsm").unwrap();
+        assert_eq!(back.normalisation().reading, None);
+        assert!(
+            !back.train_config().sensor,
+            "a stored configuration reads the default"
+        );
+        assert_eq!(back.weights(), m.weights());
+        assert_eq!(back.to_bytes(), old, "kept byte for byte");
+        // and the new file keeps its sensor through a save and load
+        let again = ModelFile::from_bytes(&m.to_bytes(), "v5.twsm").unwrap();
+        assert_eq!(again.normalisation().reading, m.normalisation().reading);
     }
 
     /// A version 3 file as that build wrote it: no relay grid anywhere.

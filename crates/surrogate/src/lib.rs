@@ -43,7 +43,7 @@ pub use file::{FORMAT_VERSION, ModelFile, Normalisation, TrainingMetrics};
 pub use memory::{RelayGrid, RelayMemory};
 pub use net::NetShape;
 pub use plant::SurrogatePlant;
-pub use reading::{ReadingNoise, grid_step};
+pub use reading::ReadingNoise;
 pub use training::{EpochReport, MAX_RELAYS, estimate_dead_zone_um, train, train_with_progress};
 
 use serde::{Deserialize, Serialize};

@@ -611,8 +611,7 @@ fn a_sensor_reads_by_seed_whatever_the_batch() {
             .flatten()
             .all(|y| ((y / 0.05) - (y / 0.05).round()).abs() < 1e-6)
     );
-    // lanes 0 and 3 fire the same pulses only where volts agree; compare a
-    // lone plant of another seed on lane 0's pulses instead
+    // another seed on lane 0's pulses reads other noise
     let mut other = SurrogatePlant::with_seed(&m, 1, 6).unwrap();
     let mut z = [0.0];
     other.measure(&mut z).unwrap();

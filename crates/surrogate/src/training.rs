@@ -289,10 +289,12 @@ pub fn train(
     // The network learns the pulses; the drift between them is fitted
     // apart, from the rows that fired nothing (drift.rs).
     let drift = Drift::fit(data);
-    let positions: Vec<f64> = data.samples.iter().map(|r| r.position_um).collect();
     let reading = cfg
         .sensor
-        .then(|| ReadingNoise::measured(&drift, &positions))
+        .then(|| {
+            let positions: Vec<f64> = data.samples.iter().map(|r| r.position_um).collect();
+            ReadingNoise::measured(&drift, &positions)
+        })
         .flatten();
     let data = &drift.pulse_rows(data);
     check(cfg, data)?;
