@@ -57,6 +57,13 @@ pub struct TrainArgs {
     /// dearer controllers (RESULTS.md, "The sensor on the model").
     #[arg(long)]
     pub sensor: bool,
+    /// What predicts a pulse's move: network (the preset's network, the default) or preisach
+    /// (the relay operator alone, a grid of --relays cells a direction, 16 where --relays is 0;
+    /// pulses below the thresholds of its current state move it exactly nothing, as the
+    /// crystal's do; no network is trained; the compact preset only, not with --gate;
+    /// RESULTS.md, "A Preisach twin").
+    #[arg(long, value_name = "TWIN", default_value = "network")]
+    pub twin: String,
     /// Train K models with seeds SEED..SEED+K-1 on the same data and write
     /// them as one ensemble: `optimize`, `simulate` and `model check` score
     /// a candidate by the mean over the members (each member's runs are
@@ -140,6 +147,18 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
             args.preset
         )));
     }
+    let twin: twintune_surrogate::Twin = args.twin.parse().input("--twin")?;
+    if twin == twintune_surrogate::Twin::Preisach && args.gate {
+        return Err(input_error(
+            "--twin preisach and --gate do not go together: the operator is the whole model",
+        ));
+    }
+    if twin == twintune_surrogate::Twin::Preisach && args.preset != "compact" {
+        return Err(input_error(format!(
+            "--twin preisach needs --preset compact: the {:?} preset is the paper's network",
+            args.preset
+        )));
+    }
     if args.ensemble == 0 || args.ensemble > twintune_surrogate::MAX_MEMBERS {
         return Err(input_error(format!(
             "--ensemble must be in 1..={}, got {}",
@@ -173,6 +192,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
     cfg.dead_zone_um = dead_zone;
     cfg.relays = args.relays;
     cfg.sensor = args.sensor;
+    cfg.twin = twin;
     let mut members = Vec::with_capacity(args.ensemble);
     for k in 0..args.ensemble {
         let cfg = TrainConfig {
@@ -194,6 +214,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
     eprintln!("wrote model {} to {}", set.id(), args.out.display());
     let mut out = serde_json::json!({
         "id": set.id(),
+        "twin": model.normalisation().twin,
         "metrics": m,
         // the reading's drift between pulses, fitted from the rows that
         // fired nothing (none: um_per_v2 0)

@@ -171,6 +171,7 @@ impl TryFrom<&TrainJob> for pb::TrainJob {
             search: j.search.as_ref().map(TryInto::try_into).transpose()?,
             gate: j.gate,
             sensor: j.sensor,
+            twin: j.twin.clone(),
             relays: u32::try_from(j.relays).map_err(|_| {
                 SpecError::new("rig.train.relays", format!("{} is too large", j.relays))
             })?,
@@ -410,6 +411,7 @@ mod tests {
             gate: true,
             relays: 8,
             sensor: true,
+            twin: "preisach".into(),
             search: Some(search),
         };
         let w = pb::TrainJob::try_from(&job).unwrap();
@@ -417,6 +419,7 @@ mod tests {
         assert_eq!((s.chains, s.budget, s.step_scale), (4, 50, 0.25));
         assert_eq!((w.epochs, w.preset.as_str()), (2, "compact"));
         assert_eq!((w.gate, w.relays, w.sensor), (true, 8, true));
+        assert_eq!(w.twin, "preisach");
     }
 
     #[test]

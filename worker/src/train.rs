@@ -60,6 +60,13 @@ fn train_config(job: &pb::TrainJob, samples: usize, origin: &str) -> Result<Trai
         gate: job.gate,
         relays: job.relays as usize,
         sensor: job.sensor,
+        // unset: an older coordinator's job, the network
+        twin: match job.twin.as_str() {
+            "" => twintune_surrogate::Twin::Network,
+            t => t
+                .parse()
+                .map_err(|e: twintune_surrogate::SurrogateError| e.to_string())?,
+        },
         ..TrainConfig::default()
     };
     if job.epochs > 0 {
@@ -267,6 +274,7 @@ mod tests {
             gate: false,
             relays: 0,
             sensor: false,
+            twin: String::new(),
             search: None,
         };
         let r = run_train_job(&job);
@@ -294,6 +302,7 @@ mod tests {
             gate: false,
             relays: 0,
             sensor: false,
+            twin: String::new(),
             search: None,
         }
     }
@@ -378,6 +387,37 @@ mod tests {
         assert!(sensor(&on).is_some());
     }
 
+    #[test]
+    fn a_job_asking_for_the_preisach_twin_trains_one_and_an_unknown_twin_is_named() {
+        let job = pb::TrainJob {
+            dataset_csv: twintune_surrogate::toy::dataset(1200, 2).to_csv_bytes(),
+            ..toy_job(1)
+        };
+        let twin = |job: &pb::TrainJob| {
+            let r = run_train_job(job);
+            assert!(r.error.is_empty(), "{}", r.error);
+            twintune_surrogate::ModelFile::from_bytes(&r.model, "result")
+                .unwrap()
+                .normalisation()
+                .twin
+        };
+        assert_eq!(twin(&job), twintune_surrogate::Twin::Network, "unset");
+        let preisach = pb::TrainJob {
+            twin: "preisach".into(),
+            ..job.clone()
+        };
+        assert_eq!(twin(&preisach), twintune_surrogate::Twin::Preisach);
+        let r = run_train_job(&pb::TrainJob {
+            twin: "lstm".into(),
+            ..job
+        });
+        assert!(
+            r.model.is_empty() && r.error.contains("lstm"),
+            "{}",
+            r.error
+        );
+    }
+
     fn search_job(chains: u32) -> pb::TrainJob {
         let center = twintune_control::ControllerParams::paper_simulated()
             .values()
@@ -403,6 +443,7 @@ mod tests {
             gate: false,
             relays: 0,
             sensor: false,
+            twin: String::new(),
             search: Some(pb::RefineSearch {
                 center,
                 lower,

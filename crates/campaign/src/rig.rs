@@ -84,6 +84,17 @@ pub struct TrainPlan {
     /// Written only when on, so a spec without it reads as before.
     #[serde(skip_serializing_if = "is_false")]
     pub sensor: bool,
+    /// What predicts a pulse's move (`twintune_surrogate::Twin`): "network"
+    /// (the default) or "preisach", the relay operator alone, its grid
+    /// `relays` (16 where that is 0); the compact preset, not with `gate`.
+    /// Written only when not the network, so a spec without it reads as
+    /// before.
+    #[serde(skip_serializing_if = "is_network")]
+    pub twin: String,
+}
+
+fn is_network(t: &String) -> bool {
+    t == "network"
 }
 
 fn is_false(b: &bool) -> bool {
@@ -104,6 +115,7 @@ impl Default for TrainPlan {
             gate: false,
             relays: 0,
             sensor: false,
+            twin: "network".into(),
         }
     }
 }
@@ -487,6 +499,30 @@ impl RigPlan {
                 ),
             ));
         }
+        if !matches!(self.train.twin.as_str(), "network" | "preisach") {
+            return Err(SpecError::new(
+                "rig.train.twin",
+                format!(
+                    "unknown twin {:?}, expected \"network\" or \"preisach\"",
+                    self.train.twin
+                ),
+            ));
+        }
+        if self.train.twin == "preisach" && self.train.preset != "compact" {
+            return Err(SpecError::new(
+                "rig.train.twin",
+                format!(
+                    "\"preisach\" needs rig.train.preset = \"compact\" (the {:?} preset is the paper's network)",
+                    self.train.preset
+                ),
+            ));
+        }
+        if self.train.twin == "preisach" && self.train.gate {
+            return Err(SpecError::new(
+                "rig.train.twin",
+                "\"preisach\" does not go with rig.train.gate: the operator is the whole model",
+            ));
+        }
         if self.train.relays > 0 && self.train.gate {
             return Err(SpecError::new(
                 "rig.train.relays",
@@ -649,6 +685,56 @@ mod tests {
         assert_eq!(toml::from_str::<TrainPlan>(&text).unwrap(), on);
         let old = "preset = \"compact\"\nseed = 1\n";
         assert!(!toml::from_str::<TrainPlan>(old).unwrap().sensor);
+    }
+
+    /// `twin` is written only when not the network, reads back, and is
+    /// checked against the preset and the gate.
+    #[test]
+    fn twin_is_written_only_when_not_the_network_and_checked() {
+        let text = toml::to_string(&TrainPlan::default()).unwrap();
+        assert!(!text.contains("twin"), "{text}");
+        let old = "preset = \"compact\"\nseed = 1\n";
+        assert_eq!(toml::from_str::<TrainPlan>(old).unwrap().twin, "network");
+        let twin = TrainPlan {
+            twin: "preisach".into(),
+            ..TrainPlan::default()
+        };
+        let text = toml::to_string(&twin).unwrap();
+        assert!(text.contains("twin = \"preisach\""), "{text}");
+        assert_eq!(toml::from_str::<TrainPlan>(&text).unwrap(), twin);
+        let plan = |train: TrainPlan| RigPlan {
+            id: "rig-a".into(),
+            train,
+            ..RigPlan::default()
+        };
+        plan(twin.clone()).validate().unwrap();
+        for (bad, what) in [
+            (
+                TrainPlan {
+                    twin: "lstm".into(),
+                    ..TrainPlan::default()
+                },
+                "lstm",
+            ),
+            (
+                TrainPlan {
+                    preset: "paper".into(),
+                    ..twin.clone()
+                },
+                "compact",
+            ),
+            (
+                TrainPlan {
+                    gate: true,
+                    ..twin.clone()
+                },
+                "gate",
+            ),
+        ] {
+            let e = plan(bad).validate().unwrap_err();
+            assert_eq!(e.field, "rig.train.twin");
+            assert!(e.to_string().contains(what), "{e}");
+        }
     }
 
     #[test]

@@ -176,6 +176,9 @@ pub struct TrainJob {
     pub relays: u64,
     /// The model reads through its data's sensor (`rig.train.sensor`).
     pub sensor: bool,
+    /// What predicts a pulse's move (`rig.train.twin`): "network" or
+    /// "preisach".
+    pub twin: String,
     pub search: Option<RefineSearch>,
 }
 

@@ -7,7 +7,7 @@ use twintune_control::Dataset;
 
 use crate::drift::idle;
 use crate::training::history;
-use crate::{ModelFile, SurrogateError};
+use crate::{ModelFile, SurrogateError, Twin};
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct EvalReport {
@@ -44,7 +44,13 @@ pub fn evaluate(model: &ModelFile, data: &Dataset) -> Result<EvalReport, Surroga
     let relay = crate::training::relay_moves(&pulses, norm.relays.as_ref());
     let (mut st_tf, mut st_fr) = (w.new_state(), w.new_state());
     let mut sc = w.new_scratch();
-    let y0 = pulses.samples[0].position_um;
+    // The Preisach twin's free run is its own level, from every relay
+    // expanded and the data's first pulse (a fresh crystal's series);
+    // a network's starts at the measured first position.
+    let y0 = match (norm.twin, &norm.relays) {
+        (Twin::Preisach, Some(g)) => g.position(&g.fresh_after(pulses.samples[0].voltage_v)),
+        _ => pulses.samples[0].position_um,
+    };
     let mut fr_hist = [y0; 3]; // y_{n-1}, y_{n-2}, y_{n-3} of the free run
     let n = data.len() - 1;
     let (mut measured, mut tf, mut fr) = (
@@ -63,15 +69,22 @@ pub fn evaluate(model: &ModelFile, data: &Dataset) -> Result<EvalReport, Surroga
                 history(&pulses, j, 2),
                 history(&pulses, j, 3),
             );
-            let out = w.step(
-                &mut st_tf,
-                &norm.inputs(s.voltage_v, y1, y2, y3, relay[j]),
-                &mut sc,
-            );
-            tf_h = norm.position(y1, out);
-            let x = norm.inputs(s.voltage_v, fr_hist[0], fr_hist[1], fr_hist[2], relay[j]);
-            let out = w.step(&mut st_fr, &x, &mut sc);
-            let y = norm.position(fr_hist[0], out);
+            let y = if norm.twin == Twin::Preisach {
+                // the operator alone: its move from the measured position,
+                // and from its own
+                tf_h = y1 + relay[j];
+                fr_hist[0] + relay[j]
+            } else {
+                let out = w.step(
+                    &mut st_tf,
+                    &norm.inputs(s.voltage_v, y1, y2, y3, relay[j]),
+                    &mut sc,
+                );
+                tf_h = norm.position(y1, out);
+                let x = norm.inputs(s.voltage_v, fr_hist[0], fr_hist[1], fr_hist[2], relay[j]);
+                let out = w.step(&mut st_fr, &x, &mut sc);
+                norm.position(fr_hist[0], out)
+            };
             fr_hist = [y, fr_hist[0], fr_hist[1]];
         } else {
             // teacher forced: the measured position of the pulse before

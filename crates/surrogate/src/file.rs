@@ -13,7 +13,7 @@ use crate::drift::Drift;
 use crate::memory::RelayGrid;
 use crate::net::{N_INPUTS, NetShape, NetWeights};
 use crate::reading::ReadingNoise;
-use crate::{Preset, SurrogateError, TrainConfig};
+use crate::{Preset, SurrogateError, TrainConfig, Twin};
 
 pub const MAGIC: &[u8; 8] = b"TWTSURRO";
 /// Version 2 added the move gate (`NetShape::gated`, the `gate_w` and
@@ -22,8 +22,10 @@ pub const MAGIC: &[u8; 8] = b"TWTSURRO";
 /// (`Normalisation::drift`); files before it load without one. Version 4
 /// added the relay memory (`NetShape::memory`, `Normalisation::relays`);
 /// files before it load without one. Version 5 added the sensor
-/// (`Normalisation::reading`); files before it read exactly.
-pub const FORMAT_VERSION: u32 = 5;
+/// (`Normalisation::reading`); files before it read exactly. Version 6
+/// added the Preisach twin (`Normalisation::twin`); files before it load as
+/// networks.
+pub const FORMAT_VERSION: u32 = 6;
 /// The oldest format version this build reads.
 pub const OLDEST_FORMAT_VERSION: u32 = 1;
 const HASH_LEN: usize = 32;
@@ -59,6 +61,11 @@ pub struct Normalisation {
     /// without it.
     #[serde(default)]
     pub reading: Option<ReadingNoise>,
+    /// What moves the model: the network, or the relay operator alone (then
+    /// `relays` is its grid and the weights are not used); the network in
+    /// files before version 6.
+    #[serde(default)]
+    pub twin: Twin,
 }
 
 impl Normalisation {
@@ -309,6 +316,9 @@ impl ModelFile {
                 )));
             }
         }
+        if n.twin == Twin::Preisach && n.relays.is_none() {
+            return Err(bad("twin \"preisach\" has no relay grid".into()));
+        }
         let weights = NetWeights::from_flat(header.shape, &flat);
         Ok(ModelFile {
             header,
@@ -407,6 +417,7 @@ pub(crate) mod tests {
             },
             relays: None,
             reading: None,
+            twin: Twin::Network,
         };
         ModelFile::new(
             preset,
@@ -494,6 +505,8 @@ pub(crate) mod tests {
                 ("normalisation", "relays"),
                 ("train_config", "sensor"),
                 ("normalisation", "reading"),
+                ("train_config", "twin"),
+                ("normalisation", "twin"),
             ],
         )
     }
@@ -554,6 +567,32 @@ pub(crate) mod tests {
         // and the new file keeps its sensor through a save and load
         let again = ModelFile::from_bytes(&m.to_bytes(), "v5.twsm").unwrap();
         assert_eq!(again.normalisation().reading, m.normalisation().reading);
+    }
+
+    #[test]
+    fn a_version_5_file_loads_as_a_network_and_a_twin_without_its_operator_is_refused() {
+        let m = tiny_model_with_sensor();
+        let old = older_bytes(
+            &m,
+            5,
+            &[("normalisation", "twin"), ("train_config", "twin")],
+        );
+        let back = ModelFile::from_bytes(&old, "v5.twsm").unwrap();
+        assert_eq!(back.normalisation().twin, Twin::Network);
+        assert_eq!(back.train_config().twin, Twin::Network);
+        assert_eq!(back.to_bytes(), old, "kept byte for byte");
+        // a Preisach twin's file must carry the operator it runs on
+        let mut header = serde_json::to_value(&m.header).unwrap();
+        header["normalisation"]["twin"] = "preisach".into();
+        let bytes = layout(
+            FORMAT_VERSION,
+            &serde_json::to_vec(&header).unwrap(),
+            &m.weights,
+        );
+        let e = ModelFile::from_bytes(&bytes, "p.twsm")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("p.twsm") && e.contains("relay grid"), "{e}");
     }
 
     /// A version 3 file as that build wrote it: no relay grid anywhere.

@@ -17,6 +17,12 @@
 //! The gate is deterministic (the likelier outcome), so a candidate's run
 //! needs no random stream and does not depend on its batch.
 //!
+//! A Preisach twin (`TrainConfig::twin`, format version 6) is the relay
+//! operator of memory.rs alone, with the drift and the sensor: no network.
+//! Its pulses below the thresholds of the current state move exactly
+//! nothing, as the crystal's do, where a regression moves a little on every
+//! pulse (RESULTS.md, "A Preisach twin").
+//!
 //! burn trains the network (`model.rs`, `training.rs`); inference runs on a
 //! hand-written f32 path over the trained weights (`net.rs`), which the plant
 //! and the evaluation share. The model file carries the configuration, the
@@ -110,6 +116,53 @@ impl std::str::FromStr for Preset {
     }
 }
 
+/// What predicts a pulse's move.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Twin {
+    /// The network of the preset (with the relay operator's move as its
+    /// fifth input where `relays` asks for one).
+    #[default]
+    Network,
+    /// The relay operator alone (memory.rs), its grid `relays` cells a
+    /// direction ([`PREISACH_CELLS`] where `relays` is 0); the compact
+    /// preset, no gate. No network is trained.
+    Preisach,
+}
+
+/// The Preisach twin's grid where `TrainConfig::relays` leaves it at 0:
+/// the size measured (RESULTS.md, "A Preisach twin").
+pub const PREISACH_CELLS: usize = 16;
+
+impl Twin {
+    pub fn name(self) -> &'static str {
+        match self {
+            Twin::Network => "network",
+            Twin::Preisach => "preisach",
+        }
+    }
+}
+
+impl std::fmt::Display for Twin {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Twin {
+    type Err = SurrogateError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "network" => Ok(Twin::Network),
+            "preisach" => Ok(Twin::Preisach),
+            other => Err(SurrogateError::Config {
+                field: "twin",
+                message: format!("unknown twin {other:?}, expected \"network\" or \"preisach\""),
+            }),
+        }
+    }
+}
+
 /// Training configuration. `Default` gives the documented defaults.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -161,6 +214,22 @@ pub struct TrainConfig {
     /// sensor on the model"). A configuration stored before it reads false.
     #[serde(default)]
     pub sensor: bool,
+    /// What predicts a pulse's move: the network (the default) or the
+    /// Preisach operator alone. A configuration stored before it reads
+    /// the network.
+    #[serde(default)]
+    pub twin: Twin,
+}
+
+impl TrainConfig {
+    /// The relay grid this configuration fits: `relays`, or the Preisach
+    /// twin's own size where that is 0.
+    pub fn relay_cells(&self) -> usize {
+        match (self.twin, self.relays) {
+            (Twin::Preisach, 0) => PREISACH_CELLS,
+            (_, n) => n,
+        }
+    }
 }
 
 impl Default for TrainConfig {
@@ -178,6 +247,7 @@ impl Default for TrainConfig {
             dead_zone_um: None,
             relays: 0,
             sensor: false,
+            twin: Twin::Network,
         }
     }
 }

@@ -66,6 +66,12 @@ pub struct RelayGrid {
     /// plant's starting position, so a fresh lane's relays have seen it.
     #[serde(default)]
     pub initial_v: f64,
+    /// The position (um) of every relay expanded: the data's positions less
+    /// the operator's weighted states, averaged over the pulses after the
+    /// first tenth (where the data's unknown start has worn off). The
+    /// Preisach twin reads `offset_um + sum w r`; 0 in files before it.
+    #[serde(default)]
+    pub offset_um: f64,
 }
 
 /// A lane's relay states. From all 0 (expanded: a fresh crystal starts at
@@ -262,6 +268,30 @@ impl RelayGrid {
             .chunks_exact(nn)
             .map(|d| d.iter().zip(&weights_um).map(|(d, w)| d * w).sum())
             .collect();
+        // The operator's level: y_i - sum w r_i, where r_i is the state
+        // after pulse i (from the fresh state that saw the first row's).
+        let mut mem_level = {
+            let (mut r, mut frac, mut delta) = (vec![0.0; nn], vec![0.0; cells], vec![0.0; nn]);
+            let ax = Axes {
+                cells,
+                a: &a,
+                b: &b,
+                kappa,
+            };
+            apply(&ax, &mut r, initial_v, &mut frac, &mut delta);
+            r.iter().zip(&weights_um).map(|(r, w)| r * w).sum::<f64>()
+        };
+        let mut y = first.position_um;
+        let skip = n / 10;
+        let mut offsets = Vec::with_capacity(n - skip);
+        for (i, (m, d)) in moves.iter().zip(&dy).enumerate() {
+            mem_level += m;
+            y += d;
+            if i >= skip {
+                offsets.push(y - mem_level);
+            }
+        }
+        let offset_um = offsets.iter().sum::<f64>() / offsets.len().max(1) as f64;
         let scale_um = (moves.iter().map(|m| m * m).sum::<f64>() / n as f64)
             .sqrt()
             .max(1e-6);
@@ -276,15 +306,33 @@ impl RelayGrid {
             holdout_rms_um: rms,
             scale_um,
             initial_v,
+            offset_um,
         })
     }
 
     pub fn fresh(&self) -> RelayMemory {
+        self.fresh_after(self.initial_v)
+    }
+
+    /// Every relay expanded, then one pulse of `volts` (0: none): the
+    /// state of a series whose first row fired it.
+    pub fn fresh_after(&self, volts: f64) -> RelayMemory {
         let mut mem = RelayMemory {
             r: vec![0.0; self.cells * self.cells],
         };
-        self.step(&mut mem, self.initial_v);
+        self.step(&mut mem, volts);
         mem
+    }
+
+    /// The operator's position (um) in state `mem`: `offset_um + sum w r`.
+    pub fn position(&self, mem: &RelayMemory) -> f64 {
+        self.offset_um
+            + mem
+                .r
+                .iter()
+                .zip(&self.weights_um)
+                .map(|(r, w)| r * w)
+                .sum::<f64>()
     }
 
     /// The operator's move (um) under a pulse of `volts` (0: none), the
@@ -348,6 +396,9 @@ impl RelayGrid {
                 return Err(format!("relays {name} must be positive, got {v}"));
             }
         }
+        if !self.offset_um.is_finite() {
+            return Err(format!("relays offset_um {} is not finite", self.offset_um));
+        }
         if !self.initial_v.is_finite() {
             return Err(format!("relays initial_v {} is not finite", self.initial_v));
         }
@@ -375,6 +426,7 @@ mod tests {
             holdout_rms_um: 0.0,
             scale_um: 1.0,
             initial_v: 0.0,
+            offset_um: 0.0,
         }
     }
 
@@ -451,6 +503,29 @@ mod tests {
         }
         let data = Dataset { samples };
         let g = RelayGrid::fit(&data, 6, 0.1).expect("both directions fired");
+        // the level: positions are offset + sum w r, the truth's offset 0
+        assert!(g.offset_um.abs() < 1.0, "{}", g.offset_um);
+        let shifted = Dataset {
+            samples: data
+                .samples
+                .iter()
+                .map(|s| Sample {
+                    position_um: s.position_um + 12.5,
+                    ..*s
+                })
+                .collect(),
+        };
+        let up = RelayGrid::fit(&shifted, 6, 0.1).unwrap();
+        assert!((up.offset_um - g.offset_um - 12.5).abs() < 1e-6);
+        let mut m = up.fresh();
+        let mut level = up.position(&m);
+        for s in shifted.samples.iter().skip(1).take(200) {
+            level += up.step(&mut m, s.voltage_v);
+            assert!(
+                (level - up.position(&m)).abs() < 1e-6,
+                "moves add up to the level"
+            );
+        }
         assert!(
             g.holdout_rmse_um < 0.05 * g.holdout_rms_um,
             "{} of {}",

@@ -17,7 +17,7 @@ use twintune_control::{BatchPlant, PlantError};
 use crate::file::Normalisation;
 use crate::memory::RelayMemory;
 use crate::net::{CandidateState, Heads, N_INPUTS, NetWeights, Scratch};
-use crate::{ModelFile, SurrogateError};
+use crate::{ModelFile, SurrogateError, Twin};
 
 /// Recurrent state of every candidate.
 enum States {
@@ -226,55 +226,67 @@ impl BatchPlant for SurrogatePlant {
         let memory = &mut self.memory;
         // No event: set-and-forget, the crystal holds and the model's state
         // stays where the last pulse left it (data has one row per pulse).
-        match &mut self.states {
-            States::Stateful { h, c } => {
-                sc.fired.clear();
-                sc.xs.clear();
-                for (i, (hi, v)) in hist.iter().zip(volts).enumerate() {
-                    if let Some(v) = *v {
-                        sc.fired.push(i as u32);
-                        let m = relay(memory, i, v);
-                        sc.xs.push(norm.inputs(v, hi[0], hi[1], hi[2], m));
-                    }
-                }
-                sc.out.clear();
-                sc.out.resize(sc.fired.len(), Heads::default());
-                w.advance_stateful(&sc.fired, &sc.xs, h, c, &mut sc.out, &mut sc.net);
-                for (&i, &o) in sc.fired.iter().zip(&sc.out) {
-                    let k = &mut pulses[i as usize];
-                    advance_hist(norm, &mut hist[i as usize], o.output(w.shape.gated, *k));
-                    *k += 1;
+        if norm.twin == Twin::Preisach {
+            // The operator is the model: a pulse moves it by the operator's
+            // move, exactly nothing below the open thresholds.
+            for (i, (hi, v)) in hist.iter_mut().zip(volts).enumerate() {
+                if let Some(v) = *v {
+                    let m = relay(memory, i, v);
+                    *hi = [hi[0] + m, hi[0], hi[1]];
                 }
             }
-            States::Windowed(states) => {
-                // A windowed step is the window's recurrent products per
-                // candidate (the paper preset: milliseconds), so here the
-                // candidates are spread over rayon's pool, each chunk with
-                // its own scratch.
-                let chunk = sc.chunk;
-                sc.moves.clear();
-                sc.moves.extend(
-                    volts
-                        .iter()
-                        .enumerate()
-                        .map(|(i, v)| v.map_or(0.0, |v| relay(memory, i, v))),
-                );
-                let shares = &sc.moves;
-                hist.par_chunks_mut(chunk)
-                    .zip(volts.par_chunks(chunk))
-                    .zip(shares.par_chunks(chunk))
-                    .zip(states.par_chunks_mut(chunk))
-                    .zip(sc.chunks.par_iter_mut())
-                    .for_each(|((((hist, volts), shares), states), net)| {
-                        for (((hi, v), m), st) in hist.iter_mut().zip(volts).zip(shares).zip(states)
-                        {
-                            if let Some(v) = *v {
-                                let x = norm.inputs(v, hi[0], hi[1], hi[2], *m);
-                                let out = w.step(st, &x, net);
-                                advance_hist(norm, hi, out);
-                            }
+        } else {
+            match &mut self.states {
+                States::Stateful { h, c } => {
+                    sc.fired.clear();
+                    sc.xs.clear();
+                    for (i, (hi, v)) in hist.iter().zip(volts).enumerate() {
+                        if let Some(v) = *v {
+                            sc.fired.push(i as u32);
+                            let m = relay(memory, i, v);
+                            sc.xs.push(norm.inputs(v, hi[0], hi[1], hi[2], m));
                         }
-                    });
+                    }
+                    sc.out.clear();
+                    sc.out.resize(sc.fired.len(), Heads::default());
+                    w.advance_stateful(&sc.fired, &sc.xs, h, c, &mut sc.out, &mut sc.net);
+                    for (&i, &o) in sc.fired.iter().zip(&sc.out) {
+                        let k = &mut pulses[i as usize];
+                        advance_hist(norm, &mut hist[i as usize], o.output(w.shape.gated, *k));
+                        *k += 1;
+                    }
+                }
+                States::Windowed(states) => {
+                    // A windowed step is the window's recurrent products per
+                    // candidate (the paper preset: milliseconds), so here the
+                    // candidates are spread over rayon's pool, each chunk with
+                    // its own scratch.
+                    let chunk = sc.chunk;
+                    sc.moves.clear();
+                    sc.moves.extend(
+                        volts
+                            .iter()
+                            .enumerate()
+                            .map(|(i, v)| v.map_or(0.0, |v| relay(memory, i, v))),
+                    );
+                    let shares = &sc.moves;
+                    hist.par_chunks_mut(chunk)
+                        .zip(volts.par_chunks(chunk))
+                        .zip(shares.par_chunks(chunk))
+                        .zip(states.par_chunks_mut(chunk))
+                        .zip(sc.chunks.par_iter_mut())
+                        .for_each(|((((hist, volts), shares), states), net)| {
+                            for (((hi, v), m), st) in
+                                hist.iter_mut().zip(volts).zip(shares).zip(states)
+                            {
+                                if let Some(v) = *v {
+                                    let x = norm.inputs(v, hi[0], hi[1], hi[2], *m);
+                                    let out = w.step(st, &x, net);
+                                    advance_hist(norm, hi, out);
+                                }
+                            }
+                        });
+                }
             }
         }
         // The drift moves every reading, fired or not; a model without one

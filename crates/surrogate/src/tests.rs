@@ -691,3 +691,109 @@ fn training_gives_the_model_the_sensor_its_data_shows() {
         "no rests, no measured noise"
     );
 }
+
+/// The Preisach twin of the toy (a Preisach ensemble): the operator alone.
+fn trained_preisach() -> ModelFile {
+    let cfg = TrainConfig {
+        twin: Twin::Preisach,
+        ..quick_cfg()
+    };
+    let cfg = TrainConfig { gate: false, ..cfg };
+    train(&toy::dataset(1500, 1), &cfg, |_| {}).unwrap()
+}
+
+#[test]
+fn the_preisach_twin_trains_no_network_and_free_runs_on_its_own_level() {
+    let mut epochs = 0;
+    let cfg = TrainConfig {
+        twin: Twin::Preisach,
+        gate: false,
+        ..quick_cfg()
+    };
+    let m = train(&toy::dataset(1500, 1), &cfg, |_| epochs += 1).unwrap();
+    assert_eq!(epochs, 0, "no epoch: the operator is the model");
+    assert_eq!(m.metrics().epochs_run, 0);
+    assert!(m.metrics().valid_loss.is_finite() && m.metrics().valid_mae > 0.0);
+    let n = m.normalisation();
+    assert_eq!(n.twin, Twin::Preisach);
+    let g = n.relays.as_ref().expect("its operator");
+    assert_eq!(
+        g.cells, PREISACH_CELLS,
+        "relays 0 takes the twin's own size"
+    );
+    // it starts at its own level: every relay expanded, then the data's
+    // first pulse (the toy starts half contracted, which no pulse from
+    // the expanded state gives, so not at the toy's first position)
+    assert_eq!(n.y_initial, g.position(&g.fresh()));
+    // on another series of the same toy, its free run stays on the toy:
+    // the level is its state's, so errors do not pile up
+    let held = toy::dataset(1500, 1);
+    let r = evaluate(&m, &held).unwrap();
+    assert!(r.free_run_error_pct < 3.0, "{}", r.free_run_error_pct);
+    let back = ModelFile::from_bytes(&m.to_bytes(), "p.twsm").unwrap();
+    assert_eq!(back.normalisation(), m.normalisation());
+}
+
+#[test]
+fn the_preisach_twin_moves_exactly_nothing_below_its_open_thresholds() {
+    let m = trained_preisach();
+    let mut p = SurrogatePlant::new(&m, 1).unwrap();
+    let mut y = [0.0];
+    // drive it up hard, then the same pulse again until it is spent
+    for _ in 0..40 {
+        p.step(&[Some(390.0)], &mut y).unwrap();
+    }
+    let top = y[0];
+    // a smaller contraction pulse passes no threshold the last ones left open
+    p.step(&[Some(150.0)], &mut y).unwrap();
+    assert!((y[0] - top).abs() < 1e-6, "{} vs {top}", y[0]);
+    // and a weak expansion pulse, below every expansion threshold of the
+    // data's range that holds weight, moves nothing either
+    p.step(&[Some(-10.0)], &mut y).unwrap();
+    assert!((y[0] - top).abs() < 1e-6, "{} vs {top}", y[0]);
+    // a strong one moves it down
+    p.step(&[Some(-390.0)], &mut y).unwrap();
+    assert!(y[0] < top - 1.0, "{} vs {top}", y[0]);
+}
+
+#[test]
+fn a_batched_preisach_twin_equals_per_candidate_runs() {
+    let m = trained_preisach();
+    let lanes: Vec<usize> = (0..7).collect();
+    assert_lanes_run_alone(&m, 7, 40, &lanes, |k, i| {
+        if (k + 2 * i) % 3 == 0 {
+            None
+        } else {
+            Some(((k * 61 + i * 89) % 800) as f64 - 400.0)
+        }
+    });
+}
+
+#[test]
+fn the_preisach_twin_refuses_the_paper_preset_and_the_gate() {
+    let data = toy::dataset(300, 1);
+    for (cfg, what) in [
+        (
+            TrainConfig {
+                twin: Twin::Preisach,
+                preset: Preset::Paper,
+                gate: false,
+                ..quick_cfg()
+            },
+            "compact",
+        ),
+        (
+            TrainConfig {
+                twin: Twin::Preisach,
+                ..quick_cfg()
+            },
+            "gate",
+        ),
+    ] {
+        let e = train(&data, &cfg, |_| {}).unwrap_err().to_string();
+        assert!(e.contains("twin") && e.contains(what), "{e}");
+    }
+    assert_eq!("preisach".parse::<Twin>().unwrap(), Twin::Preisach);
+    let e = "lstm".parse::<Twin>().unwrap_err().to_string();
+    assert!(e.contains("lstm") && e.contains("preisach"), "{e}");
+}

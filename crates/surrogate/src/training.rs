@@ -24,7 +24,7 @@ use crate::memory::RelayGrid;
 use crate::model::SurrogateNet;
 use crate::net::{N_INPUTS, NetShape, NetWeights};
 use crate::reading::ReadingNoise;
-use crate::{SurrogateError, TrainConfig};
+use crate::{SurrogateError, TrainConfig, Twin};
 
 /// The largest relay grid `TrainConfig::relays` may ask for.
 pub const MAX_RELAYS: usize = 32;
@@ -55,12 +55,13 @@ pub(crate) fn history(data: &Dataset, n: usize, k: usize) -> f64 {
 }
 
 /// The relay operator's move under every row of `data` (row 0 none), as
-/// the plant computes it: from a fresh memory, in order.
+/// the plant computes it: from every relay expanded and `data`'s first
+/// pulse (on the training data, the plant's fresh memory), in order.
 pub(crate) fn relay_moves(data: &Dataset, relays: Option<&RelayGrid>) -> Vec<f64> {
     let Some(g) = relays else {
         return vec![0.0; data.samples.len()];
     };
-    let mut mem = g.fresh();
+    let mut mem = g.fresh_after(data.samples.first().map_or(0.0, |s| s.voltage_v));
     let mut out = vec![0.0];
     out.extend(
         data.samples
@@ -157,6 +158,7 @@ pub(crate) fn normalisation(
         drift: Drift::default(),
         relays,
         reading: None,
+        twin: Default::default(),
     }
 }
 
@@ -170,6 +172,21 @@ fn check(cfg: &TrainConfig, data: &Dataset) -> Result<(), SurrogateError> {
     }
     if cfg.seq_len == 0 {
         return bad("seq_len", "must be at least 1".into());
+    }
+    if cfg.twin == Twin::Preisach && cfg.preset != crate::Preset::Compact {
+        return bad(
+            "twin",
+            format!(
+                "\"preisach\" needs the compact preset (the {} preset is the paper's network)",
+                cfg.preset
+            ),
+        );
+    }
+    if cfg.twin == Twin::Preisach && cfg.gate {
+        return bad(
+            "twin",
+            "\"preisach\" does not go with the gate: the operator is the whole model".into(),
+        );
     }
     if cfg.relays > MAX_RELAYS {
         // the fit solves for relays^2 weights (a Gram matrix of relays^4)
@@ -205,6 +222,45 @@ fn check(cfg: &TrainConfig, data: &Dataset) -> Result<(), SurrogateError> {
         )));
     }
     Ok(())
+}
+
+/// The Preisach twin's training figures, on the normalised increment as a
+/// network's are: its move under each pulse against the measured step, over
+/// the rows before `n_train` and after.
+fn operator_metrics(
+    data: &Dataset,
+    norm: &Normalisation,
+    st: &Steps,
+    n_train: usize,
+    started: Instant,
+) -> TrainingMetrics {
+    let moves = relay_moves(data, norm.relays.as_ref());
+    // st.t[i] is row i + 1's normalised step
+    let err: Vec<f64> = moves[1..]
+        .iter()
+        .zip(&st.t)
+        .map(|(m, t)| (m - norm.dy_mean) / norm.dy_std - *t as f64)
+        .collect();
+    let mse_mae = |e: &[f64]| {
+        let n = e.len().max(1) as f64;
+        (
+            e.iter().map(|x| x * x).sum::<f64>() / n,
+            e.iter().map(|x| x.abs()).sum::<f64>() / n,
+        )
+    };
+    let (train_loss, train_mae) = mse_mae(&err[..n_train]);
+    let (valid_loss, valid_mae) = mse_mae(&err[n_train..]);
+    TrainingMetrics {
+        epochs_run: 0,
+        best_epoch: 0,
+        train_loss,
+        train_mae,
+        valid_loss,
+        valid_mae,
+        train_samples: n_train,
+        valid_samples: st.x.len() - n_train,
+        seconds: started.elapsed().as_secs_f64(),
+    }
 }
 
 /// Teacher-forced loss and MAE of the inference path over `steps[from..]`,
@@ -303,10 +359,16 @@ pub fn train(
     // The gate's shut output is no move at all, which an operator's move
     // beside it would contradict: a gated net has none.
     let relays = if compact && !gated {
-        RelayGrid::fit(data, cfg.relays, cfg.validation_fraction)
+        RelayGrid::fit(data, cfg.relay_cells(), cfg.validation_fraction)
     } else {
         None
     };
+    if cfg.twin == Twin::Preisach && relays.is_none() {
+        return Err(SurrogateError::Data(
+            "the preisach twin needs pulses of both signs and enough of them to hold some out"
+                .into(),
+        ));
+    }
     let shape = NetShape {
         gated,
         memory: relays.is_some(),
@@ -316,11 +378,17 @@ pub fn train(
         cfg.dead_zone_um
             .unwrap_or_else(|| estimate_dead_zone_um(data))
     });
-    let norm = Normalisation {
+    let mut norm = Normalisation {
         drift,
         reading,
+        twin: cfg.twin,
         ..normalisation(data, dead_zone, relays)
     };
+    if let (Twin::Preisach, Some(g)) = (cfg.twin, &norm.relays) {
+        // The twin starts where its own level puts the data's first state,
+        // so its position is always `offset + sum w r`.
+        norm.y_initial = g.position(&g.fresh());
+    }
     let st = steps(data, &norm);
     let n_train = ((st.x.len() as f64) * (1.0 - cfg.validation_fraction)) as usize;
     let device = device();
@@ -328,6 +396,18 @@ pub fn train(
     // Its own stream, so the batch order does not depend on the net's size.
     let mut init_rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x1417_0000_0000_0001);
     let mut model = SurrogateNet::init(&shape, &device, &mut init_rng);
+    if cfg.twin == Twin::Preisach {
+        // The operator is the model: no epoch to run. The file still holds
+        // a network of the preset's shape (its layout has one), unused.
+        let metrics = operator_metrics(data, &norm, &st, n_train, started);
+        return Ok(ModelFile::new(
+            cfg.preset,
+            cfg.clone(),
+            norm,
+            metrics,
+            model.to_weights(shape),
+        ));
+    }
     let mut optim = RmsPropConfig::new().with_momentum(0.0).init();
     let mut best: Option<(f64, NetWeights, EpochReport)> = None;
     let mut since_best = 0;

@@ -49,6 +49,7 @@ impl Core {
                 gate: plan.gate,
                 relays: plan.relays,
                 sensor: plan.sensor,
+                twin: plan.twin.clone(),
                 // what the last chunk bought, against the checkpoint before
                 compare_samples: match search {
                     Some(_) => 0,
