@@ -6,18 +6,25 @@
 # examples/tune.toml's [loop], [start], [bounds] and [ga]) run on its own
 # model and on the crystal (6 noise seeds).
 #
-# usage: scripts/sensor_compare.sh [--twintune BIN] [--out DIR] CRYSTAL.toml...
+# Other arms: --arm NAME=FLAGS (repeated; `model train` flags, e.g.
+# --arm preisach="--twin preisach --sensor" --arm network= for RESULTS.md,
+# "A Preisach twin"); without one, the sensor=--sensor and exact= arms.
+#
+# usage: scripts/sensor_compare.sh [--twintune BIN] [--out DIR] [--arm NAME=FLAGS]... CRYSTAL.toml...
 set -euo pipefail
 B=target/release/twintune
 OUT=target/sensor-compare
+ARMS=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --twintune) B=$2; shift 2 ;;
     --out) OUT=$2; shift 2 ;;
+    --arm) ARMS+=("$2"); shift 2 ;;
     *) break ;;
   esac
 done
-[ $# -gt 0 ] || { echo "usage: $0 [--twintune BIN] [--out DIR] CRYSTAL.toml..." >&2; exit 2; }
+[ $# -gt 0 ] || { echo "usage: $0 [--twintune BIN] [--out DIR] [--arm NAME=FLAGS]... CRYSTAL.toml..." >&2; exit 2; }
+[ ${#ARMS[@]} -gt 0 ] || ARMS=("sensor=--sensor" "exact=")
 B=$(realpath "$B")
 mkdir -p "$OUT"
 # optimize's config and simulate's loop config, cut from examples/tune.toml
@@ -46,9 +53,12 @@ echo "|---|---|---|---|---|---|---|"
 for C in "$@"; do
   N=$(basename "$C" .toml); D="$OUT/$N"; mkdir -p "$D"
   "$B" dataset collect --crystal "$C" --samples 4000 --seed 1 --design rests --out "$D/d.csv" 2>/dev/null
-  "$B" model train --data "$D/d.csv" --sensor --out "$D/sensor.model" > "$D/sensor.json" 2>/dev/null
-  "$B" model train --data "$D/d.csv" --out "$D/exact.model" > "$D/exact.json" 2>/dev/null
-  for m in sensor exact; do for g in 0 1; do
+  for arm in "${ARMS[@]}"; do
+    m=${arm%%=*}
+    # shellcheck disable=SC2086 # the flags split into words
+    "$B" model train --data "$D/d.csv" ${arm#*=} --out "$D/$m.model" > "$D/$m.json" 2>/dev/null
+  done
+  for arm in "${ARMS[@]}"; do m=${arm%%=*}; for g in 0 1; do
     "$B" optimize --model "$D/$m.model" --algo ga --seed $g --config "$OUT/optimize.toml" --json > "$D/opt_${m}_$g.json" 2>/dev/null
     python3 -c "import json,sys; d=json.load(open(sys.argv[1])); open(sys.argv[2],'w').write(''.join(f'{k} = {v!r}\n' for k,v in d['best_params'].items()))" "$D/opt_${m}_$g.json" "$D/p_${m}_$g.toml"
     read -r oj oe _ < <("$B" simulate --model "$D/$m.model" --params "$D/p_${m}_$g.toml" --config "$OUT/loop.toml" --json 2>/dev/null | j)
