@@ -214,7 +214,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<i32> {
     eprintln!("wrote model {} to {}", set.id(), args.out.display());
     let mut out = serde_json::json!({
         "id": set.id(),
-        "twin": model.normalisation().twin,
+        "twin": model.train_config().twin,
         "metrics": m,
         // the reading's drift between pulses, fitted from the rows that
         // fired nothing (none: um_per_v2 0)

@@ -398,7 +398,7 @@ mod tests {
             assert!(r.error.is_empty(), "{}", r.error);
             twintune_surrogate::ModelFile::from_bytes(&r.model, "result")
                 .unwrap()
-                .normalisation()
+                .train_config()
                 .twin
         };
         assert_eq!(twin(&job), twintune_surrogate::Twin::Network, "unset");

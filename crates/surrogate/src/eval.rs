@@ -47,7 +47,8 @@ pub fn evaluate(model: &ModelFile, data: &Dataset) -> Result<EvalReport, Surroga
     // The Preisach twin's free run is its own level, from every relay
     // expanded and the data's first pulse (a fresh crystal's series);
     // a network's starts at the measured first position.
-    let y0 = match (norm.twin, &norm.relays) {
+    let twin = model.train_config().twin;
+    let y0 = match (twin, &norm.relays) {
         (Twin::Preisach, Some(g)) => g.position(&g.fresh_after(pulses.samples[0].voltage_v)),
         _ => pulses.samples[0].position_um,
     };
@@ -69,7 +70,7 @@ pub fn evaluate(model: &ModelFile, data: &Dataset) -> Result<EvalReport, Surroga
                 history(&pulses, j, 2),
                 history(&pulses, j, 3),
             );
-            let y = if norm.twin == Twin::Preisach {
+            let y = if twin == Twin::Preisach {
                 // the operator alone: its move from the measured position,
                 // and from its own
                 tf_h = y1 + relay[j];

@@ -23,8 +23,8 @@ pub const MAGIC: &[u8; 8] = b"TWTSURRO";
 /// added the relay memory (`NetShape::memory`, `Normalisation::relays`);
 /// files before it load without one. Version 5 added the sensor
 /// (`Normalisation::reading`); files before it read exactly. Version 6
-/// added the Preisach twin (`Normalisation::twin`); files before it load as
-/// networks.
+/// added the Preisach twin (`TrainConfig::twin`, then `relays` is its grid
+/// and the weights are unused); files before it load as networks.
 pub const FORMAT_VERSION: u32 = 6;
 /// The oldest format version this build reads.
 pub const OLDEST_FORMAT_VERSION: u32 = 1;
@@ -61,11 +61,6 @@ pub struct Normalisation {
     /// without it.
     #[serde(default)]
     pub reading: Option<ReadingNoise>,
-    /// What moves the model: the network, or the relay operator alone (then
-    /// `relays` is its grid and the weights are not used); the network in
-    /// files before version 6.
-    #[serde(default)]
-    pub twin: Twin,
 }
 
 impl Normalisation {
@@ -316,7 +311,7 @@ impl ModelFile {
                 )));
             }
         }
-        if n.twin == Twin::Preisach && n.relays.is_none() {
+        if header.train_config.twin == Twin::Preisach && n.relays.is_none() {
             return Err(bad("twin \"preisach\" has no relay grid".into()));
         }
         let weights = NetWeights::from_flat(header.shape, &flat);
@@ -417,7 +412,6 @@ pub(crate) mod tests {
             },
             relays: None,
             reading: None,
-            twin: Twin::Network,
         };
         ModelFile::new(
             preset,
@@ -506,7 +500,6 @@ pub(crate) mod tests {
                 ("train_config", "sensor"),
                 ("normalisation", "reading"),
                 ("train_config", "twin"),
-                ("normalisation", "twin"),
             ],
         )
     }
@@ -572,18 +565,13 @@ pub(crate) mod tests {
     #[test]
     fn a_version_5_file_loads_as_a_network_and_a_twin_without_its_operator_is_refused() {
         let m = tiny_model_with_sensor();
-        let old = older_bytes(
-            &m,
-            5,
-            &[("normalisation", "twin"), ("train_config", "twin")],
-        );
+        let old = older_bytes(&m, 5, &[("train_config", "twin")]);
         let back = ModelFile::from_bytes(&old, "v5.twsm").unwrap();
-        assert_eq!(back.normalisation().twin, Twin::Network);
         assert_eq!(back.train_config().twin, Twin::Network);
         assert_eq!(back.to_bytes(), old, "kept byte for byte");
         // a Preisach twin's file must carry the operator it runs on
         let mut header = serde_json::to_value(&m.header).unwrap();
-        header["normalisation"]["twin"] = "preisach".into();
+        header["train_config"]["twin"] = "preisach".into();
         let bytes = layout(
             FORMAT_VERSION,
             &serde_json::to_vec(&header).unwrap(),

@@ -268,34 +268,10 @@ impl RelayGrid {
             .chunks_exact(nn)
             .map(|d| d.iter().zip(&weights_um).map(|(d, w)| d * w).sum())
             .collect();
-        // The operator's level: y_i - sum w r_i, where r_i is the state
-        // after pulse i (from the fresh state that saw the first row's).
-        let mut mem_level = {
-            let (mut r, mut frac, mut delta) = (vec![0.0; nn], vec![0.0; cells], vec![0.0; nn]);
-            let ax = Axes {
-                cells,
-                a: &a,
-                b: &b,
-                kappa,
-            };
-            apply(&ax, &mut r, initial_v, &mut frac, &mut delta);
-            r.iter().zip(&weights_um).map(|(r, w)| r * w).sum::<f64>()
-        };
-        let mut y = first.position_um;
-        let skip = n / 10;
-        let mut offsets = Vec::with_capacity(n - skip);
-        for (i, (m, d)) in moves.iter().zip(&dy).enumerate() {
-            mem_level += m;
-            y += d;
-            if i >= skip {
-                offsets.push(y - mem_level);
-            }
-        }
-        let offset_um = offsets.iter().sum::<f64>() / offsets.len().max(1) as f64;
         let scale_um = (moves.iter().map(|m| m * m).sum::<f64>() / n as f64)
             .sqrt()
             .max(1e-6);
-        Some(RelayGrid {
+        let mut grid = RelayGrid {
             cells,
             contraction_v,
             expansion_v,
@@ -306,8 +282,23 @@ impl RelayGrid {
             holdout_rms_um: rms,
             scale_um,
             initial_v,
-            offset_um,
-        })
+            offset_um: 0.0,
+        };
+        // The operator's level: y_i - sum w r_i, where r_i is the state
+        // after pulse i, from the fresh state (which saw the first row's).
+        let mut level = grid.position(&grid.fresh());
+        let mut y = first.position_um;
+        let skip = n / 10;
+        let mut offsets = Vec::with_capacity(n - skip);
+        for (i, (m, d)) in moves.iter().zip(&dy).enumerate() {
+            level += m;
+            y += d;
+            if i >= skip {
+                offsets.push(y - level);
+            }
+        }
+        grid.offset_um = offsets.iter().sum::<f64>() / offsets.len().max(1) as f64;
+        Some(grid)
     }
 
     pub fn fresh(&self) -> RelayMemory {

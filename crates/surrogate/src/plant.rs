@@ -64,6 +64,8 @@ pub struct SurrogatePlant {
     /// every lane takes at once.
     seeds: Vec<u64>,
     readings: u64,
+    /// What moves a lane (the model's `TrainConfig::twin`).
+    twin: Twin,
 }
 
 impl SurrogatePlant {
@@ -113,6 +115,7 @@ impl SurrogatePlant {
             scratch,
             seeds: vec![seed; batch],
             readings: 0,
+            twin: model.train_config().twin,
         })
     }
 
@@ -226,7 +229,7 @@ impl BatchPlant for SurrogatePlant {
         let memory = &mut self.memory;
         // No event: set-and-forget, the crystal holds and the model's state
         // stays where the last pulse left it (data has one row per pulse).
-        if norm.twin == Twin::Preisach {
+        if self.twin == Twin::Preisach {
             // The operator is the model: a pulse moves it by the operator's
             // move, exactly nothing below the open thresholds.
             for (i, (hi, v)) in hist.iter_mut().zip(volts).enumerate() {

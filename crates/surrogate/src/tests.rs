@@ -715,7 +715,7 @@ fn the_preisach_twin_trains_no_network_and_free_runs_on_its_own_level() {
     assert_eq!(m.metrics().epochs_run, 0);
     assert!(m.metrics().valid_loss.is_finite() && m.metrics().valid_mae > 0.0);
     let n = m.normalisation();
-    assert_eq!(n.twin, Twin::Preisach);
+    assert_eq!(m.train_config().twin, Twin::Preisach);
     let g = n.relays.as_ref().expect("its operator");
     assert_eq!(
         g.cells, PREISACH_CELLS,

@@ -158,7 +158,6 @@ pub(crate) fn normalisation(
         drift: Drift::default(),
         relays,
         reading: None,
-        twin: Default::default(),
     }
 }
 
@@ -381,7 +380,6 @@ pub fn train(
     let mut norm = Normalisation {
         drift,
         reading,
-        twin: cfg.twin,
         ..normalisation(data, dead_zone, relays)
     };
     if let (Twin::Preisach, Some(g)) = (cfg.twin, &norm.relays) {
