@@ -288,6 +288,8 @@ fn validation(g: &Gathered) -> Option<ModelValidation> {
     Some(ModelValidation {
         model_id: model.id().to_string(),
         preset: model.first().preset().to_string(),
+        twin: model.first().train_config().twin.to_string(),
+        sensor: model.first().train_config().sensor,
         training_samples: (n - k) as u64,
         teacher_forced_error_pct: r.teacher_forced_error_pct,
         free_run_error_pct: r.free_run_error_pct,
@@ -632,6 +634,12 @@ fn result_json(
             id: rig.model_id.clone(),
             dataset_id: rig.dataset_id.clone(),
             samples: rig.samples_collected,
+            sensor: g.model.as_ref().map(|m| m.first().train_config().sensor),
+            twin: g
+                .model
+                .as_ref()
+                .map(|m| m.first().train_config().twin.to_string())
+                .unwrap_or_default(),
             teacher_forced_error_pct: model_val
                 .map(|m| m.teacher_forced_error_pct)
                 .or(rig.teacher_forced_error_pct),

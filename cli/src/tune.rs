@@ -330,8 +330,14 @@ fn count(v: Option<u64>) -> String {
 
 fn print_summary(r: &twintune_report::ResultJson) {
     println!();
+    // which twin, so the errors beside it read as that model's
+    let twin = match (r.model.twin.as_str(), r.model.sensor) {
+        ("", _) => String::new(),
+        (t, Some(true)) => format!("{t} twin with the sensor: "),
+        (t, _) => format!("{t} twin: "),
+    };
     println!(
-        "model       teacher-forced error {} %, free-run error {} % (paper: 5.13 %)",
+        "model       {twin}teacher-forced error {} %, free-run error {} % (paper: 5.13 %)",
         num(r.model.teacher_forced_error_pct, 2),
         num(r.model.free_run_error_pct, 2)
     );

@@ -387,11 +387,16 @@ fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
          [loop]\nlaw = \"thermal\"\n",
     );
     // a collection with rests, on which the model fits the reading's drift
-    // that the thermal law then runs
+    // that the thermal law then runs; the model is tune's default twin, the
+    // Preisach operator read through the sensor
     let text = std::fs::read_to_string(&config).unwrap();
     std::fs::write(
         &config,
-        text.replace("[rig.collect]\n", "[rig.collect]\ndesign = \"rests\"\n"),
+        text.replace("[rig.collect]\n", "[rig.collect]\ndesign = \"rests\"\n")
+            .replace(
+                "[rig.train]\n",
+                "[rig.train]\ntwin = \"preisach\"\nsensor = true\n",
+            ),
     )
     .unwrap();
     let out = dir.path().join("out");
@@ -456,6 +461,12 @@ fn tune_serves_its_dashboard_with_a_token_file_and_refuses_a_public_address() {
     // final cost.
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("result.json")).unwrap()).unwrap();
+    assert_eq!(
+        (&r["model"]["twin"], &r["model"]["sensor"]),
+        (&serde_json::json!("preisach"), &serde_json::json!(true)),
+        "{}",
+        r["model"]
+    );
     let curve = r["model"]["learning_curve"].as_array().unwrap();
     assert_eq!(curve.last().unwrap()["samples"], 300, "{curve:?}");
     let confirm = r["rig"]["confirm"].as_array().unwrap();

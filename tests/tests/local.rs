@@ -388,6 +388,8 @@ fn bad_input_exits_2_naming_the_problem() {
         ),
         ("panel = 0", "panel = 2", "rig.model_check.panel"),
         ("relays = 0", "relays = 33", "rig.train.relays"),
+        ("twin = \"preisach\"", "twin = \"lstm\"", "rig.train.twin"),
+        ("gate = false", "gate = true", "rig.train.twin"),
         // the trials alone plan 16,400 rig iterations at most
         (
             "# max_iterations = 18000",

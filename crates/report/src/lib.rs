@@ -46,6 +46,13 @@ pub struct Run {
 pub struct ModelValidation {
     pub model_id: String,
     pub preset: String,
+    /// "network" or "preisach" (`twintune_surrogate::Twin`); empty in data
+    /// from before it, shown as the network's preset alone.
+    #[serde(default)]
+    pub twin: String,
+    /// Whether the model reads through the sensor its data shows.
+    #[serde(default)]
+    pub sensor: bool,
     pub training_samples: u64,
     pub teacher_forced_error_pct: f64,
     pub free_run_error_pct: f64,

@@ -361,8 +361,14 @@ fn model(model: Option<&ModelValidation>) -> Result<String, ReportError> {
         if !m.model_id.is_empty() {
             facts.push(format!("model {}", m.model_id));
         }
-        if !m.preset.is_empty() {
+        // a Preisach twin trains no network, so its preset says nothing
+        if m.twin == "preisach" {
+            facts.push("Preisach twin (the relay operator alone, no network)".to_owned());
+        } else if !m.preset.is_empty() {
             facts.push(format!("preset {}", m.preset));
+        }
+        if m.sensor {
+            facts.push("read through the sensor its data shows".to_owned());
         }
         if !facts.is_empty() {
             out.push_str(&format!(

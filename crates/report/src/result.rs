@@ -55,8 +55,14 @@ pub struct ModelResult {
     pub learning_curve: Vec<LearningPoint>,
     /// Pulses collected on the rig.
     pub samples: u64,
+    /// Whether the model reads through the sensor its data shows
+    /// (`[rig.train] sensor`); `null` without a model.
+    pub sensor: Option<bool>,
     /// Table 1's training error (measured previous positions fed in), in %.
     pub teacher_forced_error_pct: Option<f64>,
+    /// What predicts a pulse's move (`[rig.train] twin`): "network" or
+    /// "preisach"; empty without a model (and in a file from before it).
+    pub twin: String,
 }
 
 /// `model.check`: `twintune model check`'s figures inside a campaign, on

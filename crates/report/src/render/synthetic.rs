@@ -147,6 +147,8 @@ pub(crate) fn campaign(optimizers: usize, evaluations: usize, params: usize) -> 
         model: Some(ModelValidation {
             model_id: "m-7f3a".to_owned(),
             preset: "paper".to_owned(),
+            twin: "network".to_owned(),
+            sensor: false,
             training_samples: 14_988,
             teacher_forced_error_pct: 1.61,
             free_run_error_pct: 5.87,

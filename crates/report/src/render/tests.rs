@@ -228,6 +228,23 @@ fn the_model_section_shows_the_validation_trial_beside_the_model() {
 }
 
 #[test]
+fn the_model_section_names_the_twin() {
+    let mut data = campaign(5, 300, 6);
+    let page = render_html(&data).unwrap();
+    assert!(section(&page, "model").contains("preset paper"));
+    assert!(!section(&page, "model").contains("Preisach"));
+    // a Preisach twin has no network, so no preset is shown for it
+    let m = data.model.as_mut().unwrap();
+    m.twin = "preisach".into();
+    m.sensor = true;
+    let page = render_html(&data).unwrap();
+    let model = section(&page, "model");
+    assert!(model.contains("Preisach twin"), "{model}");
+    assert!(!model.contains("preset paper"), "{model}");
+    assert!(model.contains("read through the sensor"), "{model}");
+}
+
+#[test]
 fn the_model_section_shows_the_model_checks_medians() {
     use twintune_control::ControllerParams;
     use twintune_control::check::{controller_check, summarise};

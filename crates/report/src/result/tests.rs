@@ -104,7 +104,9 @@ fn filled() -> ResultJson {
                 },
             ],
             samples: 2000,
+            sensor: Some(true),
             teacher_forced_error_pct: Some(1.31),
+            twin: "preisach".into(),
         },
         optimize: OptimizeResult {
             best_params: Some(params(0.5)),
@@ -199,6 +201,8 @@ fn what_a_campaign_did_not_reach_is_null_never_left_out() {
         ("/model/free_run_error_pct", serde_json::Value::Null),
         ("/model/closed_loop", serde_json::Value::Null),
         ("/model/check", serde_json::Value::Null),
+        ("/model/sensor", serde_json::Value::Null),
+        ("/model/twin", serde_json::json!("")),
         ("/optimize/best_params", serde_json::Value::Null),
         ("/optimize/ga/best_cost", serde_json::Value::Null),
         ("/rig/final_params", serde_json::Value::Null),
@@ -219,6 +223,7 @@ fn a_result_json_of_the_current_format_parses_with_every_field() {
     let r: ResultJson = serde_json::from_str(text).unwrap();
     assert_eq!(r.state, "done");
     assert_eq!(r.optimize.law, "paper");
+    assert_eq!((r.model.twin.as_str(), r.model.sensor), ("preisach", Some(true)));
     assert_eq!(r.model.learning_curve.len(), 2);
     assert!(r.model.free_run_error_pct.is_some_and(f64::is_finite));
     let cl = r.model.closed_loop.as_ref().unwrap();
@@ -262,6 +267,8 @@ fn a_result_json_from_before_a_field_existed_parses() {
     assert!(r.model.learning_curve.is_empty());
     assert_eq!(r.model.closed_loop, None);
     assert_eq!(r.model.check, None);
+    // which twin an older file's model was is not known from the file
+    assert_eq!((r.model.twin.as_str(), r.model.sensor), ("", None));
     assert_eq!(
         r.optimize.law, "paper",
         "a file from before laws ran the paper's"
