@@ -115,6 +115,11 @@ fn the_dashboard_shows_a_campaign_live_and_its_estop_stops_the_rig() {
             grown > first + 200
         },
     );
+    // the model is trained by now (a trial runs): the page names its twin,
+    // the network where the campaign file names none
+    let page = http(dash, "GET", &format!("/campaigns/{id}"), &[], "");
+    assert!(page.body.contains("<th>twin</th>"), "{}", page.body);
+    assert!(page.body.contains("<td>network</td>"), "{}", page.body);
     // the page was not reloaded: the rows came over the event stream
     assert_eq!(
         browser.execute("return performance.getEntriesByType('navigation').length;"),

@@ -290,6 +290,16 @@ fn summary(viewer: &Viewer, v: &CampaignView) -> String {
     out
 }
 
+/// The model's kind as the campaign trains it: "preisach, sensor",
+/// "network", or "–" from a coordinator that does not say.
+fn twin(r: &pb::RigProgress) -> String {
+    match (r.twin.as_str(), r.sensor) {
+        ("", _) => "–".into(),
+        (t, true) => format!("{t}, sensor"),
+        (t, false) => t.into(),
+    }
+}
+
 fn model(s: &pb::CampaignStatus) -> String {
     let Some(r) = &s.rig else {
         return "<p class=\"na\">a simulation-only campaign: its plant is given, no model is trained</p>".into();
@@ -298,8 +308,9 @@ fn model(s: &pb::CampaignStatus) -> String {
         return "<p class=\"na\">no model yet: the rig's data is still being collected</p>".into();
     }
     let mut out = format!(
-        "<table class=\"model\"><thead><tr><th>model</th><th>dataset</th><th>samples</th><th>teacher-forced error (%)</th><th>free-run error (%)</th></tr></thead><tbody><tr><td>{}</td><td>{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td></tr></tbody></table>",
+        "<table class=\"model\"><thead><tr><th>model</th><th>twin</th><th>dataset</th><th>samples</th><th>teacher-forced error (%)</th><th>free-run error (%)</th></tr></thead><tbody><tr><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td></tr></tbody></table>",
         short_id(&r.model_id),
+        escape(&twin(r)),
         short_id(&r.dataset_id),
         r.samples_collected,
         escape(&opt_number(r.teacher_forced_error_pct)),
@@ -687,6 +698,26 @@ mod tests {
             model_check_runs(&rig).unwrap(),
             "2/6 runs of 3 controllers (the model's side: in the report)"
         );
+    }
+
+    #[test]
+    fn the_model_table_names_the_twin_the_campaign_trains() {
+        let mut status = pb::CampaignStatus {
+            rig: Some(pb::RigProgress {
+                model_id: "m-1".into(),
+                twin: "preisach".into(),
+                sensor: true,
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        assert!(model(&status).contains("<td>preisach, sensor</td>"), "{}", model(&status));
+        let rig = status.rig.as_mut().unwrap();
+        (rig.twin, rig.sensor) = ("network".into(), false);
+        assert!(model(&status).contains("<td>network</td>"));
+        // a coordinator from before the field
+        status.rig.as_mut().unwrap().twin.clear();
+        assert!(model(&status).contains("<td>–</td>"));
     }
 
     #[test]

@@ -128,6 +128,8 @@ pub fn rig_progress(run: &RigRun, spec: &CampaignSpec) -> pb::RigProgress {
         }),
         model_check_runs: p.model_check.as_ref().map_or(0, |m| m.runs()),
         model_check_finished: p.model_check.as_ref().map_or(0, |m| m.finished),
+        twin: run.plan.train.twin.clone(),
+        sensor: run.plan.train.sensor,
         confirm: p.confirm.as_ref().map_or_else(Vec::new, |c| {
             c.candidates
                 .iter()
