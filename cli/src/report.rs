@@ -246,12 +246,14 @@ pub fn rig_progress_view(r: &pb::RigProgress, law: LawKind) -> twintune_report::
         rig_id: r.rig_id.clone(),
         samples_collected: r.samples_collected,
         samples_wanted: r.samples_wanted,
+        sensor: r.sensor,
         sim_to_real: sim_to_real_rounds(r),
         teacher_forced_error_pct: r.teacher_forced_error_pct,
         time: rig_time(r),
         trials_done: r.trials_done,
         trials_planned: r.trials_planned,
         trial_iterations_planned: r.trial_iterations_planned,
+        twin: r.twin.clone(),
         validated_cost: r.validated_cost,
     }
 }

@@ -26,6 +26,20 @@ fn a_refused_call_is_an_input_error_only_when_the_caller_was_wrong() {
 }
 
 #[test]
+fn the_status_json_names_the_twin_the_campaign_trains() {
+    let r = pb::RigProgress {
+        twin: "preisach".into(),
+        sensor: true,
+        ..Default::default()
+    };
+    let v = rig_json(&r, Some(LawKind::Thermal));
+    assert_eq!((&v["twin"], &v["sensor"]), (&serde_json::json!("preisach"), &serde_json::json!(true)));
+    // a coordinator from before the fields
+    let v = rig_json(&pb::RigProgress::default(), Some(LawKind::Thermal));
+    assert_eq!((&v["twin"], &v["sensor"]), (&serde_json::json!(""), &serde_json::json!(false)));
+}
+
+#[test]
 fn rig_phases_say_how_long_they_take_at_the_rigs_and_the_papers_pace() {
     let r = pb::RigProgress {
         rig_id: "rig-a".into(),

@@ -235,11 +235,17 @@ pub struct RigProgressView {
     pub rig_id: String,
     pub samples_collected: u64,
     pub samples_wanted: u64,
+    /// Whether the campaign's model reads through the sensor its data shows
+    /// (`rig.train.sensor`).
+    pub sensor: bool,
     /// `rig.refine.method = "sim_to_real"`: each round's corrected model;
     /// empty for the other methods.
     pub sim_to_real: Vec<SimToRealRound>,
     pub teacher_forced_error_pct: Option<f64>,
     pub time: RigTime,
+    /// What the campaign's training fits (`rig.train.twin`): "network" or
+    /// "preisach"; empty from a coordinator that does not say.
+    pub twin: String,
     /// Trials finished (done, failed, pruned or aborted) and planned.
     pub trials_done: u64,
     pub trials_planned: u64,
