@@ -33,10 +33,16 @@ fn the_status_json_names_the_twin_the_campaign_trains() {
         ..Default::default()
     };
     let v = rig_json(&r, Some(LawKind::Thermal));
-    assert_eq!((&v["twin"], &v["sensor"]), (&serde_json::json!("preisach"), &serde_json::json!(true)));
+    assert_eq!(
+        (&v["twin"], &v["sensor"]),
+        (&serde_json::json!("preisach"), &serde_json::json!(true))
+    );
     // a coordinator from before the fields
     let v = rig_json(&pb::RigProgress::default(), Some(LawKind::Thermal));
-    assert_eq!((&v["twin"], &v["sensor"]), (&serde_json::json!(""), &serde_json::json!(false)));
+    assert_eq!(
+        (&v["twin"], &v["sensor"]),
+        (&serde_json::json!(""), &serde_json::json!(false))
+    );
 }
 
 #[test]

@@ -711,7 +711,11 @@ mod tests {
             }),
             ..Default::default()
         };
-        assert!(model(&status).contains("<td>preisach, sensor</td>"), "{}", model(&status));
+        assert!(
+            model(&status).contains("<td>preisach, sensor</td>"),
+            "{}",
+            model(&status)
+        );
         let rig = status.rig.as_mut().unwrap();
         (rig.twin, rig.sensor) = ("network".into(), false);
         assert!(model(&status).contains("<td>network</td>"));

@@ -223,7 +223,10 @@ fn a_result_json_of_the_current_format_parses_with_every_field() {
     let r: ResultJson = serde_json::from_str(text).unwrap();
     assert_eq!(r.state, "done");
     assert_eq!(r.optimize.law, "paper");
-    assert_eq!((r.model.twin.as_str(), r.model.sensor), ("preisach", Some(true)));
+    assert_eq!(
+        (r.model.twin.as_str(), r.model.sensor),
+        ("preisach", Some(true))
+    );
     assert_eq!(r.model.learning_curve.len(), 2);
     assert!(r.model.free_run_error_pct.is_some_and(f64::is_finite));
     let cl = r.model.closed_loop.as_ref().unwrap();
