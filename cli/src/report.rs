@@ -623,6 +623,8 @@ fn result_json(
         .find(|(c, _)| c.chosen)
         .and_then(|(_, s)| *s);
     let trial = |phase: &str| trial_result(g.trials.iter().find(|t| t.phase == phase && done(t)));
+    // the model's own training configuration, which names its twin
+    let trained = g.model.as_ref().map(|m| m.first().train_config());
     ResultJson {
         campaign_id: g.status.campaign_id.clone(),
         state: pb::CampaignState::try_from(g.status.state)
@@ -636,12 +638,8 @@ fn result_json(
             id: rig.model_id.clone(),
             dataset_id: rig.dataset_id.clone(),
             samples: rig.samples_collected,
-            sensor: g.model.as_ref().map(|m| m.first().train_config().sensor),
-            twin: g
-                .model
-                .as_ref()
-                .map(|m| m.first().train_config().twin.to_string())
-                .unwrap_or_default(),
+            sensor: trained.map(|c| c.sensor),
+            twin: trained.map(|c| c.twin.to_string()).unwrap_or_default(),
             teacher_forced_error_pct: model_val
                 .map(|m| m.teacher_forced_error_pct)
                 .or(rig.teacher_forced_error_pct),
